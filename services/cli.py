@@ -1,0 +1,199 @@
+"""The one console script, `hvwatch`: each sub-command is a thin wrapper over a module's `run(args)`.
+
+Modules are imported lazily so that `hvwatch --help` is instant and the service commands never
+import torch or SUMO.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Callable
+
+SCENARIOS = ("highway", "urban")
+PREDICTORS = ("cv", "cslstm", "meatp-noshare", "meatp")
+LEARNT_PREDICTORS = ("meatp", "meatp-noshare", "cslstm")
+DETECTORS = ("cusum", "mcusum", "glrt")
+NOISE_LEVELS = (0, 1, 2, 3, 4)
+
+
+class CliError(Exception):
+    """A user mistake: printed as one line naming the bad field, exit status 2."""
+
+
+def _positive_float(name: str) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"{name} must be positive, got {text!r}")
+        return value
+
+    return parse
+
+
+def _alpha(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--alpha must be a number in (0, 1), got {text!r}") from None
+    if not 0 < value < 1:
+        raise argparse.ArgumentTypeError(f"--alpha must be in (0, 1), got {text!r}")
+    return value
+
+
+def _add_world(p: argparse.ArgumentParser, *, minutes_default: float | None = 60.0) -> None:
+    p.add_argument("--scenario", choices=SCENARIOS, help="built-in scenario (PROTOCOL §1)")
+    p.add_argument("--net", help="your own SUMO network (.net.xml); needs --routes")
+    p.add_argument("--routes", help="your own SUMO routes (.rou.xml); needs --net")
+    p.add_argument("--minutes", type=_positive_float("--minutes"), default=minutes_default,
+                   help="simulated minutes")
+    p.add_argument("--seed", type=int, default=0, help="random seed (the run is reproducible from it)")
+
+
+# name -> (module, function, help, argument builder)
+_COMMANDS: dict[str, tuple[str, str, str, Callable[[argparse.ArgumentParser], None]]] = {}
+
+
+def command(name: str, module: str, help_text: str, func: str = "run"):
+    def register(build: Callable[[argparse.ArgumentParser], None]):
+        _COMMANDS[name] = (module, func, help_text, build)
+        return build
+
+    return register
+
+
+@command("simulate", "loadtest.simulate", "run a SUMO scenario and write its 10 Hz ground truth")
+def _simulate(p: argparse.ArgumentParser) -> None:
+    _add_world(p)
+    p.add_argument("--out", required=True, help="output folder (trajectories + meta.json)")
+    p.add_argument("--cav-share", type=float, default=0.3, help="share of vehicles that are CAVs")
+
+
+@command("bench-sim", "loadtest.simulate", "time one simulated hour of a scenario", func="run_bench")
+def _bench_sim(p: argparse.ArgumentParser) -> None:
+    _add_world(p)
+    p.add_argument("--json", help="write the figures here as JSON")
+
+
+@command("train", "models.train", "train a learnt predictor on simulated windows")
+def _train(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", choices=LEARNT_PREDICTORS, required=True)
+    p.add_argument("--scenario", choices=SCENARIOS, required=True)
+    p.add_argument("--data", required=True, help="an `hvwatch simulate` output folder")
+    p.add_argument("--out", required=True, help="checkpoint / artifact folder")
+    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="resume from the checkpoint in --out")
+
+
+@command("eval-predict", "models.eval_predict", "prediction RMSE/ADE/FDE of every predictor")
+def _eval_predict(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", choices=SCENARIOS, default="highway")
+    p.add_argument("--data", help="an `hvwatch simulate` output folder")
+    p.add_argument("--ngsim", help="an NGSIM trajectory file (feet, 10 Hz) instead of --data")
+    p.add_argument("--noise", type=int, choices=NOISE_LEVELS, default=0)
+    p.add_argument("--json", help="write the result here")
+
+
+@command("bench-infer", "models.bench_infer", "predictor inference throughput")
+def _bench_infer(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", choices=SCENARIOS, default="highway")
+    p.add_argument("--json", help="write the figures here")
+
+
+@command("calibrate", "services.calibrate", "fit f, g and the detector parameters from prediction errors")
+def _calibrate(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", choices=SCENARIOS, required=True)
+    p.add_argument("--predictor", choices=PREDICTORS, required=True)
+    p.add_argument("--data", help="an `hvwatch simulate` output folder (default: the standard run)")
+
+
+@command("eval-detect", "services.eval_detect", "detection rate, false alarms and ADD (PROTOCOL §4)")
+def _eval_detect(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", choices=SCENARIOS, default="highway")
+    p.add_argument("--predictor", choices=PREDICTORS, default="meatp")
+    p.add_argument("--detector", choices=DETECTORS, default="cusum")
+    p.add_argument("--noise", type=int, choices=NOISE_LEVELS, default=0)
+    p.add_argument("--alpha", type=_alpha, default=1e-3)
+    p.add_argument("--data", help="an `hvwatch simulate` output folder (default: the standard test run)")
+    p.add_argument("--json", help="write the result here")
+    p.add_argument("--all", action="store_true", help="the full grid into reports/")
+
+
+@command("bench-detect", "services.detectors", "detector target-updates per second", func="run_bench")
+def _bench_detect(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--targets", type=int, default=100_000)
+    p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--json", help="write the figures here")
+
+
+@command("api", "services.run", "serve the HTTP/WebSocket API (uvicorn)", func="run_api")
+def _api(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+
+
+@command("worker", "services.run", "run one inference worker", func="run_worker")
+def _worker(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--name", default=None, help="consumer name (default: host-pid)")
+
+
+@command("up", "services.run", "everything on one machine: redis (if no URL), API and workers", func="run_up")
+def _up(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--workers", type=int, default=1)
+
+
+@command("loadtest", "loadtest.client", "play the CAVs from SUMO against a running service")
+def _loadtest(p: argparse.ArgumentParser) -> None:
+    _add_world(p, minutes_default=5.0)
+    p.add_argument("--url", default="http://127.0.0.1:8000")
+    p.add_argument("--token", default=None, help="CAV bearer token (also used to subscribe unless --sub-token)")
+    p.add_argument("--sub-token", default=None, help="subscriber bearer token")
+    p.add_argument("--rate", choices=("realtime", "max"), default="max")
+    p.add_argument("--noise", type=int, choices=NOISE_LEVELS, default=0)
+    p.add_argument("--replay", help="replay a recorded `hvwatch simulate` folder instead of running SUMO")
+    p.add_argument("--replicas", type=int, default=1)
+    p.add_argument("--json", help="write the report here")
+
+
+@command("bench-e2e", "loadtest.bench_e2e", "largest number of targets one machine sustains at 10 Hz")
+def _bench_e2e(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", default="reports/bench-e2e.json")
+    p.add_argument("--png", default="reports/bench-e2e.png")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hvwatch",
+        description="Spot human drivers who turn dangerous from what connected autonomous vehicles share.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (_module, _func, help_text, build) in _COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        build(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    module_name, func_name, _help, _build = _COMMANDS[args.command]
+    func = getattr(importlib.import_module(module_name), func_name)
+    try:
+        result = func(args)
+    except CliError as exc:
+        print(f"hvwatch {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
