@@ -209,7 +209,7 @@ class Tracks:
         n = int(length.sum())
         flat = offset[vehicle] + step - start[vehicle]
         xy = np.zeros((n, 2))
-        xy[flat] = obs_xy
+        xy[flat] = np.where(np.asarray(seen, dtype=bool)[:, None], obs_xy, 0.0)  # unseen rows may be NaN
         seen_flat = np.zeros(n, dtype=bool)
         seen_flat[flat] = seen
         present = np.zeros(n, dtype=bool)
@@ -413,18 +413,12 @@ def observed_rows(run, noise_level: int, share: bool, seed: int) -> tuple[np.nda
 
 
 def _obs_xy(obs) -> np.ndarray:
-    if hasattr(obs, "x_m"):
-        return np.stack(
-            [np.asarray(obs.x_m, dtype=np.float64), np.asarray(obs.y_m, dtype=np.float64)], axis=-1
-        )
-    if isinstance(obs, tuple):
-        return np.asarray(obs[0], dtype=np.float64)
-    return np.asarray(obs.xy, dtype=np.float64)
+    return np.stack(
+        [np.asarray(obs.obs_x_m, dtype=np.float64), np.asarray(obs.obs_y_m, dtype=np.float64)], axis=-1
+    )
 
 
 def _obs_seen(obs) -> np.ndarray:
-    if isinstance(obs, tuple):
-        return np.asarray(obs[1], dtype=bool)
     return np.asarray(obs.seen, dtype=bool)
 
 
