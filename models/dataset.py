@@ -6,7 +6,12 @@ slots, target frame) plus the 25 future points and labels. Choices (PROTOCOL §2
 - Inputs AND future targets are OBSERVED positions: `loadtest.perception.observe_run(run,
   noise_level, share, seed)` gives each row's fused position and whether any CAV saw it; the system
   never sees ground truth. A future point the CAVs did not see is masked (`future_valid`).
-  With `share=False` every vehicle's position is what the CAV nearest it perceives on its own.
+  With `share=False` (MEATP without shared information) every INPUT is what the target's ego
+  CAV (the CAV nearest the target at t0) perceives itself: the target's history, which neighbours
+  exist and their histories (`iter_ego_windows`, from `perception.perceive_rows`). Per-vehicle
+  fusion without sharing (`observe_run(share=False)`: each vehicle as its own nearest CAV sees it)
+  would let every neighbour be seen by a different CAV, i.e. still share. The future is always the
+  fleet's fused observation, the Z the detector is shown.
 - Targets are HVs (kind != 2). A window exists at t0 = n when the target is in the run at n-30 and
   (with `need_future`) at n+50, and it was observed at n (t0) and at n-30 (so the system has
   watched it for the whole 3 s; gaps inside are filled per `services.windows`). t0 is on the global
@@ -251,17 +256,22 @@ def window_starts(
 
 
 def _fallback_headings(
-    vehicle: np.ndarray, t0: np.ndarray, heading: np.ndarray, moved: np.ndarray
+    vehicle: np.ndarray,
+    t0: np.ndarray,
+    heading: np.ndarray,
+    moved: np.ndarray,
+    initial: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Each window's most recent earlier heading of the same vehicle that came from motion, else 0."""
+    """Each window's most recent earlier heading of the same vehicle that came from motion, else
+    `initial` (default 0, east)."""
     order = np.lexsort((t0, vehicle))
     v, h, m = vehicle[order], heading[order], moved[order]
     idx = np.maximum.accumulate(np.where(m, np.arange(len(v)), -1))
-    # the previous moving window, strictly earlier
-    prev = np.concatenate([[-1], idx[:-1]])
+    prev = np.concatenate([[-1], idx[:-1]])  # the previous moving window, strictly earlier
     ok = (prev >= 0) & (v[np.maximum(prev, 0)] == v)
+    init = np.zeros(len(v)) if initial is None else np.asarray(initial, dtype=np.float64)[order]
     out = np.empty(len(v))
-    out[order] = np.where(ok, h[np.maximum(prev, 0)], 0.0)
+    out[order] = np.where(ok, h[np.maximum(prev, 0)], init)
     return out
 
 
@@ -343,6 +353,165 @@ def iter_windows(
         )
 
 
+class EgoReports:
+    """What each CAV itself perceives over a span of steps: (observer, observed vehicle, step) -> position.
+
+    Built with `loadtest.perception.perceive_rows` (range, occlusion, noise; a CAV's report of
+    itself is its exact position). The key of a report is (observer * V + observed) * S + step - a.
+    """
+
+    def __init__(self, run, lo_step: int, hi_step: int, noise_level: int, rng: np.random.Generator) -> None:
+        from loadtest.perception import PerceptionParams, perceive_rows
+
+        a, b = np.searchsorted(run.step, [lo_step, hi_step + 1])
+        sl = slice(int(a), int(b))
+        obs = perceive_rows(
+            run.step[sl],
+            run.x_m[sl],
+            run.y_m[sl],
+            run.lane[sl],
+            run.edge_code[sl],
+            run.heading_rad[sl],
+            run.kind[sl] == CAV_KIND,
+            PerceptionParams(noise_level=noise_level, share=False),
+            rng,
+        )
+        vid = run.vid_code[sl].astype(np.int64)
+        row_step = run.step[sl].astype(np.int64)
+        self.n_vehicles = len(run.vehicle_ids)
+        self.lo_step, self.span = lo_step, hi_step - lo_step + 1
+        self.observer = vid[obs.observer]
+        self.observed = vid[obs.target]
+        self.step = row_step[obs.target]
+        self.xy = np.stack([obs.x_m, obs.y_m], axis=-1)
+        key = self._key(self.observer, self.observed, self.step)
+        order = np.argsort(key, kind="stable")
+        self.key = key[order]
+        self.observer, self.observed, self.step, self.xy = (
+            self.observer[order],
+            self.observed[order],
+            self.step[order],
+            self.xy[order],
+        )
+        # each row's ego (nearest CAV in sensor range), keyed by (vehicle, step)
+        ego_rows = obs.ego
+        self.row_key = vid * self.span + (row_step - lo_step)
+        row_order = np.argsort(self.row_key)
+        self.row_key = self.row_key[row_order]
+        self.row_ego = np.where(ego_rows >= 0, vid[np.maximum(ego_rows, 0)], -1)[row_order]
+
+    def _key(self, observer: np.ndarray, observed: np.ndarray, step: np.ndarray) -> np.ndarray:
+        return (observer * self.n_vehicles + observed) * self.span + (step - self.lo_step)
+
+    def ego_of(self, vehicle: np.ndarray, step: np.ndarray) -> np.ndarray:
+        """The ego CAV (vehicle code) of each vehicle at its step, -1 if none."""
+        key = vehicle * self.span + (step - self.lo_step)
+        i = np.minimum(np.searchsorted(self.row_key, key), len(self.row_key) - 1)
+        return np.where(self.row_key[i] == key, self.row_ego[i], -1)
+
+    def lookup(
+        self, observer: np.ndarray, observed: np.ndarray, step: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Positions [..., 2] the `observer` reported of `observed` at `step`, and whether it did."""
+        inside = (
+            (step >= self.lo_step) & (step < self.lo_step + self.span) & (observer >= 0) & (observed >= 0)
+        )
+        key = self._key(observer, observed, np.clip(step, self.lo_step, self.lo_step + self.span - 1))
+        i = np.minimum(np.searchsorted(self.key, key), len(self.key) - 1)
+        found = inside & (self.key[i] == key) if len(self.key) else np.zeros(key.shape, dtype=bool)
+        return np.where(found[..., None], self.xy[i], 0.0), found
+
+
+def iter_ego_windows(
+    run,
+    shared: Tracks,
+    vehicle: np.ndarray,
+    t0: np.ndarray,
+    *,
+    noise_level: int,
+    seed: int,
+    lane_width_m: float = LANE_WIDTH_M,
+    chunk: int = CHUNK_WINDOWS,
+    progress: bool = False,
+) -> Iterator[tuple[np.ndarray, dict[str, np.ndarray]]]:
+    """Windows WITHOUT sharing: every input is what the target's ego CAV (nearest at t0) perceives.
+
+    The target's history, the neighbour candidates (the vehicles the ego sees at t0, and the ego
+    itself) and their histories all come from the ego's own reports; a window needs the ego to
+    see the target at t0 and at n-30. The future is the fleet's fused observation (`shared`), the
+    same Z the detector is shown, expressed in this window's frame. Yields (kept rows, arrays).
+    """
+    rel_hist = np.arange(-(HIST_SAMPLES - 1), 1)
+    rel_future = np.arange(1, FUTURE_SAMPLES + 1)
+    radius = neighbour_radius_m(lane_width_m)
+    bounds = list(range(0, len(t0), chunk)) + [len(t0)]
+    iterator = list(enumerate(zip(bounds[:-1], bounds[1:], strict=True)))
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, desc="ego windows", unit="chunk")
+    previous: dict[int, float] = {}  # last heading from motion per vehicle, across chunks
+    for index, (lo, hi) in iterator:
+        v, n = vehicle[lo:hi].astype(np.int64), t0[lo:hi].astype(np.int64)
+        rng = np.random.default_rng([seed, noise_level, 11, index])
+        rep = EgoReports(run, int(n.min()) - (HIST_SAMPLES - 1), int(n.max()), noise_level, rng)
+        ego = rep.ego_of(v, n)
+        t_xy, t_seen = rep.lookup(ego[:, None], v[:, None], n[:, None] + rel_hist)
+        keep = t_seen[:, -1] & t_seen[:, 0]
+        rows = np.arange(lo, hi)[keep]
+        v, n, ego, t_xy, t_seen = v[keep], n[keep], ego[keep], t_xy[keep], t_seen[keep]
+        if len(v) == 0:
+            continue
+        origin = t_xy[:, -1]
+        heading, moved = estimate_heading(t_xy, t_seen)
+        initial = np.array([previous.get(int(x), 0.0) for x in v])
+        fallback = _fallback_headings(v, n, heading, moved, initial)
+        heading = np.where(moved, heading, fallback)
+        for x, h in zip(v[moved], heading[moved], strict=True):
+            previous[int(x)] = float(h)
+        # candidates: the ego's reports at t0 (grouped by (observer, step)), minus the target itself
+        at_t0 = np.isin(rep.step, np.unique(n)) & np.isin(rep.observer, np.unique(ego))
+        r_idx = np.flatnonzero(at_t0)
+        r_group = rep.observer[r_idx] * rep.span + (rep.step[r_idx] - rep.lo_step)
+        cand = neighbour_candidates(
+            origin,
+            rep.xy[r_idx],
+            None,
+            target_group=ego * rep.span + (n - rep.lo_step),
+            all_group=r_group,
+            radius_m=radius,
+        )
+        cand_ok = cand >= 0
+        cand_r = np.where(cand_ok, r_idx[np.maximum(cand, 0)] if len(r_idx) else -1, -1)
+        if cand.shape[1] == 0:
+            cand_r = np.full((len(v), 1), -1, dtype=np.int64)
+            cand_ok = np.zeros((len(v), 1), dtype=bool)
+        cand_vid = np.where(cand_ok, rep.observed[np.maximum(cand_r, 0)], -1)
+        cand_ok &= cand_vid != v[:, None]
+        slot, slot_mask = select_neighbours(
+            origin, heading, rep.xy[np.maximum(cand_r, 0)], cand_ok, lane_width_m=lane_width_m, n_max=N_MAX
+        )
+        slot_vid = np.where(slot_mask, np.take_along_axis(cand_vid, np.maximum(slot, 0), axis=1), -1)
+        s_xy, s_seen = rep.lookup(ego[:, None, None], slot_vid[..., None], n[:, None, None] + rel_hist)
+        target_hist, nbr_hist, nbr_mask = inputs_from_tracks(
+            t_xy, t_seen, s_xy, s_seen & slot_mask[..., None], slot_mask, origin, heading
+        )
+        f_xy, f_seen = shared.gather(v, n, rel_future)
+        future, future_valid = future_points(f_xy, f_seen, origin, heading)
+        yield (
+            rows,
+            {
+                "target_hist": target_hist,
+                "nbr_hist": nbr_hist,
+                "nbr_mask": nbr_mask,
+                "future": future,
+                "future_valid": future_valid,
+                "origin_xy": origin,
+                "heading_rad": heading,
+            },
+        )
+
+
 def build_windows(
     tracks: Tracks,
     vehicle_ids: np.ndarray,
@@ -354,15 +523,36 @@ def build_windows(
     need_future: bool,
     lane_width_m: float = LANE_WIDTH_M,
     progress: bool = False,
+    ego_run=None,
+    ego_noise_level: int = 0,
+    ego_seed: int = 0,
 ) -> Windows:
-    """All windows of the `targets` vehicles (indices into `vehicle_ids`), in memory."""
+    """All windows of the `targets` vehicles (indices into `vehicle_ids`), in memory.
+
+    `tracks` are the fleet's fused observations. With `ego_run` (the Run) the inputs are built
+    without sharing (`iter_ego_windows`, perception at `ego_noise_level`, `ego_seed`)."""
     if stride < 1:
         raise ValueError(f"stride must be at least 1, got {stride}")
     vehicle, t0 = window_starts(tracks, targets, stride, need_future)
-    parts = [
-        arrays
-        for _rows, arrays in iter_windows(tracks, vehicle, t0, lane_width_m=lane_width_m, progress=progress)
-    ]
+    if ego_run is None:
+        chunks = iter_windows(tracks, vehicle, t0, lane_width_m=lane_width_m, progress=progress)
+    else:
+        chunks = iter_ego_windows(
+            ego_run,
+            tracks,
+            vehicle,
+            t0,
+            noise_level=ego_noise_level,
+            seed=ego_seed,
+            lane_width_m=lane_width_m,
+            progress=progress,
+        )
+    kept, parts = [], []
+    for rows, arrays in chunks:
+        kept.append(rows)
+        parts.append(arrays)
+    keep = np.concatenate(kept) if kept else np.zeros(0, dtype=np.int64)
+    vehicle, t0 = vehicle[keep], t0[keep]
     if parts:
         merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     else:
@@ -481,7 +671,9 @@ def load_windows(
     path = None if cache_dir is None else Path(cache_dir) / f"{dataset_key(run, **params)}.npz"
     if path is not None and path.is_file():
         return Windows.load(path)
-    tracks = tracks_of_run(run, noise_level, share, perception_seed)
+    # the fleet's fused view (with sharing) always gives the future Z; without sharing the inputs
+    # come from the target's ego CAV alone
+    tracks = tracks_of_run(run, noise_level, True, perception_seed)
     windows = build_windows(
         tracks,
         np.asarray(run.vehicle_ids),
@@ -492,6 +684,9 @@ def load_windows(
         need_future=need_future,
         lane_width_m=lane_width_m,
         progress=progress,
+        ego_run=None if share else run,
+        ego_noise_level=noise_level,
+        ego_seed=perception_seed,
     )
     if path is not None:
         windows.save(path)
