@@ -83,8 +83,12 @@ class World:
     streams: tuple[Stream, ...] = ()
     origin_lon: float = DEFAULT_ORIGIN_LON
     origin_lat: float = DEFAULT_ORIGIN_LAT
-    offset_x_m: float = 0.0  # local east = SUMO x - offset_x_m
-    offset_y_m: float = 0.0
+    # SUMO x/y -> local east/north: east = a*x + b*y + c, north = d*x + e*y + f
+    xy_to_local: tuple[float, float, float, float, float, float] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+    # a geo-referenced user network: origin and `xy_to_local` are fitted from SUMO's own projection
+    # (libsumo) when the simulation starts
+    geo_pending: bool = False
+    net_center_xy: tuple[float, float] = (0.0, 0.0)
     lane_width_m: float = LANE_WIDTH_M
     max_speed_normal_mps: float = 30.0
     max_speed_abnormal_mps: tuple[float, float] = (20.0, 45.0)
@@ -93,6 +97,16 @@ class World:
     @property
     def builtin(self) -> bool:
         return self.routes_file is None
+
+    def to_local(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a, b, c, d, e, f = self.xy_to_local
+        return a * x + b * y + c, d * x + e * y + f
+
+    @property
+    def heading_offset_rad(self) -> float:
+        """Angle from SUMO's x axis to local east (grid convergence of a projected user network)."""
+        a, _b, _c, d, _e, _f = self.xy_to_local
+        return float(np.arctan2(d, a))
 
     def vtypes(self) -> dict[str, dict[str, float]]:
         """The driver types of Table 3 for this world (what meta.json records)."""
@@ -280,18 +294,14 @@ def custom_world(net_file: str | Path, routes_file: str | Path) -> World:
         net = sumolib.net.readNet(str(net_path))
     except Exception as exc:  # noqa: BLE001 - any parse failure is the user's file
         raise CliError(f"--net: not a SUMO network ({net_path}): {exc}") from None
-    (xmin, ymin), (xmax, ymax) = net.getBoundary()[:2], net.getBoundary()[2:]
+    xmin, ymin, xmax, ymax = net.getBoundary()
     cx, cy = (xmin + xmax) / 2, (ymin + ymax) / 2
-    origin_lon, origin_lat, offset_x, offset_y = DEFAULT_ORIGIN_LON, DEFAULT_ORIGIN_LAT, 0.0, 0.0
-    if net.hasGeoProj():
-        # The local frame is centred on the network; SUMO's projected x/y are taken as east/north
-        # metres around it (sub-metre error over a few km).
-        origin_lon, origin_lat = net.convertXY2LonLat(cx, cy)
-        offset_x, offset_y = cx, cy
+    # Geo-referenced (a real projection in <location>): the local frame is centred on the network and
+    # fitted to SUMO's projection at start (see Simulation); otherwise SUMO's x/y around a default origin.
+    geo = net.hasGeoProj()
     widths = [lane.getWidth() for edge in net.getEdges() for lane in edge.getLanes()]
     return World(name="custom", net_file=net_path, routes_file=routes_path,
-                 origin_lon=float(origin_lon), origin_lat=float(origin_lat),
-                 offset_x_m=float(offset_x), offset_y_m=float(offset_y),
+                 geo_pending=bool(geo), net_center_xy=(float(cx), float(cy)),
                  lane_width_m=float(np.median(widths)) if widths else LANE_WIDTH_M,
                  max_speed_normal_mps=MAX_SPEED_MPS["highway"][0],
                  max_speed_abnormal_mps=MAX_SPEED_MPS["highway"][1])

@@ -108,6 +108,30 @@ def _validate(minutes: float, cav_share: float) -> None:
         raise CliError(f"--cav-share must be in [0, 1], got {cav_share!r}")
 
 
+def _fit_geo(world: World) -> World:
+    """A geo-referenced network: origin at its centre, SUMO x/y -> local east/north fitted (affine,
+    least squares on a grid of points converted by SUMO's own projection), so that grid convergence
+    and scale of the projection are honoured."""
+    from dataclasses import replace
+
+    import libsumo
+
+    from services.geo import lonlat_to_local_m
+
+    cx, cy = world.net_center_xy
+    origin_lon, origin_lat = libsumo.simulation.convertGeo(cx, cy)
+    gx, gy = np.meshgrid(np.linspace(-1000.0, 1000.0, 5) + cx, np.linspace(-1000.0, 1000.0, 5) + cy)
+    points = zip(gx.ravel(), gy.ravel(), strict=True)
+    lonlat = np.array([libsumo.simulation.convertGeo(float(x), float(y)) for x, y in points])
+    east, north = lonlat_to_local_m(lonlat[:, 0], lonlat[:, 1], origin_lon, origin_lat)
+    design = np.column_stack([gx.ravel(), gy.ravel(), np.ones(gx.size)])
+    (a, b, c), *_ = np.linalg.lstsq(design, east, rcond=None)
+    (d, e, f), *_ = np.linalg.lstsq(design, north, rcond=None)
+    return replace(world, origin_lon=float(origin_lon), origin_lat=float(origin_lat),
+                   xy_to_local=(float(a), float(b), float(c), float(d), float(e), float(f)),
+                   geo_pending=False)
+
+
 class Simulation:
     """A seeded libsumo run of a world; iterate `steps()` for per-step `Snapshot`s.
 
@@ -259,6 +283,9 @@ class Simulation:
             try:
                 if not w.builtin:
                     self._ensure_custom_vtypes()
+                if w.geo_pending:
+                    w = self.world = _fit_geo(w)
+                heading_offset = w.heading_offset_rad
                 libsumo.simulation.subscribe([tc.VAR_DEPARTED_VEHICLES_IDS])
                 for _ in range(self.n_steps):
                     libsumo.simulationStep()
@@ -280,10 +307,9 @@ class Simulation:
                         for vid in [v for v in self._pending_switch_m if v in res]:
                             if res[vid][var_dist] >= self._pending_switch_m[vid]:
                                 self._switch(vid, step)
-                    x_m = num[:, 0] - w.offset_x_m
-                    y_m = num[:, 1] - w.offset_y_m
+                    x_m, y_m = w.to_local(num[:, 0], num[:, 1])
                     lon, lat = local_m_to_lonlat(x_m, y_m, w.origin_lon, w.origin_lat)
-                    heading = np.radians(90.0 - num[:, 3])
+                    heading = np.radians(90.0 - num[:, 3]) + heading_offset
                     heading = (heading + np.pi) % (2 * np.pi) - np.pi
                     yield Snapshot(
                         step=step, vcode=codes, x_m=x_m, y_m=y_m, lon=lon, lat=lat,
@@ -358,7 +384,9 @@ class Run:
 
 def _atomic_dir(out: Path) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    tmp.chmod(0o755)  # mkdtemp makes it private; the published folder is an ordinary one
+    return tmp
 
 
 def _publish(tmp: Path, out: Path) -> None:

@@ -1,0 +1,223 @@
+"""Simulation: the output contract, switched-parameter read-back, determinism, lane-change continuity,
+user networks, bad input. Short runs (a minute or less of simulated time) keep this fast."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import libsumo
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from loadtest.scenarios import builtin_world, custom_world
+from loadtest.simulate import Simulation, load_run, run, run_bench, simulate
+from services.cli import CliError, main
+from services.geo import local_m_to_lonlat
+
+META_KEYS = {"scenario", "seed", "minutes", "step_s", "n_rows", "vtypes", "cavs", "abnormal", "origin_lon",
+             "origin_lat", "lane_width_m"}
+
+
+@pytest.fixture(scope="module")
+def highway_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sim") / "hw"
+    simulate(builtin_world("highway"), 1.5, seed=1, out=out, progress=False)
+    return out
+
+
+def _by_vehicle(r):
+    """Rows ordered by (vehicle, step), with a mask of consecutive rows of the same vehicle."""
+    o = np.lexsort((r.step, r.vid_code))
+    same = r.vid_code[o][1:] == r.vid_code[o][:-1]
+    return o, same
+
+
+@pytest.mark.slow
+def test_output_contract(highway_run: Path) -> None:
+    table = pq.read_table(highway_run / "trajectories.parquet")
+    types = {f.name: str(f.type) for f in table.schema}
+    assert types == {
+        "step": "int32", "vid": "dictionary<values=string, indices=int32, ordered=0>", "x_m": "double",
+        "y_m": "double", "lon": "double", "lat": "double", "speed_mps": "float", "lane": "int16",
+        "edge": "dictionary<values=string, indices=int32, ordered=0>", "heading_rad": "float", "kind": "int8",
+        "switched": "bool",
+    }
+    meta = json.loads((highway_run / "meta.json").read_text())
+    assert META_KEYS <= set(meta)
+    r = load_run(highway_run)
+    assert r.n_rows == meta["n_rows"] == table.num_rows
+    assert meta["step_s"] == 0.1 and meta["scenario"] == "highway" and meta["seed"] == 1
+    # sorted by (step, vid)
+    key = list(zip(r.step.tolist(), r.vid.tolist(), strict=True))
+    assert key == sorted(key) and len(set(key)) == len(key)
+    assert r.step.min() >= 1 and r.step.max() == 900
+    # each vehicle from entering to leaving, every step in between
+    o, same = _by_vehicle(r)
+    assert np.all(np.diff(r.step[o])[same] == 1)
+    # lon/lat are the local frame through services.geo
+    lon, lat = local_m_to_lonlat(r.x_m, r.y_m, meta["origin_lon"], meta["origin_lat"])
+    assert np.allclose(lon, r.lon) and np.allclose(lat, r.lat)
+    # on the highway everyone drives east on the 1000 m road, within the 5 lanes
+    assert np.all(np.abs(r.heading_rad) < 0.3)
+    assert r.x_m.min() >= 0 and r.x_m.max() <= 1000.5 and np.abs(r.y_m).max() <= 2.5 * meta["lane_width_m"]
+    assert set(np.unique(r.lane)) <= set(range(5)) and set(np.unique(r.edge)) == {"hw"}
+    # speed agrees with displacement
+    step_move = np.hypot(np.diff(r.x_m[o]), np.diff(r.y_m[o]))[same]
+    assert np.median(np.abs(step_move - 0.1 * r.speed_mps[o][1:][same])) < 0.05
+    # kinds agree with meta; abnormal rows switch exactly at switch_step
+    cavs = set(meta["cavs"])
+    assert set(r.vid[r.kind == 2]) == cavs
+    abnormal = {a["id"]: a["switch_step"] for a in meta["abnormal"]}
+    assert abnormal and set(r.vid[r.kind == 1]) == set(abnormal) and not (cavs & set(abnormal))
+    assert {a["variant"] for a in meta["abnormal"]} == {"fast", "slow"}
+    switch_of_row = np.array([abnormal.get(v, 10**9) for v in r.vid])
+    assert np.array_equal(r.switched, r.step >= switch_of_row)
+    counts = meta["counts"]
+    assert counts["cav"] == len(cavs) and counts["abnormal"] == len(abnormal)
+    assert sum(counts.values()) == meta["n_vehicles"] == r.vehicle_ids.size
+
+
+@pytest.mark.slow
+def test_inserted_vehicles_match_demand(highway_run: Path) -> None:
+    meta = json.loads((highway_run / "meta.json").read_text())
+    # 8000 veh/h for 1.5 min = 200 vehicles, all inserted on time
+    assert meta["n_vehicles"] == pytest.approx(200, abs=3)
+    assert meta["counts"]["cav"] == pytest.approx(0.3 * meta["n_vehicles"], abs=1)
+    assert meta["counts"]["abnormal"] == pytest.approx(1000 * 1.5 / 60, abs=3)
+
+
+@pytest.mark.slow
+def test_lane_changes_are_continuous(highway_run: Path) -> None:
+    r = load_run(highway_run)
+    o, same = _by_vehicle(r)
+    lateral_step = np.abs(np.diff(r.y_m[o]))[same]
+    lane_changed = (np.diff(r.lane[o]) != 0)[same]
+    assert lane_changed.sum() >= 5  # there are lane changes ...
+    assert lateral_step.max() < 1.0  # ... and none is a one-step jump to the next lane (3.5 m)
+    assert np.percentile(lateral_step[lane_changed], 50) < 0.5
+
+
+@pytest.mark.slow
+def test_switched_vehicle_has_every_table3_parameter() -> None:
+    world = builtin_world("urban")
+    sim = Simulation(world, 1.0, seed=5)
+    checked: dict[str, str] = {}
+    v = libsumo.vehicle
+    lc = ("lcCooperative", "lcSpeedGain", "lcSigma")
+    for snap in sim.steps():
+        present = set(v.getIDList())
+        for vid, step in sim.switch_step.items():
+            if vid in checked or vid not in present:
+                continue
+            variant = sim.abnormal_variant[vid]
+            expected = world.vtypes()[f"abnormal_{variant}"]
+            assert step == snap.step + 1
+            assert v.getAccel(vid) == pytest.approx(7.0) == expected["accel"]
+            assert v.getDecel(vid) == pytest.approx(8.0)
+            assert v.getMinGap(vid) == pytest.approx(1.0)
+            assert v.getImperfection(vid) == pytest.approx(0.8)
+            assert v.getSpeedFactor(vid) == pytest.approx(1.2)
+            assert v.getMaxSpeed(vid) == pytest.approx(25.0 if variant == "fast" else 7.0)
+            assert [float(v.getParameter(vid, f"laneChangeModel.{p}")) for p in lc] == pytest.approx(
+                [0.1, 5.0, 0.8])
+            assert v.getTypeID(vid).startswith(f"abnormal_{variant}")
+            checked[vid] = variant
+        if len(set(checked.values())) == 2 and len(checked) >= 4:
+            # a vehicle that never switched keeps the normal parameters
+            normal = next(x for x in present if sim.kind_of_code[sim.code_of[x]] == 0)
+            assert v.getAccel(normal) == pytest.approx(2.6) and v.getSpeedFactor(normal) == pytest.approx(1.0)
+            assert v.getImperfection(normal) == pytest.approx(0.1)
+            assert v.getMaxSpeed(normal) == pytest.approx(16.0)
+            assert [float(v.getParameter(normal, f"laneChangeModel.{p}")) for p in lc] == pytest.approx(
+                [1.0, 1.0, 0.1])
+            break
+    assert len(checked) >= 4 and set(checked.values()) == {"fast", "slow"}
+    assert not any(sim.kind_of_code[sim.code_of[x]] == 2 for x in sim.switch_step)  # CAVs never abnormal
+
+
+@pytest.mark.slow
+def test_deterministic_for_a_seed(tmp_path: Path) -> None:
+    world = builtin_world("highway")
+    for name, seed in (("a", 2), ("b", 2), ("c", 3)):
+        simulate(world, 0.5, seed=seed, out=tmp_path / name, progress=False)
+    ta, tb, tc = (pq.read_table(tmp_path / n / "trajectories.parquet") for n in "abc")
+    assert ta.equals(tb)
+    ma, mb = (json.loads((tmp_path / n / "meta.json").read_text()) for n in "ab")
+    assert ma == mb
+    assert not ta.equals(tc)
+
+
+@pytest.mark.slow
+def test_urban_run_has_signals_and_branches(tmp_path: Path) -> None:
+    simulate(builtin_world("urban"), 2.5, seed=0, out=tmp_path / "u", progress=False)
+    r = load_run(tmp_path / "u")
+    edges = set(np.unique(r.edge))
+    assert {"main0", "main1", "main2", "n1in", "s1in", "n2in", "s2in"} <= edges
+    assert any(e.endswith("out") for e in edges)
+    # vehicles queue at the red light (branch green starts at 99 s) just before J1
+    stopped = (r.edge == "n1in") & (r.speed_mps < 0.1)
+    assert stopped.any()
+    heading_branch = r.heading_rad[r.edge == "n1in"]
+    assert np.all(heading_branch < 0)  # southbound from the north arm
+    assert np.percentile(np.abs(heading_branch + np.pi / 2), 99) < 0.1
+
+
+@pytest.mark.slow
+def test_user_network_geo_referenced(tmp_path: Path, geo_net_file: Path) -> None:
+    net = geo_net_file
+    routes = tmp_path / "g.rou.xml"
+    routes.write_text('<routes><flow id="f" begin="0" end="60" vehsPerHour="1800" from="ab" to="ab" '
+                      'departLane="random"/></routes>')
+    meta = simulate(custom_world(net, routes), 1.0, seed=0, out=tmp_path / "out", progress=False)
+    r = load_run(tmp_path / "out")
+    assert meta["scenario"] == "custom" and r.n_rows > 0
+    assert meta["origin_lon"] == pytest.approx(11.02, abs=0.005)
+    assert meta["origin_lat"] == pytest.approx(48.10, abs=0.001)
+    # positions lie on the true road: lon in [11.00, 11.04] at lat 48.10, heading east
+    assert r.lon.min() > 10.999 and r.lon.max() < 11.041
+    assert np.abs(r.lat - 48.10).max() < 1e-4
+    assert np.all(np.abs(r.heading_rad) < 0.1)
+    assert meta["counts"]["cav"] > 0
+
+
+def _ns(**kw) -> argparse.Namespace:
+    base = {"scenario": "highway", "net": None, "routes": None, "minutes": 1.0, "seed": 0, "cav_share": 0.3}
+    return argparse.Namespace(**{**base, **kw})
+
+
+def test_bad_input_is_one_line_naming_the_field(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(CliError, match="--minutes"):
+        run(_ns(minutes=-1.0, out=str(tmp_path / "x")))
+    with pytest.raises(CliError, match="--cav-share"):
+        run(_ns(cav_share=1.5, out=str(tmp_path / "x"), minutes=0.01))
+    with pytest.raises(CliError, match="--data"):
+        load_run(tmp_path / "nothing")
+    not_a_run = tmp_path / "precious"
+    not_a_run.mkdir()
+    (not_a_run / "keep.txt").write_text("mine")
+    with pytest.raises(CliError, match="--out"):
+        run(_ns(minutes=0.01, out=str(not_a_run)))
+    assert (not_a_run / "keep.txt").read_text() == "mine"
+    rc = main(["simulate", "--net", str(tmp_path / "missing.net.xml"), "--routes", "r.rou.xml",
+               "--out", str(tmp_path / "y")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "--net" in err and "\n" not in err
+    with pytest.raises(SystemExit):
+        main(["simulate", "--scenario", "nowhere", "--out", str(tmp_path / "z")])
+    assert "--scenario" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["simulate", "--scenario", "highway", "--minutes", "-5", "--out", str(tmp_path / "z")])
+    assert "--minutes" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_bench_prints_and_writes_figures(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "bench.json"
+    args = argparse.Namespace(scenario="highway", net=None, routes=None, minutes=0.3, seed=0, json=str(out))
+    run_bench(args)
+    figures = json.loads(out.read_text())
+    assert figures["steps"] == 180 and figures["vehicle_steps"] > 0 and figures["steps_per_s"] > 0
+    assert "vehicle_steps_per_s" in capsys.readouterr().out
