@@ -1,0 +1,776 @@
+"""`hvwatch loadtest`: play the CAVs of a live SUMO simulation (or of a replayed run) against the service.
+
+Every 0.1 s of simulated time every CAV shares its own position and the HVs it perceives
+(`loadtest.perception.perceive`, noise of the chosen level, `object_id` = the SUMO vehicle id), as
+one `POST /v1/shares` per CAV (bodies built from `api.schemas`), or with `--gateway` as one
+`POST /v1/shares:batch` per region group and step (a roadside gateway; one group per replica). The
+client subscribes to `WS /v1/alarms` (resuming with `since` after a reconnect), and at the end scores
+the alarms against the ground truth with `services.metrics.score_detection` (PROTOCOL §4).
+
+Time. Step i of the run is sent with `t = start_t + i * 0.1`, `start_t` on the service's 10 Hz grid
+(`step = round(t * 10)`), so the service's step of sample i is `round(start_t * 10) + i` and every
+alarm maps back to a simulation step exactly.
+
+Pacing (`Pacer`):
+- `realtime`: open loop. Step i is due at wall time `start_t + i * 0.1` whatever the replies; each
+  request records its lateness (actual send - due), so a slow service shows up as lateness and
+  latency, never as a silently slower schedule (no coordinated omission). `t` equals the due time.
+- `max`: as fast as the service keeps up, step by step: step i + 1 is due the moment every request of
+  step i is acknowledged (the service processes a region step when a later step of it arrives, so a
+  step must be complete before the next one starts). Simulated time then runs ahead of the wall
+  clock: run the service with `HVWATCH_MAX_CLOCK_SKEW_S=0` (skew check off). Lateness is still
+  measured (time a request waited for a free connection).
+
+Measures (`LiveReport`, JSON with `--json`):
+- observation-to-alarm latency: alarm arrival (client wall clock) minus the send time of the last
+  request of that step that carried the target (its last observation); p50/p95/p99/max ms.
+  Also the service's own share of it: `emitted_ms - obs_ms` of the alarm.
+- requests/s and observations/s over the sending period, HTTP errors by status, transport errors.
+- alarms: received, unique, `duplicate_ids` (the same alarm id delivered twice), `duplicate_steps`
+  (distinct alarm ids for the same (target, step): the service alarmed twice), `lost` (alarms the
+  service's stream holds for this run, read back at the end with a fresh subscription from the run's
+  start, that the live subscription never delivered).
+- detection: PROTOCOL §4 over this run's HVs: abnormal = switched during the run, normal = the rest
+  with at least `MIN_NORMAL_SAMPLES` rows (as `services.errors.detection_vehicle_sets`, no split).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import sys
+import time
+from collections import Counter, defaultdict
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from loadtest.replay import StepTruth
+
+STEP_S = 0.1
+ALARMS_PATH = "/v1/alarms"
+SHARES_PATH = "/v1/shares"
+BATCH_PATH = "/v1/shares:batch"
+PERCEPTION_SEED = 0  # as services.errors: the live noise is the offline noise, draw for draw
+MIN_NORMAL_SAMPLES = 62  # services.errors.MIN_NORMAL_SAMPLES (a normal HV needs 6.2 s to count)
+
+
+# ---------------------------------------------------------------------------------------------
+# pure parts: time mapping, pacing, statistics, alarm bookkeeping
+
+
+def grid_start_t(now_s: float, lead_s: float = 0.5) -> float:
+    """The first instant of the 10 Hz grid at least `lead_s` after `now_s` (unix seconds)."""
+    return math.ceil((now_s + lead_s) * 10.0) / 10.0
+
+
+def share_t(start_t: float, i: int) -> float:
+    """Unix time of sample i: exactly on the 10 Hz grid (`round(t * 10)` is `round(start_t*10) + i`)."""
+    return round(start_t + i * STEP_S, 1)
+
+
+def grid_step(t: float) -> int:
+    return int(round(t * 10.0))
+
+
+class Pacer:
+    """When step i is due, for `rate` realtime (fixed schedule) or max (after the previous step's acks)."""
+
+    def __init__(self, rate: str, start_wall_s: float) -> None:
+        if rate not in ("realtime", "max"):
+            raise ValueError(f"rate must be 'realtime' or 'max', got {rate!r}")
+        self.rate = rate
+        self.start_wall_s = start_wall_s
+
+    def due_wall_s(self, i: int, previous_done_wall_s: float | None) -> float:
+        if self.rate == "realtime":
+            return self.start_wall_s + i * STEP_S
+        return self.start_wall_s if previous_done_wall_s is None else previous_done_wall_s
+
+    @property
+    def waits_for_acks(self) -> bool:
+        return self.rate == "max"
+
+
+def latency_summary_ms(values_s: Iterable[float] | np.ndarray) -> dict[str, float | int | None]:
+    """n, mean, p50, p95, p99, max of durations given in seconds, reported in milliseconds."""
+    v = np.asarray(list(values_s) if not isinstance(values_s, np.ndarray) else values_s, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"n": 0, "mean_ms": None, "p50_ms": None, "p95_ms": None, "p99_ms": None, "max_ms": None}
+    p50, p95, p99 = np.percentile(v, [50, 95, 99]) * 1e3
+    return {"n": int(v.size), "mean_ms": round(float(v.mean() * 1e3), 3), "p50_ms": round(float(p50), 3),
+            "p95_ms": round(float(p95), 3), "p99_ms": round(float(p99), 3),
+            "max_ms": round(float(v.max() * 1e3), 3)}
+
+
+@dataclass
+class ReceivedAlarm:
+    alarm_id: str
+    target_id: str
+    grid_step: int
+    arrival_wall_s: float
+    obs_ms: int
+    emitted_ms: int
+    threshold: float
+    detector: str
+
+
+class AlarmLog:
+    """Alarms as delivered: keeps the first delivery of each id, counts repeated ids and repeated steps."""
+
+    def __init__(self) -> None:
+        self.by_id: dict[str, ReceivedAlarm] = {}
+        self.deliveries = 0
+        self.duplicate_ids = 0
+        self.last_id: str | None = None
+
+    def add(self, alarm: ReceivedAlarm) -> None:
+        self.deliveries += 1
+        if alarm.alarm_id in self.by_id:
+            self.duplicate_ids += 1
+            return
+        self.by_id[alarm.alarm_id] = alarm
+        if self.last_id is None or stream_id_key(alarm.alarm_id) > stream_id_key(self.last_id):
+            self.last_id = alarm.alarm_id
+
+    def unique(self) -> list[ReceivedAlarm]:
+        return sorted(self.by_id.values(), key=lambda a: stream_id_key(a.alarm_id))
+
+    def duplicate_steps(self) -> int:
+        """Distinct alarm ids for one (target, step): the service published the same alarm twice."""
+        counts = Counter((a.target_id, a.grid_step) for a in self.by_id.values())
+        return int(sum(c - 1 for c in counts.values() if c > 1))
+
+
+def stream_id_key(alarm_id: str) -> tuple[int, int]:
+    """Order of Redis stream ids 'ms-seq'."""
+    ms, _, seq = alarm_id.partition("-")
+    return int(ms), int(seq or 0)
+
+
+def parse_alarm(text: str | bytes, arrival_wall_s: float) -> ReceivedAlarm | None:
+    """An `api.schemas.Alarm` frame -> ReceivedAlarm; None for frames that are not alarms."""
+    from api.schemas import Alarm
+
+    try:
+        payload = json.loads(text)
+    except (TypeError, ValueError):
+        return None
+    if not isinstance(payload, dict) or "target_id" not in payload:
+        return None
+    a = Alarm.model_validate(payload)
+    return ReceivedAlarm(alarm_id=a.id, target_id=a.target_id, grid_step=a.step,
+                         arrival_wall_s=arrival_wall_s, obs_ms=a.obs_ms, emitted_ms=a.emitted_ms,
+                         threshold=a.threshold, detector=a.detector)
+
+
+class ObservationClock:
+    """Per (step, target): the send time of the last request of that step that carried the target."""
+
+    def __init__(self) -> None:
+        self._by_step: dict[int, dict[str, float]] = defaultdict(dict)
+
+    def record(self, i: int, targets: Iterable[str], sent_wall_s: float) -> None:
+        d = self._by_step[i]
+        for t in targets:
+            if d.get(t, -math.inf) < sent_wall_s:
+                d[t] = sent_wall_s
+
+    def sent_at(self, i: int, target: str) -> float | None:
+        return self._by_step.get(i, {}).get(target)
+
+
+def scoring_population(row_counts: dict[str, int], switch_steps: dict[str, int]) -> dict[str, int | None]:
+    """Scored HVs: switched abnormal HVs -> switch step, normal HVs with enough rows -> None."""
+    out: dict[str, int | None] = {}
+    for vid, n_rows in row_counts.items():
+        if vid in switch_steps:
+            out[vid] = int(switch_steps[vid])
+        elif n_rows >= MIN_NORMAL_SAMPLES:
+            out[vid] = None
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# messages
+
+
+@dataclass
+class OutgoingRequest:
+    path: str
+    body: bytes
+    targets: tuple[str, ...]  # HV object ids it carries (for the observation clock)
+    n_observations: int       # own position + sensed objects
+
+
+def truth_from_snapshot(snap: Any) -> StepTruth:
+    """A live `loadtest.simulate.Snapshot` as a `StepTruth`, rows sorted by vehicle id.
+
+    The row order is the recorded run's (trajectories are sorted by (step, vid)), so the perception
+    noise drawn live is the noise `observe_run` draws offline for the same run and seed.
+    """
+    vid = snap.vid
+    order = np.argsort(vid.astype(str), kind="stable")
+    edge = snap.edge
+    return StepTruth(step=int(snap.step), vid=vid[order], x_m=snap.x_m[order], y_m=snap.y_m[order],
+                     lon=snap.lon[order], lat=snap.lat[order], speed_mps=snap.speed_mps[order],
+                     lane=snap.lane[order], edge=edge[order], heading_rad=snap.heading_rad[order],
+                     kind=snap.kind[order], switched=snap.switched[order])
+
+
+class MessageBuilder:
+    """Per step: perception on the ground truth, then one ShareMessage per CAV (bodies from api.schemas)."""
+
+    def __init__(self, noise_level: int, origin_lon: float, origin_lat: float, gateway: bool,
+                 group_of: Callable[[str], str] | None = None, seed: int = PERCEPTION_SEED,
+                 max_batch_messages: int = 5000) -> None:
+        from loadtest.perception import NOISE_LEVELS_M, PerceptionParams
+
+        self.params = PerceptionParams(noise_level=noise_level, share=True)
+        # observe_run's stream: default_rng([seed, noise_level, 7]) drawn step after step
+        self.rng = np.random.default_rng([seed, noise_level, 7])
+        self.sd_m = float(NOISE_LEVELS_M[noise_level][1])
+        self.origin_lon, self.origin_lat = origin_lon, origin_lat
+        self.gateway = gateway
+        self.group_of = group_of or (lambda vid: "all")
+        self.max_batch_messages = max_batch_messages
+        self.seq: dict[str, int] = defaultdict(int)
+
+    def build(self, truth: StepTruth, t: float) -> list[OutgoingRequest]:
+        from api.schemas import OwnState, SensedObject, ShareBatch, ShareMessage
+        from loadtest.perception import perceive
+        from services.geo import local_m_to_lonlat
+
+        obs = perceive(truth, self.params, self.rng)
+        is_cav = truth.is_cav
+        hv_report = ~is_cav[obs.target] & (obs.observer != obs.target)
+        observer, target = obs.observer[hv_report], obs.target[hv_report]
+        rep_lon, rep_lat = local_m_to_lonlat(obs.x_m[hv_report], obs.y_m[hv_report],
+                                             self.origin_lon, self.origin_lat)
+        order = np.argsort(observer, kind="stable")
+        observer, target, rep_lon, rep_lat = observer[order], target[order], rep_lon[order], rep_lat[order]
+        cav_rows = np.flatnonzero(is_cav)
+        lo = np.searchsorted(observer, cav_rows, side="left")
+        hi = np.searchsorted(observer, cav_rows, side="right")
+        vid = truth.vid
+        lon, lat = truth.lon, truth.lat
+        sd = self.sd_m
+        messages: list[tuple[str, Any, tuple[str, ...]]] = []
+        for row, a, b in zip(cav_rows.tolist(), lo.tolist(), hi.tolist(), strict=True):
+            cav_id = str(vid[row])
+            sensed_ids = tuple(str(vid[j]) for j in target[a:b].tolist())
+            sensed = [SensedObject.model_construct(object_id=oid, lat=float(la), lon=float(lo_), sd_m=sd)
+                      for oid, la, lo_ in zip(sensed_ids, rep_lat[a:b].tolist(), rep_lon[a:b].tolist(),
+                                              strict=True)]
+            seq = self.seq[cav_id]
+            self.seq[cav_id] = seq + 1
+            msg = ShareMessage.model_construct(
+                cav_id=cav_id, seq=seq, t=t,
+                own=OwnState.model_construct(lat=float(lat[row]), lon=float(lon[row])),
+                sensed=sensed, past=[])
+            messages.append((cav_id, msg, sensed_ids))
+        if messages:  # construct skips validation: validate one message per step against the schema
+            ShareMessage.model_validate(messages[0][1].model_dump())
+        out: list[OutgoingRequest] = []
+        if not self.gateway:
+            for _cav, msg, ids in messages:
+                out.append(OutgoingRequest(SHARES_PATH, msg.model_dump_json(exclude_none=True).encode(), ids,
+                                           1 + len(ids)))
+            return out
+        groups: dict[str, list[tuple[Any, tuple[str, ...]]]] = defaultdict(list)
+        for cav_id, msg, ids in messages:
+            groups[self.group_of(cav_id)].append((msg, ids))
+        for _g, items in sorted(groups.items()):
+            for c in range(0, len(items), self.max_batch_messages):
+                chunk = items[c:c + self.max_batch_messages]
+                batch = ShareBatch.model_construct(messages=[m for m, _ in chunk])
+                ids = tuple(i for _, ids_ in chunk for i in ids_)
+                out.append(OutgoingRequest(BATCH_PATH, batch.model_dump_json(exclude_none=True).encode(), ids,
+                                           sum(1 + len(ids_) for _, ids_ in chunk)))
+        return out
+
+
+def replica_group(vehicle_id: str) -> str:
+    """Gateway group of a replayed vehicle: its replica (one gateway per replica)."""
+    head, sep, _ = vehicle_id.partition("-")
+    return head if sep else "all"
+
+
+# ---------------------------------------------------------------------------------------------
+# the run
+
+
+@dataclass
+class LoadConfig:
+    url: str = "http://127.0.0.1:8000"
+    cav_token: str | None = None
+    sub_token: str | None = None
+    rate: str = "max"
+    noise_level: int = 0
+    gateway: bool = False
+    connections: int = 32
+    drain_timeout_s: float = 30.0
+    quiet_s: float = 1.0
+    progress: bool = True
+    request_timeout_s: float = 30.0
+
+
+@dataclass
+class StepSource:
+    """What the driver needs from a world: steps of ground truth, the geo origin, and ground truth."""
+
+    steps: Iterable[StepTruth]
+    n_steps: int
+    origin_lon: float
+    origin_lat: float
+    switch_steps: Callable[[], dict[str, int]]  # vid -> switch step, asked after the run
+    group_of: Callable[[str], str] | None = None
+    description: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class RawRun:
+    """Everything measured during a run, before it is summarised."""
+
+    start_t: float
+    first_sim_step: int
+    n_steps_sent: int
+    sim_steps: list[int]
+    req_due: list[float] = field(default_factory=list)
+    req_sent: list[float] = field(default_factory=list)
+    req_done: list[float] = field(default_factory=list)
+    req_status: list[int] = field(default_factory=list)  # 0: transport error
+    req_obs: list[int] = field(default_factory=list)
+    transport_errors: Counter = field(default_factory=Counter)
+    error_samples: list[str] = field(default_factory=list)
+    alarms: AlarmLog = field(default_factory=AlarmLog)
+    replayed_alarms: dict[str, ReceivedAlarm] = field(default_factory=dict)
+    ws_connects: int = 0
+    ws_closes: list[str] = field(default_factory=list)
+    clock: ObservationClock = field(default_factory=ObservationClock)
+    row_counts: Counter = field(default_factory=Counter)
+    hv_ids: set[str] = field(default_factory=set)
+    kinds: dict[str, int] = field(default_factory=dict)
+    drained: bool = False
+    drain_s: float = 0.0
+    send_wall_s: float = 0.0
+
+
+def _ws_url(http_url: str, token: str | None, since: str | None) -> str:
+    from urllib.parse import urlencode
+
+    base = http_url.rstrip("/")
+    if base.startswith("https://"):
+        base = "wss://" + base[len("https://"):]
+    elif base.startswith("http://"):
+        base = "ws://" + base[len("http://"):]
+    query = {}
+    if token:
+        query["token"] = token
+    if since:
+        query["since"] = since
+    return base + ALARMS_PATH + (("?" + urlencode(query)) if query else "")
+
+
+async def _subscribe(cfg: LoadConfig, raw: RawRun, connected: asyncio.Event, stop: asyncio.Event,
+                     since: str) -> None:
+    """Collect alarms until `stop`; on a dropped connection, reconnect with `since` = last id seen."""
+    import websockets
+
+    while not stop.is_set():
+        resume = raw.alarms.last_id or since
+        try:
+            async with websockets.connect(_ws_url(cfg.url, cfg.sub_token, resume), max_queue=None,
+                                          open_timeout=10, ping_interval=20) as ws:
+                raw.ws_connects += 1
+                connected.set()
+                while not stop.is_set():
+                    recv = asyncio.ensure_future(ws.recv())
+                    stopper = asyncio.ensure_future(stop.wait())
+                    done, _ = await asyncio.wait({recv, stopper}, return_when=asyncio.FIRST_COMPLETED)
+                    if recv not in done:
+                        recv.cancel()
+                        with contextlib.suppress(asyncio.CancelledError, Exception):
+                            await recv
+                        break
+                    stopper.cancel()
+                    alarm = parse_alarm(recv.result(), time.time())
+                    if alarm is not None:
+                        raw.alarms.add(alarm)
+        except (TimeoutError, OSError) as exc:
+            raw.ws_closes.append(f"{type(exc).__name__}: {exc}")
+            if not connected.is_set() and raw.ws_connects == 0 and len(raw.ws_closes) > 20:
+                raise
+            await asyncio.sleep(0.2)
+        except Exception as exc:  # websockets' ConnectionClosed and friends: resume
+            raw.ws_closes.append(f"{type(exc).__name__}: {exc}")
+            if "4401" in str(exc) or "4403" in str(exc) or "401" in str(exc) or "403" in str(exc):
+                raise RuntimeError(f"alarm subscription refused: {exc}") from exc
+            await asyncio.sleep(0.2)
+
+
+async def _read_back_alarms(cfg: LoadConfig, since: str, idle_s: float = 1.0,
+                            timeout_s: float = 30.0) -> dict[str, ReceivedAlarm]:
+    """Every alarm the service's stream holds after `since`: a fresh subscription read until idle."""
+    import websockets
+
+    out: dict[str, ReceivedAlarm] = {}
+    deadline = time.monotonic() + timeout_s
+    async with websockets.connect(_ws_url(cfg.url, cfg.sub_token, since), max_queue=None) as ws:
+        while time.monotonic() < deadline:
+            try:
+                text = await asyncio.wait_for(ws.recv(), timeout=idle_s)
+            except TimeoutError:
+                break
+            alarm = parse_alarm(text, time.time())
+            if alarm is not None:
+                out[alarm.alarm_id] = alarm
+    return out
+
+
+async def _drive(source: StepSource, cfg: LoadConfig) -> RawRun:
+    import httpx
+    from tqdm import tqdm
+
+    headers = {"content-type": "application/json"}
+    if cfg.cav_token:
+        headers["authorization"] = f"Bearer {cfg.cav_token}"
+    builder = MessageBuilder(cfg.noise_level, source.origin_lon, source.origin_lat, cfg.gateway,
+                             group_of=source.group_of)
+    start_t = grid_start_t(time.time(), lead_s=1.0)
+    raw = RawRun(start_t=start_t, first_sim_step=-1, n_steps_sent=0, sim_steps=[])
+    since = f"{int(time.time() * 1000) - 1}-0"  # the stream position just before this run
+    stop = asyncio.Event()
+    connected = asyncio.Event()
+    sub = asyncio.create_task(_subscribe(cfg, raw, connected, stop, since))
+    try:
+        await asyncio.wait_for(connected.wait(), timeout=15)
+    except TimeoutError:
+        stop.set()
+        sub.cancel()
+        raise RuntimeError(f"could not subscribe to {_ws_url(cfg.url, None, None)}: "
+                           f"{raw.ws_closes[-1] if raw.ws_closes else 'timeout'}") from None
+    limits = httpx.Limits(max_connections=cfg.connections, max_keepalive_connections=cfg.connections)
+    semaphore = asyncio.Semaphore(cfg.connections)
+    pending: set[asyncio.Task] = set()
+    last_targets: tuple[str, ...] = ()
+
+    async def post(http: httpx.AsyncClient, req: OutgoingRequest, i: int, due: float) -> None:
+        async with semaphore:
+            sent = time.time()
+            raw.clock.record(i, req.targets, sent)
+            try:
+                resp = await http.post(req.path, content=req.body)
+                status = resp.status_code
+                if status != 202 and len(raw.error_samples) < 10:
+                    raw.error_samples.append(f"{status}: {resp.text[:300]}")
+            except httpx.HTTPError as exc:
+                status = 0
+                raw.transport_errors[type(exc).__name__] += 1
+                if len(raw.error_samples) < 10:
+                    raw.error_samples.append(f"{type(exc).__name__}: {exc}")
+            raw.req_due.append(due)
+            raw.req_sent.append(sent)
+            raw.req_done.append(time.time())
+            raw.req_status.append(status)
+            raw.req_obs.append(req.n_observations)
+
+    pacer: Pacer | None = None
+    t_send0 = time.time()
+    async with httpx.AsyncClient(base_url=cfg.url, headers=headers, limits=limits,
+                                 timeout=cfg.request_timeout_s) as http:
+        bar = tqdm(total=source.n_steps, unit="step", desc="loadtest", disable=not cfg.progress,
+                   mininterval=1.0)
+        previous_done: float | None = None
+        for i, truth in enumerate(source.steps):
+            if raw.first_sim_step < 0:
+                raw.first_sim_step = truth.step
+            raw.sim_steps.append(truth.step)
+            hv = truth.kind != 2
+            for v, k in zip(truth.vid[hv].tolist(), truth.kind[hv].tolist(), strict=True):
+                raw.row_counts[v] += 1
+                raw.kinds[v] = k
+            t = share_t(start_t, i)
+            requests = builder.build(truth, t)
+            if pacer is None:
+                pacer = Pacer(cfg.rate, start_t if cfg.rate == "realtime" else time.time())
+                t_send0 = time.time()
+            due = pacer.due_wall_s(i, previous_done)
+            delay = due - time.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            step_tasks = [asyncio.create_task(post(http, r, i, due)) for r in requests]
+            if requests:
+                last_targets = tuple({tg for r in requests for tg in r.targets})
+            if pacer.waits_for_acks:
+                if step_tasks:
+                    await asyncio.gather(*step_tasks)
+                previous_done = time.time()
+            else:
+                pending.update(step_tasks)
+                for task in step_tasks:
+                    task.add_done_callback(pending.discard)
+                await asyncio.sleep(0)
+            raw.n_steps_sent = i + 1
+            bar.update(1)
+        bar.close()
+        if pending:
+            await asyncio.gather(*list(pending))
+        raw.send_wall_s = time.time() - t_send0
+        # drain: the service has processed the last step when targets of that step report it
+        t_drain = time.time()
+        last_step = grid_step(share_t(start_t, raw.n_steps_sent - 1))
+        raw.drained = await _wait_processed(http, cfg, last_targets[:5], last_step)
+        # then let alarms in flight arrive: quiet for `quiet_s`
+        seen = -1
+        while time.time() - t_drain < cfg.drain_timeout_s and seen != raw.alarms.deliveries:
+            seen = raw.alarms.deliveries
+            await asyncio.sleep(cfg.quiet_s)
+        raw.drain_s = time.time() - t_drain
+    stop.set()
+    with contextlib.suppress(Exception):
+        await asyncio.wait_for(sub, timeout=5)
+    try:
+        raw.replayed_alarms = await _read_back_alarms(cfg, since)
+    except Exception as exc:  # noqa: BLE001 - reported, the run's figures still stand
+        raw.ws_closes.append(f"read-back failed: {type(exc).__name__}: {exc}")
+    return raw
+
+
+async def _wait_processed(http: Any, cfg: LoadConfig, targets: tuple[str, ...], last_grid_step: int) -> bool:
+    """Poll GET /v1/targets/{id} until the given targets were processed at the last step (or timeout)."""
+    if not targets:
+        return True
+    headers = {"authorization": f"Bearer {cfg.sub_token}"} if cfg.sub_token else {}
+    deadline = time.time() + cfg.drain_timeout_s
+    remaining = set(targets)
+    while remaining and time.time() < deadline:
+        for target in list(remaining):
+            try:
+                resp = await http.get(f"/v1/targets/{target}", headers=headers)
+            except Exception:  # noqa: BLE001 - keep polling until the deadline
+                continue
+            if resp.status_code == 200 and int(resp.json().get("step", -1)) >= last_grid_step:
+                remaining.discard(target)
+        if remaining:
+            await asyncio.sleep(0.1)
+    return not remaining
+
+
+# ---------------------------------------------------------------------------------------------
+# summary
+
+
+def summarise(raw: RawRun, source: StepSource, cfg: LoadConfig) -> dict[str, Any]:
+    from services.metrics import score_detection
+    from services.settings import Settings
+
+    start_step = grid_step(raw.start_t)
+    sim_of_index = np.asarray(raw.sim_steps, dtype=np.int64)
+    sent = np.asarray(raw.req_sent)
+    done = np.asarray(raw.req_done)
+    status = np.asarray(raw.req_status, dtype=np.int64)
+    lateness = sent - np.asarray(raw.req_due)
+    window_s = float(done.max() - sent.min()) if sent.size else 0.0
+    alarms = raw.alarms.unique()
+    latencies, server_latencies, pairs = [], [], []
+    out_of_run = 0
+    for a in alarms:
+        i = a.grid_step - start_step
+        if not 0 <= i < raw.n_steps_sent:
+            out_of_run += 1
+            continue
+        pairs.append((a.target_id, int(sim_of_index[i])))
+        sent_at = raw.clock.sent_at(i, a.target_id)
+        if sent_at is not None:
+            latencies.append(a.arrival_wall_s - sent_at)
+        server_latencies.append((a.emitted_ms - a.obs_ms) / 1e3)
+    ours = {aid for aid, a in raw.replayed_alarms.items() if 0 <= a.grid_step - start_step < raw.n_steps_sent}
+    lost = sorted(ours - set(raw.alarms.by_id))
+    population = scoring_population(dict(raw.row_counts), source.switch_steps())
+    settings = Settings()
+    threshold = alarms[0].threshold if alarms else float("nan")
+    detection = score_detection(pairs, population, alpha=settings.alpha, threshold=threshold)
+    http_errors = {str(s): int(c) for s, c in sorted(Counter(status[status != 202].tolist()).items())}
+    report = {
+        "world": source.description,
+        "rate": cfg.rate,
+        "mode": "gateway" if cfg.gateway else "per-cav",
+        "noise_level": cfg.noise_level,
+        "url": cfg.url,
+        "steps": raw.n_steps_sent,
+        "simulated_s": round(raw.n_steps_sent * STEP_S, 1),
+        "send_wall_s": round(raw.send_wall_s, 3),
+        "speedup_vs_realtime": (round(raw.n_steps_sent * STEP_S / raw.send_wall_s, 2)
+                                if raw.send_wall_s else None),
+        "hvs": len(raw.row_counts),
+        "requests": int(status.size),
+        "observations": int(np.sum(raw.req_obs)) if raw.req_obs else 0,
+        "requests_per_s": round(status.size / window_s, 1) if window_s else None,
+        "observations_per_s": round(float(np.sum(raw.req_obs)) / window_s, 1) if window_s else None,
+        "http_errors": http_errors,
+        "transport_errors": dict(raw.transport_errors),
+        "error_samples": raw.error_samples,
+        "lateness_ms": latency_summary_ms(lateness),
+        "request_ms": latency_summary_ms(done - sent),
+        "obs_to_alarm_ms": latency_summary_ms(np.asarray(latencies)),
+        "service_obs_to_emit_ms": latency_summary_ms(np.asarray(server_latencies)),
+        "alarms": {
+            "deliveries": raw.alarms.deliveries,
+            "unique": len(alarms),
+            "outside_run": out_of_run,
+            "duplicate_ids": raw.alarms.duplicate_ids,
+            "duplicate_steps": raw.alarms.duplicate_steps(),
+            "in_stream": len(ours),
+            "lost": len(lost),
+            "lost_ids": lost[:20],
+            "alarmed_targets": len({p[0] for p in pairs}),
+        },
+        "detection": detection,
+        "detector": alarms[0].detector if alarms else settings.detector,
+        "drained": raw.drained,
+        "drain_s": round(raw.drain_s, 2),
+        "ws_connects": raw.ws_connects,
+        "ws_closes": raw.ws_closes[:10],
+        "first_alarms": {v: s for v, s in sorted(_first_alarms(pairs).items())},
+    }
+    return report
+
+
+def _first_alarms(pairs: list[tuple[str, int]]) -> dict[str, int]:
+    first: dict[str, int] = {}
+    for vid, step in pairs:
+        if vid not in first or step < first[vid]:
+            first[vid] = step
+    return first
+
+
+def format_summary(report: dict[str, Any]) -> str:
+    """A small table a person reads at the end of a run."""
+    d = report["detection"]
+    lat = report["obs_to_alarm_ms"]
+    al = report["alarms"]
+
+    def fmt(v: Any, spec: str = "") -> str:
+        return "-" if v is None else format(v, spec)
+
+    rows = [
+        ("simulated", f"{report['simulated_s']:g} s in {report['send_wall_s']:.1f} s wall "
+                      f"({fmt(report['speedup_vs_realtime'])}x realtime, "
+                      f"{report['rate']}, {report['mode']})"),
+        ("HVs seen / CAV requests", f"{report['hvs']} / {report['requests']} "
+                                    f"({fmt(report['requests_per_s'])} req/s, "
+                                    f"{fmt(report['observations_per_s'])} obs/s)"),
+        ("HTTP errors", f"{sum(report['http_errors'].values()) + sum(report['transport_errors'].values())}"),
+        ("alarms (unique / dup / lost)", f"{al['unique']} / {al['duplicate_ids'] + al['duplicate_steps']} / "
+                                         f"{al['lost']}"),
+        ("abnormal HVs detected", f"{d['detected']} of {d['n_abnormal']} "
+                                  f"(rate {fmt(d['detection_rate'], '.3f')})"),
+        ("false alarms (abnormal / normal)", f"{d['false_alarms']} ({d['fa_abnormal']} / {d['fa_normal']} "
+                                             f"of {d['n_normal']} normal)"),
+        ("ADD", f"{fmt(d['add_samples'], '.1f')} samples"),
+        ("obs-to-alarm latency p50/p95/p99", f"{fmt(lat['p50_ms'], '.1f')} / {fmt(lat['p95_ms'], '.1f')} / "
+                                             f"{fmt(lat['p99_ms'], '.1f')} ms (n={lat['n']})"),
+        ("send lateness p99", f"{fmt(report['lateness_ms']['p99_ms'], '.1f')} ms"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k.ljust(width)}  {v}" for k, v in rows)
+
+
+def run_load(source: StepSource, cfg: LoadConfig) -> dict[str, Any]:
+    """Drive a source against the service and summarise (blocking)."""
+    try:
+        import uvloop
+
+        runner = uvloop.run
+    except ImportError:  # pragma: no cover - uvloop ships with uvicorn[standard]
+        runner = asyncio.run
+    raw = runner(_drive(source, cfg))
+    return summarise(raw, source, cfg)
+
+
+# ---------------------------------------------------------------------------------------------
+# sources
+
+
+def live_source(world: Any, minutes: float, seed: int) -> StepSource:
+    from loadtest.simulate import Simulation
+
+    sim = Simulation(world, minutes, seed)
+
+    def steps() -> Iterator[StepTruth]:
+        for snap in sim.steps():
+            yield truth_from_snapshot(snap)
+
+    return StepSource(steps=steps(), n_steps=sim.n_steps, origin_lon=world.origin_lon,
+                      origin_lat=world.origin_lat,
+                      switch_steps=lambda: dict(sim.switch_step),
+                      description={"source": "sumo", "world": world.name, "minutes": minutes, "seed": seed})
+
+
+def replay_source(path: str | Path, replicas: int) -> StepSource:
+    from loadtest.replay import ReplicatedRun, replicated_abnormal
+    from loadtest.simulate import load_run
+
+    run = load_run(path)
+    columns = {"step": run.step, "vid": run.vid, "x_m": run.x_m, "y_m": run.y_m, "lon": run.lon,
+               "lat": run.lat, "speed_mps": run.speed_mps, "lane": run.lane, "edge": run.edge,
+               "heading_rad": run.heading_rad, "kind": run.kind, "switched": run.switched}
+    rep = ReplicatedRun(columns, float(run.meta["origin_lon"]), float(run.meta["origin_lat"]), replicas)
+    switch = {a["id"]: a["switch_step"] for a in replicated_abnormal(run.meta.get("abnormal", []), replicas)}
+    return StepSource(steps=iter(rep), n_steps=len(rep), origin_lon=rep.origin_lon, origin_lat=rep.origin_lat,
+                      switch_steps=lambda: switch, group_of=replica_group,
+                      description={"source": "replay", "path": str(path), "replicas": replicas,
+                                   "scenario": run.meta.get("scenario"), "seed": run.meta.get("seed")})
+
+
+def run(args: Any) -> int:
+    from services.cli import CliError
+
+    replicas = int(getattr(args, "replicas", 1) or 1)
+    if replicas < 1:
+        raise CliError(f"--replicas must be at least 1, got {replicas}")
+    if getattr(args, "replay", None):
+        if not (Path(args.replay) / "meta.json").is_file():
+            raise CliError(f"--replay: {args.replay} is not an `hvwatch simulate` folder (no meta.json)")
+        source = replay_source(args.replay, replicas)
+    else:
+        if replicas != 1:
+            raise CliError("--replicas: only with --replay")
+        from loadtest.scenarios import resolve_world
+
+        source = live_source(resolve_world(args), args.minutes, args.seed)
+    cfg = LoadConfig(url=args.url, cav_token=args.token,
+                     sub_token=getattr(args, "sub_token", None) or args.token,
+                     rate=args.rate, noise_level=args.noise, gateway=bool(getattr(args, "gateway", False)),
+                     connections=int(getattr(args, "connections", 32) or 32))
+    try:
+        report = run_load(source, cfg)
+    except (OSError, RuntimeError) as exc:
+        raise CliError(f"--url: {exc}") from exc
+    print(format_summary(report))
+    if getattr(args, "json", None):
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(report, indent=1, default=_json_default))
+        print(f"report: {args.json}")
+    return 0
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if hasattr(value, "__dataclass_fields__"):
+        return asdict(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    from services.cli import main
+
+    sys.exit(main(["loadtest", *sys.argv[1:]]))

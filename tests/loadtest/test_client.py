@@ -1,0 +1,171 @@
+"""Load-test client: time mapping, pacing, statistics, alarm bookkeeping, and the bodies it sends."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from api.schemas import ShareBatch, ShareMessage
+from loadtest.client import (
+    AlarmLog,
+    MessageBuilder,
+    ObservationClock,
+    Pacer,
+    ReceivedAlarm,
+    format_summary,
+    grid_start_t,
+    grid_step,
+    latency_summary_ms,
+    parse_alarm,
+    replica_group,
+    scoring_population,
+    share_t,
+    stream_id_key,
+)
+from loadtest.replay import ReplicatedRun
+from services.geo import local_m_to_lonlat, lonlat_to_local_m
+
+LON0, LAT0 = -72.2540, 41.8077
+
+
+def test_share_times_sit_on_the_service_grid() -> None:
+    start = grid_start_t(1765600000.1234)
+    assert start >= 1765600000.1234 + 0.5 and abs(start * 10 - round(start * 10)) < 1e-6
+    s0 = grid_step(start)
+    for i in range(0, 40_000, 7):  # over an hour of steps: never off by one
+        assert grid_step(share_t(start, i)) == s0 + i
+
+
+def test_pacer_realtime_is_a_fixed_schedule_and_max_follows_acks() -> None:
+    rt = Pacer("realtime", 100.0)
+    assert rt.due_wall_s(0, None) == 100.0
+    assert rt.due_wall_s(25, 107.0) == pytest.approx(102.5)  # replies never move the schedule
+    assert not rt.waits_for_acks
+    mx = Pacer("max", 100.0)
+    assert mx.due_wall_s(0, None) == 100.0 and mx.due_wall_s(5, 100.37) == 100.37 and mx.waits_for_acks
+    with pytest.raises(ValueError):
+        Pacer("fast", 0.0)
+
+
+def test_latency_summary() -> None:
+    s = latency_summary_ms(np.arange(1, 101) / 1000.0)
+    assert s["n"] == 100 and s["max_ms"] == pytest.approx(100.0)
+    assert s["p50_ms"] == pytest.approx(50.5) and s["p99_ms"] == pytest.approx(99.01)
+    empty = latency_summary_ms([])
+    assert empty["n"] == 0 and empty["p99_ms"] is None
+    assert latency_summary_ms([np.nan, 0.002])["n"] == 1
+
+
+def _alarm(aid: str, target: str = "v1", step: int = 10) -> ReceivedAlarm:
+    return ReceivedAlarm(aid, target, step, 0.0, 0, 0, 6.9, "cusum")
+
+
+def test_alarm_log_counts_repeated_ids_and_repeated_steps() -> None:
+    log = AlarmLog()
+    deliveries = [_alarm("5-0"), _alarm("5-1", "v2"), _alarm("5-0"), _alarm("6-0", "v1", 10),
+                  _alarm("4-9", "v3")]
+    for a in deliveries:
+        log.add(a)
+    assert log.deliveries == 5 and log.duplicate_ids == 1
+    assert log.duplicate_steps() == 1  # 5-0 and 6-0 both alarm v1 at step 10
+    assert log.last_id == "6-0"
+    assert [a.alarm_id for a in log.unique()] == ["4-9", "5-0", "5-1", "6-0"]
+    assert stream_id_key("10-2") > stream_id_key("9-99")
+
+
+def test_parse_alarm_reads_the_schema_frame() -> None:
+    frame = json.dumps({"id": "1765600000412-0", "target_id": "r0-v000012", "step": 17656000003,
+                        "t": 1765600000.3, "lat": 41.8, "lon": -72.25, "statistic": 7.2, "threshold": 6.91,
+                        "detector": "cusum", "predictor": "meatp", "region": "836_-1446",
+                        "obs_ms": 1765600000350, "emitted_ms": 1765600000390})
+    a = parse_alarm(frame, 123.0)
+    assert a is not None and a.target_id == "r0-v000012" and a.grid_step == 17656000003
+    assert a.emitted_ms - a.obs_ms == 40 and a.arrival_wall_s == 123.0
+    assert parse_alarm("not json", 0.0) is None and parse_alarm('{"hello": 1}', 0.0) is None
+
+
+def test_observation_clock_keeps_the_last_send_per_target() -> None:
+    clock = ObservationClock()
+    clock.record(3, ["a", "b"], 10.0)
+    clock.record(3, ["b"], 10.5)
+    clock.record(3, ["a"], 10.2)
+    assert clock.sent_at(3, "a") == 10.2 and clock.sent_at(3, "b") == 10.5
+    assert clock.sent_at(4, "a") is None
+
+
+def test_scoring_population_follows_the_offline_rules() -> None:
+    pop = scoring_population({"n1": 62, "n2": 61, "a1": 40, "a2": 100}, {"a1": 30, "zz": 5})
+    assert pop == {"n1": None, "a1": 30, "a2": None}  # a2 never switched in the run: normal; n2 too short
+
+
+def _street_columns() -> dict[str, np.ndarray]:
+    """Two steps of a 2-lane road: CAVs c1 (lane 0) and c2 (lane 1), HVs h1..h3."""
+    vids = ["c1", "c2", "h1", "h2", "h3"]
+    x = np.array([0.0, 5.0, 20.0, 35.0, 200.0])
+    y = np.array([0.0, 3.5, 0.0, 3.5, 0.0])
+    kind = np.array([2, 2, 0, 1, 0], np.int8)
+    step = np.repeat([1, 2], 5).astype(np.int32)
+    xs = np.concatenate([x, x + 3.0])
+    ys = np.concatenate([y, y])
+    lon, lat = local_m_to_lonlat(xs, ys, LON0, LAT0)
+    return {"step": step, "vid": np.array(vids * 2, dtype=object), "x_m": xs, "y_m": ys, "lon": lon,
+            "lat": lat, "speed_mps": np.full(10, 30.0, np.float32),
+            "lane": np.tile(np.array([0, 1, 0, 1, 0], np.int16), 2),
+            "edge": np.array(["e"] * 10, dtype=object),
+            "heading_rad": np.zeros(10, np.float32), "kind": np.tile(kind, 2), "switched": np.zeros(10, bool)}
+
+
+def test_per_cav_bodies_are_valid_share_messages_with_the_perceived_hvs() -> None:
+    rep = ReplicatedRun(_street_columns(), LON0, LAT0, replicas=1)
+    builder = MessageBuilder(0, LON0, LAT0, gateway=False)
+    t0 = 1765600000.0
+    for i, truth in enumerate(rep):
+        reqs = builder.build(truth, share_t(t0, i))
+        assert [r.path for r in reqs] == ["/v1/shares"] * 2  # one per CAV, every step
+        msgs = [ShareMessage.model_validate_json(r.body) for r in reqs]
+        assert [m.cav_id for m in msgs] == ["r0-c1", "r0-c2"] and all(m.seq == i for m in msgs)
+        assert all(grid_step(m.t) == grid_step(t0) + i for m in msgs)
+        by_cav = {m.cav_id: m for m in msgs}
+        # c1 sees h1 (20 m, own lane leader) and h2 (other lane); h3 is 200 m away: out of range
+        assert sorted(o.object_id for o in by_cav["r0-c1"].sensed) == ["r0-h1", "r0-h2"]
+        for m, r in zip(msgs, reqs, strict=True):
+            assert r.targets == tuple(o.object_id for o in m.sensed) and r.n_observations == 1 + len(m.sensed)
+            for o in m.sensed:  # noise level 0: exact positions, back through lon/lat
+                row = truth.vid.tolist().index(o.object_id)
+                east, north = lonlat_to_local_m(o.lon, o.lat, LON0, LAT0)
+                assert abs(east - truth.x_m[row]) < 1e-6 and abs(north - truth.y_m[row]) < 1e-6
+            assert (m.own.lat, m.own.lon) == (truth.lat[truth.vid.tolist().index(m.cav_id)],
+                                              truth.lon[truth.vid.tolist().index(m.cav_id)])
+
+
+def test_gateway_batches_one_per_replica_with_noise() -> None:
+    rep = ReplicatedRun(_street_columns(), LON0, LAT0, replicas=3)
+    builder = MessageBuilder(4, LON0, LAT0, gateway=True, group_of=replica_group)
+    reqs = builder.build(rep.step_truth(0), 1765600000.0)
+    assert [r.path for r in reqs] == ["/v1/shares:batch"] * 3
+    for k, r in enumerate(reqs):
+        batch = ShareBatch.model_validate_json(r.body)
+        assert {m.cav_id for m in batch.messages} == {f"r{k}-c1", f"r{k}-c2"}
+        assert all(o.sd_m == pytest.approx(0.4) for m in batch.messages for o in m.sensed)
+    # noise level 4 moves every reported HV (bias 0.6 m per coordinate)
+    m = ShareBatch.model_validate_json(reqs[0].body).messages[0]
+    truth = rep.step_truth(0)
+    for o in m.sensed:
+        row = truth.vid.tolist().index(o.object_id)
+        east, _ = lonlat_to_local_m(o.lon, o.lat, LON0, LAT0)
+        assert abs(east - truth.x_m[row]) > 1e-3
+
+
+def test_format_summary_shows_the_headline_figures() -> None:
+    report = {"simulated_s": 60.0, "send_wall_s": 20.0, "speedup_vs_realtime": 3.0, "rate": "max",
+              "mode": "per-cav", "hvs": 120, "requests": 13000, "requests_per_s": 650.0,
+              "observations_per_s": 4000.0, "http_errors": {"422": 2}, "transport_errors": {},
+              "alarms": {"unique": 9, "duplicate_ids": 0, "duplicate_steps": 0, "lost": 0},
+              "detection": {"detected": 7, "n_abnormal": 8, "detection_rate": 0.875, "false_alarms": 1,
+                            "fa_abnormal": 0, "fa_normal": 1, "n_normal": 100, "add_samples": 12.5},
+              "obs_to_alarm_ms": {"p50_ms": 30.0, "p95_ms": 50.0, "p99_ms": 70.0, "n": 9},
+              "lateness_ms": {"p99_ms": 1.0}}
+    text = format_summary(report)
+    assert "7 of 8" in text and "0.875" in text and "30.0 / 50.0 / 70.0 ms" in text and "HTTP errors" in text
