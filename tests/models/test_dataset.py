@@ -21,8 +21,12 @@ def rows_of(vehicles: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
             ok[s == unseen] = False
         seen.append(ok)
     order = np.random.default_rng(0).permutation(sum(len(s) for s in step))
-    return (np.concatenate(step)[order], np.concatenate(veh)[order], np.concatenate(xy)[order],
-            np.concatenate(seen)[order])
+    return (
+        np.concatenate(step)[order],
+        np.concatenate(veh)[order],
+        np.concatenate(xy)[order],
+        np.concatenate(seen)[order],
+    )
 
 
 VEHICLES = [
@@ -38,8 +42,16 @@ def make(stride: int = 10, need_future: bool = True) -> Windows:
     tracks = Tracks.from_rows(step, veh, xy, seen, len(VEHICLES))
     kind = np.array([v["kind"] for v in VEHICLES])
     switch = np.array([-1, -1, 150, -1])
-    return build_windows(tracks, np.array(["A", "B", "C", "D"]), kind, switch, np.flatnonzero(kind != 2),
-                         stride=stride, need_future=need_future, lane_width_m=3.2)
+    return build_windows(
+        tracks,
+        np.array(["A", "B", "C", "D"]),
+        kind,
+        switch,
+        np.flatnonzero(kind != 2),
+        stride=stride,
+        need_future=need_future,
+        lane_width_m=3.2,
+    )
 
 
 def test_tracks_from_shuffled_rows() -> None:
@@ -130,3 +142,41 @@ def test_split_is_deterministic_disjoint_and_sized() -> None:
 def test_split_rejects_duplicates() -> None:
     with pytest.raises(ValueError, match="unique"):
         split_vehicles(["a", "a"])
+
+
+@pytest.mark.slow
+def test_windows_of_a_short_simulation_with_and_without_sharing(tmp_path) -> None:
+    from loadtest.scenarios import builtin_world
+    from loadtest.simulate import load_run, simulate
+    from models.dataset import load_windows, run_split
+
+    simulate(builtin_world("highway"), 1.5, 5, tmp_path / "run", progress=False)
+    run = load_run(tmp_path / "run")
+    cache = tmp_path / "cache"
+    shared = load_windows(run, noise_level=0, share=True, cache_dir=cache, progress=False)
+    ego = load_windows(run, noise_level=0, share=False, cache_dir=cache, progress=False)
+    assert len(shared) > 100 and 0.5 * len(shared) < len(ego) <= len(shared)
+    assert len(list(cache.glob("*.npz"))) == 2
+    again = load_windows(run, noise_level=0, share=True, cache_dir=cache, progress=False)
+    np.testing.assert_array_equal(again.nbr_hist, shared.nbr_hist)
+    # CAVs are never targets; at noise 0 both views agree on where the target is and on its future
+    kind_of = dict(zip(np.asarray(run.vehicle_ids).astype(str), np.zeros(len(run.vehicle_ids)), strict=True))
+    for code, k in zip(run.vid_code, run.kind, strict=True):
+        kind_of[str(run.vehicle_ids[code])] = k
+    assert all(kind_of[v] != 2 for v in set(shared.vid))
+    key_s = {(v, t): i for i, (v, t) in enumerate(zip(shared.vid, shared.t0_step, strict=True))}
+    both = [
+        (key_s[(v, t)], j)
+        for j, (v, t) in enumerate(zip(ego.vid, ego.t0_step, strict=True))
+        if (v, t) in key_s
+    ]
+    assert len(both) == len(ego)
+    i, j = np.array(both).T
+    np.testing.assert_allclose(ego.origin_xy[j], shared.origin_xy[i], atol=1e-9)
+    np.testing.assert_allclose(ego.future[j], shared.future[i], atol=1e-4)
+    # the ego sees a subset of what the fleet sees: never more neighbours, and sometimes fewer
+    assert (ego.nbr_mask[j].sum(1) <= shared.nbr_mask[i].sum(1)).all()
+    assert (ego.nbr_mask[j].sum(1) < shared.nbr_mask[i].sum(1)).any()
+    assert (shared.target_hist[:, -1] == 0).all() and np.abs(shared.target_hist[:, 0, 1]).mean() > 10
+    split = run_split(run)
+    assert not set(split.test) & set(split.train)
