@@ -145,7 +145,8 @@ def perceive_rows(frame: np.ndarray, x_m: np.ndarray, y_m: np.ndarray, lane: np.
     # ego: the nearest CAV in range (ties: lowest row); candidates include occluded pairs
     ego = np.full(n, -1, dtype=np.int64)
     if obs.size:
-        o = np.lexsort((obs, dist, tgt))
+        # sort by (target, distance) in one float key (cheaper than lexsort); stable: ties -> lowest row
+        o = np.argsort(tgt * (2.0 * params.sensor_range_m + 1.0) + dist, kind="stable")
         first = np.ones(o.size, dtype=bool)
         first[1:] = tgt[o][1:] != tgt[o][:-1]
         ego[tgt[o][first]] = obs[o][first]
