@@ -49,7 +49,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 
+from api.schemas import OwnState, SensedObject, ShareBatch, ShareMessage
 from loadtest.replay import StepTruth
 
 STEP_S = 0.1
@@ -243,7 +245,6 @@ class MessageBuilder:
         self.seq: dict[str, int] = defaultdict(int)
 
     def build(self, truth: StepTruth, t: float) -> list[OutgoingRequest]:
-        from api.schemas import OwnState, SensedObject, ShareBatch, ShareMessage
         from loadtest.perception import perceive
         from services.geo import local_m_to_lonlat
 
@@ -256,44 +257,58 @@ class MessageBuilder:
         order = np.argsort(observer, kind="stable")
         observer, target, rep_lon, rep_lat = observer[order], target[order], rep_lon[order], rep_lat[order]
         cav_rows = np.flatnonzero(is_cav)
-        lo = np.searchsorted(observer, cav_rows, side="left")
-        hi = np.searchsorted(observer, cav_rows, side="right")
-        vid = truth.vid
-        lon, lat = truth.lon, truth.lat
+        lo = np.searchsorted(observer, cav_rows, side="left").tolist()
+        hi = np.searchsorted(observer, cav_rows, side="right").tolist()
+        vid = truth.vid.tolist()
+        target_ids = [vid[j] for j in target.tolist()]
+        rep_lat_l, rep_lon_l = rep_lat.tolist(), rep_lon.tolist()
+        lon, lat = truth.lon.tolist(), truth.lat.tolist()
         sd = self.sd_m
-        messages: list[tuple[str, Any, tuple[str, ...]]] = []
-        for row, a, b in zip(cav_rows.tolist(), lo.tolist(), hi.tolist(), strict=True):
-            cav_id = str(vid[row])
-            sensed_ids = tuple(str(vid[j]) for j in target[a:b].tolist())
-            sensed = [SensedObject.model_construct(object_id=oid, lat=float(la), lon=float(lo_), sd_m=sd)
-                      for oid, la, lo_ in zip(sensed_ids, rep_lat[a:b].tolist(), rep_lon[a:b].tolist(),
-                                              strict=True)]
+        # Plain dicts keyed by the schema's own field names (checked in `_wire_keys`), serialised by orjson:
+        # pydantic models per object cost ~20 us each, too slow for thousands of targets at 10 Hz.
+        # One message per step is validated against `api.schemas.ShareMessage` below.
+        messages: list[tuple[str, dict, tuple[str, ...]]] = []
+        for row, a, b in zip(cav_rows.tolist(), lo, hi, strict=True):
+            cav_id = vid[row]
+            ids = tuple(target_ids[a:b])
+            sensed = [{K_OBJECT_ID: oid, K_LAT: la, K_LON: lo_, K_SD: sd}
+                      for oid, la, lo_ in zip(ids, rep_lat_l[a:b], rep_lon_l[a:b], strict=True)]
             seq = self.seq[cav_id]
             self.seq[cav_id] = seq + 1
-            msg = ShareMessage.model_construct(
-                cav_id=cav_id, seq=seq, t=t,
-                own=OwnState.model_construct(lat=float(lat[row]), lon=float(lon[row])),
-                sensed=sensed, past=[])
-            messages.append((cav_id, msg, sensed_ids))
-        if messages:  # construct skips validation: validate one message per step against the schema
-            ShareMessage.model_validate(messages[0][1].model_dump())
+            msg = {K_CAV_ID: cav_id, K_SEQ: seq, K_T: t, K_OWN: {K_LAT: lat[row], K_LON: lon[row]},
+                   K_SENSED: sensed}
+            messages.append((cav_id, msg, ids))
+        if messages:
+            ShareMessage.model_validate(messages[0][1])
         out: list[OutgoingRequest] = []
         if not self.gateway:
             for _cav, msg, ids in messages:
-                out.append(OutgoingRequest(SHARES_PATH, msg.model_dump_json(exclude_none=True).encode(), ids,
-                                           1 + len(ids)))
+                out.append(OutgoingRequest(SHARES_PATH, orjson.dumps(msg), ids, 1 + len(ids)))
             return out
-        groups: dict[str, list[tuple[Any, tuple[str, ...]]]] = defaultdict(list)
+        groups: dict[str, list[tuple[dict, tuple[str, ...]]]] = defaultdict(list)
         for cav_id, msg, ids in messages:
             groups[self.group_of(cav_id)].append((msg, ids))
         for _g, items in sorted(groups.items()):
             for c in range(0, len(items), self.max_batch_messages):
                 chunk = items[c:c + self.max_batch_messages]
-                batch = ShareBatch.model_construct(messages=[m for m, _ in chunk])
+                body = orjson.dumps({K_MESSAGES: [m for m, _ in chunk]})
                 ids = tuple(i for _, ids_ in chunk for i in ids_)
-                out.append(OutgoingRequest(BATCH_PATH, batch.model_dump_json(exclude_none=True).encode(), ids,
-                                           sum(1 + len(ids_) for _, ids_ in chunk)))
+                out.append(OutgoingRequest(BATCH_PATH, body, ids, sum(1 + len(ids_) for _, ids_ in chunk)))
         return out
+
+
+def _wire_keys() -> tuple[str, ...]:
+    """The field names the builder writes, each checked against the api.schemas model it belongs to."""
+    names = {ShareMessage: ("cav_id", "seq", "t", "own", "sensed"), OwnState: ("lat", "lon"),
+             SensedObject: ("object_id", "lat", "lon", "sd_m"), ShareBatch: ("messages",)}
+    for model, fields in names.items():
+        missing = [f for f in fields if f not in model.model_fields]
+        if missing:
+            raise RuntimeError(f"api.schemas.{model.__name__} lacks {missing}: update loadtest.client")
+    return ("cav_id", "seq", "t", "own", "sensed", "lat", "lon", "object_id", "sd_m", "messages")
+
+
+K_CAV_ID, K_SEQ, K_T, K_OWN, K_SENSED, K_LAT, K_LON, K_OBJECT_ID, K_SD, K_MESSAGES = _wire_keys()
 
 
 def replica_group(vehicle_id: str) -> str:
