@@ -449,17 +449,42 @@ async def _read_back_alarms(cfg: LoadConfig, since: str, idle_s: float = 1.0,
     return out
 
 
-async def _drive(source: StepSource, cfg: LoadConfig) -> RawRun:
+@dataclass
+class PreparedStep:
+    """One step ready to send: its simulation step, the HVs present (for scoring) and the requests."""
+
+    sim_step: int
+    hv_ids: list[str]
+    hv_kinds: list[int]
+    requests: list[OutgoingRequest]
+
+
+@dataclass
+class Timeline:
+    """`start_t`: unix time of sample 0 on the 10 Hz grid, fixed when the first step is built."""
+
+    start_t: float | None = None
+
+
+def prepare_steps(source: StepSource, builder: MessageBuilder, timeline: Timeline) -> Iterator[PreparedStep]:
+    """Perception and bodies step by step (lazily: a live simulation advances as the client sends)."""
+    for i, truth in enumerate(source.steps):
+        if timeline.start_t is None:
+            timeline.start_t = grid_start_t(time.time(), lead_s=0.3)
+        hv = truth.kind != 2
+        yield PreparedStep(truth.step, truth.vid[hv].tolist(), truth.kind[hv].tolist(),
+                           builder.build(truth, share_t(timeline.start_t, i)))
+
+
+async def _drive(cfg: LoadConfig, steps: Iterable[PreparedStep], n_steps: int, timeline: Timeline) -> RawRun:
+    """Send the steps on the pacer's schedule while subscribed to alarms; drain; read the stream back."""
     import httpx
     from tqdm import tqdm
 
     headers = {"content-type": "application/json"}
     if cfg.cav_token:
         headers["authorization"] = f"Bearer {cfg.cav_token}"
-    builder = MessageBuilder(cfg.noise_level, source.origin_lon, source.origin_lat, cfg.gateway,
-                             group_of=source.group_of)
-    start_t = grid_start_t(time.time(), lead_s=1.0)
-    raw = RawRun(start_t=start_t, first_sim_step=-1, n_steps_sent=0, sim_steps=[])
+    raw = RawRun(start_t=math.nan, first_sim_step=-1, n_steps_sent=0, sim_steps=[])
     since = f"{int(time.time() * 1000) - 1}-0"  # the stream position just before this run
     stop = asyncio.Event()
     connected = asyncio.Event()
@@ -500,29 +525,28 @@ async def _drive(source: StepSource, cfg: LoadConfig) -> RawRun:
     t_send0 = time.time()
     async with httpx.AsyncClient(base_url=cfg.url, headers=headers, limits=limits,
                                  timeout=cfg.request_timeout_s) as http:
-        bar = tqdm(total=source.n_steps, unit="step", desc="loadtest", disable=not cfg.progress,
-                   mininterval=1.0)
+        bar = tqdm(total=n_steps, unit="step", desc="loadtest", disable=not cfg.progress, mininterval=1.0)
         previous_done: float | None = None
-        for i, truth in enumerate(source.steps):
-            if raw.first_sim_step < 0:
-                raw.first_sim_step = truth.step
-            raw.sim_steps.append(truth.step)
-            hv = truth.kind != 2
-            for v, k in zip(truth.vid[hv].tolist(), truth.kind[hv].tolist(), strict=True):
+        for i, prepared in enumerate(steps):
+            if pacer is None:
+                assert timeline.start_t is not None
+                raw.start_t = timeline.start_t
+                raw.first_sim_step = prepared.sim_step
+                # realtime: sample i is due when its t comes (or now, for steps built ahead of time)
+                pacer = Pacer(cfg.rate, max(timeline.start_t, time.time()))
+                t_send0 = time.time()
+            raw.sim_steps.append(prepared.sim_step)
+            for v, k in zip(prepared.hv_ids, prepared.hv_kinds, strict=True):
                 raw.row_counts[v] += 1
                 raw.kinds[v] = k
-            t = share_t(start_t, i)
-            requests = builder.build(truth, t)
-            if pacer is None:
-                pacer = Pacer(cfg.rate, start_t if cfg.rate == "realtime" else time.time())
-                t_send0 = time.time()
+            requests = prepared.requests
             due = pacer.due_wall_s(i, previous_done)
             delay = due - time.time()
             if delay > 0:
                 await asyncio.sleep(delay)
             step_tasks = [asyncio.create_task(post(http, r, i, due)) for r in requests]
             if requests:
-                last_targets = tuple({tg for r in requests for tg in r.targets})
+                last_targets = tuple(sorted({tg for r in requests for tg in r.targets}))
             if pacer.waits_for_acks:
                 if step_tasks:
                     await asyncio.gather(*step_tasks)
@@ -540,8 +564,9 @@ async def _drive(source: StepSource, cfg: LoadConfig) -> RawRun:
         raw.send_wall_s = time.time() - t_send0
         # drain: the service has processed the last step when targets of that step report it
         t_drain = time.time()
-        last_step = grid_step(share_t(start_t, raw.n_steps_sent - 1))
-        raw.drained = await _wait_processed(http, cfg, last_targets[:5], last_step)
+        if raw.n_steps_sent:
+            last_step = grid_step(share_t(raw.start_t, raw.n_steps_sent - 1))
+            raw.drained = await _wait_processed(http, cfg, last_targets[:5], last_step)
         # then let alarms in flight arrive: quiet for `quiet_s`
         seen = -1
         while time.time() - t_drain < cfg.drain_timeout_s and seen != raw.alarms.deliveries:
@@ -698,15 +723,21 @@ def format_summary(report: dict[str, Any]) -> str:
     return "\n".join(f"  {k.ljust(width)}  {v}" for k, v in rows)
 
 
-def run_load(source: StepSource, cfg: LoadConfig) -> dict[str, Any]:
-    """Drive a source against the service and summarise (blocking)."""
+def event_loop_runner() -> Callable[[Any], Any]:
     try:
         import uvloop
 
-        runner = uvloop.run
+        return uvloop.run
     except ImportError:  # pragma: no cover - uvloop ships with uvicorn[standard]
-        runner = asyncio.run
-    raw = runner(_drive(source, cfg))
+        return asyncio.run
+
+
+def run_load(source: StepSource, cfg: LoadConfig) -> dict[str, Any]:
+    """Drive a source against the service and summarise (blocking)."""
+    builder = MessageBuilder(cfg.noise_level, source.origin_lon, source.origin_lat, cfg.gateway,
+                             group_of=source.group_of)
+    timeline = Timeline()
+    raw = event_loop_runner()(_drive(cfg, prepare_steps(source, builder, timeline), source.n_steps, timeline))
     return summarise(raw, source, cfg)
 
 
