@@ -1,0 +1,231 @@
+"""Fit the detectors' distributions from prediction errors: `hvwatch calibrate` (PROTOCOL §4).
+
+Per noise level 0-4 (noise changes f and g, not the switch, paper §4.3.4):
+
+- f = N(mu0, sigma0): mean and SD of every valid error of the normal VALIDATION vehicles.
+- g = N(mu1, sigma1): mean and SD of the errors at or after the switch of the abnormal TRAINING
+  vehicles (`services.errors.detection_vehicle_sets`).
+- CuSum: (mu0, sigma0, mu1, sigma1).
+- MCuSum: M = 4 candidates around g, as the paper's §5.2.2 does: two perturbations of mu1 and two
+  of sigma1, every combination (mu1 + a_i, sigma1 + c_j), i, j in {1, 2}; each perturbation is
+  Gaussian noise of SD `MCUSUM_NOISE_SD` = 0.15 drawn until its magnitude is < 0.3
+  (`numpy.random.default_rng([MCUSUM_SEED, noise_level])`), so the candidates are reproducible.
+  A candidate sigma is floored at half of sigma1 (a perturbation of -0.29 would otherwise make a
+  small sigma1 vanish or turn negative); a candidate mean at 0 (errors are distances).
+- GLRT: the minimum changes nu_m = `GLRT_FRACTION` x (mu1 - mu0) and
+  delta_m = `GLRT_FRACTION` x max(sigma1 - sigma0, 0), with GLRT_FRACTION = 0.5 (the GLRT knows
+  only that the change is at least half the one seen in training), floored at `NU_M_FLOOR_M`
+  (a degenerate fit with mu1 <= mu0 would otherwise give a GLRT that never detects); window
+  m = `services.detectors.GLRT_DEFAULT_WINDOW`.
+
+File `models/artifacts/<scenario>-<predictor>.detector.json` (schema "hvwatch.detector/1"):
+
+    {"schema": "hvwatch.detector/1", "scenario": S, "predictor": P,
+     "error": "...definition...", "horizon_points": 1,
+     "data": {"run": DIR, "run_scenario", "run_seed", "minutes", "n_rows", "split",
+              "perception_seed", "predictor_sha256", "f_vehicles", "g_vehicles"},
+     "choices": {"f": ..., "g": ..., "mcusum": ..., "glrt": ...},
+     "noise_levels": {"0": {
+         "f": {"mu", "sigma", "n_samples", "n_vehicles"},
+         "g": {"mu", "sigma", "n_samples", "n_vehicles"},
+         "cusum": {"mu0", "sigma0", "mu1", "sigma1"},
+         "mcusum": {"mu0", "sigma0", "candidates": [[mu, sigma] x 4]},
+         "glrt": {"mu0", "sigma0", "nu_m", "delta_m", "window"}}, "1": ..., ...}}
+
+`services.detectors.build_detector(kind, doc["noise_levels"][str(level)], alpha)` builds a
+detector from one level's section; `load_detector` here does the file part.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.detectors import GLRT_DEFAULT_WINDOW, Detector, build_detector
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+ARTIFACTS = REPO_ROOT / "models" / "artifacts"
+SCHEMA = "hvwatch.detector/1"
+NOISE_LEVELS = (0, 1, 2, 3, 4)
+MCUSUM_SEED = 0
+MCUSUM_NOISE_SD = 0.15
+MCUSUM_NOISE_MAX = 0.3
+MCUSUM_SIGMA_FLOOR = 0.5  # of sigma1
+GLRT_FRACTION = 0.5
+NU_M_FLOOR_M = 0.01
+SIGMA_FLOOR_M = 1e-3  # a fitted SD is never below 1 mm (all-equal errors would give 0)
+
+
+def detector_path(scenario: str, predictor: str, artifacts: Path = ARTIFACTS) -> Path:
+    return Path(artifacts) / f"{scenario}-{predictor}.detector.json"
+
+
+def load_detector_doc(scenario: str, predictor: str, artifacts: Path = ARTIFACTS) -> dict[str, Any]:
+    path = detector_path(scenario, predictor, artifacts)
+    if not path.is_file():
+        raise FileNotFoundError(f"no detector calibration {path}; run `hvwatch calibrate "
+                                f"--scenario {scenario} --predictor {predictor}`")
+    doc = json.loads(path.read_text())
+    if doc.get("schema") != SCHEMA:
+        raise ValueError(f"{path}: schema {doc.get('schema')!r} is not {SCHEMA!r}")
+    return doc
+
+
+def load_detector(scenario: str, predictor: str, kind: str, noise_level: int, alpha: float,
+                  artifacts: Path = ARTIFACTS) -> Detector:
+    """The shipped detector of (scenario, predictor) for one noise level and alpha."""
+    doc = load_detector_doc(scenario, predictor, artifacts)
+    section = doc["noise_levels"].get(str(int(noise_level)))
+    if section is None:
+        raise ValueError(f"detector calibration of {scenario}-{predictor} has no noise level {noise_level}")
+    return build_detector(kind, section, alpha)
+
+
+# ------------------------------------------------------------------------------------------- fitting
+
+
+def fit_gaussian(errors: np.ndarray) -> dict[str, float | int]:
+    x = np.asarray(errors, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    if len(x) < 2:
+        raise ValueError(f"need at least 2 errors to fit a Gaussian, got {len(x)}")
+    sigma = max(float(x.std(ddof=1)), SIGMA_FLOOR_M)
+    return {"mu": float(x.mean()), "sigma": sigma, "n_samples": int(len(x))}
+
+
+def _small_noise(rng: np.random.Generator, n: int) -> np.ndarray:
+    out = []
+    while len(out) < n:
+        e = float(rng.normal(0.0, MCUSUM_NOISE_SD))
+        if abs(e) < MCUSUM_NOISE_MAX:
+            out.append(e)
+    return np.asarray(out)
+
+
+def mcusum_candidates(mu1: float, sigma1: float, noise_level: int) -> list[list[float]]:
+    rng = np.random.default_rng([MCUSUM_SEED, int(noise_level)])
+    d_mu = _small_noise(rng, 2)
+    d_sigma = _small_noise(rng, 2)
+    return [[max(mu1 + a, 0.0), max(sigma1 + c, MCUSUM_SIGMA_FLOOR * sigma1)] for a in d_mu for c in d_sigma]
+
+
+def level_section(f_errors: np.ndarray, g_errors: np.ndarray, noise_level: int,
+                  n_f_vehicles: int, n_g_vehicles: int) -> dict[str, Any]:
+    """One noise level's detector parameters from the f and g error samples (pure)."""
+    f = fit_gaussian(f_errors)
+    g = fit_gaussian(g_errors)
+    mu0, s0, mu1, s1 = f["mu"], f["sigma"], g["mu"], g["sigma"]
+    return {
+        "f": {**f, "n_vehicles": int(n_f_vehicles)},
+        "g": {**g, "n_vehicles": int(n_g_vehicles)},
+        "cusum": {"mu0": mu0, "sigma0": s0, "mu1": mu1, "sigma1": s1},
+        "mcusum": {"mu0": mu0, "sigma0": s0, "candidates": mcusum_candidates(mu1, s1, noise_level)},
+        "glrt": {"mu0": mu0, "sigma0": s0, "nu_m": max(GLRT_FRACTION * (mu1 - mu0), NU_M_FLOOR_M),
+                 "delta_m": GLRT_FRACTION * max(s1 - s0, 0.0), "window": GLRT_DEFAULT_WINDOW},
+    }
+
+
+CHOICES = {
+    "f": "Gaussian mean/SD (ddof 1) of every valid error of the normal validation vehicles",
+    "g": "Gaussian mean/SD (ddof 1) of the errors at or after the switch of abnormal training vehicles",
+    "mcusum": (f"M = 4: (mu1 + a_i, sigma1 + c_j), i, j in {{1, 2}}; a, c ~ N(0, {MCUSUM_NOISE_SD}) "
+               f"drawn until |.| < {MCUSUM_NOISE_MAX}, rng seed [{MCUSUM_SEED}, noise level]; sigma >= "
+               f"{MCUSUM_SIGMA_FLOOR} sigma1, mu >= 0"),
+    "glrt": (f"nu_m = {GLRT_FRACTION} (mu1 - mu0) (>= {NU_M_FLOOR_M} m), delta_m = {GLRT_FRACTION} "
+             f"max(sigma1 - sigma0, 0), window = {GLRT_DEFAULT_WINDOW} samples"),
+}
+
+
+def calibration_doc(run, scenario: str, predictor: str, series_by_level: dict[int, Any],
+                    sets) -> dict[str, Any]:
+    """The detector JSON from per-noise-level error series (`services.errors.ErrorSeries`)."""
+    from services.errors import PERCEPTION_SEED, predictor_fingerprint
+
+    levels: dict[str, Any] = {}
+    for level, series in sorted(series_by_level.items()):
+        f_series = series.select(sets.calib_normal)
+        g_series = series.select(sets.calib_abnormal)
+        f_errors, _ = f_series.pre_post_switch()
+        _, g_errors = g_series.pre_post_switch()
+        levels[str(level)] = level_section(f_errors, g_errors, level, len(f_series), len(g_series))
+    return {
+        "schema": SCHEMA,
+        "scenario": scenario,
+        "predictor": predictor,
+        "error": "e_n = ||Z(n) - mu||: Z the fused observation at sample n, mu the first predicted point "
+                 "(h = 1 model step, 0.2 s) of the prediction made at n - 2; metres",
+        "horizon_points": 1,
+        "data": {
+            "run": str(run.path), "run_scenario": run.meta.get("scenario"), "run_seed": run.meta.get("seed"),
+            "minutes": run.meta.get("minutes"), "n_rows": run.meta.get("n_rows"),
+            "split": "models.dataset.run_split (by id, stratified by kind, seed 0): f on validation normals, "
+                     "g on training abnormals",
+            "perception_seed": PERCEPTION_SEED,
+            "predictor_sha256": predictor_fingerprint(scenario, predictor),
+            "f_vehicles": len(sets.calib_normal), "g_vehicles": len(sets.calib_abnormal),
+        },
+        "choices": CHOICES,
+        "noise_levels": levels,
+    }
+
+
+def write_doc(doc: dict[str, Any], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    tmp.replace(path)
+
+
+def calibrate(run, scenario: str, predictors: list[str], noise_levels=NOISE_LEVELS, *, progress: bool = True,
+              artifacts: Path = ARTIFACTS, cache_dir: Path | None = None) -> dict[str, dict[str, Any]]:
+    """Calibrate several predictors of one scenario on one run; writes and returns their docs."""
+    from services.errors import detection_vehicle_sets, error_series
+
+    sets = detection_vehicle_sets(run)
+    if not sets.calib_normal or not sets.calib_abnormal:
+        raise ValueError(f"{run.path}: calibration needs normal validation and abnormal training vehicles "
+                         f"(have {len(sets.calib_normal)} and {len(sets.calib_abnormal)})")
+    by_predictor: dict[str, dict[int, Any]] = {p: {} for p in predictors}
+    for level in noise_levels:
+        series = error_series(run, scenario, predictors, level, sets.all(), progress=progress,
+                              cache_dir=cache_dir)
+        for p in predictors:
+            by_predictor[p][level] = series[p]
+    docs = {}
+    for p in predictors:
+        doc = calibration_doc(run, scenario, p, by_predictor[p], sets)
+        write_doc(doc, detector_path(scenario, p, artifacts))
+        docs[p] = doc
+    return docs
+
+
+def resolve_run(scenario: str, data: str | None):
+    from loadtest.simulate import load_run, standard_run
+
+    return load_run(data if data else standard_run(scenario))
+
+
+def run(args) -> int:
+    """`hvwatch calibrate --scenario S --predictor P [--data DIR]`."""
+    from services.cli import CliError
+    from services.errors import predictor_artifact, predictor_available
+
+    if not predictor_available(args.scenario, args.predictor):
+        raise CliError(f"--predictor: {args.predictor} has no shipped model for {args.scenario} "
+                       f"({predictor_artifact(args.scenario, args.predictor)} is missing)")
+    run_ = resolve_run(args.scenario, args.data)
+    try:
+        docs = calibrate(run_, args.scenario, [args.predictor])
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    doc = docs[args.predictor]
+    print(f"wrote {detector_path(args.scenario, args.predictor)}")
+    print(f"{'noise':>5} {'mu0':>6} {'sigma0':>6} {'n_f':>8} {'mu1':>6} {'sigma1':>6} {'n_g':>8}")
+    for level, sec in doc["noise_levels"].items():
+        f, g = sec["f"], sec["g"]
+        print(f"{level:>5} {f['mu']:6.3f} {f['sigma']:6.3f} {f['n_samples']:8d} "
+              f"{g['mu']:6.3f} {g['sigma']:6.3f} {g['n_samples']:8d}")
+    return 0

@@ -1,0 +1,364 @@
+"""Offline prediction-error series (PROTOCOL §4), the input of calibration and detection evaluation.
+
+For each target HV and each 10 Hz sample n: e_n = ‖Z(n) − μ‖, where μ is the first predicted point
+(h = 1 model step = 0.2 s) of the prediction made at t0 = n − 2 and Z(n) the fused OBSERVATION of
+the target at n (noisy at noise levels 1-4; never ground truth), both in the target frame of t0.
+
+- Inputs: `models.dataset` windows at stride 1 (every sample), i.e. `services.windows` on the
+  observed tracks of `loadtest.perception.observe_run`; a prediction exists at t0 when the target
+  is observed at t0 and at t0 − 30 (3 s of history). `meatp-noshare` gets windows without sharing
+  (each vehicle as the CAV nearest it perceives it on its own, also for Z), every other predictor
+  with sharing (fused over all CAVs in range). e_n is missing (NaN) when no prediction was made at
+  n − 2 or the target is not observed at n.
+- Predictions: `models.runtime.load_predictor(scenario, predictor, horizon_points=1)`, batched
+  over a chunk of windows; the windows of one (noise level, sharing) are built once and fed to every
+  predictor that uses them.
+- Output per vehicle (`ErrorSeries`): the consecutive steps from its first to its last error,
+  errors (metres, NaN where missing), its kind (0 normal, 1 abnormal) and switch step (−1 normal).
+- Vehicle sets (`detection_vehicle_sets`): the PROTOCOL split of `models.dataset.run_split`
+  (seed 0). Test: 300 abnormal (switched) and 300 normal HVs of the test split, drawn by a seeded
+  permutation (all of them if fewer; the caller reports it); a normal vehicle qualifies when it is
+  in the run for at least `MIN_NORMAL_SAMPLES` (6.2 s: 3 s of history, the 0.2 s horizon and 3 s
+  of errors) so vehicles cut off by the start or end of the simulation do not count. Calibration:
+  every normal vehicle of the validation split (f) and up to `N_CALIB_ABNORMAL` abnormal vehicles
+  of the training split (g, post-switch errors).
+
+Cache: `.cache/errors/<key>.npz`, the key over the run's stamp, the predictor's artifact (sha256
+of the ONNX, or of `models/cv.py`), the noise level, the sharing, the vehicle ids and
+`ERRORS_VERSION`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+ERRORS_CACHE = REPO_ROOT / ".cache" / "errors"
+ARTIFACTS = REPO_ROOT / "models" / "artifacts"
+ERRORS_VERSION = 1
+HORIZON_STEPS = 2  # 10 Hz samples between t0 and the first predicted point (h = 1 model step, 0.2 s)
+N_TEST_EACH = 300
+N_CALIB_ABNORMAL = 300
+MIN_NORMAL_SAMPLES = 62
+SHARING = {"cv": True, "cslstm": True, "meatp": True, "meatp-noshare": False}
+PERCEPTION_SEED = 0
+
+
+@dataclass(frozen=True)
+class ErrorSeries:
+    """Prediction errors of V vehicles, flattened: vehicle v owns rows offset[v]:offset[v+1]."""
+
+    vehicle_ids: np.ndarray  # str [V]
+    kind: np.ndarray  # int8 [V] 0 normal, 1 abnormal
+    switch_step: np.ndarray  # int64 [V], -1 for a normal vehicle
+    start_step: np.ndarray  # int64 [V] step of the vehicle's first row (its first error)
+    offset: np.ndarray  # int64 [V + 1]
+    errors: np.ndarray  # float64 [N] metres, NaN where missing
+
+    def __len__(self) -> int:
+        return len(self.vehicle_ids)
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return np.diff(self.offset)
+
+    def steps_of(self, v: int) -> np.ndarray:
+        return self.start_step[v] + np.arange(self.lengths[v])
+
+    def errors_of(self, v: int) -> np.ndarray:
+        return self.errors[self.offset[v]:self.offset[v + 1]]
+
+    def row_steps(self) -> np.ndarray:
+        """The step of every flat row."""
+        owner = np.repeat(np.arange(len(self)), self.lengths)
+        return self.start_step[owner] + np.arange(len(self.errors)) - self.offset[owner]
+
+    def matrix(self) -> tuple[np.ndarray, np.ndarray]:
+        """(errors [V, T] NaN-padded, valid [V, T]); column j of vehicle v is step start_step[v] + j."""
+        t = int(self.lengths.max(initial=0))
+        out = np.full((len(self), t), np.nan)
+        owner = np.repeat(np.arange(len(self)), self.lengths)
+        col = np.arange(len(self.errors)) - self.offset[owner]
+        out[owner, col] = self.errors
+        return out, np.isfinite(out)
+
+    def select(self, ids: Iterable[str]) -> ErrorSeries:
+        """The vehicles `ids` (in that order; an id without errors is dropped)."""
+        index = {v: i for i, v in enumerate(self.vehicle_ids.tolist())}
+        rows = np.asarray([index[v] for v in ids if v in index], dtype=np.int64)
+        lengths = self.lengths[rows]
+        offset = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        parts = [self.errors_of(int(r)) for r in rows]
+        return ErrorSeries(
+            vehicle_ids=self.vehicle_ids[rows], kind=self.kind[rows], switch_step=self.switch_step[rows],
+            start_step=self.start_step[rows], offset=offset,
+            errors=np.concatenate(parts) if parts else np.zeros(0),
+        )
+
+    def pre_post_switch(self) -> tuple[np.ndarray, np.ndarray]:
+        """Valid errors of all rows before / at-or-after their vehicle's switch (normal: all 'before')."""
+        owner = np.repeat(np.arange(len(self)), self.lengths)
+        steps = self.row_steps()
+        sw = self.switch_step[owner]
+        post = (sw >= 0) & (steps >= sw)
+        ok = np.isfinite(self.errors)
+        return self.errors[ok & ~post], self.errors[ok & post]
+
+    def save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, vehicle_ids=self.vehicle_ids.astype(str), kind=self.kind, switch_step=self.switch_step,
+                 start_step=self.start_step, offset=self.offset, errors=self.errors)
+        tmp.replace(path)  # atomic: a reader never sees half a file
+
+    @staticmethod
+    def load(path: Path) -> ErrorSeries:
+        with np.load(path, allow_pickle=False) as z:
+            return ErrorSeries(vehicle_ids=z["vehicle_ids"].astype(object), kind=z["kind"],
+                               switch_step=z["switch_step"], start_step=z["start_step"], offset=z["offset"],
+                               errors=z["errors"])
+
+
+def series_from_windows(
+    vehicle: np.ndarray, t0_step: np.ndarray, errors_m: np.ndarray, valid: np.ndarray,
+    vehicle_ids: np.ndarray, vehicle_kind: np.ndarray, switch_step: np.ndarray,
+) -> ErrorSeries:
+    """Assemble per-vehicle series from per-window errors (window at t0 -> error at t0 + 2).
+
+    Pure. Vehicles are ordered by id; each gets the consecutive steps from its first to its last
+    valid error, NaN where a step had no window or no observation.
+    """
+    vehicle = np.asarray(vehicle, dtype=np.int64)
+    step = np.asarray(t0_step, dtype=np.int64) + HORIZON_STEPS
+    ok = np.asarray(valid, dtype=bool) & np.isfinite(errors_m)
+    vehicle, step, err = vehicle[ok], step[ok], np.asarray(errors_m, dtype=np.float64)[ok]
+    codes = np.unique(vehicle)
+    codes = codes[np.argsort(np.asarray(vehicle_ids)[codes].astype(str), kind="stable")]
+    rank = np.full(len(vehicle_ids), -1, dtype=np.int64)
+    rank[codes] = np.arange(len(codes))
+    first = np.full(len(codes), np.iinfo(np.int64).max)
+    last = np.full(len(codes), -1, dtype=np.int64)
+    r = rank[vehicle]
+    np.minimum.at(first, r, step)
+    np.maximum.at(last, r, step)
+    lengths = last - first + 1
+    offset = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    out = np.full(int(offset[-1]), np.nan)
+    out[offset[r] + step - first[r]] = err
+    return ErrorSeries(
+        vehicle_ids=np.asarray(vehicle_ids, dtype=object)[codes].astype(str).astype(object),
+        kind=np.asarray(vehicle_kind)[codes].astype(np.int8),
+        switch_step=np.asarray(switch_step, dtype=np.int64)[codes],
+        start_step=first.astype(np.int64), offset=offset, errors=out,
+    )
+
+
+def first_point_errors_m(pred: np.ndarray, future: np.ndarray, future_valid: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """‖Z − μ‖ of the first predicted point: pred [B, >=1, 5], future [B, >=1, 2] (target frame)."""
+    d = np.asarray(pred[:, 0, :2], dtype=np.float64) - np.asarray(future[:, 0], dtype=np.float64)
+    return np.hypot(d[:, 0], d[:, 1]), np.asarray(future_valid[:, 0], dtype=bool)
+
+
+# ------------------------------------------------------------------------------------ vehicle sets
+
+
+@dataclass(frozen=True)
+class VehicleSets:
+    test_abnormal: list[str]
+    test_normal: list[str]
+    calib_normal: list[str]  # normal vehicles of the validation split (f)
+    calib_abnormal: list[str]  # abnormal vehicles of the training split (g)
+    available: dict[str, int]  # how many qualified before drawing
+
+    def all(self) -> list[str]:
+        return sorted(set(self.test_abnormal) | set(self.test_normal) | set(self.calib_normal)
+                      | set(self.calib_abnormal))
+
+    def test(self) -> list[str]:
+        return sorted(self.test_abnormal) + sorted(self.test_normal)
+
+
+def vehicle_kinds(run) -> np.ndarray:
+    """Per vehicle code: its kind on disk (0 normal, 1 abnormal, 2 CAV; -1 without rows)."""
+    kind = np.full(len(run.vehicle_ids), -1, dtype=np.int64)
+    kind[run.vid_code] = run.kind
+    return kind
+
+
+def _draw(ids: np.ndarray, n: int | None, seed: int, salt: int) -> list[str]:
+    ids = np.sort(np.asarray(ids).astype(str))
+    if n is not None and len(ids) > n:
+        rng = np.random.default_rng([seed, salt])
+        ids = np.sort(ids[rng.permutation(len(ids))[:n]])
+    return ids.tolist()
+
+
+def detection_vehicle_sets(run, seed: int = 0, n_each: int = N_TEST_EACH,
+                           n_calib_abnormal: int = N_CALIB_ABNORMAL) -> VehicleSets:
+    """The test and calibration vehicles of a run (module docstring). Deterministic by seed."""
+    from models.dataset import CAV_KIND, run_split, switch_steps
+
+    split = run_split(run, seed=0)  # PROTOCOL: split by id, seed 0
+    ids = np.asarray(run.vehicle_ids).astype(str)
+    kind = vehicle_kinds(run)
+    sw = switch_steps(run)
+    n_rows = np.bincount(run.vid_code, minlength=len(ids))
+    abnormal = (kind == 1) & (sw >= 0)
+    normal = (kind == 0) & (n_rows >= MIN_NORMAL_SAMPLES)
+    assert not np.any((kind == CAV_KIND) & (abnormal | normal))
+    in_test = np.isin(ids, split.test)
+    in_val = np.isin(ids, split.val)
+    in_train = np.isin(ids, split.train)
+    groups = {
+        "test_abnormal": ids[abnormal & in_test], "test_normal": ids[normal & in_test],
+        "calib_normal": ids[normal & in_val], "calib_abnormal": ids[abnormal & in_train],
+    }
+    return VehicleSets(
+        test_abnormal=_draw(groups["test_abnormal"], n_each, seed, 1),
+        test_normal=_draw(groups["test_normal"], n_each, seed, 2),
+        calib_normal=_draw(groups["calib_normal"], None, seed, 3),
+        calib_abnormal=_draw(groups["calib_abnormal"], n_calib_abnormal, seed, 4),
+        available={k: int(len(v)) for k, v in groups.items()},
+    )
+
+
+# -------------------------------------------------------------------------------------- predictors
+
+
+def predictor_artifact(scenario: str, predictor: str) -> Path | None:
+    """The file the predictor's errors depend on (its h = 1 ONNX), None for `cv`."""
+    if predictor == "cv":
+        return None
+    for name in (f"{scenario}-{predictor}.h1.onnx", f"{scenario}-{predictor}.onnx"):
+        if (ARTIFACTS / name).is_file():
+            return ARTIFACTS / name
+    return ARTIFACTS / f"{scenario}-{predictor}.h1.onnx"  # missing: the caller says so
+
+
+def predictor_available(scenario: str, predictor: str) -> bool:
+    path = predictor_artifact(scenario, predictor)
+    return path is None or path.is_file()
+
+
+def predictor_fingerprint(scenario: str, predictor: str) -> str:
+    path = predictor_artifact(scenario, predictor)
+    if path is None:
+        path = REPO_ROOT / "models" / "cv.py"
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+def load_h1_predictor(scenario: str, predictor: str):
+    """The predictor decoding only the first point (h = 1), from `models.runtime`."""
+    try:
+        from models.runtime import load_predictor
+    except ImportError:  # runtime not installed in this checkout: the numpy baseline needs no runtime
+        if predictor != "cv":
+            raise
+        from models.cv import ConstantVelocity
+
+        return ConstantVelocity(horizon_points=1)
+    return load_predictor(scenario, predictor, horizon_points=1)
+
+
+# ------------------------------------------------------------------------------------------ compute
+
+
+def _run_stamp(run) -> dict:
+    traj = Path(run.path) / "trajectories.parquet"
+    st = traj.stat()
+    return {"path": str(Path(run.path).resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns,
+            "seed": run.meta.get("seed"), "scenario": run.meta.get("scenario"),
+            "n_rows": run.meta.get("n_rows")}
+
+
+def cache_key(run, scenario: str, predictor: str, noise_level: int, vehicles: list[str]) -> str:
+    blob = json.dumps({
+        "version": ERRORS_VERSION, "run": _run_stamp(run), "scenario": scenario, "predictor": predictor,
+        "model": predictor_fingerprint(scenario, predictor), "noise_level": int(noise_level),
+        "share": SHARING[predictor], "perception_seed": PERCEPTION_SEED,
+        "vehicles": hashlib.sha256("\n".join(sorted(vehicles)).encode()).hexdigest(),
+    }, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+
+def error_series(
+    run,
+    scenario: str,
+    predictors: list[str],
+    noise_level: int,
+    vehicles: list[str],
+    *,
+    cache_dir: Path | None = None,
+    use_cache: bool = True,
+    progress: bool = True,
+) -> dict[str, ErrorSeries]:
+    """Error series of `vehicles` under each predictor (trained on `scenario`), cached per predictor.
+
+    `cache_dir` defaults to `ERRORS_CACHE` (looked up at call time); `use_cache=False` neither reads
+    nor writes a cache.
+
+    Windows of one sharing setting are built once per chunk and fed to every predictor that uses it.
+    """
+    from models.dataset import CHUNK_WINDOWS, iter_windows, switch_steps, tracks_of_run, window_starts
+
+    unknown = [p for p in predictors if p not in SHARING]
+    if unknown:
+        raise ValueError(f"unknown predictor(s) {unknown}; known: {sorted(SHARING)}")
+    out: dict[str, ErrorSeries] = {}
+    todo: list[str] = []
+    paths: dict[str, Path | None] = {}
+    for p in predictors:
+        key = cache_key(run, scenario, p, noise_level, vehicles)
+        path = Path(ERRORS_CACHE if cache_dir is None else cache_dir) / f"{key}.npz" if use_cache else None
+        paths[p] = path
+        if path is not None and path.is_file():
+            out[p] = ErrorSeries.load(path)
+        else:
+            todo.append(p)
+    if not todo:
+        return out
+
+    ids = np.asarray(run.vehicle_ids).astype(str)
+    kind = vehicle_kinds(run)
+    sw = switch_steps(run)
+    targets = np.flatnonzero(np.isin(ids, np.asarray(vehicles, dtype=str)))
+    lane_width_m = float(run.meta.get("lane_width_m", 3.2))
+    for share in (True, False):
+        group = [p for p in todo if SHARING[p] == share]
+        if not group:
+            continue
+        models = {p: load_h1_predictor(scenario, p) for p in group}
+        tracks = tracks_of_run(run, noise_level, share, PERCEPTION_SEED)
+        vehicle, t0 = window_starts(tracks, targets, stride=1, need_future=False)
+        errs = {p: np.full(len(t0), np.nan) for p in group}
+        valid = np.zeros(len(t0), dtype=bool)
+        chunks = iter_windows(tracks, vehicle, t0, lane_width_m=lane_width_m, chunk=CHUNK_WINDOWS)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(t0), unit="win", mininterval=1.0,
+                       desc=f"errors {scenario} noise {noise_level} {'+'.join(group)}")
+        for rows, arrays in chunks:
+            for p, model in models.items():
+                pred = model.predict(arrays["target_hist"], arrays["nbr_hist"], arrays["nbr_mask"])
+                e, ok = first_point_errors_m(pred, arrays["future"], arrays["future_valid"])
+                errs[p][rows] = e
+                valid[rows] = ok
+            if bar is not None:
+                bar.update(len(rows))
+        if bar is not None:
+            bar.close()
+        for p in group:
+            series = series_from_windows(vehicle, t0, errs[p], valid, ids, kind, sw)
+            if paths[p] is not None:
+                series.save(paths[p])
+            out[p] = series
+    return {p: out[p] for p in predictors}

@@ -1,0 +1,16 @@
+"""Fixtures for the services tests: one short real SUMO run shared by the detection tests."""
+
+from __future__ import annotations
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def short_highway_run(tmp_path_factory: pytest.TempPathFactory):
+    """Three simulated minutes of the highway scenario (real SUMO), loaded."""
+    from loadtest.scenarios import builtin_world
+    from loadtest.simulate import load_run, simulate
+
+    out = tmp_path_factory.mktemp("detect-sim") / "highway"
+    simulate(builtin_world("highway"), 3.0, seed=3, out=out, progress=False)
+    return load_run(out)

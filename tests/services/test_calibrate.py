@@ -1,0 +1,100 @@
+"""Calibration: Gaussian fits, MCuSum candidates, GLRT minimum changes, the detector JSON."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.calibrate import (
+    GLRT_FRACTION,
+    MCUSUM_NOISE_MAX,
+    NU_M_FLOOR_M,
+    SCHEMA,
+    calibrate,
+    fit_gaussian,
+    level_section,
+    load_detector,
+    load_detector_doc,
+    mcusum_candidates,
+)
+from services.detectors import CuSum, MCuSum, build_detector
+
+
+def test_fit_gaussian_ignores_missing_errors() -> None:
+    x = np.array([1.0, 2.0, 3.0, np.nan])
+    f = fit_gaussian(x)
+    assert f == {"mu": 2.0, "sigma": pytest.approx(1.0), "n_samples": 3}
+    with pytest.raises(ValueError, match="at least 2"):
+        fit_gaussian(np.array([1.0, np.nan]))
+    assert fit_gaussian(np.array([0.5, 0.5]))["sigma"] > 0  # floored, never 0
+
+
+@pytest.mark.parametrize("level", [0, 1, 2, 3, 4])
+def test_mcusum_candidates_are_four_small_seeded_perturbations(level: int) -> None:
+    mu1, s1 = 1.2, 0.9
+    c = mcusum_candidates(mu1, s1, level)
+    assert c == mcusum_candidates(mu1, s1, level)  # reproducible
+    assert len(c) == 4 and len({tuple(x) for x in c}) == 4
+    mus = sorted({x[0] for x in c})
+    sigmas = sorted({x[1] for x in c})
+    assert len(mus) == 2 and len(sigmas) == 2  # two perturbations of each, every combination
+    assert all(abs(m - mu1) < MCUSUM_NOISE_MAX for m in mus)
+    assert all(abs(s - s1) < MCUSUM_NOISE_MAX for s in sigmas)
+    assert mcusum_candidates(mu1, s1, level) != mcusum_candidates(mu1, s1, (level + 1) % 5)
+
+
+def test_mcusum_candidate_sigma_stays_positive_for_small_sigma1() -> None:
+    for level in range(5):
+        assert all(s >= 0.5 * 0.05 for _, s in mcusum_candidates(0.1, 0.05, level))
+
+
+def test_level_section_feeds_every_detector() -> None:
+    rng = np.random.default_rng(0)
+    f_err = np.abs(rng.normal(0.3, 0.2, 5000))
+    g_err = np.abs(rng.normal(1.0, 0.6, 3000))
+    sec = level_section(f_err, g_err, 2, 40, 30)
+    assert sec["f"]["n_samples"] == 5000 and sec["f"]["n_vehicles"] == 40
+    assert sec["g"]["n_samples"] == 3000 and sec["g"]["n_vehicles"] == 30
+    assert sec["cusum"]["mu0"] == pytest.approx(f_err.mean())
+    assert sec["cusum"]["sigma1"] == pytest.approx(g_err.std(ddof=1))
+    glrt = sec["glrt"]
+    assert glrt["nu_m"] == pytest.approx(GLRT_FRACTION * (g_err.mean() - f_err.mean()))
+    assert glrt["delta_m"] == pytest.approx(GLRT_FRACTION * (g_err.std(ddof=1) - f_err.std(ddof=1)))
+    json.dumps(sec)  # plain JSON types only
+    for kind in ("cusum", "mcusum", "glrt"):
+        det = build_detector(kind, sec, 1e-3)
+        state, _ = det.update(det.init(2), np.array([0.3, 2.0]))
+        assert state["stat"][1] > state["stat"][0]  # a large error pushes toward g
+
+
+def test_degenerate_fit_keeps_glrt_usable() -> None:
+    sec = level_section(np.array([1.0, 1.2, 0.8]), np.array([0.5, 0.6, 0.4]), 0, 1, 1)
+    assert sec["glrt"]["nu_m"] == NU_M_FLOOR_M and sec["glrt"]["delta_m"] == 0.0
+    build_detector("glrt", sec, 0.01)
+
+
+@pytest.mark.slow
+def test_calibrate_a_short_run_end_to_end(short_highway_run, tmp_path: Path) -> None:
+    """Real SUMO run, real perception and windows, the cv predictor: f, g and a usable JSON per level."""
+    artifacts = tmp_path / "artifacts"
+    docs = calibrate(short_highway_run, "highway", ["cv"], noise_levels=(0, 2), progress=False,
+                     artifacts=artifacts, cache_dir=tmp_path / "cache")
+    doc = load_detector_doc("highway", "cv", artifacts)
+    assert doc == json.loads(json.dumps(docs["cv"]))
+    assert doc["schema"] == SCHEMA and doc["predictor"] == "cv" and set(doc["noise_levels"]) == {"0", "2"}
+    assert doc["data"]["run"] == str(short_highway_run.path)
+    for level in ("0", "2"):
+        sec = doc["noise_levels"][level]
+        assert sec["f"]["n_samples"] > 100 and sec["g"]["n_samples"] > 100
+        assert sec["f"]["sigma"] > 0 and sec["g"]["sigma"] > 0
+    # observation noise makes the errors larger
+    assert doc["noise_levels"]["2"]["f"]["mu"] > doc["noise_levels"]["0"]["f"]["mu"]
+    assert isinstance(load_detector("highway", "cv", "cusum", 0, 1e-3, artifacts), CuSum)
+    assert isinstance(load_detector("highway", "cv", "mcusum", 2, 1e-3, artifacts), MCuSum)
+    with pytest.raises(ValueError, match="noise level 4"):
+        load_detector("highway", "cv", "cusum", 4, 1e-3, artifacts)
+    with pytest.raises(FileNotFoundError, match="hvwatch calibrate"):
+        load_detector("urban", "cv", "cusum", 0, 1e-3, artifacts)

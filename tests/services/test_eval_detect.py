@@ -1,0 +1,183 @@
+"""Detection evaluation: error series assembly, detector runs over vehicles, scoring, reports."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.calibrate import calibrate, load_detector
+from services.cli import main
+from services.detectors import build_detector, state_from_bytes, state_to_bytes
+from services.errors import ErrorSeries, detection_vehicle_sets, error_series, series_from_windows
+from services.eval_detect import PAPER, detect, evaluate, grid, markdown, paper_figure, plots, scored_truth
+from services.metrics import DETECTION_KEYS
+
+PARAMS = {
+    "cusum": {"mu0": 0.3, "sigma0": 0.1, "mu1": 1.0, "sigma1": 0.4},
+    "mcusum": {"mu0": 0.3, "sigma0": 0.1, "candidates": [[0.9, 0.4], [1.1, 0.4], [0.9, 0.5], [1.1, 0.5]]},
+    "glrt": {"mu0": 0.3, "sigma0": 0.1, "nu_m": 0.3, "delta_m": 0.1, "window": 50},
+}
+
+
+def _series(rows: dict[str, tuple[int, int, np.ndarray]]) -> ErrorSeries:
+    """Vehicles -> (kind, switch step, errors at steps 100, 101, ...) through the window path."""
+    ids = np.array(sorted(rows))
+    vehicle, t0, err = [], [], []
+    for i, vid in enumerate(ids):
+        e = rows[vid][2]
+        vehicle += [i] * len(e)
+        t0 += list(range(98, 98 + len(e)))  # the window at t0 predicts the error at t0 + 2
+        err += list(e)
+    kinds = np.array([rows[v][0] for v in ids])
+    sw = np.array([rows[v][1] for v in ids])
+    return series_from_windows(
+        np.array(vehicle), np.array(t0), np.array(err), np.isfinite(err), ids, kinds, sw
+    )
+
+
+def test_series_from_windows_places_errors_at_t0_plus_two() -> None:
+    ids = np.array(["b", "a", "c"])
+    s = series_from_windows(
+        np.array([0, 0, 0, 1]),
+        np.array([10, 11, 14, 20]),
+        np.array([1.0, 2.0, 3.0, 4.0]),
+        np.array([True, True, True, False]),
+        ids,
+        np.array([0, 1, 0]),
+        np.array([-1, 15, -1]),
+    )
+    assert s.vehicle_ids.tolist() == ["b"]  # "a" has no valid error, "c" no window
+    assert s.start_step.tolist() == [12]
+    assert s.steps_of(0).tolist() == [12, 13, 14, 15, 16]
+    np.testing.assert_array_equal(s.errors_of(0), [1.0, 2.0, np.nan, np.nan, 3.0])
+
+
+def test_series_select_matrix_split_and_save(tmp_path: Path) -> None:
+    s = _series({"n1": (0, -1, np.array([0.1, 0.2, 0.3])), "a1": (1, 101, np.array([0.5, 0.6, np.nan, 0.8]))})
+    assert s.vehicle_ids.tolist() == ["a1", "n1"]
+    m, valid = s.matrix()
+    assert m.shape == (2, 4) and valid.sum() == 6
+    pre, post = s.pre_post_switch()
+    assert sorted(pre.tolist()) == [0.1, 0.2, 0.3, 0.5] and sorted(post.tolist()) == [0.6, 0.8]
+    sub = s.select(["n1", "zz"])
+    assert sub.vehicle_ids.tolist() == ["n1"] and sub.errors.tolist() == [0.1, 0.2, 0.3]
+    s.save(tmp_path / "s.npz")
+    back = ErrorSeries.load(tmp_path / "s.npz")
+    assert back.vehicle_ids.tolist() == s.vehicle_ids.tolist()
+    np.testing.assert_array_equal(back.errors, s.errors)
+
+
+def test_detect_and_evaluate_on_hand_built_errors() -> None:
+    quiet = np.full(300, 0.3)
+    jump = np.concatenate([np.full(50, 0.3), np.full(250, 1.5)])  # switch at step 150
+    burst = quiet.copy()
+    burst[200:220] = 1.5
+    s = _series({"a1": (1, 150, jump), "a2": (1, 150, quiet), "n1": (0, -1, quiet), "n2": (0, -1, burst)})
+    truth = {"a1": 150, "a2": 150, "n1": None, "n2": None, "n_missing": None}
+    det = build_detector("cusum", PARAMS, 1e-3)
+    (vids, steps), stats, alarms = detect(s, det)
+    first_a1 = min(st for v, st in zip(vids, steps, strict=True) if v == "a1")
+    # the CuSum increment at e = 1.5 is fixed, so the delay is ceil(b / increment) - 1 samples
+    from services.detectors import gaussian_llr
+
+    inc = float(gaussian_llr(np.array(1.5), 0.3, 0.1, 1.0, 0.4))
+    assert first_a1 - 150 == int(np.ceil(det.threshold / inc)) - 1
+    r = evaluate(s, truth, det, 1e-3)
+    assert tuple(r) == DETECTION_KEYS
+    assert (r["n_abnormal"], r["n_normal"], r["detected"], r["fa_abnormal"], r["fa_normal"]) == (
+        2,
+        3,
+        1,
+        0,
+        1,
+    )
+    assert r["add_samples"] == first_a1 - 150 and r["detection_rate"] == 0.5
+    assert r["threshold"] == det.threshold
+
+
+def test_markdown_lays_out_the_paper_tables() -> None:
+    cell = {
+        "n_abnormal": 300,
+        "n_normal": 300,
+        "detected": 290,
+        "fa_abnormal": 1,
+        "fa_normal": 2,
+        "false_alarms": 3,
+        "add_samples": 9.5,
+        "detection_rate": 290 / 300,
+        "alpha": 1e-3,
+        "threshold": 6.9,
+    }
+    doc = {
+        "alpha": 1e-3,
+        "test_sets": {},
+        "skipped": [{"scenario": "urban", "predictor": "cslstm", "why": "x"}],
+        "notes": [],
+        "results": [
+            {"scenario": "highway", "predictor": "meatp", "detector": "cusum", "noise_level": 0, **cell}
+        ],
+    }
+    text = markdown(doc)
+    assert "## CuSum" in text and "## MCuSum" in text and "## GLRT" in text
+    assert "**290** (293)" in text and "**3 (1+2)** (0)" in text and "**9.5** (12.3)" in text
+    assert "**96.7 %** (97.6 %)" in text
+    assert "skipped urban cslstm" in text
+    assert paper_figure("glrt", "meatp", "detected", "urban", 4) == 273
+    assert paper_figure("cusum", "cv", "detected", "highway", 0) is None
+    assert all(len(v) == 10 for d in PAPER.values() for p in d.values() for v in p.values())
+
+
+def test_cli_rejects_all_with_data(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["eval-detect", "--all", "--data", "somewhere"]) == 2
+    assert "--data" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_short_run_end_to_end_matches_streaming_per_target(short_highway_run, tmp_path: Path) -> None:
+    """Calibrate cv on a real short run, evaluate, and replay one vehicle at a time through state bytes."""
+    run = short_highway_run
+    artifacts, cache = tmp_path / "artifacts", tmp_path / "cache"
+    calibrate(run, "highway", ["cv"], noise_levels=(0,), progress=False, artifacts=artifacts, cache_dir=cache)
+    sets = detection_vehicle_sets(run)
+    truth = scored_truth(run, sets)
+    assert len(truth) == len(sets.test_abnormal) + len(sets.test_normal) > 0
+    series = error_series(run, "highway", ["cv"], 0, sets.all(), progress=False, cache_dir=cache)["cv"]
+    again = error_series(run, "highway", ["cv"], 0, sets.all(), progress=False, cache_dir=cache)["cv"]
+    np.testing.assert_array_equal(series.errors, again.errors)  # from the cache
+    det = load_detector("highway", "cv", "cusum", 0, 0.05, artifacts)
+    scored = series.select(truth.keys())
+    result = evaluate(scored, truth, det, 0.05)
+    assert result["n_abnormal"] == len(sets.test_abnormal) and result["n_normal"] == len(sets.test_normal)
+    # the live path: every target alone, state through bytes between steps, must alarm identically
+    (vids, steps), _, _ = detect(scored, det)
+    live = []
+    for v in range(len(scored)):
+        blob = state_to_bytes("cusum", det.init(1))
+        for step, e in zip(scored.steps_of(v), scored.errors_of(v), strict=True):
+            state, alarm = det.update(state_from_bytes(blob)[1], np.array([e]))
+            blob = state_to_bytes("cusum", state)
+            if alarm[0]:
+                live.append((scored.vehicle_ids[v], int(step)))
+    assert sorted(live) == sorted(zip(vids.tolist(), steps.tolist(), strict=True))
+
+    doc = grid(
+        scenarios=("highway",),
+        predictors=("cv", "meatp"),
+        noise_levels=(0,),
+        alpha=0.05,
+        artifacts=artifacts,
+        progress=False,
+        cache_dir=cache,
+        runs={"highway": run},
+    )
+    assert any(s["predictor"] == "meatp" for s in doc["skipped"])  # no calibration in artifacts
+    assert len(doc["results"]) == 3
+    for r in doc["results"]:
+        assert set(DETECTION_KEYS) <= set(r)
+    cusum = next(r for r in doc["results"] if r["detector"] == "cusum")
+    assert {k: cusum[k] for k in DETECTION_KEYS} == result
+    written = plots(doc, tmp_path)
+    assert {p.name for p in written} == {"detection-statistic.png", "detection-alpha.png"}
+    assert all(p.stat().st_size > 10_000 for p in written)
