@@ -66,6 +66,18 @@ def fill_gaps(xy: np.ndarray, valid: np.ndarray) -> np.ndarray:
     valid = np.asarray(valid, dtype=bool)
     if xy.shape[:-1] != valid.shape or xy.shape[-1] != 2:
         raise ValueError(f"valid must have shape {xy.shape[:-1]} for xy of shape {xy.shape}")
+    full = valid.all(axis=-1)
+    if full.all():
+        return xy.copy()
+    partial = ~full & valid.any(axis=-1)
+    out = np.where(full[..., None, None], xy, 0.0)  # fully observed tracks as they are, unobserved ones 0
+    if partial.any():  # interpolate only the tracks with gaps (the rare case: keeps the worker fast)
+        out[partial] = _fill_partial(xy[partial], valid[partial])
+    return out
+
+
+def _fill_partial(xy: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """`fill_gaps` on [R, L, 2] tracks that each have at least one observed sample."""
     length = valid.shape[-1]
     idx = np.arange(length)
     prev = np.maximum.accumulate(np.where(valid, idx, -1), axis=-1)
@@ -78,9 +90,7 @@ def fill_gaps(xy: np.ndarray, valid: np.ndarray) -> np.ndarray:
     x_hi = np.take_along_axis(xy, hi[..., None], axis=-2)
     span = (hi - lo).astype(np.float64)
     weight = np.divide(idx - lo, span, out=np.zeros_like(span), where=span > 0)
-    out = x_lo + weight[..., None] * (x_hi - x_lo)
-    any_valid = valid.any(axis=-1)
-    return np.where(any_valid[..., None, None], out, 0.0)
+    return x_lo + weight[..., None] * (x_hi - x_lo)
 
 
 def estimate_heading(
