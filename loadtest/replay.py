@@ -24,12 +24,15 @@ from services.geo import local_m_to_lonlat
 REPLICA_SPACING_M = 5_000.0
 
 
-def replica_offsets_m(replicas: int, spacing_m: float = REPLICA_SPACING_M) -> np.ndarray:
-    """[replicas, 2] east/north offsets: replica k at column k % n, row k // n of an n x n grid."""
-    if replicas < 1:
-        raise ValueError(f"replicas must be >= 1, got {replicas}")
-    columns = math.ceil(math.sqrt(replicas))
-    k = np.arange(replicas)
+def replica_offsets_m(replicas: int, spacing_m: float = REPLICA_SPACING_M, first: int = 0) -> np.ndarray:
+    """[replicas, 2] east/north offsets of replicas first .. first + replicas - 1.
+
+    Replica k sits at column k % n, row k // n of an n x n grid, n = ceil(sqrt(first + replicas)).
+    """
+    if replicas < 1 or first < 0:
+        raise ValueError(f"replicas must be >= 1 and first >= 0, got {replicas}, {first}")
+    columns = math.ceil(math.sqrt(first + replicas))
+    k = first + np.arange(replicas)
     return np.stack([(k % columns) * spacing_m, (k // columns) * spacing_m], axis=1).astype(np.float64)
 
 
@@ -71,10 +74,11 @@ class ReplicatedRun:
     """Steps of a recorded run, K copies side by side. `columns` holds the run's per-row arrays."""
 
     def __init__(self, columns: dict[str, np.ndarray], origin_lon: float, origin_lat: float,
-                 replicas: int, spacing_m: float = REPLICA_SPACING_M) -> None:
+                 replicas: int, spacing_m: float = REPLICA_SPACING_M, first_replica: int = 0) -> None:
         self.replicas = replicas
+        self.first_replica = first_replica  # a later batch of copies: new ids, new places
         self.origin_lon, self.origin_lat = origin_lon, origin_lat
-        self.offsets_m = replica_offsets_m(replicas, spacing_m)
+        self.offsets_m = replica_offsets_m(replicas, spacing_m, first_replica)
         step = np.asarray(columns["step"])
         if step.size and np.any(np.diff(step) < 0):
             raise ValueError("run rows must be sorted by step")
@@ -85,16 +89,14 @@ class ReplicatedRun:
         # Intern ids once: per replica, one prefixed name per distinct vehicle / edge (not per row).
         self._vid_names, self._vid_index = np.unique(self._cols["vid"].astype(str), return_inverse=True)
         self._edge_names, self._edge_index = np.unique(self._cols["edge"].astype(str), return_inverse=True)
+        ks = range(first_replica, first_replica + replicas)
         self._vid_by_replica = [np.array([replica_prefix(k) + v for v in self._vid_names], dtype=object)
-                                for k in range(replicas)]
+                                for k in ks]
         self._edge_by_replica = [np.array([replica_prefix(k) + e for e in self._edge_names], dtype=object)
-                                 for k in range(replicas)]
+                                 for k in ks]
 
     def __len__(self) -> int:
         return int(self.steps.size)
-
-    def vehicle_ids(self, base_ids: np.ndarray | list[str], k: int) -> list[str]:
-        return [replica_prefix(k) + str(v) for v in base_ids]
 
     def step_truth(self, i: int) -> StepTruth:
         """The i-th recorded step (i indexes `self.steps`), all replicas concatenated."""

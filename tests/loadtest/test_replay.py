@@ -98,3 +98,13 @@ def test_replica_perception_matches_the_run_draw_for_draw() -> None:
     order_live = np.lexsort((got_obs, got_target))
     assert np.array_equal(got_target[order_live], offline.target[order])
     assert np.array_equal(got_x[order_live], offline.x_m[order])
+
+
+def test_a_later_batch_of_replicas_gets_new_ids_and_new_places() -> None:
+    first = ReplicatedRun(_columns(), LON0, LAT0, replicas=2)
+    later = ReplicatedRun(_columns(), LON0, LAT0, replicas=2, first_replica=2)
+    a, b = first.step_truth(0), later.step_truth(0)
+    assert set(a.vid.tolist()).isdisjoint(b.vid.tolist()) and b.vid[0] == "r2-a"
+    places_a = {(round(x), round(y)) for x, y in zip(a.x_m, a.y_m, strict=True)}
+    places_b = {(round(x), round(y)) for x, y in zip(b.x_m, b.y_m, strict=True)}
+    assert places_a.isdisjoint(places_b)
