@@ -152,6 +152,9 @@ def run(args) -> int:
     if args.ngsim:
         from models.ngsim import NgsimFormatError, ngsim_windows
 
+        if args.noise:
+            raise CliError("--noise applies to simulated runs only (NGSIM positions are used as recorded)")
+
         try:
             w = ngsim_windows(args.ngsim, stride=EVAL_STRIDE, progress=True)
         except NgsimFormatError as exc:
