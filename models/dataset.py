@@ -512,6 +512,40 @@ def iter_ego_windows(
         )
 
 
+def iter_run_windows(
+    run,
+    tracks: Tracks,
+    vehicle: np.ndarray,
+    t0: np.ndarray,
+    *,
+    share: bool,
+    noise_level: int,
+    perception_seed: int = 0,
+    lane_width_m: float = LANE_WIDTH_M,
+    chunk: int = CHUNK_WINDOWS,
+    progress: bool = False,
+) -> Iterator[tuple[np.ndarray, dict[str, np.ndarray]]]:
+    """The one way to stream a run's windows with or without sharing (as `load_windows` builds them).
+
+    `tracks` must be the fused view WITH sharing (`tracks_of_run(run, noise_level, True, seed)`):
+    it gives the future Z, and the inputs too when `share`; without sharing the inputs are the
+    target's ego CAV's own perception and windows it cannot make are left out of the yielded rows.
+    """
+    if share:
+        return iter_windows(tracks, vehicle, t0, lane_width_m=lane_width_m, chunk=chunk, progress=progress)
+    return iter_ego_windows(
+        run,
+        tracks,
+        vehicle,
+        t0,
+        noise_level=noise_level,
+        seed=perception_seed,
+        lane_width_m=lane_width_m,
+        chunk=chunk,
+        progress=progress,
+    )
+
+
 def build_windows(
     tracks: Tracks,
     vehicle_ids: np.ndarray,
@@ -534,19 +568,17 @@ def build_windows(
     if stride < 1:
         raise ValueError(f"stride must be at least 1, got {stride}")
     vehicle, t0 = window_starts(tracks, targets, stride, need_future)
-    if ego_run is None:
-        chunks = iter_windows(tracks, vehicle, t0, lane_width_m=lane_width_m, progress=progress)
-    else:
-        chunks = iter_ego_windows(
-            ego_run,
-            tracks,
-            vehicle,
-            t0,
-            noise_level=ego_noise_level,
-            seed=ego_seed,
-            lane_width_m=lane_width_m,
-            progress=progress,
-        )
+    chunks = iter_run_windows(
+        ego_run,
+        tracks,
+        vehicle,
+        t0,
+        share=ego_run is None,
+        noise_level=ego_noise_level,
+        perception_seed=ego_seed,
+        lane_width_m=lane_width_m,
+        progress=progress,
+    )
     kept, parts = [], []
     for rows, arrays in chunks:
         kept.append(rows)
@@ -613,6 +645,9 @@ def _obs_seen(obs) -> np.ndarray:
 
 
 def tracks_of_run(run, noise_level: int, share: bool, seed: int = 0) -> Tracks:
+    """Per-vehicle tracks of `observe_run`'s fused positions. For windows use `share=True` and pass
+    the sharing choice to `iter_run_windows` (per-vehicle fusion without sharing is not what the
+    no-sharing predictor sees)."""
     obs_xy, seen = observed_rows(run, noise_level, share, seed)
     return Tracks.from_rows(run.step, run.vid_code, obs_xy, seen, len(run.vehicle_ids))
 
