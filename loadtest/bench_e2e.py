@@ -1,0 +1,473 @@
+"""`hvwatch bench-e2e`: the largest number of targets one machine tracks at 10 Hz, end to end.
+
+Everything runs here together, over loopback: `hvwatch up` (its own redis-server, the API, the
+worker(s)) and this client. The load is real shares through the real HTTP API: replicas of a
+recorded highway run (`loadtest.replay`, each copy 5 km from the next, its own region tiles), the
+CAVs' perception applied per step (noise level 0), posted as one `POST /v1/shares:batch` per replica
+and step (a roadside gateway per road: per-CAV requests would make the HTTP stack, not the pipeline,
+the thing measured; the observations are the same). Open loop at 10 Hz (`rate=realtime`).
+
+Each level of the ramp (more replicas each time) runs `WARM_S` of history then `MEASURE_S` measured,
+on fresh replica ids and regions, and records:
+- `targets`: HVs observed per step (mean over the measured steps): targets the service tracks;
+- `p99_processed_ms`: a bound on the p99 observation-to-processed latency: the client's p99 request
+  time (send to 202: the observations are stored) plus the worker's p99 first-observation-to-commit
+  (`hvwatch_worker_obs_to_commit_seconds`, upper bucket edge: conservative);
+- `p99_alarm_ms`: the client's observation-to-alarm p99 over the level's alarms (send of the step's
+  last observation of the target to arrival over WebSocket), with its count;
+- `lost_updates`: region steps posted minus region steps the workers processed
+  (`hvwatch_worker_region_steps`), after the level drained; `late_steps` too;
+- CPU: per process (API, worker(s), redis-server, client) and the whole machine, from /proc.
+A level passes when both p99 figures are at most 100 ms (the alarm one when it has at least
+`MIN_ALARMS` samples), nothing is lost, no request failed, and the client kept its schedule
+(send lateness p99 at most 50 ms). `max_targets` is the most targets of a passing level; the ramp
+stops at the first failing level or when the time budget is spent.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import orjson
+
+from loadtest.client import (
+    LoadConfig,
+    MessageBuilder,
+    PreparedStep,
+    RawRun,
+    Timeline,
+    _drive,
+    event_loop_runner,
+    grid_start_t,
+    grid_step,
+    latency_summary_ms,
+    replica_group,
+    share_t,
+)
+from loadtest.demo import ServiceProcess
+from loadtest.replay import ReplicatedRun
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+RUN_DIR = REPO_ROOT / ".cache" / "loadtest" / "bench-highway-seed0"
+RUN_MINUTES = 2.0
+FIRST_STEP = 600  # the road fills during the first ~40 s: replay from 60 s on
+WARM_S = 3.5  # 3 s of history before the detector runs, plus the horizon
+MEASURE_S = 15.0
+TARGET_RAMP = (100, 500, 1000, 1500, 2000, 2500, 3000, 4000, 5000, 6000, 8000)
+LATENCY_LIMIT_MS = 100.0
+LATENESS_LIMIT_MS = 50.0
+MIN_ALARMS = 20
+BUDGET_S = 540.0
+BENCH_CAV_TOKEN = "bench-cav-token"
+BENCH_SUB_TOKEN = "bench-subscriber-token"
+
+
+# ---------------------------------------------------------------------------------------------
+# /proc and /metrics readers (psutil is not installed)
+
+
+def _clock_ticks() -> int:
+    return os.sysconf("SC_CLK_TCK")
+
+
+def proc_cpu_s(pid: int) -> float | None:
+    """utime + stime of a process, seconds (None when it is gone)."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = text[text.rindex(")") + 2:].split()
+    return (int(fields[11]) + int(fields[12])) / _clock_ticks()
+
+
+def machine_cpu_s() -> tuple[float, float]:
+    """(busy, total) CPU seconds of the whole machine since boot, over all cores."""
+    parts = Path("/proc/stat").read_text().splitlines()[0].split()[1:]
+    values = [int(v) for v in parts]
+    idle = values[3] + (values[4] if len(values) > 4 else 0)
+    total = sum(values[:8])
+    return (total - idle) / _clock_ticks(), total / _clock_ticks()
+
+
+def process_tree(root: int) -> dict[int, str]:
+    """pid -> short role name for `root` and all its descendants (api, worker, redis, up)."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            text = (entry / "stat").read_text()
+        except OSError:
+            continue
+        ppid = int(text[text.rindex(")") + 2:].split()[1])
+        children.setdefault(ppid, []).append(int(entry.name))
+    out: dict[int, str] = {}
+    todo = [root]
+    while todo:
+        pid = todo.pop()
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        out[pid] = _role(cmd)
+        todo.extend(children.get(pid, []))
+    return out
+
+
+def _role(cmdline: str) -> str:
+    if "redis-server" in cmdline:
+        return "redis"
+    for role in ("worker", "api", "up"):
+        if re.search(rf"\b{role}\b", cmdline):
+            return role
+    return "other"
+
+
+def parse_prometheus(text: str) -> dict[str, float]:
+    """`name{labels}` -> value for every sample line (labels kept verbatim, sorted as exposed)."""
+    out: dict[str, float] = {}
+    for line in text.splitlines():
+        if not line or line.startswith("#"):
+            continue
+        key, _, value = line.rpartition(" ")
+        try:
+            out[key] = float(value)
+        except ValueError:
+            continue
+    return out
+
+
+def metric_total(samples: dict[str, float], name: str) -> float:
+    """Sum of a metric over its labels (a counter's `_total` suffix accepted)."""
+    total = 0.0
+    for key, value in samples.items():
+        base = key.split("{", 1)[0]
+        if base in (name, f"{name}_total"):
+            total += value
+    return total
+
+
+def histogram_buckets(samples: dict[str, float], name: str) -> list[tuple[float, float]]:
+    """Cumulative (upper edge, count) of a histogram, edges ascending (+Inf last)."""
+    out = []
+    for key, value in samples.items():
+        if key.startswith(f"{name}_bucket{{"):
+            m = re.search(r'le="([^"]+)"', key)
+            if m:
+                out.append((math.inf if m.group(1) == "+Inf" else float(m.group(1)), value))
+    return sorted(out)
+
+
+def histogram_quantile_upper(before: list[tuple[float, float]], after: list[tuple[float, float]],
+                             q: float) -> tuple[float | None, int]:
+    """Upper bucket edge holding the q-quantile of the observations between two scrapes, and their count."""
+    prev = dict(before)
+    delta = [(le, count - prev.get(le, 0.0)) for le, count in after]
+    if not delta or delta[-1][1] <= 0:
+        return None, 0
+    n = delta[-1][1]
+    for le, cum in delta:
+        if cum >= q * n - 1e-9:
+            return le, int(n)
+    return math.inf, int(n)
+
+
+# ---------------------------------------------------------------------------------------------
+# one level
+
+
+@dataclass
+class Level:
+    replicas: int
+    first_replica: int
+    steps: list[PreparedStep]
+    targets_per_step: float
+    region_steps: int
+    observations: int
+    build_s: float
+
+
+def recorded_run() -> Path:
+    if not (RUN_DIR / "meta.json").is_file():
+        from loadtest.scenarios import builtin_world
+        from loadtest.simulate import simulate
+
+        print(f"bench-e2e: recording a {RUN_MINUTES:g}-minute highway run into {RUN_DIR}")
+        simulate(builtin_world("highway"), RUN_MINUTES, 0, RUN_DIR)
+    return RUN_DIR
+
+
+def run_columns(path: Path) -> tuple[dict[str, np.ndarray], dict]:
+    from loadtest.simulate import load_run
+
+    run = load_run(path)
+    columns = {"step": run.step, "vid": run.vid, "x_m": run.x_m, "y_m": run.y_m, "lon": run.lon,
+               "lat": run.lat, "speed_mps": run.speed_mps, "lane": run.lane, "edge": run.edge,
+               "heading_rad": run.heading_rad, "kind": run.kind, "switched": run.switched}
+    return columns, run.meta
+
+
+def hvs_per_replica(columns: dict[str, np.ndarray], first_step: int, n_steps: int) -> float:
+    sel = (columns["step"] >= first_step) & (columns["step"] < first_step + n_steps) & (columns["kind"] != 2)
+    return float(sel.sum()) / n_steps
+
+
+def build_level(columns: dict[str, np.ndarray], meta: dict, replicas: int, first_replica: int,
+                n_steps: int, region_deg: float) -> tuple[Level, Timeline]:
+    """All requests of a level, built before it is sent (the client's CPU then only sends)."""
+    from services.keys import region_of
+
+    t0 = time.perf_counter()
+    window = (columns["step"] >= FIRST_STEP) & (columns["step"] < FIRST_STEP + n_steps)
+    cols = {k: v[window] for k, v in columns.items()}
+    rep = ReplicatedRun(cols, float(meta["origin_lon"]), float(meta["origin_lat"]), replicas,
+                        first_replica=first_replica)
+    builder = MessageBuilder(0, rep.origin_lon, rep.origin_lat, gateway=True, group_of=replica_group)
+    timeline = Timeline(start_t=grid_start_t(time.time(), lead_s=0.0))
+    steps: list[PreparedStep] = []
+    targets: list[int] = []
+    region_steps: set[tuple[str, int]] = set()
+    n_obs = 0
+    for i, truth in enumerate(rep):
+        t = share_t(timeline.start_t, i)
+        requests = builder.build(truth, t)
+        hv = truth.kind != 2
+        steps.append(PreparedStep(truth.step, truth.vid[hv].tolist(), truth.kind[hv].tolist(), requests))
+        targets.append(len({tg for r in requests for tg in r.targets}))
+        s = grid_step(t)
+        for r in requests:
+            n_obs += r.n_observations
+            for msg in orjson.loads(r.body)["messages"]:
+                region_steps.add((region_of(msg["own"]["lat"], msg["own"]["lon"], region_deg), s))
+                for o in msg["sensed"]:
+                    region_steps.add((region_of(o["lat"], o["lon"], region_deg), s))
+    warm = int(round(WARM_S / 0.1))
+    level = Level(replicas=replicas, first_replica=first_replica, steps=steps,
+                  targets_per_step=float(np.mean(targets[warm:])) if len(targets) > warm else 0.0,
+                  region_steps=len(region_steps), observations=n_obs, build_s=time.perf_counter() - t0)
+    return level, timeline
+
+
+def scrape(url: str) -> dict[str, float]:
+    import httpx
+
+    resp = httpx.get(f"{url}/metrics", timeout=10.0)
+    resp.raise_for_status()
+    return parse_prometheus(resp.text)
+
+
+def wait_idle(url: str, timeout_s: float = 20.0) -> bool:
+    """Until every due stream has no lag and nothing pending (the workers caught up)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        s = scrape(url)
+        if metric_total(s, "hvwatch_stream_lag") == 0 and metric_total(s, "hvwatch_stream_pending") == 0:
+            return True
+        time.sleep(0.2)
+    return False
+
+
+def cpu_snapshot(pids: dict[int, str]) -> tuple[dict[str, float], tuple[float, float], float]:
+    per_role: Counter = Counter()
+    for pid, role in pids.items():
+        value = proc_cpu_s(pid)
+        if value is not None:
+            per_role[role] += value
+    per_role["client"] = proc_cpu_s(os.getpid()) or 0.0
+    return dict(per_role), machine_cpu_s(), time.monotonic()
+
+
+def cpu_delta(before: tuple, after: tuple) -> dict[str, float]:
+    roles_b, (busy_b, total_b), t_b = before
+    roles_a, (busy_a, total_a), t_a = after
+    wall = max(t_a - t_b, 1e-9)
+    cores = os.cpu_count() or 1
+    out = {f"{role}_cores": round((roles_a.get(role, 0.0) - roles_b.get(role, 0.0)) / wall, 3)
+           for role in sorted(set(roles_a) | set(roles_b)) if role != "up"}
+    out["machine_busy_frac"] = round((busy_a - busy_b) / max(total_a - total_b, 1e-9), 3)
+    out["machine_cores"] = cores
+    return out
+
+
+def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict[str, Any]:
+    cfg = LoadConfig(url=service.url, cav_token=BENCH_CAV_TOKEN, sub_token=BENCH_SUB_TOKEN, rate="realtime",
+                     gateway=True, connections=64, drain_timeout_s=15.0, quiet_s=0.5, progress=False)
+    assert service.proc is not None
+    pids = process_tree(service.proc.pid)
+    before = scrape(service.url)
+    cpu0 = cpu_snapshot(pids)
+    raw: RawRun = event_loop_runner()(_drive(cfg, level.steps, len(level.steps), timeline))
+    cpu1 = cpu_snapshot(pids)
+    idle = wait_idle(service.url)
+    after = scrape(service.url)
+    warm = int(round(WARM_S / 0.1))
+    sent = np.asarray(raw.req_sent)
+    done = np.asarray(raw.req_done)
+    due = np.asarray(raw.req_due)
+    status = np.asarray(raw.req_status)
+    start_step = grid_step(raw.start_t)
+    alarm_lat = []
+    for a in raw.alarms.unique():
+        i = a.grid_step - start_step
+        if warm <= i < raw.n_steps_sent:
+            at = raw.clock.sent_at(i, a.target_id)
+            if at is not None:
+                alarm_lat.append(a.arrival_wall_s - at)
+    request_ms = latency_summary_ms(done - sent)
+    lateness = latency_summary_ms(sent - due)
+    name = "hvwatch_worker_obs_to_commit_seconds"
+    commit_p99_s, n_commits = histogram_quantile_upper(histogram_buckets(before, name),
+                                                       histogram_buckets(after, name), 0.99)
+    def delta(metric: str) -> float:
+        return metric_total(after, metric) - metric_total(before, metric)
+
+    processed = delta("hvwatch_worker_region_steps")
+    late = delta("hvwatch_worker_late_steps")
+    alarms = latency_summary_ms(np.asarray(alarm_lat))
+    p99_processed_ms = (None if commit_p99_s is None or request_ms["p99_ms"] is None
+                        else request_ms["p99_ms"] + commit_p99_s * 1e3)
+    errors = int(np.sum(status != 202)) + sum(raw.transport_errors.values())
+    lost = level.region_steps - int(round(processed))
+    reasons = []
+    if p99_processed_ms is None or p99_processed_ms > LATENCY_LIMIT_MS:
+        reasons.append(f"p99 observation-to-processed {p99_processed_ms} ms > {LATENCY_LIMIT_MS:g}")
+    if alarms["n"] >= MIN_ALARMS and alarms["p99_ms"] > LATENCY_LIMIT_MS:
+        reasons.append(f"p99 observation-to-alarm {alarms['p99_ms']} ms > {LATENCY_LIMIT_MS:g}")
+    if lost != 0:
+        reasons.append(f"{lost} region steps not processed")
+    if errors:
+        reasons.append(f"{errors} failed requests")
+    if lateness["p99_ms"] is not None and lateness["p99_ms"] > LATENESS_LIMIT_MS:
+        reasons.append(f"client behind schedule (lateness p99 {lateness['p99_ms']} ms)")
+    if not idle:
+        reasons.append("workers did not catch up within 20 s")
+    return {
+        "replicas": level.replicas,
+        "targets": round(level.targets_per_step, 1),
+        "observations_per_s": round(level.observations / (len(level.steps) * 0.1), 1),
+        "requests": int(status.size),
+        "region_steps_posted": level.region_steps,
+        "region_steps_processed": int(round(processed)),
+        "lost_updates": lost,
+        "late_steps": int(round(late)),
+        "p99_processed_ms": None if p99_processed_ms is None else round(p99_processed_ms, 1),
+        "commit_p99_upper_ms": None if commit_p99_s is None else commit_p99_s * 1e3,
+        "commits": n_commits,
+        "request_ms": request_ms,
+        "lateness_ms": lateness,
+        "obs_to_alarm_ms": alarms,
+        "http_errors": errors,
+        "error_samples": raw.error_samples[:3],
+        "cpu": cpu_delta(cpu0, cpu1),
+        "build_s": round(level.build_s, 2),
+        "pass": not reasons,
+        "reasons": reasons,
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# the ramp
+
+
+def plot(levels: list[dict[str, Any]], max_targets: int | None, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [lv["targets"] for lv in levels]
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    ax.plot(x, [lv["p99_processed_ms"] or np.nan for lv in levels], "o-", label="p99 obs→processed (bound)")
+    ax.plot(x, [lv["obs_to_alarm_ms"]["p99_ms"] or np.nan for lv in levels], "s--", label="p99 obs→alarm")
+    ax.axhline(LATENCY_LIMIT_MS, color="grey", lw=0.8, ls=":")
+    ax.set_xlabel("targets tracked at 10 Hz")
+    ax.set_ylabel("latency (ms)")
+    ax2 = ax.twinx()
+    ax2.plot(x, [100 * lv["cpu"]["machine_busy_frac"] for lv in levels], "^-", color="tab:red", alpha=0.6,
+             label="machine CPU busy")
+    ax2.set_ylabel("machine CPU busy (%)", color="tab:red")
+    ax2.set_ylim(0, 105)
+    title = f"hvwatch end to end on {os.cpu_count()} cores"
+    if max_targets:
+        ax.axvline(max_targets, color="tab:green", lw=0.8)
+        title += f": max {max_targets} targets"
+    ax.set_title(title)
+    lines = ax.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
+    labels = ax.get_legend_handles_labels()[1] + ax2.get_legend_handles_labels()[1]
+    ax.legend(lines, labels, loc="upper left", fontsize=8)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+
+
+def run(args: Any) -> int:
+    from services.settings import Settings
+
+    t_start = time.monotonic()
+    budget_s = float(getattr(args, "budget_s", None) or BUDGET_S)
+    workers = int(getattr(args, "workers", None) or 1)
+    ramp = tuple(getattr(args, "targets", None) or TARGET_RAMP)
+    columns, meta = run_columns(recorded_run())
+    n_steps = int(round((WARM_S + MEASURE_S) / 0.1))
+    per_replica = hvs_per_replica(columns, FIRST_STEP, n_steps)
+    env = {"HVWATCH_CAV_TOKENS": BENCH_CAV_TOKEN, "HVWATCH_SUBSCRIBER_TOKENS": BENCH_SUB_TOKEN,
+           "HVWATCH_MAX_CLOCK_SKEW_S": "0", "HVWATCH_SCENARIO": "highway", "HVWATCH_NOISE_LEVEL": "0"}
+    region_deg = Settings(**{}).region_deg
+    levels: list[dict[str, Any]] = []
+    log = REPO_ROOT / ".cache" / "bench-e2e" / "service.log"
+    print(f"bench-e2e: {per_replica:.0f} HVs per replica of {RUN_DIR.name}; starting `hvwatch up` "
+          f"({workers} worker(s)); log in {log}")
+    next_replica = 0
+    with ServiceProcess(workers=workers, env=env, log_path=log) as service:
+        service.wait_ready()
+        for target in ramp:
+            replicas = max(1, int(math.ceil(target / per_replica)))
+            elapsed = time.monotonic() - t_start
+            estimate = (WARM_S + MEASURE_S) + 10 + replicas * 0.4
+            if elapsed + estimate > budget_s:
+                print(f"bench-e2e: time budget reached ({elapsed:.0f} s), stopping the ramp")
+                break
+            level, timeline = build_level(columns, meta, replicas, next_replica, n_steps, region_deg)
+            next_replica += replicas
+            result = run_level(service, level, timeline)
+            levels.append(result)
+            verdict = "pass" if result["pass"] else "FAIL: " + "; ".join(result["reasons"])
+            print(f"  {result['targets']:7.0f} targets ({replicas} replicas): p99 processed "
+                  f"{result['p99_processed_ms']} ms, p99 alarm {result['obs_to_alarm_ms']['p99_ms']} ms "
+                  f"(n={result['obs_to_alarm_ms']['n']}), lost {result['lost_updates']}, "
+                  f"CPU {100 * result['cpu']['machine_busy_frac']:.0f} %: {verdict}")
+            if not result["pass"]:
+                break
+    passing = [lv["targets"] for lv in levels if lv["pass"]]
+    max_targets = int(max(passing)) if passing else 0
+    report = {
+        "max_targets": max_targets,
+        "goal_targets": 2000,
+        "criteria": {"p99_latency_ms": LATENCY_LIMIT_MS, "lost_updates": 0,
+                     "lateness_p99_ms": LATENESS_LIMIT_MS, "min_alarms_for_alarm_p99": MIN_ALARMS},
+        "machine": {"cores": os.cpu_count(), "workers": workers},
+        "load": {"run": str(RUN_DIR.relative_to(REPO_ROOT)), "first_step": FIRST_STEP, "warm_s": WARM_S,
+                 "measure_s": MEASURE_S, "hvs_per_replica": round(per_replica, 1),
+                 "mode": "gateway batch per replica",
+                 "rate": "realtime 10 Hz, open loop", "noise_level": 0},
+        "levels": levels,
+        "wall_s": round(time.monotonic() - t_start, 1),
+    }
+    json_path = Path(getattr(args, "json", None) or REPO_ROOT / "reports" / "bench-e2e.json")
+    png_path = Path(getattr(args, "png", None) or REPO_ROOT / "reports" / "bench-e2e.png")
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(report, indent=1))
+    plot(levels, max_targets, png_path)
+    print(f"bench-e2e: max_targets {max_targets} (goal 2000) -> {json_path}, {png_path}")
+    return 0
+
