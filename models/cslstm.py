@@ -1,0 +1,135 @@
+"""CS-LSTM (Deo & Trivedi 2018, "Convolutional social pooling for vehicle trajectory prediction"), in metres.
+
+The same inputs and output as MEATP (`models/meatp.py`): target_hist [B, 16, 2], nbr_hist [B, N, 16, 2],
+nbr_mask [B, N] in the target's frame at t0 (metres); pred [B, T, 5] = (mu_x, mu_y, sigma_x, sigma_y, rho).
+
+As in the paper (the unimodal variant, no manoeuvre classes):
+  * one LSTM encoder shared by the target and every neighbour: Linear(2 -> 32) + LeakyReLU(0.1),
+    then LSTM(32 -> 64); a vehicle's encoding is the last hidden state;
+  * a social tensor: a 13 x 3 grid around the target (13 longitudinal cells of
+    `grid_length_m / 13` ~ 4.6 m over y in [-30, 30) m, 3 lanes: the target's and the adjacent
+    ones); each neighbour's encoding goes into the cell of its position at t0 — lane from its
+    lateral offset x / lane_width_m (rounded), cell from its longitudinal offset y;
+  * convolutional social pooling: conv 3x3 (64 -> 64) + LeakyReLU, conv 3x1 (64 -> 16) + LeakyReLU,
+    max-pool (2, 1) with padding (1, 0) -> 16 x 5 = 80 features;
+  * the target's own encoding through Linear(64 -> 32) + LeakyReLU (the "dynamics" embedding),
+    concatenated with the pooled social features (112), repeated as the input of an LSTM decoder
+    (128) at each of the T output steps, then Linear(128 -> 5) and the output head.
+Choices made here: positions are divided by `pos_scale_m` before the input embedding; two
+neighbours in one cell are summed (with 4.6 m cells this is rare); the output head and the loss are
+MEATP's (`gaussian_head` with mu relative to t0's (0, 0), sigma = sigma_min + softplus,
+rho = rho_max tanh; the textbook bivariate NLL `bivariate_nll`: the reference implementation's loss
+treats its exp() outputs as inverse sigmas, which we do not copy).
+The grid is built with a one-hot matrix product (not scatter), so it exports to ONNX as a MatMul.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from models.meatp import gaussian_head, sanitize_neighbours, static_dims
+
+
+@dataclass(frozen=True)
+class CSLSTMConfig:
+    hist_len: int = 16
+    fut_len: int = 25
+    n_nbr: int = 8
+    input_embedding: int = 32
+    encoder_size: int = 64
+    dyn_embedding: int = 32
+    decoder_size: int = 128
+    conv1_channels: int = 64
+    conv2_channels: int = 16
+    grid_cells: int = 13          # longitudinal cells
+    grid_lanes: int = 3           # target lane and its two neighbours
+    grid_length_m: float = 60.0   # y in [-grid_length_m / 2, grid_length_m / 2)
+    lane_width_m: float = 3.2     # SUMO's default lane width; the run's meta.json gives the real one
+    leaky_slope: float = 0.1
+    pos_scale_m: float = 10.0
+    sigma_min_m: float = 0.01
+    rho_max: float = 0.99
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @property
+    def social_features(self) -> int:
+        # conv 3x3 and conv 3x1 (no padding) shrink the cells by 4, the lanes by 2; pool (2,1) pad (1,0)
+        cells = (self.grid_cells - 4 + 2 * 1 - 2) // 2 + 1
+        lanes = self.grid_lanes - 2
+        return self.conv2_channels * cells * lanes
+
+
+def social_grid_onehot(nbr_hist: torch.Tensor, nbr_mask: torch.Tensor, cfg: CSLSTMConfig) -> torch.Tensor:
+    """[B, N, cells * lanes]: 1 where neighbour n sits at t0 (row-major: cell, lane); 0 if outside/absent."""
+    x_m, y_m = nbr_hist[:, :, -1, 0], nbr_hist[:, :, -1, 1]
+    cell_m = cfg.grid_length_m / cfg.grid_cells
+    cell = torch.floor((y_m + cfg.grid_length_m / 2) / cell_m)
+    lane = torch.round(x_m / cfg.lane_width_m) + (cfg.grid_lanes // 2)
+    inside = (cell >= 0) & (cell < cfg.grid_cells) & (lane >= 0) & (lane < cfg.grid_lanes) & (nbr_mask > 0.5)
+    index = torch.where(inside, cell * cfg.grid_lanes + lane, torch.full_like(cell, -1.0))
+    positions = torch.arange(cfg.grid_cells * cfg.grid_lanes, dtype=index.dtype, device=index.device)
+    return (index[..., None] == positions).to(nbr_hist.dtype)
+
+
+class CSLSTM(nn.Module):
+    def __init__(self, cfg: CSLSTMConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.ip_emb = nn.Linear(2, cfg.input_embedding)
+        self.enc_lstm = nn.LSTM(cfg.input_embedding, cfg.encoder_size, batch_first=True)
+        self.dyn_emb = nn.Linear(cfg.encoder_size, cfg.dyn_embedding)
+        self.soc_conv = nn.Conv2d(cfg.encoder_size, cfg.conv1_channels, 3)
+        self.conv_3x1 = nn.Conv2d(cfg.conv1_channels, cfg.conv2_channels, (3, 1))
+        self.soc_maxpool = nn.MaxPool2d((2, 1), padding=(1, 0))
+        self.dec_lstm = nn.LSTM(cfg.social_features + cfg.dyn_embedding, cfg.decoder_size, batch_first=True)
+        self.op = nn.Linear(cfg.decoder_size, 5)
+
+    def _leaky(self, x: torch.Tensor) -> torch.Tensor:
+        return F.leaky_relu(x, self.cfg.leaky_slope)
+
+    def _encode_tracks(self, xy_m: torch.Tensor) -> torch.Tensor:
+        """[M, L, 2] -> last hidden state [M, encoder_size]."""
+        _, (h, _) = self.enc_lstm(self._leaky(self.ip_emb(xy_m / self.cfg.pos_scale_m)))
+        return h[-1]
+
+    def encode(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor,
+               nbr_mask: torch.Tensor) -> torch.Tensor:
+        """The decoder's input: [B, dyn_embedding + social_features]."""
+        c = self.cfg
+        nbr_hist = sanitize_neighbours(nbr_hist, nbr_mask)
+        # one shared encoder over the target and all neighbour tracks at once
+        tracks = torch.cat([target_hist.unsqueeze(1), nbr_hist], dim=1)             # [B, N+1, L, 2]
+        n_tracks, hist_len, _ = static_dims(tracks)
+        enc = self._encode_tracks(tracks.reshape(-1, hist_len, 2))
+        enc = enc.reshape(-1, n_tracks, c.encoder_size)                              # [B, N+1, E]
+        hist_enc = self._leaky(self.dyn_emb(enc[:, 0]))
+        onehot = social_grid_onehot(nbr_hist, nbr_mask, c)                           # [B, N, G]
+        grid = onehot.transpose(1, 2) @ enc[:, 1:]                                   # [B, G, E]
+        grid = grid.reshape(-1, c.grid_cells, c.grid_lanes, c.encoder_size).permute(0, 3, 1, 2)
+        soc = self.soc_maxpool(self._leaky(self.conv_3x1(self._leaky(self.soc_conv(grid)))))
+        return torch.cat([soc.reshape(-1, c.social_features), hist_enc], dim=1)
+
+    def decode_from(self, enc: torch.Tensor, horizon_points: int) -> torch.Tensor:
+        c = self.cfg
+        h_dec, _ = self.dec_lstm(enc.unsqueeze(1).repeat(1, horizon_points, 1))
+        raw = self.op(h_dec)
+        return gaussian_head(raw, torch.zeros_like(raw[..., 0:2]), c.pos_scale_m, c.sigma_min_m, c.rho_max)
+
+    def forward(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor, nbr_mask: torch.Tensor,
+                fut: torch.Tensor | None = None) -> torch.Tensor:
+        """pred [B, T, 5]; `fut` is accepted (and unused) so training treats both models alike."""
+        return self.decode(target_hist, nbr_hist, nbr_mask)
+
+    def decode(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor, nbr_mask: torch.Tensor,
+               horizon_points: int | None = None) -> torch.Tensor:
+        """pred [B, horizon_points, 5]; the decoder's first h points do not depend on later ones."""
+        horizon = self.cfg.fut_len if horizon_points is None else horizon_points
+        if not 1 <= horizon <= self.cfg.fut_len:
+            raise ValueError(f"horizon_points must be in 1..{self.cfg.fut_len}, got {horizon}")
+        return self.decode_from(self.encode(target_hist, nbr_hist, nbr_mask), horizon)

@@ -1,0 +1,394 @@
+"""MEATP: the multi-encoder attention based trajectory predictor (paper Section 4.1), in one file.
+
+Inputs (the contract of `services/windows.py`, target frame at t0, metres):
+  target_hist [B, 16, 2], nbr_hist [B, N, 16, 2], nbr_mask [B, N] (1 = slot holds a neighbour).
+Output: pred [B, T, 5] = (mu_x, mu_y, sigma_x, sigma_y, rho) per future point, metres.
+
+Architecture, as the paper describes it (Section 4.1.2, experiment details of Section 5.1):
+  * N+1 encoders. Encoder 0 reads the target's history; encoders 1..N read the neighbour slots.
+    Each: input embedding Linear(2 -> d_model) of the (scaled) positions plus a sinusoidal
+    positional encoding, then `n_enc_layers` x [multi-head self-attention, position-wise FF
+    d_model -> d_ff -> d_model with ReLU], residual + LayerNorm around each sub-layer (post-LN as in
+    Vaswani et al.). d_model 16, 8 heads, FF 16 -> 32 -> 16.
+  * One autoregressive decoder over the T future points: masked self-attention, then the
+    multi-encoder attention, then FF, residual + LayerNorm around each.
+  * Multi-encoder attention: M_i = Multihead(Q_0, K_i, V_i) for every encoder i, with masked-out
+    neighbour slots' M_i set to 0, then concat(M_0, ..., M_N) W^M back to d_model.
+
+Choices the paper leaves open (documented here, the one place they are made):
+  * Weight sharing. Encoder 0 (target) has its own weights. The N neighbour encoders share one set
+    of weights by default (`share_nbr_encoders=True`): slot identity is still kept, because W^M sees
+    each slot's M_i at its own position of the concatenation, and sharing gives the neighbour
+    encoders N times the training signal. `share_nbr_encoders=False` gives every slot its own
+    encoder. The decoder's cross-attention (W^Q, W^K, W^V, W^O of each M_i) follows the same rule:
+    one for the target, one shared by (or one per) neighbour slot.
+  * Normalisation. Positions are divided by `pos_scale_m` before the embeddings; the head's
+    mean offsets are multiplied back.
+  * Mean parameterisation. The head predicts the step from the decoder's input point:
+    mu_k = z_{k-1} + pos_scale_m * delta_k, with z_0 = (0, 0) the target at t0 (the start token),
+    z_{k-1} the true point k-1 under teacher forcing and the predicted mean mu_{k-1} when decoding.
+  * sigma = sigma_min_m + softplus(raw) metres (> 0, never overflows, floors the NLL), and
+    rho = rho_max * tanh(raw) so |rho| <= rho_max < 1 even where tanh rounds to 1 in float32.
+  * One encoder layer and one decoder layer (the paper draws one of each); no dropout.
+  * The decoder's self-attention sees the tokens up to its own (causal mask); a KV cache when decoding.
+  * Loss: `trajectory_loss` = nll_weight * mean bivariate-Gaussian NLL + l2_weight * mean Euclidean
+    error, with the larger weight on L2 as the paper asks (defaults 0.1 and 1.0). The paper sums over
+    the T points; we average over points and batch, which only rescales the loss.
+
+Speed: the encoders and every encoder's K_i, V_i projections are computed once per forward; each
+decoding step then costs one query against them, see `decode` (and `MultiHeadAttention` for how the
+eight 2-dimensional heads are computed with two ordinary matrix products).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+@dataclass(frozen=True)
+class MEATPConfig:
+    hist_len: int = 16          # history points (5 Hz, including t0)
+    fut_len: int = 25           # future points predicted (5 Hz)
+    n_nbr: int = 8              # neighbour slots (N_max)
+    d_model: int = 16
+    n_heads: int = 8
+    d_ff: int = 32
+    n_enc_layers: int = 1
+    n_dec_layers: int = 1
+    share_nbr_encoders: bool = True
+    pos_scale_m: float = 10.0   # positions are divided by this before the embeddings
+    sigma_min_m: float = 0.01   # floor of the predicted standard deviations
+    rho_max: float = 0.99       # |rho| <= rho_max
+    max_positions: int = 64     # length of the positional-encoding table
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# ----------------------------------------------------------------------------- shared pieces
+# (CS-LSTM uses the same output head and loss: see models/cslstm.py)
+
+
+def gaussian_head(raw: torch.Tensor, mu_base_m: torch.Tensor, pos_scale_m: float,
+                  sigma_min_m: float, rho_max: float) -> torch.Tensor:
+    """raw [..., 5] -> (mu_x, mu_y, sigma_x, sigma_y, rho), with mu = mu_base + pos_scale * raw[:2]."""
+    mu = mu_base_m + pos_scale_m * raw[..., 0:2]
+    sigma = sigma_min_m + F.softplus(raw[..., 2:4])
+    rho = rho_max * torch.tanh(raw[..., 4:5])
+    return torch.cat([mu, sigma, rho], dim=-1)
+
+
+def bivariate_nll(pred: torch.Tensor, true_xy: torch.Tensor) -> torch.Tensor:
+    """Textbook negative log-density of a bivariate Gaussian, per point: pred [..., 5], true [..., 2].
+
+    -log p = log(2 pi) + log sx + log sy + 0.5 log(1 - rho^2)
+             + (dx^2/sx^2 + dy^2/sy^2 - 2 rho dx dy/(sx sy)) / (2 (1 - rho^2))
+    No clamping is needed here: the head keeps sigma >= sigma_min_m and |rho| <= rho_max < 1.
+    """
+    mu_x, mu_y, sigma_x, sigma_y, rho = pred.unbind(-1)
+    zx = (true_xy[..., 0] - mu_x) / sigma_x
+    zy = (true_xy[..., 1] - mu_y) / sigma_y
+    one_minus_rho2 = 1.0 - rho * rho
+    quad = (zx * zx + zy * zy - 2.0 * rho * zx * zy) / (2.0 * one_minus_rho2)
+    return LOG_2PI + torch.log(sigma_x) + torch.log(sigma_y) + 0.5 * torch.log(one_minus_rho2) + quad
+
+
+def trajectory_loss(pred: torch.Tensor, fut: torch.Tensor, nll_weight: float = 0.1,
+                    l2_weight: float = 1.0, fut_mask: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, dict[str, float]]:
+    """Weighted NLL + L2 (Euclidean distance per point), averaged over valid points."""
+    nll = bivariate_nll(pred, fut)
+    l2 = torch.linalg.vector_norm(fut - pred[..., 0:2], dim=-1)
+    if fut_mask is None:
+        nll_mean, l2_mean = nll.mean(), l2.mean()
+    else:
+        n_valid = fut_mask.sum().clamp_min(1.0)
+        nll_mean, l2_mean = (nll * fut_mask).sum() / n_valid, (l2 * fut_mask).sum() / n_valid
+    loss = nll_weight * nll_mean + l2_weight * l2_mean
+    return loss, {"nll": float(nll_mean.detach()), "l2_m": float(l2_mean.detach())}
+
+
+def sanitize_neighbours(nbr_hist: torch.Tensor, nbr_mask: torch.Tensor) -> torch.Tensor:
+    """Zero the empty slots so whatever they hold (even NaN) cannot reach the output."""
+    return torch.where(nbr_mask[..., None, None] > 0.5, nbr_hist, 0.0)
+
+
+def static_dims(x: torch.Tensor, start: int = 1) -> list[int]:
+    """x's sizes from dim `start` on, as Python ints.
+
+    Reshapes are written `reshape(-1, *static_dims(...), ...)`: in an exported graph every size but
+    the batch (dim 0) is then a constant, and no shape arithmetic is recorded.
+    """
+    return [int(d) for d in x.shape[start:]]
+
+
+# ----------------------------------------------------------------------------- attention
+
+
+def sinusoidal_table(n_positions: int, d_model: int) -> torch.Tensor:
+    pos = torch.arange(n_positions, dtype=torch.float32)[:, None]
+    div = torch.exp(torch.arange(0, d_model, 2, dtype=torch.float32) * (-math.log(10000.0) / d_model))
+    table = torch.zeros(n_positions, d_model)
+    table[:, 0::2] = torch.sin(pos * div)
+    table[:, 1::2] = torch.cos(pos * div)
+    return table
+
+
+def head_feature_mask(n_heads: int, d_head: int) -> torch.Tensor:
+    """[H, D]: 1 where feature d belongs to head h."""
+    return (torch.arange(n_heads)[:, None] == torch.arange(n_heads * d_head)[None, :] // d_head).float()
+
+
+class MultiHeadAttention(nn.Module):
+    """Multihead(Q, K, V) = concat(head_1..head_h) W^O, head_l = Attention(Q W^Q_l, K W^K_l, V W^V_l).
+
+    With d_model 16 and 8 heads every head has d_k = 2, and eight tiny matrix products per sequence
+    are slow on a CPU. So the heads are laid along the query axis instead: row (i, h) of Q_heads is
+    query i with only head h's features kept, so (Q_heads K^T)[(i, h), j] = Q_h[i] . K_h[j]; a softmax
+    per row gives every head's weights; (weights V)[(i, h)] restricted to head h's features and summed
+    over h is concat(head_1..head_h)[i]. Two ordinary products per sequence, equal to the textbook
+    form (tested). `keys_values` projects a memory once; `attend` then serves any number of queries
+    (the decoder's steps); leading dimensions of queries and keys broadcast.
+    """
+
+    def __init__(self, d_model: int, n_heads: int):
+        super().__init__()
+        if d_model % n_heads:
+            raise ValueError(f"d_model {d_model} is not divisible by n_heads {n_heads}")
+        self.n_heads, self.d_head = n_heads, d_model // n_heads
+        self.w_q = nn.Linear(d_model, d_model)
+        self.w_k = nn.Linear(d_model, d_model)
+        self.w_v = nn.Linear(d_model, d_model)
+        self.w_o = nn.Linear(d_model, d_model)
+        self.register_buffer("head_mask", head_feature_mask(n_heads, self.d_head), persistent=False)
+
+    def keys_values(self, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """memory [..., Lk, D] -> (K, V), each [..., Lk, D]."""
+        return self.w_k(memory), self.w_v(memory)
+
+    def attend(self, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor],
+               additive_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """x [..., Lq, D] queries; kv from `keys_values`; additive_mask [Lq, Lk] -> [..., Lq, D]."""
+        k, v = kv
+        h, d_model = self.n_heads, self.n_heads * self.d_head
+        q = self.w_q(x) * (1.0 / math.sqrt(self.d_head))
+        *lead_q, n_queries, _ = static_dims(q)
+        q_heads = (q.unsqueeze(-2) * self.head_mask).reshape(-1, *lead_q, n_queries * h, d_model)
+        scores = q_heads @ k.transpose(-2, -1)                                  # [..., Lq*H, Lk]
+        if additive_mask is not None:
+            scores = scores + additive_mask.repeat_interleave(h, dim=0)
+        out = torch.softmax(scores, dim=-1) @ v                                # [..., Lq*H, D]
+        lead_out = static_dims(out)[:-2]
+        out = (out.reshape(-1, *lead_out, n_queries, h, d_model) * self.head_mask).sum(-2)
+        return self.w_o(out)
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor,
+                additive_mask: torch.Tensor | None = None) -> torch.Tensor:
+        return self.attend(x, self.keys_values(memory), additive_mask)
+
+
+def reference_attention(mha: MultiHeadAttention, x: torch.Tensor, memory: torch.Tensor,
+                        additive_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """The textbook per-head computation of `mha` (for tests): x [B, Lq, D], memory [B, Lk, D]."""
+    b, n_q, d_model = x.shape
+    n_k = memory.shape[1]
+
+    def split(t: torch.Tensor, n: int) -> torch.Tensor:
+        return t.reshape(b, n, mha.n_heads, mha.d_head).transpose(1, 2)       # [B, H, L, dh]
+
+    q, k, v = split(mha.w_q(x), n_q), split(mha.w_k(memory), n_k), split(mha.w_v(memory), n_k)
+    scores = q @ k.transpose(-2, -1) / math.sqrt(mha.d_head)
+    if additive_mask is not None:
+        scores = scores + additive_mask
+    heads = torch.softmax(scores, dim=-1) @ v
+    return mha.w_o(heads.transpose(1, 2).reshape(b, n_q, d_model))
+
+
+class FeedForward(nn.Module):
+    def __init__(self, d_model: int, d_ff: int):
+        super().__init__()
+        self.fc1, self.fc2 = nn.Linear(d_model, d_ff), nn.Linear(d_ff, d_model)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(F.relu(self.fc1(x)))
+
+
+class EncoderLayer(nn.Module):
+    def __init__(self, cfg: MEATPConfig):
+        super().__init__()
+        self.self_attn = MultiHeadAttention(cfg.d_model, cfg.n_heads)
+        self.ln1 = nn.LayerNorm(cfg.d_model)
+        self.ff = FeedForward(cfg.d_model, cfg.d_ff)
+        self.ln2 = nn.LayerNorm(cfg.d_model)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.ln1(x + self.self_attn(x, x))
+        return self.ln2(x + self.ff(x))
+
+
+class Encoder(nn.Module):
+    """Embedding + positional encoding + encoder layers; positions [..., L, 2] -> memory [..., L, D]."""
+
+    def __init__(self, cfg: MEATPConfig):
+        super().__init__()
+        self.embed = nn.Linear(2, cfg.d_model)
+        self.layers = nn.ModuleList(EncoderLayer(cfg) for _ in range(cfg.n_enc_layers))
+        self.register_buffer("pos_enc", sinusoidal_table(cfg.hist_len, cfg.d_model), persistent=False)
+        self.pos_scale_m = cfg.pos_scale_m
+
+    def forward(self, xy_m: torch.Tensor) -> torch.Tensor:
+        x = self.embed(xy_m / self.pos_scale_m) + self.pos_enc
+        for layer in self.layers:
+            x = layer(x)
+        return x
+
+
+class MultiEncoderAttention(nn.Module):
+    """concat(M_0, ..., M_N) W^M with M_i = Multihead(Q_0, K_i, V_i); empty slots' M_i = 0."""
+
+    def __init__(self, cfg: MEATPConfig):
+        super().__init__()
+        self.n_nbr, self.share = cfg.n_nbr, cfg.share_nbr_encoders
+        self.target_attn = MultiHeadAttention(cfg.d_model, cfg.n_heads)
+        n_nbr_modules = 1 if cfg.share_nbr_encoders else cfg.n_nbr
+        self.nbr_attn = nn.ModuleList(
+            MultiHeadAttention(cfg.d_model, cfg.n_heads) for _ in range(n_nbr_modules))
+        self.w_m = nn.Linear((cfg.n_nbr + 1) * cfg.d_model, cfg.d_model)
+
+    def keys_values(self, target_mem: torch.Tensor, nbr_mem: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The K_i, V_i of every encoder, computed once per forward pass."""
+        k_t, v_t = self.target_attn.keys_values(target_mem)                 # [B, L, D] each
+        if self.share:
+            k_n, v_n = self.nbr_attn[0].keys_values(nbr_mem)                # [B, N, L, D] each
+        else:
+            kvs = [self.nbr_attn[i].keys_values(nbr_mem[:, i]) for i in range(self.n_nbr)]
+            k_n = torch.stack([k for k, _ in kvs], dim=1)
+            v_n = torch.stack([v for _, v in kvs], dim=1)
+        return k_t, v_t, k_n, v_n
+
+    def forward(self, x: torch.Tensor, kv: tuple[torch.Tensor, ...], nbr_mask: torch.Tensor) -> torch.Tensor:
+        """x [B, T, D] decoder queries -> [B, T, D]."""
+        k_t, v_t, k_n, v_n = kv
+        m_target = self.target_attn.attend(x, (k_t, v_t))                                # [B, T, D]
+        if self.share:
+            m_nbr = self.nbr_attn[0].attend(x.unsqueeze(1), (k_n, v_n))                    # [B, N, T, D]
+        else:
+            m_nbr = torch.stack([self.nbr_attn[i].attend(x, (k_n[:, i], v_n[:, i]))
+                                 for i in range(self.n_nbr)], dim=1)
+        m_nbr = m_nbr * nbr_mask[:, :, None, None]
+        # concat over encoders along features: [M_0 | M_1 | ... | M_N]
+        m_all = torch.cat([m_target.unsqueeze(1), m_nbr], dim=1).transpose(1, 2)         # [B, T, N+1, D]
+        n_queries, n_enc, d_model = static_dims(m_all)
+        return self.w_m(m_all.reshape(-1, n_queries, n_enc * d_model))                   # [B, T, D]
+
+
+class DecoderLayer(nn.Module):
+    def __init__(self, cfg: MEATPConfig):
+        super().__init__()
+        self.self_attn = MultiHeadAttention(cfg.d_model, cfg.n_heads)
+        self.ln1 = nn.LayerNorm(cfg.d_model)
+        self.cross = MultiEncoderAttention(cfg)
+        self.ln2 = nn.LayerNorm(cfg.d_model)
+        self.ff = FeedForward(cfg.d_model, cfg.d_ff)
+        self.ln3 = nn.LayerNorm(cfg.d_model)
+
+    def forward(self, x: torch.Tensor, self_kv: tuple[torch.Tensor, torch.Tensor],
+                enc_kv: tuple[torch.Tensor, ...], nbr_mask: torch.Tensor,
+                causal_mask: torch.Tensor | None) -> torch.Tensor:
+        """x [B, T, D] the new tokens; self_kv: K, V [B, T_all, D] of every token up to the newest."""
+        x = self.ln1(x + self.self_attn.attend(x, self_kv, causal_mask))
+        x = self.ln2(x + self.cross(x, enc_kv, nbr_mask))
+        return self.ln3(x + self.ff(x))
+
+
+# ----------------------------------------------------------------------------- the model
+
+
+class MEATP(nn.Module):
+    def __init__(self, cfg: MEATPConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.target_encoder = Encoder(cfg)
+        n_nbr_encoders = 1 if cfg.share_nbr_encoders else cfg.n_nbr
+        self.nbr_encoders = nn.ModuleList(Encoder(cfg) for _ in range(n_nbr_encoders))
+        self.dec_embed = nn.Linear(2, cfg.d_model)
+        self.register_buffer("dec_pos_enc", sinusoidal_table(cfg.fut_len, cfg.d_model), persistent=False)
+        self.dec_layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.n_dec_layers))
+        self.head = nn.Linear(cfg.d_model, 5)
+
+    # -- encoders, once per forward
+    def encode(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor,
+               nbr_mask: torch.Tensor) -> list[tuple[torch.Tensor, ...]]:
+        """Run the N+1 encoders and return, per decoder layer, every encoder's (K, V)."""
+        nbr_hist = sanitize_neighbours(nbr_hist, nbr_mask)
+        target_mem = self.target_encoder(target_hist)                          # [B, L, D]
+        if self.cfg.share_nbr_encoders:
+            nbr_mem = self.nbr_encoders[0](nbr_hist)                           # [B, N, L, D]
+        else:
+            nbr_mem = torch.stack([enc(nbr_hist[:, i]) for i, enc in enumerate(self.nbr_encoders)], dim=1)
+        return [layer.cross.keys_values(target_mem, nbr_mem) for layer in self.dec_layers]
+
+    def _embed_dec(self, z_m: torch.Tensor, start: int) -> torch.Tensor:
+        t = int(z_m.shape[1])
+        return self.dec_embed(z_m / self.cfg.pos_scale_m) + self.dec_pos_enc[start:start + t]
+
+    def _head(self, x: torch.Tensor, z_prev_m: torch.Tensor) -> torch.Tensor:
+        c = self.cfg
+        return gaussian_head(self.head(x), z_prev_m, c.pos_scale_m, c.sigma_min_m, c.rho_max)
+
+    # -- training: teacher forcing over all T points at once
+    def forward(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor, nbr_mask: torch.Tensor,
+                fut: torch.Tensor) -> torch.Tensor:
+        """Teacher-forced pred [B, T, 5]: decoder input k is the true point k-1 (point 0 = (0, 0))."""
+        enc_kv = self.encode(target_hist, nbr_hist, nbr_mask)
+        t = int(fut.shape[1])
+        z_prev = torch.cat([torch.zeros_like(fut[:, :1]), fut[:, :-1]], dim=1)   # [B, T, 2]
+        x = self._embed_dec(z_prev, 0)
+        causal = torch.full((t, t), float("-inf"), device=fut.device).triu(1)
+        for layer, kv in zip(self.dec_layers, enc_kv, strict=True):
+            x = layer(x, layer.self_attn.keys_values(x), kv, nbr_mask, causal)
+        return self._head(x, z_prev)
+
+    # -- inference: autoregressive; the encoders and their K/V once, then one query per step
+    def decode(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor, nbr_mask: torch.Tensor,
+               horizon_points: int | None = None) -> torch.Tensor:
+        """pred [B, horizon_points, 5], each point's mean fed back as the next decoder input."""
+        horizon = self.cfg.fut_len if horizon_points is None else horizon_points
+        if not 1 <= horizon <= self.cfg.fut_len:
+            raise ValueError(f"horizon_points must be in 1..{self.cfg.fut_len}, got {horizon}")
+        enc_kv = self.encode(target_hist, nbr_hist, nbr_mask)
+        z_prev = torch.zeros_like(target_hist[:, :1])                           # start token: t0 = (0, 0)
+        # KV cache: per decoder layer, the self-attention keys/values of the tokens so far
+        cache: list[tuple[torch.Tensor, torch.Tensor] | None] = [None] * len(self.dec_layers)
+        outputs = []
+        for step in range(horizon):
+            x = self._embed_dec(z_prev, step)                                    # [B, 1, D]
+            for li, (layer, kv) in enumerate(zip(self.dec_layers, enc_kv, strict=True)):
+                k, v = layer.self_attn.keys_values(x)
+                if cache[li] is not None:
+                    k, v = torch.cat([cache[li][0], k], dim=-2), torch.cat([cache[li][1], v], dim=-2)
+                cache[li] = (k, v)
+                x = layer(x, (k, v), kv, nbr_mask, None)
+            pred_step = self._head(x, z_prev)                                    # [B, 1, 5]
+            outputs.append(pred_step)
+            z_prev = pred_step[..., 0:2]
+        return torch.cat(outputs, dim=1)
+
+
+class MEATPDecode(nn.Module):
+    """forward(target_hist, nbr_hist, nbr_mask) -> pred [B, horizon, 5]: the graph ONNX exports."""
+
+    def __init__(self, model: MEATP, horizon_points: int):
+        super().__init__()
+        self.model, self.horizon_points = model, horizon_points
+
+    def forward(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor,
+                nbr_mask: torch.Tensor) -> torch.Tensor:
+        return self.model.decode(target_hist, nbr_hist, nbr_mask, self.horizon_points)
