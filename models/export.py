@@ -1,0 +1,129 @@
+"""ONNX export of the learnt predictors, parity against torch, artifact names and hashes.
+
+Every graph has the contract of `services/windows.py` (ARCHITECTURE.md, Predictors):
+inputs `target_hist` [B, 16, 2], `nbr_hist` [B, 8, 16, 2], `nbr_mask` [B, 8] float32, output
+`pred` [B, T, 5], with a dynamic batch axis. Two graphs per model: T = 25 (`<scenario>-<name>.onnx`)
+and T = 1 (`<scenario>-<name>.h1.onnx`, all the detector needs). MEATP's autoregressive decoding is
+unrolled; its encoders and every encoder's K, V are computed once (`MEATP.decode`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+INPUT_NAMES = ("target_hist", "nbr_hist", "nbr_mask")
+OUTPUT_NAME = "pred"
+OPSET = 17
+PARITY_BATCHES = (1, 7, 64)
+PARITY_TOLERANCE = 1e-4
+FULL_HORIZON = 25
+
+
+class DecodeGraph(nn.Module):
+    """forward(target_hist, nbr_hist, nbr_mask) -> pred [B, horizon_points, 5] of any model with `decode`."""
+
+    def __init__(self, model: nn.Module, horizon_points: int):
+        super().__init__()
+        self.model, self.horizon_points = model, horizon_points
+
+    def forward(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor,
+                nbr_mask: torch.Tensor) -> torch.Tensor:
+        return self.model.decode(target_hist, nbr_hist, nbr_mask, self.horizon_points)
+
+
+def artifact_paths(out_dir: Path | str, scenario: str, name: str) -> dict[str, Path]:
+    out = Path(out_dir)
+    stem = f"{scenario}-{name}"
+    return {"onnx": out / f"{stem}.onnx", "h1": out / f"{stem}.h1.onnx", "card": out / f"{stem}.card.json"}
+
+
+def sha256_file(path: Path | str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def random_inputs(batch: int, seed: int = 0, hist_len: int = 16, n_nbr: int = 8) -> tuple[np.ndarray, ...]:
+    """Plausible random inputs in the target frame (metres), some neighbour slots empty."""
+    rng = np.random.default_rng(seed)
+    speed = rng.uniform(0.0, 30.0, size=(batch, 1, 1))
+    t_s = (np.arange(hist_len) - (hist_len - 1)) * 0.2
+    target = np.concatenate([rng.normal(0, 0.3, (batch, hist_len, 1)),
+                             speed * t_s[None, :, None]], axis=-1)
+    offset = np.stack([rng.uniform(-5, 5, (batch, n_nbr)), rng.uniform(-30, 30, (batch, n_nbr))], -1)
+    nbr = offset[:, :, None, :] + target[:, None, :, :] * rng.uniform(0.7, 1.3, (batch, n_nbr, 1, 1))
+    mask = (rng.random((batch, n_nbr)) < 0.6).astype(np.float32)
+    nbr = np.where(mask[..., None, None] > 0, nbr, 0.0)
+    return target.astype(np.float32), nbr.astype(np.float32), mask
+
+
+def export_onnx(model: nn.Module, horizon_points: int, path: Path | str) -> Path:
+    """Trace `model.decode` for `horizon_points` and write the ONNX graph (dynamic batch)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    graph = DecodeGraph(model, horizon_points).eval()
+    sample = tuple(torch.from_numpy(a) for a in random_inputs(7))
+    dynamic = {name: {0: "batch"} for name in (*INPUT_NAMES, OUTPUT_NAME)}
+    tmp = path.with_suffix(".tmp")
+    with warnings.catch_warnings(), torch.no_grad():
+        # the tracer warns when a size becomes a constant: that is the intent (only batch is dynamic)
+        warnings.simplefilter("ignore")
+        torch.onnx.export(graph, sample, str(tmp), dynamo=False, opset_version=OPSET,
+                          input_names=list(INPUT_NAMES), output_names=[OUTPUT_NAME], dynamic_axes=dynamic,
+                          do_constant_folding=True)
+    tmp.replace(path)
+    return path
+
+
+def onnx_session(path: Path | str, threads: int = 1):
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def parity(model: nn.Module, path: Path | str, inputs: tuple[np.ndarray, ...], horizon_points: int,
+           batches: tuple[int, ...] = PARITY_BATCHES) -> float:
+    """Max |onnxruntime - torch| over the first b inputs for every b in `batches`."""
+    session = onnx_session(path)
+    worst = 0.0
+    model.eval()
+    for b in batches:
+        feed = {name: np.ascontiguousarray(a[:b], dtype=np.float32) for name, a in zip(INPUT_NAMES, inputs,
+                                                                                        strict=True)}
+        (got,) = session.run([OUTPUT_NAME], feed)
+        with torch.no_grad():
+            want = model.decode(*(torch.from_numpy(feed[n]) for n in INPUT_NAMES), horizon_points).numpy()
+        worst = max(worst, float(np.abs(got - want).max()))
+    return worst
+
+
+def export_predictor(model: nn.Module, out_dir: Path | str, scenario: str, name: str,
+                     real_inputs: tuple[np.ndarray, ...] | None = None) -> dict:
+    """Both graphs of one model, checked for parity; returns paths, sha256 and parity figures."""
+    paths = artifact_paths(out_dir, scenario, name)
+    model = model.eval()
+    report: dict = {"files": {}, "parity_max_abs": {}}
+    for key, horizon in (("onnx", FULL_HORIZON), ("h1", 1)):
+        export_onnx(model, horizon, paths[key])
+        checks = {"random": parity(model, paths[key], random_inputs(max(PARITY_BATCHES), seed=1), horizon)}
+        if real_inputs is not None and len(real_inputs[0]) >= max(PARITY_BATCHES):
+            checks["real"] = parity(model, paths[key], real_inputs, horizon)
+        worst = max(checks.values())
+        if worst >= PARITY_TOLERANCE:
+            raise RuntimeError(f"ONNX parity of {paths[key].name}: max abs diff {worst:.2e} "
+                               f">= {PARITY_TOLERANCE}")
+        report["files"][paths[key].name] = {"sha256": sha256_file(paths[key]), "horizon_points": horizon,
+                                            "bytes": paths[key].stat().st_size}
+        report["parity_max_abs"][paths[key].name] = checks
+    return report

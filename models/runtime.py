@@ -1,0 +1,132 @@
+"""Predictors at run time: constant velocity (numpy) or the shipped ONNX graphs through onnxruntime.
+
+No torch here: the service runs without it (tested).
+
+`load_predictor(scenario, name, horizon_points)` -> an object with
+`predict(target_hist, nbr_hist, nbr_mask) -> pred float32 [B, horizon_points, 5]`.
+For a learnt predictor the graph is `<scenario>-<name>.h1.onnx` when horizon_points == 1 (the
+detector's decode length), else `<scenario>-<name>.onnx` (25 points; fewer are its first points,
+the decoding being autoregressive). Artifacts are read from `models/artifacts/`, or from the
+`models_dir` argument, or from `$HVWATCH_MODELS_DIR`.
+
+Large batches are run in chunks of `chunk_targets`: the intermediate tensors of a chunk stay in
+the CPU caches, which is several times faster than one pass over a huge batch (bench-infer).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+ARTIFACTS_DIR = Path(__file__).resolve().parent / "artifacts"
+LEARNT = ("meatp", "meatp-noshare", "cslstm")
+FULL_HORIZON = 25
+DEFAULT_CHUNK_TARGETS = 256
+HIST_LEN, N_NBR = 16, 8
+
+
+def models_dir(override: Path | str | None = None) -> Path:
+    if override is not None:
+        return Path(override)
+    env = os.environ.get("HVWATCH_MODELS_DIR")
+    return Path(env) if env else ARTIFACTS_DIR
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def check_inputs(target_hist: np.ndarray, nbr_hist: np.ndarray, nbr_mask: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """float32 C-contiguous arrays of the contract shapes, or ValueError naming the bad field."""
+    t = np.ascontiguousarray(target_hist, dtype=np.float32)
+    n = np.ascontiguousarray(nbr_hist, dtype=np.float32)
+    m = np.ascontiguousarray(nbr_mask, dtype=np.float32)
+    if t.ndim != 3 or t.shape[1:] != (HIST_LEN, 2):
+        raise ValueError(f"target_hist must have shape [B, {HIST_LEN}, 2], got {t.shape}")
+    b = t.shape[0]
+    if n.shape != (b, N_NBR, HIST_LEN, 2):
+        raise ValueError(f"nbr_hist must have shape [{b}, {N_NBR}, {HIST_LEN}, 2], got {n.shape}")
+    if m.shape != (b, N_NBR):
+        raise ValueError(f"nbr_mask must have shape [{b}, {N_NBR}], got {m.shape}")
+    return t, n, m
+
+
+class OnnxPredictor:
+    """One shipped graph in an onnxruntime session (CPU)."""
+
+    def __init__(self, path: Path, horizon_points: int, threads: int | None = None,
+                 chunk_targets: int = DEFAULT_CHUNK_TARGETS, expected_sha256: str | None = None):
+        import onnxruntime as ort
+
+        if not path.is_file():
+            raise FileNotFoundError(f"no predictor graph {path}")
+        if expected_sha256 is not None and _sha256(path) != expected_sha256:
+            raise ValueError(f"{path.name}: sha256 differs from its model card")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads or os.cpu_count() or 1
+        options.inter_op_num_threads = 1
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        self.path, self.horizon_points, self.chunk_targets = path, horizon_points, max(1, chunk_targets)
+        self.graph_points = int(self.session.get_outputs()[0].shape[1])
+
+    def predict(self, target_hist: np.ndarray, nbr_hist: np.ndarray, nbr_mask: np.ndarray) -> np.ndarray:
+        t, n, m = check_inputs(target_hist, nbr_hist, nbr_mask)
+        out = np.empty((t.shape[0], self.horizon_points, 5), dtype=np.float32)
+        for lo in range(0, t.shape[0], self.chunk_targets):
+            hi = lo + self.chunk_targets
+            (pred,) = self.session.run(["pred"], {"target_hist": t[lo:hi], "nbr_hist": n[lo:hi],
+                                                  "nbr_mask": m[lo:hi]})
+            out[lo:hi] = pred[:, : self.horizon_points]
+        return out
+
+
+class CvPredictor:
+    """`models.cv.ConstantVelocity` behind the same interface (input checks included)."""
+
+    def __init__(self, horizon_points: int):
+        from models.cv import ConstantVelocity
+
+        self.model = ConstantVelocity(horizon_points=horizon_points)
+        self.horizon_points = horizon_points
+
+    def predict(self, target_hist: np.ndarray, nbr_hist: np.ndarray, nbr_mask: np.ndarray) -> np.ndarray:
+        t, n, m = check_inputs(target_hist, nbr_hist, nbr_mask)
+        return self.model.predict(t, n, m)
+
+
+def load_card(scenario: str, name: str, directory: Path | str | None = None) -> dict:
+    path = models_dir(directory) / f"{scenario}-{name}.card.json"
+    return json.loads(path.read_text())
+
+
+def load_predictor(scenario: str, name: str, horizon_points: int = FULL_HORIZON, *,
+                   directory: Path | str | None = None, threads: int | None = None,
+                   chunk_targets: int = DEFAULT_CHUNK_TARGETS, verify_sha256: bool = False):
+    """The predictor `name` ('cv' or a learnt one) of `scenario`, decoding `horizon_points` points."""
+    if not 1 <= horizon_points <= FULL_HORIZON:
+        raise ValueError(f"horizon_points must be in 1..{FULL_HORIZON}, got {horizon_points}")
+    if name == "cv":
+        return CvPredictor(horizon_points)
+    if name not in LEARNT:
+        raise ValueError(f"predictor must be one of cv, {', '.join(LEARNT)}; got {name!r}")
+    base = models_dir(directory)
+    path = base / (f"{scenario}-{name}.h1.onnx" if horizon_points == 1 else f"{scenario}-{name}.onnx")
+    expected = None
+    if verify_sha256:
+        files = load_card(scenario, name, base).get("onnx", {})
+        expected = files.get(path.name, {}).get("sha256")
+        if expected is None:
+            raise ValueError(f"{scenario}-{name}.card.json has no sha256 for {path.name}")
+    return OnnxPredictor(path, horizon_points, threads=threads, chunk_targets=chunk_targets,
+                         expected_sha256=expected)
