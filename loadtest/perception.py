@@ -198,6 +198,9 @@ def fuse(observations: Observations, share: bool = True, comm_range_m: float = 3
     with np.errstate(invalid="ignore", divide="ignore"):
         fx = np.where(seen, sx / np.maximum(count, 1), np.nan)
         fy = np.where(seen, sy / np.maximum(count, 1), np.nan)
+    # a CAV's own shared GPS position, bit for bit (a mean of equal reports may round)
+    cav = ~np.isnan(o.cav_x_m)
+    fx[cav], fy[cav], seen[cav] = o.cav_x_m[cav], o.cav_y_m[cav], True
     return Fused(x_m=fx, y_m=fy, seen=seen)
 
 

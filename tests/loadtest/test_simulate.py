@@ -221,3 +221,24 @@ def test_bench_prints_and_writes_figures(tmp_path: Path, capsys: pytest.CaptureF
     figures = json.loads(out.read_text())
     assert figures["steps"] == 180 and figures["vehicle_steps"] > 0 and figures["steps_per_s"] > 0
     assert "vehicle_steps_per_s" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_live_snapshots_feed_perception() -> None:
+    from loadtest.perception import PerceptionParams, fuse, perceive
+
+    sim = Simulation(builtin_world("highway"), 0.5, seed=0)
+    rng = np.random.default_rng(0)
+    n_seen = 0
+    for snap in sim.steps():
+        if snap.step % 50 or not len(snap):
+            continue
+        assert snap.vid.tolist() == [sim.vehicle_ids[c] for c in snap.vcode]
+        assert set(snap.edge.tolist()) == {"hw"}
+        obs = perceive(snap, PerceptionParams(noise_level=1), rng)
+        fused = fuse(obs, share=True)
+        cav = snap.is_cav
+        assert fused.seen[cav].all() and np.array_equal(fused.x_m[cav], snap.x_m[cav])
+        assert np.all(snap.kind[obs.observer] == 2)
+        n_seen += int(fused.seen[~cav].sum())
+    assert n_seen > 0
