@@ -24,8 +24,8 @@ the target at n (noisy at noise levels 1-4; never ground truth), both in the tar
   of the training split (g, post-switch errors).
 
 Cache: `.cache/errors/<key>.npz`, the key over the run's stamp, the predictor's artifact (sha256
-of the ONNX, or of `models/cv.py`), the noise level, the sharing, the vehicle ids and
-`ERRORS_VERSION`.
+of the ONNX, or of `models/cv.py`), the noise level, the sharing, the vehicle ids,
+`models.dataset.DATASET_VERSION` and `ERRORS_VERSION`.
 """
 
 from __future__ import annotations
@@ -279,8 +279,11 @@ def _run_stamp(run) -> dict:
 
 
 def cache_key(run, scenario: str, predictor: str, noise_level: int, vehicles: list[str]) -> str:
+    from models.dataset import DATASET_VERSION
+
     blob = json.dumps({
-        "version": ERRORS_VERSION, "run": _run_stamp(run), "scenario": scenario, "predictor": predictor,
+        "version": ERRORS_VERSION, "dataset_version": DATASET_VERSION, "run": _run_stamp(run),
+        "scenario": scenario, "predictor": predictor,
         "model": predictor_fingerprint(scenario, predictor), "noise_level": int(noise_level),
         "share": SHARING[predictor], "perception_seed": PERCEPTION_SEED,
         "vehicles": hashlib.sha256("\n".join(sorted(vehicles)).encode()).hexdigest(),
@@ -306,7 +309,7 @@ def error_series(
 
     Windows of one sharing setting are built once per chunk and fed to every predictor that uses it.
     """
-    from models.dataset import CHUNK_WINDOWS, iter_windows, switch_steps, tracks_of_run, window_starts
+    from models.dataset import CHUNK_WINDOWS, iter_run_windows, switch_steps, tracks_of_run, window_starts
 
     unknown = [p for p in predictors if p not in SHARING]
     if unknown:
@@ -330,16 +333,20 @@ def error_series(
     sw = switch_steps(run)
     targets = np.flatnonzero(np.isin(ids, np.asarray(vehicles, dtype=str)))
     lane_width_m = float(run.meta.get("lane_width_m", 3.2))
+    # The fleet's fused view (with sharing) gives Z for every predictor, and the inputs of the
+    # sharing ones; the no-sharing inputs come from each target's ego CAV (models.dataset).
+    tracks = tracks_of_run(run, noise_level, True, PERCEPTION_SEED)
+    vehicle, t0 = window_starts(tracks, targets, stride=1, need_future=False)
     for share in (True, False):
         group = [p for p in todo if SHARING[p] == share]
         if not group:
             continue
         models = {p: load_h1_predictor(scenario, p) for p in group}
-        tracks = tracks_of_run(run, noise_level, share, PERCEPTION_SEED)
-        vehicle, t0 = window_starts(tracks, targets, stride=1, need_future=False)
         errs = {p: np.full(len(t0), np.nan) for p in group}
         valid = np.zeros(len(t0), dtype=bool)
-        chunks = iter_windows(tracks, vehicle, t0, lane_width_m=lane_width_m, chunk=CHUNK_WINDOWS)
+        chunks = iter_run_windows(run, tracks, vehicle, t0, share=share, noise_level=noise_level,
+                                  perception_seed=PERCEPTION_SEED, lane_width_m=lane_width_m,
+                                  chunk=CHUNK_WINDOWS)
         bar = None
         if progress:
             from tqdm import tqdm
@@ -347,13 +354,14 @@ def error_series(
             bar = tqdm(total=len(t0), unit="win", mininterval=1.0,
                        desc=f"errors {scenario} noise {noise_level} {'+'.join(group)}")
         for rows, arrays in chunks:
+            rows = np.asarray(rows)
             for p, model in models.items():
                 pred = model.predict(arrays["target_hist"], arrays["nbr_hist"], arrays["nbr_mask"])
                 e, ok = first_point_errors_m(pred, arrays["future"], arrays["future_valid"])
                 errs[p][rows] = e
                 valid[rows] = ok
             if bar is not None:
-                bar.update(len(rows))
+                bar.update(int(rows.max(initial=-1)) + 1 - bar.n if len(rows) else 0)
         if bar is not None:
             bar.close()
         for p in group:
