@@ -1,0 +1,175 @@
+"""The FastAPI application: one router per resource, state on `app.state`, built by `create_app`.
+
+- `routers/shares.py`: POST /v1/shares, /v1/shares:batch (ingestion).
+- `routers/alarms.py`: WS /v1/alarms (the alarm fan-out hub lives there).
+- `routers/targets.py`: GET /v1/targets/{id}.
+- `routers/ops.py`: /healthz, /readyz, /metrics.
+
+`BodyLimit` is a pure ASGI middleware: it answers 413 from the Content-Length header before the
+body is read, and counts streamed (chunked) bodies as they arrive, so no oversized body is ever
+parsed or buffered whole.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+import orjson
+import redis.asyncio as aioredis
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from api.metrics import ApiMetrics
+from api.routers import alarms, ops, shares, targets
+from services.ingest import ShareStore
+from services.settings import Settings, get_settings
+
+API_VERSION = "1.0.0"
+
+
+class _TooLarge(Exception):
+    pass
+
+
+class BodyLimit:
+    """413 for any request body over `limit` bytes, decided before the application reads it."""
+
+    def __init__(self, app: ASGIApp, limit: int) -> None:
+        self.app = app
+        self.limit = limit
+
+    async def _reply_413(self, send: Send, size: str) -> None:
+        body = orjson.dumps({"detail": f"request body {size} is over the {self.limit}-byte limit"})
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                ],
+            }
+        )
+        await send({"type": "http.response.body", "body": body})
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        for name, value in scope.get("headers", []):
+            if name == b"content-length":
+                try:
+                    declared = int(value)
+                except ValueError:
+                    declared = -1
+                if declared > self.limit:
+                    await self._reply_413(send, f"of {declared} bytes")
+                    return
+        seen = 0
+        started = False
+
+        async def limited_receive() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.limit:
+                    raise _TooLarge
+            return message
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, limited_receive, tracking_send)
+        except _TooLarge:
+            if not started:
+                await self._reply_413(send, "streamed")
+
+
+def _clean_input(value: Any) -> Any:
+    """A JSON-safe, short echo of the offending value (whole messages are not echoed back)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if value is None or isinstance(value, bool | int | float):
+        return value
+    if isinstance(value, str):
+        return value[:100]
+    return None
+
+
+async def validation_error(_request: Request, exc: Exception) -> JSONResponse:
+    """422 with one reason per problem: where (`loc`), what (`msg`), and the bad scalar if short."""
+    errors = exc.errors() if isinstance(exc, RequestValidationError) else []
+    detail = []
+    for err in errors:
+        item: dict[str, Any] = {
+            "type": err.get("type", "value_error"),
+            "loc": list(err.get("loc", ())),
+            "msg": str(err.get("msg", "")),
+        }
+        echo = _clean_input(err.get("input"))
+        if echo is not None:
+            item["input"] = echo
+        detail.append(item)
+    return JSONResponse({"detail": detail}, status_code=422)
+
+
+def _models_check(settings: Settings) -> tuple[bool, str]:
+    """Load the configured predictor and detector once, as a worker would (readiness)."""
+    try:
+        from services.worker import load_models
+
+        predictor, detector = load_models(settings)
+    except Exception as exc:  # any failure means "not ready", with the reason
+        return False, f"models not loadable: {type(exc).__name__}: {exc}"
+    return (
+        True,
+        f"{settings.scenario}-{settings.predictor} with {detector.kind} (b = {detector.threshold:.3f})",
+    )
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        client = aioredis.Redis.from_url(settings.redis_url, health_check_interval=10)
+        app.state.redis = client
+        app.state.store = ShareStore(client, settings)
+        app.state.hub = alarms.AlarmHub(client, settings, app.state.metrics)
+        app.state.models = await asyncio.to_thread(_models_check, settings)
+        try:
+            yield
+        finally:
+            await app.state.hub.stop()
+            await client.aclose()
+
+    app = FastAPI(
+        title="hvwatch",
+        version=API_VERSION,
+        description="CAVs share GPS tracks of the vehicles around them; the service predicts every "
+        "human-driven vehicle's next position and raises an alarm when one turns dangerous.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.metrics = ApiMetrics()
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    app.add_exception_handler(RequestValidationError, validation_error)
+    for module in (shares, alarms, targets, ops):
+        app.include_router(module.router)
+    return app
+
+
+def app_factory() -> Any:
+    """uvicorn --factory entry point (settings from the environment)."""
+    return create_app()

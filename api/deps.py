@@ -1,0 +1,71 @@
+"""Typed dependencies of the routers: settings, Redis, the share store, and bearer-token checks.
+
+Everything lives on `app.state` (set up once in `api.app.lifespan`); the routers only ask for what
+they need through these functions, so a test can build an app with its own `Settings`.
+"""
+
+from __future__ import annotations
+
+import hmac
+from typing import Annotated
+
+import redis.asyncio as aioredis
+from fastapi import Depends, HTTPException, Request, status
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from services.ingest import ShareStore
+from services.settings import Settings
+
+_bearer = HTTPBearer(auto_error=False, description="CAV or subscriber bearer token")
+
+
+def get_app_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_redis(request: Request) -> aioredis.Redis:
+    return request.app.state.redis
+
+
+def get_store(request: Request) -> ShareStore:
+    return request.app.state.store
+
+
+def token_allowed(token: str | None, allowed: frozenset[str]) -> bool:
+    """Constant-time membership so a token cannot be guessed from response times."""
+    if not token:
+        return False
+    return any(hmac.compare_digest(token.encode(), candidate.encode()) for candidate in allowed)
+
+
+def _check(credentials: HTTPAuthorizationCredentials | None, allowed: frozenset[str], role: str) -> str:
+    if credentials is None or not credentials.credentials:
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            detail=f"a {role} bearer token is required",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    if not token_allowed(credentials.credentials, allowed):
+        raise HTTPException(status.HTTP_403_FORBIDDEN, detail=f"this token is not a {role} token")
+    return credentials.credentials
+
+
+def require_cav(
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    settings: Annotated[Settings, Depends(get_app_settings)],
+) -> str:
+    return _check(credentials, settings.cav_token_set, "CAV")
+
+
+def require_subscriber(
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    settings: Annotated[Settings, Depends(get_app_settings)],
+) -> str:
+    return _check(credentials, settings.subscriber_token_set, "subscriber")
+
+
+SettingsDep = Annotated[Settings, Depends(get_app_settings)]
+RedisDep = Annotated[aioredis.Redis, Depends(get_redis)]
+StoreDep = Annotated[ShareStore, Depends(get_store)]
+CavToken = Annotated[str, Depends(require_cav)]
+SubscriberToken = Annotated[str, Depends(require_subscriber)]

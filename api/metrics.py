@@ -1,0 +1,111 @@
+"""Prometheus metrics of the API process, plus the workers' figures read from Redis at scrape time.
+
+The API counts what it sees itself (ingest requests, messages, observations, subscribers, alarms
+sent). Workers are separate processes: they add their counters and histogram buckets to the
+`hv:stats` hash (`services.worker.Stats`), and `/metrics` re-exports them together with the due
+streams' lag and pending counts, so one scrape of the API shows the whole service.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
+
+from services.worker_stats import BATCH_BUCKETS, LATENCY_BUCKETS_S
+
+
+class ApiMetrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry(auto_describe=True)
+        r = self.registry
+        self.requests = Counter(
+            "hvwatch_ingest_requests",
+            "share requests by endpoint and status code",
+            ["endpoint", "code"],
+            registry=r,
+        )
+        self.messages = Counter(
+            "hvwatch_ingest_messages", "share messages by outcome", ["status"], registry=r
+        )
+        self.observations = Counter("hvwatch_ingest_observations", "positions stored", registry=r)
+        self.ingest_seconds = Histogram(
+            "hvwatch_ingest_seconds",
+            "time to validate and store a request",
+            buckets=LATENCY_BUCKETS_S,
+            registry=r,
+        )
+        self.subscribers = Gauge("hvwatch_ws_subscribers", "open alarm subscriptions", registry=r)
+        self.alarms_sent = Counter("hvwatch_ws_alarms_sent", "alarm frames sent to subscribers", registry=r)
+        self.slow_closed = Counter(
+            "hvwatch_ws_slow_closed", "subscribers closed for falling behind", registry=r
+        )
+        self.redis_view = RedisView()
+        r.register(self.redis_view)
+
+
+class RedisView:
+    """A collector over the latest snapshot of Redis-held figures (filled in by the /metrics handler)."""
+
+    def __init__(self) -> None:
+        self.snapshot: dict[str, Any] = {}
+
+    def collect(self) -> Iterator[Any]:
+        snap = self.snapshot
+        if not snap:
+            return
+        lag = GaugeMetricFamily(
+            "hvwatch_stream_lag", "due entries not yet delivered to a worker", labels=["partition"]
+        )
+        pending = GaugeMetricFamily(
+            "hvwatch_stream_pending", "due entries delivered, not yet acknowledged", labels=["partition"]
+        )
+        for partition, (lag_n, pending_n) in sorted(snap.get("streams", {}).items()):
+            lag.add_metric([str(partition)], lag_n)
+            pending.add_metric([str(partition)], pending_n)
+        yield lag
+        yield pending
+        yield GaugeMetricFamily(
+            "hvwatch_alarm_stream_length",
+            "alarms retained in the capped stream",
+            value=snap.get("alarm_stream_length", 0),
+        )
+        yield GaugeMetricFamily(
+            "hvwatch_workers_alive", "workers with a fresh heartbeat", value=snap.get("workers_alive", 0)
+        )
+        stats: dict[str, float] = snap.get("stats", {})
+        for name, help_text in (
+            ("batches", "micro-batches processed"),
+            ("region_steps", "region steps processed"),
+            ("targets_predicted", "target predictions made"),
+            ("errors_counted", "prediction errors fed to the detector"),
+            ("alarms", "alarms published"),
+            ("reclaimed", "pending entries taken over with XAUTOCLAIM"),
+            ("late_steps", "due steps skipped because already committed"),
+        ):
+            yield CounterMetricFamily(f"hvwatch_worker_{name}", help_text, value=stats.get(name, 0.0))
+        for name, help_text, buckets in (
+            ("batch_targets", "targets per inference batch", BATCH_BUCKETS),
+            ("inference_seconds", "ONNX inference time per batch", LATENCY_BUCKETS_S),
+            ("obs_to_alarm_seconds", "first observation of a step to its alarm", LATENCY_BUCKETS_S),
+            (
+                "obs_to_commit_seconds",
+                "first observation of a step to its detector commit",
+                LATENCY_BUCKETS_S,
+            ),
+        ):
+            cumulative = []
+            running = 0.0
+            for le in buckets:
+                running += stats.get(f"{name}_le_{le:g}", 0.0)
+                cumulative.append((f"{le:g}", running))
+            running += stats.get(f"{name}_le_inf", 0.0)
+            cumulative.append(("+Inf", running))
+            yield HistogramMetricFamily(
+                f"hvwatch_worker_{name}",
+                help_text,
+                buckets=cumulative,
+                sum_value=stats.get(f"{name}_sum", 0.0),
+            )

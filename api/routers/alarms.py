@@ -1,0 +1,282 @@
+"""WS /v1/alarms: alarms as they are published, filtered, resumable, and bounded per subscriber.
+
+Query parameters: `token` (or header `Authorization: Bearer ...`): a subscriber token;
+`targets=id1,id2` (only these targets); `bbox=min_lon,min_lat,max_lon,max_lat` (only alarms inside);
+`since=<alarm id>`: first every retained alarm after that id, then live, with no gap and no
+duplicate (the alarms live in the capped stream `hv:alarms`).
+
+Frames (JSON text): first `{"type": "hello", "since": ..., "oldest_id": ..., "gap": bool}` (`gap`:
+alarms after `since` were already trimmed from the capped stream), then one
+`{"type": "alarm", ...api.schemas.Alarm}` per alarm.
+
+Close codes: 4401 no token, 4403 not a subscriber token, 1008 a malformed filter, 1013 the
+subscriber fell `ws_queue_max` alarms behind (reconnect with `since` = the last id received).
+
+Fan-out: one `AlarmHub` task per API process XREADs the stream and puts each alarm on the bounded
+queue of every matching subscriber without ever waiting (put_nowait): a full queue marks that
+subscriber for closing, so a slow reader costs neither the hub, the other subscribers, nor the
+ingestion requests anything.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import re
+from typing import Any
+
+import orjson
+import redis.asyncio as aioredis
+from fastapi import APIRouter, WebSocket
+
+from api.deps import token_allowed
+from services import keys
+from services.settings import Settings
+
+router = APIRouter(tags=["alarms"])
+
+CLOSE_NO_TOKEN = 4401
+CLOSE_BAD_TOKEN = 4403
+CLOSE_BAD_FILTER = 1008
+CLOSE_TOO_SLOW = 1013
+MAX_FILTER_TARGETS = 10_000
+_ID = re.compile(r"^\d{1,20}(-\d{1,20})?$")
+_INT_FIELDS = ("step", "obs_ms", "emitted_ms")
+_FLOAT_FIELDS = ("t", "lat", "lon", "statistic", "threshold")
+
+
+def id_tuple(entry_id: str) -> tuple[int, int]:
+    ms, _, seq = entry_id.partition("-")
+    return int(ms), int(seq or 0)
+
+
+def decode_alarm(entry_id: bytes | str, fields: dict[bytes, bytes]) -> dict[str, Any]:
+    alarm: dict[str, Any] = {
+        "type": "alarm",
+        "id": entry_id.decode() if isinstance(entry_id, bytes) else entry_id,
+    }
+    for k, v in fields.items():
+        name = k.decode()
+        text = v.decode()
+        if name in _INT_FIELDS:
+            alarm[name] = int(float(text))
+        elif name in _FLOAT_FIELDS:
+            alarm[name] = float(text)
+        else:
+            alarm[name] = text
+    return alarm
+
+
+class Subscriber:
+    def __init__(
+        self, targets: frozenset[str] | None, bbox: tuple[float, float, float, float] | None, maxsize: int
+    ) -> None:
+        self.targets = targets
+        self.bbox = bbox
+        self.queue: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=maxsize)
+        self.overflow = asyncio.Event()
+
+    def matches(self, alarm: dict[str, Any]) -> bool:
+        if self.targets is not None and alarm.get("target_id") not in self.targets:
+            return False
+        if self.bbox is not None:
+            lon, lat = alarm.get("lon"), alarm.get("lat")
+            min_lon, min_lat, max_lon, max_lat = self.bbox
+            if lon is None or lat is None or not (min_lon <= lon <= max_lon and min_lat <= lat <= max_lat):
+                return False
+        return True
+
+
+class AlarmHub:
+    """One XREAD loop per process, fanning out to bounded subscriber queues."""
+
+    def __init__(self, client: aioredis.Redis, settings: Settings, metrics: Any) -> None:
+        self.client = client
+        self.settings = settings
+        self.metrics = metrics
+        self.subscribers: set[Subscriber] = set()
+        self._task: asyncio.Task[None] | None = None
+        self._ready = asyncio.Event()
+        self.last_id = "0-0"
+
+    async def subscribe(self, sub: Subscriber) -> None:
+        if self._task is None or self._task.done():
+            self._ready.clear()
+            self._task = asyncio.create_task(self._run())
+        await self._ready.wait()
+        self.subscribers.add(sub)
+        self.metrics.subscribers.set(len(self.subscribers))
+
+    def unsubscribe(self, sub: Subscriber) -> None:
+        self.subscribers.discard(sub)
+        self.metrics.subscribers.set(len(self.subscribers))
+
+    async def _run(self) -> None:
+        latest = await self.client.xrevrange(keys.ALARMS, count=1)
+        self.last_id = latest[0][0].decode() if latest else "0-0"
+        self._ready.set()
+        while True:
+            try:
+                reply = await self.client.xread({keys.ALARMS: self.last_id}, count=1000, block=1000)
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # Redis hiccup: retry shortly, subscribers keep their queues
+                await asyncio.sleep(0.5)
+                continue
+            for _stream, entries in reply or []:
+                for entry_id, fields in entries:
+                    alarm = decode_alarm(entry_id, fields)
+                    self.last_id = alarm["id"]
+                    for sub in list(self.subscribers):
+                        if not sub.matches(alarm):
+                            continue
+                        try:
+                            sub.queue.put_nowait(alarm)
+                        except asyncio.QueueFull:
+                            sub.overflow.set()
+                            self.subscribers.discard(sub)
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self._task
+
+
+def _token_of(websocket: WebSocket) -> str | None:
+    token = websocket.query_params.get("token")
+    if token:
+        return token
+    auth = websocket.headers.get("authorization", "")
+    scheme, _, value = auth.partition(" ")
+    return value.strip() if scheme.lower() == "bearer" and value.strip() else None
+
+
+def parse_filters(
+    params: Any,
+) -> tuple[frozenset[str] | None, tuple[float, float, float, float] | None, str | None]:
+    """(targets, bbox, since) from the query, ValueError naming the bad parameter."""
+    targets = None
+    if params.get("targets"):
+        names = [t for t in params["targets"].split(",") if t]
+        if len(names) > MAX_FILTER_TARGETS:
+            raise ValueError(f"targets: at most {MAX_FILTER_TARGETS} ids")
+        targets = frozenset(names)
+    bbox = None
+    if params.get("bbox"):
+        try:
+            parts = [float(x) for x in params["bbox"].split(",")]
+        except ValueError:
+            raise ValueError("bbox must be min_lon,min_lat,max_lon,max_lat numbers") from None
+        if len(parts) != 4 or not all(map(lambda x: x == x and abs(x) != float("inf"), parts)):
+            raise ValueError("bbox must be four finite numbers min_lon,min_lat,max_lon,max_lat")
+        min_lon, min_lat, max_lon, max_lat = parts
+        if not (-180 <= min_lon <= max_lon <= 180 and -90 <= min_lat <= max_lat <= 90):
+            raise ValueError(
+                "bbox must satisfy -180 <= min_lon <= max_lon <= 180 and -90 <= min_lat <= max_lat <= 90"
+            )
+        bbox = (min_lon, min_lat, max_lon, max_lat)
+    since = params.get("since")
+    if since is not None:
+        if not _ID.match(since):
+            raise ValueError("since must be an alarm id like 1765600000412-0")
+        since = since if "-" in since else f"{since}-0"
+    return targets, bbox, since
+
+
+async def _send(websocket: WebSocket, frame: dict[str, Any]) -> None:
+    await websocket.send_text(orjson.dumps(frame).decode())
+
+
+@router.websocket("/v1/alarms")
+async def alarms_ws(websocket: WebSocket) -> None:
+    app = websocket.app
+    settings: Settings = app.state.settings
+    metrics = app.state.metrics
+    await websocket.accept()
+    token = _token_of(websocket)
+    if not token:
+        await websocket.close(CLOSE_NO_TOKEN, "a subscriber token is required (token=... or Authorization)")
+        return
+    if not token_allowed(token, settings.subscriber_token_set):
+        await websocket.close(CLOSE_BAD_TOKEN, "this token is not a subscriber token")
+        return
+    try:
+        targets, bbox, since = parse_filters(websocket.query_params)
+    except ValueError as exc:
+        await websocket.close(CLOSE_BAD_FILTER, str(exc)[:120])
+        return
+    client: aioredis.Redis = app.state.redis
+    hub: AlarmHub = app.state.hub
+    sub = Subscriber(targets, bbox, settings.ws_queue_max)
+    await hub.subscribe(sub)
+    closed = asyncio.Event()
+
+    async def watch_client() -> None:
+        try:
+            while True:
+                message = await websocket.receive()
+                if message["type"] == "websocket.disconnect":
+                    break
+        except Exception:
+            pass
+        closed.set()
+
+    async def pump() -> None:
+        oldest = await client.xrange(keys.ALARMS, count=1)
+        oldest_id = oldest[0][0].decode() if oldest else None
+        gap = False
+        if since is not None and oldest_id is not None:
+            info = await client.xinfo_stream(keys.ALARMS)
+            deleted = info.get("max-deleted-entry-id")
+            deleted = deleted.decode() if isinstance(deleted, bytes) else deleted
+            gap = bool(deleted) and id_tuple(deleted) > id_tuple(since)
+        await _send(websocket, {"type": "hello", "since": since, "oldest_id": oldest_id, "gap": gap})
+        last_sent = (0, 0)
+        if since is not None:
+            cursor = since
+            while True:
+                page = await client.xrange(keys.ALARMS, min=f"({cursor}", max="+", count=500)
+                if not page:
+                    break
+                for entry_id, fields in page:
+                    alarm = decode_alarm(entry_id, fields)
+                    cursor = alarm["id"]
+                    last_sent = id_tuple(cursor)
+                    if sub.matches(alarm):
+                        await _send(websocket, alarm)
+                        metrics.alarms_sent.inc()
+        while True:
+            alarm = await sub.queue.get()
+            if id_tuple(alarm["id"]) > last_sent:  # already sent from the backlog otherwise
+                last_sent = id_tuple(alarm["id"])
+                await _send(websocket, alarm)
+                metrics.alarms_sent.inc()
+
+    tasks = [
+        asyncio.create_task(watch_client()),
+        asyncio.create_task(pump()),
+        asyncio.create_task(sub.overflow.wait()),
+    ]
+    watcher, pumper, overflow = tasks
+    try:
+        done, _pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        if overflow in done and not closed.is_set():
+            pumper.cancel()
+            metrics.slow_closed.inc()
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(
+                    websocket.close(
+                        CLOSE_TOO_SLOW,
+                        f"subscriber fell {settings.ws_queue_max} alarms behind; resume with since",
+                    ),
+                    5.0,
+                )
+        elif pumper in done and pumper.exception() is not None and not closed.is_set():
+            with contextlib.suppress(Exception):
+                await websocket.close(1011, "alarm stream unavailable")
+    finally:
+        hub.unsubscribe(sub)
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)

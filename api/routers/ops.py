@@ -1,0 +1,80 @@
+"""Operations: GET /healthz (the process is up), /readyz (Redis reachable, models loaded), /metrics."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from fastapi import APIRouter, Request, Response
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from api.deps import RedisDep, SettingsDep
+from api.schemas import Health, Readiness
+from services import keys
+
+router = APIRouter(tags=["ops"])
+
+
+@router.get("/healthz", response_model=Health, summary="the API process is up")
+async def healthz() -> Health:
+    return Health(status="ok")
+
+
+@router.get(
+    "/readyz",
+    response_model=Readiness,
+    responses={503: {"model": Readiness}},
+    summary="ready to serve: Redis reachable and the configured models load",
+)
+async def readyz(request: Request, client: RedisDep) -> JSONResponse:
+    try:
+        redis_ok = bool(await client.ping())
+        redis_detail = "redis ok"
+    except Exception as exc:  # unreachable, auth, timeout: all mean "not ready"
+        redis_ok, redis_detail = False, f"redis unreachable: {type(exc).__name__}"
+    models_ok, models_detail = request.app.state.models
+    ready = redis_ok and models_ok
+    body = Readiness(ready=ready, redis=redis_ok, models=models_ok, detail=f"{redis_detail}; {models_detail}")
+    return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
+
+
+async def redis_snapshot(client: Any, partitions: int, lease_ttl_ms: int) -> dict[str, Any]:
+    pipe = client.pipeline(transaction=False)
+    for p in range(partitions):
+        pipe.xinfo_groups(keys.due_stream(p))
+    pipe.xlen(keys.ALARMS)
+    now_ms = int(time.time() * 1000)
+    pipe.zcount(keys.WORKERS, now_ms - lease_ttl_ms, "+inf")
+    pipe.hgetall(keys.STATS)
+    replies = await pipe.execute(raise_on_error=False)
+    streams: dict[int, tuple[float, float]] = {}
+    for p in range(partitions):
+        groups = replies[p]
+        if isinstance(groups, Exception):
+            continue  # no stream yet
+        for g in groups:
+            name = g["name"].decode() if isinstance(g["name"], bytes) else g["name"]
+            if name == keys.GROUP:
+                streams[p] = (float(g.get("lag") or 0), float(g.get("pending") or 0))
+    alarm_len, alive, stats = replies[partitions], replies[partitions + 1], replies[partitions + 2]
+    return {
+        "streams": streams,
+        "alarm_stream_length": 0 if isinstance(alarm_len, Exception) else int(alarm_len),
+        "workers_alive": 0 if isinstance(alive, Exception) else int(alive),
+        "stats": {} if isinstance(stats, Exception) else {k.decode(): float(v) for k, v in stats.items()},
+    }
+
+
+@router.get(
+    "/metrics",
+    summary="Prometheus metrics of the API and, via Redis, of the workers",
+    response_class=Response,
+)
+async def metrics(request: Request, client: RedisDep, settings: SettingsDep) -> Response:
+    m = request.app.state.metrics
+    try:
+        m.redis_view.snapshot = await redis_snapshot(client, settings.partitions, settings.lease_ttl_ms)
+    except Exception:  # Redis down: still serve the process's own metrics
+        m.redis_view.snapshot = {}
+    return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)

@@ -1,0 +1,95 @@
+"""POST /v1/shares and /v1/shares:batch: CAV messages in, 202 with what was accepted.
+
+Order of checks: body size (413, in `api.app.BodyLimit`, before anything is parsed), bearer token
+(401 none, 403 not a CAV token), wire schema (422, `api.schemas`), settings limits (422,
+`services.ingest.check_limits`). Only then is anything written; see `services.ingest` for replay
+idempotency and what a partition write does.
+"""
+
+from __future__ import annotations
+
+import time
+
+from fastapi import APIRouter, Request, status
+from fastapi.exceptions import RequestValidationError
+
+from api.deps import CavToken, SettingsDep, StoreDep
+from api.schemas import BatchAck, ShareAck, ShareBatch, ShareMessage
+from services.ingest import check_limits
+
+router = APIRouter(prefix="/v1", tags=["shares"])
+
+_ERRORS = {
+    401: {"description": "no bearer token"},
+    403: {"description": "the token is not a CAV token"},
+    413: {"description": "body over the size limit (checked before parsing)"},
+    422: {"description": "invalid message: the reason names the field"},
+}
+
+
+def _count(request: Request, endpoint: str, code: int, acks: list[ShareAck]) -> None:
+    metrics = request.app.state.metrics
+    metrics.requests.labels(endpoint, str(code)).inc()
+    accepted = sum(a.status == "accepted" for a in acks)
+    metrics.messages.labels("accepted").inc(accepted)
+    metrics.messages.labels("duplicate").inc(len(acks) - accepted)
+    metrics.observations.inc(sum(a.observations for a in acks))
+
+
+@router.post(
+    "/shares",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=ShareAck,
+    responses=_ERRORS,
+    summary="share one CAV message",
+)
+async def post_share(
+    message: ShareMessage, request: Request, _token: CavToken, settings: SettingsDep, store: StoreDep
+) -> ShareAck:
+    started = time.perf_counter()
+    errors = check_limits([message], settings, time.time())
+    if errors:
+        raise RequestValidationError(errors)
+    acks = await store.apply([message])
+    _count(request, "shares", 202, acks)
+    request.app.state.metrics.ingest_seconds.observe(time.perf_counter() - started)
+    return acks[0]
+
+
+@router.post(
+    "/shares:batch",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=BatchAck,
+    responses=_ERRORS,
+    summary="share many CAV messages at once (a gateway, or one 10 Hz step of a fleet)",
+)
+async def post_share_batch(
+    batch: ShareBatch, request: Request, _token: CavToken, settings: SettingsDep, store: StoreDep
+) -> BatchAck:
+    started = time.perf_counter()
+    if len(batch.messages) > settings.max_batch_messages:
+        raise RequestValidationError(
+            [
+                {
+                    "type": "value_error",
+                    "loc": ("body", "messages"),
+                    "input": len(batch.messages),
+                    "msg": f"{len(batch.messages)} messages, at most {settings.max_batch_messages} allowed",
+                }
+            ]
+        )
+    errors = check_limits(
+        batch.messages, settings, time.time(), loc_prefix=("body", "messages"), indexed=True
+    )
+    if errors:
+        raise RequestValidationError(errors)
+    acks = await store.apply(batch.messages)
+    _count(request, "shares:batch", 202, acks)
+    request.app.state.metrics.ingest_seconds.observe(time.perf_counter() - started)
+    accepted = sum(a.status == "accepted" for a in acks)
+    return BatchAck(
+        accepted=accepted,
+        duplicates=len(acks) - accepted,
+        observations=sum(a.observations for a in acks),
+        results=acks,
+    )

@@ -1,0 +1,282 @@
+"""The wire format of the service: the single source of truth for every body that crosses HTTP or WebSocket.
+
+pydantic v2 models; the load-test client and any CAV or gateway build their bodies from these.
+Rules checked here need no configuration (finite numbers, lat/lon ranges, id syntax, repeated object
+ids, past samples before `t`); rules that depend on settings (clock skew, object and batch limits)
+are checked by `services.ingest.check_limits`, which reports in the same 422 format.
+
+Time `t` is unix seconds; the service maps it onto the global 10 Hz grid, step = round(t * 10).
+Positions are WGS84 degrees. `heading_deg` (compass, clockwise from north) and `speed_mps` are
+optional and validated, but the predictors estimate heading from the observed history, as the
+paper does, so they are not used yet.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+# Hard caps of the wire format; the operational limits in `services.settings` are at most these.
+MAX_SENSED_WIRE = 1024
+MAX_PAST_WIRE = 64
+MAX_BATCH_WIRE = 100_000
+PAST_MAX_AGE_S = 10.0  # a past sample older than this before `t` is no history anyone needs
+
+Id = Annotated[
+    str,
+    Field(
+        min_length=1,
+        max_length=64,
+        pattern=r"^[!-~]+$",
+        description="printable ASCII, no spaces, at most 64 characters",
+    ),
+]
+Lat = Annotated[float, Field(ge=-90.0, le=90.0, description="WGS84 latitude, degrees")]
+Lon = Annotated[float, Field(ge=-180.0, le=180.0, description="WGS84 longitude, degrees")]
+UnixTime = Annotated[float, Field(gt=0.0, lt=1e10, description="unix seconds (UTC)")]
+
+
+class _Strict(BaseModel):
+    # NaN and infinity are rejected everywhere; unknown fields are refused so typos surface.
+    model_config = ConfigDict(allow_inf_nan=False, extra="forbid")
+
+
+class OwnState(_Strict):
+    """The sharing CAV's own GPS fix (exact: PROTOCOL §2 adds no noise to a CAV's own position)."""
+
+    lat: Lat
+    lon: Lon
+    heading_deg: float | None = Field(None, ge=0.0, lt=360.0, description="compass heading, optional")
+    speed_mps: float | None = Field(None, ge=0.0, le=100.0, description="optional")
+
+
+class SensedObject(_Strict):
+    """One vehicle the CAV perceives. `object_id` is the CAV's id for it (today: the global vehicle id)."""
+
+    object_id: Id
+    lat: Lat
+    lon: Lon
+    sd_m: float | None = Field(None, ge=0.0, le=100.0, description="position standard deviation, optional")
+    heading_deg: float | None = Field(None, ge=0.0, lt=360.0)
+    speed_mps: float | None = Field(None, ge=0.0, le=100.0)
+
+
+def _check_unique_objects(sensed: list[SensedObject]) -> None:
+    seen: set[str] = set()
+    for obj in sensed:
+        if obj.object_id in seen:
+            raise ValueError(f"repeated object_id {obj.object_id!r} in sensed")
+        seen.add(obj.object_id)
+
+
+class PastSample(_Strict):
+    """An earlier sample of the same CAV: a first report may carry its history window."""
+
+    t: UnixTime
+    own: OwnState
+    sensed: list[SensedObject] = Field(default_factory=list, max_length=MAX_SENSED_WIRE)
+
+    @model_validator(mode="after")
+    def _unique(self) -> PastSample:
+        _check_unique_objects(self.sensed)
+        return self
+
+
+class ShareMessage(_Strict):
+    """What one CAV shares at one time: its own fix, what it senses, optionally past samples."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "cav_id": "cav-17",
+                    "seq": 812,
+                    "t": 1765600000.3,
+                    "own": {"lat": 41.8077, "lon": -72.2540},
+                    "sensed": [{"object_id": "o5", "lat": 41.8079, "lon": -72.2538, "sd_m": 0.3}],
+                }
+            ]
+        }
+    )
+
+    cav_id: Id
+    seq: int = Field(
+        ge=0, lt=2**63, description="increases per CAV; a replayed (cav_id, seq) is not applied twice"
+    )
+    t: UnixTime
+    own: OwnState
+    sensed: list[SensedObject] = Field(default_factory=list, max_length=MAX_SENSED_WIRE)
+    past: list[PastSample] = Field(
+        default_factory=list,
+        max_length=MAX_PAST_WIRE,
+        description="earlier samples, each strictly before t and on its own 10 Hz step",
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ShareMessage:
+        _check_unique_objects(self.sensed)
+        steps = {round(self.t * 10)}
+        for index, sample in enumerate(self.past):
+            if not sample.t < self.t:
+                raise ValueError(f"past[{index}].t must be before t")
+            if self.t - sample.t > PAST_MAX_AGE_S:
+                raise ValueError(f"past[{index}].t is more than {PAST_MAX_AGE_S:g} s before t")
+            step = round(sample.t * 10)
+            if step in steps:
+                raise ValueError(f"past[{index}] falls on a 10 Hz step already in this message")
+            steps.add(step)
+        return self
+
+    def samples(self) -> list[tuple[float, OwnState, list[SensedObject]]]:
+        """(t, own, sensed) of the message's own sample and its past samples."""
+        return [(self.t, self.own, self.sensed)] + [(p.t, p.own, p.sensed) for p in self.past]
+
+
+class ShareBatch(_Strict):
+    """Many CAV messages in one body, e.g. from a roadside gateway or a load-test client (one per step)."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "messages": [
+                        {
+                            "cav_id": "cav-17",
+                            "seq": 812,
+                            "t": 1765600000.3,
+                            "own": {"lat": 41.8077, "lon": -72.2540},
+                            "sensed": [{"object_id": "o5", "lat": 41.8079, "lon": -72.2538}],
+                        }
+                    ]
+                }
+            ]
+        }
+    )
+
+    messages: list[ShareMessage] = Field(min_length=1, max_length=MAX_BATCH_WIRE)
+
+
+class ShareAck(BaseModel):
+    """What was done with one message."""
+
+    cav_id: str
+    seq: int
+    status: Literal["accepted", "duplicate"] = Field(
+        description="duplicate: this (cav_id, seq) was applied before and was not applied again"
+    )
+    observations: int = Field(description="positions stored (own and sensed, all samples)")
+
+
+class BatchAck(BaseModel):
+    accepted: int
+    duplicates: int
+    observations: int
+    results: list[ShareAck]
+
+
+class Prediction(BaseModel):
+    """The first predicted point (0.2 s ahead) of the latest prediction for a target."""
+
+    step: int = Field(description="10 Hz step the prediction is for")
+    lat: float
+    lon: float
+    sigma_x_m: float = Field(description="lateral standard deviation in the target frame")
+    sigma_y_m: float = Field(description="longitudinal standard deviation in the target frame")
+    rho: float
+
+
+class TargetView(BaseModel):
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "target_id": "o5",
+                    "region": "836_-1446",
+                    "step": 17656000003,
+                    "t": 1765600000.3,
+                    "lat": 41.8079,
+                    "lon": -72.2538,
+                    "statistic": 0.4,
+                    "threshold": 6.91,
+                    "mode": "normal",
+                    "n_samples": 120,
+                    "last_alarm_step": None,
+                    "prediction": {
+                        "step": 17656000005,
+                        "lat": 41.80791,
+                        "lon": -72.25372,
+                        "sigma_x_m": 0.2,
+                        "sigma_y_m": 0.3,
+                        "rho": 0.01,
+                    },
+                }
+            ]
+        }
+    )
+
+    target_id: str
+    region: str
+    step: int = Field(description="last 10 Hz step the target was processed at")
+    t: float
+    lat: float = Field(description="latest fused position")
+    lon: float
+    statistic: float = Field(description="the detector's statistic W_n")
+    threshold: float
+    mode: Literal["warming", "normal", "alarm"] = Field(
+        description="warming: under 3 s of history; alarm: an alarm within the last alarm_mode_s"
+    )
+    n_samples: int = Field(description="prediction errors counted by the detector so far")
+    last_alarm_step: int | None
+    prediction: Prediction | None
+
+
+class Alarm(BaseModel):
+    """One alarm, as sent over `WS /v1/alarms` (one JSON text frame each)."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": "1765600000412-0",
+                    "target_id": "o5",
+                    "step": 17656000003,
+                    "t": 1765600000.3,
+                    "lat": 41.8079,
+                    "lon": -72.2538,
+                    "statistic": 7.2,
+                    "threshold": 6.91,
+                    "detector": "cusum",
+                    "predictor": "meatp",
+                    "region": "836_-1446",
+                    "obs_ms": 1765600000350,
+                    "emitted_ms": 1765600000390,
+                }
+            ]
+        }
+    )
+
+    id: str = Field(description="alarm stream id; pass it as `since` to resume after it")
+    target_id: str
+    step: int
+    t: float
+    lat: float
+    lon: float
+    statistic: float
+    threshold: float
+    detector: str
+    predictor: str
+    region: str
+    obs_ms: int = Field(description="server time (ms) the step's first observation arrived")
+    emitted_ms: int = Field(description="server time (ms) the alarm was published")
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+
+
+class Readiness(BaseModel):
+    ready: bool
+    redis: bool
+    models: bool
+    detail: str

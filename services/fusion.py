@@ -1,0 +1,55 @@
+"""Fusion of one 10 Hz step's observations into one position per vehicle (pure numpy).
+
+The rule is `loadtest.perception.fuse` with sharing: a vehicle's fused position is the mean of the
+reports of the CAVs that see it. (Perception's rule takes the reports of every CAV within
+`comm_range_m` = 300 m of the vehicle's ego; a CAV only reports vehicles within its
+`sensor_range_m` = 60 m, so any two reporters of one vehicle are within 120 m of each other and the
+rule is "every report".) A CAV's own fix counts as its report of itself, exact as in perception.
+
+Idempotent under replays: a CAV that reports the same vehicle twice at one step (a retried message,
+or a past sample repeated in a later message) counts once, with its latest report.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class FusedStep:
+    vehicle: np.ndarray  # int64 [V] vehicle codes, sorted ascending
+    x_m: np.ndarray  # float64 [V]
+    y_m: np.ndarray  # float64 [V]
+    is_cav: np.ndarray  # bool [V]: some CAV reported this vehicle as itself
+    n_reports: np.ndarray  # int64 [V]
+
+
+def empty_step() -> FusedStep:
+    return FusedStep(
+        np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0, bool), np.zeros(0, np.int64)
+    )
+
+
+def fuse_step(
+    vehicle: np.ndarray, observer: np.ndarray, x_m: np.ndarray, y_m: np.ndarray, own: np.ndarray
+) -> FusedStep:
+    """Reports (vehicle code, observer code, position, own fix?) in arrival order -> one row per vehicle."""
+    vehicle = np.asarray(vehicle, dtype=np.int64)
+    observer = np.asarray(observer, dtype=np.int64)
+    if vehicle.size == 0:
+        return empty_step()
+    # last report of each (vehicle, observer) pair: unique over the reversed arrival order
+    pair = vehicle * (int(observer.max()) + 1) + observer
+    _, first_in_reversed = np.unique(pair[::-1], return_index=True)
+    keep = vehicle.size - 1 - first_in_reversed
+    v = vehicle[keep]
+    codes, inverse = np.unique(v, return_inverse=True)
+    count = np.bincount(inverse, minlength=codes.size)
+    sx = np.bincount(inverse, weights=np.asarray(x_m, dtype=np.float64)[keep], minlength=codes.size)
+    sy = np.bincount(inverse, weights=np.asarray(y_m, dtype=np.float64)[keep], minlength=codes.size)
+    cav = np.bincount(inverse, weights=np.asarray(own, dtype=np.float64)[keep], minlength=codes.size) > 0
+    return FusedStep(
+        vehicle=codes, x_m=sx / count, y_m=sy / count, is_cav=cav, n_reports=count.astype(np.int64)
+    )

@@ -1,0 +1,111 @@
+"""Every Redis key and stream name of the service, and nothing else names one.
+
+Layout. The world is cut into region tiles of `region_deg` x `region_deg` degrees (lat, lon). A region
+maps to exactly one of `partitions` due-work streams by a stable hash (crc32), and every key holding
+a region's data carries that partition's hash tag `{p<k>}`, so under Redis Cluster a partition's keys
+(its due stream, its regions' observations, state and predictions, its replay guards) share one slot
+and the ingest and commit scripts touch one slot only. The alarm stream, the region index, worker
+heartbeats and the stats hash are global (one key each).
+
+| key | type | holds | lifetime |
+|---|---|---|---|
+| `hv:{p<k>}:due` | stream | one entry per (region, step) at its first observation | capped |
+| `hv:{p<k>}:obs:<region>:<step>` | list | raw observation chunks of a 10 Hz step | `obs_ttl_s` |
+| `hv:{p<k>}:mark:<region>:<step>` | string | first-arrival time (ms) of a region step | `obs_ttl_s` |
+| `hv:{p<k>}:seen:<cav>:<seq>` | string | replay guard: (cav_id, seq) applied here | `replay_ttl_s` |
+| `hv:{p<k>}:state:<region>` | hash | `step` (last committed) and `blob` (detector state) | `state_ttl_s` |
+| `hv:{p<k>}:track:<region>` | string | heading chain and latest prediction per target | `state_ttl_s` |
+| `hv:{p<k>}:pred:<region>:<step>` | string | first predicted point of targets at `step` | `obs_ttl_s` |
+| `hv:{p<k>}:lease` | string | the consumer that owns the partition | `lease_ttl_ms` |
+| `hv:alarms` | stream | alarms, capped at about `alarms_maxlen` | capped |
+| `hv:regions` | zset | region -> last committed step (index for `GET /v1/targets/{id}`) | pruned |
+| `hv:workers` | zset | consumer name -> last heartbeat (ms) | pruned |
+| `hv:stats` | hash | counters the workers add to (batches, inference time, histograms) | forever |
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+
+PREFIX = "hv"
+GROUP = "workers"  # the one consumer group on every due stream
+
+ALARMS = f"{PREFIX}:alarms"
+REGIONS = f"{PREFIX}:regions"
+WORKERS = f"{PREFIX}:workers"
+STATS = f"{PREFIX}:stats"
+
+
+def region_of(lat_deg: float, lon_deg: float, region_deg: float) -> str:
+    """The region tile holding a position: "<lat index>_<lon index>"."""
+    return f"{math.floor(lat_deg / region_deg)}_{math.floor(lon_deg / region_deg)}"
+
+
+def region_indices(region: str) -> tuple[int, int]:
+    lat_index, lon_index = region.split("_")
+    return int(lat_index), int(lon_index)
+
+
+def region_name(lat_index: int, lon_index: int) -> str:
+    return f"{lat_index}_{lon_index}"
+
+
+def region_centre(region: str, region_deg: float) -> tuple[float, float]:
+    """(lon, lat) of a region tile's centre: the origin of its local metric frame."""
+    lat_index, lon_index = region_indices(region)
+    lon = (lon_index + 0.5) * region_deg
+    lat = (lat_index + 0.5) * region_deg
+    return (lon + 180.0) % 360.0 - 180.0, lat
+
+
+def neighbour_regions(region: str) -> list[str]:
+    """The 3 x 3 block of tiles around a region, itself first (the worker's halo)."""
+    lat_index, lon_index = region_indices(region)
+    around = [region]
+    for dlat in (-1, 0, 1):
+        for dlon in (-1, 0, 1):
+            if dlat or dlon:
+                around.append(region_name(lat_index + dlat, lon_index + dlon))
+    return around
+
+
+def partition_of(region: str, partitions: int) -> int:
+    """Stable across processes and machines (crc32, not Python's salted hash)."""
+    return zlib.crc32(region.encode()) % partitions
+
+
+def tag(partition: int) -> str:
+    return f"{{p{partition}}}"
+
+
+def due_stream(partition: int) -> str:
+    return f"{PREFIX}:{tag(partition)}:due"
+
+
+def obs_list(partition: int, region: str, step: int) -> str:
+    return f"{PREFIX}:{tag(partition)}:obs:{region}:{step}"
+
+
+def step_mark(partition: int, region: str, step: int) -> str:
+    return f"{PREFIX}:{tag(partition)}:mark:{region}:{step}"
+
+
+def replay_guard(partition: int, cav_id: str, seq: int) -> str:
+    return f"{PREFIX}:{tag(partition)}:seen:{cav_id}:{seq}"
+
+
+def region_state(partition: int, region: str) -> str:
+    return f"{PREFIX}:{tag(partition)}:state:{region}"
+
+
+def region_track(partition: int, region: str) -> str:
+    return f"{PREFIX}:{tag(partition)}:track:{region}"
+
+
+def region_pred(partition: int, region: str, step: int) -> str:
+    return f"{PREFIX}:{tag(partition)}:pred:{region}:{step}"
+
+
+def lease(partition: int) -> str:
+    return f"{PREFIX}:{tag(partition)}:lease"

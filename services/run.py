@@ -1,0 +1,202 @@
+"""`hvwatch api`, `hvwatch worker` and `hvwatch up` (everything on one machine).
+
+`up`: with no `HVWATCH_REDIS_URL` it starts a private `redis-server` child on a free port (no
+persistence, data in a temporary folder), then the API (uvicorn) and N workers as child processes,
+each in its own session so that only `up` signals them. With no `HVWATCH_CAV_TOKENS` /
+`HVWATCH_SUBSCRIBER_TOKENS` it makes random ones and prints them. Ctrl-C (SIGINT) or SIGTERM stops
+the API, then the workers (each finishes its batch), then Redis; if any child dies, `up` stops the
+others and exits non-zero.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+from services.cli import CliError
+from services.settings import Settings, get_settings
+
+
+def _require_redis(settings: Settings) -> None:
+    if not settings.redis_url:
+        raise CliError(
+            "HVWATCH_REDIS_URL is not set (e.g. redis://127.0.0.1:6379/0); `hvwatch up` starts one"
+        )
+
+
+def run_api(args: Any) -> int:
+    import uvicorn
+
+    from api.app import create_app
+
+    settings = get_settings()
+    _require_redis(settings)
+    if not 0 < args.port < 65536:
+        raise CliError(f"--port must be in 1..65535, got {args.port}")
+    uvicorn.run(
+        create_app(settings),
+        host=args.host,
+        port=args.port,
+        log_level="warning",
+        access_log=False,
+        loop="uvloop",
+        http="httptools",
+        ws="websockets",
+        lifespan="on",
+    )
+    return 0
+
+
+def run_worker(args: Any) -> int:
+    from services import worker
+
+    settings = get_settings()
+    _require_redis(settings)
+    return worker.run(settings, args.name)
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def start_redis(workdir: Path) -> tuple[subprocess.Popen[bytes], str]:
+    exe = shutil.which("redis-server")
+    if exe is None:
+        raise CliError(
+            "redis-server is not installed (apt-get install redis-server) and HVWATCH_REDIS_URL is unset"
+        )
+    port = free_port()
+    proc = subprocess.Popen(
+        [
+            exe,
+            "--port",
+            str(port),
+            "--bind",
+            "127.0.0.1",
+            "--save",
+            "",
+            "--appendonly",
+            "no",
+            "--dir",
+            str(workdir),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise CliError(f"redis-server exited with status {proc.returncode}")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return proc, f"redis://127.0.0.1:{port}/0"
+        except OSError:
+            time.sleep(0.05)
+    proc.kill()
+    raise CliError("redis-server did not start within 10 s")
+
+
+def _wait_http(url: str, proc: subprocess.Popen[bytes], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise CliError(f"the API exited with status {proc.returncode} while starting")
+        try:
+            with urllib.request.urlopen(url, timeout=0.5) as reply:
+                if reply.status == 200:
+                    return
+        except OSError:
+            time.sleep(0.1)
+    raise CliError(f"the API did not answer {url} within {timeout_s:.0f} s")
+
+
+def _stop(procs: list[tuple[str, subprocess.Popen[bytes]]], timeout_s: float = 15.0) -> None:
+    for _name, proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + timeout_s
+    for name, proc in procs:
+        try:
+            proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            print(f"hvwatch up: {name} did not stop in time; killing it", file=sys.stderr)
+            proc.kill()
+            proc.wait()
+
+
+def run_up(args: Any) -> int:
+    settings = get_settings()
+    if args.workers < 1:
+        raise CliError(f"--workers must be at least 1, got {args.workers}")
+    if not 0 < args.port < 65536:
+        raise CliError(f"--port must be in 1..65535, got {args.port}")
+    env = dict(os.environ)
+    redis_proc = None
+    workdir = Path(tempfile.mkdtemp(prefix="hvwatch-up-"))
+    stopping = False
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        nonlocal stopping
+        stopping = True
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    children: list[tuple[str, subprocess.Popen[bytes]]] = []
+    try:
+        if settings.redis_url:
+            redis_url = settings.redis_url
+        else:
+            redis_proc, redis_url = start_redis(workdir)
+            print(f"hvwatch up: started redis-server at {redis_url}", flush=True)
+        env["HVWATCH_REDIS_URL"] = redis_url
+        if not settings.cav_tokens:
+            env["HVWATCH_CAV_TOKENS"] = f"cav-{secrets.token_urlsafe(12)}"
+            print(f"hvwatch up: CAV token {env['HVWATCH_CAV_TOKENS']}", flush=True)
+        if not settings.subscriber_tokens:
+            env["HVWATCH_SUBSCRIBER_TOKENS"] = f"sub-{secrets.token_urlsafe(12)}"
+            print(f"hvwatch up: subscriber token {env['HVWATCH_SUBSCRIBER_TOKENS']}", flush=True)
+        cli = [sys.executable, "-m", "services.cli"]
+        for i in range(args.workers):
+            proc = subprocess.Popen(
+                [*cli, "worker", "--name", f"up-{os.getpid()}-w{i}"], env=env, start_new_session=True
+            )
+            children.append((f"worker {i}", proc))
+        api = subprocess.Popen(
+            [*cli, "api", "--host", args.host, "--port", str(args.port)], env=env, start_new_session=True
+        )
+        children.insert(0, ("api", api))
+        host = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
+        _wait_http(f"http://{host}:{args.port}/healthz", api, timeout_s=60)
+        print(
+            f"hvwatch up: API at http://{host}:{args.port} with {args.workers} worker(s); Ctrl-C stops all",
+            flush=True,
+        )
+        while not stopping:
+            for name, proc in children:
+                if proc.poll() is not None:
+                    print(
+                        f"hvwatch up: {name} exited with status {proc.returncode}; stopping", file=sys.stderr
+                    )
+                    return 1
+            time.sleep(0.2)
+        print("hvwatch up: stopping", flush=True)
+        return 0
+    finally:
+        _stop(children)
+        if redis_proc is not None:
+            _stop([("redis-server", redis_proc)])
+        shutil.rmtree(workdir, ignore_errors=True)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

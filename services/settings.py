@@ -1,0 +1,113 @@
+"""Every knob of the service, in ONE pydantic-settings object read from `HVWATCH_*` environment variables.
+
+`Settings()` reads the environment (and nothing else); `get_settings()` caches one instance per process.
+Lists (`HVWATCH_CAV_TOKENS`, `HVWATCH_SUBSCRIBER_TOKENS`) are comma-separated. An empty
+`HVWATCH_REDIS_URL` means "none given": `hvwatch up` then starts its own redis-server child.
+
+Time on the wire is unix seconds; the service works on the global 10 Hz grid `step = round(t * 10)`.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+ARTIFACTS_DIR = Path(__file__).resolve().parent.parent / "models" / "artifacts"
+
+CommaList = Annotated[tuple[str, ...], NoDecode]
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="HVWATCH_", extra="ignore", frozen=True)
+
+    # --- Redis and partitioning -------------------------------------------------------------------
+    redis_url: str = Field("", description="redis://host:port/db; empty: `hvwatch up` starts its own")
+    partitions: int = Field(16, ge=1, le=4096, description="due-work streams; a region maps to exactly one")
+    region_deg: float = Field(
+        0.05, gt=0.0, le=1.0, description="side of a region tile in degrees of lat and lon (~5.5 km N-S)"
+    )
+
+    # --- auth ------------------------------------------------------------------------------------
+    cav_tokens: CommaList = Field((), description="bearer tokens allowed to POST shares")
+    subscriber_tokens: CommaList = Field((), description="bearer tokens allowed to read alarms and targets")
+
+    # --- ingestion limits ------------------------------------------------------------------------
+    max_body_bytes: int = Field(
+        4 * 1024 * 1024, ge=1024, description="413 above this, checked before parsing"
+    )
+    max_clock_skew_s: float = Field(
+        30.0, ge=0.0, description="422 when |t - server clock| exceeds this; 0 disables (replays at max rate)"
+    )
+    max_objects: int = Field(64, ge=1, le=1024, description="sensed objects per sample")
+    max_past_samples: int = Field(31, ge=0, le=64, description="past samples a message may carry")
+    max_batch_messages: int = Field(5000, ge=1, le=100_000, description="messages per /v1/shares:batch")
+    replay_ttl_s: float = Field(120.0, gt=0.0, description="how long a (cav_id, seq) is remembered")
+
+    # --- windows in Redis ------------------------------------------------------------------------
+    obs_ttl_s: float = Field(
+        15.0, gt=0.0, description="raw observations of a region step live this long (3.2 s needed)"
+    )
+    state_ttl_s: float = Field(
+        600.0, gt=0.0, description="a region's detector state expires when idle this long"
+    )
+    target_forget_steps: int = Field(
+        100, ge=1, description="a target unseen for this many 10 Hz steps leaves its region"
+    )
+
+    # --- worker ----------------------------------------------------------------------------------
+    due_grace_ms: int = Field(
+        30,
+        ge=0,
+        description="a region step is due this long after its first observation arrived, "
+        "or as soon as a later step of the region arrives",
+    )
+    worker_batch_max: int = Field(256, ge=1, description="due entries read per XREADGROUP")
+    worker_block_ms: int = Field(100, ge=1, description="XREADGROUP block time when nothing is waiting")
+    lease_ttl_ms: int = Field(3000, ge=200, description="a partition's owner must renew its lease this often")
+    worker_fault_pause_s: float = Field(
+        0.0,
+        ge=0.0,
+        description="fault-injection hook for tests: sleep between committing detector state "
+        "and acknowledging the batch (0 in production)",
+    )
+
+    # --- models ----------------------------------------------------------------------------------
+    artifacts_dir: Path = Field(ARTIFACTS_DIR, description="ONNX, model cards and detector JSON")
+    scenario: Literal["highway", "urban"] = "highway"
+    predictor: Literal["cv", "cslstm", "meatp-noshare", "meatp"] = "meatp"
+    detector: Literal["cusum", "mcusum", "glrt"] = "cusum"
+    alpha: float = Field(1e-3, gt=0.0, lt=1.0)
+    noise_level: int = Field(0, ge=0, le=4, description="which detector calibration (PROTOCOL §2 levels)")
+    onnx_threads: int = Field(1, ge=1, le=64, description="onnxruntime intra-op threads per worker")
+
+    # --- alarms ----------------------------------------------------------------------------------
+    alarms_maxlen: int = Field(100_000, ge=100, description="the capped alarm stream keeps about this many")
+    ws_queue_max: int = Field(1000, ge=1, description="alarms buffered per subscriber before it is closed")
+    alarm_mode_s: float = Field(
+        3.0, ge=0.0, description="a target reads mode 'alarm' this long after an alarm"
+    )
+
+    @field_validator("cav_tokens", "subscriber_tokens", mode="before")
+    @classmethod
+    def _split_commas(cls, value: object) -> object:
+        if isinstance(value, str):
+            return tuple(token.strip() for token in value.split(",") if token.strip())
+        return value
+
+    @property
+    def cav_token_set(self) -> frozenset[str]:
+        return frozenset(self.cav_tokens)
+
+    @property
+    def subscriber_token_set(self) -> frozenset[str]:
+        return frozenset(self.subscriber_tokens)
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process's settings, read once from the environment."""
+    return Settings()

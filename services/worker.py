@@ -1,0 +1,1234 @@
+"""`hvwatch worker`: due region steps -> fused windows -> detector update and alarms -> ONNX predictions.
+
+Work. The API appends one entry `{r: region, s: step, ms: first arrival}` per region step to the
+region's partition stream `hv:{p}:due` (`services.ingest`). Each worker owns a set of partitions
+through leases (`hv:{p}:lease`, renewed every lease_ttl/3; partitions are spread over the live
+workers by rank in `hv:workers`) and reads their streams through the consumer group `workers`, so a
+region is handled by one worker at a time, in step order. When it takes a partition over it first
+XAUTOCLAIMs every pending entry of the group (min idle 0: it holds the lease, so they are orphans
+of a crashed or departed owner) and processes them before new ones.
+
+Due rule. A region step is due `due_grace_ms` after its first observation arrived, or at once when
+an entry for a later step of the same region has arrived (data arrive in step order from a fleet,
+so a later step means the earlier one is complete). Due entries of a read form a micro-batch,
+processed in waves, one per step with every region due at that step, so a backlog (a restart, a
+replay at max rate) is worked off in the same order as live data, each wave being:
+
+1. Fuse: for every region step, the raw chunks of the region and its 3 x 3 halo of tiles
+   (active ones only) for samples n-30 ... n, read incrementally (LRANGE from what is already
+   cached; steps older than `FRESH_STEPS` are final unless a late entry for them arrives), fused per
+   vehicle (`services.fusion`) in the region's local metric frame (`services.geo`, origin at the
+   tile centre). The targets of region R at n are the HVs whose fused position lies in R (so a
+   vehicle seen from CAVs in two tiles is still one target of one region).
+2. Detect (before inference, so an alarm waits only for Z(n)): e_n = ||Z(n) - mu|| with mu the
+   first point of the prediction made at n-2 (stored in `hv:{p}:pred:<region>:<n-2>`), computed as
+   `services.errors` does offline (target frame of n-2, float32); the detector state of each
+   target (`services.detectors`, shipped calibration) is updated; alarms are built.
+3. Commit, one Lua script per region (`COMMIT_LUA`): only if the stored state is still at the step
+   this worker read (`hv:{p}:state:<region>` field `step`), write the new state with the new step
+   and XADD the alarms to the capped `hv:alarms` stream, atomically. A redelivered entry whose step
+   is at or below the committed step is never counted again; a state that moved on under us (a
+   zombie worker) is not overwritten. This is the per-(target, step) idempotence: one region step is
+   committed once, with all its targets.
+4. Predict: model inputs from `services.windows.build_region_inputs` for every target seen at n and
+   at n-30 (the offline rule of `services.errors`), the heading fallback being the target's last
+   heading estimated from motion (as `models.dataset` does), all region steps of the wave in ONE
+   predictor call (`models.runtime`, onnxruntime), the first point stored for step n + 2.
+
+Then the batch's entries are XACKed. A crash anywhere before XACK leaves them pending: the next
+owner reclaims them, skips the detector for committed steps and recomputes missing predictions
+(deterministic), so at-least-once delivery never loses or double-counts a step.
+
+Hand-over between regions: a target crossing into another tile continues with the freshest state
+(largest last step) found among its new region and the halo, in memory when the same worker holds
+both, else as committed in Redis. Seams, documented: halo tiles become visible to a neighbour
+within one index refresh (`REGIONS_REFRESH_S`); a crossing between regions owned by two workers
+that are out of step can lose (never double-count) the samples at the crossing; the antimeridian
+is not stitched.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import orjson
+import redis
+
+from services import blobs, keys, windows
+from services.detectors import Detector, State, state_concat, state_take
+from services.fusion import FusedStep, empty_step, fuse_step
+from services.geo import from_target_frame, local_m_to_lonlat, lonlat_to_local_m, to_target_frame
+from services.settings import Settings
+from services.worker_stats import BATCH_BUCKETS, LATENCY_BUCKETS_S, Stats
+
+HIST = windows.HIST_SAMPLES  # 31 samples, n-30 ... n
+HORIZON_STEPS = 2  # the detector's prediction is for n + 2 (h = 1 model step)
+FRESH_STEPS = 10  # raw lists of the last 1 s are re-read for late reports
+HALO_MARGIN_M = 250.0  # outside a tile still in its windows: 3.1 s of history at 60 m/s + a neighbour radius
+REGIONS_REFRESH_S = 0.25
+WARM_STEPS = HIST - 1 + HORIZON_STEPS  # a target's first error comes 3.2 s after it is first seen
+M_PER_DEG_LAT = 111_320.0
+POLL_NAP_S = 0.002  # while a region step waits for its grace deadline
+
+COMMIT_LUA = """
+local cur = redis.call('HGET', KEYS[1], 'step')
+if not cur then cur = '-1' end
+if cur ~= ARGV[1] then return {0} end
+redis.call('HSET', KEYS[1], 'step', ARGV[2], 'blob', ARGV[3])
+redis.call('PEXPIRE', KEYS[1], ARGV[4])
+redis.call('ZADD', KEYS[3], 'GT', ARGV[2], ARGV[6])
+local out = {1}
+local a = 8
+for i = 1, tonumber(ARGV[7]) do
+  local n = tonumber(ARGV[a]); a = a + 1
+  local fields = {}
+  for j = 1, n do fields[j] = ARGV[a + j - 1] end
+  a = a + n
+  out[#out + 1] = redis.call('XADD', KEYS[2], 'MAXLEN', '~', ARGV[5], '*', unpack(fields))
+end
+return out
+"""
+
+LEASE_LUA = """
+local cur = redis.call('GET', KEYS[1])
+if not cur then redis.call('SET', KEYS[1], ARGV[1], 'PX', ARGV[2]); return 1 end
+if cur == ARGV[1] then redis.call('PEXPIRE', KEYS[1], ARGV[2]); return 1 end
+return 0
+"""
+
+RELEASE_LUA = """
+if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) end
+return 0
+"""
+
+
+def log(message: str) -> None:
+    print(f"[worker {os.getpid()}] {message}", file=sys.stderr, flush=True)
+
+
+# ----------------------------------------------------------------------------------------- models
+
+
+def load_models(settings: Settings) -> tuple[Any, Detector]:
+    """The h = 1 predictor (`models.runtime`: onnxruntime, or numpy for `cv`) and the shipped detector."""
+    from models.runtime import load_predictor
+    from services.calibrate import load_detector
+
+    predictor = load_predictor(settings.scenario, settings.predictor, horizon_points=1,
+                               directory=settings.artifacts_dir, threads=settings.onnx_threads)
+    detector = load_detector(settings.scenario, settings.predictor, settings.detector, settings.noise_level,
+                             settings.alpha, settings.artifacts_dir)
+    return predictor, detector
+
+
+# ---------------------------------------------------------------------------------------- geometry
+
+
+@dataclass(frozen=True)
+class RegionFrame:
+    """A region tile and its local metric frame (origin at the tile centre)."""
+
+    region: str
+    lat_index: int
+    lon_index: int
+    lon0: float
+    lat0: float
+    deg: float
+
+    @staticmethod
+    def of(region: str, deg: float) -> RegionFrame:
+        lat_index, lon_index = keys.region_indices(region)
+        lon0, lat0 = keys.region_centre(region, deg)
+        return RegionFrame(region, lat_index, lon_index, lon0, lat0, deg)
+
+    def to_m(self, lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
+        x, y = lonlat_to_local_m(lon, lat, self.lon0, self.lat0)
+        return np.stack([x, y], axis=-1)
+
+    def to_lonlat(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return local_m_to_lonlat(xy[..., 0], xy[..., 1], self.lon0, self.lat0)
+
+    def owns(self, lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
+        return (np.floor(lat / self.deg) == self.lat_index) & (np.floor(lon / self.deg) == self.lon_index)
+
+    def near(self, lon: np.ndarray, lat: np.ndarray, margin_m: float) -> np.ndarray:
+        dlat = margin_m / M_PER_DEG_LAT
+        dlon = margin_m / (M_PER_DEG_LAT * max(math.cos(math.radians(self.lat0)), 1e-6))
+        lat_lo, lon_lo = self.lat_index * self.deg, self.lon_index * self.deg
+        return (
+            (lat >= lat_lo - dlat)
+            & (lat < lat_lo + self.deg + dlat)
+            & (lon >= lon_lo - dlon)
+            & (lon < lon_lo + self.deg + dlon)
+        )
+
+
+# ------------------------------------------------------------------------------------ observations
+
+
+class Interner:
+    """Vehicle id strings <-> dense int codes, local to this process."""
+
+    def __init__(self) -> None:
+        self.codes: dict[str, int] = {}
+        self.names: list[str] = []
+
+    def code(self, name: str) -> int:
+        c = self.codes.get(name)
+        if c is None:
+            c = self.codes[name] = len(self.names)
+            self.names.append(name)
+        return c
+
+    def codes_of(self, names: list[str]) -> np.ndarray:
+        get = self.codes.get
+        out = np.empty(len(names), dtype=np.int64)
+        for i, name in enumerate(names):
+            c = get(name)
+            if c is None:
+                c = self.code(name)
+            out[i] = c
+        return out
+
+    def names_of(self, codes: np.ndarray) -> list[str]:
+        names = self.names
+        return [names[c] for c in codes.tolist()]
+
+
+@dataclass
+class TileStep:
+    """The raw reports of one tile at one step, in arrival order, as read so far."""
+
+    n_chunks: int = 0
+    vehicle: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    observer: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    lon: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    lat: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    own: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+
+
+def parse_chunks(chunks: list[bytes], interner: Interner) -> tuple[np.ndarray, ...]:
+    vehicles: list[str] = []
+    observers: list[str] = []
+    lons: list[float] = []
+    lats: list[float] = []
+    owns: list[int] = []
+    for chunk in chunks:
+        cav_id, vids, lon, lat, own = orjson.loads(chunk)
+        vehicles.extend(vids)
+        observers.extend([cav_id] * len(vids))
+        lons.extend(lon)
+        lats.extend(lat)
+        owns.extend(own)
+    return (
+        interner.codes_of(vehicles),
+        interner.codes_of(observers),
+        np.asarray(lons, dtype=np.float64),
+        np.asarray(lats, dtype=np.float64),
+        np.asarray(owns, dtype=bool),
+    )
+
+
+# ------------------------------------------------------------------------------------------ states
+
+
+@dataclass
+class RegionState:
+    """What the detector keeps per target of a region (committed with `COMMIT_LUA`)."""
+
+    step: int  # last committed step, -1 before the first commit
+    ids: list[str]
+    det: State
+    last_step: np.ndarray  # int64: last step the target was processed at
+    first_step: np.ndarray  # int64: first step it was seen by this service (for 'warming')
+    last_alarm: np.ndarray  # int64, -1 none
+    z_lon: np.ndarray
+    z_lat: np.ndarray
+    index: dict[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.index = {name: i for i, name in enumerate(self.ids)}
+
+    @staticmethod
+    def empty(detector: Detector) -> RegionState:
+        z = np.zeros(0, np.int64)
+        return RegionState(-1, [], detector.init(0), z, z.copy(), z.copy(), np.zeros(0), np.zeros(0))
+
+    def to_blob(self, detector: Detector, region: str) -> bytes:
+        meta = {"ids": self.ids, "region": region, "detector": detector.kind, "threshold": detector.threshold}
+        det = np.frombuffer(detector.state_to_bytes(self.det), dtype=np.uint8)
+        return blobs.pack(
+            meta,
+            {
+                "det": det,
+                "last_step": self.last_step,
+                "first_step": self.first_step,
+                "last_alarm": self.last_alarm,
+                "z_lon": self.z_lon,
+                "z_lat": self.z_lat,
+            },
+        )
+
+    @staticmethod
+    def from_blob(step: int, blob: bytes, detector: Detector | None) -> tuple[RegionState, dict[str, Any]]:
+        meta, arr = blobs.unpack(blob)
+        if detector is not None:
+            det = detector.state_from_bytes(arr["det"].tobytes())
+        else:
+            from services.detectors import state_from_bytes
+
+            det = state_from_bytes(arr["det"].tobytes())[1]
+        state = RegionState(
+            step,
+            list(meta["ids"]),
+            det,
+            arr["last_step"],
+            arr["first_step"],
+            arr["last_alarm"],
+            arr["z_lon"],
+            arr["z_lat"],
+        )
+        return state, meta
+
+
+@dataclass
+class TrackState:
+    """Per target of a region: the heading fallback chain and the latest prediction (for the API)."""
+
+    ids: list[str]
+    heading: np.ndarray  # last heading estimated from motion, NaN none
+    window_step: np.ndarray  # int64: last step a window (prediction) was made at
+    pred: np.ndarray  # float64 [K, 5]: lon, lat, sigma_x, sigma_y, rho of the latest first point
+    index: dict[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.index = {name: i for i, name in enumerate(self.ids)}
+
+    @staticmethod
+    def empty() -> TrackState:
+        return TrackState([], np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 5)))
+
+    def to_blob(self) -> bytes:
+        return blobs.pack(
+            {"ids": self.ids}, {"heading": self.heading, "window_step": self.window_step, "pred": self.pred}
+        )
+
+    @staticmethod
+    def from_blob(blob: bytes) -> TrackState:
+        meta, arr = blobs.unpack(blob)
+        return TrackState(list(meta["ids"]), arr["heading"], arr["window_step"], arr["pred"])
+
+
+@dataclass
+class PredBlob:
+    """First predicted point of every target predicted at one region step (for the error at +2)."""
+
+    ids: list[str]
+    origin_lon: np.ndarray
+    origin_lat: np.ndarray
+    heading: np.ndarray
+    pred: np.ndarray  # float32 [K, 5], target frame of the prediction's t0
+    index: dict[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.index = {name: i for i, name in enumerate(self.ids)}
+
+    def to_blob(self) -> bytes:
+        return blobs.pack(
+            {"ids": self.ids},
+            {
+                "origin_lon": self.origin_lon,
+                "origin_lat": self.origin_lat,
+                "heading": self.heading,
+                "pred": self.pred,
+            },
+        )
+
+    @staticmethod
+    def from_blob(blob: bytes) -> PredBlob:
+        meta, arr = blobs.unpack(blob)
+        return PredBlob(list(meta["ids"]), arr["origin_lon"], arr["origin_lat"], arr["heading"], arr["pred"])
+
+
+def prediction_errors_m(
+    pred_first: np.ndarray, origin_xy: np.ndarray, heading_rad: np.ndarray, z_xy: np.ndarray
+) -> np.ndarray:
+    """‖Z − μ‖ exactly as `services.errors` computes it offline: Z in the target frame of the
+    prediction's t0, cast to float32 like the offline future points, minus μ (float32)."""
+    lat, along = to_target_frame(z_xy[:, 0], z_xy[:, 1], origin_xy[:, 0], origin_xy[:, 1], heading_rad)
+    z_frame = np.stack([lat, along], axis=-1).astype(np.float32).astype(np.float64)
+    d = np.asarray(pred_first[:, :2], dtype=np.float32).astype(np.float64) - z_frame
+    return np.hypot(d[:, 0], d[:, 1])
+
+
+# ------------------------------------------------------------------------------------------ worker
+
+
+@dataclass
+class DueEntry:
+    ids: list[bytes]
+    first_ms: int
+
+
+@dataclass
+class Item:
+    """One region step of a wave."""
+
+    partition: int
+    region: str
+    step: int
+    first_ms: int
+    detect: bool = True
+    predict: bool = True
+
+
+class Worker:
+    def __init__(
+        self,
+        settings: Settings,
+        name: str | None = None,
+        client: redis.Redis | None = None,
+        models: tuple[Any, Detector] | None = None,
+    ) -> None:
+        self.settings = settings
+        self.name = name or f"{socket.gethostname()}-{os.getpid()}"
+        self.client = client or redis.Redis.from_url(settings.redis_url)
+        self.predictor, self.detector = models or load_models(settings)
+        self._commit = self.client.register_script(COMMIT_LUA)
+        self._lease = self.client.register_script(LEASE_LUA)
+        self._release = self.client.register_script(RELEASE_LUA)
+        self.interner = Interner()
+        self.tiles: dict[tuple[str, int], TileStep] = {}
+        self.final: set[tuple[str, int]] = set()
+        self.fused: dict[tuple[str, int], tuple[tuple[Any, ...], FusedStep, np.ndarray]] = {}
+        self.preds: dict[tuple[str, int], PredBlob | None] = {}
+        self.frames: dict[str, RegionFrame] = {}
+        self.owned: set[int] = set()
+        self.buffer: dict[tuple[int, str], dict[int, DueEntry]] = defaultdict(dict)
+        self.committed: dict[str, int] = {}
+        self.active: set[str] = set()
+        self._active_at = 0.0
+        self._rebalance_at = 0.0
+        self.stats = Stats()
+        self.stop_event = threading.Event()
+
+    # ----------------------------------------------------------------------------- partitions
+
+    def frame(self, region: str) -> RegionFrame:
+        f = self.frames.get(region)
+        if f is None:
+            f = self.frames[region] = RegionFrame.of(region, self.settings.region_deg)
+        return f
+
+    def rebalance(self) -> None:
+        """Heartbeat, then hold exactly the partitions of this worker's rank among the live ones."""
+        now_ms = int(time.time() * 1000)
+        ttl = self.settings.lease_ttl_ms
+        pipe = self.client.pipeline(transaction=False)
+        pipe.zadd(keys.WORKERS, {self.name: now_ms})
+        pipe.zremrangebyscore(keys.WORKERS, "-inf", now_ms - 10 * ttl)
+        pipe.zrangebyscore(keys.WORKERS, now_ms - ttl, "+inf")
+        alive = sorted(n.decode() for n in pipe.execute()[2])
+        if self.name not in alive:
+            alive = sorted([*alive, self.name])
+        rank = alive.index(self.name)
+        desired = {p for p in range(self.settings.partitions) if p % len(alive) == rank}
+        for p in sorted(self.owned - desired):
+            self._release(keys=[keys.lease(p)], args=[self.name])
+            self.owned.discard(p)
+            self._drop_partition(p)
+        for p in sorted(desired):
+            if self._lease(keys=[keys.lease(p)], args=[self.name, ttl]):
+                if p not in self.owned:
+                    self.owned.add(p)
+                    self._take_over(p)
+            elif p in self.owned:
+                self.owned.discard(p)
+                self._drop_partition(p)
+
+    def _drop_partition(self, partition: int) -> None:
+        for key in [k for k in self.buffer if k[0] == partition]:
+            del self.buffer[key]
+
+    def _take_over(self, partition: int) -> None:
+        stream = keys.due_stream(partition)
+        try:
+            self.client.xgroup_create(stream, keys.GROUP, id="0", mkstream=True)
+        except redis.ResponseError as exc:
+            if "BUSYGROUP" not in str(exc):
+                raise
+        start = "0-0"
+        reclaimed = 0
+        while True:
+            next_start, entries, deleted = self.client.xautoclaim(
+                stream, keys.GROUP, self.name, 0, start, count=1000
+            )
+            if deleted:
+                self.client.xack(stream, keys.GROUP, *deleted)
+            self._buffer_entries(partition, entries)
+            reclaimed += len(entries)
+            start = next_start.decode() if isinstance(next_start, bytes) else next_start
+            if start == "0-0":
+                break
+        if reclaimed:
+            self.stats.add("reclaimed", reclaimed)
+            log(f"{self.name}: partition {partition}: reclaimed {reclaimed} pending entries (XAUTOCLAIM)")
+
+    def _buffer_entries(self, partition: int, entries: list[tuple[bytes, dict[bytes, bytes]]]) -> None:
+        for entry_id, fields in entries:
+            if not fields:
+                continue
+            region = fields[b"r"].decode()
+            step = int(fields[b"s"])
+            first_ms = int(fields[b"ms"])
+            slot = self.buffer[(partition, region)]
+            due = slot.get(step)
+            if due is None:
+                slot[step] = DueEntry([entry_id], first_ms)
+            else:
+                due.ids.append(entry_id)
+                due.first_ms = min(due.first_ms, first_ms)
+            self.active.add(region)
+
+    # ----------------------------------------------------------------------------------- loop
+
+    def run(self) -> None:
+        log(
+            f"{self.name}: predictor {self.settings.scenario}-{self.settings.predictor}, detector "
+            f"{self.detector.kind} (b = {self.detector.threshold:.3f}), {self.settings.partitions} partitions"
+        )
+        try:
+            while not self.stop_event.is_set():
+                self.run_once()
+        finally:
+            self.shutdown()
+
+    def shutdown(self) -> None:
+        for p in sorted(self.owned):
+            try:
+                self._release(keys=[keys.lease(p)], args=[self.name])
+            except redis.RedisError:
+                pass
+        self.owned.clear()
+        try:
+            self.client.zrem(keys.WORKERS, self.name)
+            self.stats.flush(self.client)
+        except redis.RedisError:
+            pass
+
+    def run_once(self) -> int:
+        """One read + the batch that is due; returns the number of region steps processed."""
+        now = time.monotonic()
+        if now >= self._rebalance_at:
+            self.rebalance()
+            self._rebalance_at = now + self.settings.lease_ttl_ms / 3000.0
+        now_ms = int(time.time() * 1000)
+        items = self._due_items(now_ms)
+        if not items and self.owned:
+            # Redis times blocked reads out at its `hz` resolution (100 ms by default), too coarse
+            # for a grace deadline: block only when nothing is waiting, else poll and nap locally.
+            deadline = self._next_deadline_ms()
+            block = self.settings.worker_block_ms if deadline is None else None
+            streams = {keys.due_stream(p): ">" for p in sorted(self.owned)}
+            reply = self.client.xreadgroup(
+                keys.GROUP, self.name, streams, count=self.settings.worker_batch_max, block=block
+            )
+            for stream, entries in reply or []:
+                name = stream.decode() if isinstance(stream, bytes) else stream
+                partition = int(name.split("{p", 1)[1].split("}", 1)[0])
+                self._buffer_entries(partition, entries)
+            now_ms = int(time.time() * 1000)
+            items = self._due_items(now_ms)
+            if not items and not reply and deadline is not None:
+                time.sleep(min(POLL_NAP_S, max(0.0, (deadline - now_ms) / 1000.0)))
+        elif not self.owned:
+            time.sleep(self.settings.worker_block_ms / 1000.0)
+        if items:
+            self.process(items)
+        return len(items)
+
+    def _next_deadline_ms(self) -> int | None:
+        grace = self.settings.due_grace_ms
+        firsts = [e.first_ms for slot in self.buffer.values() for e in slot.values()]
+        return min(firsts) + grace if firsts else None
+
+    def _due_items(self, now_ms: int) -> list[Item]:
+        grace = self.settings.due_grace_ms
+        items: list[Item] = []
+        budget = self.settings.worker_batch_max
+        for (partition, region), slot in self.buffer.items():
+            if not slot:
+                continue
+            latest = max(slot)
+            for step in sorted(slot):
+                entry = slot[step]
+                if not (step < latest or now_ms >= entry.first_ms + grace):
+                    break  # steps stay in order within a region
+                items.append(Item(partition, region, step, entry.first_ms))
+                if len(items) >= budget:
+                    return items
+        return items
+
+    # -------------------------------------------------------------------------------- batches
+
+    def _refresh_active(self) -> None:
+        now = time.monotonic()
+        if now - self._active_at >= REGIONS_REFRESH_S:
+            self.active |= {r.decode() for r in self.client.zrange(keys.REGIONS, 0, -1)}
+            self._active_at = now
+
+    def halo(self, region: str) -> list[str]:
+        return [r for r in keys.neighbour_regions(region) if r == region or r in self.active]
+
+    def process(self, items: list[Item]) -> None:
+        started = time.perf_counter()
+        self._refresh_active()
+        regions = sorted({(it.partition, it.region) for it in items})
+        states, tracks = self._load_states(regions)
+        for it in items:
+            committed = states[it.region].step
+            it.detect = it.step > committed
+            if not it.detect:
+                self.stats.add("late_steps")
+                # a late entry: its tile steps may have new reports (past samples)
+                for tile in self.halo(it.region):
+                    self.final.discard((tile, it.step))
+        # one wave per step, all regions together: a target crossing tiles is handed over in step order
+        by_step: dict[int, list[Item]] = defaultdict(list)
+        for it in sorted(items, key=lambda i: (i.step, i.region)):
+            by_step[it.step].append(it)
+        for step in sorted(by_step):
+            self._wave(by_step[step], states, tracks)
+        if self.settings.worker_fault_pause_s > 0:
+            log(f"{self.name}: fault pause {self.settings.worker_fault_pause_s} s before XACK")
+            time.sleep(self.settings.worker_fault_pause_s)
+        acks: dict[int, list[bytes]] = defaultdict(list)
+        for it in items:
+            slot = self.buffer.get((it.partition, it.region), {})
+            entry = slot.pop(it.step, None)
+            if entry is not None:
+                acks[it.partition].extend(entry.ids)
+            self.committed[it.region] = states[it.region].step
+        pipe = self.client.pipeline(transaction=False)
+        for partition, ids in acks.items():
+            pipe.xack(keys.due_stream(partition), keys.GROUP, *ids)
+        pipe.execute()
+        for key in [k for k, slot in self.buffer.items() if not slot]:
+            del self.buffer[key]
+        self._prune(items)
+        self.stats.add("batches")
+        self.stats.add("region_steps", len(items))
+        self.stats.observe("batch_seconds_total", time.perf_counter() - started, LATENCY_BUCKETS_S)
+        self.stats.flush(self.client)
+
+    def _load_states(
+        self, regions: list[tuple[int, str]]
+    ) -> tuple[dict[str, RegionState], dict[str, TrackState]]:
+        pipe = self.client.pipeline(transaction=False)
+        for partition, region in regions:
+            pipe.hmget(keys.region_state(partition, region), ["step", "blob"])
+            pipe.get(self._track_key(partition, region))
+        replies = pipe.execute()
+        states: dict[str, RegionState] = {}
+        tracks: dict[str, TrackState] = {}
+        for i, (_partition, region) in enumerate(regions):
+            (step, blob), track_blob = replies[2 * i], replies[2 * i + 1]
+            if blob is None:
+                states[region] = RegionState.empty(self.detector)
+            else:
+                states[region] = RegionState.from_blob(int(step), blob, self.detector)[0]
+            tracks[region] = TrackState.empty() if track_blob is None else TrackState.from_blob(track_blob)
+        return states, tracks
+
+    def _track_key(self, partition: int, region: str) -> str:
+        return keys.region_track(partition, region)
+
+    def _load_halo_states(
+        self, region: str, states: dict[str, RegionState], tracks: dict[str, TrackState]
+    ) -> None:
+        """Committed states of the active halo regions not loaded yet (for targets crossing tiles)."""
+        missing = [r for r in self.halo(region) if r not in states]
+        if not missing:
+            return
+        pipe = self.client.pipeline(transaction=False)
+        for r in missing:
+            p = keys.partition_of(r, self.settings.partitions)
+            pipe.hmget(keys.region_state(p, r), ["step", "blob"])
+            pipe.get(self._track_key(p, r))
+        replies = pipe.execute()
+        for i, r in enumerate(missing):
+            (step, blob), track_blob = replies[2 * i], replies[2 * i + 1]
+            states[r] = (
+                RegionState.empty(self.detector)
+                if blob is None
+                else RegionState.from_blob(int(step), blob, self.detector)[0]
+            )
+            states[r].step = -2  # loaded for reading only: never committed by this batch
+            tracks[r] = TrackState.empty() if track_blob is None else TrackState.from_blob(track_blob)
+
+    # ------------------------------------------------------------------------------ obs windows
+
+    def _refresh_obs(self, wave: list[Item]) -> None:
+        """LRANGE whatever is new for every (halo tile, sample) the wave's region steps need."""
+        wanted: dict[tuple[str, int], None] = {}
+        for it in wave:
+            newest = it.step
+            for tile in self.halo(it.region):
+                for s in range(it.step - HIST + 1, it.step + 1):
+                    key = (tile, s)
+                    if key in self.final and key in self.tiles:
+                        continue
+                    wanted[key] = None
+                    if s < newest - FRESH_STEPS:
+                        self.final.add(key)
+        if not wanted:
+            return
+        pipe = self.client.pipeline(transaction=False)
+        order = list(wanted)
+        for tile, s in order:
+            cached = self.tiles.get((tile, s))
+            start = cached.n_chunks if cached else 0
+            pipe.lrange(keys.obs_list(keys.partition_of(tile, self.settings.partitions), tile, s), start, -1)
+        for (tile, s), chunks in zip(order, pipe.execute(), strict=True):
+            cached = self.tiles.get((tile, s))
+            if not chunks:
+                if cached is None:
+                    self.tiles[(tile, s)] = TileStep()
+                continue
+            v, o, lon, lat, own = parse_chunks(chunks, self.interner)
+            if cached is None or cached.n_chunks == 0:
+                self.tiles[(tile, s)] = TileStep(len(chunks), v, o, lon, lat, own)
+            else:
+                self.tiles[(tile, s)] = TileStep(
+                    cached.n_chunks + len(chunks),
+                    np.concatenate([cached.vehicle, v]),
+                    np.concatenate([cached.observer, o]),
+                    np.concatenate([cached.lon, lon]),
+                    np.concatenate([cached.lat, lat]),
+                    np.concatenate([cached.own, own]),
+                )
+
+    def fused_at(self, region: str, step: int) -> tuple[FusedStep, np.ndarray]:
+        """(fused reports of the region's halo at a step, their lon/lat [V, 2]); positions in metres."""
+        tiles = [(t, self.tiles.get((t, step))) for t in self.halo(region)]
+        tiles = [(t, ts) for t, ts in tiles if ts is not None and ts.n_chunks > 0]
+        version = tuple((t, ts.n_chunks) for t, ts in tiles)
+        cached = self.fused.get((region, step))
+        if cached is not None and cached[0] == version:
+            return cached[1], cached[2]
+        if not tiles:
+            result = (empty_step(), np.zeros((0, 2)))
+        else:
+            frame = self.frame(region)
+            v = np.concatenate([ts.vehicle for _, ts in tiles])
+            o = np.concatenate([ts.observer for _, ts in tiles])
+            lon = np.concatenate([ts.lon for _, ts in tiles])
+            lat = np.concatenate([ts.lat for _, ts in tiles])
+            own = np.concatenate([ts.own for _, ts in tiles])
+            near = frame.near(lon, lat, HALO_MARGIN_M)
+            # fuse in degrees (the local frame is affine in lon/lat, so the mean commutes), then convert
+            f = fuse_step(v[near], o[near], lon[near], lat[near], own[near])
+            lonlat = np.stack([f.x_m, f.y_m], axis=-1)
+            xy = frame.to_m(f.x_m, f.y_m)
+            fused = FusedStep(f.vehicle, xy[:, 0].copy(), xy[:, 1].copy(), f.is_cav, f.n_reports)
+            result = (fused, lonlat)
+        self.fused[(region, step)] = (version, *result)
+        return result
+
+    def tracks_at(self, region: str, step: int) -> tuple[FusedStep, np.ndarray, np.ndarray, np.ndarray]:
+        """Every vehicle seen in the halo at `step`: (fused at step, lon/lat, tracks [M, 31, 2], valid)."""
+        now, lonlat = self.fused_at(region, step)
+        m = now.vehicle.size
+        xy = np.zeros((m, HIST, 2))
+        valid = np.zeros((m, HIST), dtype=bool)
+        for j, s in enumerate(range(step - HIST + 1, step + 1)):
+            f = now if s == step else self.fused_at(region, s)[0]
+            if f.vehicle.size == 0:
+                continue
+            pos = np.minimum(np.searchsorted(f.vehicle, now.vehicle), f.vehicle.size - 1)
+            hit = f.vehicle[pos] == now.vehicle
+            xy[hit, j, 0] = f.x_m[pos[hit]]
+            xy[hit, j, 1] = f.y_m[pos[hit]]
+            valid[hit, j] = True
+        return now, lonlat, xy, valid
+
+    # ----------------------------------------------------------------------------------- waves
+
+    def _pred_blob(self, region: str, step: int) -> PredBlob | None:
+        key = (region, step)
+        if key not in self.preds:
+            p = keys.partition_of(region, self.settings.partitions)
+            blob = self.client.get(keys.region_pred(p, region, step))
+            self.preds[key] = None if blob is None else PredBlob.from_blob(blob)
+        return self.preds[key]
+
+    def _prefetch_preds(self, wave: list[Item]) -> None:
+        wanted = []
+        for it in wave:
+            for r in self.halo(it.region):
+                key = (r, it.step - HORIZON_STEPS)
+                if key not in self.preds:
+                    wanted.append(key)
+        if not wanted:
+            return
+        pipe = self.client.pipeline(transaction=False)
+        for r, s in wanted:
+            pipe.get(keys.region_pred(keys.partition_of(r, self.settings.partitions), r, s))
+        for key, blob in zip(wanted, pipe.execute(), strict=True):
+            self.preds[key] = None if blob is None else PredBlob.from_blob(blob)
+
+    def _wave(self, wave: list[Item], states: dict[str, RegionState], tracks: dict[str, TrackState]) -> None:
+        self._refresh_obs(wave)
+        self._prefetch_preds(wave)
+        alarms: dict[str, list[dict[str, Any]]] = defaultdict(list)
+        snapshots: dict[
+            tuple[str, int], tuple[FusedStep, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+        ] = {}
+        for it in wave:
+            fused, lonlat, xy, valid = self.tracks_at(it.region, it.step)
+            owned = ~fused.is_cav & self.frame(it.region).owns(lonlat[:, 0], lonlat[:, 1])
+            rows = np.flatnonzero(owned)
+            snapshots[(it.region, it.step)] = (fused, lonlat, xy, valid, rows)
+            if it.detect and rows.size:
+                alarms[it.region].extend(self._detect(it, fused, lonlat, rows, states, tracks))
+        self._commit_wave(wave, states, alarms)
+        self._predict_wave(wave, snapshots, states, tracks)
+
+    def _adopt(
+        self,
+        region: str,
+        names: list[str],
+        step: int,
+        states: dict[str, RegionState],
+        tracks: dict[str, TrackState],
+    ) -> None:
+        """Bring the freshest state of targets new to `region` (crossing from a halo tile) into it."""
+        own = states[region]
+        stale = [n for n in names if own.index.get(n) is None or own.last_step[own.index[n]] < step - 1]
+        if not stale:
+            return
+        self._load_halo_states(region, states, tracks)
+        for other in self.halo(region):
+            if other == region:
+                continue
+            st = states.get(other)
+            if st is None or not st.ids:
+                continue
+            take = []
+            for name in stale:
+                j = st.index.get(name)
+                if j is None:
+                    continue
+                i = own.index.get(name)
+                if i is None or own.last_step[i] < st.last_step[j]:
+                    take.append((name, j))
+            if take:
+                self._merge_rows(own, st, take)
+            tr, tr_own = tracks.get(other), tracks[region]
+            if tr is not None and tr.ids:
+                for name in stale:
+                    j = tr.index.get(name)
+                    if j is None:
+                        continue
+                    i = tr_own.index.get(name)
+                    if i is None or tr_own.window_step[i] < tr.window_step[j]:
+                        _set_track_row(tr_own, name, tr.heading[j], tr.window_step[j], tr.pred[j])
+
+    @staticmethod
+    def _merge_rows(own: RegionState, src: RegionState, take: list[tuple[str, int]]) -> None:
+        names = [n for n, _ in take]
+        idx = np.asarray([j for _, j in take], dtype=np.int64)
+        keep = np.asarray([i for i, n in enumerate(own.ids) if n not in set(names)], dtype=np.int64)
+        own.det = state_concat([state_take(own.det, keep), state_take(src.det, idx)])
+        own.ids = [own.ids[i] for i in keep] + names
+        own.last_step = np.concatenate([own.last_step[keep], src.last_step[idx]])
+        own.first_step = np.concatenate([own.first_step[keep], src.first_step[idx]])
+        own.last_alarm = np.concatenate([own.last_alarm[keep], src.last_alarm[idx]])
+        own.z_lon = np.concatenate([own.z_lon[keep], src.z_lon[idx]])
+        own.z_lat = np.concatenate([own.z_lat[keep], src.z_lat[idx]])
+        own.index = {n: i for i, n in enumerate(own.ids)}
+
+    def _detect(
+        self,
+        it: Item,
+        fused: FusedStep,
+        lonlat: np.ndarray,
+        rows: np.ndarray,
+        states: dict[str, RegionState],
+        tracks: dict[str, TrackState],
+    ) -> list[dict[str, Any]]:
+        names = self.interner.names_of(fused.vehicle[rows])
+        self._adopt(it.region, names, it.step, states, tracks)
+        st = states[it.region]
+        # append rows for targets never seen before
+        new = [n for n in names if n not in st.index]
+        if new:
+            k = len(new)
+            st.det = state_concat([st.det, self.detector.init(k)])
+            st.ids = st.ids + new
+            st.last_step = np.concatenate([st.last_step, np.full(k, -1, np.int64)])
+            st.first_step = np.concatenate([st.first_step, np.full(k, it.step, np.int64)])
+            st.last_alarm = np.concatenate([st.last_alarm, np.full(k, -1, np.int64)])
+            st.z_lon = np.concatenate([st.z_lon, np.zeros(k)])
+            st.z_lat = np.concatenate([st.z_lat, np.zeros(k)])
+            st.index = {n: i for i, n in enumerate(st.ids)}
+        idx = np.asarray([st.index[n] for n in names], dtype=np.int64)
+        # the prediction made at n - 2 (by this region, or by the halo region that owned the target then)
+        k = len(names)
+        origin = np.zeros((k, 2))
+        heading = np.zeros(k)
+        mu = np.zeros((k, 5), dtype=np.float32)
+        valid = np.zeros(k, dtype=bool)
+        frame = self.frame(it.region)
+        for r in self.halo(it.region):
+            blob = self.preds.get((r, it.step - HORIZON_STEPS))
+            if blob is None:
+                continue
+            for i, name in enumerate(names):
+                if valid[i]:
+                    continue
+                j = blob.index.get(name)
+                if j is None:
+                    continue
+                origin[i] = frame.to_m(blob.origin_lon[j], blob.origin_lat[j])
+                heading[i] = blob.heading[j]
+                mu[i] = blob.pred[j]
+                valid[i] = True
+        z_xy = np.stack([fused.x_m[rows], fused.y_m[rows]], axis=-1)
+        errors = np.where(valid, prediction_errors_m(mu, origin, heading, z_xy), np.nan)
+        sub = state_take(st.det, idx)
+        new_sub, alarm = self.detector.update(sub, errors, valid)
+        for name_, arr in new_sub.items():
+            st.det[name_][idx] = arr
+        st.last_step[idx] = it.step
+        st.z_lon[idx] = lonlat[rows, 0]
+        st.z_lat[idx] = lonlat[rows, 1]
+        st.last_alarm[idx[alarm]] = it.step
+        self.stats.add("errors_counted", int(valid.sum()))
+        out = []
+        stat = new_sub["stat"]
+        for i in np.flatnonzero(alarm):
+            out.append(
+                {
+                    "target_id": names[i],
+                    "step": it.step,
+                    "t": round(it.step / 10.0, 1),
+                    "lat": float(lonlat[rows[i], 1]),
+                    "lon": float(lonlat[rows[i], 0]),
+                    "statistic": float(stat[i]),
+                    "threshold": float(self.detector.threshold),
+                    "detector": self.detector.kind,
+                    "predictor": self.settings.predictor,
+                    "region": it.region,
+                    "obs_ms": it.first_ms,
+                }
+            )
+        return out
+
+    def _commit_wave(
+        self, wave: list[Item], states: dict[str, RegionState], alarms: dict[str, list[dict[str, Any]]]
+    ) -> None:
+        regions: dict[str, Item] = {}
+        for it in wave:  # one step per region in a wave
+            if it.detect:
+                regions[it.region] = it
+        if not regions:
+            return
+        pipe = self.client.pipeline(transaction=False)
+        order = []
+        emitted_ms = int(time.time() * 1000)
+        forget = self.settings.target_forget_steps
+        for region, it in regions.items():
+            st = states[region]
+            new_step = it.step
+            keep = np.flatnonzero(st.last_step >= new_step - forget)
+            if keep.size < len(st.ids):
+                pruned = RegionState(
+                    st.step,
+                    [st.ids[i] for i in keep],
+                    state_take(st.det, keep),
+                    st.last_step[keep],
+                    st.first_step[keep],
+                    st.last_alarm[keep],
+                    st.z_lon[keep],
+                    st.z_lat[keep],
+                )
+                states[region] = st = pruned
+            argv: list[Any] = [
+                str(st.step),
+                str(new_step),
+                st.to_blob(self.detector, region),
+                int(self.settings.state_ttl_s * 1000),
+                self.settings.alarms_maxlen,
+                region,
+            ]
+            region_alarms = alarms.get(region, [])
+            argv.append(len(region_alarms))
+            for alarm in region_alarms:
+                alarm["emitted_ms"] = emitted_ms
+                fields: list[Any] = []
+                for k_, v_ in alarm.items():
+                    fields.extend((k_, v_))
+                argv.append(len(fields))
+                argv.extend(fields)
+            self._commit(
+                keys=[keys.region_state(it.partition, region), keys.ALARMS, keys.REGIONS],
+                args=argv,
+                client=pipe,
+            )
+            order.append((region, new_step, region_alarms))
+        for (region, new_step, region_alarms), reply in zip(order, pipe.execute(), strict=True):
+            if int(reply[0]) == 1:
+                states[region].step = new_step
+                self.stats.add("alarms", len(region_alarms))
+                for alarm in region_alarms:
+                    self.stats.observe(
+                        "obs_to_alarm_seconds", (emitted_ms - alarm["obs_ms"]) / 1000.0, LATENCY_BUCKETS_S
+                    )
+            else:
+                log(f"{self.name}: region {region} moved on under us; step {new_step} not committed again")
+                states[region] = RegionState.from_blob(*self._reload(region), self.detector)[0]
+        for it in wave:
+            if it.detect:
+                self.stats.observe(
+                    "obs_to_commit_seconds", (emitted_ms - it.first_ms) / 1000.0, LATENCY_BUCKETS_S
+                )
+
+    def _reload(self, region: str) -> tuple[int, bytes]:
+        p = keys.partition_of(region, self.settings.partitions)
+        step, blob = self.client.hmget(keys.region_state(p, region), ["step", "blob"])
+        return int(step), blob
+
+    def _predict_wave(
+        self,
+        wave: list[Item],
+        snapshots: dict[tuple[str, int], tuple],
+        states: dict[str, RegionState],
+        tracks: dict[str, TrackState],
+    ) -> None:
+        # which region steps still need a prediction (a redelivered step may already have one)
+        todo = []
+        pipe = self.client.pipeline(transaction=False)
+        for it in wave:
+            pipe.exists(keys.region_pred(it.partition, it.region, it.step))
+        for it, exists in zip(wave, pipe.execute(), strict=True):
+            if not exists:
+                todo.append(it)
+        parts = []
+        for it in todo:
+            fused, lonlat, xy, valid, rows = snapshots[(it.region, it.step)]
+            rows = rows[valid[rows, 0]]  # 3 s of history: seen at n - 30 (and at n)
+            if rows.size == 0:
+                parts.append((it, rows, None))
+                continue
+            names = self.interner.names_of(fused.vehicle[rows])
+            self._adopt_tracks(it.region, names, tracks, states)
+            tr = tracks[it.region]
+            fallback = np.array([tr.heading[tr.index[n]] if n in tr.index else np.nan for n in names])
+            fallback = np.where(np.isfinite(fallback), fallback, 0.0)
+            inputs = windows.build_region_inputs(xy, valid, rows, fallback_heading_rad=fallback)
+            parts.append((it, rows, inputs))
+            # the chain of headings from motion, as models.dataset's fallback
+            new_heading = np.where(
+                inputs.heading_from_history,
+                inputs.heading_rad,
+                np.array([tr.heading[tr.index[n]] if n in tr.index else np.nan for n in names]),
+            )
+            for i, name in enumerate(names):
+                _set_track_row(tr, name, new_heading[i], it.step, None)
+        batch = [p for p in parts if p[2] is not None]
+        pred = np.zeros((0, 1, 5), dtype=np.float32)
+        if batch:
+            target_hist = np.concatenate([p[2].target_hist for p in batch])
+            nbr_hist = np.concatenate([p[2].nbr_hist for p in batch])
+            nbr_mask = np.concatenate([p[2].nbr_mask for p in batch])
+            t0 = time.perf_counter()
+            pred = np.asarray(self.predictor.predict(target_hist, nbr_hist, nbr_mask))
+            self.stats.observe("inference_seconds", time.perf_counter() - t0, LATENCY_BUCKETS_S)
+            self.stats.observe("batch_targets", float(len(target_hist)), BATCH_BUCKETS)
+            self.stats.add("targets_predicted", len(target_hist))
+        pipe = self.client.pipeline(transaction=False)
+        offset = 0
+        ttl_ms = int(self.settings.obs_ttl_s * 1000)
+        touched: dict[str, int] = {}
+        for it, rows, inputs in parts:
+            if inputs is None:
+                blob = PredBlob([], np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, 5), np.float32))
+            else:
+                k = len(rows)
+                first = pred[offset : offset + k, 0, :].astype(np.float32)
+                offset += k
+                frame = self.frame(it.region)
+                o_lon, o_lat = frame.to_lonlat(inputs.origin_xy)
+                blob = PredBlob(
+                    self.interner.names_of(snapshots[(it.region, it.step)][0].vehicle[rows]),
+                    np.asarray(o_lon),
+                    np.asarray(o_lat),
+                    inputs.heading_rad,
+                    first,
+                )
+                # the latest first point, in the world, for GET /v1/targets/{id}
+                wx, wy = from_target_frame(
+                    first[:, 0].astype(np.float64),
+                    first[:, 1].astype(np.float64),
+                    inputs.origin_xy[:, 0],
+                    inputs.origin_xy[:, 1],
+                    inputs.heading_rad,
+                )
+                p_lon, p_lat = frame.to_lonlat(np.stack([wx, wy], axis=-1))
+                tr = tracks[it.region]
+                for i, name in enumerate(blob.ids):
+                    _set_track_row(
+                        tr,
+                        name,
+                        None,
+                        it.step,
+                        np.array([p_lon[i], p_lat[i], first[i, 2], first[i, 3], first[i, 4]]),
+                    )
+            self.preds[(it.region, it.step)] = blob
+            pipe.set(keys.region_pred(it.partition, it.region, it.step), blob.to_blob(), px=ttl_ms)
+            touched[it.region] = it.partition
+        forget = self.settings.target_forget_steps
+        for region, partition in touched.items():
+            tr = tracks[region]
+            newest = max(it.step for it in wave if it.region == region)
+            keep = np.flatnonzero(tr.window_step >= newest - forget)
+            if keep.size < len(tr.ids):
+                tracks[region] = tr = TrackState(
+                    [tr.ids[i] for i in keep], tr.heading[keep], tr.window_step[keep], tr.pred[keep]
+                )
+            pipe.set(
+                self._track_key(partition, region), tr.to_blob(), px=int(self.settings.state_ttl_s * 1000)
+            )
+        pipe.execute()
+
+    def _adopt_tracks(
+        self, region: str, names: list[str], tracks: dict[str, TrackState], states: dict[str, RegionState]
+    ) -> None:
+        tr = tracks[region]
+        if all(n in tr.index for n in names):
+            return
+        self._load_halo_states(region, states, tracks)
+        for other in self.halo(region):
+            if other == region or other not in tracks:
+                continue
+            src = tracks[other]
+            for name in names:
+                j = src.index.get(name)
+                if j is None:
+                    continue
+                i = tr.index.get(name)
+                if i is None or tr.window_step[i] < src.window_step[j]:
+                    _set_track_row(tr, name, src.heading[j], src.window_step[j], src.pred[j])
+
+    def _prune(self, items: list[Item]) -> None:
+        newest = max(it.step for it in items)
+        horizon = newest - HIST - FRESH_STEPS - 5
+        if len(self.tiles) > 4 * HIST * max(1, len(self.active)) * 9:
+            for key in [k for k in self.tiles if k[1] < horizon]:
+                del self.tiles[key]
+                self.final.discard(key)
+            for key in [k for k in self.fused if k[1] < horizon]:
+                del self.fused[key]
+        for key in [k for k in self.preds if k[1] < newest - 2 * HORIZON_STEPS - 2]:
+            del self.preds[key]
+        if len(self.interner.names) > 2_000_000:
+            self.interner = Interner()
+            self.tiles.clear()
+            self.fused.clear()
+            self.final.clear()
+
+
+def _set_track_row(
+    tr: TrackState, name: str, heading: float | None, window_step: int, pred: np.ndarray | None
+) -> None:
+    i = tr.index.get(name)
+    if i is None:
+        i = len(tr.ids)
+        tr.ids.append(name)
+        tr.index[name] = i
+        tr.heading = np.append(tr.heading, np.nan)
+        tr.window_step = np.append(tr.window_step, np.int64(-1))
+        tr.pred = np.vstack([tr.pred, np.full((1, 5), np.nan)])
+    if heading is not None:
+        tr.heading[i] = heading
+    tr.window_step[i] = max(int(tr.window_step[i]), int(window_step))
+    if pred is not None:
+        tr.pred[i] = pred
+
+
+# ------------------------------------------------------------------------------ reading for the API
+
+
+def target_view(
+    region: str, step: int, blob: bytes, track_blob: bytes | None, target_id: str, alarm_mode_steps: int = 30
+) -> dict[str, Any] | None:
+    """A target's view (`api.schemas.TargetView` fields) from its region's committed blobs, None if absent."""
+    state, meta = RegionState.from_blob(step, blob, None)
+    i = state.index.get(target_id)
+    if i is None:
+        return None
+    stat = float(state.det["stat"][i])
+    n_samples = int(state.det["n_updates"][i])
+    last_step = int(state.last_step[i])
+    last_alarm = int(state.last_alarm[i])
+    if last_step - int(state.first_step[i]) < WARM_STEPS and n_samples == 0:
+        mode = "warming"
+    elif last_alarm >= 0 and last_step - last_alarm <= alarm_mode_steps:
+        mode = "alarm"
+    else:
+        mode = "normal"
+    prediction = None
+    if track_blob is not None:
+        tr = TrackState.from_blob(track_blob)
+        j = tr.index.get(target_id)
+        if j is not None and np.isfinite(tr.pred[j]).all():
+            lon, lat, sx, sy, rho = (float(x) for x in tr.pred[j])
+            prediction = {
+                "step": int(tr.window_step[j]) + HORIZON_STEPS,
+                "lat": lat,
+                "lon": lon,
+                "sigma_x_m": sx,
+                "sigma_y_m": sy,
+                "rho": rho,
+            }
+    return {
+        "target_id": target_id,
+        "region": region,
+        "step": last_step,
+        "t": round(last_step / 10.0, 1),
+        "lat": float(state.z_lat[i]),
+        "lon": float(state.z_lon[i]),
+        "statistic": stat,
+        "threshold": float(meta["threshold"]),
+        "mode": mode,
+        "n_samples": n_samples,
+        "last_alarm_step": None if last_alarm < 0 else last_alarm,
+        "prediction": prediction,
+    }
+
+
+# ------------------------------------------------------------------------------------------ entry
+
+
+def run(settings: Settings, name: str | None = None) -> int:
+    worker = Worker(settings, name)
+
+    def stop(signum: int, _frame: Any) -> None:
+        log(f"{worker.name}: signal {signum}, stopping after the current batch")
+        worker.stop_event.set()
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    worker.run()
+    return 0

@@ -1,0 +1,184 @@
+"""The worker against a real Redis, checked against the offline computation of the same fleet."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import redis
+import redis.asyncio as aioredis
+from service_fleet import build_fleet, messages_at, offline_reference
+
+from api.schemas import ShareMessage
+from services import keys
+from services.ingest import ShareStore
+from services.settings import Settings
+from services.worker import RegionState, Worker, load_models
+
+T0_S = 1_765_600_000.0
+STEP0 = round(T0_S * 10)
+
+
+@pytest.fixture()
+def artifacts(tmp_path: Path) -> Path:
+    # a calibration for the constant-velocity predictor on exact positions (test data, not shipped)
+    doc = {
+        "schema": "hvwatch.detector/1",
+        "noise_levels": {"0": {"cusum": {"mu0": 0.05, "sigma0": 0.05, "mu1": 1.0, "sigma1": 0.5}}},
+    }
+    (tmp_path / "highway-cv.detector.json").write_text(json.dumps(doc))
+    return tmp_path
+
+
+def make_settings(redis_url: str, artifacts: Path, **extra) -> Settings:
+    base = {
+        "redis_url": redis_url,
+        "predictor": "cv",
+        "artifacts_dir": artifacts,
+        "max_clock_skew_s": 0,
+        "due_grace_ms": 0,
+        "partitions": 4,
+    }
+    return Settings(**(base | extra))
+
+
+def ingest(settings: Settings, fleet, steps: range | None = None) -> None:
+    async def go() -> None:
+        client = aioredis.Redis.from_url(settings.redis_url)
+        store = ShareStore(client, settings)
+        for s in steps or range(fleet.x_m.shape[0]):
+            await store.apply([ShareMessage(**m) for m in messages_at(fleet, s, T0_S)])
+        await client.aclose()
+
+    asyncio.run(go())
+
+
+def drain(worker: Worker, settings: Settings, timeout_s: float = 30.0) -> None:
+    """Run the worker until every due entry of every partition is acknowledged."""
+    client = redis.Redis.from_url(settings.redis_url)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        worker.run_once()
+        busy = 0
+        for p in range(settings.partitions):
+            stream = keys.due_stream(p)
+            if not client.exists(stream):
+                continue
+            groups = client.xinfo_groups(stream)
+            busy += sum(int(g["pending"]) + int(g.get("lag") or 0) for g in groups) if groups else 1
+        if busy == 0 and not worker.buffer:
+            return
+    raise AssertionError("the worker did not drain the due streams in time")
+
+
+def service_alarms(settings: Settings) -> set[tuple[str, int]]:
+    client = redis.Redis.from_url(settings.redis_url)
+    return {(f[b"target_id"].decode(), int(f[b"step"]) - STEP0) for _id, f in client.xrange(keys.ALARMS)}
+
+
+def committed_counts(settings: Settings, detector) -> dict[str, int]:
+    """n_updates per target from the committed region states (the freshest copy of each)."""
+    client = redis.Redis.from_url(settings.redis_url)
+    best: dict[str, tuple[int, int]] = {}
+    for region in client.zrange(keys.REGIONS, 0, -1):
+        region = region.decode()
+        step, blob = client.hmget(
+            keys.region_state(keys.partition_of(region, settings.partitions), region), ["step", "blob"]
+        )
+        state, _ = RegionState.from_blob(int(step), blob, detector)
+        for i, name in enumerate(state.ids):
+            if name not in best or state.last_step[i] > best[name][0]:
+                best[name] = (int(state.last_step[i]), int(state.det["n_updates"][i]))
+    return {name: n for name, (_s, n) in best.items()}
+
+
+def test_worker_matches_offline_reference(redis_url: str, artifacts: Path) -> None:
+    settings = make_settings(redis_url, artifacts)
+    fleet = build_fleet(steps=120, abnormal_at=70)
+    predictor, detector = load_models(settings)
+    expected_alarms, expected_counts = offline_reference(fleet, predictor, detector)
+    assert ("hv-0", 71) in expected_alarms  # the swerve is caught within a step by the reference
+    ingest(settings, fleet)
+    worker = Worker(settings, "w-test", models=(predictor, detector))
+    drain(worker, settings)
+    assert service_alarms(settings) == expected_alarms
+    counts = committed_counts(settings, detector)
+    assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
+    # the fleet drives across a region border: more than one region was used
+    assert redis.Redis.from_url(redis_url).zcard(keys.REGIONS) >= 2
+
+
+def test_worker_live_steps_match_backlog(redis_url: str, artifacts: Path) -> None:
+    """Fed step by step (as live data arrive) the worker finds exactly what it finds on a backlog."""
+    settings = make_settings(redis_url, artifacts)
+    fleet = build_fleet(steps=100, abnormal_at=60, seed=3)
+    predictor, detector = load_models(settings)
+    expected_alarms, _ = offline_reference(fleet, predictor, detector)
+    worker = Worker(settings, "w-live", models=(predictor, detector))
+    for s in range(fleet.x_m.shape[0]):
+        ingest(settings, fleet, range(s, s + 1))
+        drain(worker, settings)
+    assert service_alarms(settings) == expected_alarms
+    assert expected_alarms, "the abnormal driver must be detected"
+
+
+def test_redelivered_steps_are_not_counted_twice(redis_url: str, artifacts: Path) -> None:
+    """Committed steps whose entries come back (a crash before XACK) change nothing."""
+    settings = make_settings(redis_url, artifacts)
+    fleet = build_fleet(steps=90, abnormal_at=60, seed=1)
+    predictor, detector = load_models(settings)
+    ingest(settings, fleet)
+    worker = Worker(settings, "w-a", models=(predictor, detector))
+    drain(worker, settings)
+    before_alarms = redis.Redis.from_url(redis_url).xlen(keys.ALARMS)
+    before = committed_counts(settings, detector)
+    client = redis.Redis.from_url(redis_url)
+    # replay every due entry as if never acknowledged
+    for p in range(settings.partitions):
+        stream = keys.due_stream(p)
+        for _id, fields in client.xrange(stream):
+            client.xadd(stream, fields)
+    drain(worker, settings)
+    assert client.xlen(keys.ALARMS) == before_alarms
+    assert committed_counts(settings, detector) == before
+    assert float(client.hget(keys.STATS, "late_steps")) > 0
+
+
+def test_two_workers_split_partitions(redis_url: str, artifacts: Path) -> None:
+    settings = make_settings(redis_url, artifacts, partitions=8)
+    models = load_models(settings)
+    a = Worker(settings, "w-1", models=models)
+    b = Worker(settings, "w-2", models=models)
+    a.rebalance()
+    b.rebalance()
+    a.rebalance()  # a now sees b alive and gives half back
+    b.rebalance()
+    assert a.owned | b.owned == set(range(8))
+    assert not a.owned & b.owned
+    assert len(a.owned) == len(b.owned) == 4
+    a.shutdown()
+    b._rebalance_at = 0
+    b.rebalance()
+    assert b.owned == set(range(8))
+
+
+def test_region_state_blob_round_trip(artifacts: Path, redis_url: str) -> None:
+    settings = make_settings(redis_url, artifacts)
+    _, detector = load_models(settings)
+    st = RegionState.empty(detector)
+    st.ids = ["a", "b"]
+    st.det = detector.init(2)
+    st.det["w"][:] = [0.5, 1.5]
+    st.last_step = np.array([10, 11])
+    st.first_step = np.array([1, 2])
+    st.last_alarm = np.array([-1, 11])
+    st.z_lon = np.array([1.0, 2.0])
+    st.z_lat = np.array([3.0, 4.0])
+    back, meta = RegionState.from_blob(11, st.to_blob(detector, "r"), detector)
+    assert back.ids == ["a", "b"] and meta["threshold"] == detector.threshold
+    np.testing.assert_array_equal(back.det["w"], [0.5, 1.5])
+    np.testing.assert_array_equal(back.last_alarm, [-1, 11])
