@@ -140,7 +140,7 @@ CHOICES = {
 
 
 def calibration_doc(run, scenario: str, predictor: str, series_by_level: dict[int, Any],
-                    sets) -> dict[str, Any]:
+                    sets, horizon_points: int = 1) -> dict[str, Any]:
     """The detector JSON from per-noise-level error series (`services.errors.ErrorSeries`)."""
     from services.errors import PERCEPTION_SEED, predictor_fingerprint
 
@@ -157,7 +157,7 @@ def calibration_doc(run, scenario: str, predictor: str, series_by_level: dict[in
         "predictor": predictor,
         "error": "e_n = ||Z(n) - mu||: Z the fused observation at sample n, mu the first predicted point "
                  "(h = 1 model step, 0.2 s) of the prediction made at n - 2; metres",
-        "horizon_points": 1,
+        "horizon_points": int(horizon_points),
         "data": {
             "run": str(run.path), "run_scenario": run.meta.get("scenario"), "run_seed": run.meta.get("seed"),
             "minutes": run.meta.get("minutes"), "n_rows": run.meta.get("n_rows"),
@@ -180,8 +180,12 @@ def write_doc(doc: dict[str, Any], path: Path) -> None:
 
 
 def calibrate(run, scenario: str, predictors: list[str], noise_levels=NOISE_LEVELS, *, progress: bool = True,
-              artifacts: Path = ARTIFACTS, cache_dir: Path | None = None) -> dict[str, dict[str, Any]]:
-    """Calibrate several predictors of one scenario on one run; writes and returns their docs."""
+              artifacts: Path = ARTIFACTS, cache_dir: Path | None = None, horizon_points: int = 1,
+              write: bool = True) -> dict[str, dict[str, Any]]:
+    """Calibrate several predictors of one scenario on one run; returns (and with `write`, ships) the docs.
+
+    `horizon_points` > 1 calibrates on errors of point h of the prediction made 2 h samples earlier
+    (a sensitivity study only: the service and the shipped files use h = 1)."""
     from services.errors import detection_vehicle_sets, error_series
 
     sets = detection_vehicle_sets(run)
@@ -191,13 +195,14 @@ def calibrate(run, scenario: str, predictors: list[str], noise_levels=NOISE_LEVE
     by_predictor: dict[str, dict[int, Any]] = {p: {} for p in predictors}
     for level in noise_levels:
         series = error_series(run, scenario, predictors, level, sets.all(), progress=progress,
-                              cache_dir=cache_dir)
+                              cache_dir=cache_dir, horizon_points=horizon_points)
         for p in predictors:
             by_predictor[p][level] = series[p]
     docs = {}
     for p in predictors:
-        doc = calibration_doc(run, scenario, p, by_predictor[p], sets)
-        write_doc(doc, detector_path(scenario, p, artifacts))
+        doc = calibration_doc(run, scenario, p, by_predictor[p], sets, horizon_points)
+        if write:
+            write_doc(doc, detector_path(scenario, p, artifacts))
         docs[p] = doc
     return docs
 

@@ -129,6 +129,8 @@ def _eval_detect(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", help="an `hvwatch simulate` output folder (default: the standard test run)")
     p.add_argument("--json", help="write the result here")
     p.add_argument("--all", action="store_true", help="the full grid into reports/")
+    p.add_argument("--horizons", default="1,5",
+                   help="with --all: horizons h (model steps) of the sensitivity study; '1' skips it")
 
 
 @command("bench-detect", "services.detectors", "detector target-updates per second", func="run_bench")

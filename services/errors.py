@@ -42,7 +42,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 ERRORS_CACHE = REPO_ROOT / ".cache" / "errors"
 ARTIFACTS = REPO_ROOT / "models" / "artifacts"
 ERRORS_VERSION = 1
-HORIZON_STEPS = 2  # 10 Hz samples between t0 and the first predicted point (h = 1 model step, 0.2 s)
+HORIZON_STEPS = 2  # 10 Hz samples per model step: the error at n uses the prediction made at n - 2 h
 N_TEST_EACH = 300
 N_CALIB_ABNORMAL = 300
 MIN_NORMAL_SAMPLES = 62
@@ -127,15 +127,15 @@ class ErrorSeries:
 
 def series_from_windows(
     vehicle: np.ndarray, t0_step: np.ndarray, errors_m: np.ndarray, valid: np.ndarray,
-    vehicle_ids: np.ndarray, vehicle_kind: np.ndarray, switch_step: np.ndarray,
+    vehicle_ids: np.ndarray, vehicle_kind: np.ndarray, switch_step: np.ndarray, horizon_points: int = 1,
 ) -> ErrorSeries:
-    """Assemble per-vehicle series from per-window errors (window at t0 -> error at t0 + 2).
+    """Assemble per-vehicle series from per-window errors (window at t0 -> error at t0 + 2 h).
 
     Pure. Vehicles are ordered by id; each gets the consecutive steps from its first to its last
     valid error, NaN where a step had no window or no observation.
     """
     vehicle = np.asarray(vehicle, dtype=np.int64)
-    step = np.asarray(t0_step, dtype=np.int64) + HORIZON_STEPS
+    step = np.asarray(t0_step, dtype=np.int64) + HORIZON_STEPS * int(horizon_points)
     ok = np.asarray(valid, dtype=bool) & np.isfinite(errors_m)
     vehicle, step, err = vehicle[ok], step[ok], np.asarray(errors_m, dtype=np.float64)[ok]
     codes = np.unique(vehicle)
@@ -159,11 +159,12 @@ def series_from_windows(
     )
 
 
-def first_point_errors_m(pred: np.ndarray, future: np.ndarray, future_valid: np.ndarray
-                         ) -> tuple[np.ndarray, np.ndarray]:
-    """‖Z − μ‖ of the first predicted point: pred [B, >=1, 5], future [B, >=1, 2] (target frame)."""
-    d = np.asarray(pred[:, 0, :2], dtype=np.float64) - np.asarray(future[:, 0], dtype=np.float64)
-    return np.hypot(d[:, 0], d[:, 1]), np.asarray(future_valid[:, 0], dtype=bool)
+def point_errors_m(pred: np.ndarray, future: np.ndarray, future_valid: np.ndarray, horizon_points: int = 1
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """‖Z − μ‖ at future point h: pred [B, >=h, 5], future [B, >=h, 2] (target frame)."""
+    i = int(horizon_points) - 1
+    d = np.asarray(pred[:, i, :2], dtype=np.float64) - np.asarray(future[:, i], dtype=np.float64)
+    return np.hypot(d[:, 0], d[:, 1]), np.asarray(future_valid[:, i], dtype=bool)
 
 
 # ------------------------------------------------------------------------------------ vehicle sets
@@ -248,14 +249,20 @@ def predictor_available(scenario: str, predictor: str) -> bool:
 
 
 def predictor_fingerprint(scenario: str, predictor: str) -> str:
-    path = predictor_artifact(scenario, predictor)
-    if path is None:
-        path = REPO_ROOT / "models" / "cv.py"
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    """sha256 (16 hex) over the predictor's files: both ONNX files that exist, or `models/cv.py`."""
+    if predictor == "cv":
+        paths = [REPO_ROOT / "models" / "cv.py"]
+    else:
+        paths = [ARTIFACTS / f"{scenario}-{predictor}{ext}" for ext in (".h1.onnx", ".onnx")]
+        paths = [p for p in paths if p.is_file()]
+    digest = hashlib.sha256()
+    for path in paths:
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
 
 
-def load_h1_predictor(scenario: str, predictor: str):
-    """The predictor decoding only the first point (h = 1), from `models.runtime`."""
+def load_h_predictor(scenario: str, predictor: str, horizon_points: int = 1):
+    """The predictor decoding the first h points (h = 1: the detector's), from `models.runtime`."""
     try:
         from models.runtime import load_predictor
     except ImportError:  # runtime not installed in this checkout: the numpy baseline needs no runtime
@@ -263,8 +270,8 @@ def load_h1_predictor(scenario: str, predictor: str):
             raise
         from models.cv import ConstantVelocity
 
-        return ConstantVelocity(horizon_points=1)
-    return load_predictor(scenario, predictor, horizon_points=1)
+        return ConstantVelocity(horizon_points=horizon_points)
+    return load_predictor(scenario, predictor, horizon_points=horizon_points)
 
 
 # ------------------------------------------------------------------------------------------ compute
@@ -278,7 +285,8 @@ def _run_stamp(run) -> dict:
             "n_rows": run.meta.get("n_rows")}
 
 
-def cache_key(run, scenario: str, predictor: str, noise_level: int, vehicles: list[str]) -> str:
+def cache_key(run, scenario: str, predictor: str, noise_level: int, vehicles: list[str],
+              horizon_points: int = 1) -> str:
     from models.dataset import DATASET_VERSION
 
     blob = json.dumps({
@@ -286,6 +294,7 @@ def cache_key(run, scenario: str, predictor: str, noise_level: int, vehicles: li
         "scenario": scenario, "predictor": predictor,
         "model": predictor_fingerprint(scenario, predictor), "noise_level": int(noise_level),
         "share": SHARING[predictor], "perception_seed": PERCEPTION_SEED,
+        "horizon_points": int(horizon_points),
         "vehicles": hashlib.sha256("\n".join(sorted(vehicles)).encode()).hexdigest(),
     }, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
@@ -301,11 +310,13 @@ def error_series(
     cache_dir: Path | None = None,
     use_cache: bool = True,
     progress: bool = True,
+    horizon_points: int = 1,
 ) -> dict[str, ErrorSeries]:
     """Error series of `vehicles` under each predictor (trained on `scenario`), cached per predictor.
 
     `cache_dir` defaults to `ERRORS_CACHE` (looked up at call time); `use_cache=False` neither reads
-    nor writes a cache.
+    nor writes a cache. `horizon_points` h > 1 (a sensitivity study; the service uses h = 1) scores
+    point h of the prediction made at n - 2 h.
 
     Windows of one sharing setting are built once per chunk and fed to every predictor that uses it.
     """
@@ -318,7 +329,7 @@ def error_series(
     todo: list[str] = []
     paths: dict[str, Path | None] = {}
     for p in predictors:
-        key = cache_key(run, scenario, p, noise_level, vehicles)
+        key = cache_key(run, scenario, p, noise_level, vehicles, horizon_points)
         path = Path(ERRORS_CACHE if cache_dir is None else cache_dir) / f"{key}.npz" if use_cache else None
         paths[p] = path
         if path is not None and path.is_file():
@@ -341,7 +352,7 @@ def error_series(
         group = [p for p in todo if SHARING[p] == share]
         if not group:
             continue
-        models = {p: load_h1_predictor(scenario, p) for p in group}
+        models = {p: load_h_predictor(scenario, p, horizon_points) for p in group}
         errs = {p: np.full(len(t0), np.nan) for p in group}
         valid = np.zeros(len(t0), dtype=bool)
         chunks = iter_run_windows(run, tracks, vehicle, t0, share=share, noise_level=noise_level,
@@ -357,7 +368,7 @@ def error_series(
             rows = np.asarray(rows)
             for p, model in models.items():
                 pred = model.predict(arrays["target_hist"], arrays["nbr_hist"], arrays["nbr_mask"])
-                e, ok = first_point_errors_m(pred, arrays["future"], arrays["future_valid"])
+                e, ok = point_errors_m(pred, arrays["future"], arrays["future_valid"], horizon_points)
                 errs[p][rows] = e
                 valid[rows] = ok
             if bar is not None:
@@ -365,7 +376,7 @@ def error_series(
         if bar is not None:
             bar.close()
         for p in group:
-            series = series_from_windows(vehicle, t0, errs[p], valid, ids, kind, sw)
+            series = series_from_windows(vehicle, t0, errs[p], valid, ids, kind, sw, horizon_points)
             if paths[p] is not None:
                 series.save(paths[p])
             out[p] = series

@@ -239,6 +239,40 @@ def grid(scenarios=SCENARIOS, predictors=PREDICTORS, noise_levels=NOISE_LEVELS, 
             "notes": notes, "results": results, "alpha_sweep": sweep, "example": example}
 
 
+def horizon_study(scenario: str, predictor: str, horizons=(1, 5), noise_levels=NOISE_LEVELS,
+                  alpha: float = 1e-3, *, run_=None, progress: bool = True,
+                  cache_dir: Path | None = None) -> list[dict[str, Any]]:
+    """Sensitivity to the prediction horizon h (PROTOCOL's default is h = 1, which the service uses).
+
+    For each h: calibrate f and g on errors of point h of the prediction made 2 h samples earlier
+    (same vehicles, same rules, nothing written) and score the test vehicles. Shows how much of the
+    abnormal signal a 0.2 s error carries next to the observation noise of Z.
+    """
+    from services.calibrate import calibrate
+    from services.detectors import build_detector
+    from services.errors import detection_vehicle_sets, error_series
+
+    run_ = resolve_run(scenario, None) if run_ is None else run_
+    sets = detection_vehicle_sets(run_)
+    truth = scored_truth(run_, sets)
+    rows: list[dict[str, Any]] = []
+    for h in horizons:
+        doc = calibrate(run_, scenario, [predictor], noise_levels, progress=progress, cache_dir=cache_dir,
+                        horizon_points=h, write=False)[predictor]
+        for level in noise_levels:
+            series = error_series(run_, scenario, [predictor], level, sets.all(), progress=progress,
+                                  cache_dir=cache_dir, horizon_points=h)[predictor]
+            scored = series.select(truth.keys())
+            section = doc["noise_levels"][str(level)]
+            for kind in KINDS:
+                cell = evaluate(scored, truth, build_detector(kind, section, alpha), alpha)
+                rows.append({"scenario": scenario, "predictor": predictor, "horizon_points": h,
+                             "detector": kind, "noise_level": level,
+                             "f": [section["f"]["mu"], section["f"]["sigma"]],
+                             "g": [section["g"]["mu"], section["g"]["sigma"]], **cell})
+    return rows
+
+
 def _best(usable: list[str]) -> str:
     for p in ("meatp", "meatp-noshare", "cslstm", "cv"):
         if p in usable:
@@ -344,6 +378,24 @@ def markdown(doc: dict[str, Any]) -> str:
                 lines.append("| " + " | ".join(row) + " |")
         lines.append("")
     lines += ["False alarms are shown as total (abnormal before switch + normal).", ""]
+    study = doc.get("horizon_study") or []
+    if study:
+        lines += ["## Sensitivity: prediction horizon h (not PROTOCOL's h = 1; nothing shipped)", "",
+                  "Each h calibrated and scored like the tables above, on point h of the prediction made "
+                  "2 h samples earlier. f, g: (mean, SD) of the errors in metres.", "",
+                  "| scenario | predictor | h | noise | f | g | detector | detected | false alarms | ADD "
+                  "| rate |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in study:
+            h = r["horizon_points"]
+            lines.append(f"| {r['scenario']} | {r['predictor']} | {h} ({0.2 * h:.1f} s) "
+                         f"| {r['noise_level']} | {r['f'][0]:.3f}, {r['f'][1]:.3f} "
+                         f"| {r['g'][0]:.3f}, {r['g'][1]:.3f} "
+                         f"| {DETECTOR_LABELS[r['detector']]} | {r['detected']}/{r['n_abnormal']} "
+                         f"| {r['false_alarms']} ({r['fa_abnormal']}+{r['fa_normal']}) "
+                         f"| {_fmt(r['add_samples'], 'add_samples')} "
+                         f"| {_fmt(r['detection_rate'], 'detection_rate')} |")
+        lines.append("")
     return "\n".join(lines)
 
 
@@ -413,6 +465,13 @@ def plots(doc: dict[str, Any], out_dir: Path) -> list[Path]:
 
 def run_all(args) -> int:
     doc = grid(alpha=args.alpha)
+    horizons = tuple(int(h) for h in str(getattr(args, "horizons", "1,5") or "").split(",") if h.strip())
+    study: list[dict[str, Any]] = []
+    if len(horizons) > 1:
+        for scenario in doc["test_sets"]:
+            usable = [r["predictor"] for r in doc["results"] if r["scenario"] == scenario]
+            study += horizon_study(scenario, _best(usable), horizons, alpha=args.alpha)
+    doc["horizon_study"] = study
     REPORTS.mkdir(parents=True, exist_ok=True)
     out_json = Path(args.json) if args.json else REPORTS / "detection.json"
     slim = {k: v for k, v in doc.items() if k != "example"}  # the example traces live in the plot
