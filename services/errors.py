@@ -234,13 +234,10 @@ def detection_vehicle_sets(run, seed: int = 0, n_each: int = N_TEST_EACH,
 
 
 def predictor_artifact(scenario: str, predictor: str) -> Path | None:
-    """The file the predictor's errors depend on (its h = 1 ONNX), None for `cv`."""
+    """The graph `models.runtime` loads for the detector (h = 1): `<scenario>-<predictor>.h1.onnx`."""
     if predictor == "cv":
         return None
-    for name in (f"{scenario}-{predictor}.h1.onnx", f"{scenario}-{predictor}.onnx"):
-        if (ARTIFACTS / name).is_file():
-            return ARTIFACTS / name
-    return ARTIFACTS / f"{scenario}-{predictor}.h1.onnx"  # missing: the caller says so
+    return ARTIFACTS / f"{scenario}-{predictor}.h1.onnx"
 
 
 def predictor_available(scenario: str, predictor: str) -> bool:
@@ -263,14 +260,8 @@ def predictor_fingerprint(scenario: str, predictor: str) -> str:
 
 def load_h_predictor(scenario: str, predictor: str, horizon_points: int = 1):
     """The predictor decoding the first h points (h = 1: the detector's), from `models.runtime`."""
-    try:
-        from models.runtime import load_predictor
-    except ImportError:  # runtime not installed in this checkout: the numpy baseline needs no runtime
-        if predictor != "cv":
-            raise
-        from models.cv import ConstantVelocity
+    from models.runtime import load_predictor
 
-        return ConstantVelocity(horizon_points=horizon_points)
     return load_predictor(scenario, predictor, horizon_points=horizon_points)
 
 
