@@ -303,3 +303,15 @@ def test_mean_run_length_under_f_is_at_least_one_over_alpha(kind: str, alpha: fl
     assert n_alarms > 0, "the test needs some false alarms to measure anything"
     mean_run_length = k * t / n_alarms
     assert mean_run_length >= (1 / alpha) * (1 - 3 / math.sqrt(n_alarms)), (mean_run_length, n_alarms)
+
+
+@pytest.mark.parametrize("kind", ["cusum", "mcusum", "glrt"])
+def test_empty_batches_and_all_invalid_steps(kind: str) -> None:
+    det = build_detector(kind, PARAMS, 0.01)
+    state, alarms = det.update(det.init(0), np.zeros(0))
+    assert alarms.shape == (0,) and det.state_from_bytes(det.state_to_bytes(state))["stat"].shape == (0,)
+    state = det.init(3)
+    new, alarms = det.update(state, np.array([np.nan, 1.0, 2.0]), np.zeros(3, dtype=bool))
+    assert not alarms.any()
+    for name in state:
+        assert np.array_equal(new[name], state[name])
