@@ -109,24 +109,31 @@ def _lane_ranks(frame: np.ndarray, edge: np.ndarray, lane: np.ndarray, x: np.nda
 
 def _pairs_within(frame: np.ndarray, x: np.ndarray, y: np.ndarray, is_cav: np.ndarray,
                   range_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(CAV row, vehicle row, distance) for every pair of the same frame within range_m (self included)."""
+    """(CAV row, vehicle row, squared distance) for every pair of the same frame within range_m (self
+    included). Rows are sorted by (frame, x) once; each CAV's candidates are a contiguous run of that
+    order, so the gathers stay cache-friendly."""
     n = frame.size
-    x_rel = x - (x.min() if n else 0.0)
-    span = (x_rel.max() if n else 0.0) + 4.0 * range_m + 1.0
+    if n == 0 or not is_cav.any():
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, np.zeros(0)
+    x_rel = x - x.min()
+    span = x_rel.max() + 4.0 * range_m + 1.0
     key = frame.astype(np.float64) * span + x_rel  # frames never overlap in key space
-    order = np.argsort(key, kind="stable")
-    key_sorted = key[order]
-    cav_rows = np.flatnonzero(is_cav)
-    lo = np.searchsorted(key_sorted, key[cav_rows] - range_m, side="left")
-    hi = np.searchsorted(key_sorted, key[cav_rows] + range_m, side="right")
+    order = np.argsort(key, kind="stable").astype(np.int32)
+    key_s, x_s, y_s, cav_s = key[order], x[order], y[order], is_cav[order]
+    cav_pos = np.flatnonzero(cav_s).astype(np.int32)  # CAVs as positions in the sorted order
+    lo = np.searchsorted(key_s, key_s[cav_pos] - range_m, side="left").astype(np.int32)
+    hi = np.searchsorted(key_s, key_s[cav_pos] + range_m, side="right").astype(np.int32)
     counts = hi - lo
     total = int(counts.sum())
-    obs = np.repeat(cav_rows, counts)
-    offsets = np.repeat(lo - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
-    tgt = order[np.arange(total) + offsets]
-    dist = np.hypot(x[tgt] - x[obs], y[tgt] - y[obs])
-    keep = dist <= range_m
-    return obs[keep], tgt[keep], dist[keep]
+    starts = np.cumsum(counts, dtype=np.int64) - counts
+    obs_s = np.repeat(cav_pos, counts)
+    tgt_s = (np.arange(total, dtype=np.int64) + np.repeat(lo - starts, counts)).astype(np.int32)
+    dx = x_s[tgt_s] - x_s[obs_s]
+    dy = y_s[tgt_s] - y_s[obs_s]
+    d2 = dx * dx + dy * dy
+    keep = d2 <= range_m * range_m
+    return order[obs_s[keep]].astype(np.int64), order[tgt_s[keep]].astype(np.int64), d2[keep]
 
 
 def perceive_rows(frame: np.ndarray, x_m: np.ndarray, y_m: np.ndarray, lane: np.ndarray, edge: np.ndarray,
@@ -141,15 +148,14 @@ def perceive_rows(frame: np.ndarray, x_m: np.ndarray, y_m: np.ndarray, lane: np.
     heading = np.asarray(heading_rad, dtype=np.float64)
     is_cav = np.asarray(is_cav, dtype=bool)
     n = frame.size
-    obs, tgt, dist = _pairs_within(frame, x, y, is_cav, params.sensor_range_m)
+    obs, tgt, d2 = _pairs_within(frame, x, y, is_cav, params.sensor_range_m)
     # ego: the nearest CAV in range (ties: lowest row); candidates include occluded pairs
-    ego = np.full(n, -1, dtype=np.int64)
-    if obs.size:
-        # sort by (target, distance) in one float key (cheaper than lexsort); stable: ties -> lowest row
-        o = np.argsort(tgt * (2.0 * params.sensor_range_m + 1.0) + dist, kind="stable")
-        first = np.ones(o.size, dtype=bool)
-        first[1:] = tgt[o][1:] != tgt[o][:-1]
-        ego[tgt[o][first]] = obs[o][first]
+    nearest_d2 = np.full(n, np.inf)
+    np.minimum.at(nearest_d2, tgt, d2)
+    best = d2 == nearest_d2[tgt]
+    ego = np.full(n, np.iinfo(np.int64).max, dtype=np.int64)
+    np.minimum.at(ego, tgt[best], obs[best])
+    ego[ego == np.iinfo(np.int64).max] = -1
     group, rank = _lane_ranks(frame, edge, lane, x, y, heading)
     occluded = (group[obs] == group[tgt]) & (np.abs(rank[obs] - rank[tgt]) > 1)
     obs, tgt = obs[~occluded], tgt[~occluded]
