@@ -760,7 +760,7 @@ def live_source(world: Any, minutes: float, seed: int) -> StepSource:
                       description={"source": "sumo", "world": world.name, "minutes": minutes, "seed": seed})
 
 
-def replay_source(path: str | Path, replicas: int) -> StepSource:
+def replay_source(path: str | Path, replicas: int, shift_m: tuple[float, float] = (0.0, 0.0)) -> StepSource:
     from loadtest.replay import ReplicatedRun, replicated_abnormal
     from loadtest.simulate import load_run
 
@@ -768,11 +768,13 @@ def replay_source(path: str | Path, replicas: int) -> StepSource:
     columns = {"step": run.step, "vid": run.vid, "x_m": run.x_m, "y_m": run.y_m, "lon": run.lon,
                "lat": run.lat, "speed_mps": run.speed_mps, "lane": run.lane, "edge": run.edge,
                "heading_rad": run.heading_rad, "kind": run.kind, "switched": run.switched}
-    rep = ReplicatedRun(columns, float(run.meta["origin_lon"]), float(run.meta["origin_lat"]), replicas)
+    rep = ReplicatedRun(columns, float(run.meta["origin_lon"]), float(run.meta["origin_lat"]), replicas,
+                        shift_m=shift_m)
     switch = {a["id"]: a["switch_step"] for a in replicated_abnormal(run.meta.get("abnormal", []), replicas)}
     return StepSource(steps=iter(rep), n_steps=len(rep), origin_lon=rep.origin_lon, origin_lat=rep.origin_lat,
                       switch_steps=lambda: switch, group_of=replica_group,
                       description={"source": "replay", "path": str(path), "replicas": replicas,
+                                   "shift_m": list(shift_m),
                                    "scenario": run.meta.get("scenario"), "seed": run.meta.get("seed")})
 
 

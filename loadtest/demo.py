@@ -10,7 +10,7 @@
 
 Settings the demo chooses and why:
 - `HVWATCH_MAX_CLOCK_SKEW_S=0`: at max rate simulated time runs ahead of the wall clock.
-- `HVWATCH_DUE_GRACE_MS=1000`: at max rate a step's requests all land before the next step is sent, so
+- `HVWATCH_DUE_GRACE_MS=500`: at max rate a step's requests all land before the next step is sent, so
   a region step is processed when the next one arrives; the grace only ends the very last step.
 """
 
@@ -146,7 +146,7 @@ def demo_env() -> dict[str, str]:
         "HVWATCH_CAV_TOKENS": DEMO_CAV_TOKEN,
         "HVWATCH_SUBSCRIBER_TOKENS": DEMO_SUB_TOKEN,
         "HVWATCH_MAX_CLOCK_SKEW_S": "0",
-        "HVWATCH_DUE_GRACE_MS": "1000",
+        "HVWATCH_DUE_GRACE_MS": "500",
         "HVWATCH_SCENARIO": "highway",
         "HVWATCH_PREDICTOR": shipped_predictor("highway"),
         "HVWATCH_DETECTOR": "cusum",

@@ -74,11 +74,14 @@ class ReplicatedRun:
     """Steps of a recorded run, K copies side by side. `columns` holds the run's per-row arrays."""
 
     def __init__(self, columns: dict[str, np.ndarray], origin_lon: float, origin_lat: float,
-                 replicas: int, spacing_m: float = REPLICA_SPACING_M, first_replica: int = 0) -> None:
+                 replicas: int, spacing_m: float = REPLICA_SPACING_M, first_replica: int = 0,
+                 shift_m: tuple[float, float] = (0.0, 0.0)) -> None:
         self.replicas = replicas
         self.first_replica = first_replica  # a later batch of copies: new ids, new places
         self.origin_lon, self.origin_lat = origin_lon, origin_lat
-        self.offsets_m = replica_offsets_m(replicas, spacing_m, first_replica)
+        # shift_m moves every copy (e.g. to keep a run inside one region tile)
+        grid_m = replica_offsets_m(replicas, spacing_m, first_replica)
+        self.offsets_m = grid_m + np.asarray(shift_m, dtype=np.float64)
         step = np.asarray(columns["step"])
         if step.size and np.any(np.diff(step) < 0):
             raise ValueError("run rows must be sorted by step")

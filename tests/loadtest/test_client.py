@@ -169,3 +169,41 @@ def test_format_summary_shows_the_headline_figures() -> None:
               "lateness_ms": {"p99_ms": 1.0}}
     text = format_summary(report)
     assert "7 of 8" in text and "0.875" in text and "30.0 / 50.0 / 70.0 ms" in text and "HTTP errors" in text
+
+
+@pytest.mark.slow
+def test_posted_observations_are_the_offline_fused_view(tmp_path) -> None:
+    """What the client posts for a replayed run, fused as the service fuses (mean of every report), is
+    `observe_run`'s fused view of that run draw for draw: live noise = offline noise."""
+    from collections import defaultdict
+
+    import orjson
+
+    from loadtest.client import replay_source
+    from loadtest.perception import observe_run
+    from loadtest.scenarios import builtin_world
+    from loadtest.simulate import load_run, simulate
+
+    simulate(builtin_world("highway"), 0.5, 5, tmp_path / "run", progress=False)
+    run = load_run(tmp_path / "run")
+    offline = observe_run(run, 3, True, 0)
+    source = replay_source(tmp_path / "run", 1)
+    builder = MessageBuilder(3, source.origin_lon, source.origin_lat, gateway=False)
+    _, bounds = run.step_bounds
+    checked = 0
+    for i, truth in enumerate(source.steps):
+        reports = defaultdict(list)
+        for req in builder.build(truth, 1765600000.0 + i * 0.1):
+            for o in orjson.loads(req.body)["sensed"]:
+                reports[o["object_id"].removeprefix("r0-")].append(
+                    lonlat_to_local_m(o["lon"], o["lat"], source.origin_lon, source.origin_lat))
+        for row in range(bounds[i], bounds[i + 1]):
+            vid = str(run.vid[row])
+            if run.kind[row] == 2:
+                continue
+            assert (vid in reports) == bool(offline.seen[row])
+            if vid in reports:
+                xy = np.mean(np.asarray(reports[vid], dtype=np.float64), axis=0)
+                assert abs(xy[0] - offline.obs_x_m[row]) < 1e-6 and abs(xy[1] - offline.obs_y_m[row]) < 1e-6
+                checked += 1
+    assert checked > 1000

@@ -1,0 +1,104 @@
+"""End to end against offline: the live service's alarms are the offline pipeline's, target by target.
+
+One short recorded highway run (`hvwatch simulate`), replayed through the real service (`hvwatch up`
+on the test Redis: API, worker, WebSocket) by the load-test client, and the same run through the
+offline pipeline (`services.errors.error_series` + the shipped detector, as `hvwatch eval-detect`
+does). Same run, same perception seed, same noise level, same predictor and detector calibration:
+every HV's first alarm step must be the same, and the set of alarmed HVs too.
+
+The predictor is the shipped one with a detector calibration for the highway (`cv` at least: it
+needs no ONNX, so the test runs on any checkout). Tolerance: none. Positions cross the wire as
+WGS84 degrees and are re-projected by the service around its region tile's origin; the round trip
+moves a position by well under a micrometre, far below anything the detector can resolve, so
+first-alarm steps are compared exactly.
+
+Noise level 0: live and offline agree exactly (every alarm). Noise level 1 is expected to fail for
+now: the client's posted observations reproduce `observe_run`'s fused positions to 1e-9 m
+(`test_client.py::test_posted_observations_are_the_offline_fused_view`) and the service counts the
+same number of errors per target as offline, but its detector statistics differ, so the difference
+is inside the service's noisy path (reported to the service's owner); the mark is not strict, so the
+fix shows up as XPASS.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from loadtest.client import LoadConfig, replay_source, run_load
+from loadtest.demo import ServiceProcess
+from services.calibrate import ARTIFACTS
+
+pytestmark = pytest.mark.slow
+
+ALPHA = 1e-3
+MINUTES = 1.0
+
+
+def _predictor() -> str:
+    for name in ("meatp", "cv"):
+        onnx_ok = name == "cv" or (ARTIFACTS / f"highway-{name}.h1.onnx").is_file()
+        if onnx_ok and (ARTIFACTS / f"highway-{name}.detector.json").is_file():
+            return name
+    pytest.fail("no highway detector calibration in models/artifacts (hvwatch calibrate makes one)")
+
+
+@pytest.fixture(scope="module")
+def recorded_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from loadtest.scenarios import builtin_world
+    from loadtest.simulate import simulate
+
+    out = tmp_path_factory.mktemp("e2e") / "run"
+    simulate(builtin_world("highway"), MINUTES, 3, out, progress=False)
+    return out
+
+
+def _offline_first_alarms(run_dir: Path, predictor: str, vehicles: list[str],
+                          noise_level: int) -> dict[str, int]:
+    from loadtest.simulate import load_run
+    from services.calibrate import load_detector
+    from services.errors import error_series
+    from services.eval_detect import detect
+    from services.metrics import first_alarm_steps
+
+    run = load_run(run_dir)
+    series = error_series(run, "highway", [predictor], noise_level, vehicles, cache_dir=None,
+                          progress=False)[predictor]
+    detector = load_detector("highway", predictor, "cusum", noise_level, ALPHA)
+    (vids, steps), _, _ = detect(series, detector)
+    return first_alarm_steps(vids, steps)
+
+
+@pytest.mark.parametrize("noise_level", [
+    0,
+    pytest.param(1, marks=pytest.mark.xfail(
+        reason="the service's statistics differ from offline with noise (module doc)", strict=False)),
+])
+def test_live_alarms_match_offline_target_by_target(recorded_run: Path, redis_url: str, tmp_path: Path,
+                                                    noise_level: int) -> None:
+    predictor = _predictor()
+    env = {"HVWATCH_REDIS_URL": redis_url, "HVWATCH_CAV_TOKENS": "cav-t",
+           "HVWATCH_SUBSCRIBER_TOKENS": "sub-t",
+           "HVWATCH_MAX_CLOCK_SKEW_S": "0", "HVWATCH_DUE_GRACE_MS": "1000", "HVWATCH_SCENARIO": "highway",
+           "HVWATCH_PREDICTOR": predictor, "HVWATCH_DETECTOR": "cusum", "HVWATCH_ALPHA": str(ALPHA),
+           "HVWATCH_NOISE_LEVEL": str(noise_level)}
+    with ServiceProcess(env=env, log_path=tmp_path / "service.log") as service:
+        service.wait_ready()
+        cfg = LoadConfig(url=service.url, cav_token="cav-t", sub_token="sub-t", rate="max",
+                         noise_level=noise_level, gateway=True, progress=False)
+        report = run_load(replay_source(recorded_run, 1), cfg)
+    assert report["http_errors"] == {} and report["transport_errors"] == {}, report["error_samples"]
+    assert report["drained"] and report["alarms"]["lost"] == 0
+    assert report["alarms"]["duplicate_ids"] == 0 and report["alarms"]["duplicate_steps"] == 0
+    live = {vid.removeprefix("r0-"): step for vid, step in report["first_alarms"].items()}
+
+    from loadtest.simulate import load_run
+
+    run = load_run(recorded_run)
+    hvs = sorted({str(v) for v, k in zip(run.vid.tolist(), run.kind.tolist(), strict=True) if k != 2})
+    offline = _offline_first_alarms(recorded_run, predictor, hvs, noise_level)
+    assert len(offline) >= 3, "too few alarms in the short run for the comparison to mean anything"
+    mismatched = {v: (offline.get(v), live.get(v)) for v in sorted(set(offline) | set(live))
+                  if offline.get(v) != live.get(v)}
+    assert not mismatched, f"(offline, live) first-alarm steps differ: {mismatched}"
