@@ -162,12 +162,15 @@ def _up(p: argparse.ArgumentParser) -> None:
 def _loadtest(p: argparse.ArgumentParser) -> None:
     _add_world(p, minutes_default=5.0)
     p.add_argument("--url", default="http://127.0.0.1:8000")
-    p.add_argument("--token", default=None, help="CAV bearer token (also used to subscribe unless --sub-token)")
+    p.add_argument("--token", default=None, help="CAV bearer token (also subscribes unless --sub-token)")
     p.add_argument("--sub-token", default=None, help="subscriber bearer token")
     p.add_argument("--rate", choices=("realtime", "max"), default="max")
     p.add_argument("--noise", type=int, choices=NOISE_LEVELS, default=0)
     p.add_argument("--replay", help="replay a recorded `hvwatch simulate` folder instead of running SUMO")
     p.add_argument("--replicas", type=int, default=1)
+    p.add_argument("--gateway", action="store_true",
+                   help="one POST /v1/shares:batch per replica and step instead of one request per CAV")
+    p.add_argument("--connections", type=int, default=32, help="HTTP connection pool size")
     p.add_argument("--json", help="write the report here")
 
 
@@ -175,6 +178,9 @@ def _loadtest(p: argparse.ArgumentParser) -> None:
 def _bench_e2e(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", default="reports/bench-e2e.json")
     p.add_argument("--png", default="reports/bench-e2e.png")
+    p.add_argument("--workers", type=int, default=1, help="inference workers `hvwatch up` starts")
+    p.add_argument("--targets", type=int, nargs="+", default=None, help="target counts of the ramp")
+    p.add_argument("--budget-s", type=float, default=None, help="stop ramping after this many seconds")
 
 
 def build_parser() -> argparse.ArgumentParser:
