@@ -5,9 +5,10 @@
 - `routers/targets.py`: GET /v1/targets/{id}.
 - `routers/ops.py`: /healthz, /readyz, /metrics.
 
-`BodyLimit` is a pure ASGI middleware: it answers 413 from the Content-Length header before the
-body is read, and counts streamed (chunked) bodies as they arrive, so no oversized body is ever
-parsed or buffered whole.
+Body size: FastAPI's own `max_body_size` (Starlette's RequestBodyLimitMiddleware) answers 413 from
+the Content-Length header before a byte of the body is read, and counts a body without one
+(chunked) as it streams in, answering 413 as soon as the count passes the limit; so no oversized
+body is ever parsed or buffered whole.
 """
 
 from __future__ import annotations
@@ -18,12 +19,10 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
-import orjson
 import redis.asyncio as aioredis
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api.metrics import ApiMetrics
 from api.routers import alarms, ops, shares, targets
@@ -31,69 +30,6 @@ from services.ingest import ShareStore
 from services.settings import Settings, get_settings
 
 API_VERSION = "1.0.0"
-
-
-class _TooLarge(Exception):
-    pass
-
-
-class BodyLimit:
-    """413 for any request body over `limit` bytes, decided before the application reads it."""
-
-    def __init__(self, app: ASGIApp, limit: int) -> None:
-        self.app = app
-        self.limit = limit
-
-    async def _reply_413(self, send: Send, size: str) -> None:
-        body = orjson.dumps({"detail": f"request body {size} is over the {self.limit}-byte limit"})
-        await send(
-            {
-                "type": "http.response.start",
-                "status": 413,
-                "headers": [
-                    (b"content-type", b"application/json"),
-                    (b"content-length", str(len(body)).encode()),
-                ],
-            }
-        )
-        await send({"type": "http.response.body", "body": body})
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        for name, value in scope.get("headers", []):
-            if name == b"content-length":
-                try:
-                    declared = int(value)
-                except ValueError:
-                    declared = -1
-                if declared > self.limit:
-                    await self._reply_413(send, f"of {declared} bytes")
-                    return
-        seen = 0
-        started = False
-
-        async def limited_receive() -> Message:
-            nonlocal seen
-            message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
-                if seen > self.limit:
-                    raise _TooLarge
-            return message
-
-        async def tracking_send(message: Message) -> None:
-            nonlocal started
-            if message["type"] == "http.response.start":
-                started = True
-            await send(message)
-
-        try:
-            await self.app(scope, limited_receive, tracking_send)
-        except _TooLarge:
-            if not started:
-                await self._reply_413(send, "streamed")
 
 
 def _clean_input(value: Any) -> Any:
@@ -160,10 +96,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description="CAVs share GPS tracks of the vehicles around them; the service predicts every "
         "human-driven vehicle's next position and raises an alarm when one turns dangerous.",
         lifespan=lifespan,
+        max_body_size=settings.max_body_bytes,
     )
     app.state.settings = settings
     app.state.metrics = ApiMetrics()
-    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.add_exception_handler(RequestValidationError, validation_error)
     for module in (shares, alarms, targets, ops):
         app.include_router(module.router)

@@ -51,7 +51,7 @@ def run_api(args: Any) -> int:
         access_log=False,
         loop="uvloop",
         http="httptools",
-        ws="websockets",
+        ws="websockets-sansio",
         lifespan="on",
     )
     return 0

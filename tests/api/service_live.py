@@ -1,0 +1,80 @@
+"""Helpers for the API tests: a real uvicorn server in a thread on a free port, over a real Redis."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from dataclasses import dataclass
+
+import httpx
+import uvicorn
+
+from api.app import create_app
+from services.settings import ARTIFACTS_DIR, Settings
+
+CAV_TOKEN = "test-cav-token"
+SUB_TOKEN = "test-sub-token"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def shipped_predictor() -> str:
+    """The learnt predictor the service ships with (MEATP) once its artifacts are in the tree."""
+    ready = (ARTIFACTS_DIR / "highway-meatp.h1.onnx").is_file() and (
+        ARTIFACTS_DIR / "highway-meatp.detector.json"
+    ).is_file()
+    return "meatp" if ready else "cv"
+
+
+def service_settings(redis_url: str, **extra) -> Settings:
+    base = {
+        "redis_url": redis_url,
+        "cav_tokens": (CAV_TOKEN,),
+        "subscriber_tokens": (SUB_TOKEN,),
+        "predictor": shipped_predictor(),
+        "artifacts_dir": ARTIFACTS_DIR,
+        "partitions": 4,
+        "due_grace_ms": 20,
+    }
+    return Settings(**(base | extra))
+
+
+@dataclass
+class LiveApi:
+    url: str
+    settings: Settings
+
+    @property
+    def ws_url(self) -> str:
+        return "ws://" + self.url[len("http://") :]
+
+    def client(self, token: str | None = CAV_TOKEN) -> httpx.Client:
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        return httpx.Client(base_url=self.url, headers=headers, timeout=30)
+
+
+def start_api(settings: Settings) -> tuple[uvicorn.Server, threading.Thread, str]:
+    port = free_port()
+    server = uvicorn.Server(
+        uvicorn.Config(
+            create_app(settings),
+            host="127.0.0.1",
+            port=port,
+            log_level="warning",
+            lifespan="on",
+            ws="websockets-sansio",
+        )
+    )
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        if time.monotonic() > deadline or not thread.is_alive():
+            raise RuntimeError("uvicorn did not start")
+        time.sleep(0.02)
+    return server, thread, f"http://127.0.0.1:{port}"

@@ -1,0 +1,229 @@
+"""WS /v1/alarms with a real websockets client: end to end, resume with since, filters, auth, slow readers."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+import time
+
+import httpx
+import pytest
+import redis
+import websockets
+from service_fleet import build_fleet, messages_at
+from service_live import CAV_TOKEN, SUB_TOKEN, LiveApi, service_settings, start_api
+
+from services import keys
+
+
+def publish(redis_url: str, n: int, target: str = "t1", lon: float = -72.25, lat: float = 41.8) -> list[str]:
+    """XADD n alarms the way the worker's commit script does (fields of api.schemas.Alarm)."""
+    client = redis.Redis.from_url(redis_url)
+    pipe = client.pipeline(transaction=False)
+    now_ms = int(time.time() * 1000)
+    for i in range(n):
+        pipe.xadd(
+            keys.ALARMS,
+            {
+                "target_id": target,
+                "step": 17656000000 + i,
+                "t": 1765600000.0 + i / 10,
+                "lat": lat,
+                "lon": lon,
+                "statistic": 7.5,
+                "threshold": 6.9,
+                "detector": "cusum",
+                "predictor": "cv",
+                "region": "836_-1446",
+                "obs_ms": now_ms,
+                "emitted_ms": now_ms,
+            },
+        )
+    return [i.decode() for i in pipe.execute()]
+
+
+async def collect(url: str, want: int, timeout_s: float = 20.0) -> tuple[dict, list[dict]]:
+    frames: list[dict] = []
+    async with websockets.connect(url) as ws:
+        hello = json.loads(await asyncio.wait_for(ws.recv(), timeout_s))
+        while len(frames) < want:
+            frames.append(json.loads(await asyncio.wait_for(ws.recv(), timeout_s)))
+    return hello, frames
+
+
+def test_an_abnormal_track_raises_an_alarm_over_the_socket(live_api: LiveApi, worker_thread) -> None:
+    fleet = build_fleet(steps=110, abnormal_at=60)
+    t0 = round(time.time(), 1)
+    got: list[dict] = []
+    subscribed = threading.Event()
+
+    async def listen() -> None:
+        url = f"{live_api.ws_url}/v1/alarms?token={SUB_TOKEN}&targets=hv-0,hv-1"
+        async with websockets.connect(url) as ws:
+            hello = json.loads(await ws.recv())
+            assert hello["type"] == "hello"
+            subscribed.set()
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                try:
+                    frame = json.loads(await asyncio.wait_for(ws.recv(), 1.0))
+                except TimeoutError:
+                    continue
+                got.append(frame)
+                if frame["target_id"] == "hv-0" and frame["step"] >= round(t0 * 10) + fleet.switch_step:
+                    return
+
+    listener = threading.Thread(target=lambda: asyncio.run(listen()), daemon=True)
+    listener.start()
+    assert subscribed.wait(10)
+    with live_api.client() as c:
+        for s in range(fleet.x_m.shape[0]):
+            r = c.post("/v1/shares:batch", json={"messages": messages_at(fleet, s, t0)})
+            assert r.status_code == 202, r.text
+            time.sleep(0.005)
+    listener.join(60)
+    assert got, "no alarm arrived"
+    alarm = got[-1]
+    assert alarm["type"] == "alarm" and alarm["target_id"] == "hv-0"
+    assert alarm["step"] - round(t0 * 10) >= fleet.switch_step  # not before the switch
+    assert alarm["statistic"] >= alarm["threshold"]
+    assert {f["target_id"] for f in got} <= {"hv-0", "hv-1"}
+    assert alarm["emitted_ms"] >= alarm["obs_ms"]
+    # the target view shows what the worker knows
+    with live_api.client(SUB_TOKEN) as c:
+        view = c.get("/v1/targets/hv-0")
+    assert view.status_code == 200
+    body = view.json()
+    assert body["target_id"] == "hv-0" and body["n_samples"] > 0 and body["last_alarm_step"] is not None
+    assert body["prediction"] is not None and abs(body["prediction"]["lat"] - body["lat"]) < 0.001
+
+
+def test_since_resumes_with_no_gap_and_no_duplicate(live_api: LiveApi) -> None:
+    ids = publish(live_api.settings.redis_url, 50)
+    since = ids[19]
+
+    async def go() -> tuple[dict, list[dict]]:
+        url = f"{live_api.ws_url}/v1/alarms?token={SUB_TOKEN}&since={since}"
+        async with websockets.connect(url) as ws:
+            hello = json.loads(await ws.recv())
+            frames = [json.loads(await ws.recv()) for _ in range(30)]
+            later = await asyncio.to_thread(publish, live_api.settings.redis_url, 10)
+            frames += [json.loads(await asyncio.wait_for(ws.recv(), 10)) for _ in range(10)]
+            return hello, frames + [{"later": later}]
+
+    hello, frames = asyncio.run(go())
+    later = frames.pop()["later"]
+    assert hello == {"type": "hello", "since": since, "oldest_id": ids[0], "gap": False}
+    assert [f["id"] for f in frames] == ids[20:] + later
+
+
+def test_since_while_alarms_keep_coming(live_api: LiveApi) -> None:
+    """Alarms published during the backlog read are delivered exactly once, in order."""
+    first = publish(live_api.settings.redis_url, 200)
+    stop = threading.Event()
+    extra: list[str] = []
+
+    def keep_publishing() -> None:
+        while not stop.is_set() and len(extra) < 300:
+            extra.extend(publish(live_api.settings.redis_url, 5))
+            time.sleep(0.002)
+
+    pub = threading.Thread(target=keep_publishing)
+    pub.start()
+    try:
+        hello, frames = asyncio.run(collect(f"{live_api.ws_url}/v1/alarms?token={SUB_TOKEN}&since=0", 500))
+    finally:
+        stop.set()
+        pub.join()
+    assert hello["since"] == "0-0"
+    assert [f["id"] for f in frames] == (first + extra)[:500]
+
+
+def test_filters_by_target_and_bbox(live_api: LiveApi) -> None:
+    url = live_api.settings.redis_url
+    publish(url, 3, target="a", lon=-72.25, lat=41.80)
+    publish(url, 3, target="b", lon=10.0, lat=50.0)
+    publish(url, 3, target="c", lon=-72.26, lat=41.81)
+    base = f"{live_api.ws_url}/v1/alarms?token={SUB_TOKEN}&since=0"
+    _, by_target = asyncio.run(collect(f"{base}&targets=b,zzz", 3))
+    _, by_box = asyncio.run(collect(f"{base}&bbox=-73,41,-72,42", 6))
+    assert {f["target_id"] for f in by_target} == {"b"}
+    assert [f["target_id"] for f in by_box] == ["a"] * 3 + ["c"] * 3
+
+
+@pytest.mark.parametrize(
+    ("query", "code"),
+    [
+        ("", 4401),
+        ("?token=wrong", 4403),
+        (f"?token={CAV_TOKEN}", 4403),
+        (f"?token={SUB_TOKEN}&bbox=1,2,3", 1008),
+        (f"?token={SUB_TOKEN}&since=yesterday", 1008),
+    ],
+)
+def test_refusals_have_clear_close_codes(live_api: LiveApi, query: str, code: int) -> None:
+    async def go() -> int:
+        async with websockets.connect(f"{live_api.ws_url}/v1/alarms{query}") as ws:
+            with pytest.raises(websockets.ConnectionClosed) as info:
+                await asyncio.wait_for(ws.recv(), 10)
+            return info.value.rcvd.code
+
+    assert asyncio.run(go()) == code
+
+
+def test_token_in_the_authorization_header(live_api: LiveApi) -> None:
+    publish(live_api.settings.redis_url, 2)
+
+    async def go() -> list[dict]:
+        async with websockets.connect(
+            f"{live_api.ws_url}/v1/alarms?since=0",
+            additional_headers={"Authorization": f"Bearer {SUB_TOKEN}"},
+        ) as ws:
+            return [json.loads(await asyncio.wait_for(ws.recv(), 10)) for _ in range(3)]
+
+    frames = asyncio.run(go())
+    assert frames[0]["type"] == "hello" and [f["type"] for f in frames[1:]] == ["alarm", "alarm"]
+
+
+def test_a_slow_subscriber_is_closed_and_ingestion_goes_on(redis_url: str) -> None:
+    settings = service_settings(redis_url, ws_queue_max=20)
+    server, thread, url = start_api(settings)
+    ws_url = "ws://" + url[len("http://") :]
+    try:
+
+        async def go() -> tuple[int, int, float]:
+            # a reader that never reads: its socket buffers fill, then its queue, then it is closed
+            async with websockets.connect(f"{ws_url}/v1/alarms?token={SUB_TOKEN}", max_queue=4) as ws:
+                await asyncio.sleep(0.3)
+                started = time.monotonic()
+                async with httpx.AsyncClient(
+                    base_url=url, headers={"Authorization": f"Bearer {CAV_TOKEN}"}
+                ) as c:
+                    for round_ in range(30):
+                        await asyncio.to_thread(publish, redis_url, 2000)
+                        body = {
+                            "cav_id": "cav-1",
+                            "seq": round_,
+                            "t": time.time(),
+                            "own": {"lat": 41.8, "lon": -72.25},
+                            "sensed": [],
+                        }
+                        r = await c.post("/v1/shares", json=body)
+                        assert r.status_code == 202
+                ingest_s = time.monotonic() - started
+                received = 0
+                try:
+                    while True:
+                        await asyncio.wait_for(ws.recv(), 10)
+                        received += 1
+                except websockets.ConnectionClosed as exc:
+                    return exc.rcvd.code, received, ingest_s
+
+        code, received, ingest_s = asyncio.run(go())
+        assert code == 1013
+        assert received < 60_000
+        assert ingest_s < 30
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)

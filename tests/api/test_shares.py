@@ -1,0 +1,177 @@
+"""POST /v1/shares and /v1/shares:batch on a real uvicorn server and Redis: every validation case."""
+
+from __future__ import annotations
+
+import time
+
+import httpx
+import pytest
+import redis
+from service_live import CAV_TOKEN, SUB_TOKEN, LiveApi, service_settings, start_api
+
+from services import keys
+
+
+def message(seq: int = 1, t: float | None = None, **extra) -> dict:
+    body = {
+        "cav_id": "cav-17",
+        "seq": seq,
+        "t": time.time() if t is None else t,
+        "own": {"lat": 41.8077, "lon": -72.2540},
+        "sensed": [{"object_id": "o5", "lat": 41.8079, "lon": -72.2538, "sd_m": 0.3}],
+    }
+    body.update(extra)
+    return body
+
+
+def dbsize(api: LiveApi) -> int:
+    return redis.Redis.from_url(api.settings.redis_url).dbsize()
+
+
+def test_accepts_and_stores(live_api: LiveApi) -> None:
+    with live_api.client() as c:
+        r = c.post("/v1/shares", json=message())
+    assert r.status_code == 202
+    assert r.json() == {"cav_id": "cav-17", "seq": 1, "status": "accepted", "observations": 2}
+    client = redis.Redis.from_url(live_api.settings.redis_url)
+    obs = [k for k in client.keys("hv:*:obs:*")]
+    assert len(obs) == 1 and client.llen(obs[0]) == 1
+    assert sum(client.xlen(keys.due_stream(p)) for p in range(live_api.settings.partitions)) == 1
+
+
+def test_replay_is_acknowledged_not_applied_twice(live_api: LiveApi) -> None:
+    now = round(time.time(), 1)  # both messages on one 10 Hz step
+    body = message(seq=42, t=now)
+    with live_api.client() as c:
+        first = c.post("/v1/shares", json=body)
+        again = c.post("/v1/shares", json=body)
+        batch = c.post("/v1/shares:batch", json={"messages": [body, message(seq=43, t=now)]})
+    assert first.json()["status"] == "accepted"
+    assert again.status_code == 202 and again.json()["status"] == "duplicate"
+    assert again.json()["observations"] == 0
+    assert batch.status_code == 202
+    assert batch.json()["accepted"] == 1 and batch.json()["duplicates"] == 1
+    client = redis.Redis.from_url(live_api.settings.redis_url)
+    (obs,) = client.keys("hv:*:obs:*")
+    assert client.llen(obs) == 2  # seq 42 once, seq 43 once
+
+
+def test_past_samples_are_stored_on_their_steps(live_api: LiveApi) -> None:
+    now = time.time()
+    past = [
+        {
+            "t": now - 0.1 * k,
+            "own": {"lat": 41.8077, "lon": -72.2540 - 1e-5 * k},
+            "sensed": [{"object_id": "o5", "lat": 41.8079, "lon": -72.2538 - 1e-5 * k}],
+        }
+        for k in range(1, 31)
+    ]
+    with live_api.client() as c:
+        r = c.post("/v1/shares", json=message(t=now, past=past))
+    assert r.status_code == 202 and r.json()["observations"] == 62
+    client = redis.Redis.from_url(live_api.settings.redis_url)
+    assert len(client.keys("hv:*:obs:*")) == 31
+
+
+@pytest.mark.parametrize(
+    ("body", "where"),
+    [
+        (message(own={"lat": 91.0, "lon": 0.0}), ["body", "own", "lat"]),
+        (message(own={"lat": 0.0, "lon": -180.5}), ["body", "own", "lon"]),
+        (message(sensed=[{"object_id": "o1", "lat": 41.8, "lon": 200.0}]), ["body", "sensed", 0, "lon"]),
+        (message(t=time.time() + 3600), ["body", "t"]),
+        (message(t=time.time() - 3600), ["body", "t"]),
+        (
+            message(sensed=[{"object_id": f"o{i}", "lat": 41.8, "lon": -72.2} for i in range(65)]),
+            ["body", "sensed"],
+        ),
+        (message(sensed=[{"object_id": "o1", "lat": 41.8, "lon": -72.2}] * 2), ["body"]),
+        (message(seq=-1), ["body", "seq"]),
+        (message(cav_id="has space"), ["body", "cav_id"]),
+        (
+            message(sensed=[{"object_id": "o1", "lat": 41.8, "lon": -72.2, "sd_m": -1}]),
+            ["body", "sensed", 0, "sd_m"],
+        ),
+        (message(extra_field=1), ["body", "extra_field"]),
+        (message(past=[{"t": time.time() + 1.0, "own": {"lat": 41.8, "lon": -72.2}}]), ["body"]),
+    ],
+)
+def test_invalid_messages_are_422_with_reason_and_store_nothing(
+    live_api: LiveApi, body: dict, where: list
+) -> None:
+    with live_api.client() as c:
+        r = c.post("/v1/shares", json=body)
+    assert r.status_code == 422, r.text
+    detail = r.json()["detail"]
+    assert any(d["loc"] == where for d in detail), detail
+    assert all(d["msg"] for d in detail)
+    assert dbsize(live_api) == 0
+
+
+@pytest.mark.parametrize("literal", [b"NaN", b"Infinity", b"-Infinity"])
+def test_non_finite_numbers_are_422(live_api: LiveApi, literal: bytes) -> None:
+    raw = b'{"cav_id": "cav-1", "seq": 1, "t": %.1f, "own": {"lat": %s, "lon": -72.25}, "sensed": []}' % (
+        time.time(),
+        literal,
+    )
+    with live_api.client() as c:
+        r = c.post("/v1/shares", content=raw, headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    assert r.json()["detail"][0]["loc"] == ["body", "own", "lat"]
+    assert "finite" in r.json()["detail"][0]["msg"]
+    assert dbsize(live_api) == 0
+
+
+def test_a_bad_message_rejects_the_whole_batch(live_api: LiveApi) -> None:
+    good = [message(seq=i) for i in range(5)]
+    bad = message(seq=9, own={"lat": 100.0, "lon": 0.0})
+    with live_api.client() as c:
+        r = c.post("/v1/shares:batch", json={"messages": [*good, bad]})
+    assert r.status_code == 422
+    assert r.json()["detail"][0]["loc"] == ["body", "messages", 5, "own", "lat"]
+    assert dbsize(live_api) == 0
+
+
+def test_batch_over_the_message_limit_is_422(redis_url: str) -> None:
+    settings = service_settings(redis_url, max_batch_messages=3)
+    server, thread, url = start_api(settings)
+    try:
+        r = httpx.post(
+            f"{url}/v1/shares:batch",
+            json={"messages": [message(seq=i) for i in range(4)]},
+            headers={"Authorization": f"Bearer {CAV_TOKEN}"},
+        )
+        assert r.status_code == 422 and "at most 3" in r.json()["detail"][0]["msg"]
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+
+
+def test_body_over_the_limit_is_413_before_parsing(live_api: LiveApi) -> None:
+    limit = live_api.settings.max_body_bytes
+    with live_api.client() as c:
+        declared = c.post(
+            "/v1/shares", content=b"{" + b" " * limit + b"}", headers={"content-type": "application/json"}
+        )
+
+        def chunks():  # no Content-Length: the limit is enforced on the streamed bytes
+            for _ in range(limit // 65536 + 2):
+                yield b" " * 65536
+
+        streamed = c.post("/v1/shares:batch", content=chunks(), headers={"content-type": "application/json"})
+    assert declared.status_code == 413 and "Too Large" in declared.text
+    assert streamed.status_code == 413
+    assert dbsize(live_api) == 0
+
+
+def test_bearer_tokens(live_api: LiveApi) -> None:
+    with live_api.client(token=None) as c:
+        missing = c.post("/v1/shares", json=message())
+    with live_api.client(token="nonsense") as c:
+        wrong = c.post("/v1/shares", json=message())
+    with live_api.client(token=SUB_TOKEN) as c:
+        subscriber = c.post("/v1/shares:batch", json={"messages": [message()]})
+    assert missing.status_code == 401 and missing.headers["www-authenticate"] == "Bearer"
+    assert wrong.status_code == 403
+    assert subscriber.status_code == 403
+    assert dbsize(live_api) == 0
