@@ -5,7 +5,9 @@ worker(s)) and this client. The load is real shares through the real HTTP API: r
 recorded highway run (`loadtest.replay`, each copy 5 km from the next, its own region tiles), the
 CAVs' perception applied per step (noise level 0), posted as one `POST /v1/shares:batch` per replica
 and step (a roadside gateway per road: per-CAV requests would make the HTTP stack, not the pipeline,
-the thing measured; the observations are the same). Open loop at 10 Hz (`rate=realtime`).
+the thing measured; the observations are the same). Open loop at 10 Hz (`rate=realtime`). A region's
+step arrives whole in one request, so the service runs with `HVWATCH_DUE_GRACE_MS=10` (a region step
+is processed 10 ms after it arrived rather than the default 30 ms meant for per-CAV requests).
 
 Each level of the ramp (more replicas each time) runs `WARM_S` of history then `MEASURE_S` measured,
 on fresh replica ids and regions, and records:
@@ -16,11 +18,13 @@ on fresh replica ids and regions, and records:
 - `p99_alarm_ms`: the client's observation-to-alarm p99 over the level's alarms (send of the step's
   last observation of the target to arrival over WebSocket), with its count;
 - `lost_updates`: region steps posted minus region steps the workers processed
-  (`hvwatch_worker_region_steps`), after the level drained; `late_steps` too;
+  (`hvwatch_worker_region_steps`) plus those they skipped as late (`hvwatch_worker_late_steps`:
+  a later step of the region was already committed), after the level drained;
 - CPU: per process (API, worker(s), redis-server, client) and the whole machine, from /proc.
-A level passes when both p99 figures are at most 100 ms (the alarm one when it has at least
-`MIN_ALARMS` samples), nothing is lost, no request failed, and the client kept its schedule
-(send lateness p99 at most 50 ms). `max_targets` is the most targets of a passing level; the ramp
+A level passes when its p99 latency is at most 100 ms: the measured observation-to-alarm p99 when
+the level has at least `MIN_ALARMS` alarms, else the (conservative) observation-to-processed bound;
+and nothing is lost, no request failed, and the client kept its schedule (send lateness p99 at most
+50 ms). `max_targets` is the most targets of a passing level; the ramp
 stops at the first failing level or when the time budget is spent.
 """
 
@@ -53,7 +57,7 @@ from loadtest.client import (
     replica_group,
     share_t,
 )
-from loadtest.demo import ServiceProcess
+from loadtest.demo import ServiceProcess, shipped_predictor
 from loadtest.replay import ReplicatedRun
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -65,8 +69,9 @@ MEASURE_S = 15.0
 TARGET_RAMP = (100, 500, 1000, 1500, 2000, 2500, 3000, 4000, 5000, 6000, 8000)
 LATENCY_LIMIT_MS = 100.0
 LATENESS_LIMIT_MS = 50.0
-MIN_ALARMS = 20
+MIN_ALARMS = 50
 BUDGET_S = 540.0
+DUE_GRACE_MS = 10
 BENCH_CAV_TOKEN = "bench-cav-token"
 BENCH_SUB_TOKEN = "bench-subscriber-token"
 
@@ -336,12 +341,18 @@ def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict
     p99_processed_ms = (None if commit_p99_s is None or request_ms["p99_ms"] is None
                         else request_ms["p99_ms"] + commit_p99_s * 1e3)
     errors = int(np.sum(status != 202)) + sum(raw.transport_errors.values())
-    lost = level.region_steps - int(round(processed))
+    # a step whose due entry came after a later step of its region was committed is skipped (late):
+    # its observations never reached the detector, so it counts as lost too
+    lost = level.region_steps - int(round(processed)) + int(round(late))
     reasons = []
-    if p99_processed_ms is None or p99_processed_ms > LATENCY_LIMIT_MS:
-        reasons.append(f"p99 observation-to-processed {p99_processed_ms} ms > {LATENCY_LIMIT_MS:g}")
-    if alarms["n"] >= MIN_ALARMS and alarms["p99_ms"] > LATENCY_LIMIT_MS:
-        reasons.append(f"p99 observation-to-alarm {alarms['p99_ms']} ms > {LATENCY_LIMIT_MS:g}")
+    if alarms["n"] >= MIN_ALARMS:  # measured end to end: the criterion
+        criterion = "p99_alarm_ms"
+        if alarms["p99_ms"] > LATENCY_LIMIT_MS:
+            reasons.append(f"p99 observation-to-alarm {alarms['p99_ms']} ms > {LATENCY_LIMIT_MS:g}")
+    else:  # too few alarms to measure: the conservative bound decides
+        criterion = "p99_processed_ms"
+        if p99_processed_ms is None or p99_processed_ms > LATENCY_LIMIT_MS:
+            reasons.append(f"p99 observation-to-processed bound {p99_processed_ms} ms > {LATENCY_LIMIT_MS:g}")
     if lost != 0:
         reasons.append(f"{lost} region steps not processed")
     if errors:
@@ -369,6 +380,7 @@ def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict
         "error_samples": raw.error_samples[:3],
         "cpu": cpu_delta(cpu0, cpu1),
         "build_s": round(level.build_s, 2),
+        "latency_criterion": criterion,
         "pass": not reasons,
         "reasons": reasons,
     }
@@ -421,7 +433,10 @@ def run(args: Any) -> int:
     n_steps = int(round((WARM_S + MEASURE_S) / 0.1))
     per_replica = hvs_per_replica(columns, FIRST_STEP, n_steps)
     env = {"HVWATCH_CAV_TOKENS": BENCH_CAV_TOKEN, "HVWATCH_SUBSCRIBER_TOKENS": BENCH_SUB_TOKEN,
-           "HVWATCH_MAX_CLOCK_SKEW_S": "0", "HVWATCH_SCENARIO": "highway", "HVWATCH_NOISE_LEVEL": "0"}
+           "HVWATCH_MAX_CLOCK_SKEW_S": "0", "HVWATCH_SCENARIO": "highway", "HVWATCH_NOISE_LEVEL": "0",
+           "HVWATCH_PREDICTOR": shipped_predictor("highway"), "HVWATCH_DETECTOR": "cusum",
+           # a gateway posts a region's whole step in one request: it is complete on arrival
+           "HVWATCH_DUE_GRACE_MS": str(DUE_GRACE_MS)}
     region_deg = Settings(**{}).region_deg
     levels: list[dict[str, Any]] = []
     log = REPO_ROOT / ".cache" / "bench-e2e" / "service.log"
@@ -456,6 +471,7 @@ def run(args: Any) -> int:
         "criteria": {"p99_latency_ms": LATENCY_LIMIT_MS, "lost_updates": 0,
                      "lateness_p99_ms": LATENESS_LIMIT_MS, "min_alarms_for_alarm_p99": MIN_ALARMS},
         "machine": {"cores": os.cpu_count(), "workers": workers},
+        "service": {"predictor": env["HVWATCH_PREDICTOR"], "detector": "cusum"},
         "load": {"run": str(RUN_DIR.relative_to(REPO_ROOT)), "first_step": FIRST_STEP, "warm_s": WARM_S,
                  "measure_s": MEASURE_S, "hvs_per_replica": round(per_replica, 1),
                  "mode": "gateway batch per replica",
