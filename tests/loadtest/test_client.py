@@ -207,3 +207,37 @@ def test_posted_observations_are_the_offline_fused_view(tmp_path) -> None:
                 assert abs(xy[0] - offline.obs_x_m[row]) < 1e-6 and abs(xy[1] - offline.obs_y_m[row]) < 1e-6
                 checked += 1
     assert checked > 1000
+
+
+def test_bench_readers_of_prometheus_and_proc() -> None:
+    import os
+
+    from loadtest.bench_e2e import (
+        histogram_buckets,
+        histogram_quantile_upper,
+        machine_cpu_s,
+        metric_total,
+        parse_prometheus,
+        proc_cpu_s,
+        process_tree,
+    )
+
+    text = "\n".join([
+        "# HELP hvwatch_stream_lag due entries", 'hvwatch_stream_lag{partition="0"} 2.0',
+        'hvwatch_stream_lag{partition="1"} 3.0', "hvwatch_worker_region_steps_total 10.0",
+        'h_bucket{le="0.05"} 90.0', 'h_bucket{le="0.1"} 99.0', 'h_bucket{le="+Inf"} 100.0', "h_count 100.0",
+    ])
+    samples = parse_prometheus(text)
+    assert metric_total(samples, "hvwatch_stream_lag") == 5.0
+    assert metric_total(samples, "hvwatch_worker_region_steps") == 10.0
+    after = histogram_buckets(samples, "h")
+    assert after[0] == (0.05, 90.0) and after[-1][0] == float("inf")
+    assert histogram_quantile_upper([], after, 0.99) == (0.1, 100)
+    assert histogram_quantile_upper([], after, 0.90) == (0.05, 100)
+    before = [(0.05, 90.0), (0.1, 90.0), (float("inf"), 90.0)]  # the 10 new ones: 9 <= 0.1 s, 1 above
+    assert histogram_quantile_upper(before, after, 0.99) == (float("inf"), 10)
+    assert histogram_quantile_upper(after, after, 0.99) == (None, 0)
+    busy, total = machine_cpu_s()
+    assert 0 <= busy <= total
+    assert proc_cpu_s(os.getpid()) > 0 and proc_cpu_s(2**22 + 7) is None
+    assert os.getpid() in process_tree(os.getpid())
