@@ -68,6 +68,12 @@ class Settings(BaseSettings):
     worker_batch_max: int = Field(256, ge=1, description="due entries read per XREADGROUP")
     worker_block_ms: int = Field(100, ge=1, description="XREADGROUP block time when nothing is waiting")
     lease_ttl_ms: int = Field(3000, ge=200, description="a partition's owner must renew its lease this often")
+    handoff_wait_ms: int = Field(
+        5000,
+        ge=0,
+        description="a region step waits at most this long for a lagging neighbour region "
+        "(a target may cross from it)",
+    )
     worker_fault_pause_s: float = Field(
         0.0,
         ge=0.0,

@@ -124,10 +124,21 @@ def load_models(settings: Settings) -> tuple[Any, Detector]:
     from models.runtime import load_predictor
     from services.calibrate import load_detector
 
-    predictor = load_predictor(settings.scenario, settings.predictor, horizon_points=1,
-                               directory=settings.artifacts_dir, threads=settings.onnx_threads)
-    detector = load_detector(settings.scenario, settings.predictor, settings.detector, settings.noise_level,
-                             settings.alpha, settings.artifacts_dir)
+    predictor = load_predictor(
+        settings.scenario,
+        settings.predictor,
+        horizon_points=1,
+        directory=settings.artifacts_dir,
+        threads=settings.onnx_threads,
+    )
+    detector = load_detector(
+        settings.scenario,
+        settings.predictor,
+        settings.detector,
+        settings.noise_level,
+        settings.alpha,
+        settings.artifacts_dir,
+    )
     return predictor, detector
 
 
@@ -416,6 +427,7 @@ class Worker:
         self.owned: set[int] = set()
         self.buffer: dict[tuple[int, str], dict[int, DueEntry]] = defaultdict(dict)
         self.committed: dict[str, int] = {}
+        self.held_since: dict[tuple[str, int], float] = {}
         self.active: set[str] = set()
         self._active_at = 0.0
         self._rebalance_at = 0.0
@@ -532,14 +544,12 @@ class Worker:
         if now >= self._rebalance_at:
             self.rebalance()
             self._rebalance_at = now + self.settings.lease_ttl_ms / 3000.0
-        now_ms = int(time.time() * 1000)
-        items = self._due_items(now_ms)
-        if not items and self.owned:
-            # Redis times blocked reads out at its `hz` resolution (100 ms by default), too coarse
-            # for a grace deadline: block only when nothing is waiting, else poll and nap locally.
-            deadline = self._next_deadline_ms()
-            block = self.settings.worker_block_ms if deadline is None else None
+        if self.owned:
+            # Read every round (held-back steps must not stop newer entries from arriving). Block only
+            # when nothing waits: Redis times blocked reads out at its `hz` resolution (100 ms by
+            # default), too coarse for a grace deadline, so then poll and nap locally instead.
             streams = {keys.due_stream(p): ">" for p in sorted(self.owned)}
+            block = self.settings.worker_block_ms if not self.buffer else None
             reply = self.client.xreadgroup(
                 keys.GROUP, self.name, streams, count=self.settings.worker_batch_max, block=block
             )
@@ -547,12 +557,14 @@ class Worker:
                 name = stream.decode() if isinstance(stream, bytes) else stream
                 partition = int(name.split("{p", 1)[1].split("}", 1)[0])
                 self._buffer_entries(partition, entries)
-            now_ms = int(time.time() * 1000)
-            items = self._due_items(now_ms)
-            if not items and not reply and deadline is not None:
-                time.sleep(min(POLL_NAP_S, max(0.0, (deadline - now_ms) / 1000.0)))
-        elif not self.owned:
+        else:
             time.sleep(self.settings.worker_block_ms / 1000.0)
+        now_ms = int(time.time() * 1000)
+        items = self._due_items(now_ms)
+        if not items:
+            deadline = self._next_deadline_ms()
+            if deadline is not None:
+                time.sleep(min(POLL_NAP_S, max(0.0, (deadline - now_ms) / 1000.0)))
         if items:
             self.process(items)
         return len(items)
@@ -565,7 +577,6 @@ class Worker:
     def _due_items(self, now_ms: int) -> list[Item]:
         grace = self.settings.due_grace_ms
         items: list[Item] = []
-        budget = self.settings.worker_batch_max
         for (partition, region), slot in self.buffer.items():
             if not slot:
                 continue
@@ -575,9 +586,10 @@ class Worker:
                 if not (step < latest or now_ms >= entry.first_ms + grace):
                     break  # steps stay in order within a region
                 items.append(Item(partition, region, step, entry.first_ms))
-                if len(items) >= budget:
-                    return items
-        return items
+        # oldest steps first across regions (a lagging region is never starved by one ahead of it);
+        # truncating this order keeps a prefix of every region's steps
+        items.sort(key=lambda it: (it.step, it.region))
+        return items[: self.settings.worker_batch_max]
 
     # -------------------------------------------------------------------------------- batches
 
@@ -590,9 +602,64 @@ class Worker:
     def halo(self, region: str) -> list[str]:
         return [r for r in keys.neighbour_regions(region) if r == region or r in self.active]
 
+    def _hold_back(self, items: list[Item]) -> list[Item]:
+        """Keep back the region steps whose halo neighbour has data at n - 1 but has not committed it.
+
+        A target crossing from that neighbour must continue from its state after n - 1; with both
+        regions in this batch the waves keep the order, else the neighbour belongs to a worker that is
+        behind (or dead, until its lease expires). A step held longer than `handoff_wait_ms` goes ahead
+        (a dead neighbour nobody takes over must not stall its region forever).
+        """
+        now = time.monotonic()
+        wait_s = self.settings.handoff_wait_ms / 1000.0
+        committed: dict[str, int] | None = None
+        blocked: dict[str, int] = {}
+        while True:
+            kept = [it for it in items if it.step < blocked.get(it.region, 1 << 62)]
+            in_batch = {(it.region, it.step) for it in kept}
+            checks = [
+                (it, h)
+                for it in kept
+                for h in self.halo(it.region)
+                if h != it.region and (h, it.step - 1) not in in_batch
+            ]
+            if not checks:
+                break
+            if committed is None:
+                committed = {
+                    r.decode(): int(sc) for r, sc in self.client.zrange(keys.REGIONS, 0, -1, withscores=True)
+                }
+            need = [(it, h) for it, h in checks if committed.get(h, -1) < it.step - 1]
+            if not need:
+                break
+            pipe = self.client.pipeline(transaction=False)
+            for it, h in need:
+                pipe.exists(keys.step_mark(keys.partition_of(h, self.settings.partitions), h, it.step - 1))
+            changed = False
+            for (it, _h), has_data in zip(need, pipe.execute(), strict=True):
+                if not has_data:
+                    continue
+                since = self.held_since.setdefault((it.region, it.step), now)
+                if now - since >= wait_s:
+                    continue
+                if it.step < blocked.get(it.region, 1 << 62):
+                    blocked[it.region] = it.step
+                    changed = True
+            if not changed:
+                break
+        if blocked:
+            self.stats.add("held_steps", sum(1 for it in items if it.step >= blocked.get(it.region, 1 << 62)))
+        for it in kept:
+            self.held_since.pop((it.region, it.step), None)
+        return kept
+
     def process(self, items: list[Item]) -> None:
         started = time.perf_counter()
         self._refresh_active()
+        items = self._hold_back(items)
+        if not items:
+            time.sleep(POLL_NAP_S)
+            return
         regions = sorted({(it.partition, it.region) for it in items})
         states, tracks = self._load_states(regions)
         for it in items:
