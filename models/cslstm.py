@@ -16,8 +16,10 @@ As in the paper (the unimodal variant, no manoeuvre classes):
     concatenated with the pooled social features (112), repeated as the input of an LSTM decoder
     (128) at each of the T output steps, then Linear(128 -> 5) and the output head.
 Choices made here: positions are divided by `pos_scale_m` before the input embedding; two
-neighbours in one cell are summed (with 4.6 m cells this is rare); the output head and the loss are
-MEATP's (`gaussian_head` with mu relative to t0's (0, 0), sigma = sigma_min + softplus,
+neighbours in one cell are summed (with 4.6 m cells this is rare); the mean of point k is k
+constant-velocity steps plus the network's offset (`cv_prior`, the same prior as MEATP's, so the
+comparison of the two networks stays fair); the output head and the loss are
+MEATP's (`gaussian_head`, sigma = sigma_min + softplus,
 rho = rho_max tanh; the textbook bivariate NLL `bivariate_nll`: the reference implementation's loss
 treats its exp() outputs as inverse sigmas, which we do not copy).
 The grid is built with a one-hot matrix product (not scatter), so it exports to ONNX as a MatMul.
@@ -31,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from models.meatp import gaussian_head, sanitize_neighbours, static_dims
+from models.meatp import cv_step_m, gaussian_head, sanitize_neighbours, static_dims
 
 
 @dataclass(frozen=True)
@@ -51,8 +53,11 @@ class CSLSTMConfig:
     lane_width_m: float = 3.2     # SUMO's default lane width; the run's meta.json gives the real one
     leaky_slope: float = 0.1
     pos_scale_m: float = 10.0
+    mean_offset_scale_m: float = 1.0  # the head's mean output unit (an offset from point k's prior)
     sigma_min_m: float = 0.01
     rho_max: float = 0.99
+    cv_prior: bool = True         # mean = constant-velocity extrapolation + learnt offset (as MEATP)
+    cv_points: int = 5
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -89,6 +94,8 @@ class CSLSTM(nn.Module):
         self.soc_maxpool = nn.MaxPool2d((2, 1), padding=(1, 0))
         self.dec_lstm = nn.LSTM(cfg.social_features + cfg.dyn_embedding, cfg.decoder_size, batch_first=True)
         self.op = nn.Linear(cfg.decoder_size, 5)
+        nn.init.zeros_(self.op.weight)  # start as constant velocity (with cv_prior), as MEATP
+        nn.init.zeros_(self.op.bias)
 
     def _leaky(self, x: torch.Tensor) -> torch.Tensor:
         return F.leaky_relu(x, self.cfg.leaky_slope)
@@ -115,11 +122,17 @@ class CSLSTM(nn.Module):
         soc = self.soc_maxpool(self._leaky(self.conv_3x1(self._leaky(self.soc_conv(grid)))))
         return torch.cat([soc.reshape(-1, c.social_features), hist_enc], dim=1)
 
-    def decode_from(self, enc: torch.Tensor, horizon_points: int) -> torch.Tensor:
+    def decode_from(self, enc: torch.Tensor, base_m: torch.Tensor) -> torch.Tensor:
+        """enc [B, F], base_m [B, T, 2] the mean before the learnt offset -> pred [B, T, 5]."""
         c = self.cfg
-        h_dec, _ = self.dec_lstm(enc.unsqueeze(1).repeat(1, horizon_points, 1))
-        raw = self.op(h_dec)
-        return gaussian_head(raw, torch.zeros_like(raw[..., 0:2]), c.pos_scale_m, c.sigma_min_m, c.rho_max)
+        h_dec, _ = self.dec_lstm(enc.unsqueeze(1).repeat(1, int(base_m.shape[1]), 1))
+        return gaussian_head(self.op(h_dec), base_m, c.mean_offset_scale_m, c.sigma_min_m, c.rho_max)
+
+    def mean_base(self, target_hist: torch.Tensor, horizon_points: int) -> torch.Tensor:
+        """[B, T, 2]: k constant-velocity steps at future point k (zeros without `cv_prior`)."""
+        k = torch.arange(1, horizon_points + 1, dtype=target_hist.dtype, device=target_hist.device)
+        step = cv_step_m(target_hist, self.cfg.cv_points)
+        return step * k[None, :, None] if self.cfg.cv_prior else torch.zeros_like(step * k[None, :, None])
 
     def forward(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor, nbr_mask: torch.Tensor,
                 fut: torch.Tensor | None = None) -> torch.Tensor:
@@ -132,4 +145,5 @@ class CSLSTM(nn.Module):
         horizon = self.cfg.fut_len if horizon_points is None else horizon_points
         if not 1 <= horizon <= self.cfg.fut_len:
             raise ValueError(f"horizon_points must be in 1..{self.cfg.fut_len}, got {horizon}")
-        return self.decode_from(self.encode(target_hist, nbr_hist, nbr_mask), horizon)
+        enc = self.encode(target_hist, nbr_hist, nbr_mask)
+        return self.decode_from(enc, self.mean_base(target_hist, horizon))

@@ -22,11 +22,18 @@ Choices the paper leaves open (documented here, the one place they are made):
     encoders N times the training signal. `share_nbr_encoders=False` gives every slot its own
     encoder. The decoder's cross-attention (W^Q, W^K, W^V, W^O of each M_i) follows the same rule:
     one for the target, one shared by (or one per) neighbour slot.
-  * Normalisation. Positions are divided by `pos_scale_m` before the embeddings; the head's
-    mean offsets are multiplied back.
-  * Mean parameterisation. The head predicts the step from the decoder's input point:
-    mu_k = z_{k-1} + pos_scale_m * delta_k, with z_0 = (0, 0) the target at t0 (the start token),
-    z_{k-1} the true point k-1 under teacher forcing and the predicted mean mu_{k-1} when decoding.
+  * Normalisation. Positions are divided by `pos_scale_m` (10 m) before the embeddings.
+  * Mean parameterisation. The head predicts the step from the decoder's input point, as a
+    correction of the target's constant-velocity step (`cv_prior`, the least-squares slope of its
+    last `cv_points` history points, as `models.cv`):
+    mu_k = z_{k-1} + v_cv + mean_offset_scale_m * delta_k, with z_0 = (0, 0) the target at t0 (the
+    start token), z_{k-1} the true point k-1 under teacher forcing and the predicted mean mu_{k-1} when
+    decoding. The network thus starts from physics and learns how traffic departs from it, which a
+    16-wide network trained for minutes on a CPU cannot otherwise learn to centimetre precision
+    (the detector compares 0.2 s predictions with observations). `cv_prior=False` drops v_cv.
+    The head starts at zero (an untrained model is constant velocity) and its mean unit is 0.1 m
+    per step, the size of a normal departure from constant velocity in 0.2 s: Adam's steps (about
+    the learning rate in the raw unit) then move the mean by millimetres, not decimetres.
   * sigma = sigma_min_m + softplus(raw) metres (> 0, never overflows, floors the NLL), and
     rho = rho_max * tanh(raw) so |rho| <= rho_max < 1 even where tanh rounds to 1 in float32.
   * One encoder layer and one decoder layer (the paper draws one of each); no dropout.
@@ -64,9 +71,11 @@ class MEATPConfig:
     n_dec_layers: int = 1
     share_nbr_encoders: bool = True
     pos_scale_m: float = 10.0   # positions are divided by this before the embeddings
+    mean_offset_scale_m: float = 0.1  # the head's mean output unit (metres per model step)
     sigma_min_m: float = 0.01   # floor of the predicted standard deviations
     rho_max: float = 0.99       # |rho| <= rho_max
-    max_positions: int = 64     # length of the positional-encoding table
+    cv_prior: bool = True       # the mean's step = constant-velocity step + learnt correction
+    cv_points: int = 5          # history points of the constant-velocity fit (0.8 s)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -76,10 +85,10 @@ class MEATPConfig:
 # (CS-LSTM uses the same output head and loss: see models/cslstm.py)
 
 
-def gaussian_head(raw: torch.Tensor, mu_base_m: torch.Tensor, pos_scale_m: float,
+def gaussian_head(raw: torch.Tensor, mu_base_m: torch.Tensor, mean_offset_scale_m: float,
                   sigma_min_m: float, rho_max: float) -> torch.Tensor:
-    """raw [..., 5] -> (mu_x, mu_y, sigma_x, sigma_y, rho), with mu = mu_base + pos_scale * raw[:2]."""
-    mu = mu_base_m + pos_scale_m * raw[..., 0:2]
+    """raw [..., 5] -> (mu_x, mu_y, sigma_x, sigma_y, rho), mu = mu_base + mean_offset_scale * raw[:2]."""
+    mu = mu_base_m + mean_offset_scale_m * raw[..., 0:2]
     sigma = sigma_min_m + F.softplus(raw[..., 2:4])
     rho = rho_max * torch.tanh(raw[..., 4:5])
     return torch.cat([mu, sigma, rho], dim=-1)
@@ -113,6 +122,14 @@ def trajectory_loss(pred: torch.Tensor, fut: torch.Tensor, nll_weight: float = 0
         nll_mean, l2_mean = (nll * fut_mask).sum() / n_valid, (l2 * fut_mask).sum() / n_valid
     loss = nll_weight * nll_mean + l2_weight * l2_mean
     return loss, {"nll": float(nll_mean.detach()), "l2_m": float(l2_mean.detach())}
+
+
+def cv_step_m(target_hist: torch.Tensor, points: int) -> torch.Tensor:
+    """[B, 1, 2]: the target's displacement per model step, least-squares slope of its last `points`
+    history points (the same estimate as `models.cv`); a fixed linear combination, so it exports."""
+    t = torch.arange(points, dtype=target_hist.dtype, device=target_hist.device)
+    weights = (t - t.mean()) / ((t - t.mean()) ** 2).sum()
+    return (target_hist[:, -points:, :] * weights[None, :, None]).sum(dim=1, keepdim=True)
 
 
 def sanitize_neighbours(nbr_hist: torch.Tensor, nbr_mask: torch.Tensor) -> torch.Tensor:
@@ -322,6 +339,8 @@ class MEATP(nn.Module):
         self.register_buffer("dec_pos_enc", sinusoidal_table(cfg.fut_len, cfg.d_model), persistent=False)
         self.dec_layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.n_dec_layers))
         self.head = nn.Linear(cfg.d_model, 5)
+        nn.init.zeros_(self.head.weight)  # start as constant velocity (with cv_prior), sigma 0.7 m
+        nn.init.zeros_(self.head.bias)
 
     # -- encoders, once per forward
     def encode(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor,
@@ -339,14 +358,22 @@ class MEATP(nn.Module):
         t = int(z_m.shape[1])
         return self.dec_embed(z_m / self.cfg.pos_scale_m) + self.dec_pos_enc[start:start + t]
 
-    def _head(self, x: torch.Tensor, z_prev_m: torch.Tensor) -> torch.Tensor:
+    def _head(self, x: torch.Tensor, mu_base_m: torch.Tensor) -> torch.Tensor:
         c = self.cfg
-        return gaussian_head(self.head(x), z_prev_m, c.pos_scale_m, c.sigma_min_m, c.rho_max)
+        return gaussian_head(self.head(x), mu_base_m, c.mean_offset_scale_m, c.sigma_min_m, c.rho_max)
+
+    def _prior_step(self, target_hist: torch.Tensor) -> torch.Tensor:
+        if not self.cfg.cv_prior:
+            return torch.zeros_like(target_hist[:, :1])
+        return cv_step_m(target_hist, self.cfg.cv_points)
 
     # -- training: teacher forcing over all T points at once
     def forward(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor, nbr_mask: torch.Tensor,
                 fut: torch.Tensor) -> torch.Tensor:
-        """Teacher-forced pred [B, T, 5]: decoder input k is the true point k-1 (point 0 = (0, 0))."""
+        """Teacher-forced pred [B, T, 5]: decoder input k is point k-1 of `fut` (point 0 = (0, 0)).
+
+        `fut` is the true future in training; passing the model's own decoded means instead gives
+        the autoregressive decoding's outputs in one parallel pass (scheduled sampling, tests)."""
         enc_kv = self.encode(target_hist, nbr_hist, nbr_mask)
         t = int(fut.shape[1])
         z_prev = torch.cat([torch.zeros_like(fut[:, :1]), fut[:, :-1]], dim=1)   # [B, T, 2]
@@ -354,7 +381,7 @@ class MEATP(nn.Module):
         causal = torch.full((t, t), float("-inf"), device=fut.device).triu(1)
         for layer, kv in zip(self.dec_layers, enc_kv, strict=True):
             x = layer(x, layer.self_attn.keys_values(x), kv, nbr_mask, causal)
-        return self._head(x, z_prev)
+        return self._head(x, z_prev + self._prior_step(target_hist))
 
     # -- inference: autoregressive; the encoders and their K/V once, then one query per step
     def decode(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor, nbr_mask: torch.Tensor,
@@ -364,6 +391,7 @@ class MEATP(nn.Module):
         if not 1 <= horizon <= self.cfg.fut_len:
             raise ValueError(f"horizon_points must be in 1..{self.cfg.fut_len}, got {horizon}")
         enc_kv = self.encode(target_hist, nbr_hist, nbr_mask)
+        prior_step = self._prior_step(target_hist)
         z_prev = torch.zeros_like(target_hist[:, :1])                           # start token: t0 = (0, 0)
         # KV cache: per decoder layer, the self-attention keys/values of the tokens so far
         cache: list[tuple[torch.Tensor, torch.Tensor] | None] = [None] * len(self.dec_layers)
@@ -376,7 +404,7 @@ class MEATP(nn.Module):
                     k, v = torch.cat([cache[li][0], k], dim=-2), torch.cat([cache[li][1], v], dim=-2)
                 cache[li] = (k, v)
                 x = layer(x, (k, v), kv, nbr_mask, None)
-            pred_step = self._head(x, z_prev)                                    # [B, 1, 5]
+            pred_step = self._head(x, z_prev + prior_step)                       # [B, 1, 5]
             outputs.append(pred_step)
             z_prev = pred_step[..., 0:2]
         return torch.cat(outputs, dim=1)

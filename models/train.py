@@ -12,8 +12,13 @@ id: train / validation / test. Windows whose future is not fully observed are le
 Optimisation (choices the paper leaves open are here): Adam at the paper's 0.01 for MEATP (CS-LSTM:
 0.001, the rate of Deo & Trivedi's code), linear warm-up over `warmup_steps` then cosine decay to
 `min_lr_ratio` of it, gradient norm clipped at `grad_clip`, batch `batch_size`. Loss
-`models.meatp.trajectory_loss` (NLL weight 0.1, L2 weight 1.0). Each epoch draws
-`samples_per_epoch` training windows (all when unset) in a seeded order. After each epoch: the
+`models.meatp.trajectory_loss` (NLL weight 0.1, L2 weight 1.0). MEATP trains with teacher forcing
+(decoder input k = true point k-1); from epoch `scheduled_sampling_from_epoch` on, a share
+`scheduled_sampling` of each batch is instead fed the model's own autoregressive means (decoded
+without gradient, then one parallel pass: two-pass scheduled sampling, Mihaylova & Martins 2019), so
+the decoder learns to correct its own drift, the way it is used. Each epoch draws
+`samples_per_epoch` training windows (all when unset) in a seeded order; `--max-minutes` stops
+between epochs once the wall time is spent. After each epoch: the
 validation ADE of the autoregressive 25-point decoding on a fixed subset (`val_windows`), which
 picks the best epoch and stops early after `patience` epochs without improvement; a checkpoint
 (model, optimiser, schedule, RNG, history) is written every epoch, so `--resume` continues a run
@@ -60,6 +65,8 @@ class TrainSettings:
     grad_clip: float = 1.0
     nll_weight: float = 0.1
     l2_weight: float = 1.0
+    scheduled_sampling: float = 0.5     # share of a batch decoded from the model's own means (MEATP)
+    scheduled_sampling_from_epoch: int = 2
     patience: int = 6
     val_windows: int = 4000
     eval_batch: int = 2048
@@ -194,6 +201,18 @@ def evaluate(model: nn.Module, data: Tensors, batch: int) -> dict:
     return metrics
 
 
+def decoder_truth(model: nn.Module, batch: Tensors, epoch: int, settings: TrainSettings) -> torch.Tensor:
+    """What the decoder is fed as the previous points: the true future, or (scheduled sampling, a
+    share of the rows) the model's own autoregressive means. The loss is always against the truth."""
+    share = settings.scheduled_sampling if epoch >= settings.scheduled_sampling_from_epoch else 0.0
+    n_own = int(round(share * len(batch)))
+    if not isinstance(model, MEATP) or n_own == 0:
+        return batch.future
+    with torch.no_grad():
+        own = model.decode(*batch.take(slice(0, n_own)).inputs())[..., 0:2]
+    return torch.cat([own, batch.future[n_own:]], dim=0)
+
+
 # ------------------------------------------------------------------------------------ checkpoints
 
 
@@ -245,14 +264,16 @@ def train(model_name: str, data: DataSplits, settings: TrainSettings, ckpt_path:
     started = time.monotonic()
     budget_s = None if settings.max_minutes is None else settings.max_minutes * 60.0
     stopped = "epochs"
+    epochs_this_call = 0
     while state["epoch"] < settings.epochs:
         if state["bad_epochs"] >= settings.patience:
             stopped = "early stopping"
             break
-        if budget_s is not None and time.monotonic() - started >= budget_s:
-            stopped = "time budget"
+        if budget_s is not None and epochs_this_call > 0 and time.monotonic() - started >= budget_s:
+            stopped = "time budget"  # checked between epochs: every epoch is a whole one
             break
         epoch = state["epoch"] + 1
+        epochs_this_call += 1
         model.train()
         order = np.random.default_rng([settings.seed, epoch]).permutation(n_train)[:per_epoch]
         sums = {"loss": 0.0, "nll": 0.0, "l2_m": 0.0}
@@ -263,7 +284,7 @@ def train(model_name: str, data: DataSplits, settings: TrainSettings, ckpt_path:
             batch = data.train.take(order[i * settings.batch_size:(i + 1) * settings.batch_size])
             for group in optimiser.param_groups:
                 group["lr"] = lr_at(state["step"], total_steps, base_lr, settings)
-            pred = model(*batch.inputs(), batch.future)
+            pred = model(*batch.inputs(), decoder_truth(model, batch, epoch, settings))
             loss, parts = trajectory_loss(pred, batch.future, settings.nll_weight, settings.l2_weight)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
@@ -274,10 +295,8 @@ def train(model_name: str, data: DataSplits, settings: TrainSettings, ckpt_path:
             sums["nll"] += parts["nll"]
             sums["l2_m"] += parts["l2_m"]
             if i % 20 == 0:
-                bar.set_postfix(loss=f"{float(loss):.3f}", l2=f"{parts['l2_m']:.2f}m")
-            if budget_s is not None and time.monotonic() - started >= budget_s:
-                break
-        n_steps = i + 1
+                bar.set_postfix(loss=f"{float(loss.detach()):.3f}", l2=f"{parts['l2_m']:.2f}m")
+        n_steps = steps_per_epoch
         val_metrics = evaluate(model, val, settings.eval_batch) if len(val) else {}
         score = val_metrics.get("ade_m", float("nan"))
         row = {"epoch": epoch, "lr": optimiser.param_groups[0]["lr"], "steps": n_steps,
@@ -336,8 +355,6 @@ def train_and_ship(model_name: str, scenario: str, data_dir: Path, out_dir: Path
     threads = settings.threads or os.cpu_count() or 1
     torch.set_num_threads(threads)
     data = load_splits(data_dir, model_name, settings, progress=progress)
-    if data.info.get("scenario") not in (None, scenario):
-        raise ValueError(f"--data is a {data.info['scenario']} run, not {scenario}")
     log(f"train: {model_name} on {scenario}: {data.info['windows_train']} train / {data.info['windows_val']} "
         f"val / {data.info['windows_test']} test windows, {threads} thread(s)")
     ckpt_path = Path(ckpt_dir) / f"{scenario}-{model_name}.ckpt.pt"
@@ -380,6 +397,9 @@ def run(args) -> int:
     data_dir = Path(args.data)
     if not (data_dir / "meta.json").is_file():
         raise CliError(f"--data: {data_dir} is not an `hvwatch simulate` folder (no meta.json)")
+    run_scenario = json.loads((data_dir / "meta.json").read_text()).get("scenario")
+    if run_scenario not in (None, args.scenario):
+        raise CliError(f"--data: {data_dir} is a {run_scenario} run, not --scenario {args.scenario}")
     overrides = {}
     for name in ("epochs", "samples_per_epoch", "batch_size", "max_minutes", "threads", "stride", "lr"):
         value = getattr(args, name, None)

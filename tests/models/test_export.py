@@ -1,0 +1,90 @@
+"""ONNX export: parity with torch at batches 1, 7, 64, dynamic batch, h1 graph, encoders computed once."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from models.cslstm import CSLSTM, CSLSTMConfig
+from models.export import (
+    artifact_paths,
+    export_onnx,
+    export_predictor,
+    onnx_session,
+    parity,
+    random_inputs,
+    sha256_file,
+)
+from models.meatp import MEATP, MEATPConfig, MultiEncoderAttention
+
+
+def make(name: str) -> torch.nn.Module:
+    torch.manual_seed(0)
+    if name == "cslstm":
+        return CSLSTM(CSLSTMConfig()).eval()
+    return MEATP(MEATPConfig(share_nbr_encoders=name == "meatp")).eval()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["meatp", "cslstm"])
+def test_export_parity_and_files(tmp_path: Path, name: str) -> None:
+    model = make(name)
+    real_like = random_inputs(64, seed=11)
+    report = export_predictor(model, tmp_path, "highway", name, real_inputs=real_like)
+    paths = artifact_paths(tmp_path, "highway", name)
+    for key in ("onnx", "h1"):
+        entry = report["files"][paths[key].name]
+        assert entry["sha256"] == sha256_file(paths[key])
+        assert max(report["parity_max_abs"][paths[key].name].values()) < 1e-4
+    # parity on fresh inputs, batches 1, 7 and 64, and an odd batch through the dynamic axis
+    fresh = random_inputs(64, seed=12)
+    assert parity(model, paths["onnx"], fresh, 25, batches=(1, 7, 64, 33)) < 1e-4
+    assert parity(model, paths["h1"], fresh, 1, batches=(1, 7, 64)) < 1e-4
+    # the h1 graph gives the first point of the full graph
+    feed = dict(zip(("target_hist", "nbr_hist", "nbr_mask"), (a[:9] for a in fresh), strict=True))
+    (full,) = onnx_session(paths["onnx"]).run(["pred"], feed)
+    (first,) = onnx_session(paths["h1"]).run(["pred"], feed)
+    assert full.shape == (9, 25, 5) and first.shape == (9, 1, 5)
+    np.testing.assert_allclose(first[:, 0], full[:, 0], atol=1e-5)
+
+
+def test_separate_neighbour_encoders_export_too(tmp_path: Path) -> None:
+    model = make("meatp-separate")
+    path = export_onnx(model, 1, tmp_path / "sep.h1.onnx")
+    assert parity(model, path, random_inputs(64, seed=13), 1) < 1e-4
+
+
+def test_graph_inputs_outputs_and_dynamic_batch(tmp_path: Path) -> None:
+    path = export_onnx(make("meatp"), 1, tmp_path / "m.h1.onnx")
+    graph = onnx.load(str(path)).graph
+    assert [i.name for i in graph.input] == ["target_hist", "nbr_hist", "nbr_mask"]
+    assert [o.name for o in graph.output] == ["pred"]
+    for value in (*graph.input, *graph.output):
+        assert value.type.tensor_type.elem_type == onnx.TensorProto.FLOAT
+        assert value.type.tensor_type.shape.dim[0].dim_param == "batch"
+    dims = [[d.dim_value for d in i.type.tensor_type.shape.dim[1:]] for i in graph.input]
+    assert dims == [[16, 2], [8, 16, 2], [8]]
+
+
+def test_encoders_and_their_keys_values_are_computed_once(tmp_path: Path, monkeypatch) -> None:
+    calls = {"n": 0}
+    original = MultiEncoderAttention.keys_values
+
+    def counting(self, *a, **k):
+        calls["n"] += 1
+        return original(self, *a, **k)
+
+    monkeypatch.setattr(MultiEncoderAttention, "keys_values", counting)
+    model = make("meatp")
+    with torch.no_grad():
+        model.decode(*(torch.from_numpy(a) for a in random_inputs(2)), 25)
+    assert calls["n"] == model.cfg.n_dec_layers  # once per decoder layer, not per decoding step
+    # in the graphs: 2 encoder softmaxes (target, neighbours), then 3 per step (self, target, neighbours)
+    for horizon in (1, 25):
+        path = export_onnx(model, horizon, tmp_path / f"m{horizon}.onnx")
+        n_softmax = sum(node.op_type == "Softmax" for node in onnx.load(str(path)).graph.node)
+        assert n_softmax == 2 + 3 * horizon

@@ -1,0 +1,107 @@
+"""The runtime predictors: ONNX through onnxruntime without torch, cv dispatch, checks, chunking."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from models.cv import ConstantVelocity
+from models.export import export_predictor, random_inputs
+from models.meatp import MEATP, MEATPConfig
+from models.runtime import load_predictor
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def models_dir(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, MEATP]:
+    out = tmp_path_factory.mktemp("artifacts")
+    torch.manual_seed(0)
+    model = MEATP(MEATPConfig()).eval()
+    report = export_predictor(model, out, "highway", "meatp")
+    (out / "highway-meatp.card.json").write_text(json.dumps({"onnx": report["files"]}))
+    return out, model
+
+
+def test_learnt_predictor_matches_torch_and_picks_the_graph(models_dir) -> None:
+    out, model = models_dir
+    t, n, m = random_inputs(40, seed=3)
+    with torch.no_grad():
+        want = model.decode(torch.from_numpy(t), torch.from_numpy(n), torch.from_numpy(m)).numpy()
+    full = load_predictor("highway", "meatp", 25, directory=out, threads=1)
+    h1 = load_predictor("highway", "meatp", 1, directory=out, threads=1)
+    h5 = load_predictor("highway", "meatp", 5, directory=out, threads=1)
+    assert h1.path.name == "highway-meatp.h1.onnx" and full.path.name == "highway-meatp.onnx"
+    np.testing.assert_allclose(full.predict(t, n, m), want, atol=1e-4)
+    np.testing.assert_allclose(h1.predict(t, n, m), want[:, :1], atol=1e-4)
+    np.testing.assert_allclose(h5.predict(t, n, m), want[:, :5], atol=1e-4)
+    # chunked batches give the same numbers as one big batch
+    chunked = load_predictor("highway", "meatp", 25, directory=out, threads=1, chunk_targets=7)
+    np.testing.assert_allclose(chunked.predict(t, n, m), full.predict(t, n, m), atol=1e-6)
+    # float64 and non-contiguous inputs are accepted
+    assert full.predict(t.astype(np.float64), n[:, :, :, :], m).shape == (40, 25, 5)
+
+
+def test_environment_overrides_the_artifacts_dir(models_dir, monkeypatch) -> None:
+    out, _ = models_dir
+    monkeypatch.setenv("HVWATCH_MODELS_DIR", str(out))
+    assert load_predictor("highway", "meatp", 1).path.parent == out
+    with pytest.raises(FileNotFoundError):
+        load_predictor("urban", "meatp", 1)
+
+
+def test_sha256_check_against_the_card(models_dir, tmp_path: Path) -> None:
+    out, _ = models_dir
+    load_predictor("highway", "meatp", 1, directory=out, verify_sha256=True)
+    for f in out.iterdir():
+        (tmp_path / f.name).write_bytes(f.read_bytes())
+    tampered = tmp_path / "highway-meatp.h1.onnx"
+    tampered.write_bytes(tampered.read_bytes() + b"\0")
+    with pytest.raises(ValueError, match="sha256"):
+        load_predictor("highway", "meatp", 1, directory=tmp_path, verify_sha256=True)
+
+
+def test_cv_dispatch_and_input_errors(models_dir) -> None:
+    t, n, m = random_inputs(6)
+    cv = load_predictor("highway", "cv", 25)
+    np.testing.assert_allclose(cv.predict(t, n, m), ConstantVelocity(25).predict(t), atol=1e-6)
+    assert load_predictor("urban", "cv", 1).predict(t, n, m).shape == (6, 1, 5)
+    learnt = load_predictor("highway", "meatp", 1, directory=models_dir[0], threads=1)
+    with pytest.raises(ValueError, match="target_hist"):
+        learnt.predict(t[:, :10], n, m)
+    with pytest.raises(ValueError, match="nbr_hist"):
+        learnt.predict(t, n[:, :4], m)
+    with pytest.raises(ValueError, match="nbr_mask"):
+        learnt.predict(t, n, m[:3])
+    with pytest.raises(ValueError, match="horizon_points"):
+        load_predictor("highway", "meatp", 26)
+    with pytest.raises(ValueError, match="predictor"):
+        load_predictor("highway", "lstm", 1)
+
+
+def test_runtime_never_imports_torch(models_dir) -> None:
+    out, _ = models_dir
+    code = (
+        "import sys\n"
+        "import numpy as np\n"
+        "from models.runtime import load_predictor\n"
+        "p = load_predictor('highway', 'meatp', 1, threads=1)\n"
+        "pred = p.predict(np.zeros((2, 16, 2)), np.zeros((2, 8, 16, 2)), np.zeros((2, 8)))\n"
+        "assert pred.shape == (2, 1, 5)\n"
+        "load_predictor('highway', 'cv', 25).predict(np.zeros((2, 16, 2)), np.zeros((2, 8, 16, 2)), "
+        "np.zeros((2, 8)))\n"
+        "assert 'torch' not in sys.modules, 'models.runtime imported torch'\n"
+        "print('ok')\n"
+    )
+    env = {**os.environ, "HVWATCH_MODELS_DIR": str(out)}
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "ok"
