@@ -367,6 +367,7 @@ class RawRun:
     alarms: AlarmLog = field(default_factory=AlarmLog)
     replayed_alarms: dict[str, ReceivedAlarm] = field(default_factory=dict)
     ws_connects: int = 0
+    fatal: str | None = None  # a refusal that makes the run meaningless (bad token)
     ws_closes: list[str] = field(default_factory=list)
     clock: ObservationClock = field(default_factory=ObservationClock)
     row_counts: Counter = field(default_factory=Counter)
@@ -404,6 +405,21 @@ async def _subscribe(cfg: LoadConfig, raw: RawRun, connected: asyncio.Event, sto
             async with websockets.connect(_ws_url(cfg.url, cfg.sub_token, resume), max_queue=None,
                                           open_timeout=10, ping_interval=20) as ws:
                 raw.ws_connects += 1
+                if not connected.is_set():
+                    # the service's hello frame, or its refusal (a close: raised by recv)
+                    try:
+                        first = await asyncio.wait_for(ws.recv(), timeout=10)
+                    except websockets.ConnectionClosed as exc:
+                        code = exc.rcvd.code if exc.rcvd is not None else None
+                        if code in (4401, 4403):
+                            raw.fatal = (f"--sub-token: the alarm subscription was refused "
+                                         f"({code}: {exc.rcvd.reason})")
+                            connected.set()
+                            return
+                        raise
+                    alarm = parse_alarm(first, time.time())
+                    if alarm is not None:
+                        raw.alarms.add(alarm)
                 connected.set()
                 while not stop.is_set():
                     recv = asyncio.ensure_future(ws.recv())
@@ -425,8 +441,6 @@ async def _subscribe(cfg: LoadConfig, raw: RawRun, connected: asyncio.Event, sto
             await asyncio.sleep(0.2)
         except Exception as exc:  # websockets' ConnectionClosed and friends: resume
             raw.ws_closes.append(f"{type(exc).__name__}: {exc}")
-            if "4401" in str(exc) or "4403" in str(exc) or "401" in str(exc) or "403" in str(exc):
-                raise RuntimeError(f"alarm subscription refused: {exc}") from exc
             await asyncio.sleep(0.2)
 
 
@@ -496,6 +510,8 @@ async def _drive(cfg: LoadConfig, steps: Iterable[PreparedStep], n_steps: int, t
         sub.cancel()
         raise RuntimeError(f"could not subscribe to {_ws_url(cfg.url, None, None)}: "
                            f"{raw.ws_closes[-1] if raw.ws_closes else 'timeout'}") from None
+    if raw.fatal:
+        raise RuntimeError(raw.fatal)
     limits = httpx.Limits(max_connections=cfg.connections, max_keepalive_connections=cfg.connections)
     semaphore = asyncio.Semaphore(cfg.connections)
     pending: set[asyncio.Task] = set()
@@ -558,6 +574,10 @@ async def _drive(cfg: LoadConfig, steps: Iterable[PreparedStep], n_steps: int, t
                 await asyncio.sleep(0)
             raw.n_steps_sent = i + 1
             bar.update(1)
+            refused = [c for c in raw.req_status[:50] if c in (401, 403)]
+            if refused:  # every request would be refused: stop at once with the reason
+                stop.set()
+                raise RuntimeError(f"--token: the service refused the CAV token (HTTP {refused[0]})")
         bar.close()
         if pending:
             await asyncio.gather(*list(pending))
@@ -800,8 +820,10 @@ def run(args: Any) -> int:
                      connections=int(getattr(args, "connections", 32) or 32))
     try:
         report = run_load(source, cfg)
-    except (OSError, RuntimeError) as exc:
-        raise CliError(f"--url: {exc}") from exc
+    except OSError as exc:
+        raise CliError(f"--url: {args.url}: {exc}") from exc
+    except RuntimeError as exc:
+        raise CliError(str(exc)) from exc
     print(format_summary(report))
     if getattr(args, "json", None):
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
