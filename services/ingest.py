@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -46,42 +45,43 @@ from services.settings import Settings
 
 INGEST_LUA = """
 local now_ms, obs_ttl, replay_ttl, maxlen = ARGV[1], ARGV[2], ARGV[3], ARGV[4]
-local n_msg = tonumber(ARGV[5])
-local k, a = 2, 6
-local out = {}
-local pushes = {}
-local order = {}
-local marked = {}
+local n_slots, n_msg = tonumber(ARGV[5]), tonumber(ARGV[6])
+local a = 7
+local slot_region, slot_step, slot_past = {}, {}, {}
+for s = 1, n_slots do
+  slot_region[s], slot_step[s], slot_past[s] = ARGV[a], ARGV[a + 1], ARGV[a + 2]
+  a = a + 3
+end
+local guards = 1 + 2 * n_slots
+local parts, out = {}, {}
 for m = 1, n_msg do
-  local n_chunks = tonumber(ARGV[a]); a = a + 1
-  if redis.call('SET', KEYS[k], '1', 'NX', 'PX', replay_ttl) then
-    for c = 1, n_chunks do
-      local obs_key, mark_key = KEYS[k + 1], KEYS[k + 2]
-      local list = pushes[obs_key]
-      if not list then list = {}; pushes[obs_key] = list; order[#order + 1] = obs_key end
-      list[#list + 1] = ARGV[a + 2]
-      if not marked[mark_key] then
-        marked[mark_key] = true
-        if redis.call('SET', mark_key, now_ms, 'NX', 'PX', obs_ttl) then
-          redis.call('XADD', KEYS[1], 'MAXLEN', '~', maxlen, '*',
-                     'r', ARGV[a], 's', ARGV[a + 1], 'ms', now_ms)
-        end
-      end
-      k = k + 2; a = a + 3
+  local n = tonumber(ARGV[a]); a = a + 1
+  if redis.call('SET', KEYS[guards + m], '1', 'NX', 'PX', replay_ttl) then
+    for c = 1, n do
+      local s = tonumber(ARGV[a])
+      local list = parts[s]
+      if not list then list = {}; parts[s] = list end
+      list[#list + 1] = ARGV[a + 1]
+      a = a + 2
     end
     out[m] = 1
   else
-    k = k + 2 * n_chunks; a = a + 3 * n_chunks
+    a = a + 2 * n
     out[m] = 0
   end
-  k = k + 1
 end
-for _, obs_key in ipairs(order) do
-  local list = pushes[obs_key]
-  for i = 1, #list, 500 do
-    redis.call('RPUSH', obs_key, unpack(list, i, math.min(i + 499, #list)))
+for s = 1, n_slots do
+  local list = parts[s]
+  if list then
+    local obs_key, mark_key = KEYS[2 * s], KEYS[2 * s + 1]
+    redis.call('RPUSH', obs_key, '[' .. table.concat(list, ',') .. ']')
+    redis.call('PEXPIRE', obs_key, obs_ttl)
+    local first = redis.call('SET', mark_key, now_ms, 'NX', 'PX', obs_ttl)
+    if first or slot_past[s] == '1' then
+      redis.call('XADD', KEYS[1], 'MAXLEN', '~', maxlen, '*',
+                 'r', slot_region[s], 's', slot_step[s], 'ms', now_ms)
+    end
   end
-  redis.call('PEXPIRE', obs_key, obs_ttl)
 end
 return out
 """
@@ -150,53 +150,68 @@ def check_limits(
 
 
 @dataclass
-class MessagePlan:
-    """One message's chunks in one partition: (region, step, chunk bytes)."""
+class PartitionPlan:
+    """What one request writes in one partition: its (region, step) slots and each message's chunks."""
 
-    index: int
-    cav_id: str
-    seq: int
-    chunks: list[tuple[str, int, bytes]] = field(default_factory=list)
-    n_rows: int = 0
+    slots: dict[tuple[str, int], int] = field(default_factory=dict)  # (region, step) -> slot index
+    past: list[bool] = field(default_factory=list)  # per slot: holds a past sample (a late notice)
+    messages: list[int] = field(default_factory=list)  # message index
+    chunks: list[list[tuple[int, bytes]]] = field(default_factory=list)  # per message: (slot, chunk)
+    rows: list[int] = field(default_factory=list)  # per message: positions
+
+    def add(self, index: int, region: str, step: int, chunk: bytes, n_rows: int, is_past: bool) -> None:
+        slot = self.slots.get((region, step))
+        if slot is None:
+            slot = self.slots[(region, step)] = len(self.past)
+            self.past.append(False)
+        self.past[slot] = self.past[slot] or is_past
+        if not self.messages or self.messages[-1] != index:
+            self.messages.append(index)
+            self.chunks.append([])
+            self.rows.append(0)
+        self.chunks[-1].append((slot, chunk))
+        self.rows[-1] += n_rows
 
 
-def plan_messages(messages: list[ShareMessage], settings: Settings) -> dict[int, list[MessagePlan]]:
-    """Partition -> the messages' chunks there (pure)."""
+def plan_messages(messages: list[ShareMessage], settings: Settings) -> dict[int, PartitionPlan]:
+    """Partition -> what the messages write there (pure). Chunks: `orjson([cav, vids, lon, lat, own])`."""
     deg = settings.region_deg
-    out: dict[int, dict[int, MessagePlan]] = defaultdict(dict)
+    plans: dict[int, PartitionPlan] = {}
     partition_cache: dict[str, int] = {}
+    floor = math.floor
     for index, msg in enumerate(messages):
-        for t_s, own, sensed in msg.samples():
+        cav = msg.cav_id
+        for k, (t_s, own, sensed) in enumerate(msg.samples()):
             step = step_of(t_s)
-            groups: dict[str, tuple[list[str], list[float], list[float], list[int]]] = {}
-            vids = target_ids(msg.cav_id, [o.object_id for o in sensed])
-            rows = [(msg.cav_id, own.lon, own.lat, 1)] + [
-                (vid, o.lon, o.lat, 0) for vid, o in zip(vids, sensed, strict=True)
-            ]
-            for vid, lon, lat, is_own in rows:
-                region = f"{math.floor(lat / deg)}_{math.floor(lon / deg)}"
-                g = groups.get(region)
-                if g is None:
-                    g = groups[region] = ([], [], [], [])
-                g[0].append(vid)
-                g[1].append(lon)
-                g[2].append(lat)
-                g[3].append(is_own)
-            for region, (v, lon, lat, own_flags) in groups.items():
+            vids = [cav, *target_ids(cav, [o.object_id for o in sensed])]
+            lons = [own.lon, *(o.lon for o in sensed)]
+            lats = [own.lat, *(o.lat for o in sensed)]
+            owns = [1] + [0] * len(sensed)
+            tiles = [f"{floor(la / deg)}_{floor(lo / deg)}" for la, lo in zip(lats, lons, strict=True)]
+            if len(set(tiles)) == 1:
+                groups = {tiles[0]: (vids, lons, lats, owns)}
+            else:
+                groups = {}
+                for tile, v, lo, la, ow in zip(tiles, vids, lons, lats, owns, strict=True):
+                    g = groups.setdefault(tile, ([], [], [], []))
+                    g[0].append(v)
+                    g[1].append(lo)
+                    g[2].append(la)
+                    g[3].append(ow)
+            for region, (v, lo, la, ow) in groups.items():
                 partition = partition_cache.get(region)
                 if partition is None:
                     partition = partition_cache[region] = keys.partition_of(region, settings.partitions)
-                plan = out[partition].get(index)
+                plan = plans.get(partition)
                 if plan is None:
-                    plan = out[partition][index] = MessagePlan(index, msg.cav_id, msg.seq)
-                plan.chunks.append((region, step, orjson.dumps([msg.cav_id, v, lon, lat, own_flags])))
-                plan.n_rows += len(v)
-    return {p: list(plans.values()) for p, plans in out.items()}
+                    plan = plans[partition] = PartitionPlan()
+                plan.add(index, region, step, orjson.dumps([cav, v, lo, la, ow]), len(v), is_past=k > 0)
+    return plans
 
 
-def decode_chunk(chunk: bytes) -> tuple[str, list[str], list[float], list[float], list[int]]:
-    cav_id, vids, lons, lats, own = orjson.loads(chunk)
-    return cav_id, vids, lons, lats, own
+def decode_element(element: bytes) -> list[list[Any]]:
+    """One element of an observation list: the chunks `[cav, vids, lon, lat, own]` of one request."""
+    return orjson.loads(element)
 
 
 class ShareStore:
@@ -208,7 +223,7 @@ class ShareStore:
         self._script = client.register_script(INGEST_LUA)
 
     def _call_args(
-        self, partition: int, plans: list[MessagePlan], now_ms: int
+        self, partition: int, plan: PartitionPlan, messages: list[ShareMessage], now_ms: int
     ) -> tuple[list[str], list[Any]]:
         s = self.settings
         key_list: list[str] = [keys.due_stream(partition)]
@@ -217,34 +232,39 @@ class ShareStore:
             int(s.obs_ttl_s * 1000),
             int(s.replay_ttl_s * 1000),
             DUE_STREAM_MAXLEN,
-            len(plans),
+            len(plan.past),
+            len(plan.messages),
         ]
-        for plan in plans:
-            key_list.append(keys.replay_guard(partition, plan.cav_id, plan.seq))
-            argv.append(len(plan.chunks))
-            for region, step, chunk in plan.chunks:
-                key_list.append(keys.obs_list(partition, region, step))
-                key_list.append(keys.step_mark(partition, region, step))
-                argv.extend((region, step, chunk))
+        for (region, step), slot in plan.slots.items():
+            key_list.append(keys.obs_list(partition, region, step))
+            key_list.append(keys.step_mark(partition, region, step))
+            argv.extend((region, step, int(plan.past[slot])))
+        for index, chunks in zip(plan.messages, plan.chunks, strict=True):
+            msg = messages[index]
+            key_list.append(keys.replay_guard(partition, msg.cav_id, msg.seq))
+            argv.append(len(chunks))
+            for slot, chunk in chunks:
+                argv.append(slot + 1)
+                argv.append(chunk)
         return key_list, argv
 
     async def apply(self, messages: list[ShareMessage], now_ms: int | None = None) -> list[ShareAck]:
         now_ms = int(time.time() * 1000) if now_ms is None else now_ms
-        plan = plan_messages(messages, self.settings)
+        plans = plan_messages(messages, self.settings)
         applied = [False] * len(messages)
         rows = [0] * len(messages)
         pipe = self.client.pipeline(transaction=False)
-        order: list[list[MessagePlan]] = []
-        for partition, plans in plan.items():
-            key_list, argv = self._call_args(partition, plans, now_ms)
+        order: list[PartitionPlan] = []
+        for partition, plan in plans.items():
+            key_list, argv = self._call_args(partition, plan, messages, now_ms)
             await self._script(keys=key_list, args=argv, client=pipe)
-            order.append(plans)
+            order.append(plan)
         results = await pipe.execute() if order else []
-        for plans, flags in zip(order, results, strict=True):
-            for p, flag in zip(plans, flags, strict=True):
+        for plan, flags in zip(order, results, strict=True):
+            for index, n_rows, flag in zip(plan.messages, plan.rows, flags, strict=True):
                 if int(flag):
-                    applied[p.index] = True
-                    rows[p.index] += p.n_rows
+                    applied[index] = True
+                    rows[index] += n_rows
         return [
             ShareAck(
                 cav_id=m.cav_id,

@@ -228,19 +228,20 @@ class TileStep:
     own: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
 
-def parse_chunks(chunks: list[bytes], interner: Interner) -> tuple[np.ndarray, ...]:
+def parse_chunks(elements: list[bytes], interner: Interner) -> tuple[np.ndarray, ...]:
+    """Observation-list elements (each the chunks of one request, `services.ingest`) -> report arrays."""
     vehicles: list[str] = []
     observers: list[str] = []
     lons: list[float] = []
     lats: list[float] = []
     owns: list[int] = []
-    for chunk in chunks:
-        cav_id, vids, lon, lat, own = orjson.loads(chunk)
-        vehicles.extend(vids)
-        observers.extend([cav_id] * len(vids))
-        lons.extend(lon)
-        lats.extend(lat)
-        owns.extend(own)
+    for element in elements:
+        for cav_id, vids, lon, lat, own in orjson.loads(element):
+            vehicles.extend(vids)
+            observers.extend([cav_id] * len(vids))
+            lons.extend(lon)
+            lats.extend(lat)
+            owns.extend(own)
     return (
         interner.codes_of(vehicles),
         interner.codes_of(observers),
@@ -961,16 +962,18 @@ class Worker:
             blob = self.preds.get((r, it.step - HORIZON_STEPS))
             if blob is None:
                 continue
-            for i, name in enumerate(names):
-                if valid[i]:
-                    continue
-                j = blob.index.get(name)
-                if j is None:
-                    continue
-                origin[i] = frame.to_m(blob.origin_lon[j], blob.origin_lat[j])
-                heading[i] = blob.heading[j]
-                mu[i] = blob.pred[j]
-                valid[i] = True
+            get = blob.index.get
+            j = np.fromiter((-1 if valid[i] else get(name, -1) for i, name in enumerate(names)), np.int64, k)
+            hit = np.flatnonzero(j >= 0)
+            if hit.size == 0:
+                continue
+            jj = j[hit]
+            origin[hit] = frame.to_m(blob.origin_lon[jj], blob.origin_lat[jj])
+            heading[hit] = blob.heading[jj]
+            mu[hit] = blob.pred[jj]
+            valid[hit] = True
+            if valid.all():
+                break
         z_xy = np.stack([fused.x_m[rows], fused.y_m[rows]], axis=-1)
         errors = np.where(valid, prediction_errors_m(mu, origin, heading, z_xy), np.nan)
         sub = state_take(st.det, idx)
@@ -1101,18 +1104,14 @@ class Worker:
             names = self.interner.names_of(fused.vehicle[rows])
             self._adopt_tracks(it.region, names, tracks, states)
             tr = tracks[it.region]
-            fallback = np.array([tr.heading[tr.index[n]] if n in tr.index else np.nan for n in names])
-            fallback = np.where(np.isfinite(fallback), fallback, 0.0)
+            idx = _track_rows(tr, names)
+            previous = tr.heading[idx]
+            fallback = np.where(np.isfinite(previous), previous, 0.0)
             inputs = windows.build_region_inputs(xy, valid, rows, fallback_heading_rad=fallback)
             parts.append((it, rows, inputs))
             # the chain of headings from motion, as models.dataset's fallback
-            new_heading = np.where(
-                inputs.heading_from_history,
-                inputs.heading_rad,
-                np.array([tr.heading[tr.index[n]] if n in tr.index else np.nan for n in names]),
-            )
-            for i, name in enumerate(names):
-                _set_track_row(tr, name, new_heading[i], it.step, None)
+            tr.heading[idx] = np.where(inputs.heading_from_history, inputs.heading_rad, previous)
+            tr.window_step[idx] = np.maximum(tr.window_step[idx], it.step)
         batch = [p for p in parts if p[2] is not None]
         pred = np.zeros((0, 1, 5), dtype=np.float32)
         if batch:
@@ -1154,14 +1153,9 @@ class Worker:
                 )
                 p_lon, p_lat = frame.to_lonlat(np.stack([wx, wy], axis=-1))
                 tr = tracks[it.region]
-                for i, name in enumerate(blob.ids):
-                    _set_track_row(
-                        tr,
-                        name,
-                        None,
-                        it.step,
-                        np.array([p_lon[i], p_lat[i], first[i, 2], first[i, 3], first[i, 4]]),
-                    )
+                idx = _track_rows(tr, blob.ids)
+                tr.window_step[idx] = np.maximum(tr.window_step[idx], it.step)
+                tr.pred[idx] = np.column_stack([p_lon, p_lat, first[:, 2], first[:, 3], first[:, 4]])
             self.preds[(it.region, it.step)] = blob
             pipe.set(keys.region_pred(it.partition, it.region, it.step), blob.to_blob(), px=ttl_ms)
             touched[it.region] = it.partition
@@ -1214,6 +1208,22 @@ class Worker:
             self.tiles.clear()
             self.fused.clear()
             self.final.clear()
+
+
+def _track_rows(tr: TrackState, names: list[str]) -> np.ndarray:
+    """Row of each name in a region's track state, appending (NaN heading, no window) the new ones."""
+    new = [n for n in dict.fromkeys(names) if n not in tr.index]
+    if new:
+        start = len(tr.ids)
+        tr.ids.extend(new)
+        for i, name in enumerate(new):
+            tr.index[name] = start + i
+        k = len(new)
+        tr.heading = np.concatenate([tr.heading, np.full(k, np.nan)])
+        tr.window_step = np.concatenate([tr.window_step, np.full(k, -1, np.int64)])
+        tr.pred = np.concatenate([tr.pred, np.full((k, 5), np.nan)])
+    index = tr.index
+    return np.fromiter((index[n] for n in names), np.int64, len(names))
 
 
 def _set_track_row(
