@@ -183,6 +183,16 @@ def _bench_e2e(p: argparse.ArgumentParser) -> None:
     p.add_argument("--budget-s", type=float, default=None, help="stop ramping after this many seconds")
 
 
+@command("bench-service", "services.bench_service", "service figures: ingest, inference, obs-to-alarm")
+def _bench_service(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--targets", type=int, default=2000, help="HVs of the synthetic fleet")
+    p.add_argument("--seconds", type=_positive_float("--seconds"), default=20.0, help="10 Hz run length")
+    p.add_argument("--predictor", choices=PREDICTORS, default="meatp")
+    p.add_argument("--ingest-requests", type=int, default=200, help="batch requests of the ingest figure")
+    p.add_argument("--connections", type=int, default=8)
+    p.add_argument("--json", default="reports/bench-service.json")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hvwatch",
@@ -211,4 +221,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m services.cli`: run the importable module's main, so CliError raised by the
+    # sub-command modules (which import services.cli) is the class caught there
+    from services.cli import main as _main
+
+    sys.exit(_main())

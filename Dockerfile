@@ -1,0 +1,19 @@
+# hvwatch service image (API and worker): onnxruntime, never torch. Build the load-test image with
+# `--build-arg EXTRAS=sim` (adds SUMO). docker-compose.yml builds both.
+FROM python:3.11-slim
+
+ARG EXTRAS=""
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
+WORKDIR /app
+
+COPY pyproject.toml ./
+COPY api api
+COPY services services
+COPY models models
+COPY loadtest loadtest
+RUN pip install ".${EXTRAS:+[$EXTRAS]}" && useradd --create-home hvwatch
+USER hvwatch
+
+ENV HVWATCH_REDIS_URL=redis://redis:6379/0
+EXPOSE 8000
+CMD ["hvwatch", "api", "--host", "0.0.0.0", "--port", "8000"]

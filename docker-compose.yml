@@ -1,0 +1,89 @@
+# hvwatch on docker: `docker compose up --build --scale worker=3`; the load test with
+# `docker compose --profile loadtest up --build`. Tokens come from the environment (or .env).
+name: hvwatch
+
+x-service-env: &service-env
+  HVWATCH_REDIS_URL: redis://redis:6379/0
+  HVWATCH_CAV_TOKENS: ${HVWATCH_CAV_TOKENS:-change-me-cav}
+  HVWATCH_SUBSCRIBER_TOKENS: ${HVWATCH_SUBSCRIBER_TOKENS:-change-me-sub}
+  HVWATCH_SCENARIO: ${HVWATCH_SCENARIO:-highway}
+  HVWATCH_PREDICTOR: ${HVWATCH_PREDICTOR:-meatp}
+  HVWATCH_DETECTOR: ${HVWATCH_DETECTOR:-cusum}
+  HVWATCH_ALPHA: ${HVWATCH_ALPHA:-0.001}
+  HVWATCH_NOISE_LEVEL: ${HVWATCH_NOISE_LEVEL:-0}
+  HVWATCH_PARTITIONS: ${HVWATCH_PARTITIONS:-16}
+
+services:
+  redis:
+    image: redis:7.2
+    # AOF on: the due streams, windows and detector states survive a Redis restart (fsync every second)
+    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec", "--hz", "100"]
+    volumes:
+      - redis-data:/data
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+    restart: unless-stopped
+
+  api:
+    build: .
+    image: hvwatch:latest
+    command: ["hvwatch", "api", "--host", "0.0.0.0", "--port", "8000"]
+    environment: *service-env
+    ports:
+      - "8000:8000"
+    depends_on:
+      redis:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c",
+             "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=3).status != 200)"]
+      interval: 10s
+      timeout: 5s
+      retries: 12
+      start_period: 20s
+    restart: unless-stopped
+
+  worker:
+    # no container_name and no ports, so `--scale worker=N` works; partitions are spread by lease
+    image: hvwatch:latest
+    command: ["hvwatch", "worker"]
+    environment: *service-env
+    depends_on:
+      redis:
+        condition: service_healthy
+      api:
+        condition: service_started
+    healthcheck:
+      # healthy while this container's worker keeps its heartbeat in hv:workers fresh
+      test: ["CMD", "python", "-c",
+             "import os, sys, time, redis; r = redis.Redis.from_url(os.environ['HVWATCH_REDIS_URL']); host = os.uname().nodename; now = time.time() * 1000; sys.exit(0 if any(n.decode().startswith(host + '-') and now - s < 10000 for n, s in r.zrange('hv:workers', 0, -1, withscores=True)) else 1)"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+      start_period: 30s
+    stop_grace_period: 30s
+    restart: unless-stopped
+
+  loadtest:
+    profiles: ["loadtest"]
+    build:
+      context: .
+      args:
+        EXTRAS: sim
+    image: hvwatch-loadtest:latest
+    command: ["hvwatch", "loadtest", "--scenario", "highway", "--minutes", "5", "--rate", "realtime",
+              "--gateway", "--url", "http://api:8000",
+              "--token", "${HVWATCH_CAV_TOKENS:-change-me-cav}",
+              "--sub-token", "${HVWATCH_SUBSCRIBER_TOKENS:-change-me-sub}",
+              "--json", "/tmp/loadtest.json"]
+    depends_on:
+      api:
+        condition: service_healthy
+      worker:
+        condition: service_healthy
+
+volumes:
+  redis-data:

@@ -1,0 +1,142 @@
+"""`hvwatch up` (its own redis-server, the API, N workers; Ctrl-C stops all) and the compose file."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def descendants(pid: int) -> set[int]:
+    """Every live process below `pid` (from /proc)."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        children.setdefault(ppid, []).append(int(entry))
+    out: set[int] = set()
+    todo = [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.add(child)
+            todo.append(child)
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+@pytest.mark.slow
+def test_up_runs_everything_and_ctrl_c_stops_it_all(tmp_path: Path) -> None:
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("HVWATCH_")}
+    env.update({"HVWATCH_CAV_TOKENS": "up-cav", "HVWATCH_SUBSCRIBER_TOKENS": "up-sub", "HVWATCH_PREDICTOR": "cv"})
+    log = (tmp_path / "up.log").open("w")
+    up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--port", str(port), "--workers", "2"],
+                          cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        url = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert up.poll() is None, (tmp_path / "up.log").read_text()
+            time.sleep(0.2)
+        else:
+            raise AssertionError("hvwatch up did not become ready")
+        text = (tmp_path / "up.log").read_text()
+        assert "started redis-server at redis://127.0.0.1:" in text
+        body = {"cav_id": "cav-1", "seq": 1, "t": time.time(), "own": {"lat": 41.8, "lon": -72.25}, "sensed": []}
+        r = httpx.post(f"{url}/v1/shares", json=body, headers={"Authorization": "Bearer up-cav"})
+        assert r.status_code == 202
+        kids = descendants(up.pid)
+        commands = [Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode() for pid in kids]
+        assert sum("redis-server" in c for c in commands) == 1
+        assert sum(" api " in c for c in commands) == 1
+        assert sum(" worker " in c for c in commands) == 2
+        metrics = httpx.get(f"{url}/metrics", timeout=5).text
+        deadline = time.monotonic() + 10
+        while "hvwatch_workers_alive 2.0" not in metrics and time.monotonic() < deadline:
+            time.sleep(0.3)
+            metrics = httpx.get(f"{url}/metrics", timeout=5).text
+        assert "hvwatch_workers_alive 2.0" in metrics
+        up.send_signal(signal.SIGINT)  # what Ctrl-C sends
+        assert up.wait(timeout=30) == 0
+        time.sleep(0.2)
+        assert not [pid for pid in kids if alive(pid)], "children left running"
+        with pytest.raises(httpx.HTTPError):
+            httpx.get(f"{url}/healthz", timeout=1)
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait()
+        for pid in descendants(up.pid):
+            os.kill(pid, signal.SIGKILL)
+
+
+def test_up_rejects_bad_arguments() -> None:
+    out = subprocess.run([sys.executable, "-m", "services.cli", "up", "--workers", "0"], cwd=REPO,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--workers must be at least 1" in out.stderr
+    env = {k: v for k, v in os.environ.items() if not k.startswith("HVWATCH_")}
+    out = subprocess.run([sys.executable, "-m", "services.cli", "worker"], cwd=REPO, env=env,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "HVWATCH_REDIS_URL" in out.stderr
+
+
+def test_compose_file_structure() -> None:
+    doc = yaml.safe_load((REPO / "docker-compose.yml").read_text())
+    services = doc["services"]
+    assert set(services) >= {"redis", "api", "worker", "loadtest"}
+    redis_cmd = " ".join(services["redis"]["command"])
+    assert "--appendonly yes" in redis_cmd
+    for name in ("redis", "api", "worker"):
+        assert services[name]["healthcheck"]["test"][0] == "CMD", name
+    assert "readyz" in " ".join(services["api"]["healthcheck"]["test"])
+    worker = services["worker"]
+    assert "container_name" not in worker and "ports" not in worker  # so --scale worker=N works
+    assert worker["command"][:2] == ["hvwatch", "worker"]
+    assert services["api"]["depends_on"]["redis"]["condition"] == "service_healthy"
+    for name in ("api", "worker"):
+        env = services[name]["environment"]
+        assert env["HVWATCH_REDIS_URL"] == "redis://redis:6379/0"
+        assert {"HVWATCH_CAV_TOKENS", "HVWATCH_SUBSCRIBER_TOKENS", "HVWATCH_PREDICTOR"} <= set(env)
+    assert services["loadtest"]["command"][:2] == ["hvwatch", "loadtest"]
+    assert "http://api:8000" in services["loadtest"]["command"]
+    assert services["loadtest"]["depends_on"]["api"]["condition"] == "service_healthy"
+    assert "redis-data" in doc["volumes"]
+    dockerfile = (REPO / "Dockerfile").read_text()
+    assert "FROM python:3.11" in dockerfile and "pip install" in dockerfile
+    from services.settings import Settings
+
+    known = {f"HVWATCH_{name.upper()}" for name in Settings.model_fields}
+    assert set(services["api"]["environment"]) <= known  # every variable is a real setting
