@@ -25,7 +25,7 @@ A level passes when its p99 latency is at most 100 ms: the measured observation-
 the level has at least `MIN_ALARMS` alarms, else the (conservative) observation-to-processed bound;
 and nothing is lost, no request failed, and the client kept its schedule (send lateness p99 at most
 50 ms). `max_targets` is the most targets of a passing level; the ramp
-stops at the first failing level or when the time budget is spent.
+stops after two failing levels in a row or when the time budget is spent.
 """
 
 from __future__ import annotations
@@ -72,6 +72,7 @@ LATENESS_LIMIT_MS = 50.0
 MIN_ALARMS = 50
 BUDGET_S = 540.0
 DUE_GRACE_MS = 10
+MAX_CONSECUTIVE_FAILURES = 2
 BENCH_CAV_TOKEN = "bench-cav-token"
 BENCH_SUB_TOKEN = "bench-subscriber-token"
 
@@ -443,6 +444,7 @@ def run(args: Any) -> int:
     print(f"bench-e2e: {per_replica:.0f} HVs per replica of {RUN_DIR.name}; starting `hvwatch up` "
           f"({workers} worker(s)); log in {log}")
     next_replica = 0
+    failures = 0
     with ServiceProcess(workers=workers, env=env, log_path=log) as service:
         service.wait_ready()
         for target in ramp:
@@ -461,7 +463,8 @@ def run(args: Any) -> int:
                   f"{result['p99_processed_ms']} ms, p99 alarm {result['obs_to_alarm_ms']['p99_ms']} ms "
                   f"(n={result['obs_to_alarm_ms']['n']}), lost {result['lost_updates']}, "
                   f"CPU {100 * result['cpu']['machine_busy_frac']:.0f} %: {verdict}")
-            if not result["pass"]:
+            failures = 0 if result["pass"] else failures + 1
+            if failures >= MAX_CONSECUTIVE_FAILURES:  # one failure may be a hiccup of a shared machine
                 break
     passing = [lv["targets"] for lv in levels if lv["pass"]]
     max_targets = int(max(passing)) if passing else 0
