@@ -17,8 +17,9 @@ As in the paper (the unimodal variant, no manoeuvre classes):
     (128) at each of the T output steps, then Linear(128 -> 5) and the output head.
 Choices made here: positions are divided by `pos_scale_m` before the input embedding; two
 neighbours in one cell are summed (with 4.6 m cells this is rare); the mean of point k is k
-constant-velocity steps plus the network's offset (`cv_prior`, the same prior as MEATP's, so the
-comparison of the two networks stays fair); the output head and the loss are
+constant-velocity steps plus the network's offset (`cv_prior`), and the encoder reads positions
+relative to the target's constant-velocity motion (`comoving_inputs`), both as MEATP, so the
+comparison of the two networks stays fair; the output head and the loss are
 MEATP's (`gaussian_head`, sigma = sigma_min + softplus,
 rho = rho_max tanh; the textbook bivariate NLL `bivariate_nll`: the reference implementation's loss
 treats its exp() outputs as inverse sigmas, which we do not copy).
@@ -58,6 +59,7 @@ class CSLSTMConfig:
     rho_max: float = 0.99
     cv_prior: bool = True         # mean = constant-velocity extrapolation + learnt offset (as MEATP)
     cv_points: int = 5
+    comoving_inputs: bool = True  # encoder inputs relative to the target's constant-velocity motion
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -105,19 +107,36 @@ class CSLSTM(nn.Module):
         _, (h, _) = self.enc_lstm(self._leaky(self.ip_emb(xy_m / self.cfg.pos_scale_m)))
         return h[-1]
 
-    def encode(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor,
-               nbr_mask: torch.Tensor) -> torch.Tensor:
-        """The decoder's input: [B, dyn_embedding + social_features]."""
+    def encode(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor, nbr_mask: torch.Tensor,
+               packed: bool = True) -> torch.Tensor:
+        """The decoder's input: [B, dyn_embedding + social_features].
+
+        `packed` encodes the present neighbours only (the same numbers, faster in torch); the
+        exported graphs use the dense form."""
         c = self.cfg
         nbr_hist = sanitize_neighbours(nbr_hist, nbr_mask)
-        # one shared encoder over the target and all neighbour tracks at once
-        tracks = torch.cat([target_hist.unsqueeze(1), nbr_hist], dim=1)             # [B, N+1, L, 2]
-        n_tracks, hist_len, _ = static_dims(tracks)
-        enc = self._encode_tracks(tracks.reshape(-1, hist_len, 2))
-        enc = enc.reshape(-1, n_tracks, c.encoder_size)                              # [B, N+1, E]
-        hist_enc = self._leaky(self.dyn_emb(enc[:, 0]))
         onehot = social_grid_onehot(nbr_hist, nbr_mask, c)                           # [B, N, G]
-        grid = onehot.transpose(1, 2) @ enc[:, 1:]                                   # [B, G, E]
+        if c.comoving_inputs:  # as MEATP: positions in the frame moving with the target (t0 unchanged)
+            k = torch.arange(1 - int(target_hist.shape[1]), 1, dtype=target_hist.dtype,
+                             device=target_hist.device)
+            motion = cv_step_m(target_hist, c.cv_points) * k[None, :, None]
+            target_hist, nbr_hist = target_hist - motion, nbr_hist - motion[:, None]
+        if packed:
+            present = torch.nonzero(nbr_mask > 0.5, as_tuple=True)
+            n_target = target_hist.shape[0]
+            enc_all = self._encode_tracks(torch.cat([target_hist, nbr_hist[present]], dim=0))
+            enc_target = enc_all[:n_target]
+            enc_nbr = enc_all.new_zeros(n_target, nbr_hist.shape[1], c.encoder_size)
+            enc_nbr = enc_nbr.index_put(present, enc_all[n_target:])                 # [B, N, E]
+        else:
+            # one shared encoder over the target and all neighbour tracks at once
+            tracks = torch.cat([target_hist.unsqueeze(1), nbr_hist], dim=1)         # [B, N+1, L, 2]
+            n_tracks, hist_len, _ = static_dims(tracks)
+            enc = self._encode_tracks(tracks.reshape(-1, hist_len, 2))
+            enc = enc.reshape(-1, n_tracks, c.encoder_size)                          # [B, N+1, E]
+            enc_target, enc_nbr = enc[:, 0], enc[:, 1:]
+        hist_enc = self._leaky(self.dyn_emb(enc_target))
+        grid = onehot.transpose(1, 2) @ enc_nbr                                      # [B, G, E]
         grid = grid.reshape(-1, c.grid_cells, c.grid_lanes, c.encoder_size).permute(0, 3, 1, 2)
         soc = self.soc_maxpool(self._leaky(self.conv_3x1(self._leaky(self.soc_conv(grid)))))
         return torch.cat([soc.reshape(-1, c.social_features), hist_enc], dim=1)
@@ -135,15 +154,15 @@ class CSLSTM(nn.Module):
         return step * k[None, :, None] if self.cfg.cv_prior else torch.zeros_like(step * k[None, :, None])
 
     def forward(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor, nbr_mask: torch.Tensor,
-                fut: torch.Tensor | None = None) -> torch.Tensor:
+                fut: torch.Tensor | None = None, packed: bool = True) -> torch.Tensor:
         """pred [B, T, 5]; `fut` is accepted (and unused) so training treats both models alike."""
-        return self.decode(target_hist, nbr_hist, nbr_mask)
+        return self.decode(target_hist, nbr_hist, nbr_mask, packed=packed)
 
     def decode(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor, nbr_mask: torch.Tensor,
-               horizon_points: int | None = None) -> torch.Tensor:
+               horizon_points: int | None = None, packed: bool = True) -> torch.Tensor:
         """pred [B, horizon_points, 5]; the decoder's first h points do not depend on later ones."""
         horizon = self.cfg.fut_len if horizon_points is None else horizon_points
         if not 1 <= horizon <= self.cfg.fut_len:
             raise ValueError(f"horizon_points must be in 1..{self.cfg.fut_len}, got {horizon}")
-        enc = self.encode(target_hist, nbr_hist, nbr_mask)
+        enc = self.encode(target_hist, nbr_hist, nbr_mask, packed)
         return self.decode_from(enc, self.mean_base(target_hist, horizon))

@@ -34,7 +34,8 @@ class DecodeGraph(nn.Module):
 
     def forward(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor,
                 nbr_mask: torch.Tensor) -> torch.Tensor:
-        return self.model.decode(target_hist, nbr_hist, nbr_mask, self.horizon_points)
+        # the dense form: fixed shapes, only the batch is dynamic
+        return self.model.decode(target_hist, nbr_hist, nbr_mask, self.horizon_points, packed=False)
 
 
 def artifact_paths(out_dir: Path | str, scenario: str, name: str) -> dict[str, Path]:

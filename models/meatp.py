@@ -36,6 +36,12 @@ Choices the paper leaves open (documented here, the one place they are made):
     the learning rate in the raw unit) then move the mean by millimetres, not decimetres.
   * sigma = sigma_min_m + softplus(raw) metres (> 0, never overflows, floors the NLL), and
     rho = rho_max * tanh(raw) so |rho| <= rho_max < 1 even where tanh rounds to 1 in float32.
+  * Input frame. With `comoving_inputs` every position fed to an embedding (the target's and the
+    neighbours' histories, the decoder's previous points) is taken relative to the target's
+    constant-velocity motion: p(k) - k v_cv at model step k (k <= 0 in the history). A Galilean
+    change of frame: the network still reads positions, but in a frame moving with the target,
+    where a neighbour's gap and relative speed, and the target's own acceleration, are what is
+    left to see (in the road frame they hide under 5 m per step of plain motion).
   * One encoder layer and one decoder layer (the paper draws one of each); no dropout.
   * The decoder's self-attention sees the tokens up to its own (causal mask); a KV cache when decoding.
   * Loss: `trajectory_loss` = nll_weight * mean bivariate-Gaussian NLL + l2_weight * mean Euclidean
@@ -76,6 +82,7 @@ class MEATPConfig:
     rho_max: float = 0.99       # |rho| <= rho_max
     cv_prior: bool = True       # the mean's step = constant-velocity step + learnt correction
     cv_points: int = 5          # history points of the constant-velocity fit (0.8 s)
+    comoving_inputs: bool = True  # embed positions relative to the target's constant-velocity motion
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -279,27 +286,39 @@ class MultiEncoderAttention(nn.Module):
             MultiHeadAttention(cfg.d_model, cfg.n_heads) for _ in range(n_nbr_modules))
         self.w_m = nn.Linear((cfg.n_nbr + 1) * cfg.d_model, cfg.d_model)
 
-    def keys_values(self, target_mem: torch.Tensor, nbr_mem: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """The K_i, V_i of every encoder, computed once per forward pass."""
+    def keys_values(self, target_mem: torch.Tensor, nbr_mem: torch.Tensor,
+                    present: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple:
+        """The K_i, V_i of every encoder, computed once per forward pass.
+
+        Dense: nbr_mem [B, N, L, D]. Packed (`present` = (batch index, slot index) of the P
+        neighbours present, shared encoders only): nbr_mem [P, L, D]."""
         k_t, v_t = self.target_attn.keys_values(target_mem)                 # [B, L, D] each
+        if present is not None:
+            return (k_t, v_t, *self.nbr_attn[0].keys_values(nbr_mem), present)
         if self.share:
             k_n, v_n = self.nbr_attn[0].keys_values(nbr_mem)                # [B, N, L, D] each
         else:
             kvs = [self.nbr_attn[i].keys_values(nbr_mem[:, i]) for i in range(self.n_nbr)]
             k_n = torch.stack([k for k, _ in kvs], dim=1)
             v_n = torch.stack([v for _, v in kvs], dim=1)
-        return k_t, v_t, k_n, v_n
+        return k_t, v_t, k_n, v_n, None
 
-    def forward(self, x: torch.Tensor, kv: tuple[torch.Tensor, ...], nbr_mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, kv: tuple, nbr_mask: torch.Tensor) -> torch.Tensor:
         """x [B, T, D] decoder queries -> [B, T, D]."""
-        k_t, v_t, k_n, v_n = kv
+        k_t, v_t, k_n, v_n, present = kv
         m_target = self.target_attn.attend(x, (k_t, v_t))                                # [B, T, D]
-        if self.share:
+        if present is not None:
+            # only the present neighbours' attention is computed; the empty slots' M_i stay 0
+            m_present = self.nbr_attn[0].attend(x[present[0]], (k_n, v_n))                # [P, T, D]
+            m_nbr = x.new_zeros(x.shape[0], self.n_nbr, *m_present.shape[1:])
+            m_nbr = m_nbr.index_put(present, m_present)                                  # [B, N, T, D]
+        elif self.share:
             m_nbr = self.nbr_attn[0].attend(x.unsqueeze(1), (k_n, v_n))                    # [B, N, T, D]
         else:
             m_nbr = torch.stack([self.nbr_attn[i].attend(x, (k_n[:, i], v_n[:, i]))
                                  for i in range(self.n_nbr)], dim=1)
-        m_nbr = m_nbr * nbr_mask[:, :, None, None]
+        if present is None:
+            m_nbr = m_nbr * nbr_mask[:, :, None, None]
         # concat over encoders along features: [M_0 | M_1 | ... | M_N]
         m_all = torch.cat([m_target.unsqueeze(1), m_nbr], dim=1).transpose(1, 2)         # [B, T, N+1, D]
         n_queries, n_enc, d_model = static_dims(m_all)
@@ -343,20 +362,44 @@ class MEATP(nn.Module):
         nn.init.zeros_(self.head.bias)
 
     # -- encoders, once per forward
-    def encode(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor,
-               nbr_mask: torch.Tensor) -> list[tuple[torch.Tensor, ...]]:
-        """Run the N+1 encoders and return, per decoder layer, every encoder's (K, V)."""
-        nbr_hist = sanitize_neighbours(nbr_hist, nbr_mask)
+    def encode(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor, nbr_mask: torch.Tensor,
+               packed: bool | None = None) -> list[tuple]:
+        """Run the N+1 encoders and return, per decoder layer, every encoder's (K, V).
+
+        `packed` (default: with shared neighbour encoders) runs the neighbour encoders on the
+        present neighbours only (2 of 8 slots on average in the simulated runs), the same numbers
+        several times faster in torch; the exported graphs use the dense form (fixed shapes)."""
+        packed = self.cfg.share_nbr_encoders if packed is None else packed
+        step_m = cv_step_m(target_hist, self.cfg.cv_points)
+        target_hist, nbr_hist = self._comoving(target_hist, nbr_hist, step_m)
         target_mem = self.target_encoder(target_hist)                          # [B, L, D]
+        if packed and self.cfg.share_nbr_encoders:
+            present = torch.nonzero(nbr_mask > 0.5, as_tuple=True)
+            nbr_mem = self.nbr_encoders[0](nbr_hist[present])                  # [P, L, D]
+            return [layer.cross.keys_values(target_mem, nbr_mem, present) for layer in self.dec_layers]
+        nbr_hist = sanitize_neighbours(nbr_hist, nbr_mask)
         if self.cfg.share_nbr_encoders:
             nbr_mem = self.nbr_encoders[0](nbr_hist)                           # [B, N, L, D]
         else:
             nbr_mem = torch.stack([enc(nbr_hist[:, i]) for i, enc in enumerate(self.nbr_encoders)], dim=1)
         return [layer.cross.keys_values(target_mem, nbr_mem) for layer in self.dec_layers]
 
-    def _embed_dec(self, z_m: torch.Tensor, start: int) -> torch.Tensor:
+    def _embed_dec(self, z_m: torch.Tensor, start: int, step_m: torch.Tensor) -> torch.Tensor:
+        """Decoder tokens of the points z_m [B, t, 2] at model steps start, ..., start + t - 1."""
         t = int(z_m.shape[1])
+        if self.cfg.comoving_inputs:
+            k = torch.arange(start, start + t, dtype=z_m.dtype, device=z_m.device)
+            z_m = z_m - step_m * k[None, :, None]
         return self.dec_embed(z_m / self.cfg.pos_scale_m) + self.dec_pos_enc[start:start + t]
+
+    def _comoving(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor,
+                  step_m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if not self.cfg.comoving_inputs:
+            return target_hist, nbr_hist
+        n_hist = int(target_hist.shape[1])
+        k = torch.arange(1 - n_hist, 1, dtype=target_hist.dtype, device=target_hist.device)
+        motion = step_m * k[None, :, None]                                      # [B, L, 2]
+        return target_hist - motion, nbr_hist - motion[:, None]
 
     def _head(self, x: torch.Tensor, mu_base_m: torch.Tensor) -> torch.Tensor:
         c = self.cfg
@@ -369,15 +412,15 @@ class MEATP(nn.Module):
 
     # -- training: teacher forcing over all T points at once
     def forward(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor, nbr_mask: torch.Tensor,
-                fut: torch.Tensor) -> torch.Tensor:
+                fut: torch.Tensor, packed: bool | None = None) -> torch.Tensor:
         """Teacher-forced pred [B, T, 5]: decoder input k is point k-1 of `fut` (point 0 = (0, 0)).
 
         `fut` is the true future in training; passing the model's own decoded means instead gives
         the autoregressive decoding's outputs in one parallel pass (scheduled sampling, tests)."""
-        enc_kv = self.encode(target_hist, nbr_hist, nbr_mask)
+        enc_kv = self.encode(target_hist, nbr_hist, nbr_mask, packed)
         t = int(fut.shape[1])
         z_prev = torch.cat([torch.zeros_like(fut[:, :1]), fut[:, :-1]], dim=1)   # [B, T, 2]
-        x = self._embed_dec(z_prev, 0)
+        x = self._embed_dec(z_prev, 0, cv_step_m(target_hist, self.cfg.cv_points))
         causal = torch.full((t, t), float("-inf"), device=fut.device).triu(1)
         for layer, kv in zip(self.dec_layers, enc_kv, strict=True):
             x = layer(x, layer.self_attn.keys_values(x), kv, nbr_mask, causal)
@@ -385,19 +428,20 @@ class MEATP(nn.Module):
 
     # -- inference: autoregressive; the encoders and their K/V once, then one query per step
     def decode(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor, nbr_mask: torch.Tensor,
-               horizon_points: int | None = None) -> torch.Tensor:
+               horizon_points: int | None = None, packed: bool | None = None) -> torch.Tensor:
         """pred [B, horizon_points, 5], each point's mean fed back as the next decoder input."""
         horizon = self.cfg.fut_len if horizon_points is None else horizon_points
         if not 1 <= horizon <= self.cfg.fut_len:
             raise ValueError(f"horizon_points must be in 1..{self.cfg.fut_len}, got {horizon}")
-        enc_kv = self.encode(target_hist, nbr_hist, nbr_mask)
+        enc_kv = self.encode(target_hist, nbr_hist, nbr_mask, packed)
         prior_step = self._prior_step(target_hist)
+        motion_step = cv_step_m(target_hist, self.cfg.cv_points)
         z_prev = torch.zeros_like(target_hist[:, :1])                           # start token: t0 = (0, 0)
         # KV cache: per decoder layer, the self-attention keys/values of the tokens so far
         cache: list[tuple[torch.Tensor, torch.Tensor] | None] = [None] * len(self.dec_layers)
         outputs = []
         for step in range(horizon):
-            x = self._embed_dec(z_prev, step)                                    # [B, 1, D]
+            x = self._embed_dec(z_prev, step, motion_step)                       # [B, 1, D]
             for li, (layer, kv) in enumerate(zip(self.dec_layers, enc_kv, strict=True)):
                 k, v = layer.self_attn.keys_values(x)
                 if cache[li] is not None:
@@ -408,15 +452,3 @@ class MEATP(nn.Module):
             outputs.append(pred_step)
             z_prev = pred_step[..., 0:2]
         return torch.cat(outputs, dim=1)
-
-
-class MEATPDecode(nn.Module):
-    """forward(target_hist, nbr_hist, nbr_mask) -> pred [B, horizon, 5]: the graph ONNX exports."""
-
-    def __init__(self, model: MEATP, horizon_points: int):
-        super().__init__()
-        self.model, self.horizon_points = model, horizon_points
-
-    def forward(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor,
-                nbr_mask: torch.Tensor) -> torch.Tensor:
-        return self.model.decode(target_hist, nbr_hist, nbr_mask, self.horizon_points)

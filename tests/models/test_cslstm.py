@@ -16,7 +16,10 @@ def inputs(batch: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
 @pytest.fixture()
 def model() -> CSLSTM:
     torch.manual_seed(0)
-    return CSLSTM(CSLSTMConfig()).eval()
+    model = CSLSTM(CSLSTMConfig()).eval()
+    # the output layer starts at zero (constant velocity); give it weights so every input shows
+    torch.nn.init.normal_(model.op.weight, std=0.3)
+    return model
 
 
 def test_shapes_and_output_ranges(model: CSLSTM) -> None:
@@ -75,3 +78,11 @@ def test_fewer_points_are_the_first_points(model: CSLSTM) -> None:
     t, n, m = inputs(3, seed=6)
     with torch.no_grad():
         assert torch.allclose(model.decode(t, n, m, 4), model.decode(t, n, m)[:, :4], atol=1e-6)
+
+
+def test_packed_neighbours_equal_the_dense_form(model: CSLSTM) -> None:
+    t, n, m = inputs(6, seed=9)
+    m[1] = 0.0
+    with torch.no_grad():
+        dense = model.decode(t, n, m, packed=False)
+        assert torch.allclose(model.decode(t, n, m, packed=True), dense, atol=1e-5)

@@ -23,10 +23,15 @@ from models.meatp import MEATP, MEATPConfig, MultiEncoderAttention
 
 
 def make(name: str) -> torch.nn.Module:
+    """An untrained model whose zero-initialised output layer is given weights (so parity means something)."""
     torch.manual_seed(0)
     if name == "cslstm":
-        return CSLSTM(CSLSTMConfig()).eval()
-    return MEATP(MEATPConfig(share_nbr_encoders=name == "meatp")).eval()
+        model = CSLSTM(CSLSTMConfig())
+        torch.nn.init.normal_(model.op.weight, std=0.3)
+    else:
+        model = MEATP(MEATPConfig(share_nbr_encoders=name == "meatp"))
+        torch.nn.init.normal_(model.head.weight, std=0.5)
+    return model.eval()
 
 
 @pytest.mark.slow

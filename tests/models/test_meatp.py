@@ -24,10 +24,17 @@ def inputs(batch: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
     return tuple(torch.from_numpy(a) for a in random_inputs(batch, seed=seed))
 
 
+def with_random_head(model: MEATP) -> MEATP:
+    """The head starts at zero (constant velocity); give it weights so every input shows."""
+    torch.nn.init.normal_(model.head.weight, std=0.5)
+    torch.nn.init.normal_(model.head.bias, std=0.5)
+    return model
+
+
 @pytest.fixture(params=[True, False], ids=["shared-nbr-encoders", "separate-nbr-encoders"])
 def model(request) -> MEATP:
     torch.manual_seed(0)
-    return MEATP(MEATPConfig(share_nbr_encoders=request.param)).eval()
+    return with_random_head(MEATP(MEATPConfig(share_nbr_encoders=request.param))).eval()
 
 
 def test_shapes_and_output_ranges(model: MEATP) -> None:
@@ -145,3 +152,20 @@ def test_cv_prior_makes_an_untrained_model_extrapolate() -> None:
         step = cv_step_m(t, 5)
     k = torch.arange(1, 26, dtype=torch.float32)[None, :, None]
     assert torch.allclose(pred[..., :2], step * k, atol=1e-4)
+
+
+def test_packed_neighbours_equal_the_dense_form() -> None:
+    torch.manual_seed(4)
+    model = with_random_head(MEATP(MEATPConfig()))
+    t, n, m = inputs(9, seed=8)
+    m[0] = 0.0  # no neighbour at all
+    fut = torch.randn(9, 25, 2)
+    with torch.no_grad():
+        dense = model.decode(t, n, m, packed=False)
+        assert torch.allclose(model.decode(t, n, m, packed=True), dense, atol=1e-5)
+    a, b = model(t, n, m, fut, packed=True), model(t, n, m, fut, packed=False)
+    assert torch.allclose(a, b, atol=1e-5)
+    # gradients agree too (the packed form trains the same network)
+    ga = torch.autograd.grad(a.sum(), model.nbr_encoders[0].embed.weight)[0]
+    gb = torch.autograd.grad(b.sum(), model.nbr_encoders[0].embed.weight)[0]
+    assert torch.allclose(ga, gb, atol=1e-4)

@@ -25,6 +25,7 @@ def models_dir(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, MEATP]:
     out = tmp_path_factory.mktemp("artifacts")
     torch.manual_seed(0)
     model = MEATP(MEATPConfig()).eval()
+    torch.nn.init.normal_(model.head.weight, std=0.5)  # it starts at zero (constant velocity)
     report = export_predictor(model, out, "highway", "meatp")
     (out / "highway-meatp.card.json").write_text(json.dumps({"onnx": report["files"]}))
     return out, model
