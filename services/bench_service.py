@@ -149,6 +149,7 @@ class Stack:
         self.url = f"http://127.0.0.1:{self.api_port}"
 
     def __enter__(self) -> Stack:
+        self.worker_log = (self.workdir / "worker.log").open("w")
         exe = shutil.which("redis-server")
         if exe is None:
             from services.cli import CliError
@@ -177,9 +178,7 @@ class Stack:
         cli = [sys.executable, "-m", "services.cli"]
         self.procs.append(subprocess.Popen([*cli, "api", "--port", str(self.api_port)], env=self.env))
         self.procs.append(
-            subprocess.Popen(
-                [*cli, "worker", "--name", "bench-worker"], env=self.env, stderr=subprocess.DEVNULL
-            )
+            subprocess.Popen([*cli, "worker", "--name", "bench-worker"], env=self.env, stderr=self.worker_log)
         )
         import httpx
 
@@ -194,10 +193,27 @@ class Stack:
         self.__exit__(None, None, None)
         raise RuntimeError("the API did not become ready")
 
-    def flush(self) -> None:
+    def wait_drained(self, timeout_s: float = 120.0) -> float:
+        """Seconds until the worker has no due entry left (lag and pending 0 on every stream)."""
         import redis
 
-        redis.Redis(port=self.redis_port).flushall()
+        from services import keys
+
+        client = redis.Redis(port=self.redis_port)
+        started = time.monotonic()
+        while time.monotonic() - started < timeout_s:
+            busy = 0
+            for name in client.scan_iter(match=keys.due_stream(0).replace("{p0}", "{p*}")):
+                for g in client.xinfo_groups(name):
+                    busy += int(g["pending"]) + int(g.get("lag") or 0)
+            if busy == 0:
+                return time.monotonic() - started
+            time.sleep(0.2)
+        raise RuntimeError("the worker did not drain its streams")
+
+    def worker_log_tail(self) -> str:
+        self.worker_log.flush()
+        return (self.workdir / "worker.log").read_text()[-2000:]
 
     def __exit__(self, *exc: object) -> None:
         for proc in reversed(self.procs):
@@ -392,9 +408,7 @@ def run(args: Any) -> int:
         ]
         report["ingest"] = asyncio.run(bench_ingest(stack.url, bodies, single, args.connections, n_obs))
         report["ingest"]["batch"]["messages_per_request"] = int(fleet.is_cav.sum())
-        time.sleep(1.0)
-        stack.flush()
-        time.sleep(max(0.0, 3.0 * 1.0))  # let the worker notice the flush (leases are re-taken)
+        report["ingest"]["worker_backlog_drain_s"] = stack.wait_drained()
         report["latency"] = asyncio.run(bench_latency(stack.url, fleet, args.seconds))
         import httpx
 
@@ -405,6 +419,8 @@ def run(args: Any) -> int:
         report["latency"]["worker_obs_to_commit_s_p99_bucket"] = _hist_quantile(
             metrics, "hvwatch_worker_obs_to_commit_seconds", 0.99
         )
+        if not report["latency"].get("alarms"):
+            print(stack.worker_log_tail(), file=sys.stderr)
     _print(report)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -522,7 +522,15 @@ class Worker:
         )
         try:
             while not self.stop_event.is_set():
-                self.run_once()
+                try:
+                    self.run_once()
+                except redis.ConnectionError as exc:
+                    # Redis gone for a moment: nothing is lost (entries stay pending, commits are CAS)
+                    log(f"{self.name}: redis unavailable ({exc}); retrying in 1 s")
+                    self.owned.clear()
+                    self.buffer.clear()
+                    self._rebalance_at = 0.0
+                    time.sleep(1.0)
         finally:
             self.shutdown()
 
@@ -551,9 +559,18 @@ class Worker:
             # default), too coarse for a grace deadline, so then poll and nap locally instead.
             streams = {keys.due_stream(p): ">" for p in sorted(self.owned)}
             block = self.settings.worker_block_ms if not self.buffer else None
-            reply = self.client.xreadgroup(
-                keys.GROUP, self.name, streams, count=self.settings.worker_batch_max, block=block
-            )
+            try:
+                reply = self.client.xreadgroup(
+                    keys.GROUP, self.name, streams, count=self.settings.worker_batch_max, block=block
+                )
+            except redis.ResponseError as exc:
+                if "NOGROUP" not in str(exc):
+                    raise
+                # the stream or its group vanished (a flush, a trimmed-away stream): take over afresh
+                log(f"{self.name}: consumer group missing ({exc}); re-creating")
+                for p in sorted(self.owned):
+                    self._take_over(p)
+                return 0
             for stream, entries in reply or []:
                 name = stream.decode() if isinstance(stream, bytes) else stream
                 partition = int(name.split("{p", 1)[1].split("}", 1)[0])

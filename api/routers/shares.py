@@ -1,6 +1,6 @@
 """POST /v1/shares and /v1/shares:batch: CAV messages in, 202 with what was accepted.
 
-Order of checks: body size (413, in `api.app.BodyLimit`, before anything is parsed), bearer token
+Order of checks: body size (413, FastAPI's `max_body_size`, before anything is parsed), bearer token
 (401 none, 403 not a CAV token), wire schema (422, `api.schemas`), settings limits (422,
 `services.ingest.check_limits`). Only then is anything written; see `services.ingest` for replay
 idempotency and what a partition write does.
@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import time
 
-from fastapi import APIRouter, Request, status
+import orjson
+from fastapi import APIRouter, Request, Response, status
 from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
 
 from api.deps import CavToken, SettingsDep, StoreDep
 from api.schemas import BatchAck, ShareAck, ShareBatch, ShareMessage
@@ -62,11 +64,26 @@ async def post_share(
     response_model=BatchAck,
     responses=_ERRORS,
     summary="share many CAV messages at once (a gateway, or one 10 Hz step of a fleet)",
+    # the body is parsed here (pydantic's JSON parser, no dict stage: the hot path), so it is
+    # documented by hand; the schema itself is added to the components in api.app
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ShareBatch"}}},
+        }
+    },
 )
 async def post_share_batch(
-    batch: ShareBatch, request: Request, _token: CavToken, settings: SettingsDep, store: StoreDep
-) -> BatchAck:
+    request: Request, _token: CavToken, settings: SettingsDep, store: StoreDep
+) -> Response:
     started = time.perf_counter()
+    body = await request.body()  # FastAPI's max_body_size counts the bytes as they stream in
+    try:
+        batch = ShareBatch.model_validate_json(body)
+    except ValidationError as exc:
+        raise RequestValidationError(
+            [{**err, "loc": ("body", *err["loc"])} for err in exc.errors(include_url=False)]
+        ) from None
     if len(batch.messages) > settings.max_batch_messages:
         raise RequestValidationError(
             [
@@ -85,11 +102,14 @@ async def post_share_batch(
         raise RequestValidationError(errors)
     acks = await store.apply(batch.messages)
     _count(request, "shares:batch", 202, acks)
-    request.app.state.metrics.ingest_seconds.observe(time.perf_counter() - started)
     accepted = sum(a.status == "accepted" for a in acks)
-    return BatchAck(
-        accepted=accepted,
-        duplicates=len(acks) - accepted,
-        observations=sum(a.observations for a in acks),
-        results=acks,
+    reply = orjson.dumps(
+        {
+            "accepted": accepted,
+            "duplicates": len(acks) - accepted,
+            "observations": sum(a.observations for a in acks),
+            "results": [a.model_dump() for a in acks],
+        }
     )
+    request.app.state.metrics.ingest_seconds.observe(time.perf_counter() - started)
+    return Response(reply, status_code=status.HTTP_202_ACCEPTED, media_type="application/json")

@@ -56,10 +56,17 @@ def alive(pid: int) -> bool:
 def test_up_runs_everything_and_ctrl_c_stops_it_all(tmp_path: Path) -> None:
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("HVWATCH_")}
-    env.update({"HVWATCH_CAV_TOKENS": "up-cav", "HVWATCH_SUBSCRIBER_TOKENS": "up-sub", "HVWATCH_PREDICTOR": "cv"})
+    env.update(
+        {"HVWATCH_CAV_TOKENS": "up-cav", "HVWATCH_SUBSCRIBER_TOKENS": "up-sub", "HVWATCH_PREDICTOR": "cv"}
+    )
     log = (tmp_path / "up.log").open("w")
-    up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--port", str(port), "--workers", "2"],
-                          cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+    up = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "up", "--port", str(port), "--workers", "2"],
+        cwd=REPO,
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     try:
         url = f"http://127.0.0.1:{port}"
         deadline = time.monotonic() + 90
@@ -75,7 +82,13 @@ def test_up_runs_everything_and_ctrl_c_stops_it_all(tmp_path: Path) -> None:
             raise AssertionError("hvwatch up did not become ready")
         text = (tmp_path / "up.log").read_text()
         assert "started redis-server at redis://127.0.0.1:" in text
-        body = {"cav_id": "cav-1", "seq": 1, "t": time.time(), "own": {"lat": 41.8, "lon": -72.25}, "sensed": []}
+        body = {
+            "cav_id": "cav-1",
+            "seq": 1,
+            "t": time.time(),
+            "own": {"lat": 41.8, "lon": -72.25},
+            "sensed": [],
+        }
         r = httpx.post(f"{url}/v1/shares", json=body, headers={"Authorization": "Bearer up-cav"})
         assert r.status_code == 202
         kids = descendants(up.pid)
@@ -104,12 +117,23 @@ def test_up_runs_everything_and_ctrl_c_stops_it_all(tmp_path: Path) -> None:
 
 
 def test_up_rejects_bad_arguments() -> None:
-    out = subprocess.run([sys.executable, "-m", "services.cli", "up", "--workers", "0"], cwd=REPO,
-                         capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-m", "services.cli", "up", "--workers", "0"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 2 and "--workers must be at least 1" in out.stderr
     env = {k: v for k, v in os.environ.items() if not k.startswith("HVWATCH_")}
-    out = subprocess.run([sys.executable, "-m", "services.cli", "worker"], cwd=REPO, env=env,
-                         capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-m", "services.cli", "worker"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 2 and "HVWATCH_REDIS_URL" in out.stderr
 
 

@@ -1,0 +1,65 @@
+"""Fusion of one step's reports: the perception module's rule, and idempotent under replays."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from loadtest.perception import PerceptionParams, fuse, perceive
+from services.fusion import fuse_step
+
+
+def test_mean_of_reports_and_cav_flag() -> None:
+    f = fuse_step(
+        vehicle=[5, 5, 7, 3],
+        observer=[1, 2, 1, 3],
+        x_m=[1.0, 3.0, 10.0, 4.0],
+        y_m=[0.0, 2.0, 1.0, 4.0],
+        own=[0, 0, 0, 1],
+    )
+    np.testing.assert_array_equal(f.vehicle, [3, 5, 7])
+    np.testing.assert_allclose(f.x_m, [4.0, 2.0, 10.0])
+    np.testing.assert_allclose(f.y_m, [4.0, 1.0, 1.0])
+    np.testing.assert_array_equal(f.is_cav, [True, False, False])
+    np.testing.assert_array_equal(f.n_reports, [1, 2, 1])
+
+
+def test_a_repeated_report_counts_once_with_its_latest_value() -> None:
+    once = fuse_step([5, 5], [1, 2], [1.0, 3.0], [0.0, 0.0], [0, 0])
+    twice = fuse_step([5, 5, 5], [1, 2, 1], [9.0, 3.0, 1.0], [0.0, 0.0, 0.0], [0, 0, 0])
+    np.testing.assert_allclose(twice.x_m, once.x_m)
+    assert twice.n_reports[0] == 2
+
+
+def test_empty() -> None:
+    assert fuse_step([], [], [], [], []).vehicle.size == 0
+
+
+def test_same_as_perception_fuse_with_sharing() -> None:
+    """The service fuses the reports the CAVs post exactly as `loadtest.perception.fuse` does."""
+    rng = np.random.default_rng(4)
+    n = 400
+    snap = SimpleNamespace(
+        x_m=rng.uniform(0, 1000, n),
+        y_m=rng.choice([0.0, 3.2, 6.4, 9.6, 12.8], n),
+        lane=rng.integers(0, 5, n),
+        edge=np.zeros(n, dtype=int),
+        heading_rad=np.zeros(n),
+        is_cav=rng.random(n) < 0.3,
+    )
+    snap.lane = np.round(snap.y_m / 3.2).astype(int)
+    for level in (0, 2, 4):
+        obs = perceive(snap, PerceptionParams(noise_level=level), np.random.default_rng(level))
+        offline = fuse(obs, share=True)
+        # what the CAVs post: every report, plus each CAV's own fix
+        cavs = np.flatnonzero(snap.is_cav)
+        vehicle = np.concatenate([obs.target, cavs])
+        observer = np.concatenate([obs.observer, cavs])
+        x = np.concatenate([obs.x_m, snap.x_m[cavs]])
+        y = np.concatenate([obs.y_m, snap.y_m[cavs]])
+        own = np.concatenate([np.zeros(obs.target.size, bool), np.ones(cavs.size, bool)])
+        live = fuse_step(vehicle, observer, x, y, own)
+        assert set(live.vehicle.tolist()) == set(np.flatnonzero(offline.seen).tolist())
+        np.testing.assert_allclose(live.x_m, offline.x_m[live.vehicle], atol=1e-9)
+        np.testing.assert_allclose(live.y_m, offline.y_m[live.vehicle], atol=1e-9)

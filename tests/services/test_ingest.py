@@ -1,0 +1,119 @@
+"""Ingestion: settings limits, the mapping of messages onto region steps, and the Redis store."""
+
+from __future__ import annotations
+
+import asyncio
+
+import orjson
+import redis
+import redis.asyncio as aioredis
+
+from api.schemas import ShareMessage
+from services import keys
+from services.ingest import ShareStore, check_limits, decode_element, plan_messages, step_of
+from services.settings import Settings
+
+NOW = 1_765_600_000.0
+
+
+def msg(
+    seq: int = 1,
+    t: float = NOW,
+    lat: float = 41.8077,
+    lon: float = -72.2540,
+    sensed=None,
+    past=None,
+    cav: str = "cav-1",
+) -> ShareMessage:
+    body = {
+        "cav_id": cav,
+        "seq": seq,
+        "t": t,
+        "own": {"lat": lat, "lon": lon},
+        "sensed": sensed if sensed is not None else [{"object_id": "o1", "lat": lat + 1e-4, "lon": lon}],
+    }
+    if past is not None:
+        body["past"] = past
+    return ShareMessage(**body)
+
+
+def test_step_grid_rounds_half_up() -> None:
+    assert step_of(1765600000.3) == 17656000003
+    assert step_of(1765600000.25) == 17656000003
+    assert step_of(1765600000.2499) == 17656000002
+
+
+def test_limits() -> None:
+    s = Settings(max_clock_skew_s=5, max_objects=2, max_past_samples=1)
+    ok = msg(t=NOW)
+    assert check_limits([ok], s, NOW + 4.9) == []
+    (skew,) = check_limits([ok], s, NOW + 6)
+    assert skew["loc"] == ("body", "t") and "-6.0 s" in skew["msg"]
+    many = msg(sensed=[{"object_id": f"o{i}", "lat": 41.8, "lon": -72.2} for i in range(3)])
+    (too_many,) = check_limits([many], s, NOW)
+    assert too_many["loc"] == ("body", "sensed")
+    past = [{"t": NOW - 0.1 * k, "own": {"lat": 41.8, "lon": -72.2}} for k in (1, 2)]
+    (too_old,) = check_limits([msg(past=past)], s, NOW, loc_prefix=("body", "messages"), indexed=True)
+    assert too_old["loc"] == ("body", "messages", 0, "past")
+    assert check_limits([ok], Settings(max_clock_skew_s=0), NOW + 1e6) == []  # 0 disables the skew check
+
+
+def test_plan_splits_by_region_and_flags_past_samples() -> None:
+    s = Settings(partitions=64, region_deg=0.05)
+    # the CAV sits in one tile, one object across the tile border in the next one east
+    border_lon = -72.25
+    m = msg(
+        lon=border_lon - 1e-4,
+        sensed=[
+            {"object_id": "east", "lat": 41.8077, "lon": border_lon + 1e-4},
+            {"object_id": "west", "lat": 41.8077, "lon": border_lon - 2e-4},
+        ],
+        past=[{"t": NOW - 0.1, "own": {"lat": 41.8077, "lon": border_lon - 2e-4}}],
+    )
+    plans = plan_messages([m], s)
+    regions = {}
+    for partition, plan in plans.items():
+        for (region, step), slot in plan.slots.items():
+            regions[(region, step)] = (partition, plan.past[slot])
+            assert partition == keys.partition_of(region, 64)
+    west, east = (
+        keys.region_of(41.8077, border_lon - 1e-4, 0.05),
+        keys.region_of(41.8077, border_lon + 1e-4, 0.05),
+    )
+    assert west != east
+    step = step_of(NOW)
+    assert regions[(west, step)][1] is False and regions[(east, step)][1] is False
+    assert regions[(west, step - 1)][1] is True  # the past sample
+    chunks = [orjson.loads(c) for plan in plans.values() for per_msg in plan.chunks for _slot, c in per_msg]
+    vids = sorted(v for c in chunks for v in c[1])
+    assert vids == ["cav-1", "cav-1", "east", "west"]
+    own_rows = [(c[1][i], c[4][i]) for c in chunks for i in range(len(c[1]))]
+    assert ("cav-1", 1) in own_rows and ("east", 0) in own_rows
+
+
+def test_store_applies_once_per_partition_and_reports_duplicates(redis_url: str) -> None:
+    s = Settings(redis_url=redis_url, partitions=8, region_deg=0.05)
+    border_lon = -72.25
+    m = msg(
+        seq=7, lon=border_lon - 1e-4, sensed=[{"object_id": "east", "lat": 41.8077, "lon": border_lon + 1e-4}]
+    )
+
+    async def go():
+        client = aioredis.Redis.from_url(redis_url)
+        store = ShareStore(client, s)
+        first = await store.apply([m, msg(seq=8, cav="cav-2")])
+        again = await store.apply([m])
+        await client.aclose()
+        return first, again
+
+    first, again = asyncio.run(go())
+    assert [a.status for a in first] == ["accepted", "accepted"] and first[0].observations == 2
+    assert again[0].status == "duplicate" and again[0].observations == 0
+    r = redis.Redis.from_url(redis_url)
+    obs_keys = sorted(k.decode() for k in r.keys("hv:*:obs:*"))
+    assert len(obs_keys) == 2  # one per region
+    elements = [decode_element(e) for k in obs_keys for e in r.lrange(k, 0, -1)]
+    assert sum(len(e) for e in elements) == 3  # m's two chunks (one per region) and cav-2's
+    due = [f for p in range(8) for _id, f in r.xrange(keys.due_stream(p))]
+    assert len(due) == 2 and all(int(f[b"s"]) == step_of(NOW) for f in due)
+    assert all(0 < r.pttl(k) <= s.obs_ttl_s * 1000 for k in obs_keys)

@@ -1,0 +1,51 @@
+"""The one settings object: HVWATCH_* environment variables, comma lists, validation."""
+
+from __future__ import annotations
+
+import pytest
+from pydantic import ValidationError
+
+from services.settings import Settings
+
+
+def test_reads_prefixed_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("HVWATCH_REDIS_URL", "redis://example:6380/2")
+    monkeypatch.setenv("HVWATCH_CAV_TOKENS", "a, b,,c ")
+    monkeypatch.setenv("HVWATCH_SUBSCRIBER_TOKENS", "s1")
+    monkeypatch.setenv("HVWATCH_PARTITIONS", "32")
+    monkeypatch.setenv("HVWATCH_MAX_CLOCK_SKEW_S", "0")
+    monkeypatch.setenv("HVWATCH_PREDICTOR", "cv")
+    monkeypatch.setenv("REDIS_URL", "redis://not-ours:1/0")  # no prefix: ignored
+    s = Settings()
+    assert s.redis_url == "redis://example:6380/2"
+    assert s.cav_tokens == ("a", "b", "c") and s.cav_token_set == frozenset({"a", "b", "c"})
+    assert s.subscriber_tokens == ("s1",)
+    assert s.partitions == 32 and s.max_clock_skew_s == 0 and s.predictor == "cv"
+
+
+def test_defaults_are_usable(monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in list(__import__("os").environ):
+        if name.startswith("HVWATCH_"):
+            monkeypatch.delenv(name)
+    s = Settings()
+    assert s.redis_url == "" and s.cav_tokens == () and s.partitions >= 1
+    assert s.obs_ttl_s > 3.2  # a window of 3 s + 0.2 s must outlive its TTL
+    assert 0 < s.alpha < 1 and s.detector in ("cusum", "mcusum", "glrt")
+
+
+@pytest.mark.parametrize(
+    ("name", "value"),
+    [
+        ("HVWATCH_PARTITIONS", "0"),
+        ("HVWATCH_ALPHA", "1.5"),
+        ("HVWATCH_PREDICTOR", "lstm"),
+        ("HVWATCH_NOISE_LEVEL", "7"),
+        ("HVWATCH_MAX_BODY_BYTES", "10"),
+        ("HVWATCH_REGION_DEG", "-1"),
+    ],
+)
+def test_bad_values_name_the_field(monkeypatch: pytest.MonkeyPatch, name: str, value: str) -> None:
+    monkeypatch.setenv(name, value)
+    with pytest.raises(ValidationError) as info:
+        Settings()
+    assert name.removeprefix("HVWATCH_").lower() in str(info.value)
