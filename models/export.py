@@ -66,6 +66,44 @@ def random_inputs(batch: int, seed: int = 0, hist_len: int = 16, n_nbr: int = 8)
     return target.astype(np.float32), nbr.astype(np.float32), mask
 
 
+def compact_graph(model_proto):
+    """The same graph in fewer bytes: Constant nodes become shared initializers (one per distinct
+    value), Identity nodes of initializers go, and intermediate values get short names. The unrolled
+    25-point decoding has thousands of nodes, and their long traced names were most of the file."""
+    import onnx
+
+    graph = model_proto.graph
+    keep = {v.name for v in graph.input} | {v.name for v in graph.output}
+    initializers = {t.name for t in graph.initializer}
+    by_value: dict[tuple, str] = {}
+    rename: dict[str, str] = {}
+    nodes = []
+    for node in graph.node:
+        node.input[:] = [rename.get(x, x) for x in node.input]
+        if node.op_type == "Constant" and len(node.attribute) == 1 and node.attribute[0].name == "value":
+            tensor = onnx.TensorProto()
+            tensor.CopyFrom(node.attribute[0].t)
+            tensor.name = ""
+            key = (tensor.data_type, tuple(tensor.dims), tensor.SerializeToString())
+            if key not in by_value:
+                tensor.name = by_value[key] = f"c{len(by_value)}"
+                graph.initializer.append(tensor)
+            rename[node.output[0]] = by_value[key]
+            continue
+        if node.op_type == "Identity" and node.input[0] in initializers and node.output[0] not in keep:
+            rename[node.output[0]] = node.input[0]
+            continue
+        for i, out in enumerate(node.output):
+            if out and out not in keep:
+                rename[out] = node.output[i] = f"v{len(rename)}"
+        node.name, node.doc_string = "", ""
+        nodes.append(node)
+    del graph.node[:]
+    graph.node.extend(nodes)
+    del graph.value_info[:]
+    return model_proto
+
+
 def export_onnx(model: nn.Module, horizon_points: int, path: Path | str) -> Path:
     """Trace `model.decode` for `horizon_points` and write the ONNX graph (dynamic batch)."""
     path = Path(path)
@@ -73,6 +111,8 @@ def export_onnx(model: nn.Module, horizon_points: int, path: Path | str) -> Path
     graph = DecodeGraph(model, horizon_points).eval()
     sample = tuple(torch.from_numpy(a) for a in random_inputs(7))
     dynamic = {name: {0: "batch"} for name in (*INPUT_NAMES, OUTPUT_NAME)}
+    if getattr(model, "dynamic_slots", False):  # MEATP with shared neighbour encoders
+        dynamic["nbr_hist"] = dynamic["nbr_mask"] = {0: "batch", 1: "slots"}
     tmp = path.with_suffix(".tmp")
     with warnings.catch_warnings(), torch.no_grad():
         # the tracer warns when a size becomes a constant: that is the intent (only batch is dynamic)
@@ -80,6 +120,11 @@ def export_onnx(model: nn.Module, horizon_points: int, path: Path | str) -> Path
         torch.onnx.export(graph, sample, str(tmp), dynamo=False, opset_version=OPSET,
                           input_names=list(INPUT_NAMES), output_names=[OUTPUT_NAME], dynamic_axes=dynamic,
                           do_constant_folding=True)
+    import onnx
+
+    compact = compact_graph(onnx.load(str(tmp)))
+    onnx.checker.check_model(compact)
+    onnx.save(compact, str(tmp))
     tmp.replace(path)
     return path
 

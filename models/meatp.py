@@ -296,7 +296,7 @@ class MultiEncoderAttention(nn.Module):
         if present is not None:
             return (k_t, v_t, *self.nbr_attn[0].keys_values(nbr_mem), present)
         if self.share:
-            k_n, v_n = self.nbr_attn[0].keys_values(nbr_mem)                # [B, N, L, D] each
+            k_n, v_n = self.nbr_attn[0].keys_values(nbr_mem)                # [B*N, L, D] each
         else:
             kvs = [self.nbr_attn[i].keys_values(nbr_mem[:, i]) for i in range(self.n_nbr)]
             k_n = torch.stack([k for k, _ in kvs], dim=1)
@@ -313,7 +313,12 @@ class MultiEncoderAttention(nn.Module):
             m_nbr = x.new_zeros(x.shape[0], self.n_nbr, *m_present.shape[1:])
             m_nbr = m_nbr.index_put(present, m_present)                                  # [B, N, T, D]
         elif self.share:
-            m_nbr = self.nbr_attn[0].attend(x.unsqueeze(1), (k_n, v_n))                    # [B, N, T, D]
+            # every slot's memory in one batch [B*N, L, D]; the slot count may be below n_nbr
+            # (trailing empty slots left out by the caller: their M_i would be 0)
+            n_slots, (n_queries, d_model) = nbr_mask.shape[1], static_dims(x)
+            queries = x.unsqueeze(1).expand(-1, n_slots, -1, -1).reshape(-1, n_queries, d_model)
+            m_nbr = self.nbr_attn[0].attend(queries, (k_n, v_n)).reshape(x.shape[0], n_slots, n_queries,
+                                                                          d_model)   # [B, N, T, D]
         else:
             m_nbr = torch.stack([self.nbr_attn[i].attend(x, (k_n[:, i], v_n[:, i]))
                                  for i in range(self.n_nbr)], dim=1)
@@ -321,8 +326,9 @@ class MultiEncoderAttention(nn.Module):
             m_nbr = m_nbr * nbr_mask[:, :, None, None]
         # concat over encoders along features: [M_0 | M_1 | ... | M_N]
         m_all = torch.cat([m_target.unsqueeze(1), m_nbr], dim=1).transpose(1, 2)         # [B, T, N+1, D]
-        n_queries, n_enc, d_model = static_dims(m_all)
-        return self.w_m(m_all.reshape(-1, n_queries, n_enc * d_model))                   # [B, T, D]
+        m_cat = m_all.reshape(x.shape[0], static_dims(x)[0], -1)                          # [B, T, (N+1) D]
+        # W^M's columns of the slots present in m_cat (all of them unless trailing slots were cut)
+        return F.linear(m_cat, self.w_m.weight[:, : m_cat.shape[-1]], self.w_m.bias)     # [B, T, D]
 
 
 class DecoderLayer(nn.Module):
@@ -351,6 +357,9 @@ class MEATP(nn.Module):
     def __init__(self, cfg: MEATPConfig):
         super().__init__()
         self.cfg = cfg
+        # with shared neighbour encoders the dense form also takes fewer than n_nbr slots (the
+        # leading ones; the rest empty): the exported graph's slot axis is then dynamic
+        self.dynamic_slots = cfg.share_nbr_encoders
         self.target_encoder = Encoder(cfg)
         n_nbr_encoders = 1 if cfg.share_nbr_encoders else cfg.n_nbr
         self.nbr_encoders = nn.ModuleList(Encoder(cfg) for _ in range(n_nbr_encoders))
@@ -379,7 +388,7 @@ class MEATP(nn.Module):
             return [layer.cross.keys_values(target_mem, nbr_mem, present) for layer in self.dec_layers]
         nbr_hist = sanitize_neighbours(nbr_hist, nbr_mask)
         if self.cfg.share_nbr_encoders:
-            nbr_mem = self.nbr_encoders[0](nbr_hist)                           # [B, N, L, D]
+            nbr_mem = self.nbr_encoders[0](nbr_hist.reshape(-1, *static_dims(nbr_hist, 2)))  # [B*N, L, D]
         else:
             nbr_mem = torch.stack([enc(nbr_hist[:, i]) for i, enc in enumerate(self.nbr_encoders)], dim=1)
         return [layer.cross.keys_values(target_mem, nbr_mem) for layer in self.dec_layers]

@@ -10,7 +10,10 @@ the decoding being autoregressive). Artifacts are read from `models/artifacts/`,
 `models_dir` argument, or from `$HVWATCH_MODELS_DIR`.
 
 Large batches are run in chunks of `chunk_targets`: the intermediate tensors of a chunk stay in
-the CPU caches, which is several times faster than one pass over a huge batch (bench-infer).
+the CPU caches, which is faster than one pass over a huge batch (bench-infer). For a graph with a
+dynamic slot axis (MEATP) the targets are grouped by how many leading neighbour slots they use and
+each chunk is fed only those: empty slots contribute nothing to the output, so it is the same
+prediction for a fraction of the work (2 of 8 slots are used on average in the simulated runs).
 """
 
 from __future__ import annotations
@@ -78,16 +81,30 @@ class OnnxPredictor:
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         self.path, self.horizon_points, self.chunk_targets = path, horizon_points, max(1, chunk_targets)
+        # a graph whose slot axis is dynamic (MEATP, shared neighbour encoders) can be fed only the
+        # leading slots that hold a neighbour: same output, a fraction of the work
+        self.dynamic_slots = isinstance(self.session.get_inputs()[1].shape[1], str)
 
     def predict(self, target_hist: np.ndarray, nbr_hist: np.ndarray, nbr_mask: np.ndarray) -> np.ndarray:
         t, n, m = check_inputs(target_hist, nbr_hist, nbr_mask)
         out = np.empty((t.shape[0], self.horizon_points, 5), dtype=np.float32)
+        if not self.dynamic_slots:
+            for lo in range(0, t.shape[0], self.chunk_targets):
+                hi = lo + self.chunk_targets
+                out[lo:hi] = self._run(t[lo:hi], n[lo:hi], m[lo:hi])
+            return out
+        # slots each target needs (up to its last present neighbour); targets grouped by it
+        needed = np.where(m > 0.5, np.arange(1, m.shape[1] + 1), 0).max(axis=1, initial=0)
+        order = np.argsort(needed, kind="stable")
         for lo in range(0, t.shape[0], self.chunk_targets):
-            hi = lo + self.chunk_targets
-            (pred,) = self.session.run(["pred"], {"target_hist": t[lo:hi], "nbr_hist": n[lo:hi],
-                                                  "nbr_mask": m[lo:hi]})
-            out[lo:hi] = pred[:, : self.horizon_points]
+            rows = order[lo : lo + self.chunk_targets]
+            n_slots = max(1, int(needed[rows[-1]]))
+            out[rows] = self._run(t[rows], n[rows, :n_slots], m[rows, :n_slots])
         return out
+
+    def _run(self, t: np.ndarray, n: np.ndarray, m: np.ndarray) -> np.ndarray:
+        (pred,) = self.session.run(["pred"], {"target_hist": t, "nbr_hist": n, "nbr_mask": m})
+        return pred[:, : self.horizon_points]
 
 
 class CvPredictor:

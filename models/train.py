@@ -237,7 +237,10 @@ def train(model_name: str, data: DataSplits, settings: TrainSettings, ckpt_path:
 
     torch.manual_seed(settings.seed)
     np.random.seed(settings.seed)
-    model = build_model(model_name, lane_width_m=data.info.get("lane_width_m"))
+    ckpt = load_checkpoint(ckpt_path) if resume and ckpt_path.is_file() else None
+    # a resumed model keeps its checkpoint's config (defaults may have changed since)
+    model = build_model(model_name, ckpt["config"] if ckpt else None,
+                        lane_width_m=data.info.get("lane_width_m"))
     base_lr = settings.lr if settings.lr is not None else LEARNING_RATES[model_name]
     optimiser = torch.optim.Adam(model.parameters(), lr=base_lr)
     n_train = len(data.train)
@@ -251,8 +254,7 @@ def train(model_name: str, data: DataSplits, settings: TrainSettings, ckpt_path:
 
     state = {"epoch": 0, "step": 0, "best_score": float("inf"), "best_epoch": 0, "best_state": None,
              "bad_epochs": 0, "history": [], "train_seconds": 0.0}
-    if resume and ckpt_path.is_file():
-        ckpt = load_checkpoint(ckpt_path)
+    if ckpt is not None:
         if ckpt["model_name"] != model_name:
             raise ValueError(f"checkpoint {ckpt_path} is of {ckpt['model_name']}, not {model_name}")
         model.load_state_dict(ckpt["model"])

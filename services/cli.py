@@ -110,6 +110,8 @@ def _eval_predict(p: argparse.ArgumentParser) -> None:
 def _bench_infer(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", choices=SCENARIOS, default="highway")
     p.add_argument("--json", help="write the figures here")
+    p.add_argument("--predictor", choices=LEARNT_PREDICTORS, default="meatp")
+    p.add_argument("--seconds", type=_positive_float("--seconds"), default=1.0, help="time per figure")
 
 
 @command("calibrate", "services.calibrate", "fit f, g and the detector parameters from prediction errors")

@@ -46,6 +46,16 @@ def test_learnt_predictor_matches_torch_and_picks_the_graph(models_dir) -> None:
     # chunked batches give the same numbers as one big batch
     chunked = load_predictor("highway", "meatp", 25, directory=out, threads=1, chunk_targets=7)
     np.testing.assert_allclose(chunked.predict(t, n, m), full.predict(t, n, m), atol=1e-6)
+    # the graph's slot axis is dynamic: targets are grouped by the slots they use, same numbers
+    assert full.dynamic_slots
+    m_sparse = m.copy()
+    m_sparse[::3, 2:] = 0.0
+    m_sparse[1::3, 5:] = 0.0
+    m_sparse[5] = 0.0
+    with torch.no_grad():
+        want_sparse = model.decode(*(torch.from_numpy(a) for a in (t, n, m_sparse))).numpy()
+    np.testing.assert_allclose(chunked.predict(t, n, m_sparse), want_sparse, atol=1e-4)
+    np.testing.assert_allclose(h1.predict(t, n, m_sparse), want_sparse[:, :1], atol=1e-4)
     # float64 and non-contiguous inputs are accepted
     assert full.predict(t.astype(np.float64), n[:, :, :, :], m).shape == (40, 25, 5)
 

@@ -1,0 +1,132 @@
+"""`hvwatch bench-infer`: predictor throughput in target-steps per second.
+
+A target-step is one target predicted at one time step (what the paper times at 4.8 ms on a server
+GPU). Measured in one run, on this machine:
+  * onnxruntime through `models.runtime` (the service's path), batched at 1, 64, 512 and 2048
+    targets, for the h1 graph (the detector's decode length: the first point only) and for the
+    full 25-point graph; also the raw session on the whole batch at once (no chunking);
+  * torch eager, one target at a time (the paper's way), same two decode lengths.
+Inputs are plausible random windows (speed does not depend on the values). The torch model is the
+trained checkpoint when `.cache/train` has it, else a fresh one of the shipped config (same cost).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+PAPER_MS_PER_TARGET_STEP = 4.8
+BATCHES = (1, 64, 512, 2048)
+GOAL_RATIO_VS_TORCH = 100.0
+GOAL_H1_TARGET_STEPS_PER_S = 30_000.0
+
+
+def _rate(fn, targets: int, min_seconds: float, min_reps: int = 3) -> float:
+    """Target-steps per second of `fn` (one call = `targets` target-steps), after one warm-up call."""
+    fn()
+    reps, started = 0, time.perf_counter()
+    while True:
+        fn()
+        reps += 1
+        elapsed = time.perf_counter() - started
+        if reps >= min_reps and elapsed >= min_seconds:
+            return targets * reps / elapsed
+
+
+def torch_model(scenario: str, predictor: str, directory: Path):
+    import torch
+
+    from models.train import DEFAULT_CKPT_DIR, build_model
+
+    ckpt = DEFAULT_CKPT_DIR / f"{scenario}-{predictor}.ckpt.pt"
+    if ckpt.is_file():
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        model = build_model(predictor, state["config"])
+        model.load_state_dict(state["state"]["best_state"] or state["model"])
+        return model.eval(), str(ckpt)
+    card = directory / f"{scenario}-{predictor}.card.json"
+    config = json.loads(card.read_text())["config"] if card.is_file() else None
+    return build_model(predictor, config).eval(), "fresh weights (no checkpoint here; same cost)"
+
+
+def bench(scenario: str, predictor: str = "meatp", min_seconds: float = 1.0, directory: Path | None = None,
+          log=print) -> dict:
+    import onnxruntime as ort
+    import torch
+
+    from models.export import onnx_session, random_inputs
+    from models.runtime import DEFAULT_CHUNK_TARGETS, load_predictor, models_dir
+
+    directory = models_dir(directory)
+    cores = os.cpu_count() or 1
+    inputs = random_inputs(max(BATCHES), seed=0)
+    result: dict = {
+        "scenario": scenario, "predictor": predictor, "cores": cores,
+        "onnxruntime_version": ort.__version__, "torch_version": torch.__version__,
+        "chunk_targets": DEFAULT_CHUNK_TARGETS,
+        "paper_ms_per_target_step": PAPER_MS_PER_TARGET_STEP,
+        "paper_target_steps_per_s": round(1000.0 / PAPER_MS_PER_TARGET_STEP, 1),
+        "onnxruntime": {}, "onnxruntime_one_pass": {}, "torch_eager_per_target": {},
+    }
+    log(f"bench-infer: {scenario}-{predictor}, {cores} cores; paper: {PAPER_MS_PER_TARGET_STEP} ms per "
+        f"target-step = {result['paper_target_steps_per_s']} target-steps/s")
+    for label, horizon in (("h1", 1), ("full", 25)):
+        pred = load_predictor(scenario, predictor, horizon, directory=directory, threads=cores)
+        session = onnx_session(pred.path, threads=cores)
+        result["onnxruntime"][label], result["onnxruntime_one_pass"][label] = {}, {}
+        for b in BATCHES:
+            t, n, m = (a[:b] for a in inputs)
+            feed = {"target_hist": t, "nbr_hist": n, "nbr_mask": m}
+            rate = _rate(lambda p=pred, t=t, n=n, m=m: p.predict(t, n, m), b, min_seconds)
+            one_pass = _rate(lambda s=session, feed=feed: s.run(["pred"], feed), b, min_seconds)
+            result["onnxruntime"][label][str(b)] = round(rate, 1)
+            result["onnxruntime_one_pass"][label][str(b)] = round(one_pass, 1)
+            log(f"bench-infer: onnxruntime {label:4s} batch {b:5d}: {rate:10.0f} target-steps/s "
+                f"({1000 / rate:.4f} ms per target-step; one pass {one_pass:.0f}/s)")
+    torch.set_num_threads(cores)
+    model, source = torch_model(scenario, predictor, directory)
+    result["torch_model"] = source
+    tensors = [torch.from_numpy(a[:1]) for a in inputs]
+    for label, horizon in (("h1", 1), ("full", 25)):
+        with torch.no_grad():
+            rate = _rate(lambda horizon=horizon: model.decode(*tensors, horizon), 1, min_seconds)
+        result["torch_eager_per_target"][label] = round(rate, 1)
+        log(f"bench-infer: torch eager {label:4s} one target at a time: {rate:8.0f} target-steps/s "
+            f"({1000 / rate:.3f} ms per target-step)")
+    best = {label: max(result["onnxruntime"][label].values()) for label in ("h1", "full")}
+    result["best_onnxruntime"] = best
+    eager = result["torch_eager_per_target"]
+    result["ratio_vs_torch_eager"] = {k: round(best[k] / eager[k], 1) for k in best}
+    result["ratio_vs_paper"] = {k: round(best[k] / result["paper_target_steps_per_s"], 1) for k in best}
+    result["goals"] = {
+        "onnxruntime_vs_torch_eager_at_least_100x": all(v >= GOAL_RATIO_VS_TORCH
+                                                        for v in result["ratio_vs_torch_eager"].values()),
+        "h1_at_least_30000_target_steps_per_s": best["h1"] >= GOAL_H1_TARGET_STEPS_PER_S,
+    }
+    for k in best:
+        log(f"bench-infer: best onnxruntime {k}: {best[k]:.0f} target-steps/s = "
+            f"{result['ratio_vs_torch_eager'][k]}x torch eager per target, "
+            f"{result['ratio_vs_paper'][k]}x the paper's {PAPER_MS_PER_TARGET_STEP} ms")
+    log(f"bench-infer: goals {result['goals']}")
+    return result
+
+
+def run(args) -> int:
+    from services.cli import CliError
+
+    predictor = getattr(args, "predictor", None) or "meatp"
+    seconds = getattr(args, "seconds", None) or 1.0
+    try:
+        result = bench(args.scenario, predictor, seconds, log=lambda m: print(m, file=sys.stderr))
+    except FileNotFoundError as exc:
+        raise CliError(f"--scenario {args.scenario}: {exc} (train and export it first)") from None
+    text = json.dumps(result, indent=1)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(text + "\n")
+    else:
+        print(text)
+    return 0
