@@ -66,7 +66,7 @@ RUN_MINUTES = 2.0
 FIRST_STEP = 600  # the road fills during the first ~40 s: replay from 60 s on
 WARM_S = 3.5  # 3 s of history before the detector runs, plus the horizon
 MEASURE_S = 15.0
-TARGET_RAMP = (100, 500, 1000, 1500, 2000, 2500, 3000, 4000, 5000, 6000, 8000)
+TARGET_RAMP = (100, 200, 300, 500, 750, 1000, 1500, 2000, 2500, 3000, 4000, 5000, 6000, 8000)
 LATENCY_LIMIT_MS = 100.0
 LATENESS_LIMIT_MS = 50.0
 MIN_ALARMS = 50
@@ -402,8 +402,9 @@ def plot(levels: list[dict[str, Any]], max_targets: int | None, png: Path) -> No
     ax.plot(x, [lv["p99_processed_ms"] or np.nan for lv in levels], "o-", label="p99 obs→processed (bound)")
     ax.plot(x, [lv["obs_to_alarm_ms"]["p99_ms"] or np.nan for lv in levels], "s--", label="p99 obs→alarm")
     ax.axhline(LATENCY_LIMIT_MS, color="grey", lw=0.8, ls=":")
+    ax.set_yscale("log")
     ax.set_xlabel("targets tracked at 10 Hz")
-    ax.set_ylabel("latency (ms)")
+    ax.set_ylabel("p99 latency (ms, log scale; dotted: 100 ms)")
     ax2 = ax.twinx()
     ax2.plot(x, [100 * lv["cpu"]["machine_busy_frac"] for lv in levels], "^-", color="tab:red", alpha=0.6,
              label="machine CPU busy")
