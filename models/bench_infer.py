@@ -6,8 +6,12 @@ GPU). Measured in one run, on this machine:
     targets, for the h1 graph (the detector's decode length: the first point only) and for the
     full 25-point graph; also the raw session on the whole batch at once (no chunking);
   * torch eager, one target at a time (the paper's way), same two decode lengths.
-Inputs are plausible random windows (speed does not depend on the values). The torch model is the
-trained checkpoint when `.cache/train` has it, else a fresh one of the shipped config (same cost).
+Inputs: windows of the scenario's standard run when it is in `.cache/runs` (the real mix of
+neighbour counts matters: the runtime feeds MEATP only the slots in use), else plausible random
+windows (60 % of the slots present, a harder mix). The torch model is the trained checkpoint when
+`.cache/train` has it, else a fresh one of the shipped config (the same cost); torch runs one
+thread per target (a single target has nothing to spread over cores), onnxruntime all cores.
+Also: the runtime's chunk size at batch 2048 (h1), to show the choice of `chunk_targets`.
 """
 
 from __future__ import annotations
@@ -18,8 +22,11 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 PAPER_MS_PER_TARGET_STEP = 4.8
 BATCHES = (1, 64, 512, 2048)
+CHUNKS = (64, 128, 256, 512, 2048)
 GOAL_RATIO_VS_TORCH = 100.0
 GOAL_H1_TARGET_STEPS_PER_S = 30_000.0
 
@@ -48,8 +55,25 @@ def torch_model(scenario: str, predictor: str, directory: Path):
         model.load_state_dict(state["state"]["best_state"] or state["model"])
         return model.eval(), str(ckpt)
     card = directory / f"{scenario}-{predictor}.card.json"
-    config = json.loads(card.read_text())["config"] if card.is_file() else None
+    config = json.loads(card.read_text()).get("config") if card.is_file() else None
     return build_model(predictor, config).eval(), "fresh weights (no checkpoint here; same cost)"
+
+
+def bench_inputs(scenario: str, n: int) -> tuple[tuple, str]:
+    """Model inputs of n windows: the standard run's (random sample, seed 0) or random ones."""
+    from models.export import random_inputs
+
+    run_dir = Path(__file__).resolve().parents[1] / ".cache" / "runs" / f"{scenario}-seed0"
+    if (run_dir / "meta.json").is_file():
+        from models.dataset import load_windows
+
+        w = load_windows(run_dir, progress=False)
+        rows = np.random.default_rng(0).choice(len(w), size=min(n, len(w)), replace=False)
+        arrays = (w.target_hist[rows], w.nbr_hist[rows], w.nbr_mask[rows])
+        if len(rows) == n:
+            chosen = tuple(np.ascontiguousarray(a, dtype=np.float32) for a in arrays)
+            return chosen, f"windows of {run_dir.name}"
+    return random_inputs(n, seed=0), "random windows (60 % of the slots present)"
 
 
 def bench(scenario: str, predictor: str = "meatp", min_seconds: float = 1.0, directory: Path | None = None,
@@ -57,16 +81,17 @@ def bench(scenario: str, predictor: str = "meatp", min_seconds: float = 1.0, dir
     import onnxruntime as ort
     import torch
 
-    from models.export import onnx_session, random_inputs
+    from models.export import onnx_session
     from models.runtime import DEFAULT_CHUNK_TARGETS, load_predictor, models_dir
 
     directory = models_dir(directory)
     cores = os.cpu_count() or 1
-    inputs = random_inputs(max(BATCHES), seed=0)
+    inputs, inputs_source = bench_inputs(scenario, max(BATCHES))
     result: dict = {
         "scenario": scenario, "predictor": predictor, "cores": cores,
         "onnxruntime_version": ort.__version__, "torch_version": torch.__version__,
-        "chunk_targets": DEFAULT_CHUNK_TARGETS,
+        "chunk_targets": DEFAULT_CHUNK_TARGETS, "inputs": inputs_source,
+        "mean_neighbours": round(float(inputs[2].sum(axis=1).mean()), 2),
         "paper_ms_per_target_step": PAPER_MS_PER_TARGET_STEP,
         "paper_target_steps_per_s": round(1000.0 / PAPER_MS_PER_TARGET_STEP, 1),
         "onnxruntime": {}, "onnxruntime_one_pass": {}, "torch_eager_per_target": {},
@@ -86,7 +111,14 @@ def bench(scenario: str, predictor: str = "meatp", min_seconds: float = 1.0, dir
             result["onnxruntime_one_pass"][label][str(b)] = round(one_pass, 1)
             log(f"bench-infer: onnxruntime {label:4s} batch {b:5d}: {rate:10.0f} target-steps/s "
                 f"({1000 / rate:.4f} ms per target-step; one pass {one_pass:.0f}/s)")
-    torch.set_num_threads(cores)
+    t, n, m = inputs
+    result["onnxruntime_h1_2048_by_chunk"] = {}
+    for chunk in CHUNKS:
+        pred = load_predictor(scenario, predictor, 1, directory=directory, threads=cores, chunk_targets=chunk)
+        rate = _rate(lambda p=pred: p.predict(t, n, m), len(t), min_seconds)
+        result["onnxruntime_h1_2048_by_chunk"][str(chunk)] = round(rate, 1)
+        log(f"bench-infer: onnxruntime h1 batch 2048, chunks of {chunk:4d}: {rate:10.0f} target-steps/s")
+    torch.set_num_threads(1)
     model, source = torch_model(scenario, predictor, directory)
     result["torch_model"] = source
     tensors = [torch.from_numpy(a[:1]) for a in inputs]

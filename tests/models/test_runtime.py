@@ -116,3 +116,27 @@ def test_runtime_never_imports_torch(models_dir) -> None:
                             timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "ok"
+
+
+@pytest.mark.slow
+def test_bench_infer_reports_every_figure(models_dir, tmp_path: Path, monkeypatch) -> None:
+    """The benchmark command runs end to end on an exported graph (its figures are not asserted)."""
+    import models.bench_infer as bi
+    from services.cli import main
+
+    out, _ = models_dir
+    monkeypatch.setenv("HVWATCH_MODELS_DIR", str(out))
+    monkeypatch.setattr(bi, "BATCHES", (1, 64))
+    monkeypatch.setattr(bi, "CHUNKS", (64,))
+    monkeypatch.setattr(bi, "bench_inputs", lambda scenario, n: (random_inputs(n), "random"))
+    report = tmp_path / "bench.json"
+    assert main(["bench-infer", "--scenario", "highway", "--json", str(report), "--seconds", "0.05"]) == 0
+    result = json.loads(report.read_text())
+    for label in ("h1", "full"):
+        assert set(result["onnxruntime"][label]) == {"1", "64"}
+        assert result["torch_eager_per_target"][label] > 0
+        assert result["ratio_vs_torch_eager"][label] > 0
+    assert result["paper_ms_per_target_step"] == 4.8
+    assert set(result["goals"]) == {"onnxruntime_vs_torch_eager_at_least_100x",
+                                    "h1_at_least_30000_target_steps_per_s"}
+    assert main(["bench-infer", "--scenario", "urban", "--seconds", "0.05"]) == 2  # no urban graph there
