@@ -41,6 +41,7 @@ PREDICTORS = ("cv", "cslstm", "meatp-noshare", "meatp")
 PREDICTOR_LABELS = {"cv": "CV", "cslstm": "CS-LSTM", "meatp-noshare": "MEATP w/o shared information",
                     "meatp": "MEATP w shared information"}
 DETECTOR_LABELS = {"cusum": "CuSum", "mcusum": "MCuSum", "glrt": "GLRT"}
+STUDY_NOISE_LEVELS = (0, 4)  # the horizon study covers the goals' noise levels (each h costs a window pass)
 ALPHA_SWEEP = (1e-1, 3e-2, 1e-2, 3e-3, 1e-3, 3e-4, 1e-4, 1e-5, 1e-6)
 
 # The paper's Tables 5-7 (SUMO; 300 abnormal test vehicles): per detector, predictor and figure,
@@ -470,7 +471,7 @@ def run_all(args) -> int:
     if len(horizons) > 1:
         for scenario in doc["test_sets"]:
             usable = [r["predictor"] for r in doc["results"] if r["scenario"] == scenario]
-            study += horizon_study(scenario, _best(usable), horizons, alpha=args.alpha)
+            study += horizon_study(scenario, _best(usable), horizons, STUDY_NOISE_LEVELS, alpha=args.alpha)
     doc["horizon_study"] = study
     REPORTS.mkdir(parents=True, exist_ok=True)
     out_json = Path(args.json) if args.json else REPORTS / "detection.json"

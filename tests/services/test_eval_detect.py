@@ -54,6 +54,21 @@ def test_series_from_windows_places_errors_at_t0_plus_two() -> None:
     np.testing.assert_array_equal(s.errors_of(0), [1.0, 2.0, np.nan, np.nan, 3.0])
 
 
+def test_series_horizon_shifts_errors_by_two_samples_per_model_step() -> None:
+    ids = np.array(["a"])
+    s = series_from_windows(
+        np.array([0, 0]),
+        np.array([10, 11]),
+        np.array([1.0, 2.0]),
+        np.array([True, True]),
+        ids,
+        np.array([0]),
+        np.array([-1]),
+        horizon_points=5,
+    )
+    assert s.steps_of(0).tolist() == [20, 21]
+
+
 def test_series_select_matrix_split_and_save(tmp_path: Path) -> None:
     s = _series({"n1": (0, -1, np.array([0.1, 0.2, 0.3])), "a1": (1, 101, np.array([0.5, 0.6, np.nan, 0.8]))})
     assert s.vehicle_ids.tolist() == ["a1", "n1"]
