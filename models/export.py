@@ -56,9 +56,11 @@ def random_inputs(batch: int, seed: int = 0, hist_len: int = 16, n_nbr: int = 8)
     """Plausible random inputs in the target frame (metres), some neighbour slots empty."""
     rng = np.random.default_rng(seed)
     speed = rng.uniform(0.0, 30.0, size=(batch, 1, 1))
+    lateral_speed = rng.normal(0.0, 0.3, size=(batch, 1, 1))
     t_s = (np.arange(hist_len) - (hist_len - 1)) * 0.2
-    target = np.concatenate([rng.normal(0, 0.3, (batch, hist_len, 1)),
-                             speed * t_s[None, :, None]], axis=-1)
+    # smooth tracks (a driven vehicle does not zigzag) with centimetre observation noise
+    target = np.concatenate([lateral_speed * t_s[None, :, None], speed * t_s[None, :, None]], axis=-1)
+    target = target + rng.normal(0.0, 0.02, target.shape) * (t_s[None, :, None] < 0)
     offset = np.stack([rng.uniform(-5, 5, (batch, n_nbr)), rng.uniform(-30, 30, (batch, n_nbr))], -1)
     nbr = offset[:, :, None, :] + target[:, None, :, :] * rng.uniform(0.7, 1.3, (batch, n_nbr, 1, 1))
     mask = (rng.random((batch, n_nbr)) < 0.6).astype(np.float32)
@@ -160,16 +162,22 @@ def export_predictor(model: nn.Module, out_dir: Path | str, scenario: str, name:
     paths = artifact_paths(out_dir, scenario, name)
     model = model.eval()
     report: dict = {"files": {}, "parity_max_abs": {}}
+    staged = {}
+    # both graphs are written beside the artifacts and only moved into place once both pass parity
     for key, horizon in (("onnx", FULL_HORIZON), ("h1", 1)):
-        export_onnx(model, horizon, paths[key])
-        checks = {"random": parity(model, paths[key], random_inputs(max(PARITY_BATCHES), seed=1), horizon)}
+        staged[key] = export_onnx(model, horizon, paths[key].with_name(paths[key].name + ".new"))
+        checks = {"random": parity(model, staged[key], random_inputs(max(PARITY_BATCHES), seed=1), horizon)}
         if real_inputs is not None and len(real_inputs[0]) >= max(PARITY_BATCHES):
-            checks["real"] = parity(model, paths[key], real_inputs, horizon)
+            checks["real"] = parity(model, staged[key], real_inputs, horizon)
         worst = max(checks.values())
         if worst >= PARITY_TOLERANCE:
+            for path in staged.values():
+                path.unlink(missing_ok=True)
             raise RuntimeError(f"ONNX parity of {paths[key].name}: max abs diff {worst:.2e} "
                                f">= {PARITY_TOLERANCE}")
-        report["files"][paths[key].name] = {"sha256": sha256_file(paths[key]), "horizon_points": horizon,
-                                            "bytes": paths[key].stat().st_size}
+        report["files"][paths[key].name] = {"sha256": sha256_file(staged[key]), "horizon_points": horizon,
+                                            "bytes": staged[key].stat().st_size}
         report["parity_max_abs"][paths[key].name] = checks
+    for key, path in staged.items():
+        path.replace(paths[key])
     return report

@@ -134,9 +134,15 @@ def trajectory_loss(pred: torch.Tensor, fut: torch.Tensor, nll_weight: float = 0
 def cv_step_m(target_hist: torch.Tensor, points: int) -> torch.Tensor:
     """[B, 1, 2]: the target's displacement per model step, least-squares slope of its last `points`
     history points (the same estimate as `models.cv`); a fixed linear combination, so it exports."""
-    t = torch.arange(points, dtype=target_hist.dtype, device=target_hist.device)
-    weights = (t - t.mean()) / ((t - t.mean()) ** 2).sum()
-    return (target_hist[:, -points:, :] * weights[None, :, None]).sum(dim=1, keepdim=True)
+    centred = [i - (points - 1) / 2 for i in range(points)]
+    weights = [c / sum(c * c for c in centred) for c in centred]
+    hist = target_hist[:, -points:, :]
+    # an explicit sum in a fixed order: torch and onnxruntime then round it identically (a reduction
+    # may sum in any order, and this step is multiplied by up to 25 in the means)
+    step = hist[:, 0:1] * weights[0]
+    for i in range(1, points):
+        step = step + hist[:, i:i + 1] * weights[i]
+    return step
 
 
 def sanitize_neighbours(nbr_hist: torch.Tensor, nbr_mask: torch.Tensor) -> torch.Tensor:
@@ -393,13 +399,11 @@ class MEATP(nn.Module):
             nbr_mem = torch.stack([enc(nbr_hist[:, i]) for i, enc in enumerate(self.nbr_encoders)], dim=1)
         return [layer.cross.keys_values(target_mem, nbr_mem) for layer in self.dec_layers]
 
-    def _embed_dec(self, z_m: torch.Tensor, start: int, step_m: torch.Tensor) -> torch.Tensor:
-        """Decoder tokens of the points z_m [B, t, 2] at model steps start, ..., start + t - 1."""
-        t = int(z_m.shape[1])
-        if self.cfg.comoving_inputs:
-            k = torch.arange(start, start + t, dtype=z_m.dtype, device=z_m.device)
-            z_m = z_m - step_m * k[None, :, None]
-        return self.dec_embed(z_m / self.cfg.pos_scale_m) + self.dec_pos_enc[start:start + t]
+    def _embed_dec(self, offset_m: torch.Tensor, start: int) -> torch.Tensor:
+        """Decoder tokens of the points at model steps start, ..., start + t - 1, given in the frame
+        of the decoder's state (`_frame_step`): offset_m [B, t, 2]."""
+        t = int(offset_m.shape[1])
+        return self.dec_embed(offset_m / self.cfg.pos_scale_m) + self.dec_pos_enc[start:start + t]
 
     def _comoving(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor,
                   step_m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -414,10 +418,17 @@ class MEATP(nn.Module):
         c = self.cfg
         return gaussian_head(self.head(x), mu_base_m, c.mean_offset_scale_m, c.sigma_min_m, c.rho_max)
 
-    def _prior_step(self, target_hist: torch.Tensor) -> torch.Tensor:
-        if not self.cfg.cv_prior:
-            return torch.zeros_like(target_hist[:, :1])
-        return cv_step_m(target_hist, self.cfg.cv_points)
+    def _steps(self, target_hist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(frame step, drift) [B, 1, 2]. The decoder works in a frame moving by `frame step` per
+        model step (the constant-velocity step with `comoving_inputs`, else 0): point k of the road
+        frame is offset_k + k * frame_step. The mean's prior step in that frame is `drift`
+        (cv step - frame step). Carrying the small offsets (metres) rather than the positions
+        (up to 150 m) through the autoregressive loop keeps float32 rounding from compounding."""
+        cv = cv_step_m(target_hist, self.cfg.cv_points)
+        zero = torch.zeros_like(cv)
+        frame = cv if self.cfg.comoving_inputs else zero
+        prior = cv if self.cfg.cv_prior else zero
+        return frame, prior - frame
 
     # -- training: teacher forcing over all T points at once
     def forward(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor, nbr_mask: torch.Tensor,
@@ -428,12 +439,16 @@ class MEATP(nn.Module):
         the autoregressive decoding's outputs in one parallel pass (scheduled sampling, tests)."""
         enc_kv = self.encode(target_hist, nbr_hist, nbr_mask, packed)
         t = int(fut.shape[1])
+        frame_step, drift = self._steps(target_hist)
+        k = torch.arange(t, dtype=fut.dtype, device=fut.device)[None, :, None]  # input point index
         z_prev = torch.cat([torch.zeros_like(fut[:, :1]), fut[:, :-1]], dim=1)   # [B, T, 2]
-        x = self._embed_dec(z_prev, 0, cv_step_m(target_hist, self.cfg.cv_points))
+        offset_prev = z_prev - frame_step * k
+        x = self._embed_dec(offset_prev, 0)
         causal = torch.full((t, t), float("-inf"), device=fut.device).triu(1)
         for layer, kv in zip(self.dec_layers, enc_kv, strict=True):
             x = layer(x, layer.self_attn.keys_values(x), kv, nbr_mask, causal)
-        return self._head(x, z_prev + self._prior_step(target_hist))
+        pred = self._head(x, offset_prev + drift)                                # means as offsets
+        return torch.cat([pred[..., 0:2] + frame_step * (k + 1), pred[..., 2:]], dim=-1)
 
     # -- inference: autoregressive; the encoders and their K/V once, then one query per step
     def decode(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor, nbr_mask: torch.Tensor,
@@ -443,21 +458,20 @@ class MEATP(nn.Module):
         if not 1 <= horizon <= self.cfg.fut_len:
             raise ValueError(f"horizon_points must be in 1..{self.cfg.fut_len}, got {horizon}")
         enc_kv = self.encode(target_hist, nbr_hist, nbr_mask, packed)
-        prior_step = self._prior_step(target_hist)
-        motion_step = cv_step_m(target_hist, self.cfg.cv_points)
-        z_prev = torch.zeros_like(target_hist[:, :1])                           # start token: t0 = (0, 0)
+        frame_step, drift = self._steps(target_hist)
+        offset = torch.zeros_like(target_hist[:, :1])                           # start token: t0 = (0, 0)
         # KV cache: per decoder layer, the self-attention keys/values of the tokens so far
         cache: list[tuple[torch.Tensor, torch.Tensor] | None] = [None] * len(self.dec_layers)
         outputs = []
         for step in range(horizon):
-            x = self._embed_dec(z_prev, step, motion_step)                       # [B, 1, D]
+            x = self._embed_dec(offset, step)                                    # [B, 1, D]
             for li, (layer, kv) in enumerate(zip(self.dec_layers, enc_kv, strict=True)):
                 k, v = layer.self_attn.keys_values(x)
                 if cache[li] is not None:
                     k, v = torch.cat([cache[li][0], k], dim=-2), torch.cat([cache[li][1], v], dim=-2)
                 cache[li] = (k, v)
                 x = layer(x, (k, v), kv, nbr_mask, None)
-            pred_step = self._head(x, z_prev + prior_step)                       # [B, 1, 5]
-            outputs.append(pred_step)
-            z_prev = pred_step[..., 0:2]
+            pred_step = self._head(x, offset + drift)                            # [B, 1, 5], offsets
+            offset = pred_step[..., 0:2]
+            outputs.append(torch.cat([offset + frame_step * (step + 1), pred_step[..., 2:]], dim=-1))
         return torch.cat(outputs, dim=1)
