@@ -389,7 +389,9 @@ def run(args: Any) -> int:
     print(f"  {int(fleet.is_cav.sum())} CAVs, {n_obs} positions per step, {len(fleet.abnormal)} abnormal HVs")
     report["inference"] = bench_inference(settings)
     with Stack(env) as stack:
-        t_now = time.time()
+        # the ingest figure's steps lie an hour back (the skew check is off), so they never share a
+        # region step with the latency run's
+        t_now = time.time() - 3600.0
         bodies = [
             step_body(fleet, s % fleet.lon.shape[0], round(t_now + 0.1 * s, 1), 10_000 + s)
             for s in range(args.ingest_requests)

@@ -28,6 +28,7 @@ class Fleet:
     lat: np.ndarray
     abnormal: str | None
     switch_step: int | None  # index into the steps axis
+    noise_m: np.ndarray | None = None  # [S, V observer, V observed, 2] report noise (metres), None = exact
 
 
 def build_fleet(
@@ -37,6 +38,8 @@ def build_fleet(
     speed_mps: float = 25.0,
     abnormal_at: int | None = 70,
     seed: int = 0,
+    noise_mean_m: float = 0.0,
+    noise_sd_m: float = 0.0,
 ) -> Fleet:
     """HVs and CAVs (every 4th vehicle) over 3 lanes heading east; hv-0 turns abnormal at `abnormal_at`.
 
@@ -68,7 +71,19 @@ def build_fleet(
     hv_rank = np.cumsum(~is_cav) - 1
     cav_rank = np.cumsum(is_cav) - 1
     ids = [f"cav-{cav_rank[i]}" if is_cav[i] else f"hv-{hv_rank[i]}" for i in range(n)]
-    return Fleet(ids, is_cav, x, y, lon, lat, "hv-0" if abnormal_at is not None else None, abnormal_at)
+    noise = None
+    if noise_sd_m or noise_mean_m:  # PROTOCOL §2: Gaussian per coordinate per observation
+        noise = rng.normal(noise_mean_m, noise_sd_m, size=(steps, n, n, 2))
+    return Fleet(ids, is_cav, x, y, lon, lat, "hv-0" if abnormal_at is not None else None, abnormal_at, noise)
+
+
+def report_m(fleet: Fleet, s: int, cav: int, hv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What CAV `cav` reports of the HVs `hv` at step s, metres (true position plus its noise)."""
+    x, y = fleet.x_m[s, hv].copy(), fleet.y_m[s, hv].copy()
+    if fleet.noise_m is not None:
+        x += fleet.noise_m[s, cav, hv, 0]
+        y += fleet.noise_m[s, cav, hv, 1]
+    return x, y
 
 
 def messages_at(fleet: Fleet, s: int, t0_s: float, seq_base: int = 0) -> list[dict]:
@@ -78,16 +93,19 @@ def messages_at(fleet: Fleet, s: int, t0_s: float, seq_base: int = 0) -> list[di
     for c in np.flatnonzero(fleet.is_cav):
         d = np.hypot(fleet.x_m[s, hv] - fleet.x_m[s, c], fleet.y_m[s, hv] - fleet.y_m[s, c])
         seen = hv[d <= SENSOR_RANGE_M]
+        rx, ry = report_m(fleet, s, c, seen)
+        lon, lat = local_m_to_lonlat(rx, ry, ORIGIN_LON, ORIGIN_LAT)
+        sensed = [
+            {"object_id": fleet.ids[i], "lat": float(la), "lon": float(lo)}
+            for i, la, lo in zip(seen, lat, lon, strict=True)
+        ]
         out.append(
             {
                 "cav_id": fleet.ids[c],
                 "seq": seq_base + s,
                 "t": round(t0_s + s * 0.1, 1),
                 "own": {"lat": float(fleet.lat[s, c]), "lon": float(fleet.lon[s, c])},
-                "sensed": [
-                    {"object_id": fleet.ids[i], "lat": float(fleet.lat[s, i]), "lon": float(fleet.lon[s, i])}
-                    for i in seen
-                ],
+                "sensed": sensed,
             }
         )
     return out
@@ -96,7 +114,7 @@ def messages_at(fleet: Fleet, s: int, t0_s: float, seq_base: int = 0) -> list[di
 def offline_reference(fleet: Fleet, predictor, detector) -> tuple[set[tuple[str, int]], dict[str, int]]:
     """What the service must find, computed the offline way in one pass over the whole fleet.
 
-    Fused position = the mean of the reports (`messages_at` reports true positions, CAVs their own);
+    Fused position = the mean of the reports (`messages_at`'s, noise included; CAVs their own fix);
     model inputs from `services.windows.build_region_inputs` over every seen vehicle at each t0, for
     targets seen at t0 and t0 - 30; errors with `services.windows.future_points` and
     `services.errors.point_errors_m` (the offline code path); the detector run over each
@@ -109,11 +127,20 @@ def offline_reference(fleet: Fleet, predictor, detector) -> tuple[set[tuple[str,
     hv = np.flatnonzero(~fleet.is_cav)
     seen = np.zeros((steps, n), dtype=bool)
     seen[:, fleet.is_cav] = True
+    xy = np.stack([fleet.x_m, fleet.y_m], axis=-1)
     for s in range(steps):
+        total = np.zeros((n, 2))
+        count = np.zeros(n)
         for c in np.flatnonzero(fleet.is_cav):
             d = np.hypot(fleet.x_m[s, hv] - fleet.x_m[s, c], fleet.y_m[s, hv] - fleet.y_m[s, c])
-            seen[s, hv[d <= SENSOR_RANGE_M]] = True
-    xy = np.stack([fleet.x_m, fleet.y_m], axis=-1)
+            rows = hv[d <= SENSOR_RANGE_M]
+            rx, ry = report_m(fleet, s, c, rows)
+            total[rows, 0] += rx
+            total[rows, 1] += ry
+            count[rows] += 1
+        seen[s, hv[count[hv] > 0]] = True
+        fused = count > 0
+        xy[s, fused] = total[fused] / count[fused, None]
     errors = np.full((steps, n), np.nan)
     preds: dict[int, tuple] = {}
     fallback = np.zeros(n)
@@ -139,6 +166,7 @@ def offline_reference(fleet: Fleet, predictor, detector) -> tuple[set[tuple[str,
         fallback[rows] = np.where(inputs.heading_from_history, inputs.heading_rad, fallback[rows])
         pred = predictor.predict(inputs.target_hist, inputs.nbr_hist, inputs.nbr_mask)
         preds[s] = (rows, inputs.origin_xy, inputs.heading_rad, pred)
+    offline_reference.last_errors = errors  # for debugging a disagreement
     stats, alarms = detector.run(errors.T, np.isfinite(errors.T))
     found = {(fleet.ids[v], int(s)) for v, s in zip(*np.nonzero(alarms), strict=True)}
     counts = {fleet.ids[v]: int(np.isfinite(errors[:, v]).sum()) for v in hv}

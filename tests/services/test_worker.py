@@ -182,3 +182,18 @@ def test_region_state_blob_round_trip(artifacts: Path, redis_url: str) -> None:
     assert back.ids == ["a", "b"] and meta["threshold"] == detector.threshold
     np.testing.assert_array_equal(back.det["w"], [0.5, 1.5])
     np.testing.assert_array_equal(back.last_alarm, [-1, 11])
+
+
+def test_worker_matches_offline_reference_with_noisy_reports(redis_url: str, artifacts: Path) -> None:
+    """PROTOCOL noise level 4 (mean 0.6 m, SD 0.4 m per coordinate and report): still exact agreement."""
+    settings = make_settings(redis_url, artifacts)
+    fleet = build_fleet(steps=110, abnormal_at=70, seed=2, noise_mean_m=0.6, noise_sd_m=0.4)
+    predictor, detector = load_models(settings)
+    expected_alarms, expected_counts = offline_reference(fleet, predictor, detector)
+    ingest(settings, fleet)
+    worker = Worker(settings, "w-noisy", models=(predictor, detector))
+    drain(worker, settings)
+    assert service_alarms(settings) == expected_alarms
+    counts = committed_counts(settings, detector)
+    assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
+    assert sum(expected_counts.values()) > 500
