@@ -65,6 +65,12 @@ class Settings(BaseSettings):
         description="a region step is due this long after its first observation arrived, "
         "or as soon as a later step of the region arrives",
     )
+    reorder_wait_ms: int = Field(
+        250,
+        ge=0,
+        description="a region step whose predecessor has not arrived waits this long for it "
+        "(requests applied out of order under load)",
+    )
     worker_batch_max: int = Field(256, ge=1, description="due entries read per XREADGROUP")
     worker_block_ms: int = Field(100, ge=1, description="XREADGROUP block time when nothing is waiting")
     lease_ttl_ms: int = Field(3000, ge=200, description="a partition's owner must renew its lease this often")

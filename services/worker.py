@@ -599,11 +599,17 @@ class Worker:
             if not slot:
                 continue
             latest = max(slot)
+            expected = self.committed.get(region, -1) + 1
             for step in sorted(slot):
                 entry = slot[step]
                 if not (step < latest or now_ms >= entry.first_ms + grace):
                     break  # steps stay in order within a region
+                if 0 < expected < step and now_ms < entry.first_ms + self.settings.reorder_wait_ms:
+                    # the step before has not arrived: requests may be applied out of order under load,
+                    # so give it a moment rather than lose it (a region with a real gap waits once)
+                    break
                 items.append(Item(partition, region, step, entry.first_ms))
+                expected = step + 1
         # oldest steps first across regions (a lagging region is never starved by one ahead of it);
         # truncating this order keeps a prefix of every region's steps
         items.sort(key=lambda it: (it.step, it.region))

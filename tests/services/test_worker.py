@@ -197,3 +197,25 @@ def test_worker_matches_offline_reference_with_noisy_reports(redis_url: str, art
     counts = committed_counts(settings, detector)
     assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
     assert sum(expected_counts.values()) > 500
+
+
+@pytest.mark.slow
+def test_a_step_arriving_after_its_successor_is_waited_for(redis_url: str, artifacts: Path) -> None:
+    """Under load the API may apply step n+1's request before step n's: the worker waits for n."""
+    settings = make_settings(redis_url, artifacts, reorder_wait_ms=300, worker_block_ms=2)
+    fleet = build_fleet(steps=100, abnormal_at=60, seed=7)
+    predictor, detector = load_models(settings)
+    expected_alarms, expected_counts = offline_reference(fleet, predictor, detector)
+    worker = Worker(settings, "w-reorder", models=(predictor, detector))
+    order = []
+    for s in range(0, fleet.x_m.shape[0] - 1, 2):
+        order += [s + 1, s]  # every pair swapped
+    for s in order:
+        ingest(settings, fleet, range(s, s + 1))
+        for _ in range(3):
+            worker.run_once()
+    drain(worker, settings)
+    client = redis.Redis.from_url(redis_url)
+    # only a region's very first step cannot be waited for (nothing says a step is missing yet)
+    assert float(client.hget(keys.STATS, "late_steps") or 0) <= client.zcard(keys.REGIONS)
+    assert service_alarms(settings) == expected_alarms
