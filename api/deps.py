@@ -1,5 +1,7 @@
 """Typed dependencies of the routers: settings, Redis, the share store, and bearer-token checks.
 
+All `async def`: a sync dependency would be run in a thread pool, a thread hop per request each.
+
 Everything lives on `app.state` (set up once in `api.app.lifespan`); the routers only ask for what
 they need through these functions, so a test can build an app with its own `Settings`.
 """
@@ -19,15 +21,15 @@ from services.settings import Settings
 _bearer = HTTPBearer(auto_error=False, description="CAV or subscriber bearer token")
 
 
-def get_app_settings(request: Request) -> Settings:
+async def get_app_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_redis(request: Request) -> aioredis.Redis:
+async def get_redis(request: Request) -> aioredis.Redis:
     return request.app.state.redis
 
 
-def get_store(request: Request) -> ShareStore:
+async def get_store(request: Request) -> ShareStore:
     return request.app.state.store
 
 
@@ -50,14 +52,14 @@ def _check(credentials: HTTPAuthorizationCredentials | None, allowed: frozenset[
     return credentials.credentials
 
 
-def require_cav(
+async def require_cav(
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
     settings: Annotated[Settings, Depends(get_app_settings)],
 ) -> str:
     return _check(credentials, settings.cav_token_set, "CAV")
 
 
-def require_subscriber(
+async def require_subscriber(
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
     settings: Annotated[Settings, Depends(get_app_settings)],
 ) -> str:

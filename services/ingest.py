@@ -38,7 +38,7 @@ from typing import Any
 import orjson
 import redis.asyncio as aioredis
 
-from api.schemas import ShareAck, ShareMessage
+from api.schemas import ShareMessage
 from services import keys
 from services.association import target_ids
 from services.settings import Settings
@@ -248,7 +248,8 @@ class ShareStore:
                 argv.append(chunk)
         return key_list, argv
 
-    async def apply(self, messages: list[ShareMessage], now_ms: int | None = None) -> list[ShareAck]:
+    async def apply(self, messages: list[ShareMessage], now_ms: int | None = None) -> list[dict[str, Any]]:
+        """Write the messages; per message `api.schemas.ShareAck` fields as a plain dict (the hot path)."""
         now_ms = int(time.time() * 1000) if now_ms is None else now_ms
         plans = plan_messages(messages, self.settings)
         applied = [False] * len(messages)
@@ -266,11 +267,7 @@ class ShareStore:
                     applied[index] = True
                     rows[index] += n_rows
         return [
-            ShareAck(
-                cav_id=m.cav_id,
-                seq=m.seq,
-                status="accepted" if applied[i] else "duplicate",
-                observations=rows[i],
-            )
+            {"cav_id": m.cav_id, "seq": m.seq, "status": "accepted" if applied[i] else "duplicate",
+             "observations": rows[i]}
             for i, m in enumerate(messages)
         ]

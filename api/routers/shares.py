@@ -29,13 +29,13 @@ _ERRORS = {
 }
 
 
-def _count(request: Request, endpoint: str, code: int, acks: list[ShareAck]) -> None:
+def _count(request: Request, endpoint: str, code: int, acks: list[dict]) -> None:
     metrics = request.app.state.metrics
     metrics.requests.labels(endpoint, str(code)).inc()
-    accepted = sum(a.status == "accepted" for a in acks)
+    accepted = sum(a["status"] == "accepted" for a in acks)
     metrics.messages.labels("accepted").inc(accepted)
     metrics.messages.labels("duplicate").inc(len(acks) - accepted)
-    metrics.observations.inc(sum(a.observations for a in acks))
+    metrics.observations.inc(sum(a["observations"] for a in acks))
 
 
 @router.post(
@@ -55,7 +55,7 @@ async def post_share(
     acks = await store.apply([message])
     _count(request, "shares", 202, acks)
     request.app.state.metrics.ingest_seconds.observe(time.perf_counter() - started)
-    return acks[0]
+    return ShareAck(**acks[0])
 
 
 @router.post(
@@ -102,13 +102,13 @@ async def post_share_batch(
         raise RequestValidationError(errors)
     acks = await store.apply(batch.messages)
     _count(request, "shares:batch", 202, acks)
-    accepted = sum(a.status == "accepted" for a in acks)
+    accepted = sum(a["status"] == "accepted" for a in acks)
     reply = orjson.dumps(
         {
             "accepted": accepted,
             "duplicates": len(acks) - accepted,
-            "observations": sum(a.observations for a in acks),
-            "results": [a.model_dump() for a in acks],
+            "observations": sum(a["observations"] for a in acks),
+            "results": acks,
         }
     )
     request.app.state.metrics.ingest_seconds.observe(time.perf_counter() - started)

@@ -107,8 +107,8 @@ def test_store_applies_once_per_partition_and_reports_duplicates(redis_url: str)
         return first, again
 
     first, again = asyncio.run(go())
-    assert [a.status for a in first] == ["accepted", "accepted"] and first[0].observations == 2
-    assert again[0].status == "duplicate" and again[0].observations == 0
+    assert [a["status"] for a in first] == ["accepted", "accepted"] and first[0]["observations"] == 2
+    assert again[0]["status"] == "duplicate" and again[0]["observations"] == 0
     r = redis.Redis.from_url(redis_url)
     obs_keys = sorted(k.decode() for k in r.keys("hv:*:obs:*"))
     assert len(obs_keys) == 2  # one per region
