@@ -219,3 +219,23 @@ def test_a_step_arriving_after_its_successor_is_waited_for(redis_url: str, artif
     # only a region's very first step cannot be waited for (nothing says a step is missing yet)
     assert float(client.hget(keys.STATS, "late_steps") or 0) <= client.zcard(keys.REGIONS)
     assert service_alarms(settings) == expected_alarms
+
+
+@pytest.mark.parametrize("noise", [(0.0, 0.0), (0.3, 0.2)])
+def test_worker_with_the_shipped_meatp_matches_offline(redis_url: str, noise: tuple[float, float]) -> None:
+    """The shipped ONNX MEATP and its shipped detector calibration, live against the offline reference."""
+    from services.settings import ARTIFACTS_DIR
+
+    settings = make_settings(
+        redis_url, ARTIFACTS_DIR, predictor="meatp", noise_level=0 if noise == (0.0, 0.0) else 1
+    )
+    fleet = build_fleet(steps=110, abnormal_at=70, seed=4, noise_mean_m=noise[0], noise_sd_m=noise[1])
+    predictor, detector = load_models(settings)
+    assert type(predictor).__name__ == "OnnxPredictor"
+    expected_alarms, expected_counts = offline_reference(fleet, predictor, detector)
+    ingest(settings, fleet)
+    drain(Worker(settings, "w-meatp", models=(predictor, detector)), settings)
+    assert service_alarms(settings) == expected_alarms
+    counts = committed_counts(settings, detector)
+    assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
+    assert any(name == "hv-0" and step >= 70 for name, step in expected_alarms)  # the swerve is caught
