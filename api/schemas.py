@@ -256,6 +256,7 @@ class Alarm(BaseModel):
         }
     )
 
+    type: Literal["alarm"] = "alarm"
     id: str = Field(description="alarm stream id; pass it as `since` to resume after it")
     target_id: str
     step: int

@@ -1,0 +1,75 @@
+"""GET /healthz, /readyz, /metrics and /v1/targets/{id} on a real server."""
+
+from __future__ import annotations
+
+import time
+
+from service_live import CAV_TOKEN, SUB_TOKEN, LiveApi, service_settings, start_api
+
+
+def test_health_and_readiness(live_api: LiveApi) -> None:
+    with live_api.client(None) as c:
+        assert c.get("/healthz").json() == {"status": "ok"}
+        ready = c.get("/readyz")
+    assert ready.status_code == 200
+    body = ready.json()
+    assert body["ready"] and body["redis"] and body["models"]
+    assert live_api.settings.predictor in body["detail"]
+
+
+def test_not_ready_without_models_or_redis(redis_url: str, tmp_path) -> None:
+    for settings in (
+        service_settings(redis_url, artifacts_dir=tmp_path),  # no detector calibration here
+        service_settings("redis://127.0.0.1:1/0"),
+    ):  # nothing listens on port 1
+        server, thread, url = start_api(settings)
+        try:
+            import httpx
+
+            r = httpx.get(f"{url}/readyz", timeout=10)
+            assert r.status_code == 503 and r.json()["ready"] is False
+            assert httpx.get(f"{url}/healthz").status_code == 200
+        finally:
+            server.should_exit = True
+            thread.join(timeout=10)
+
+
+def test_metrics_cover_ingest_streams_and_workers(live_api: LiveApi, worker_thread) -> None:
+    body = {
+        "cav_id": "cav-1",
+        "seq": 1,
+        "t": time.time(),
+        "own": {"lat": 41.81, "lon": -72.26},  # well inside one region tile
+        "sensed": [{"object_id": "o1", "lat": 41.8101, "lon": -72.26}],
+    }
+    with live_api.client(CAV_TOKEN) as c:
+        assert c.post("/v1/shares", json=body).status_code == 202
+        time.sleep(1.5)
+        text = c.get("/metrics").text
+    for name in (
+        "hvwatch_ingest_requests_total",
+        "hvwatch_ingest_messages_total",
+        "hvwatch_ingest_observations_total",
+        "hvwatch_ingest_seconds_bucket",
+        "hvwatch_stream_lag",
+        "hvwatch_stream_pending",
+        "hvwatch_worker_batch_targets_bucket",
+        "hvwatch_worker_inference_seconds_bucket",
+        "hvwatch_worker_alarms_total",
+        "hvwatch_workers_alive",
+        "hvwatch_alarm_stream_length",
+    ):
+        assert name in text, name
+    assert "hvwatch_ingest_observations_total 2.0" in text
+    assert "hvwatch_worker_region_steps_total 1.0" in text
+
+
+def test_unknown_target_is_404_and_tokens_are_checked(live_api: LiveApi) -> None:
+    with live_api.client(SUB_TOKEN) as c:
+        missing = c.get("/v1/targets/nobody")
+    with live_api.client(None) as c:
+        anonymous = c.get("/v1/targets/nobody")
+    with live_api.client(CAV_TOKEN) as c:
+        cav = c.get("/v1/targets/nobody")
+    assert missing.status_code == 404 and "nobody" in missing.json()["detail"]
+    assert anonymous.status_code == 401 and cav.status_code == 403
