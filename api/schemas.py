@@ -238,6 +238,7 @@ class Alarm(BaseModel):
         json_schema_extra={
             "examples": [
                 {
+                    "type": "alarm",
                     "id": "1765600000412-0",
                     "target_id": "o5",
                     "step": 17656000003,
