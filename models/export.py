@@ -132,11 +132,14 @@ def export_onnx(model: nn.Module, horizon_points: int, path: Path | str) -> Path
 
 
 def onnx_session(path: Path | str, threads: int = 1):
+    """A session as `models.runtime` opens it (same optimisation level, so parity is the service's)."""
     import onnxruntime as ort
+
+    from models.runtime import GRAPH_OPTIMIZATION
 
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.graph_optimization_level = getattr(ort.GraphOptimizationLevel, GRAPH_OPTIMIZATION)
     return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
 

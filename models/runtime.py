@@ -28,6 +28,10 @@ ARTIFACTS_DIR = Path(__file__).resolve().parent / "artifacts"
 LEARNT = ("meatp", "meatp-noshare", "cslstm")
 FULL_HORIZON = 25
 DEFAULT_CHUNK_TARGETS = 256
+# onnxruntime's basic graph optimisations (constant folding, redundant nodes). Its extended fusions
+# round differently enough that a 25-step autoregressive decoding can drift 2e-4 m from torch on
+# some inputs (float32 itself is no better there), past the 1e-4 parity bound, and they gain ~3 % here.
+GRAPH_OPTIMIZATION = "ORT_ENABLE_BASIC"
 HIST_LEN, N_NBR = 16, 8
 
 
@@ -78,7 +82,7 @@ class OnnxPredictor:
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads or os.cpu_count() or 1
         options.inter_op_num_threads = 1
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.graph_optimization_level = getattr(ort.GraphOptimizationLevel, GRAPH_OPTIMIZATION)
         self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         self.path, self.horizon_points, self.chunk_targets = path, horizon_points, max(1, chunk_targets)
         # a graph whose slot axis is dynamic (MEATP, shared neighbour encoders) can be fed only the
