@@ -12,8 +12,10 @@ the partition's hash tag), atomic per partition. For each message, in order:
 
 1. `SET hv:{p}:seen:<cav>:<seq> NX PX replay_ttl`: if the guard exists the message was applied to
    this partition before -> nothing more (acknowledged as a duplicate, never applied twice).
-2. else RPUSH each chunk on `hv:{p}:obs:<region>:<step>` (TTL `obs_ttl_s`), and for each region
-   step seen for the first time (`SET NX` of its mark) XADD `{r, s, ms}` to the due stream.
+2. else its chunks join those of the request's other new messages: per region step ONE list element
+   `[chunk, chunk, ...]` is RPUSHed on `hv:{p}:obs:<region>:<step>` (TTL `obs_ttl_s`; the worker
+   reads each element once), and for a region step seen for the first time (`SET NX` of its mark),
+   or any that holds a past sample (a late notice), `{r, s, ms}` is XADDed to the due stream.
 
 Because the guard and the data are written in one script, a message is applied to a partition
 exactly once or not at all; validation happens before any write, so nothing of a rejected message
@@ -23,9 +25,10 @@ Fusion additionally keeps only a CAV's latest report of a vehicle per step (`ser
 
 When is a step due? Observations of step n arrive from many CAVs in separate requests. The due
 entry carries the server time the step's first observation arrived; the worker treats the step as
-due `due_grace_ms` after that, or at once when an entry for a later step of the same region arrives
-(see `services.worker`). Later observations of a step already processed still join the history used
-by later predictions, but the step's detector update is not redone.
+due `due_grace_ms` after that, or at once when an entry for a later step of the same region arrives,
+a step whose predecessor is missing waiting up to `reorder_wait_ms` for it (see `services.worker`).
+Later observations of a step already processed still join the history used by later predictions,
+but the step's detector update is not redone.
 """
 
 from __future__ import annotations
