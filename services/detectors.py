@@ -448,18 +448,25 @@ def bench(targets: int, steps: int, alpha: float = 1e-3, seed: int = 0) -> dict[
         det = build_detector(kind, BENCH_PARAMS[kind], alpha)
         state = det.init(targets)
         state, _ = det.update(state, errors[0], valid)  # warm-up
-        t0 = time.perf_counter()
         n_alarms = 0
+        step_s = []
         for n in range(steps):
+            t0 = time.perf_counter()
             state, alarms = det.update(state, errors[n], valid)
+            step_s.append(time.perf_counter() - t0)
             n_alarms += int(alarms.sum())
-        elapsed = time.perf_counter() - t0
+        step_s = np.asarray(step_s)
+        elapsed = float(step_s.sum())
         blob = det.state_to_bytes(state)
         t1 = time.perf_counter()
         det.state_from_bytes(blob)
         load_s = time.perf_counter() - t1
         figures["detectors"][kind] = {
             "target_updates_per_s": targets * steps / elapsed,
+            # the machine is shared: the best step shows the detector's own speed, the mean includes
+            # whatever else ran at the time
+            "target_updates_per_s_best_step": targets / float(step_s.min()),
+            "target_updates_per_s_median_step": targets / float(np.median(step_s)),
             "seconds": elapsed,
             "alarms": n_alarms,
             "state_bytes_per_target": len(blob) / targets,
@@ -483,7 +490,8 @@ def run_bench(args: Any) -> int:
     print(f"detector updates on one core, {args.targets} targets x {args.steps} steps (goal >= 1,000,000/s):")
     for kind, fig in figures["detectors"].items():
         extra = f", window m={fig['window']}" if "window" in fig else ""
-        print(f"  {kind:7s} {fig['target_updates_per_s']:>14,.0f} target-updates/s  "
+        print(f"  {kind:7s} {fig['target_updates_per_s']:>14,.0f} target-updates/s mean, "
+              f"{fig['target_updates_per_s_best_step']:>14,.0f} best step "
               f"({fig['state_bytes_per_target']:.0f} state bytes/target{extra})")
     if args.json:
         with open(args.json, "w") as fh:
