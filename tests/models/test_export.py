@@ -57,6 +57,7 @@ def test_export_parity_and_files(tmp_path: Path, name: str) -> None:
     np.testing.assert_allclose(first[:, 0], full[:, 0], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_separate_neighbour_encoders_export_too(tmp_path: Path) -> None:
     model = make("meatp-separate")
     path = export_onnx(model, 1, tmp_path / "sep.h1.onnx")
@@ -79,6 +80,7 @@ def test_graph_inputs_outputs_and_dynamic_batch(tmp_path: Path) -> None:
     assert dims == [[16, 2], [8, 16, 2], [8]]
 
 
+@pytest.mark.slow
 def test_encoders_and_their_keys_values_are_computed_once(tmp_path: Path, monkeypatch) -> None:
     calls = {"n": 0}
     original = MultiEncoderAttention.keys_values
@@ -99,6 +101,7 @@ def test_encoders_and_their_keys_values_are_computed_once(tmp_path: Path, monkey
         assert n_softmax == 2 + 3 * horizon
 
 
+@pytest.mark.slow
 def test_meatp_graph_takes_only_the_leading_slots(tmp_path: Path) -> None:
     """Shared neighbour encoders: the slot axis is dynamic, cutting empty trailing slots changes nothing."""
     model = make("meatp")

@@ -20,6 +20,9 @@ from models.runtime import load_predictor
 REPO = Path(__file__).resolve().parents[2]
 
 
+pytestmark = pytest.mark.slow  # the module fixture exports a graph (seconds)
+
+
 @pytest.fixture(scope="module")
 def models_dir(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, MEATP]:
     out = tmp_path_factory.mktemp("artifacts")
