@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import redis
 from service_fleet import build_fleet
 from test_worker import artifacts as artifacts  # noqa: F401  (fixture)
@@ -71,6 +72,7 @@ def region_steps(client: redis.Redis, settings) -> dict[str, int]:
     return {r.decode(): int(s) for r, s in client.zrange(keys.REGIONS, 0, -1, withscores=True)}
 
 
+@pytest.mark.slow
 def test_sigkill_mid_batch_loses_nothing_and_counts_nothing_twice(
     redis_url: str, artifacts, tmp_path
 ) -> None:
