@@ -31,6 +31,17 @@ GOAL_RATIO_VS_TORCH = 100.0
 GOAL_H1_TARGET_STEPS_PER_S = 30_000.0
 
 
+def _cpu_rate(fn, targets: int, min_seconds: float) -> float:
+    """Target-steps per second of this process's CPU time (one thread: what one free core gives,
+    whatever else the machine is running)."""
+    fn()
+    reps, started = 0, time.process_time()
+    while time.process_time() - started < min_seconds or reps < 3:
+        fn()
+        reps += 1
+    return targets * reps / (time.process_time() - started)
+
+
 def _rate(fn, targets: int, min_seconds: float, min_reps: int = 3) -> float:
     """Target-steps per second of `fn` (one call = `targets` target-steps), after one warm-up call."""
     fn()
@@ -95,6 +106,7 @@ def bench(scenario: str, predictor: str = "meatp", min_seconds: float = 1.0, dir
         "paper_ms_per_target_step": PAPER_MS_PER_TARGET_STEP,
         "paper_target_steps_per_s": round(1000.0 / PAPER_MS_PER_TARGET_STEP, 1),
         "onnxruntime": {}, "onnxruntime_one_pass": {}, "torch_eager_per_target": {},
+        "load_average_at_start": [round(x, 2) for x in os.getloadavg()],
     }
     log(f"bench-infer: {scenario}-{predictor}, {cores} cores; paper: {PAPER_MS_PER_TARGET_STEP} ms per "
         f"target-step = {result['paper_target_steps_per_s']} target-steps/s")
@@ -118,6 +130,11 @@ def bench(scenario: str, predictor: str = "meatp", min_seconds: float = 1.0, dir
         rate = _rate(lambda p=pred: p.predict(t, n, m), len(t), min_seconds)
         result["onnxruntime_h1_2048_by_chunk"][str(chunk)] = round(rate, 1)
         log(f"bench-infer: onnxruntime h1 batch 2048, chunks of {chunk:4d}: {rate:10.0f} target-steps/s")
+    one = load_predictor(scenario, predictor, 1, directory=directory, threads=1)
+    per_core = _cpu_rate(lambda: one.predict(t, n, m), len(t), min_seconds)
+    result["onnxruntime_h1_2048_per_cpu_second_one_thread"] = round(per_core, 1)
+    log(f"bench-infer: onnxruntime h1 batch 2048, one thread: {per_core:10.0f} target-steps per CPU second "
+        f"(x {cores} cores = {per_core * cores:.0f}/s on an otherwise idle machine)")
     torch.set_num_threads(1)
     model, source = torch_model(scenario, predictor, directory)
     result["torch_model"] = source
@@ -142,7 +159,9 @@ def bench(scenario: str, predictor: str = "meatp", min_seconds: float = 1.0, dir
         log(f"bench-infer: best onnxruntime {k}: {best[k]:.0f} target-steps/s = "
             f"{result['ratio_vs_torch_eager'][k]}x torch eager per target, "
             f"{result['ratio_vs_paper'][k]}x the paper's {PAPER_MS_PER_TARGET_STEP} ms")
-    log(f"bench-infer: goals {result['goals']}")
+    result["load_average_at_end"] = [round(x, 2) for x in os.getloadavg()]
+    log(f"bench-infer: goals {result['goals']} (load average {result['load_average_at_start']} -> "
+        f"{result['load_average_at_end']}: other work on the machine lowers the wall-clock figures)")
     return result
 
 
