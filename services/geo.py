@@ -22,7 +22,9 @@ def _radii_m(lat0_deg: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
     return meridian, prime_vertical
 
 
-def lonlat_to_local_m(lon: np.ndarray, lat: np.ndarray, lon0: float, lat0: float) -> tuple[np.ndarray, np.ndarray]:
+def lonlat_to_local_m(
+    lon: np.ndarray, lat: np.ndarray, lon0: float, lat0: float
+) -> tuple[np.ndarray, np.ndarray]:
     """East/north metres of (lon, lat) from the origin (lon0, lat0)."""
     meridian, prime_vertical = _radii_m(lat0)
     dlon = (np.asarray(lon, dtype=np.float64) - lon0 + 180.0) % 360.0 - 180.0  # across the antimeridian
@@ -31,7 +33,9 @@ def lonlat_to_local_m(lon: np.ndarray, lat: np.ndarray, lon0: float, lat0: float
     return east, north
 
 
-def local_m_to_lonlat(east: np.ndarray, north: np.ndarray, lon0: float, lat0: float) -> tuple[np.ndarray, np.ndarray]:
+def local_m_to_lonlat(
+    east: np.ndarray, north: np.ndarray, lon0: float, lat0: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Inverse of `lonlat_to_local_m`."""
     meridian, prime_vertical = _radii_m(lat0)
     lat = lat0 + np.degrees(np.asarray(north, dtype=np.float64) / meridian)
@@ -57,7 +61,11 @@ def to_target_frame(
 
 
 def from_target_frame(
-    lateral_m: np.ndarray, along_m: np.ndarray, origin_x_m: np.ndarray, origin_y_m: np.ndarray, heading_rad: np.ndarray
+    lateral_m: np.ndarray,
+    along_m: np.ndarray,
+    origin_x_m: np.ndarray,
+    origin_y_m: np.ndarray,
+    heading_rad: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Inverse of `to_target_frame`."""
     c, s = np.cos(heading_rad), np.sin(heading_rad)
