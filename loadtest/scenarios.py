@@ -33,9 +33,12 @@ NET_VERSION = "v1"  # bump when a builder changes: cached networks are rebuilt
 
 STEP_S = 0.1
 LANE_WIDTH_M = 3.5
-# A point in Connecticut (UConn, where the paper was written): the built-in scenarios' geo-origin.
-DEFAULT_ORIGIN_LON = -72.2540
-DEFAULT_ORIGIN_LAT = 41.8077
+# Near UConn (Connecticut, where the paper was written): the built-in scenarios' geo-origin. It is the
+# centre of the service's default 0.05-degree region tile there (services.keys.region_centre), so the
+# service's local metric frame is the simulation's own frame: live and offline errors then agree to the
+# last bit (around any other origin the east scale cos(lat0) differs by ~1e-4 relative).
+DEFAULT_ORIGIN_LON = -72.275
+DEFAULT_ORIGIN_LAT = 41.825
 
 ABNORMAL_PER_HOUR = 1000
 # An abnormal vehicle switches at a uniformly random point of its route between these fractions of its
