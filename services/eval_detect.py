@@ -312,7 +312,8 @@ def statistic_example(scored, truth, detector: Detector, predictor: str) -> dict
     normals = [v for v in scored.vehicle_ids.tolist() if truth.get(v, 0) is None and v in index]
     if normals:
         quiet = [v for v in normals if v not in first]
-        v = (quiet or normals)[0]
+        # the quiet vehicle whose statistic came closest to the threshold shows the most
+        v = max(quiet, key=lambda q: float(np.max(stats[index[q]], initial=0.0))) if quiet else normals[0]
         i = index[v]
         n = scored.lengths[i]
         out["normal"] = {"vid": v, "steps": scored.steps_of(i).tolist(), "stat": stats[i, :n].tolist(),
