@@ -221,10 +221,19 @@ def grid(scenarios=SCENARIOS, predictors=PREDICTORS, noise_levels=NOISE_LEVELS, 
         truth = scored_truth(run_, sets)
         test_sets[scenario] = {"run": str(run_.path), "n_abnormal": len(sets.test_abnormal),
                                "n_normal": len(sets.test_normal), "available": sets.available}
+        from services.calibrate import load_detector_doc
+
+        calibrated = {p: set(load_detector_doc(scenario, p, artifacts)["noise_levels"]) for p in usable}
+        for p in usable:
+            missing = [n for n in noise_levels if str(n) not in calibrated[p]]
+            if missing:
+                skipped.append({"scenario": scenario, "predictor": p,
+                                "why": f"not calibrated at noise level(s) {missing}"})
         for level in noise_levels:
-            series = error_series(run_, scenario, usable, level, sets.all(), progress=progress,
+            at_level = [p for p in usable if str(level) in calibrated[p]]
+            series = error_series(run_, scenario, at_level, level, sets.all(), progress=progress,
                                   cache_dir=cache_dir)
-            for p in usable:
+            for p in at_level:
                 scored = series[p].select(truth.keys())
                 for kind in KINDS:
                     det = load_detector(scenario, p, kind, level, alpha, artifacts)
