@@ -13,11 +13,12 @@ moves a position by well under a micrometre, far below anything the detector can
 first-alarm steps are compared exactly.
 
 Noise level 0: live and offline agree exactly (every alarm). Noise level 1 is expected to fail for
-now: the client's posted observations reproduce `observe_run`'s fused positions to 1e-9 m
-(`test_client.py::test_posted_observations_are_the_offline_fused_view`) and the service counts the
-same number of errors per target as offline, but its detector statistics differ, so the difference
-is inside the service's noisy path (reported to the service's owner); the mark is not strict, so the
-fix shows up as XPASS.
+now. The client's posted observations reproduce `observe_run`'s fused positions to 1e-9 m
+(`test_client.py::test_posted_observations_are_the_offline_fused_view`), and since the built-in
+scenarios' origin is the centre of the service's region tile the service's local frame is the
+simulation's own, which took the mismatches from most targets down to two (first alarms 3 and 35
+steps apart on this run). The remaining cause is not found yet; the mark is not strict, so the fix
+shows up as XPASS.
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ def _offline_first_alarms(run_dir: Path, predictor: str, vehicles: list[str],
 @pytest.mark.parametrize("noise_level", [
     0,
     pytest.param(1, marks=pytest.mark.xfail(
-        reason="the service's statistics differ from offline with noise (module doc)", strict=False)),
+        reason="2 targets still differ from offline at noise 1 (module doc)", strict=False)),
 ])
 def test_live_alarms_match_offline_target_by_target(recorded_run: Path, redis_url: str, tmp_path: Path,
                                                     noise_level: int) -> None:
