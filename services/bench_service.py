@@ -134,13 +134,12 @@ class Stack:
 
     def __init__(self, env_extra: dict[str, str]) -> None:
         self.workdir = Path(tempfile.mkdtemp(prefix="hvwatch-bench-"))
-        self.redis_port = _free_port()
+        self.redis_url = ""  # set when the stack starts
         self.api_port = _free_port()
         self.procs: list[subprocess.Popen[bytes]] = []
         self.env = dict(os.environ)
         self.env.update(
             {
-                "HVWATCH_REDIS_URL": f"redis://127.0.0.1:{self.redis_port}/0",
                 "HVWATCH_CAV_TOKENS": CAV_TOKEN,
                 "HVWATCH_SUBSCRIBER_TOKENS": SUB_TOKEN,
             }
@@ -150,31 +149,11 @@ class Stack:
 
     def __enter__(self) -> Stack:
         self.worker_log = (self.workdir / "worker.log").open("w")
-        exe = shutil.which("redis-server")
-        if exe is None:
-            from services.cli import CliError
+        from services.run import start_redis  # the same private redis-server as `hvwatch up`
 
-            raise CliError("redis-server is not installed")
-        self.procs.append(
-            subprocess.Popen(
-                [
-                    exe,
-                    "--port",
-                    str(self.redis_port),
-                    "--bind",
-                    "127.0.0.1",
-                    "--save",
-                    "",
-                    "--appendonly",
-                    "no",
-                    "--dir",
-                    str(self.workdir),
-                ],
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-            )
-        )
-        time.sleep(0.3)
+        redis_proc, self.redis_url = start_redis(self.workdir)
+        self.procs.append(redis_proc)
+        self.env["HVWATCH_REDIS_URL"] = self.redis_url
         cli = [sys.executable, "-m", "services.cli"]
         self.procs.append(subprocess.Popen([*cli, "api", "--port", str(self.api_port)], env=self.env))
         self.procs.append(
@@ -199,7 +178,7 @@ class Stack:
 
         from services import keys
 
-        client = redis.Redis(port=self.redis_port)
+        client = redis.Redis.from_url(self.redis_url)
         started = time.monotonic()
         while time.monotonic() - started < timeout_s:
             busy = 0
