@@ -117,9 +117,43 @@ def detect(series, detector: Detector) -> tuple[tuple[np.ndarray, np.ndarray], n
     return (series.vehicle_ids[rows], steps.astype(np.int64)), stats, alarms
 
 
-def evaluate(series, truth: dict[str, int | None], detector: Detector, alpha: float) -> dict[str, Any]:
-    """PROTOCOL §4 figures of a detector on the error series of the scored vehicles `truth`."""
-    alarms, _, _ = detect(series.select(truth.keys()), detector)
+def statistic_paths(series, detector: Detector) -> np.ndarray:
+    """W_n [V, T] of every vehicle with no alarm ever (threshold +inf), NaN-free (pure).
+
+    Scoring judges each vehicle by its first alarm, and until its first alarm a detector's path
+    does not depend on the threshold; so the first alarm at threshold b is the first n with
+    W_n >= b on this path, for every b at once (exactly what `detect` finds with resets).
+    """
+    import dataclasses
+
+    errors, valid = series.matrix()
+    if errors.shape[1] == 0:
+        return errors
+    stats, _ = dataclasses.replace(detector, threshold=math.inf).run(errors, valid)
+    return stats
+
+
+def first_alarms_at(series, stats: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """(vids, steps) of each vehicle's first crossing of `threshold` on its no-alarm path."""
+    if stats.shape[1] == 0:
+        return np.zeros(0, dtype=object), np.zeros(0, dtype=np.int64)
+    crossed = stats >= threshold
+    rows = np.flatnonzero(crossed.any(axis=1))
+    cols = crossed[rows].argmax(axis=1)
+    return series.vehicle_ids[rows], (series.start_step[rows] + cols).astype(np.int64)
+
+
+def evaluate(series, truth: dict[str, int | None], detector: Detector, alpha: float,
+             stats: np.ndarray | None = None) -> dict[str, Any]:
+    """PROTOCOL §4 figures of a detector on the error series of the scored vehicles `truth`.
+
+    `series` must hold exactly the vehicles of `truth` that have errors (`series.select(truth)`)
+    when `stats` (its `statistic_paths`) is given, to reuse one path for many thresholds.
+    """
+    if stats is None:
+        series = series.select(truth.keys())
+        stats = statistic_paths(series, detector)
+    alarms = first_alarms_at(series, stats, detector.threshold)
     return score_detection(alarms, truth, alpha=alpha, threshold=detector.threshold)
 
 
@@ -235,13 +269,16 @@ def grid(scenarios=SCENARIOS, predictors=PREDICTORS, noise_levels=NOISE_LEVELS, 
                                   cache_dir=cache_dir)
             for p in at_level:
                 scored = series[p].select(truth.keys())
+                paths = {}
                 for kind in KINDS:
                     det = load_detector(scenario, p, kind, level, alpha, artifacts)
-                    cell = evaluate(scored, truth, det, alpha)
+                    paths[kind] = statistic_paths(scored, det)
+                    cell = evaluate(scored, truth, det, alpha, paths[kind])
                     results.append({"scenario": scenario, "predictor": p, "detector": kind,
                                     "noise_level": level, **cell})
                 if level == 0:
-                    sweep.setdefault(scenario, {})[p] = alpha_sweep(scored, truth, scenario, p, artifacts)
+                    sweep.setdefault(scenario, {})[p] = alpha_sweep(scored, truth, scenario, p, artifacts,
+                                                                    paths)
                     if p == _best(usable):
                         example[scenario] = statistic_example(scored, truth, load_detector(
                             scenario, p, "cusum", 0, alpha, artifacts), p)
@@ -275,7 +312,8 @@ def horizon_study(scenario: str, predictor: str, horizons=(1, 5), noise_levels=N
             scored = series.select(truth.keys())
             section = doc["noise_levels"][str(level)]
             for kind in KINDS:
-                cell = evaluate(scored, truth, build_detector(kind, section, alpha), alpha)
+                det = build_detector(kind, section, alpha)
+                cell = evaluate(scored, truth, det, alpha, statistic_paths(scored, det))
                 rows.append({"scenario": scenario, "predictor": predictor, "horizon_points": h,
                              "detector": kind, "noise_level": level,
                              "f": [section["f"]["mu"], section["f"]["sigma"]],
@@ -290,11 +328,12 @@ def _best(usable: list[str]) -> str:
     return usable[0]
 
 
-def alpha_sweep(scored, truth, scenario: str, predictor: str, artifacts: Path) -> dict[str, Any]:
+def alpha_sweep(scored, truth, scenario: str, predictor: str, artifacts: Path,
+                paths: dict[str, np.ndarray]) -> dict[str, Any]:
     out: dict[str, Any] = {"alpha": list(ALPHA_SWEEP)}
     for kind in KINDS:
-        cells = [evaluate(scored, truth, load_detector(scenario, predictor, kind, 0, a, artifacts), a)
-                 for a in ALPHA_SWEEP]
+        cells = [evaluate(scored, truth, load_detector(scenario, predictor, kind, 0, a, artifacts), a,
+                          paths[kind]) for a in ALPHA_SWEEP]
         out[kind] = {"detection_rate": [c["detection_rate"] for c in cells],
                      "false_alarms": [c["false_alarms"] for c in cells],
                      "add_samples": [c["add_samples"] for c in cells]}

@@ -11,8 +11,18 @@ from services.calibrate import calibrate, load_detector
 from services.cli import main
 from services.detectors import build_detector, state_from_bytes, state_to_bytes
 from services.errors import ErrorSeries, detection_vehicle_sets, error_series, series_from_windows
-from services.eval_detect import PAPER, detect, evaluate, grid, markdown, paper_figure, plots, scored_truth
-from services.metrics import DETECTION_KEYS
+from services.eval_detect import (
+    PAPER,
+    detect,
+    evaluate,
+    grid,
+    markdown,
+    paper_figure,
+    plots,
+    scored_truth,
+    statistic_paths,
+)
+from services.metrics import DETECTION_KEYS, score_detection
 
 PARAMS = {
     "cusum": {"mu0": 0.3, "sigma0": 0.1, "mu1": 1.0, "sigma1": 0.4},
@@ -196,3 +206,26 @@ def test_short_run_end_to_end_matches_streaming_per_target(short_highway_run, tm
     written = plots(doc, tmp_path)
     assert {p.name for p in written} == {"detection-statistic.png", "detection-alpha.png"}
     assert all(p.stat().st_size > 10_000 for p in written)
+
+
+@pytest.mark.parametrize("kind", ["cusum", "mcusum", "glrt"])
+def test_first_crossing_of_the_no_alarm_path_is_the_first_alarm(kind: str) -> None:
+    """One statistic path scores every alpha exactly like a run with resets."""
+    rng = np.random.default_rng(5)
+    rows = {}
+    for i in range(30):
+        e = np.abs(rng.normal(0.3, 0.15, 200))
+        j = int(rng.integers(20, 180))  # the series starts at step 100: the switch is at step 100 + j
+        if i % 2:
+            e[j:] += np.abs(rng.normal(0.6, 0.4, 200 - j))
+        rows[f"v{i:02d}"] = (i % 2, 100 + j if i % 2 else -1, e)
+    s = _series(rows)
+    truth = {v: (r[1] if r[0] else None) for v, r in rows.items()}
+    base = build_detector(kind, PARAMS, 0.1)
+    paths = statistic_paths(s.select(truth.keys()), base)
+    for alpha in (0.3, 0.05, 1e-3, 1e-6):
+        det = build_detector(kind, PARAMS, alpha)
+        (vids, steps), _, _ = detect(s.select(truth.keys()), det)
+        expected = score_detection((vids, steps), truth, alpha=alpha, threshold=det.threshold)
+        assert evaluate(s.select(truth.keys()), truth, det, alpha, paths) == expected
+        assert evaluate(s, truth, det, alpha) == expected
