@@ -382,6 +382,72 @@ def _fmt(value: float | None, figure: str) -> str:
     return f"{int(value)}"
 
 
+GOALS = {"rate_noise0": 0.98, "add_noise0": 10.0, "fa_noise0": 1, "rate_noise4": 0.95,
+         "urban_gap_points": 2.0}
+WHY = [
+    "Why the goals are missed (see the f/g table): the error is over 0.2 s (h = 1). At noise 0 the "
+    "errors are tiny and heavy-tailed: hard braking of normal drivers gives 0.3-0.6 m errors that a "
+    "Gaussian f fitted with SD ~0.06 m scores as 5-10 SD events, so one such sample pushes the "
+    "paper's Gaussian log-likelihood ratio past b (about 1 % of normal samples exceed b alone, and a "
+    "vehicle has ~340 samples on the highway, ~1000 in town): most normal vehicles alarm, and "
+    "abnormal ones alarm before their switch, whatever alpha (see detection-alpha.png). At noise >= 1 "
+    "the error is dominated by the observation noise of Z itself (SD 0.2-0.4 m per coordinate, which "
+    "no predictor can foresee) and f and g coincide to within 1-3 cm: the detectors are at chance. "
+    "Levels 1 and 3 (and 2 and 4) give the same errors because the noise mean is a common offset of "
+    "every observation, which cancels in Z - mu. The sensitivity table below shows longer horizons.",
+    "",
+]
+
+
+def goals_section(doc: dict[str, Any], artifacts: Path = ARTIFACTS) -> list[str]:
+    """The issue's goals (highway, MEATP with sharing, CuSum) against our cells, and what f and g say."""
+    cells = {(r["scenario"], r["predictor"], r["detector"], r["noise_level"]): r for r in doc["results"]}
+    hw0, hw4 = cells.get(("highway", "meatp", "cusum", 0)), cells.get(("highway", "meatp", "cusum", 4))
+    ur0 = cells.get(("urban", "meatp", "cusum", 0))
+    lines = ["## Goals (highway, MEATP with sharing, CuSum, alpha as above)", "",
+             "| goal | ours | met |", "|---|---|---|"]
+
+    def row(label: str, ours: float | None, ok: bool | None, text: str) -> None:
+        lines.append(f"| {label} | {text if ours is not None else '–'} | "
+                     f"{'–' if ok is None else ('yes' if ok else 'no')} |")
+
+    if hw0:
+        rate, add, fa = hw0["detection_rate"], hw0["add_samples"], hw0["false_alarms"]
+        row("noise 0: detection rate >= 98 %", rate, rate is not None and rate >= GOALS["rate_noise0"],
+            f"{100 * rate:.1f} % (short by {100 * (GOALS['rate_noise0'] - rate):.1f} points)"
+            if rate is not None and rate < GOALS["rate_noise0"] else f"{100 * (rate or 0):.1f} %")
+        row("noise 0: ADD <= 10 samples", add, add is not None and add <= GOALS["add_noise0"],
+            "–" if add is None else f"{add:.1f} samples")
+        row("noise 0: <= 1 false alarm of 600", fa, fa <= GOALS["fa_noise0"],
+            f"{fa} ({hw0['fa_abnormal']} abnormal before switch + {hw0['fa_normal']} normal)")
+    if hw4:
+        rate = hw4["detection_rate"]
+        row("noise 4: detection rate >= 95 %", rate, rate is not None and rate >= GOALS["rate_noise4"],
+            f"{100 * (rate or 0):.1f} %")
+    if hw0 and ur0 and hw0["detection_rate"] is not None and ur0["detection_rate"] is not None:
+        gap = 100 * (hw0["detection_rate"] - ur0["detection_rate"])
+        row("urban within 2 points of highway (noise 0)", gap, abs(gap) <= GOALS["urban_gap_points"],
+            f"urban {100 * ur0['detection_rate']:.1f} % vs highway {100 * hw0['detection_rate']:.1f} %")
+    lines += ["", *WHY, "Fitted f (normal validation vehicles) and g (abnormal training vehicles after the "
+              "switch), mean / SD of e in metres, from the shipped detector JSON:", "",
+              "| scenario | predictor | " + " | ".join(f"noise {n}: f ; g" for n in NOISE_LEVELS) + " |",
+              "|---|---|" + "---|" * len(NOISE_LEVELS)]
+    for scenario in SCENARIOS:
+        for p in PREDICTORS:
+            path = detector_path(scenario, p, artifacts)
+            if not path.is_file():
+                continue
+            levels = json.loads(path.read_text())["noise_levels"]
+            row_cells = []
+            for n in NOISE_LEVELS:
+                sec = levels.get(str(n))
+                row_cells.append("–" if sec is None else f"{sec['f']['mu']:.3f}/{sec['f']['sigma']:.3f} ; "
+                                 f"{sec['g']['mu']:.3f}/{sec['g']['sigma']:.3f}")
+            lines.append(f"| {scenario} | {p} | " + " | ".join(row_cells) + " |")
+    lines.append("")
+    return lines
+
+
 def markdown(doc: dict[str, Any]) -> str:
     figures = (("detected", "detected"), ("false_alarms", "false alarms"), ("add_samples", "ADD (samples)"),
                ("detection_rate", "detection rate"))
@@ -404,6 +470,7 @@ def markdown(doc: dict[str, Any]) -> str:
     for note in doc["notes"]:
         lines.append(f"- {note}")
     lines.append("")
+    lines += goals_section(doc)
     for kind in KINDS:
         lines += [f"## {DETECTOR_LABELS[kind]}", "",
                   "| model | figure | " + " | ".join(f"highway {n}" for n in NOISE_LEVELS) + " | "
