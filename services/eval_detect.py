@@ -256,8 +256,14 @@ def grid(scenarios=SCENARIOS, predictors=PREDICTORS, noise_levels=NOISE_LEVELS, 
         test_sets[scenario] = {"run": str(run_.path), "n_abnormal": len(sets.test_abnormal),
                                "n_normal": len(sets.test_normal), "available": sets.available}
         from services.calibrate import load_detector_doc
+        from services.errors import predictor_fingerprint
 
-        calibrated = {p: set(load_detector_doc(scenario, p, artifacts)["noise_levels"]) for p in usable}
+        docs = {p: load_detector_doc(scenario, p, artifacts) for p in usable}
+        calibrated = {p: set(docs[p]["noise_levels"]) for p in usable}
+        for p in usable:
+            if docs[p].get("data", {}).get("predictor_sha256") != predictor_fingerprint(scenario, p):
+                notes.append(f"{scenario} {p}: the detector calibration was made with another version of the "
+                             "predictor; recalibrate (`hvwatch calibrate`)")
         for p in usable:
             missing = [n for n in noise_levels if str(n) not in calibrated[p]]
             if missing:
