@@ -925,15 +925,9 @@ class Worker:
                     take.append((name, j))
             if take:
                 self._merge_rows(own, st, take)
-            tr, tr_own = tracks.get(other), tracks[region]
+            tr = tracks.get(other)
             if tr is not None and tr.ids:
-                for name in stale:
-                    j = tr.index.get(name)
-                    if j is None:
-                        continue
-                    i = tr_own.index.get(name)
-                    if i is None or tr_own.window_step[i] < tr.window_step[j]:
-                        _set_track_row(tr_own, name, tr.heading[j], tr.window_step[j], tr.pred[j])
+                _adopt_fresher_rows(tracks[region], tr, stale)
 
     @staticmethod
     def _merge_rows(own: RegionState, src: RegionState, take: list[tuple[str, int]]) -> None:
@@ -1206,14 +1200,7 @@ class Worker:
         for other in self.halo(region):
             if other == region or other not in tracks:
                 continue
-            src = tracks[other]
-            for name in names:
-                j = src.index.get(name)
-                if j is None:
-                    continue
-                i = tr.index.get(name)
-                if i is None or tr.window_step[i] < src.window_step[j]:
-                    _set_track_row(tr, name, src.heading[j], src.window_step[j], src.pred[j])
+            _adopt_fresher_rows(tr, tracks[other], names)
 
     def _prune(self, items: list[Item]) -> None:
         newest = max(it.step for it in items)
@@ -1247,6 +1234,17 @@ def _track_rows(tr: TrackState, names: list[str]) -> np.ndarray:
         tr.pred = np.concatenate([tr.pred, np.full((k, 5), np.nan)])
     index = tr.index
     return np.fromiter((index[n] for n in names), np.int64, len(names))
+
+
+def _adopt_fresher_rows(dst: TrackState, src: TrackState, names: list[str]) -> None:
+    """Copy into `dst` the rows of `names` that `src` holds with a newer window step (a tile hand-over)."""
+    for name in names:
+        j = src.index.get(name)
+        if j is None:
+            continue
+        i = dst.index.get(name)
+        if i is None or dst.window_step[i] < src.window_step[j]:
+            _set_track_row(dst, name, src.heading[j], src.window_step[j], src.pred[j])
 
 
 def _set_track_row(
