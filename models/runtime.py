@@ -10,7 +10,11 @@ the decoding being autoregressive). Artifacts are read from `models/artifacts/`,
 `models_dir` argument, or from `$HVWATCH_MODELS_DIR`.
 
 Large batches are run in chunks of `chunk_targets`: the intermediate tensors of a chunk stay in
-the CPU caches, which is faster than one pass over a huge batch (bench-infer). For a graph with a
+the CPU caches, which is faster than one pass over a huge batch (bench-infer). `threads` = T opens
+T single-threaded sessions and runs the chunks on them in parallel (onnxruntime releases the GIL):
+this graph is hundreds of tiny operators, which onnxruntime's intra-op threads split badly (two of
+them gave 1.1x one on 2 cores, two sessions 1.9x; bench-infer). Each chunk is computed by one
+single-threaded session either way, so the numbers do not depend on T. For a graph with a
 dynamic slot axis (MEATP) the targets are grouped by how many leading neighbour slots they use and
 each chunk is fed only those: empty slots contribute nothing to the output, so it is the same
 prediction for a fraction of the work (2 of 8 slots are used on average in the simulated runs).
@@ -20,6 +24,7 @@ from __future__ import annotations
 
 import json
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +32,7 @@ import numpy as np
 ARTIFACTS_DIR = Path(__file__).resolve().parent / "artifacts"
 LEARNT = ("meatp", "meatp-noshare", "cslstm")
 FULL_HORIZON = 25
-DEFAULT_CHUNK_TARGETS = 256
+DEFAULT_CHUNK_TARGETS = 128
 # onnxruntime's basic graph optimisations (constant folding, redundant nodes). Its extended fusions
 # round differently enough that a 25-step autoregressive decoding can drift 2e-4 m from torch on
 # some inputs (float32 itself is no better there), past the 1e-4 parity bound, and they gain ~3 % here.
@@ -80,10 +85,14 @@ class OnnxPredictor:
         if expected_sha256 is not None and _sha256(path) != expected_sha256:
             raise ValueError(f"{path.name}: sha256 differs from its model card")
         options = ort.SessionOptions()
-        options.intra_op_num_threads = threads or os.cpu_count() or 1
+        options.intra_op_num_threads = 1
         options.inter_op_num_threads = 1
         options.graph_optimization_level = getattr(ort.GraphOptimizationLevel, GRAPH_OPTIMIZATION)
-        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        n_sessions = max(1, threads or os.cpu_count() or 1)
+        self.sessions = [ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+                         for _ in range(n_sessions)]
+        self.session = self.sessions[0]
+        self._pool = ThreadPoolExecutor(n_sessions, thread_name_prefix="onnx") if n_sessions > 1 else None
         self.path, self.horizon_points, self.chunk_targets = path, horizon_points, max(1, chunk_targets)
         # a graph whose slot axis is dynamic (MEATP, shared neighbour encoders) can be fed only the
         # leading slots that hold a neighbour: same output, a fraction of the work
@@ -92,23 +101,36 @@ class OnnxPredictor:
     def predict(self, target_hist: np.ndarray, nbr_hist: np.ndarray, nbr_mask: np.ndarray) -> np.ndarray:
         t, n, m = check_inputs(target_hist, nbr_hist, nbr_mask)
         out = np.empty((t.shape[0], self.horizon_points, 5), dtype=np.float32)
-        if not self.dynamic_slots:
-            for lo in range(0, t.shape[0], self.chunk_targets):
-                hi = lo + self.chunk_targets
-                out[lo:hi] = self._run(t[lo:hi], n[lo:hi], m[lo:hi])
-            return out
-        # slots each target needs (up to its last present neighbour); targets grouped by it
-        needed = np.where(m > 0.5, np.arange(1, m.shape[1] + 1), 0).max(axis=1, initial=0)
-        order = np.argsort(needed, kind="stable")
-        for lo in range(0, t.shape[0], self.chunk_targets):
-            rows = order[lo : lo + self.chunk_targets]
-            n_slots = max(1, int(needed[rows[-1]]))
-            out[rows] = self._run(t[rows], n[rows, :n_slots], m[rows, :n_slots])
-        return out
+        if self.dynamic_slots:
+            # slots each target needs (up to its last present neighbour); targets grouped by it
+            needed = np.where(m > 0.5, np.arange(1, m.shape[1] + 1), 0).max(axis=1, initial=0)
+            order = np.argsort(needed, kind="stable")
+        else:
+            needed, order = None, np.arange(t.shape[0])
+        chunks = [order[lo : lo + self.chunk_targets] for lo in range(0, t.shape[0], self.chunk_targets)]
 
-    def _run(self, t: np.ndarray, n: np.ndarray, m: np.ndarray) -> np.ndarray:
-        (pred,) = self.session.run(["pred"], {"target_hist": t, "nbr_hist": n, "nbr_mask": m})
-        return pred[:, : self.horizon_points]
+        def run_chunk(i: int) -> None:
+            rows = chunks[i]
+            n_slots = max(1, int(needed[rows[-1]])) if needed is not None else n.shape[1]
+            session = self.sessions[i % len(self.sessions)]
+            (pred,) = session.run(["pred"], {"target_hist": t[rows], "nbr_hist": n[rows, :n_slots],
+                                            "nbr_mask": m[rows, :n_slots]})
+            out[rows] = pred[:, : self.horizon_points]
+
+        if self._pool is None or len(chunks) == 1:
+            for i in range(len(chunks)):
+                run_chunk(i)
+        else:
+            # chunk i on session i mod T: no session runs two chunks at once
+            n_lanes = len(self.sessions)
+
+            def run_lane(lane: int) -> None:
+                for i in range(lane, len(chunks), n_lanes):
+                    run_chunk(i)
+
+            for done in [self._pool.submit(run_lane, lane) for lane in range(n_lanes)]:
+                done.result()
+        return out
 
 
 class CvPredictor:

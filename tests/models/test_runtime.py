@@ -63,6 +63,19 @@ def test_learnt_predictor_matches_torch_and_picks_the_graph(models_dir) -> None:
     assert full.predict(t.astype(np.float64), n[:, :, :, :], m).shape == (40, 25, 5)
 
 
+def test_parallel_sessions_give_the_same_numbers(models_dir) -> None:
+    """threads = T runs the chunks on T single-threaded sessions at once: bit-identical output."""
+    out, _model = models_dir
+    t, n, m = random_inputs(300, seed=5)
+    m[::2, 3:] = 0.0  # several neighbour-count groups, so chunks of different slot counts
+    one = load_predictor("highway", "meatp", 1, directory=out, threads=1, chunk_targets=16)
+    three = load_predictor("highway", "meatp", 1, directory=out, threads=3, chunk_targets=16)
+    assert len(three.sessions) == 3 and len(one.sessions) == 1
+    want = one.predict(t, n, m)
+    np.testing.assert_array_equal(three.predict(t, n, m), want)
+    np.testing.assert_array_equal(three.predict(t[:5], n[:5], m[:5]), one.predict(t[:5], n[:5], m[:5]))
+
+
 def test_environment_overrides_the_artifacts_dir(models_dir, monkeypatch) -> None:
     out, _ = models_dir
     monkeypatch.setenv("HVWATCH_MODELS_DIR", str(out))
