@@ -135,6 +135,18 @@ def _eval_detect(p: argparse.ArgumentParser) -> None:
                    help="with --all: horizons h (model steps) of the sensitivity study; '1' skips it")
 
 
+@command("diagnose-detect", "services.diagnose_detect",
+         "why the detectors false-alarm: causes and a kinematic reference")
+def _diagnose_detect(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", choices=SCENARIOS, default="highway")
+    p.add_argument("--predictor", choices=PREDICTORS, default="meatp")
+    p.add_argument("--detector", choices=DETECTORS, default="cusum")
+    p.add_argument("--alpha", type=_alpha, default=1e-3)
+    p.add_argument("--data", help="an `hvwatch simulate` output folder (default: the standard run)")
+    p.add_argument("--json", help="write the result here")
+    p.add_argument("--all", action="store_true", help="both scenarios into reports/detection-diagnosis.*")
+
+
 @command("bench-detect", "services.detectors", "detector target-updates per second", func="run_bench")
 def _bench_detect(p: argparse.ArgumentParser) -> None:
     p.add_argument("--targets", type=int, default=100_000)
