@@ -55,7 +55,12 @@ class Settings(BaseSettings):
         600.0, gt=0.0, description="a region's detector state expires when idle this long"
     )
     target_forget_steps: int = Field(
-        100, ge=1, description="a target unseen for this many 10 Hz steps leaves its region"
+        600,
+        ge=1,
+        description="a target unseen for this many 10 Hz steps leaves its region (its detector "
+        "state and last position are dropped). Offline evaluation keeps a target's statistic "
+        "across any gap, so live alarms equal offline ones for gaps shorter than this; 60 s also "
+        "covers a vehicle hidden from every CAV for a stretch of road",
     )
 
     # --- worker ----------------------------------------------------------------------------------
@@ -90,6 +95,14 @@ class Settings(BaseSettings):
     # --- models ----------------------------------------------------------------------------------
     artifacts_dir: Path = Field(ARTIFACTS_DIR, description="ONNX, model cards and detector JSON")
     scenario: Literal["highway", "urban"] = "highway"
+    lane_width_m: float = Field(
+        3.5,
+        gt=0.0,
+        le=10.0,
+        description="lane width of the roads served: the neighbour rule keeps the own and adjacent "
+        "lanes (|x| <= 1.5 lane widths), as in the predictor's training windows (the built-in "
+        "scenarios' 3.5 m; the model card records its data's, and the worker warns on a mismatch)",
+    )
     predictor: Literal["cv", "cslstm", "meatp-noshare", "meatp"] = "meatp"
     detector: Literal["cusum", "mcusum", "glrt"] = "cusum"
     alpha: float = Field(1e-3, gt=0.0, lt=1.0)

@@ -139,7 +139,22 @@ def load_models(settings: Settings) -> tuple[Any, Detector]:
         settings.alpha,
         settings.artifacts_dir,
     )
+    trained = trained_lane_width_m(settings)
+    if trained is not None and abs(trained - settings.lane_width_m) > 1e-6:
+        log(f"warning: HVWATCH_LANE_WIDTH_M = {settings.lane_width_m} m but {settings.scenario}-"
+            f"{settings.predictor} was trained on {trained} m lanes: its neighbour slots will differ")
     return predictor, detector
+
+
+def trained_lane_width_m(settings: Settings) -> float | None:
+    """The lane width of the predictor's training windows (its model card), if it has one."""
+    import json
+
+    card = settings.artifacts_dir / f"{settings.scenario}-{settings.predictor}.card.json"
+    if not card.is_file():
+        return None
+    width = json.loads(card.read_text()).get("data", {}).get("lane_width_m")
+    return None if width is None else float(width)
 
 
 # ---------------------------------------------------------------------------------------- geometry
@@ -1124,7 +1139,8 @@ class Worker:
             idx = _track_rows(tr, names)
             previous = tr.heading[idx]
             fallback = np.where(np.isfinite(previous), previous, 0.0)
-            inputs = windows.build_region_inputs(xy, valid, rows, fallback_heading_rad=fallback)
+            inputs = windows.build_region_inputs(xy, valid, rows, fallback_heading_rad=fallback,
+                                                 lane_width_m=self.settings.lane_width_m)
             parts.append((it, rows, inputs))
             # the chain of headings from motion, as models.dataset's fallback
             tr.heading[idx] = np.where(inputs.heading_from_history, inputs.heading_rad, previous)

@@ -12,13 +12,12 @@ WGS84 degrees and are re-projected by the service around its region tile's origi
 moves a position by well under a micrometre, far below anything the detector can resolve, so
 first-alarm steps are compared exactly.
 
-Noise level 0: live and offline agree exactly (every alarm). Noise level 1 is expected to fail for
-now. The client's posted observations reproduce `observe_run`'s fused positions to 1e-9 m
-(`test_client.py::test_posted_observations_are_the_offline_fused_view`), and since the built-in
-scenarios' origin is the centre of the service's region tile the service's local frame is the
-simulation's own, which took the mismatches from most targets down to two (first alarms 3 and 35
-steps apart on this run). The remaining cause is not found yet; the mark is not strict, so the fix
-shows up as XPASS.
+Noise levels 0 and 1: live and offline agree exactly (every first alarm). Two things had to be
+the same for that at noise > 0: the neighbour rule's lane width (the service's
+`HVWATCH_LANE_WIDTH_M`, 3.5 m, is the built-in scenarios' that the offline windows read from the
+run), and a target's detector state across a stretch where no CAV sees it (the service keeps it
+for `target_forget_steps`, 60 s; offline keeps it always). At noise 0 neither showed, because
+exact positions put vehicles far from the lateral cut and zero the statistic quickly.
 """
 
 from __future__ import annotations
@@ -71,11 +70,7 @@ def _offline_first_alarms(run_dir: Path, predictor: str, vehicles: list[str],
     return first_alarm_steps(vids, steps)
 
 
-@pytest.mark.parametrize("noise_level", [
-    0,
-    pytest.param(1, marks=pytest.mark.xfail(
-        reason="2 targets still differ from offline at noise 1 (module doc)", strict=False)),
-])
+@pytest.mark.parametrize("noise_level", [0, 1])
 def test_live_alarms_match_offline_target_by_target(recorded_run: Path, redis_url: str, tmp_path: Path,
                                                     noise_level: int) -> None:
     predictor = _predictor()
