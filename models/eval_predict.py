@@ -10,7 +10,8 @@ CAVs, so `meatp-noshare` gets the same full windows).
 Learnt predictors come from `models.runtime.load_predictor(scenario, name, horizon_points=25)`;
 one whose artifact is missing is skipped with a message, never estimated. Output: a JSON object
 keyed by predictor, each {rmse_m: [5], ade_m, fde_m, n_samples}, and a markdown table in
-`reports/prediction-<scenario>.md` (or `prediction-ngsim.md`) beside the paper's Table 1.
+`reports/prediction-<scenario>.md` (or `prediction-ngsim.md`) beside the paper's Table 1, from the
+sections kept in `reports/prediction-<scenario>.sections.json`.
 """
 
 from __future__ import annotations
@@ -132,10 +133,13 @@ def markdown_report(title: str, sections: dict[str, dict[str, dict]], note: str)
 def write_report(
     key: str, section: str, results: dict[str, dict], note: str, reports: Path | None = None
 ) -> Path:
-    """Merge this section into reports/prediction-<key>.json and rewrite the markdown from it."""
+    """Merge this section into reports/prediction-<key>.sections.json and rewrite the markdown from it.
+
+    (Not prediction-<key>.json: that is where the README's command writes `--json`, one section's
+    object keyed by predictor, which a merge would then mistake for sections.)"""
     reports = REPORTS if reports is None else reports
     reports.mkdir(parents=True, exist_ok=True)
-    store = reports / f"prediction-{key}.json"
+    store = reports / f"prediction-{key}.sections.json"
     sections = json.loads(store.read_text()) if store.is_file() else {}
     sections[section] = results
     sections = dict(sorted(sections.items()))

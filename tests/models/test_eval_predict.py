@@ -63,6 +63,15 @@ def test_report_keeps_one_section_per_noise_level(reports_dir: Path) -> None:
     assert "| Constant velocity | ours SUMO highway, noise level 2 | 1.00 | 2.00 | 3.00 | 4.00 | 5.00 |" in md
 
 
+def test_json_output_beside_the_report_does_not_pollute_it(reports_dir: Path) -> None:
+    """The README writes `--json reports/prediction-highway.json`: the report's own store is another file."""
+    m = {"rmse_m": [1.0, 2.0, 3.0, 4.0, 5.0], "ade_m": 2.0, "fde_m": 5.0, "n_samples": 10}
+    reports_dir.mkdir(parents=True, exist_ok=True)
+    (reports_dir / "prediction-highway.json").write_text('{"cv": {"ade_m": 9.0}}')
+    md = ep.write_report("highway", "SUMO highway, noise level 0", {"cv": m}, "note").read_text()
+    assert [line for line in md.splitlines() if line.startswith("## ")] == ["## SUMO highway, noise level 0"]
+
+
 @pytest.mark.slow
 def test_eval_predict_on_a_short_simulation(tmp_path: Path, reports_dir: Path) -> None:
     from loadtest.scenarios import builtin_world
