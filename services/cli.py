@@ -133,6 +133,8 @@ def _eval_detect(p: argparse.ArgumentParser) -> None:
     p.add_argument("--all", action="store_true", help="the full grid into reports/")
     p.add_argument("--horizons", default="1,5",
                    help="with --all: horizons h (model steps) of the sensitivity study; '1' skips it")
+    p.add_argument("--update-scenario", choices=SCENARIOS,
+                   help="with --all: recompute this scenario only, keeping the other's cells of the report")
 
 
 @command("diagnose-detect", "services.diagnose_detect",

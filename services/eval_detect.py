@@ -185,6 +185,8 @@ def run(args) -> int:
     from services.cli import CliError
     from services.errors import detection_vehicle_sets, error_series, predictor_artifact, predictor_available
 
+    if getattr(args, "update_scenario", None) and not args.all:
+        raise CliError("--update-scenario: goes with --all (it updates the full report)")
     if args.all:
         if args.data:
             raise CliError("--data: --all evaluates the scenarios' standard runs; drop --data or --all")
@@ -592,8 +594,29 @@ def plots(doc: dict[str, Any], out_dir: Path) -> list[Path]:
     return written
 
 
+def merge_scenario(old: dict[str, Any], new: dict[str, Any], scenario: str) -> dict[str, Any]:
+    """`old` (a detection.json) with every entry of `scenario` replaced by those of `new` (pure)."""
+    if old.get("alpha") != new["alpha"]:
+        raise ValueError(f"the existing report is at alpha {old.get('alpha')}, not {new['alpha']}")
+
+    def others(items: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        return [x for x in items if x.get("scenario") != scenario]
+
+    out = dict(new)
+    for key in ("results", "skipped", "horizon_study"):
+        out[key] = others(old.get(key, [])) + new.get(key, [])
+    out["notes"] = [n for n in old.get("notes", []) if not n.startswith(scenario)] + new.get("notes", [])
+    for key in ("test_sets", "alpha_sweep"):
+        out[key] = {**{k: v for k, v in old.get(key, {}).items() if k != scenario}, **new.get(key, {})}
+    order = {sc: i for i, sc in enumerate(SCENARIOS)}
+    out["results"].sort(key=lambda r: order.get(r["scenario"], len(order)))
+    out["horizon_study"].sort(key=lambda r: order.get(r["scenario"], len(order)))
+    return out
+
+
 def run_all(args) -> int:
-    doc = grid(alpha=args.alpha)
+    only = getattr(args, "update_scenario", None)
+    doc = grid(scenarios=(only,) if only else SCENARIOS, alpha=args.alpha)
     horizons = tuple(int(h) for h in str(getattr(args, "horizons", "1,5") or "").split(",") if h.strip())
     study: list[dict[str, Any]] = []
     if len(horizons) > 1:
@@ -603,6 +626,15 @@ def run_all(args) -> int:
     doc["horizon_study"] = study
     REPORTS.mkdir(parents=True, exist_ok=True)
     out_json = Path(args.json) if args.json else REPORTS / "detection.json"
+    if only:
+        from services.cli import CliError
+
+        if not out_json.is_file():
+            raise CliError(f"--update-scenario: no {out_json} to update; run --all once")
+        try:
+            doc = merge_scenario(json.loads(out_json.read_text()), doc, only)
+        except ValueError as exc:
+            raise CliError(f"--alpha: {exc}") from None
     slim = {k: v for k, v in doc.items() if k != "example"}  # the example traces live in the plot
     out_json.write_text(json.dumps(slim, indent=1) + "\n")
     (REPORTS / "detection.md").write_text(markdown(doc))

@@ -229,3 +229,32 @@ def test_first_crossing_of_the_no_alarm_path_is_the_first_alarm(kind: str) -> No
         expected = score_detection((vids, steps), truth, alpha=alpha, threshold=det.threshold)
         assert evaluate(s.select(truth.keys()), truth, det, alpha, paths) == expected
         assert evaluate(s, truth, det, alpha) == expected
+
+
+def test_update_scenario_replaces_only_that_scenarios_entries() -> None:
+    from services.eval_detect import merge_scenario
+
+    def cell(sc: str, p: str, detected: int) -> dict:
+        return {"scenario": sc, "predictor": p, "detector": "cusum", "noise_level": 0, "detected": detected}
+
+    old = {"alpha": 1e-3, "results": [cell("highway", "meatp", 1), cell("urban", "meatp", 2)],
+           "skipped": [{"scenario": "urban", "predictor": "cslstm", "why": "x"}],
+           "horizon_study": [{"scenario": "highway", "h": 5}, {"scenario": "urban", "h": 5}],
+           "notes": ["highway meatp: old note", "urban cv: kept"],
+           "test_sets": {"highway": {"n": 1}, "urban": {"n": 2}}, "alpha_sweep": {"highway": 1, "urban": 2}}
+    new = {"alpha": 1e-3, "results": [cell("highway", "meatp", 9)], "skipped": [], "notes": [],
+           "horizon_study": [{"scenario": "highway", "h": 1}], "test_sets": {"highway": {"n": 3}},
+           "alpha_sweep": {"highway": 3}, "example": {"highway": {}}}
+    out = merge_scenario(old, new, "highway")
+    assert [(r["scenario"], r["detected"]) for r in out["results"]] == [("highway", 9), ("urban", 2)]
+    assert out["horizon_study"] == [{"scenario": "highway", "h": 1}, {"scenario": "urban", "h": 5}]
+    assert out["skipped"] == old["skipped"] and out["notes"] == ["urban cv: kept"]
+    assert out["test_sets"] == {"urban": {"n": 2}, "highway": {"n": 3}}
+    assert out["alpha_sweep"] == {"urban": 2, "highway": 3}
+    with pytest.raises(ValueError, match="alpha"):
+        merge_scenario({**old, "alpha": 0.01}, new, "highway")
+
+
+def test_cli_update_scenario_needs_all(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["eval-detect", "--update-scenario", "highway"]) == 2
+    assert "--update-scenario" in capsys.readouterr().err
