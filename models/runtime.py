@@ -91,12 +91,11 @@ class OnnxPredictor:
         n_sessions = max(1, threads or os.cpu_count() or 1)
         self.sessions = [ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
                          for _ in range(n_sessions)]
-        self.session = self.sessions[0]
         self._pool = ThreadPoolExecutor(n_sessions, thread_name_prefix="onnx") if n_sessions > 1 else None
         self.path, self.horizon_points, self.chunk_targets = path, horizon_points, max(1, chunk_targets)
         # a graph whose slot axis is dynamic (MEATP, shared neighbour encoders) can be fed only the
         # leading slots that hold a neighbour: same output, a fraction of the work
-        self.dynamic_slots = isinstance(self.session.get_inputs()[1].shape[1], str)
+        self.dynamic_slots = isinstance(self.sessions[0].get_inputs()[1].shape[1], str)
 
     def predict(self, target_hist: np.ndarray, nbr_hist: np.ndarray, nbr_mask: np.ndarray) -> np.ndarray:
         t, n, m = check_inputs(target_hist, nbr_hist, nbr_mask)

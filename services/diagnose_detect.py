@@ -125,7 +125,8 @@ def _window_extremes(steps: np.ndarray, speed: np.ndarray, at: np.ndarray, windo
 
 
 def false_alarm_causes(run, scenario: str, predictor: str, detector_kind: str, alpha: float,
-                       sets, progress: bool) -> dict[str, Any]:
+                       sets, tracks: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
+                       progress: bool) -> dict[str, Any]:
     from services.calibrate import load_detector
     from services.errors import error_series
     from services.eval_detect import first_alarms_at, statistic_paths
@@ -134,7 +135,6 @@ def false_alarm_causes(run, scenario: str, predictor: str, detector_kind: str, a
     series = error_series(run, scenario, [predictor], 0, sets.all(), progress=progress)[predictor]
     series = series.select(sets.test_normal)
     vids, steps = first_alarms_at(series, statistic_paths(series, detector), detector.threshold)
-    tracks = _tracks(run, sets.test_normal)
     window = int(round(CAUSE_WINDOW_S / STEP_S))
     counts = np.zeros(len(CLASSES), dtype=np.int64)
     for v, s in zip(vids.astype(str), steps, strict=True):
@@ -142,7 +142,8 @@ def false_alarm_causes(run, scenario: str, predictor: str, detector_kind: str, a
         lo, hi = _window_extremes(st, speed, np.array([s]), window)
         counts[acceleration_class(lo, hi)[0]] += 1
     base = np.zeros(len(CLASSES), dtype=np.int64)
-    for st, _xy, speed in tracks.values():
+    for v in (v for v in sets.test_normal if v in tracks):
+        st, _xy, speed = tracks[v]
         lo, hi = _window_extremes(st, speed, st[::10], window)  # every second: enough for a base rate
         base += np.bincount(acceleration_class(lo, hi), minlength=len(CLASSES))
     return {
@@ -154,7 +155,8 @@ def false_alarm_causes(run, scenario: str, predictor: str, detector_kind: str, a
     }
 
 
-def kinematic_reference(run, sets, alpha: float) -> list[dict[str, Any]]:
+def kinematic_reference(run, sets, tracks: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
+                        alpha: float) -> list[dict[str, Any]]:
     from models.dataset import switch_steps
     from services.calibrate import fit_gaussian
     from services.detectors import build_detector
@@ -165,13 +167,12 @@ def kinematic_reference(run, sets, alpha: float) -> list[dict[str, Any]]:
     kinds, sw = vehicle_kinds(run), switch_steps(run)
     kind = {v: int(kinds[i]) for i, v in enumerate(names)}
     switch = {v: int(sw[i]) for i, v in enumerate(names)}
-    ids = sets.all()
-    tracks = {v: (st, xy) for v, (st, xy, _s) in _tracks(run, ids).items()}
-    ids = [v for v in ids if v in tracks]
+    positions = {v: (st, xy) for v, (st, xy, _s) in tracks.items()}
+    ids = [v for v in sets.all() if v in positions]
     truth = scored_truth(run, sets)
     out = []
     for label, (degree, points) in KINEMATIC.items():
-        series = ground_truth_series(ids, tracks, kind, switch, degree, points)
+        series = ground_truth_series(ids, positions, kind, switch, degree, points)
         f_err = series.select(sets.calib_normal).errors
         calib_g = series.select(sets.calib_abnormal)
         _pre, g_err = calib_g.pre_post_switch()
@@ -257,11 +258,12 @@ def run(args) -> int:
         if not sets.test_normal:
             raise CliError(f"--data: {run_.path} has no normal test vehicles")
         print(f"diagnose-detect: {sc} on {run_.path}", file=sys.stderr)
+        tracks = _tracks(run_, sets.all())  # ground truth of every vehicle both studies read
         doc["scenarios"][sc] = {
             "run": str(run_.path),
             "causes": false_alarm_causes(run_, sc, args.predictor, args.detector, args.alpha, sets,
-                                         progress=True),
-            "kinematic": kinematic_reference(run_, sets, args.alpha),
+                                         tracks, progress=True),
+            "kinematic": kinematic_reference(run_, sets, tracks, args.alpha),
         }
     text = markdown(doc)
     print(text)

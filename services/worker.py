@@ -148,12 +148,13 @@ def load_models(settings: Settings) -> tuple[Any, Detector]:
 
 def trained_lane_width_m(settings: Settings) -> float | None:
     """The lane width of the predictor's training windows (its model card), if it has one."""
-    import json
+    from models.runtime import load_card
 
-    card = settings.artifacts_dir / f"{settings.scenario}-{settings.predictor}.card.json"
-    if not card.is_file():
+    try:
+        card = load_card(settings.scenario, settings.predictor, settings.artifacts_dir)
+    except FileNotFoundError:
         return None
-    width = json.loads(card.read_text()).get("data", {}).get("lane_width_m")
+    width = card.get("data", {}).get("lane_width_m")
     return None if width is None else float(width)
 
 
@@ -930,14 +931,7 @@ class Worker:
             st = states.get(other)
             if st is None or not st.ids:
                 continue
-            take = []
-            for name in stale:
-                j = st.index.get(name)
-                if j is None:
-                    continue
-                i = own.index.get(name)
-                if i is None or own.last_step[i] < st.last_step[j]:
-                    take.append((name, j))
+            take = _fresher_rows(stale, own.index, own.last_step, st.index, st.last_step)
             if take:
                 self._merge_rows(own, st, take)
             tr = tracks.get(other)
@@ -1252,15 +1246,25 @@ def _track_rows(tr: TrackState, names: list[str]) -> np.ndarray:
     return np.fromiter((index[n] for n in names), np.int64, len(names))
 
 
-def _adopt_fresher_rows(dst: TrackState, src: TrackState, names: list[str]) -> None:
-    """Copy into `dst` the rows of `names` that `src` holds with a newer window step (a tile hand-over)."""
+def _fresher_rows(names: list[str], dst_index: dict[str, int], dst_step: np.ndarray,
+                  src_index: dict[str, int], src_step: np.ndarray) -> list[tuple[str, int]]:
+    """The hand-over rule: (name, row in the source) of each of `names` that the source holds at a
+    later step than the destination, or that the destination lacks."""
+    take = []
     for name in names:
-        j = src.index.get(name)
+        j = src_index.get(name)
         if j is None:
             continue
-        i = dst.index.get(name)
-        if i is None or dst.window_step[i] < src.window_step[j]:
-            _set_track_row(dst, name, src.heading[j], src.window_step[j], src.pred[j])
+        i = dst_index.get(name)
+        if i is None or dst_step[i] < src_step[j]:
+            take.append((name, j))
+    return take
+
+
+def _adopt_fresher_rows(dst: TrackState, src: TrackState, names: list[str]) -> None:
+    """Copy into `dst` the rows of `names` that `src` holds with a newer window step (a tile hand-over)."""
+    for name, j in _fresher_rows(names, dst.index, dst.window_step, src.index, src.window_step):
+        _set_track_row(dst, name, src.heading[j], src.window_step[j], src.pred[j])
 
 
 def _set_track_row(
