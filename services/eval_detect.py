@@ -616,6 +616,17 @@ def merge_scenario(old: dict[str, Any], new: dict[str, Any], scenario: str) -> d
 
 def run_all(args) -> int:
     only = getattr(args, "update_scenario", None)
+    out_json = Path(args.json) if args.json else REPORTS / "detection.json"
+    previous = None
+    if only:  # checked before the (long) grid, not after it
+        from services.cli import CliError
+
+        if not out_json.is_file():
+            raise CliError(f"--update-scenario: no {out_json} to update; run --all once")
+        previous = json.loads(out_json.read_text())
+        if previous.get("alpha") != args.alpha:
+            raise CliError(f"--alpha: the existing report is at alpha {previous.get('alpha')}, "
+                           f"not {args.alpha}")
     doc = grid(scenarios=(only,) if only else SCENARIOS, alpha=args.alpha)
     horizons = tuple(int(h) for h in str(getattr(args, "horizons", "1,5") or "").split(",") if h.strip())
     study: list[dict[str, Any]] = []
@@ -625,16 +636,8 @@ def run_all(args) -> int:
             study += horizon_study(scenario, _best(usable), horizons, STUDY_NOISE_LEVELS, alpha=args.alpha)
     doc["horizon_study"] = study
     REPORTS.mkdir(parents=True, exist_ok=True)
-    out_json = Path(args.json) if args.json else REPORTS / "detection.json"
-    if only:
-        from services.cli import CliError
-
-        if not out_json.is_file():
-            raise CliError(f"--update-scenario: no {out_json} to update; run --all once")
-        try:
-            doc = merge_scenario(json.loads(out_json.read_text()), doc, only)
-        except ValueError as exc:
-            raise CliError(f"--alpha: {exc}") from None
+    if previous is not None:
+        doc = merge_scenario(previous, doc, only)
     slim = {k: v for k, v in doc.items() if k != "example"}  # the example traces live in the plot
     out_json.write_text(json.dumps(slim, indent=1) + "\n")
     (REPORTS / "detection.md").write_text(markdown(doc))

@@ -258,3 +258,14 @@ def test_update_scenario_replaces_only_that_scenarios_entries() -> None:
 def test_cli_update_scenario_needs_all(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["eval-detect", "--update-scenario", "highway"]) == 2
     assert "--update-scenario" in capsys.readouterr().err
+
+
+def test_cli_update_scenario_checks_the_report_before_the_grid(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["eval-detect", "--all", "--update-scenario", "highway", "--json",
+                 str(tmp_path / "none.json")]) == 2
+    assert "run --all once" in capsys.readouterr().err
+    (tmp_path / "old.json").write_text('{"alpha": 0.01}')
+    assert main(["eval-detect", "--all", "--update-scenario", "highway", "--json",
+                 str(tmp_path / "old.json")]) == 2
+    assert "--alpha" in capsys.readouterr().err
