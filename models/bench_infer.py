@@ -7,7 +7,7 @@ GPU). Measured in one run, on this machine:
     full 25-point graph; also the raw session on the whole batch at once (no chunking);
   * torch eager, one target at a time (the paper's way), same two decode lengths.
 Inputs: windows of the scenario's standard run when it is in `.cache/runs` (the real mix of
-neighbour counts matters: the runtime feeds MEATP only the slots in use), else plausible random
+neighbour counts matters: MEATP's graphs encode the present neighbours only), else plausible random
 windows (60 % of the slots present, a harder mix). The torch model is the trained checkpoint when
 `.cache/train` has it, else a fresh one of the shipped config (the same cost); torch runs one
 thread per target (a single target has nothing to spread over cores), onnxruntime all cores.

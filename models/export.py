@@ -34,8 +34,10 @@ class DecodeGraph(nn.Module):
 
     def forward(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor,
                 nbr_mask: torch.Tensor) -> torch.Tensor:
-        # the dense form: fixed shapes, only the batch is dynamic
-        return self.model.decode(target_hist, nbr_hist, nbr_mask, self.horizon_points, packed=False)
+        # MEATP (shared neighbour encoders): the packed form, whose work follows the neighbours
+        # present (2 of 8 slots on average); any other model: the dense form, fixed shapes
+        packed = bool(getattr(self.model, "export_packed", False))
+        return self.model.decode(target_hist, nbr_hist, nbr_mask, self.horizon_points, packed=packed)
 
 
 def artifact_paths(out_dir: Path | str, scenario: str, name: str) -> dict[str, Path]:
@@ -113,8 +115,6 @@ def export_onnx(model: nn.Module, horizon_points: int, path: Path | str) -> Path
     graph = DecodeGraph(model, horizon_points).eval()
     sample = tuple(torch.from_numpy(a) for a in random_inputs(7))
     dynamic = {name: {0: "batch"} for name in (*INPUT_NAMES, OUTPUT_NAME)}
-    if getattr(model, "dynamic_slots", False):  # MEATP with shared neighbour encoders
-        dynamic["nbr_hist"] = dynamic["nbr_mask"] = {0: "batch", 1: "slots"}
     tmp = path.with_suffix(".tmp")
     with warnings.catch_warnings(), torch.no_grad():
         # the tracer warns when a size becomes a constant: that is the intent (only batch is dynamic)

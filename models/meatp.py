@@ -49,8 +49,9 @@ Choices the paper leaves open (documented here, the one place they are made):
     the T points; we average over points and batch, which only rescales the loss.
 
 Speed: the encoders and every encoder's K_i, V_i projections are computed once per forward; each
-decoding step then costs one query against them, see `decode` (and `MultiHeadAttention` for how the
-eight 2-dimensional heads are computed with two ordinary matrix products).
+decoding step then costs one query against them, see `decode`. The exported graphs run the
+neighbour encoders on the present neighbours only (`encode(packed=True)`), and the eight
+2-dimensional heads are an axis of their own (`MultiHeadAttention`).
 """
 
 from __future__ import annotations
@@ -171,21 +172,15 @@ def sinusoidal_table(n_positions: int, d_model: int) -> torch.Tensor:
     return table
 
 
-def head_feature_mask(n_heads: int, d_head: int) -> torch.Tensor:
-    """[H, D]: 1 where feature d belongs to head h."""
-    return (torch.arange(n_heads)[:, None] == torch.arange(n_heads * d_head)[None, :] // d_head).float()
-
-
 class MultiHeadAttention(nn.Module):
     """Multihead(Q, K, V) = concat(head_1..head_h) W^O, head_l = Attention(Q W^Q_l, K W^K_l, V W^V_l).
 
-    With d_model 16 and 8 heads every head has d_k = 2, and eight tiny matrix products per sequence
-    are slow on a CPU. So the heads are laid along the query axis instead: row (i, h) of Q_heads is
-    query i with only head h's features kept, so (Q_heads K^T)[(i, h), j] = Q_h[i] . K_h[j]; a softmax
-    per row gives every head's weights; (weights V)[(i, h)] restricted to head h's features and summed
-    over h is concat(head_1..head_h)[i]. Two ordinary products per sequence, equal to the textbook
-    form (tested). `keys_values` projects a memory once; `attend` then serves any number of queries
-    (the decoder's steps); leading dimensions of queries and keys broadcast.
+    The heads are an axis of their own: Q, K, V [..., L, D] are viewed as [..., H, L, d_k] and every
+    head's scores are one batched matrix product. With d_model 16 and 8 heads (d_k = 2) this costs a
+    fraction of the flops of the masked full-width products a single GEMM would need, and is 1.3x
+    faster in onnxruntime (bench-infer). `keys_values` projects a memory once, in the head layout;
+    `attend` then serves any number of queries (the decoder's steps); `extend` appends tokens to a
+    decoder's cache. Leading dimensions of queries and keys broadcast.
     """
 
     def __init__(self, d_model: int, n_heads: int):
@@ -197,26 +192,35 @@ class MultiHeadAttention(nn.Module):
         self.w_k = nn.Linear(d_model, d_model)
         self.w_v = nn.Linear(d_model, d_model)
         self.w_o = nn.Linear(d_model, d_model)
-        self.register_buffer("head_mask", head_feature_mask(n_heads, self.d_head), persistent=False)
+
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        """[..., L, D] -> [..., H, L, d_k]."""
+        *lead, length, _ = static_dims(x, 0)
+        return x.reshape(-1, *lead[1:], length, self.n_heads, self.d_head).transpose(-2, -3)
 
     def keys_values(self, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """memory [..., Lk, D] -> (K, V), each [..., Lk, D]."""
-        return self.w_k(memory), self.w_v(memory)
+        """memory [..., Lk, D] -> (K^T [..., H, d_k, Lk], V [..., H, Lk, d_k])."""
+        return self._heads(self.w_k(memory)).transpose(-1, -2), self._heads(self.w_v(memory))
+
+    @staticmethod
+    def extend(kv: tuple[torch.Tensor, torch.Tensor] | None,
+               new: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The keys/values of `kv`'s tokens followed by `new`'s (a decoder's KV cache)."""
+        if kv is None:
+            return new
+        return torch.cat([kv[0], new[0]], dim=-1), torch.cat([kv[1], new[1]], dim=-2)
 
     def attend(self, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor],
                additive_mask: torch.Tensor | None = None) -> torch.Tensor:
         """x [..., Lq, D] queries; kv from `keys_values`; additive_mask [Lq, Lk] -> [..., Lq, D]."""
-        k, v = kv
-        h, d_model = self.n_heads, self.n_heads * self.d_head
-        q = self.w_q(x) * (1.0 / math.sqrt(self.d_head))
-        *lead_q, n_queries, _ = static_dims(q)
-        q_heads = (q.unsqueeze(-2) * self.head_mask).reshape(-1, *lead_q, n_queries * h, d_model)
-        scores = q_heads @ k.transpose(-2, -1)                                  # [..., Lq*H, Lk]
+        k_t, v = kv
+        q = self._heads(self.w_q(x) * (1.0 / math.sqrt(self.d_head)))
+        scores = q @ k_t                                                        # [..., H, Lq, Lk]
         if additive_mask is not None:
-            scores = scores + additive_mask.repeat_interleave(h, dim=0)
-        out = torch.softmax(scores, dim=-1) @ v                                # [..., Lq*H, D]
-        lead_out = static_dims(out)[:-2]
-        out = (out.reshape(-1, *lead_out, n_queries, h, d_model) * self.head_mask).sum(-2)
+            scores = scores + additive_mask
+        heads = torch.softmax(scores, dim=-1) @ v                              # [..., H, Lq, d_k]
+        *lead, _, n_queries, _ = static_dims(heads, 0)
+        out = heads.transpose(-2, -3).reshape(-1, *lead[1:], n_queries, self.n_heads * self.d_head)
         return self.w_o(out)
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor,
@@ -298,11 +302,11 @@ class MultiEncoderAttention(nn.Module):
 
         Dense: nbr_mem [B, N, L, D]. Packed (`present` = (batch index, slot index) of the P
         neighbours present, shared encoders only): nbr_mem [P, L, D]."""
-        k_t, v_t = self.target_attn.keys_values(target_mem)                 # [B, L, D] each
+        k_t, v_t = self.target_attn.keys_values(target_mem)                 # [B, H, L, d_k] layout
         if present is not None:
             return (k_t, v_t, *self.nbr_attn[0].keys_values(nbr_mem), present)
         if self.share:
-            k_n, v_n = self.nbr_attn[0].keys_values(nbr_mem)                # [B*N, L, D] each
+            k_n, v_n = self.nbr_attn[0].keys_values(nbr_mem)                # [B*N, H, L, d_k] layout
         else:
             kvs = [self.nbr_attn[i].keys_values(nbr_mem[:, i]) for i in range(self.n_nbr)]
             k_n = torch.stack([k for k, _ in kvs], dim=1)
@@ -350,7 +354,8 @@ class DecoderLayer(nn.Module):
     def forward(self, x: torch.Tensor, self_kv: tuple[torch.Tensor, torch.Tensor],
                 enc_kv: tuple[torch.Tensor, ...], nbr_mask: torch.Tensor,
                 causal_mask: torch.Tensor | None) -> torch.Tensor:
-        """x [B, T, D] the new tokens; self_kv: K, V [B, T_all, D] of every token up to the newest."""
+        """x [B, T, D] the new tokens; self_kv: the self-attention's keys/values (its `keys_values`)
+        of every token up to the newest."""
         x = self.ln1(x + self.self_attn.attend(x, self_kv, causal_mask))
         x = self.ln2(x + self.cross(x, enc_kv, nbr_mask))
         return self.ln3(x + self.ff(x))
@@ -363,9 +368,9 @@ class MEATP(nn.Module):
     def __init__(self, cfg: MEATPConfig):
         super().__init__()
         self.cfg = cfg
-        # with shared neighbour encoders the dense form also takes fewer than n_nbr slots (the
-        # leading ones; the rest empty): the exported graph's slot axis is then dynamic
-        self.dynamic_slots = cfg.share_nbr_encoders
+        # with shared neighbour encoders the exported graphs are traced in the packed form: a NonZero
+        # of the mask and a gather feed the neighbour encoder the present neighbours only
+        self.export_packed = cfg.share_nbr_encoders
         self.target_encoder = Encoder(cfg)
         n_nbr_encoders = 1 if cfg.share_nbr_encoders else cfg.n_nbr
         self.nbr_encoders = nn.ModuleList(Encoder(cfg) for _ in range(n_nbr_encoders))
@@ -382,8 +387,8 @@ class MEATP(nn.Module):
         """Run the N+1 encoders and return, per decoder layer, every encoder's (K, V).
 
         `packed` (default: with shared neighbour encoders) runs the neighbour encoders on the
-        present neighbours only (2 of 8 slots on average in the simulated runs), the same numbers
-        several times faster in torch; the exported graphs use the dense form (fixed shapes)."""
+        present neighbours only (2 of 8 slots on average in the simulated runs): the same numbers
+        for a fraction of the work, in torch and in the exported graphs (a NonZero and a gather)."""
         packed = self.cfg.share_nbr_encoders if packed is None else packed
         step_m = cv_step_m(target_hist, self.cfg.cv_points)
         target_hist, nbr_hist = self._comoving(target_hist, nbr_hist, step_m)
@@ -466,11 +471,8 @@ class MEATP(nn.Module):
         for step in range(horizon):
             x = self._embed_dec(offset, step)                                    # [B, 1, D]
             for li, (layer, kv) in enumerate(zip(self.dec_layers, enc_kv, strict=True)):
-                k, v = layer.self_attn.keys_values(x)
-                if cache[li] is not None:
-                    k, v = torch.cat([cache[li][0], k], dim=-2), torch.cat([cache[li][1], v], dim=-2)
-                cache[li] = (k, v)
-                x = layer(x, (k, v), kv, nbr_mask, None)
+                cache[li] = layer.self_attn.extend(cache[li], layer.self_attn.keys_values(x))
+                x = layer(x, cache[li], kv, nbr_mask, None)
             pred_step = self._head(x, offset + drift)                            # [B, 1, 5], offsets
             offset = pred_step[..., 0:2]
             outputs.append(torch.cat([offset + frame_step * (step + 1), pred_step[..., 2:]], dim=-1))

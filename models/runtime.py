@@ -14,10 +14,9 @@ the CPU caches, which is faster than one pass over a huge batch (bench-infer). `
 T single-threaded sessions and runs the chunks on them in parallel (onnxruntime releases the GIL):
 this graph is hundreds of tiny operators, which onnxruntime's intra-op threads split badly (two of
 them gave 1.1x one on 2 cores, two sessions 1.9x; bench-infer). Each chunk is computed by one
-single-threaded session either way, so the numbers do not depend on T. For a graph with a
-dynamic slot axis (MEATP) the targets are grouped by how many leading neighbour slots they use and
-each chunk is fed only those: empty slots contribute nothing to the output, so it is the same
-prediction for a fraction of the work (2 of 8 slots are used on average in the simulated runs).
+single-threaded session either way, so the numbers do not depend on T. MEATP's graphs encode the
+present neighbours only (a NonZero of the mask inside the graph; `models.export`), so the work
+follows the neighbours present whatever slots they hold.
 """
 
 from __future__ import annotations
@@ -93,27 +92,17 @@ class OnnxPredictor:
                          for _ in range(n_sessions)]
         self._pool = ThreadPoolExecutor(n_sessions, thread_name_prefix="onnx") if n_sessions > 1 else None
         self.path, self.horizon_points, self.chunk_targets = path, horizon_points, max(1, chunk_targets)
-        # a graph whose slot axis is dynamic (MEATP, shared neighbour encoders) can be fed only the
-        # leading slots that hold a neighbour: same output, a fraction of the work
-        self.dynamic_slots = isinstance(self.sessions[0].get_inputs()[1].shape[1], str)
 
     def predict(self, target_hist: np.ndarray, nbr_hist: np.ndarray, nbr_mask: np.ndarray) -> np.ndarray:
         t, n, m = check_inputs(target_hist, nbr_hist, nbr_mask)
         out = np.empty((t.shape[0], self.horizon_points, 5), dtype=np.float32)
-        if self.dynamic_slots:
-            # slots each target needs (up to its last present neighbour); targets grouped by it
-            needed = np.where(m > 0.5, np.arange(1, m.shape[1] + 1), 0).max(axis=1, initial=0)
-            order = np.argsort(needed, kind="stable")
-        else:
-            needed, order = None, np.arange(t.shape[0])
-        chunks = [order[lo : lo + self.chunk_targets] for lo in range(0, t.shape[0], self.chunk_targets)]
+        chunks = [slice(lo, lo + self.chunk_targets) for lo in range(0, t.shape[0], self.chunk_targets)]
 
         def run_chunk(i: int) -> None:
             rows = chunks[i]
-            n_slots = max(1, int(needed[rows[-1]])) if needed is not None else n.shape[1]
             session = self.sessions[i % len(self.sessions)]
-            (pred,) = session.run(["pred"], {"target_hist": t[rows], "nbr_hist": n[rows, :n_slots],
-                                            "nbr_mask": m[rows, :n_slots]})
+            feed = {"target_hist": t[rows], "nbr_hist": n[rows], "nbr_mask": m[rows]}
+            (pred,) = session.run(["pred"], feed)
             out[rows] = pred[:, : self.horizon_points]
 
         if self._pool is None or len(chunks) == 1:

@@ -73,7 +73,7 @@ def test_graph_inputs_outputs_and_dynamic_batch(tmp_path: Path) -> None:
         assert value.type.tensor_type.elem_type == onnx.TensorProto.FLOAT
         assert value.type.tensor_type.shape.dim[0].dim_param == "batch"
     dims = [[d.dim_value or d.dim_param for d in i.type.tensor_type.shape.dim[1:]] for i in graph.input]
-    assert dims == [[16, 2], ["slots", 16, 2], ["slots"]]  # up to 8 slots (the leading ones)
+    assert dims == [[16, 2], [8, 16, 2], [8]]
     path = export_onnx(make("cslstm"), 1, tmp_path / "c.h1.onnx")
     graph = onnx.load(str(path)).graph
     dims = [[d.dim_value or d.dim_param for d in i.type.tensor_type.shape.dim[1:]] for i in graph.input]
@@ -102,14 +102,16 @@ def test_encoders_and_their_keys_values_are_computed_once(tmp_path: Path, monkey
 
 
 @pytest.mark.slow
-def test_meatp_graph_takes_only_the_leading_slots(tmp_path: Path) -> None:
-    """Shared neighbour encoders: the slot axis is dynamic, cutting empty trailing slots changes nothing."""
+def test_meatp_graph_encodes_the_present_neighbours_only(tmp_path: Path) -> None:
+    """Shared neighbour encoders: a NonZero of the mask picks the neighbours to encode, so no slot
+    pattern (none present, all present, gaps) changes the numbers."""
     model = make("meatp")
     t, n, m = random_inputs(16, seed=21)
-    m[:, 3:] = 0.0
+    m[:4] = 0.0
+    m[4:8] = 1.0
+    m[8:, ::2] = 0.0
     for horizon in (1, 25):
-        session = onnx_session(export_onnx(model, horizon, tmp_path / f"s{horizon}.onnx"))
-        (full,) = session.run(["pred"], {"target_hist": t, "nbr_hist": n, "nbr_mask": m})
-        feed = {"target_hist": t, "nbr_hist": n[:, :3].copy(), "nbr_mask": m[:, :3].copy()}
-        (cut,) = session.run(["pred"], feed)
-        np.testing.assert_allclose(cut, full, atol=1e-5)
+        path = export_onnx(model, horizon, tmp_path / f"s{horizon}.onnx")
+        assert sum(node.op_type == "NonZero" for node in onnx.load(str(path)).graph.node) == 1
+        for rows in (slice(0, 4), slice(0, 16), slice(4, 5)):
+            assert parity(model, path, (t[rows], n[rows], m[rows]), horizon, (len(t[rows]),)) < 1e-4

@@ -82,13 +82,17 @@ def test_attention_equals_the_textbook_per_head_form() -> None:
     mha = MultiHeadAttention(16, 8)
     x, mem = torch.randn(3, 5, 16), torch.randn(3, 16, 16)
     assert torch.allclose(mha(x, mem), reference_attention(mha, x, mem), atol=1e-5)
+    # one query (the decoding steps take the other layout of the heads)
+    assert torch.allclose(mha(x[:, :1], mem), reference_attention(mha, x[:, :1], mem), atol=1e-5)
     causal = torch.full((5, 5), float("-inf")).triu(1)
     assert torch.allclose(mha(x, x, causal), reference_attention(mha, x, x, causal), atol=1e-5)
     # broadcasting over neighbour slots: queries [B, 1, Lq, D] against memories [B, N, Lk, D]
     mems = torch.randn(3, 4, 16, 16)
     got = mha(x.unsqueeze(1), mems)
+    got_one = mha(x[:, None, :1], mems)
     for i in range(4):
         assert torch.allclose(got[:, i], reference_attention(mha, x, mems[:, i]), atol=1e-5)
+        assert torch.allclose(got_one[:, i], reference_attention(mha, x[:, :1], mems[:, i]), atol=1e-5)
 
 
 def brute_force_nll(pred: np.ndarray, z: np.ndarray) -> float:

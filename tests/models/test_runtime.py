@@ -49,8 +49,7 @@ def test_learnt_predictor_matches_torch_and_picks_the_graph(models_dir) -> None:
     # chunked batches give the same numbers as one big batch
     chunked = load_predictor("highway", "meatp", 25, directory=out, threads=1, chunk_targets=7)
     np.testing.assert_allclose(chunked.predict(t, n, m), full.predict(t, n, m), atol=1e-6)
-    # the graph's slot axis is dynamic: targets are grouped by the slots they use, same numbers
-    assert full.dynamic_slots
+    # the graph encodes the present neighbours only: any pattern of empty slots, no neighbour at all
     m_sparse = m.copy()
     m_sparse[::3, 2:] = 0.0
     m_sparse[1::3, 5:] = 0.0
@@ -59,6 +58,13 @@ def test_learnt_predictor_matches_torch_and_picks_the_graph(models_dir) -> None:
         want_sparse = model.decode(*(torch.from_numpy(a) for a in (t, n, m_sparse))).numpy()
     np.testing.assert_allclose(chunked.predict(t, n, m_sparse), want_sparse, atol=1e-4)
     np.testing.assert_allclose(h1.predict(t, n, m_sparse), want_sparse[:, :1], atol=1e-4)
+    # a chunk without any neighbour, and garbage (NaN) in the empty slots, which never reach the output
+    none = np.zeros_like(m[:9])
+    n_nan = np.where(m_sparse[..., None, None] > 0.5, n, np.nan).astype(np.float32)
+    with torch.no_grad():
+        want_none = model.decode(*(torch.from_numpy(a) for a in (t[:9], n[:9], none))).numpy()
+    np.testing.assert_allclose(chunked.predict(t[:9], n[:9], none), want_none, atol=1e-4)
+    np.testing.assert_allclose(h1.predict(t, n_nan, m_sparse), want_sparse[:, :1], atol=1e-4)
     # float64 and non-contiguous inputs are accepted
     assert full.predict(t.astype(np.float64), n[:, :, :, :], m).shape == (40, 25, 5)
 
@@ -67,7 +73,7 @@ def test_parallel_sessions_give_the_same_numbers(models_dir) -> None:
     """threads = T runs the chunks on T single-threaded sessions at once: bit-identical output."""
     out, _model = models_dir
     t, n, m = random_inputs(300, seed=5)
-    m[::2, 3:] = 0.0  # several neighbour-count groups, so chunks of different slot counts
+    m[::2, 3:] = 0.0  # chunks with different numbers of neighbours present
     one = load_predictor("highway", "meatp", 1, directory=out, threads=1, chunk_targets=16)
     three = load_predictor("highway", "meatp", 1, directory=out, threads=3, chunk_targets=16)
     assert len(three.sessions) == 3 and len(one.sessions) == 1
