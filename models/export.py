@@ -10,6 +10,7 @@ unrolled; its encoders and every encoder's K, V are computed once (`MEATP.decode
 from __future__ import annotations
 
 import hashlib
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -184,3 +185,125 @@ def export_predictor(model: nn.Module, out_dir: Path | str, scenario: str, name:
     for key, path in staged.items():
         path.replace(paths[key])
     return report
+
+
+# ------------------------------------------------------------------------------------------- re-export
+
+
+def weights_from_onnx(path: Path | str, model: nn.Module) -> dict[str, torch.Tensor]:
+    """`model`'s parameters read back from a graph it was exported to (`export_onnx`).
+
+    For re-exporting a shipped predictor when its training checkpoint is not at hand. A parameter
+    used as it is stays an initialiser under its own name (`model.<name>`); a Linear's weight is
+    exported transposed under a generated name, as the second input of the MatMul whose output
+    its bias is added to. Every parameter must be found with its shape, or ValueError (as when the
+    exporter merged parameters of equal values, say untrained layer norms, into one initialiser)."""
+    import onnx
+    from onnx import numpy_helper
+
+    graph = onnx.load(str(path)).graph
+    init = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    wanted = dict(model.named_parameters())
+    found: dict[str, np.ndarray] = {}
+    for name, value in init.items():
+        if name.startswith("model.") and name[len("model."):] in wanted:
+            found[name[len("model."):]] = value
+    consumers: dict[str, list] = {}
+    for node in graph.node:
+        for x in node.input:
+            consumers.setdefault(x, []).append(node)
+    for node in graph.node:
+        if node.op_type != "MatMul" or node.input[1] not in init or node.input[1].startswith("model."):
+            continue
+        for add in consumers.get(node.output[0], []):
+            bias = next((x for x in add.input if x.startswith("model.") and x.endswith(".bias")), None)
+            if add.op_type == "Add" and bias is not None:
+                weight = bias[len("model."):-len(".bias")] + ".weight"
+                if weight in wanted:
+                    found.setdefault(weight, init[node.input[1]].T)
+    missing = sorted(set(wanted) - set(found))
+    if missing:
+        raise ValueError(f"{Path(path).name}: no weights found for {', '.join(missing[:4])}"
+                         f"{' ...' if len(missing) > 4 else ''}")
+    state = {}
+    for name, param in wanted.items():
+        value = torch.from_numpy(np.array(found[name], dtype=np.float32))
+        if tuple(value.shape) != tuple(param.shape):
+            raise ValueError(f"{Path(path).name}: {name} has shape {tuple(value.shape)}, "
+                             f"the model {tuple(param.shape)}")
+        state[name] = value
+    return state
+
+
+def reexport(scenario: str, name: str, directory: Path | str, source: str = "auto",
+             ckpt_dir: Path | str | None = None, real_inputs: tuple[np.ndarray, ...] | None = None,
+             log=print) -> dict:
+    """Write `<scenario>-<name>`'s two graphs again with this code's exporter, same weights, and
+    update its card (files, sha256, parity, provenance). The weights come from the training
+    checkpoint (`source` 'checkpoint') or from the shipped 25-point graph ('onnx'); 'auto' takes the
+    checkpoint when there is one. Nothing is replaced unless the weights reproduce the shipped graphs
+    and the new graphs reproduce the weights, each within the parity bound."""
+    import json
+
+    from models.train import DEFAULT_CKPT_DIR, build_model, write_card
+
+    paths = artifact_paths(directory, scenario, name)
+    if not paths["card"].is_file():
+        raise FileNotFoundError(f"no model card {paths['card']}")
+    card = json.loads(paths["card"].read_text())
+    model = build_model(name, card["config"]).eval()
+    ckpt = Path(ckpt_dir or DEFAULT_CKPT_DIR) / f"{scenario}-{name}.ckpt.pt"
+    if source == "auto":
+        source = "checkpoint" if ckpt.is_file() else "onnx"
+    if source == "checkpoint":
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        model.load_state_dict(state["state"]["best_state"] or state["model"])
+        origin = str(ckpt)
+    elif source == "onnx":
+        model.load_state_dict(weights_from_onnx(paths["onnx"], model), strict=False)
+        origin = f"{paths['onnx'].name} sha256 {sha256_file(paths['onnx'])}"
+    else:
+        raise ValueError(f"source must be auto, checkpoint or onnx, got {source!r}")
+    # the weights must reproduce the shipped graphs (the parity bound of an export), and the new
+    # graphs are then held to the same bound against them (`export_predictor`)
+    inputs = real_inputs if real_inputs is not None else random_inputs(max(PARITY_BATCHES), seed=2)
+    shipped = max(parity(model, paths["onnx"], inputs, FULL_HORIZON, (len(inputs[0]),)),
+                  parity(model, paths["h1"], inputs, 1, (len(inputs[0]),)))
+    log(f"export: {scenario}-{name}: weights from {origin} reproduce the shipped graphs to {shipped:.1e} m")
+    if shipped >= PARITY_TOLERANCE:
+        raise ValueError(f"the weights differ from the shipped graphs by {shipped:.1e} m")
+    with tempfile.TemporaryDirectory(dir=paths["card"].parent) as tmp:
+        report = export_predictor(model, tmp, scenario, name, real_inputs=real_inputs)
+        staged = artifact_paths(tmp, scenario, name)
+        for key in ("onnx", "h1"):
+            staged[key].replace(paths[key])
+    card.update(onnx=report["files"], parity_max_abs=report["parity_max_abs"])
+    card["exported"] = {"weights_from": origin, "weights_vs_previous_graphs_max_abs_m": shipped,
+                        "torch": torch.__version__}
+    write_card(paths["card"], card)
+    return card
+
+
+def run(args) -> int:
+    import sys
+
+    from services.cli import CliError
+
+    data = Path(args.data) if args.data else None
+    if data is not None and not (data / "meta.json").is_file():
+        raise CliError(f"--data: {data} is not an `hvwatch simulate` folder (no meta.json)")
+    for name in args.model:
+        inputs = None
+        if data is not None:
+            from models.dataset import load_windows
+
+            # the windows this predictor reads: without sharing, the ego CAV's perception alone
+            w = load_windows(data, share=name != "meatp-noshare", progress=False)
+            rows = np.random.default_rng(0).choice(len(w), size=min(256, len(w)), replace=False)
+            inputs = (w.target_hist[rows], w.nbr_hist[rows], w.nbr_mask[rows])
+        try:
+            reexport(args.scenario, name, args.out, args.source, real_inputs=inputs,
+                     log=lambda m: print(m, file=sys.stderr))
+        except (FileNotFoundError, ValueError) as exc:
+            raise CliError(f"--model {name}: {exc}") from None
+    return 0

@@ -97,6 +97,17 @@ def _train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stride", type=int, default=None, help="t0 every N 10 Hz samples (default 10)")
 
 
+@command("export", "models.export", "write a shipped predictor's ONNX graphs again, same weights")
+def _export(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", choices=SCENARIOS, required=True)
+    p.add_argument("--model", choices=LEARNT_PREDICTORS, nargs="+", required=True)
+    p.add_argument("--out", default="models/artifacts", help="artifact folder holding the card and graphs")
+    p.add_argument("--source", choices=("auto", "checkpoint", "onnx"), default="auto",
+                   help="weights from the training checkpoint or from the shipped 25-point graph "
+                        "(MEATP); auto: the checkpoint when there is one")
+    p.add_argument("--data", default=None, help="an `hvwatch simulate` folder: parity on its windows too")
+
+
 @command("eval-predict", "models.eval_predict", "prediction RMSE/ADE/FDE of every predictor")
 def _eval_predict(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", choices=SCENARIOS, default="highway")

@@ -1,4 +1,5 @@
-"""ONNX export: parity with torch at batches 1, 7, 64, dynamic batch, h1 graph, encoders computed once."""
+"""ONNX export: parity with torch at batches 1, 7, 64, dynamic batch, h1 graph, encoders computed once,
+weights read back from a graph and re-export."""
 
 from __future__ import annotations
 
@@ -17,7 +18,9 @@ from models.export import (
     onnx_session,
     parity,
     random_inputs,
+    reexport,
     sha256_file,
+    weights_from_onnx,
 )
 from models.meatp import MEATP, MEATPConfig, MultiEncoderAttention
 
@@ -115,3 +118,67 @@ def test_meatp_graph_encodes_the_present_neighbours_only(tmp_path: Path) -> None
         assert sum(node.op_type == "NonZero" for node in onnx.load(str(path)).graph.node) == 1
         for rows in (slice(0, 4), slice(0, 16), slice(4, 5)):
             assert parity(model, path, (t[rows], n[rows], m[rows]), horizon, (len(t[rows]),)) < 1e-4
+
+
+@pytest.mark.parametrize("name", ["meatp", "meatp-separate"])
+def test_weights_are_read_back_from_the_graph(tmp_path: Path, name: str) -> None:
+    model = make(name)
+    for p in model.parameters():  # every parameter distinct, none left at its initial value
+        torch.nn.init.normal_(p, std=0.2)
+    path = export_onnx(model, 25, tmp_path / "m.onnx")
+    state = weights_from_onnx(path, model)
+    assert set(state) == {n for n, _ in model.named_parameters()}
+    for n, p in model.named_parameters():
+        assert torch.equal(state[n], p.detach()), n
+    # the wrong model for the graph: the names it lacks are named
+    with pytest.raises(ValueError, match="no weights found"):
+        weights_from_onnx(export_onnx(make("cslstm"), 1, tmp_path / "c.onnx"), model)
+
+
+@pytest.mark.slow
+def test_reexport_from_the_shipped_graph_keeps_its_predictions(tmp_path: Path) -> None:
+    import json
+
+    model = make("meatp")
+    for p in model.parameters():  # as trained weights: no two parameters equal
+        torch.nn.init.normal_(p, std=0.2)
+    export_predictor(model, tmp_path, "highway", "meatp")
+    paths = artifact_paths(tmp_path, "highway", "meatp")
+    paths["card"].write_text(json.dumps({"config": model.cfg.to_dict(), "test": {"ade_m": 1.0}}))
+    feed = dict(zip(("target_hist", "nbr_hist", "nbr_mask"), random_inputs(20, seed=4), strict=True))
+    (before,) = onnx_session(paths["onnx"]).run(["pred"], feed)
+    card = reexport("highway", "meatp", tmp_path, source="onnx", ckpt_dir=tmp_path, log=lambda _m: None)
+    (after,) = onnx_session(paths["onnx"]).run(["pred"], feed)
+    np.testing.assert_allclose(after, before, atol=1e-6)
+    on_disk = json.loads(paths["card"].read_text())
+    assert on_disk == json.loads(json.dumps(card)) and on_disk["test"] == {"ade_m": 1.0}
+    for key in ("onnx", "h1"):
+        assert on_disk["onnx"][paths[key].name]["sha256"] == sha256_file(paths[key])
+    assert on_disk["exported"]["weights_from"].startswith("highway-meatp.onnx sha256 ")
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in paths.values())
+    with pytest.raises(ValueError, match="source"):
+        reexport("highway", "meatp", tmp_path, source="nowhere", ckpt_dir=tmp_path)
+
+
+@pytest.mark.slow
+def test_export_command_and_its_errors(tmp_path: Path, capsys) -> None:
+    import json
+
+    from services.cli import main
+
+    model = make("meatp")
+    for p in model.parameters():
+        torch.nn.init.normal_(p, std=0.2)
+    export_predictor(model, tmp_path, "urban", "meatp")
+    card = artifact_paths(tmp_path, "urban", "meatp")["card"]
+    card.write_text(json.dumps({"config": model.cfg.to_dict()}))
+    # (--source onnx: a checkpoint of a real training may be in .cache/train; `auto` would take it,
+    # and refuse it, since its weights are not those of this graph)
+    assert main(["export", "--scenario", "urban", "--model", "meatp", "--out", str(tmp_path),
+                 "--source", "onnx"]) == 0
+    assert "exported" in json.loads(card.read_text())
+    assert main(["export", "--scenario", "urban", "--model", "meatp", "--out", str(tmp_path),
+                 "--data", str(tmp_path / "nowhere")]) == 2
+    assert "--data" in capsys.readouterr().err
+    assert main(["export", "--scenario", "highway", "--model", "meatp", "--out", str(tmp_path)]) == 2
+    assert "--model meatp: no model card" in capsys.readouterr().err
