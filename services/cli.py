@@ -146,6 +146,8 @@ def _eval_detect(p: argparse.ArgumentParser) -> None:
                    help="with --all: horizons h (model steps) of the sensitivity study; '1' skips it")
     p.add_argument("--update-scenario", choices=SCENARIOS,
                    help="with --all: recompute this scenario only, keeping the other's cells of the report")
+    p.add_argument("--update-predictor", choices=PREDICTORS,
+                   help="with --update-scenario: recompute only this predictor's cells of the scenario")
 
 
 @command("diagnose-detect", "services.diagnose_detect",

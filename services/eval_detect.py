@@ -187,6 +187,8 @@ def run(args) -> int:
 
     if getattr(args, "update_scenario", None) and not args.all:
         raise CliError("--update-scenario: goes with --all (it updates the full report)")
+    if getattr(args, "update_predictor", None) and not getattr(args, "update_scenario", None):
+        raise CliError("--update-predictor: goes with --all --update-scenario S")
     if args.all:
         if args.data:
             raise CliError("--data: --all evaluates the scenarios' standard runs; drop --data or --all")
@@ -594,20 +596,36 @@ def plots(doc: dict[str, Any], out_dir: Path) -> list[Path]:
     return written
 
 
-def merge_scenario(old: dict[str, Any], new: dict[str, Any], scenario: str) -> dict[str, Any]:
-    """`old` (a detection.json) with every entry of `scenario` replaced by those of `new` (pure)."""
+def merge_scenario(old: dict[str, Any], new: dict[str, Any], scenario: str,
+                   predictor: str | None = None) -> dict[str, Any]:
+    """`old` (a detection.json) with every entry of `scenario` (of `predictor` only, when given)
+    replaced by those of `new` (pure). With a predictor, the horizon study of the scenario is
+    replaced only when `new` has one (it is made for the scenario's best predictor)."""
     if old.get("alpha") != new["alpha"]:
         raise ValueError(f"the existing report is at alpha {old.get('alpha')}, not {new['alpha']}")
 
-    def others(items: list[dict[str, Any]]) -> list[dict[str, Any]]:
-        return [x for x in items if x.get("scenario") != scenario]
+    def replaced(x: dict[str, Any]) -> bool:
+        return x.get("scenario") == scenario and predictor in (None, x.get("predictor"))
 
     out = dict(new)
-    for key in ("results", "skipped", "horizon_study"):
-        out[key] = others(old.get(key, [])) + new.get(key, [])
-    out["notes"] = [n for n in old.get("notes", []) if not n.startswith(scenario)] + new.get("notes", [])
-    for key in ("test_sets", "alpha_sweep"):
-        out[key] = {**{k: v for k, v in old.get(key, {}).items() if k != scenario}, **new.get(key, {})}
+    for key in ("results", "skipped"):
+        out[key] = [x for x in old.get(key, []) if not replaced(x)] + new.get(key, [])
+    new_study = new.get("horizon_study", [])
+    study_replaced = predictor is None or any(x.get("scenario") == scenario for x in new_study)
+    out["horizon_study"] = [x for x in old.get("horizon_study", [])
+                            if not (study_replaced and x.get("scenario") == scenario)] + new_study
+    prefix = scenario if predictor is None else f"{scenario} {predictor}"
+    kept = [n for n in old.get("notes", []) if not n.startswith(prefix)]
+    out["notes"] = kept + [n for n in new.get("notes", []) if n not in kept]
+    out["test_sets"] = {**{k: v for k, v in old.get("test_sets", {}).items() if k != scenario},
+                        **new.get("test_sets", {})}
+    sweep = {k: v for k, v in old.get("alpha_sweep", {}).items() if k != scenario}
+    if predictor is not None:
+        old_sweep = old.get("alpha_sweep", {}).get(scenario, {})
+        sweep[scenario] = {p: v for p, v in old_sweep.items() if p != predictor}
+    for sc, by_predictor in new.get("alpha_sweep", {}).items():
+        sweep[sc] = {**sweep.get(sc, {}), **by_predictor}
+    out["alpha_sweep"] = sweep
     order = {sc: i for i, sc in enumerate(SCENARIOS)}
     out["results"].sort(key=lambda r: order.get(r["scenario"], len(order)))
     out["horizon_study"].sort(key=lambda r: order.get(r["scenario"], len(order)))
@@ -627,17 +645,24 @@ def run_all(args) -> int:
         if previous.get("alpha") != args.alpha:
             raise CliError(f"--alpha: the existing report is at alpha {previous.get('alpha')}, "
                            f"not {args.alpha}")
-    doc = grid(scenarios=(only,) if only else SCENARIOS, alpha=args.alpha)
+    only_predictor = getattr(args, "update_predictor", None)
+    doc = grid(scenarios=(only,) if only else SCENARIOS, alpha=args.alpha,
+               **({"predictors": (only_predictor,)} if only_predictor else {}))
     horizons = tuple(int(h) for h in str(getattr(args, "horizons", "1,5") or "").split(",") if h.strip())
     study: list[dict[str, Any]] = []
     if len(horizons) > 1:
         for scenario in doc["test_sets"]:
             usable = [r["predictor"] for r in doc["results"] if r["scenario"] == scenario]
+            if previous is not None and only_predictor:
+                # the study is the scenario's best predictor's: redo it only if that is this one
+                usable += [r["predictor"] for r in previous.get("results", []) if r["scenario"] == scenario]
+                if not usable or _best(usable) != only_predictor:
+                    continue
             study += horizon_study(scenario, _best(usable), horizons, STUDY_NOISE_LEVELS, alpha=args.alpha)
     doc["horizon_study"] = study
     REPORTS.mkdir(parents=True, exist_ok=True)
     if previous is not None:
-        doc = merge_scenario(previous, doc, only)
+        doc = merge_scenario(previous, doc, only, only_predictor)
     slim = {k: v for k, v in doc.items() if k != "example"}  # the example traces live in the plot
     out_json.write_text(json.dumps(slim, indent=1) + "\n")
     (REPORTS / "detection.md").write_text(markdown(doc))

@@ -241,23 +241,50 @@ def test_update_scenario_replaces_only_that_scenarios_entries() -> None:
            "skipped": [{"scenario": "urban", "predictor": "cslstm", "why": "x"}],
            "horizon_study": [{"scenario": "highway", "h": 5}, {"scenario": "urban", "h": 5}],
            "notes": ["highway meatp: old note", "urban cv: kept"],
-           "test_sets": {"highway": {"n": 1}, "urban": {"n": 2}}, "alpha_sweep": {"highway": 1, "urban": 2}}
+           "test_sets": {"highway": {"n": 1}, "urban": {"n": 2}},
+           "alpha_sweep": {"highway": {"meatp": 1}, "urban": {"meatp": 2}}}
     new = {"alpha": 1e-3, "results": [cell("highway", "meatp", 9)], "skipped": [], "notes": [],
            "horizon_study": [{"scenario": "highway", "h": 1}], "test_sets": {"highway": {"n": 3}},
-           "alpha_sweep": {"highway": 3}, "example": {"highway": {}}}
+           "alpha_sweep": {"highway": {"meatp": 3}}, "example": {"highway": {}}}
     out = merge_scenario(old, new, "highway")
     assert [(r["scenario"], r["detected"]) for r in out["results"]] == [("highway", 9), ("urban", 2)]
     assert out["horizon_study"] == [{"scenario": "highway", "h": 1}, {"scenario": "urban", "h": 5}]
     assert out["skipped"] == old["skipped"] and out["notes"] == ["urban cv: kept"]
     assert out["test_sets"] == {"urban": {"n": 2}, "highway": {"n": 3}}
-    assert out["alpha_sweep"] == {"urban": 2, "highway": 3}
+    assert out["alpha_sweep"] == {"urban": {"meatp": 2}, "highway": {"meatp": 3}}
     with pytest.raises(ValueError, match="alpha"):
         merge_scenario({**old, "alpha": 0.01}, new, "highway")
+
+
+def test_update_predictor_replaces_only_that_predictors_entries() -> None:
+    from services.eval_detect import merge_scenario
+
+    def cell(sc: str, p: str, detected: int) -> dict:
+        return {"scenario": sc, "predictor": p, "detector": "cusum", "noise_level": 0, "detected": detected}
+
+    old = {"alpha": 1e-3,
+           "results": [cell("urban", "cv", 1), cell("urban", "meatp", 2), cell("highway", "meatp", 3)],
+           "skipped": [], "horizon_study": [{"scenario": "urban", "predictor": "meatp", "h": 5}],
+           "notes": ["urban meatp: recalibrate", "urban cv: kept", "urban: short"],
+           "test_sets": {"urban": {"n": 2}, "highway": {"n": 1}},
+           "alpha_sweep": {"urban": {"cv": 1, "meatp": 2}, "highway": {"meatp": 3}}}
+    new = {"alpha": 1e-3, "results": [cell("urban", "meatp", 9)], "skipped": [], "notes": ["urban: short"],
+           "horizon_study": [], "test_sets": {"urban": {"n": 2}}, "alpha_sweep": {"urban": {"meatp": 8}}}
+    out = merge_scenario(old, new, "urban", "meatp")
+    assert [(r["scenario"], r["predictor"], r["detected"]) for r in out["results"]] == [
+        ("highway", "meatp", 3), ("urban", "cv", 1), ("urban", "meatp", 9)]
+    assert out["horizon_study"] == old["horizon_study"]  # none new: the old study stays
+    assert out["notes"] == ["urban cv: kept", "urban: short"]
+    assert out["alpha_sweep"] == {"highway": {"meatp": 3}, "urban": {"cv": 1, "meatp": 8}}
+    study = {**new, "horizon_study": [{"scenario": "urban", "predictor": "meatp", "h": 1}]}
+    assert merge_scenario(old, study, "urban", "meatp")["horizon_study"] == study["horizon_study"]
 
 
 def test_cli_update_scenario_needs_all(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["eval-detect", "--update-scenario", "highway"]) == 2
     assert "--update-scenario" in capsys.readouterr().err
+    assert main(["eval-detect", "--all", "--update-predictor", "meatp"]) == 2
+    assert "--update-predictor" in capsys.readouterr().err
 
 
 def test_cli_update_scenario_checks_the_report_before_the_grid(tmp_path: Path,
