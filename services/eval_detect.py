@@ -627,6 +627,8 @@ def merge_scenario(old: dict[str, Any], new: dict[str, Any], scenario: str,
         sweep[sc] = {**sweep.get(sc, {}), **by_predictor}
     out["alpha_sweep"] = sweep
     order = {sc: i for i, sc in enumerate(SCENARIOS)}
+    for key in ("test_sets", "alpha_sweep"):  # the scenarios in their usual order, whichever was updated
+        out[key] = dict(sorted(out[key].items(), key=lambda kv: order.get(kv[0], len(order))))
     out["results"].sort(key=lambda r: order.get(r["scenario"], len(order)))
     out["horizon_study"].sort(key=lambda r: order.get(r["scenario"], len(order)))
     return out
@@ -650,14 +652,16 @@ def run_all(args) -> int:
                **({"predictors": (only_predictor,)} if only_predictor else {}))
     horizons = tuple(int(h) for h in str(getattr(args, "horizons", "1,5") or "").split(",") if h.strip())
     study: list[dict[str, Any]] = []
-    if len(horizons) > 1:
-        for scenario in doc["test_sets"]:
-            usable = [r["predictor"] for r in doc["results"] if r["scenario"] == scenario]
-            if previous is not None and only_predictor:
-                # the study is the scenario's best predictor's: redo it only if that is this one
-                usable += [r["predictor"] for r in previous.get("results", []) if r["scenario"] == scenario]
-                if not usable or _best(usable) != only_predictor:
-                    continue
+    for scenario in doc["test_sets"]:
+        usable = [r["predictor"] for r in doc["results"] if r["scenario"] == scenario]
+        if previous is not None and only_predictor:
+            # the study and the example plot are the scenario's best predictor's: redo them only
+            # when that is the predictor updated
+            usable += [r["predictor"] for r in previous.get("results", []) if r["scenario"] == scenario]
+            if not usable or _best(usable) != only_predictor:
+                doc["example"].pop(scenario, None)
+                continue
+        if len(horizons) > 1:
             study += horizon_study(scenario, _best(usable), horizons, STUDY_NOISE_LEVELS, alpha=args.alpha)
     doc["horizon_study"] = study
     REPORTS.mkdir(parents=True, exist_ok=True)
