@@ -271,7 +271,8 @@ def reexport(scenario: str, name: str, directory: Path | str, source: str = "aut
                   parity(model, paths["h1"], inputs, 1, (len(inputs[0]),)))
     log(f"export: {scenario}-{name}: weights from {origin} reproduce the shipped graphs to {shipped:.1e} m")
     if shipped >= PARITY_TOLERANCE:
-        raise ValueError(f"the weights differ from the shipped graphs by {shipped:.1e} m")
+        raise ValueError(f"the weights from {origin} differ from the shipped graphs by {shipped:.1e} m "
+                         "(not the weights they were exported from; --source onnx reads those)")
     with tempfile.TemporaryDirectory(dir=paths["card"].parent) as tmp:
         report = export_predictor(model, tmp, scenario, name, real_inputs=real_inputs)
         staged = artifact_paths(tmp, scenario, name)
