@@ -177,10 +177,12 @@ class MultiHeadAttention(nn.Module):
 
     The heads are an axis of their own: Q, K, V [..., L, D] are viewed as [..., H, L, d_k] and every
     head's scores are one batched matrix product. With d_model 16 and 8 heads (d_k = 2) this costs a
-    fraction of the flops of the masked full-width products a single GEMM would need, and is 1.3x
-    faster in onnxruntime (bench-infer). `keys_values` projects a memory once, in the head layout;
-    `attend` then serves any number of queries (the decoder's steps); `extend` appends tokens to a
-    decoder's cache. Leading dimensions of queries and keys broadcast.
+    fraction of the flops of masked full-width products: one encoder self-attention is 1.2-1.4x
+    faster in onnxruntime. One query at a time (the decoding steps) it is slower, 16 tiny products
+    per target (the 25-point graph: 0.86x on one session; README, Inference). `keys_values`
+    projects a memory once, in the head layout; `attend` then serves any number of queries (the
+    decoder's steps); `extend` appends tokens to a decoder's cache. Leading dimensions of queries
+    and keys broadcast.
     """
 
     def __init__(self, d_model: int, n_heads: int):
@@ -302,11 +304,12 @@ class MultiEncoderAttention(nn.Module):
 
         Dense: nbr_mem [B, N, L, D]. Packed (`present` = (batch index, slot index) of the P
         neighbours present, shared encoders only): nbr_mem [P, L, D]."""
-        k_t, v_t = self.target_attn.keys_values(target_mem)                 # [B, H, L, d_k] layout
+        # K^T [..., H, d_k, L] and V [..., H, L, d_k] of every encoder (`MultiHeadAttention.keys_values`)
+        k_t, v_t = self.target_attn.keys_values(target_mem)                 # target: [B, ...]
         if present is not None:
             return (k_t, v_t, *self.nbr_attn[0].keys_values(nbr_mem), present)
         if self.share:
-            k_n, v_n = self.nbr_attn[0].keys_values(nbr_mem)                # [B*N, H, L, d_k] layout
+            k_n, v_n = self.nbr_attn[0].keys_values(nbr_mem)                # neighbours: [B*N, ...]
         else:
             kvs = [self.nbr_attn[i].keys_values(nbr_mem[:, i]) for i in range(self.n_nbr)]
             k_n = torch.stack([k for k, _ in kvs], dim=1)
