@@ -22,8 +22,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 PAPER_MS_PER_TARGET_STEP = 4.8
 BATCHES = (1, 64, 512, 2048)
 CHUNKS = (64, 128, 256, 512, 2048)
@@ -76,13 +74,10 @@ def bench_inputs(scenario: str, n: int) -> tuple[tuple, str]:
 
     run_dir = Path(__file__).resolve().parents[1] / ".cache" / "runs" / f"{scenario}-seed0"
     if (run_dir / "meta.json").is_file():
-        from models.dataset import load_windows
+        from models.dataset import sample_inputs
 
-        w = load_windows(run_dir, progress=False)
-        rows = np.random.default_rng(0).choice(len(w), size=min(n, len(w)), replace=False)
-        arrays = (w.target_hist[rows], w.nbr_hist[rows], w.nbr_mask[rows])
-        if len(rows) == n:
-            chosen = tuple(np.ascontiguousarray(a, dtype=np.float32) for a in arrays)
+        chosen = sample_inputs(run_dir, n)
+        if len(chosen[0]) == n:
             return chosen, f"windows of {run_dir.name}"
     return random_inputs(n, seed=0), "random windows (60 % of the slots present)"
 

@@ -726,3 +726,13 @@ def load_windows(
     if path is not None:
         windows.save(path)
     return windows
+
+
+def sample_inputs(run, n: int, *, share: bool = True, seed: int = 0
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Model inputs (target_hist, nbr_hist, nbr_mask), float32, of up to n windows of `run` drawn at
+    random (seeded): the real mix of neighbours, for benchmarks and parity checks."""
+    w = load_windows(run, share=share, progress=False)
+    rows = np.random.default_rng(seed).choice(len(w), size=min(n, len(w)), replace=False)
+    return tuple(np.ascontiguousarray(a[rows], dtype=np.float32)  # type: ignore[return-value]
+                 for a in (w.target_hist, w.nbr_hist, w.nbr_mask))

@@ -296,12 +296,10 @@ def run(args) -> int:
     for name in args.model:
         inputs = None
         if data is not None:
-            from models.dataset import load_windows
+            from models.dataset import sample_inputs
 
             # the windows this predictor reads: without sharing, the ego CAV's perception alone
-            w = load_windows(data, share=name != "meatp-noshare", progress=False)
-            rows = np.random.default_rng(0).choice(len(w), size=min(256, len(w)), replace=False)
-            inputs = (w.target_hist[rows], w.nbr_hist[rows], w.nbr_mask[rows])
+            inputs = sample_inputs(data, 256, share=name != "meatp-noshare")
         try:
             reexport(args.scenario, name, args.out, args.source, real_inputs=inputs,
                      log=lambda m: print(m, file=sys.stderr))
