@@ -17,8 +17,12 @@ Optimisation (choices the paper leaves open are here): Adam at the paper's 0.01 
 `scheduled_sampling` of each batch is instead fed the model's own autoregressive means (decoded
 without gradient, then one parallel pass: two-pass scheduled sampling, Mihaylova & Martins 2019), so
 the decoder learns to correct its own drift, the way it is used. Each epoch draws
-`samples_per_epoch` training windows (all when unset) in a seeded order; `--max-minutes` stops
-between epochs once the wall time is spent. After each epoch: the
+`samples_per_epoch` training windows (default 80,000, about the highway run's whole training set, so
+an epoch costs the same on every scenario: the urban run has three times the windows) in a seeded
+order. `max_minutes` (default 60) is the wall-time budget of the whole command, data loading, final
+evaluation and export included: before each epoch the loop stops if that epoch (timed as the last
+one) and the finish (the final evaluation, timed from the last validation, and the export) would not
+fit. After each epoch: the
 validation ADE of the autoregressive 25-point decoding on a fixed subset (`val_windows`), which
 picks the best epoch and stops early after `patience` epochs without improvement; a checkpoint
 (model, optimiser, schedule, RNG, history) is written every epoch, so `--resume` continues a run
@@ -56,8 +60,8 @@ MODELS = ("meatp", "meatp-noshare", "cslstm")
 
 @dataclass(frozen=True)
 class TrainSettings:
-    epochs: int = 40                    # the default trains in well under an hour on 2 cores
-    samples_per_epoch: int | None = None
+    epochs: int = 40
+    samples_per_epoch: int | None = 80_000  # None: every training window each epoch
     batch_size: int = 256
     lr: float | None = None             # None: the model's default (LEARNING_RATES)
     warmup_steps: int = 200
@@ -70,7 +74,7 @@ class TrainSettings:
     patience: int = 6
     val_windows: int = 4000
     eval_batch: int = 2048
-    max_minutes: float | None = None
+    max_minutes: float | None = 60.0    # the whole command's wall time; None: no budget
     seed: int = 0
     threads: int = 0                    # 0: all cores
     stride: int = 10
@@ -230,9 +234,14 @@ def load_checkpoint(path: Path) -> dict:
 # ---------------------------------------------------------------------------------------- training
 
 
+EXPORT_RESERVE_S = 60.0  # the export's parity checks and the card, kept free of the time budget
+
+
 def train(model_name: str, data: DataSplits, settings: TrainSettings, ckpt_path: Path, resume: bool = False,
-          progress: bool = True, log=print) -> tuple[nn.Module, dict]:
-    """Train with validation each epoch, early stopping and checkpoints; returns the best model."""
+          progress: bool = True, log=print, started: float | None = None) -> tuple[nn.Module, dict]:
+    """Train with validation each epoch, early stopping and checkpoints; returns the best model.
+
+    `started` (time.monotonic() when the command began, default now) is where `max_minutes` counts from."""
     from tqdm import tqdm
 
     torch.manual_seed(settings.seed)
@@ -263,16 +272,18 @@ def train(model_name: str, data: DataSplits, settings: TrainSettings, ckpt_path:
         torch.set_rng_state(ckpt["torch_rng"])
         log(f"train: resumed {ckpt_path} after epoch {state['epoch']}")
 
-    started = time.monotonic()
-    budget_s = None if settings.max_minutes is None else settings.max_minutes * 60.0
+    started = time.monotonic() if started is None else started
+    deadline = None if settings.max_minutes is None else started + settings.max_minutes * 60.0
     stopped = "epochs"
     epochs_this_call = 0
+    last_epoch_s = finish_s = 0.0
     while state["epoch"] < settings.epochs:
         if state["bad_epochs"] >= settings.patience:
             stopped = "early stopping"
             break
-        if budget_s is not None and epochs_this_call > 0 and time.monotonic() - started >= budget_s:
-            stopped = "time budget"  # checked between epochs: every epoch is a whole one
+        if deadline is not None and epochs_this_call > 0 and \
+                time.monotonic() + last_epoch_s + finish_s > deadline:
+            stopped = "time budget"  # every epoch is a whole one, and the finish fits the budget
             break
         epoch = state["epoch"] + 1
         epochs_this_call += 1
@@ -299,7 +310,11 @@ def train(model_name: str, data: DataSplits, settings: TrainSettings, ckpt_path:
             if i % 20 == 0:
                 bar.set_postfix(loss=f"{float(loss.detach()):.3f}", l2=f"{parts['l2_m']:.2f}m")
         n_steps = steps_per_epoch
+        t_val = time.monotonic()
         val_metrics = evaluate(model, val, settings.eval_batch) if len(val) else {}
+        # the finish evaluates the whole validation and test splits the way `val` was just evaluated
+        finish_s = (time.monotonic() - t_val) * (len(data.val) + len(data.test)) / max(1, len(val)) \
+            + EXPORT_RESERVE_S
         score = val_metrics.get("ade_m", float("nan"))
         row = {"epoch": epoch, "lr": optimiser.param_groups[0]["lr"], "steps": n_steps,
                **{f"train_{k}": v / n_steps for k, v in sums.items()},
@@ -312,7 +327,8 @@ def train(model_name: str, data: DataSplits, settings: TrainSettings, ckpt_path:
         else:
             state["bad_epochs"] += 1
         state["epoch"] = epoch
-        state["train_seconds"] += time.monotonic() - t_epoch
+        last_epoch_s = time.monotonic() - t_epoch
+        state["train_seconds"] += last_epoch_s
         save_checkpoint(ckpt_path, {"model_name": model_name, "config": model.cfg.to_dict(),
                                     "model": model.state_dict(), "optimiser": optimiser.state_dict(),
                                     "state": state, "torch_rng": torch.get_rng_state(),
@@ -354,14 +370,15 @@ def train_and_ship(model_name: str, scenario: str, data_dir: Path, out_dir: Path
                    ckpt_dir: Path = DEFAULT_CKPT_DIR, resume: bool = False, progress: bool = True,
                    command: str | None = None, log=print) -> dict:
     """Train, export both graphs, write the model card; returns the card."""
+    started = time.monotonic()  # the time budget covers loading, training, evaluation and export
     threads = settings.threads or os.cpu_count() or 1
     torch.set_num_threads(threads)
     data = load_splits(data_dir, model_name, settings, progress=progress)
     log(f"train: {model_name} on {scenario}: {data.info['windows_train']} train / {data.info['windows_val']} "
         f"val / {data.info['windows_test']} test windows, {threads} thread(s)")
     ckpt_path = Path(ckpt_dir) / f"{scenario}-{model_name}.ckpt.pt"
-    t0 = time.monotonic()
-    model, state = train(model_name, data, settings, ckpt_path, resume=resume, progress=progress, log=log)
+    model, state = train(model_name, data, settings, ckpt_path, resume=resume, progress=progress, log=log,
+                         started=started)
     val_metrics = evaluate(model, data.val, settings.eval_batch) if len(data.val) else {}
     test_metrics = evaluate(model, data.test, settings.eval_batch) if len(data.test) else {}
     real = tuple(t[:64].numpy() for t in data.test.inputs())
@@ -377,7 +394,7 @@ def train_and_ship(model_name: str, scenario: str, data_dir: Path, out_dir: Path
                      "optimiser": "Adam", "schedule": "linear warm-up, cosine decay",
                      "loss": f"{settings.nll_weight} * bivariate NLL + {settings.l2_weight} * L2 (Euclidean)",
                      "threads": threads, "train_seconds": round(state["train_seconds"], 1),
-                     "wall_seconds": round(time.monotonic() - t0, 1)},
+                     "wall_seconds": round(time.monotonic() - started, 1)},
         "command": command,
         "validation": val_metrics, "test": test_metrics,
         "history": state["history"],

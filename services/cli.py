@@ -89,10 +89,13 @@ def _train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="resume from the checkpoint in --ckpt-dir")
     p.add_argument("--ckpt-dir", default=None, help="checkpoint folder (default .cache/train)")
-    p.add_argument("--samples-per-epoch", type=int, default=None, help="training windows drawn per epoch")
+    p.add_argument("--samples-per-epoch", type=int, default=None,
+                   help="training windows drawn per epoch (default 80000)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the model's)")
-    p.add_argument("--max-minutes", type=float, default=None, help="stop training after this wall time")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="wall-time budget of the whole command, in minutes (default 60): no epoch starts "
+                   "that would not leave time for the final evaluation and export")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
     p.add_argument("--stride", type=int, default=None, help="t0 every N 10 Hz samples (default 10)")
 

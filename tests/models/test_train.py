@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -10,7 +11,15 @@ import numpy as np
 import pytest
 import torch
 
-from models.train import DataSplits, Tensors, TrainSettings, decoder_truth, load_checkpoint, train
+from models.train import (
+    EXPORT_RESERVE_S,
+    DataSplits,
+    Tensors,
+    TrainSettings,
+    decoder_truth,
+    load_checkpoint,
+    train,
+)
 
 
 def synthetic(n: int, seed: int) -> Tensors:
@@ -66,6 +75,21 @@ def test_resume_continues_exactly(tmp_path: Path) -> None:
     assert state["epoch"] == 2
     for (k, a), (_, b) in zip(straight.state_dict().items(), resumed.state_dict().items(), strict=True):
         assert torch.equal(a, b), k
+
+
+@pytest.mark.slow
+def test_the_time_budget_keeps_room_for_the_finish(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    quiet = {"progress": False, "log": lambda m: None}
+    # 10 minutes: the three tiny epochs and their finish fit
+    _, state = train("meatp", data(), replace(SETTINGS, max_minutes=10.0), tmp_path / "a.pt", **quiet)
+    assert (state["epoch"], state["stopped"]) == (3, "epochs")
+    # 1 minute since the command began: the first epoch always runs, but a second one would eat
+    # into the export's reserve, so the loop stops there
+    _, state = train("meatp", data(), replace(SETTINGS, max_minutes=1.0), tmp_path / "b.pt",
+                     started=time.monotonic(), **quiet)
+    assert (state["epoch"], state["stopped"]) == (1, "time budget")
+    assert EXPORT_RESERVE_S >= 30.0
 
 
 def test_scheduled_sampling_feeds_own_means_to_a_share_of_the_batch() -> None:
