@@ -2,13 +2,24 @@
 
 Every graph has the contract of `services/windows.py` (ARCHITECTURE.md, Predictors):
 inputs `target_hist` [B, 16, 2], `nbr_hist` [B, 8, 16, 2], `nbr_mask` [B, 8] float32, output
-`pred` [B, T, 5], with a dynamic batch axis. Two graphs per model: T = 25 (`<scenario>-<name>.onnx`)
-and T = 1 (`<scenario>-<name>.h1.onnx`, all the detector needs). MEATP's autoregressive decoding is
-unrolled; its encoders and every encoder's K, V are computed once (`MEATP.decode`).
+`pred` [B, T, 5] float32, with a dynamic batch axis. Two graphs per model: T = 25
+(`<scenario>-<name>.onnx`) and T = 1 (`<scenario>-<name>.h1.onnx`, all the detector needs). MEATP's
+autoregressive decoding is unrolled; its encoders and every encoder's K, V are computed once
+(`MEATP.decode`).
+
+Precision. The first-point graphs compute in float32 (one decoding step: torch and onnxruntime
+agree to 5e-7 m). MEATP's 25-point graph computes in float64 inside (inputs cast up, output cast
+down): a 5 s extrapolation amplifies rounding, so the float32 network is itself up to 2.5e-3 m
+from its float64 form at the 25th point of real windows, and two float32 implementations (torch,
+onnxruntime) then agree within the 1e-4 parity bound only by luck (on 2 of 2,048 real highway
+windows they did not). In float64 they agree to the final float32 rounding, and the graph is the
+trained network to 1e-6 m; it costs the 25-point graph about half its speed (bench-infer), the
+first-point graph nothing. Parity compares a graph with torch computing in the graph's precision.
 """
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import tempfile
 import warnings
@@ -24,21 +35,37 @@ OPSET = 17
 PARITY_BATCHES = (1, 7, 64)
 PARITY_TOLERANCE = 1e-4
 FULL_HORIZON = 25
+WEIGHTS_CHECK_POINTS = 5  # the first second of a shipped 25-point graph identifies its weights (`reexport`)
+
+
+def graph_dtype(model: nn.Module, horizon_points: int) -> torch.dtype:
+    """The precision a graph of `model` decoding `horizon_points` computes in (module docstring)."""
+    if horizon_points > 1 and getattr(model, "export_float64_multi_point", False):
+        return torch.float64
+    return torch.float32
 
 
 class DecodeGraph(nn.Module):
-    """forward(target_hist, nbr_hist, nbr_mask) -> pred [B, horizon_points, 5] of any model with `decode`."""
+    """forward(target_hist, nbr_hist, nbr_mask) -> pred [B, horizon_points, 5] float32 of any model
+    with `decode`, computed in `dtype` (default `graph_dtype`): what is exported, and the torch side
+    of parity."""
 
-    def __init__(self, model: nn.Module, horizon_points: int):
+    def __init__(self, model: nn.Module, horizon_points: int, dtype: torch.dtype | None = None):
         super().__init__()
-        self.model, self.horizon_points = model, horizon_points
+        self.dtype = graph_dtype(model, horizon_points) if dtype is None else dtype
+        # a float64 copy: the caller's model keeps its float32 weights
+        self.model = model if self.dtype == torch.float32 else copy.deepcopy(model).to(self.dtype)
+        self.horizon_points = horizon_points
 
     def forward(self, target_hist: torch.Tensor, nbr_hist: torch.Tensor,
                 nbr_mask: torch.Tensor) -> torch.Tensor:
         # MEATP (shared neighbour encoders): the packed form, whose work follows the neighbours
         # present (2 of 8 slots on average); any other model: the dense form, fixed shapes
         packed = bool(getattr(self.model, "export_packed", False))
-        return self.model.decode(target_hist, nbr_hist, nbr_mask, self.horizon_points, packed=packed)
+        if self.dtype != torch.float32:
+            target_hist, nbr_hist, nbr_mask = (x.to(self.dtype) for x in (target_hist, nbr_hist, nbr_mask))
+        pred = self.model.decode(target_hist, nbr_hist, nbr_mask, self.horizon_points, packed=packed)
+        return pred if self.dtype == torch.float32 else pred.float()
 
 
 def artifact_paths(out_dir: Path | str, scenario: str, name: str) -> dict[str, Path]:
@@ -144,19 +171,28 @@ def onnx_session(path: Path | str, threads: int = 1):
     return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
 
+def onnx_compute_dtype(path: Path | str) -> torch.dtype:
+    """float64 when the graph's floating-point weights are float64 (a float64 graph), else float32."""
+    import onnx
+
+    kinds = {t.data_type for t in onnx.load(str(path)).graph.initializer}
+    return torch.float64 if onnx.TensorProto.DOUBLE in kinds else torch.float32
+
+
 def parity(model: nn.Module, path: Path | str, inputs: tuple[np.ndarray, ...], horizon_points: int,
-           batches: tuple[int, ...] = PARITY_BATCHES) -> float:
-    """Max |onnxruntime - torch| over the first b inputs for every b in `batches`."""
+           batches: tuple[int, ...] = PARITY_BATCHES, points: int | None = None) -> float:
+    """Max |onnxruntime - torch| over the first b inputs for every b in `batches` (and the first
+    `points` predicted points, default all), torch computing in the precision of the graph at `path`."""
     session = onnx_session(path)
+    reference = DecodeGraph(model.eval(), horizon_points, onnx_compute_dtype(path)).eval()
     worst = 0.0
-    model.eval()
     for b in batches:
         feed = {name: np.ascontiguousarray(a[:b], dtype=np.float32) for name, a in zip(INPUT_NAMES, inputs,
                                                                                         strict=True)}
         (got,) = session.run([OUTPUT_NAME], feed)
         with torch.no_grad():
-            want = model.decode(*(torch.from_numpy(feed[n]) for n in INPUT_NAMES), horizon_points).numpy()
-        worst = max(worst, float(np.abs(got - want).max()))
+            want = reference(*(torch.from_numpy(feed[n]) for n in INPUT_NAMES)).numpy()
+        worst = max(worst, float(np.abs(got[:, :points] - want[:, :points]).max()))
     return worst
 
 
@@ -194,10 +230,11 @@ def weights_from_onnx(path: Path | str, model: nn.Module) -> dict[str, torch.Ten
     """`model`'s parameters read back from a graph it was exported to (`export_onnx`).
 
     For re-exporting a shipped predictor when its training checkpoint is not at hand. A parameter
-    used as it is stays an initialiser under its own name (`model.<name>`); a Linear's weight is
-    exported transposed under a generated name, as the second input of the MatMul whose output
-    its bias is added to. Every parameter must be found with its shape, or ValueError (as when the
-    exporter merged parameters of equal values, say untrained layer norms, into one initialiser)."""
+    used as it is stays an initialiser under its own name (`model.<name>`); a Linear's weight may be
+    exported under a generated name: transposed, as the second input of the MatMul whose output
+    its bias is added to, or as the second input of a Gemm whose third is its bias. Every
+    parameter must be found with its shape, or ValueError (as when the exporter merged parameters
+    of equal values, say untrained layer norms, into one initialiser)."""
     import onnx
     from onnx import numpy_helper
 
@@ -213,6 +250,14 @@ def weights_from_onnx(path: Path | str, model: nn.Module) -> dict[str, torch.Ten
         for x in node.input:
             consumers.setdefault(x, []).append(node)
     for node in graph.node:
+        if node.op_type == "Gemm" and len(node.input) == 3 and node.input[1] in init \
+                and node.input[2].startswith("model.") and node.input[2].endswith(".bias"):
+            # a 2-D linear layer whose weight the exporter folded into a new initialiser
+            trans_b = next((a.i for a in node.attribute if a.name == "transB"), 0)
+            weight = node.input[2][len("model."):-len(".bias")] + ".weight"
+            if weight in wanted:
+                found.setdefault(weight, init[node.input[1]] if trans_b else init[node.input[1]].T)
+            continue
         if node.op_type != "MatMul" or node.input[1] not in init or node.input[1].startswith("model."):
             continue
         for add in consumers.get(node.output[0], []):
@@ -265,9 +310,12 @@ def reexport(scenario: str, name: str, directory: Path | str, source: str = "aut
     else:
         raise ValueError(f"source must be auto, checkpoint or onnx, got {source!r}")
     # the weights must reproduce the shipped graphs (the parity bound of an export), and the new
-    # graphs are then held to the same bound against them (`export_predictor`)
+    # graphs are then held to the same bound against them (`export_predictor`). The 25-point graph
+    # is compared on its first second: every weight is used by then, while a float32 graph's
+    # rounding has not yet grown (it does by 5 s: module docstring)
     inputs = real_inputs if real_inputs is not None else random_inputs(max(PARITY_BATCHES), seed=2)
-    shipped = max(parity(model, paths["onnx"], inputs, FULL_HORIZON, (len(inputs[0]),)),
+    shipped = max(parity(model, paths["onnx"], inputs, FULL_HORIZON, (len(inputs[0]),),
+                         points=WEIGHTS_CHECK_POINTS),
                   parity(model, paths["h1"], inputs, 1, (len(inputs[0]),)))
     log(f"export: {scenario}-{name}: weights from {origin} reproduce the shipped graphs to {shipped:.1e} m")
     if shipped >= PARITY_TOLERANCE:

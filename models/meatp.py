@@ -97,7 +97,9 @@ def gaussian_head(raw: torch.Tensor, mu_base_m: torch.Tensor, mean_offset_scale_
                   sigma_min_m: float, rho_max: float) -> torch.Tensor:
     """raw [..., 5] -> (mu_x, mu_y, sigma_x, sigma_y, rho), mu = mu_base + mean_offset_scale * raw[:2]."""
     mu = mu_base_m + mean_offset_scale_m * raw[..., 0:2]
-    sigma = sigma_min_m + F.softplus(raw[..., 2:4])
+    # softplus in float32 whatever the model's dtype: onnxruntime has no float64 Softplus, and the
+    # sigmas are not fed back into the decoding, so a float64 graph (`models.export`) loses nothing
+    sigma = sigma_min_m + F.softplus(raw[..., 2:4].float()).to(raw.dtype)
     rho = rho_max * torch.tanh(raw[..., 4:5])
     return torch.cat([mu, sigma, rho], dim=-1)
 
@@ -163,6 +165,19 @@ def static_dims(x: torch.Tensor, start: int = 1) -> list[int]:
 # ----------------------------------------------------------------------------- attention
 
 
+class Dense(nn.Linear):
+    """nn.Linear as one 2-D product over all leading dimensions (same parameters, same state_dict).
+
+    Exported, a 2-D linear layer is one Gemm with its bias fused, where a 3-D one is a MatMul then a
+    broadcast Add: onnxruntime runs the encoders' [P, 16, 16] projections 1.7x faster so."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        *lead, d_in = static_dims(x, 0)
+        return F.linear(x.reshape(-1, d_in), self.weight, self.bias).reshape(-1, *lead[1:], self.out_features)
+
+
+
+
 def sinusoidal_table(n_positions: int, d_model: int) -> torch.Tensor:
     pos = torch.arange(n_positions, dtype=torch.float32)[:, None]
     div = torch.exp(torch.arange(0, d_model, 2, dtype=torch.float32) * (-math.log(10000.0) / d_model))
@@ -175,14 +190,21 @@ def sinusoidal_table(n_positions: int, d_model: int) -> torch.Tensor:
 class MultiHeadAttention(nn.Module):
     """Multihead(Q, K, V) = concat(head_1..head_h) W^O, head_l = Attention(Q W^Q_l, K W^K_l, V W^V_l).
 
-    The heads are an axis of their own: Q, K, V [..., L, D] are viewed as [..., H, L, d_k] and every
-    head's scores are one batched matrix product. With d_model 16 and 8 heads (d_k = 2) this costs a
-    fraction of the flops of masked full-width products: one encoder self-attention is 1.2-1.4x
-    faster in onnxruntime. One query at a time (the decoding steps) it is slower, 16 tiny products
-    per target (the 25-point graph: 0.86x on one session; README, Inference). `keys_values`
-    projects a memory once, in the head layout; `attend` then serves any number of queries (the
-    decoder's steps); `extend` appends tokens to a decoder's cache. Leading dimensions of queries
-    and keys broadcast.
+    Two layouts of the same products, picked by the number of queries (d_model 16, 8 heads of
+    d_k = 2, so a head's product is tiny and the count of products is what costs):
+      * many queries (the encoders' self-attention, teacher forcing): the heads are an axis of their
+        own, Q, K, V [..., L, D] viewed as [..., H, L, d_k], one batched product per head; 1.2-1.4x
+        faster in onnxruntime than masked full-width products.
+      * one query (every decoding step): the heads go along the query axis, the query repeated
+        once per head with the other heads' features zeroed (`head_mask`), so the scores of all
+        heads are one product [H, D] x [D, Lk] and their outputs one [H, Lk] x [Lk, D], 2 products
+        per target instead of 16 (bench-infer: the first-point graph's decoding step ~2x faster).
+        The zeroed features add exact zeros: the same sums as the per-head products.
+    A memory of one key (the decoder's self-attention at its first step) skips the softmax, exactly
+    1 over one key. `keys_values` projects a memory once (K^T in the head layout [..., H, d_k, Lk],
+    which reshapes for free to the full-width [..., D, Lk]; V full width [..., Lk, D]); `attend`
+    serves any number of queries; `extend` appends tokens to a decoder's cache. Leading dimensions
+    of queries and keys broadcast.
     """
 
     def __init__(self, d_model: int, n_heads: int):
@@ -190,10 +212,14 @@ class MultiHeadAttention(nn.Module):
         if d_model % n_heads:
             raise ValueError(f"d_model {d_model} is not divisible by n_heads {n_heads}")
         self.n_heads, self.d_head = n_heads, d_model // n_heads
-        self.w_q = nn.Linear(d_model, d_model)
-        self.w_k = nn.Linear(d_model, d_model)
-        self.w_v = nn.Linear(d_model, d_model)
-        self.w_o = nn.Linear(d_model, d_model)
+        self.w_q = Dense(d_model, d_model)
+        self.w_k = Dense(d_model, d_model)
+        self.w_v = Dense(d_model, d_model)
+        self.w_o = Dense(d_model, d_model)
+        # [H, D]: row h is 1 on head h's features, 0 elsewhere
+        head_of_feature = torch.arange(d_model) // self.d_head
+        head_mask = (head_of_feature[None, :] == torch.arange(n_heads)[:, None]).float()
+        self.register_buffer("head_mask", head_mask, persistent=False)
 
     def _heads(self, x: torch.Tensor) -> torch.Tensor:
         """[..., L, D] -> [..., H, L, d_k]."""
@@ -201,8 +227,8 @@ class MultiHeadAttention(nn.Module):
         return x.reshape(-1, *lead[1:], length, self.n_heads, self.d_head).transpose(-2, -3)
 
     def keys_values(self, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """memory [..., Lk, D] -> (K^T [..., H, d_k, Lk], V [..., H, Lk, d_k])."""
-        return self._heads(self.w_k(memory)).transpose(-1, -2), self._heads(self.w_v(memory))
+        """memory [..., Lk, D] -> (K^T [..., H, d_k, Lk], V [..., Lk, D])."""
+        return self._heads(self.w_k(memory)).transpose(-1, -2), self.w_v(memory)
 
     @staticmethod
     def extend(kv: tuple[torch.Tensor, torch.Tensor] | None,
@@ -216,12 +242,23 @@ class MultiHeadAttention(nn.Module):
                additive_mask: torch.Tensor | None = None) -> torch.Tensor:
         """x [..., Lq, D] queries; kv from `keys_values`; additive_mask [Lq, Lk] -> [..., Lq, D]."""
         k_t, v = kv
-        q = self._heads(self.w_q(x) * (1.0 / math.sqrt(self.d_head)))
-        scores = q @ k_t                                                        # [..., H, Lq, Lk]
+        *lead, _, _, n_keys = static_dims(k_t, 0)
+        n_queries, d_model = static_dims(x, x.dim() - 2)
+        if n_keys == 1:
+            # softmax over a single key is exactly 1 (a masked one would be the -inf above the
+            # diagonal, which a single key never is): every query reads that key's value
+            return self.w_o(v if n_queries == 1 else v.expand(*x.shape[:-2], n_queries, d_model))
+        q = self.w_q(x) * (1.0 / math.sqrt(self.d_head))
+        if n_queries == 1 and additive_mask is None:
+            q_per_head = q * self.head_mask                                      # [..., H, D]
+            scores = q_per_head @ k_t.reshape(-1, *lead[1:], d_model, n_keys)    # [..., H, Lk]
+            heads = torch.softmax(scores, dim=-1) @ v                           # [..., H, D]
+            return self.w_o((heads * self.head_mask).sum(dim=-2, keepdim=True))  # [..., 1, D]
+        scores = self._heads(q) @ k_t                                            # [..., H, Lq, Lk]
         if additive_mask is not None:
             scores = scores + additive_mask
-        heads = torch.softmax(scores, dim=-1) @ v                              # [..., H, Lq, d_k]
-        *lead, _, n_queries, _ = static_dims(heads, 0)
+        heads = torch.softmax(scores, dim=-1) @ self._heads(v)                  # [..., H, Lq, d_k]
+        *lead, _, _, _ = static_dims(heads, 0)
         out = heads.transpose(-2, -3).reshape(-1, *lead[1:], n_queries, self.n_heads * self.d_head)
         return self.w_o(out)
 
@@ -250,7 +287,7 @@ def reference_attention(mha: MultiHeadAttention, x: torch.Tensor, memory: torch.
 class FeedForward(nn.Module):
     def __init__(self, d_model: int, d_ff: int):
         super().__init__()
-        self.fc1, self.fc2 = nn.Linear(d_model, d_ff), nn.Linear(d_ff, d_model)
+        self.fc1, self.fc2 = Dense(d_model, d_ff), Dense(d_ff, d_model)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.fc2(F.relu(self.fc1(x)))
@@ -274,7 +311,7 @@ class Encoder(nn.Module):
 
     def __init__(self, cfg: MEATPConfig):
         super().__init__()
-        self.embed = nn.Linear(2, cfg.d_model)
+        self.embed = Dense(2, cfg.d_model)
         self.layers = nn.ModuleList(EncoderLayer(cfg) for _ in range(cfg.n_enc_layers))
         self.register_buffer("pos_enc", sinusoidal_table(cfg.hist_len, cfg.d_model), persistent=False)
         self.pos_scale_m = cfg.pos_scale_m
@@ -296,7 +333,7 @@ class MultiEncoderAttention(nn.Module):
         n_nbr_modules = 1 if cfg.share_nbr_encoders else cfg.n_nbr
         self.nbr_attn = nn.ModuleList(
             MultiHeadAttention(cfg.d_model, cfg.n_heads) for _ in range(n_nbr_modules))
-        self.w_m = nn.Linear((cfg.n_nbr + 1) * cfg.d_model, cfg.d_model)
+        self.w_m = Dense((cfg.n_nbr + 1) * cfg.d_model, cfg.d_model)
 
     def keys_values(self, target_mem: torch.Tensor, nbr_mem: torch.Tensor,
                     present: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple:
@@ -341,7 +378,10 @@ class MultiEncoderAttention(nn.Module):
         m_all = torch.cat([m_target.unsqueeze(1), m_nbr], dim=1).transpose(1, 2)         # [B, T, N+1, D]
         m_cat = m_all.reshape(x.shape[0], static_dims(x)[0], -1)                          # [B, T, (N+1) D]
         # W^M's columns of the slots present in m_cat (all of them unless trailing slots were cut)
-        return F.linear(m_cat, self.w_m.weight[:, : m_cat.shape[-1]], self.w_m.bias)     # [B, T, D]
+        n_in = int(m_cat.shape[-1])
+        weight = self.w_m.weight if n_in == self.w_m.in_features else self.w_m.weight[:, :n_in]
+        out = F.linear(m_cat.reshape(-1, n_in), weight, self.w_m.bias)                   # one Gemm
+        return out.reshape(x.shape[0], static_dims(x)[0], -1)                            # [B, T, D]
 
 
 class DecoderLayer(nn.Module):
@@ -374,13 +414,16 @@ class MEATP(nn.Module):
         # with shared neighbour encoders the exported graphs are traced in the packed form: a NonZero
         # of the mask and a gather feed the neighbour encoder the present neighbours only
         self.export_packed = cfg.share_nbr_encoders
+        # its 25-point graph computes in float64 (`models.export`: a 5 s autoregressive extrapolation
+        # amplifies float32 rounding to millimetres)
+        self.export_float64_multi_point = True
         self.target_encoder = Encoder(cfg)
         n_nbr_encoders = 1 if cfg.share_nbr_encoders else cfg.n_nbr
         self.nbr_encoders = nn.ModuleList(Encoder(cfg) for _ in range(n_nbr_encoders))
-        self.dec_embed = nn.Linear(2, cfg.d_model)
+        self.dec_embed = Dense(2, cfg.d_model)
         self.register_buffer("dec_pos_enc", sinusoidal_table(cfg.fut_len, cfg.d_model), persistent=False)
         self.dec_layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.n_dec_layers))
-        self.head = nn.Linear(cfg.d_model, 5)
+        self.head = Dense(cfg.d_model, 5)
         nn.init.zeros_(self.head.weight)  # start as constant velocity (with cv_prior), sigma 0.7 m
         nn.init.zeros_(self.head.bias)
 

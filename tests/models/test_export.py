@@ -101,7 +101,7 @@ def test_encoders_and_their_keys_values_are_computed_once(tmp_path: Path, monkey
     for horizon in (1, 25):
         path = export_onnx(model, horizon, tmp_path / f"m{horizon}.onnx")
         n_softmax = sum(node.op_type == "Softmax" for node in onnx.load(str(path)).graph.node)
-        assert n_softmax == 2 + 3 * horizon
+        assert n_softmax == 2 + 3 * horizon - 1
 
 
 @pytest.mark.slow
@@ -182,3 +182,27 @@ def test_export_command_and_its_errors(tmp_path: Path, capsys) -> None:
     assert "--data" in capsys.readouterr().err
     assert main(["export", "--scenario", "highway", "--model", "meatp", "--out", str(tmp_path)]) == 2
     assert "--model meatp: no model card" in capsys.readouterr().err
+
+
+
+@pytest.mark.slow
+def test_meatp_full_graph_is_float64_and_matches_torch_to_the_output_rounding(tmp_path: Path) -> None:
+    """With trained weights (the shipped highway MEATP's, read back from its graph) a float32 5 s
+    decoding is up to millimetres from the float64 one, so the 25-point graph computes in float64
+    and matches torch in float64 to the final float32 rounding. The first-point graph stays float32
+    (one step: no drift)."""
+    from models.export import DecodeGraph, onnx_compute_dtype
+    from models.runtime import ARTIFACTS_DIR
+
+    model = make("meatp")
+    model.load_state_dict(weights_from_onnx(ARTIFACTS_DIR / "highway-meatp.onnx", model), strict=False)
+    inputs = random_inputs(64, seed=31)
+    full, first = export_onnx(model, 25, tmp_path / "m.onnx"), export_onnx(model, 1, tmp_path / "m.h1.onnx")
+    assert (onnx_compute_dtype(full), onnx_compute_dtype(first)) == (torch.float64, torch.float32)
+    assert DecodeGraph(model, 25).dtype == torch.float64 and DecodeGraph(model, 1).dtype == torch.float32
+    assert parity(model, full, inputs, 25) < 2e-6
+    assert parity(model, first, inputs, 1) < 2e-6
+    # the float32 inputs and output are the contract either way
+    graph = onnx.load(str(full)).graph
+    kinds = [v.type.tensor_type.elem_type for v in (*graph.input, *graph.output)]
+    assert kinds == [onnx.TensorProto.FLOAT] * 4
