@@ -363,6 +363,15 @@ class Run:
     kind: np.ndarray
     switched: np.ndarray
 
+    @property
+    def label(self) -> str:
+        """The run's folder as reports and artifacts name it: relative to the repository when inside
+        it (`.cache/runs/highway-seed0`), so no machine's absolute paths are shipped."""
+        try:
+            return str(Path(self.path).resolve().relative_to(REPO_ROOT))
+        except ValueError:
+            return str(self.path)
+
     @cached_property
     def vid(self) -> np.ndarray:
         return self.vehicle_ids[self.vid_code]

@@ -159,7 +159,7 @@ def calibration_doc(run, scenario: str, predictor: str, series_by_level: dict[in
                  "(h = 1 model step, 0.2 s) of the prediction made at n - 2; metres",
         "horizon_points": int(horizon_points),
         "data": {
-            "run": str(run.path), "run_scenario": run.meta.get("scenario"), "run_seed": run.meta.get("seed"),
+            "run": run.label, "run_scenario": run.meta.get("scenario"), "run_seed": run.meta.get("seed"),
             "minutes": run.meta.get("minutes"), "n_rows": run.meta.get("n_rows"),
             "split": "models.dataset.run_split (by id, stratified by kind, seed 0): f on validation normals, "
                      "g on training abnormals",

@@ -260,7 +260,7 @@ def run(args) -> int:
         print(f"diagnose-detect: {sc} on {run_.path}", file=sys.stderr)
         tracks = _tracks(run_, sets.all())  # ground truth of every vehicle both studies read
         doc["scenarios"][sc] = {
-            "run": str(run_.path),
+            "run": run_.label,
             "causes": false_alarm_causes(run_, sc, args.predictor, args.detector, args.alpha, sets,
                                          tracks, progress=True),
             "kinematic": kinematic_reference(run_, sets, tracks, args.alpha),

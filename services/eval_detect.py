@@ -257,7 +257,7 @@ def grid(scenarios=SCENARIOS, predictors=PREDICTORS, noise_levels=NOISE_LEVELS, 
         sets = detection_vehicle_sets(run_)
         notes += _say_if_short(sets, scenario)
         truth = scored_truth(run_, sets)
-        test_sets[scenario] = {"run": str(run_.path), "n_abnormal": len(sets.test_abnormal),
+        test_sets[scenario] = {"run": run_.label, "n_abnormal": len(sets.test_abnormal),
                                "n_normal": len(sets.test_normal), "available": sets.available}
         from services.calibrate import load_detector_doc
         from services.errors import predictor_fingerprint

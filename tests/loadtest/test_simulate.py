@@ -242,3 +242,15 @@ def test_live_snapshots_feed_perception() -> None:
         assert np.all(snap.kind[obs.observer] == 2)
         n_seen += int(fused.seen[~cav].sum())
     assert n_seen > 0
+
+
+@pytest.mark.slow
+def test_a_run_is_labelled_relative_to_the_repository(highway_run: Path) -> None:
+    from dataclasses import replace
+
+    from loadtest.scenarios import REPO_ROOT
+
+    run = load_run(highway_run)
+    assert run.label == str(highway_run)  # outside the repository: as given
+    inside = replace(run, path=REPO_ROOT / ".cache" / "runs" / "highway-seed0")
+    assert inside.label == ".cache/runs/highway-seed0"  # no machine's absolute path in artifacts
