@@ -50,8 +50,10 @@ Choices the paper leaves open (documented here, the one place they are made):
 
 Speed: the encoders and every encoder's K_i, V_i projections are computed once per forward; each
 decoding step then costs one query against them, see `decode`. The exported graphs run the
-neighbour encoders on the present neighbours only (`encode(packed=True)`), and the eight
-2-dimensional heads are an axis of their own (`MultiHeadAttention`).
+neighbour encoders on the present neighbours only (`encode(packed=True)`); the attention lays its
+eight 2-dimensional heads along their own axis for many queries and along the query axis for one
+(`MultiHeadAttention`); linear layers are single 2-D products (`Dense`). Precision of the graphs:
+`models.export` (the 25-point graph computes in float64).
 """
 
 from __future__ import annotations
