@@ -40,6 +40,7 @@ from loadtest.scenarios import (
     World,
     builtin_world,
     make_demand,
+    repo_label,
     resolve_world,
     write_routes,
 )
@@ -365,12 +366,8 @@ class Run:
 
     @property
     def label(self) -> str:
-        """The run's folder as reports and artifacts name it: relative to the repository when inside
-        it (`.cache/runs/highway-seed0`), so no machine's absolute paths are shipped."""
-        try:
-            return str(Path(self.path).resolve().relative_to(REPO_ROOT))
-        except ValueError:
-            return str(self.path)
+        """The run's folder as reports and artifacts name it (`loadtest.scenarios.repo_label`)."""
+        return repo_label(self.path)
 
     @cached_property
     def vid(self) -> np.ndarray:

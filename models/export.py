@@ -290,6 +290,7 @@ def reexport(scenario: str, name: str, directory: Path | str, source: str = "aut
     and the new graphs reproduce the weights, each within the parity bound."""
     import json
 
+    from loadtest.scenarios import repo_label
     from models.train import DEFAULT_CKPT_DIR, build_model, write_card
 
     paths = artifact_paths(directory, scenario, name)
@@ -303,7 +304,7 @@ def reexport(scenario: str, name: str, directory: Path | str, source: str = "aut
     if source == "checkpoint":
         state = torch.load(ckpt, map_location="cpu", weights_only=False)
         model.load_state_dict(state["state"]["best_state"] or state["model"])
-        origin = str(ckpt)
+        origin = repo_label(ckpt)
     elif source == "onnx":
         model.load_state_dict(weights_from_onnx(paths["onnx"], model), strict=False)
         origin = f"{paths['onnx'].name} sha256 {sha256_file(paths['onnx'])}"
