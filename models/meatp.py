@@ -168,12 +168,15 @@ def static_dims(x: torch.Tensor, start: int = 1) -> list[int]:
 
 
 class Dense(nn.Linear):
-    """nn.Linear as one 2-D product over all leading dimensions (same parameters, same state_dict).
+    """nn.Linear, exported as one 2-D product over all leading dimensions (same parameters).
 
     Exported, a 2-D linear layer is one Gemm with its bias fused, where a 3-D one is a MatMul then a
-    broadcast Add: onnxruntime runs the encoders' [P, 16, 16] projections 1.7x faster so."""
+    broadcast Add: onnxruntime runs the encoders' [P, 16, 16] projections 1.7x faster so. Eager
+    torch takes any leading dimensions itself, and the reshapes would only cost it time."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not torch.jit.is_tracing():
+            return F.linear(x, self.weight, self.bias)
         *lead, d_in = static_dims(x, 0)
         return F.linear(x.reshape(-1, d_in), self.weight, self.bias).reshape(-1, *lead[1:], self.out_features)
 
