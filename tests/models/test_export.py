@@ -206,3 +206,10 @@ def test_meatp_full_graph_is_float64_and_matches_torch_to_the_output_rounding(tm
     graph = onnx.load(str(full)).graph
     kinds = [v.type.tensor_type.elem_type for v in (*graph.input, *graph.output)]
     assert kinds == [onnx.TensorProto.FLOAT] * 4
+
+
+def test_shipped_artifacts_stay_under_5_mb() -> None:
+    from models.runtime import ARTIFACTS_DIR
+
+    total = sum(p.stat().st_size for p in ARTIFACTS_DIR.iterdir() if p.is_file())
+    assert total < 5_000_000, f"models/artifacts holds {total / 1e6:.2f} MB"
