@@ -84,6 +84,10 @@ def test_attention_equals_the_textbook_per_head_form() -> None:
     assert torch.allclose(mha(x, mem), reference_attention(mha, x, mem), atol=1e-5)
     # one query (the decoding steps take the other layout of the heads)
     assert torch.allclose(mha(x[:, :1], mem), reference_attention(mha, x[:, :1], mem), atol=1e-5)
+    # one key (a first decoding step's self-attention skips its softmax, exactly 1), one or many queries
+    for n_queries in (1, 5):
+        q = x[:, :n_queries]
+        assert torch.allclose(mha(q, mem[:, :1]), reference_attention(mha, q, mem[:, :1]), atol=1e-6)
     causal = torch.full((5, 5), float("-inf")).triu(1)
     assert torch.allclose(mha(x, x, causal), reference_attention(mha, x, x, causal), atol=1e-5)
     # broadcasting over neighbour slots: queries [B, 1, Lq, D] against memories [B, N, Lk, D]
