@@ -273,9 +273,15 @@ def inputs_from_tracks(
     """
     target_hist = track_in_frame(history_points(target_track, target_valid), origin_xy, heading_rad)
     slot_mask = np.asarray(slot_mask, dtype=bool) & np.asarray(slot_valid, dtype=bool).any(axis=-1)
-    nbr_hist = track_in_frame(history_points(slot_track, slot_valid), origin_xy, heading_rad)
-    nbr_hist = np.where(slot_mask[..., None, None], nbr_hist, 0.0)
-    return target_hist.astype(np.float32), nbr_hist.astype(np.float32), slot_mask.astype(np.float32)
+    # only the occupied slots (2 of 8 on average) are gap-filled and turned into the target frame;
+    # each track is treated on its own, so the numbers are those of doing every slot
+    nbr_hist = np.zeros((*slot_mask.shape, HIST_POINTS, 2), dtype=np.float32)
+    k, s = np.nonzero(slot_mask)
+    if len(k):
+        points = history_points(np.asarray(slot_track)[k, s], np.asarray(slot_valid, dtype=bool)[k, s])
+        origin, heading = np.asarray(origin_xy, dtype=np.float64), np.asarray(heading_rad, dtype=np.float64)
+        nbr_hist[k, s] = track_in_frame(points, origin[k], heading[k])
+    return target_hist.astype(np.float32), nbr_hist, slot_mask.astype(np.float32)
 
 
 def build_region_inputs(
@@ -304,7 +310,11 @@ def build_region_inputs(
         raise ValueError("target_rows: every target must be observed at t0 (last sample)")
     t0_xy, t0_ok = tracks_xy[:, -1], tracks_valid[:, -1]
     origin = t0_xy[rows]
-    heading, from_history = estimate_heading(tracks_xy[rows], tracks_valid[rows], fallback_heading_rad)
+    # every vehicle's track gap-filled once: targets and neighbours are the same vehicles, and a
+    # filled track is fully "observed" below (each track is filled on its own: same numbers)
+    filled = fill_gaps(tracks_xy, tracks_valid)
+    seen = np.ones(tracks_valid.shape, dtype=bool)
+    heading, from_history = estimate_heading(filled[rows], seen[rows], fallback_heading_rad)
     cand = neighbour_candidates(origin, t0_xy, t0_ok, exclude=rows, radius_m=neighbour_radius_m(lane_width_m))
     if cand.shape[1] == 0:  # keep one (empty) column so the gathers below have something to index
         cand = np.full((len(rows), 1), -1, dtype=np.int64)
@@ -315,8 +325,8 @@ def build_region_inputs(
     nbr_index = np.where(slot_mask, np.take_along_axis(cand, np.maximum(slot, 0), axis=1), -1)
     gather = np.maximum(nbr_index, 0)
     target_hist, nbr_hist, nbr_mask = inputs_from_tracks(
-        tracks_xy[rows], tracks_valid[rows], tracks_xy[gather], tracks_valid[gather] & slot_mask[..., None],
-        slot_mask, origin, heading,
+        filled[rows], seen[rows], filled[gather], seen[gather] & slot_mask[..., None], slot_mask,
+        origin, heading,
     )
     return ModelInputs(
         target_hist=target_hist, nbr_hist=nbr_hist, nbr_mask=nbr_mask, origin_xy=origin,
