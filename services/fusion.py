@@ -53,3 +53,25 @@ def fuse_step(
     return FusedStep(
         vehicle=codes, x_m=sx / count, y_m=sy / count, is_cav=cav, n_reports=count.astype(np.int64)
     )
+
+
+def tracks_of(vehicles: np.ndarray, steps: list[FusedStep]) -> tuple[np.ndarray, np.ndarray]:
+    """Each vehicle's fused positions over consecutive steps: (xy [M, L, 2], valid [M, L]); 0 and
+    False where a vehicle was not seen at a step. `vehicles` [M] are codes; every step's are sorted.
+
+    One sorted search over all L steps at once (key = step index * span + code), not L searches."""
+    vehicles = np.asarray(vehicles, dtype=np.int64)
+    m, length = vehicles.size, len(steps)
+    xy = np.zeros((m, length, 2))
+    sizes = [f.vehicle.size for f in steps]
+    if m == 0 or sum(sizes) == 0:
+        return xy, np.zeros((m, length), dtype=bool)
+    span = int(max(vehicles.max(), *(f.vehicle.max() for f in steps if f.vehicle.size))) + 1
+    keys = np.repeat(np.arange(length, dtype=np.int64), sizes) * span \
+        + np.concatenate([f.vehicle for f in steps])                         # ascending
+    wanted = np.arange(length, dtype=np.int64)[None, :] * span + vehicles[:, None]  # [M, L]
+    pos = np.minimum(np.searchsorted(keys, wanted), keys.size - 1)
+    valid = keys[pos] == wanted
+    xy[..., 0] = np.where(valid, np.concatenate([f.x_m for f in steps])[pos], 0.0)
+    xy[..., 1] = np.where(valid, np.concatenate([f.y_m for f in steps])[pos], 0.0)
+    return xy, valid

@@ -66,7 +66,7 @@ import redis
 
 from services import blobs, keys, windows
 from services.detectors import Detector, State, state_concat, state_take
-from services.fusion import FusedStep, empty_step, fuse_step
+from services.fusion import FusedStep, empty_step, fuse_step, tracks_of
 from services.geo import from_target_frame, local_m_to_lonlat, lonlat_to_local_m, to_target_frame
 from services.settings import Settings
 from services.worker_stats import BATCH_BUCKETS, LATENCY_BUCKETS_S, Stats
@@ -855,18 +855,8 @@ class Worker:
     def tracks_at(self, region: str, step: int) -> tuple[FusedStep, np.ndarray, np.ndarray, np.ndarray]:
         """Every vehicle seen in the halo at `step`: (fused at step, lon/lat, tracks [M, 31, 2], valid)."""
         now, lonlat = self.fused_at(region, step)
-        m = now.vehicle.size
-        xy = np.zeros((m, HIST, 2))
-        valid = np.zeros((m, HIST), dtype=bool)
-        for j, s in enumerate(range(step - HIST + 1, step + 1)):
-            f = now if s == step else self.fused_at(region, s)[0]
-            if f.vehicle.size == 0:
-                continue
-            pos = np.minimum(np.searchsorted(f.vehicle, now.vehicle), f.vehicle.size - 1)
-            hit = f.vehicle[pos] == now.vehicle
-            xy[hit, j, 0] = f.x_m[pos[hit]]
-            xy[hit, j, 1] = f.y_m[pos[hit]]
-            valid[hit, j] = True
+        steps = [now if s == step else self.fused_at(region, s)[0] for s in range(step - HIST + 1, step + 1)]
+        xy, valid = tracks_of(now.vehicle, steps)
         return now, lonlat, xy, valid
 
     # ----------------------------------------------------------------------------------- waves

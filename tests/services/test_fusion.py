@@ -63,3 +63,27 @@ def test_same_as_perception_fuse_with_sharing() -> None:
         assert set(live.vehicle.tolist()) == set(np.flatnonzero(offline.seen).tolist())
         np.testing.assert_allclose(live.x_m, offline.x_m[live.vehicle], atol=1e-9)
         np.testing.assert_allclose(live.y_m, offline.y_m[live.vehicle], atol=1e-9)
+
+
+def test_tracks_of_equals_a_search_per_step() -> None:
+    from services.fusion import FusedStep, empty_step, tracks_of
+
+    rng = np.random.default_rng(3)
+    steps = []
+    for j in range(31):
+        if j == 7:
+            steps.append(empty_step())  # a step where nothing was seen
+            continue
+        v = np.sort(rng.choice(200, size=rng.integers(1, 60), replace=False)).astype(np.int64)
+        steps.append(FusedStep(v, rng.normal(size=v.size), rng.normal(size=v.size), np.zeros(v.size, bool),
+                               np.ones(v.size, np.int64)))
+    vehicles = np.sort(rng.choice(250, size=40, replace=False)).astype(np.int64)  # some never seen
+    xy, valid = tracks_of(vehicles, steps)
+    for i, code in enumerate(vehicles):
+        for j, f in enumerate(steps):
+            hit = np.flatnonzero(f.vehicle == code)
+            assert valid[i, j] == (hit.size == 1)
+            want = (f.x_m[hit[0]], f.y_m[hit[0]]) if hit.size else (0.0, 0.0)
+            assert tuple(xy[i, j]) == want
+    assert tracks_of(vehicles[:0], steps)[0].shape == (0, 31, 2)
+    assert not tracks_of(vehicles, [empty_step()] * 3)[1].any()
