@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     from loadtest.client import LoadConfig, format_summary, live_source, run_load
-    from loadtest.scenarios import builtin_world
+    from loadtest.scenarios import builtin_world, repo_label
 
     env = demo_env()
     os.environ.update(env)  # the client reads the same settings (alpha for the report)
@@ -203,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     out.write_text(json.dumps(report, indent=1))
     print("\nhvwatch demo: highway load test against the live service\n")
     print(format_summary(report))
-    print(f"\nfull report: {out.relative_to(REPO_ROOT) if out.is_relative_to(REPO_ROOT) else out} "
+    print(f"\nfull report: {repo_label(out)} "
           f"({report['demo_wall_s']:.0f} s in all)")
     return 0
 

@@ -28,15 +28,6 @@ import numpy as np
 from services.cli import SCENARIOS, CliError
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-
-
-def repo_label(path: Path | str) -> str:
-    """`path` as reports and artifacts name it: relative to the repository when inside it, so no
-    machine's absolute paths are shipped; as given otherwise."""
-    try:
-        return str(Path(path).resolve().relative_to(REPO_ROOT))
-    except ValueError:
-        return str(path)
 NET_CACHE = REPO_ROOT / ".cache" / "nets"
 NET_VERSION = "v1"  # bump when a builder changes: cached networks are rebuilt
 
@@ -75,6 +66,15 @@ VTYPE_NORMAL = "normal"
 VTYPE_CAV = "cav"
 VTYPE_ABNORMAL_SLOW = "abnormal_slow"
 VTYPE_ABNORMAL_FAST = "abnormal_fast"
+
+
+def repo_label(path: Path | str) -> str:
+    """`path` as reports and artifacts name it: relative to the repository when inside it, so no
+    machine's absolute paths are shipped; as given otherwise."""
+    try:
+        return str(Path(path).resolve().relative_to(REPO_ROOT))
+    except ValueError:
+        return str(path)
 
 
 @dataclass(frozen=True)

@@ -56,8 +56,9 @@ def load_learnt(scenario: str, name: str) -> tuple[object | None, str]:
     """(predictor, '') or (None, why it is skipped)."""
     onnx = ARTIFACTS / f"{scenario}-{name}.onnx"
     if not onnx.is_file():
-        shown = onnx.relative_to(REPO_ROOT) if onnx.is_relative_to(REPO_ROOT) else onnx
-        return None, f"no artifact {shown} (train and export it first)"
+        from loadtest.scenarios import repo_label
+
+        return None, f"no artifact {repo_label(onnx)} (train and export it first)"
     try:
         from models.runtime import load_predictor
     except ImportError as exc:
