@@ -13,8 +13,9 @@ down): a 5 s extrapolation amplifies rounding, so the float32 network is itself 
 from its float64 form at the 25th point of real windows, and two float32 implementations (torch,
 onnxruntime) then agree within the 1e-4 parity bound only by luck (on 2 of 2,048 real highway
 windows they did not). In float64 they agree to the final float32 rounding, and the graph is the
-trained network to 1e-6 m; it costs the 25-point graph about half its speed (bench-infer), the
-first-point graph nothing. Parity compares a graph with torch computing in the graph's precision.
+trained network to 1e-6 m. Float64 costs the 25-point graph about half the speed of the same
+graph in float32 (timed by hand; bench-infer times the shipped graphs only), the first-point graph
+nothing. Parity compares a graph with torch computing in the graph's precision.
 """
 
 from __future__ import annotations
