@@ -8,7 +8,8 @@ global 10 Hz step `round(t * 10)` (half up); the rows of one (message, region, s
 worker converts them to the local metric frame of the region it processes (`services.geo`).
 
 Store (`ShareStore.apply`): one Lua script call per partition touched (one slot: every key carries
-the partition's hash tag), atomic per partition. For each message, in order:
+the partition's hash tag), atomic per partition, all of a request's in one pipeline (`services.lua`).
+For each message, in order:
 
 1. `SET hv:{p}:seen:<cav>:<seq> NX PX replay_ttl`: if the guard exists the message was applied to
    this partition before -> nothing more (acknowledged as a duplicate, never applied twice).
@@ -44,9 +45,10 @@ import redis.asyncio as aioredis
 from api.schemas import ShareMessage
 from services import keys
 from services.association import target_ids
+from services.lua import LuaScript, ScriptCall, run_scripts_async
 from services.settings import Settings
 
-INGEST_LUA = """
+INGEST_LUA = LuaScript("""
 local now_ms, obs_ttl, replay_ttl, maxlen = ARGV[1], ARGV[2], ARGV[3], ARGV[4]
 local n_slots, n_msg = tonumber(ARGV[5]), tonumber(ARGV[6])
 local a = 7
@@ -87,7 +89,7 @@ for s = 1, n_slots do
   end
 end
 return out
-"""
+""")
 
 DUE_STREAM_MAXLEN = 1_000_000
 
@@ -223,7 +225,6 @@ class ShareStore:
     def __init__(self, client: aioredis.Redis, settings: Settings) -> None:
         self.client = client
         self.settings = settings
-        self._script = client.register_script(INGEST_LUA)
 
     def _call_args(
         self, partition: int, plan: PartitionPlan, messages: list[ShareMessage], now_ms: int
@@ -257,13 +258,14 @@ class ShareStore:
         plans = plan_messages(messages, self.settings)
         applied = [False] * len(messages)
         rows = [0] * len(messages)
-        pipe = self.client.pipeline(transaction=False)
         order: list[PartitionPlan] = []
+        calls: list[ScriptCall] = []
         for partition, plan in plans.items():
             key_list, argv = self._call_args(partition, plan, messages, now_ms)
-            await self._script(keys=key_list, args=argv, client=pipe)
+            calls.append(ScriptCall(INGEST_LUA, key_list, argv))
             order.append(plan)
-        results = await pipe.execute() if order else []
+        # one pipeline of EVALSHAs (`services.lua`: no SCRIPT EXISTS round trip per request)
+        results = await run_scripts_async(self.client, calls) if calls else []
         for plan, flags in zip(order, results, strict=True):
             for index, n_rows, flag in zip(plan.messages, plan.rows, flags, strict=True):
                 if int(flag):

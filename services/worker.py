@@ -68,6 +68,7 @@ from services import blobs, keys, windows
 from services.detectors import Detector, State, state_concat, state_take
 from services.fusion import FusedStep, empty_step, fuse_step, tracks_of
 from services.geo import from_target_frame, local_m_to_lonlat, lonlat_to_local_m, to_target_frame
+from services.lua import LuaScript, ScriptCall, run_scripts
 from services.settings import Settings
 from services.worker_stats import BATCH_BUCKETS, LATENCY_BUCKETS_S, Stats
 
@@ -80,7 +81,7 @@ WARM_STEPS = HIST - 1 + HORIZON_STEPS  # a target's first error comes 3.2 s afte
 M_PER_DEG_LAT = 111_320.0
 POLL_NAP_S = 0.002  # while a region step waits for its grace deadline
 
-COMMIT_LUA = """
+COMMIT_LUA = LuaScript("""
 local cur = redis.call('HGET', KEYS[1], 'step')
 if not cur then cur = '-1' end
 if cur ~= ARGV[1] then return {0} end
@@ -97,7 +98,7 @@ for i = 1, tonumber(ARGV[7]) do
   out[#out + 1] = redis.call('XADD', KEYS[2], 'MAXLEN', '~', ARGV[5], '*', unpack(fields))
 end
 return out
-"""
+""")
 
 LEASE_LUA = """
 local cur = redis.call('GET', KEYS[1])
@@ -432,7 +433,6 @@ class Worker:
         self.name = name or f"{socket.gethostname()}-{os.getpid()}"
         self.client = client or redis.Redis.from_url(settings.redis_url)
         self.predictor, self.detector = models or load_models(settings)
-        self._commit = self.client.register_script(COMMIT_LUA)
         self._lease = self.client.register_script(LEASE_LUA)
         self._release = self.client.register_script(RELEASE_LUA)
         self.interner = Interner()
@@ -1030,7 +1030,7 @@ class Worker:
                 regions[it.region] = it
         if not regions:
             return
-        pipe = self.client.pipeline(transaction=False)
+        calls: list[ScriptCall] = []
         order = []
         emitted_ms = int(time.time() * 1000)
         forget = self.settings.target_forget_steps
@@ -1067,13 +1067,12 @@ class Worker:
                     fields.extend((k_, v_))
                 argv.append(len(fields))
                 argv.extend(fields)
-            self._commit(
-                keys=[keys.region_state(it.partition, region), keys.ALARMS, keys.REGIONS],
-                args=argv,
-                client=pipe,
-            )
+            commit_keys = [keys.region_state(it.partition, region), keys.ALARMS, keys.REGIONS]
+            calls.append(ScriptCall(COMMIT_LUA, commit_keys, argv))
             order.append((region, new_step, region_alarms))
-        for (region, new_step, region_alarms), reply in zip(order, pipe.execute(), strict=True):
+        # one pipeline of EVALSHAs (`services.lua`: no SCRIPT EXISTS round trip per commit)
+        replies = run_scripts(self.client, calls)
+        for (region, new_step, region_alarms), reply in zip(order, replies, strict=True):
             if int(reply[0]) == 1:
                 states[region].step = new_step
                 self.stats.add("alarms", len(region_alarms))
