@@ -726,17 +726,19 @@ class Worker:
             if entry is not None:
                 acks[it.partition].extend(entry.ids)
             self.committed[it.region] = states[it.region].step
+        self.stats.add("batches")
+        self.stats.add("region_steps", len(items))
+        self.stats.observe("batch_seconds_total", time.perf_counter() - started, LATENCY_BUCKETS_S)
+        # the acknowledgements and the batch's counts in one round trip (a crash before it leaves the
+        # entries pending and the counts unsent: both are redone with the redelivery)
         pipe = self.client.pipeline(transaction=False)
         for partition, ids in acks.items():
             pipe.xack(keys.due_stream(partition), keys.GROUP, *ids)
+        self.stats.queue(pipe)
         pipe.execute()
         for key in [k for k, slot in self.buffer.items() if not slot]:
             del self.buffer[key]
         self._prune(items)
-        self.stats.add("batches")
-        self.stats.add("region_steps", len(items))
-        self.stats.observe("batch_seconds_total", time.perf_counter() - started, LATENCY_BUCKETS_S)
-        self.stats.flush(self.client)
 
     def _load_states(
         self, regions: list[tuple[int, str]]
@@ -1101,14 +1103,17 @@ class Worker:
         states: dict[str, RegionState],
         tracks: dict[str, TrackState],
     ) -> None:
-        # which region steps still need a prediction (a redelivered step may already have one)
-        todo = []
-        pipe = self.client.pipeline(transaction=False)
-        for it in wave:
-            pipe.exists(keys.region_pred(it.partition, it.region, it.step))
-        for it, exists in zip(wave, pipe.execute(), strict=True):
-            if not exists:
-                todo.append(it)
+        # which region steps still need a prediction: a step this wave has just committed has none
+        # (every worker predicts a step only after committing it, and a step commits once); a
+        # redelivered step may have one already (one round trip asks)
+        redelivered = [it for it in wave if not (it.detect and states[it.region].step == it.step)]
+        predicted: set[tuple[str, int]] = set()
+        if redelivered:
+            pipe = self.client.pipeline(transaction=False)
+            for it in redelivered:
+                pipe.exists(keys.region_pred(it.partition, it.region, it.step))
+            predicted = {(it.region, it.step) for it, n in zip(redelivered, pipe.execute(), strict=True) if n}
+        todo = [it for it in wave if (it.region, it.step) not in predicted]
         parts = []
         for it in todo:
             fused, lonlat, xy, valid, rows = snapshots[(it.region, it.step)]

@@ -36,7 +36,11 @@ class Stats:
         if not self.pending:
             return
         pipe = client.pipeline(transaction=False)
+        self.queue(pipe)
+        pipe.execute()
+
+    def queue(self, pipe: redis.client.Pipeline) -> None:
+        """Add the pending counts to a pipeline the caller executes (no round trip of their own)."""
         for field_name, value in self.pending.items():
             pipe.hincrbyfloat(keys.STATS, field_name, value)
-        pipe.execute()
         self.pending.clear()
