@@ -24,7 +24,10 @@ evaluation and export included: before each epoch the loop stops if that epoch (
 one) and the finish (the final evaluation, timed from the last validation, and the export) would not
 fit. After each epoch: the
 validation ADE of the autoregressive 25-point decoding on a fixed subset (`val_windows`), which
-picks the best epoch and stops early after `patience` epochs without improvement; a checkpoint
+picks the best epoch and stops early after `patience` epochs without improvement, but not before
+epoch `min_epochs` (15): while the learning rate is high and scheduled sampling has just begun the
+validation ADE jumps by 0.3 m from epoch to epoch (the urban MEATP's default run stopped at epoch 8,
+its best still that of epoch 2; the highway runs stopped after 23-27 epochs either way); a checkpoint
 (model, optimiser, schedule, RNG, history) is written every epoch, so `--resume` continues a run
 that was stopped or hit `--max-minutes`. Seeded: torch, numpy, the epoch orders.
 
@@ -72,6 +75,7 @@ class TrainSettings:
     scheduled_sampling: float = 0.5     # share of a batch decoded from the model's own means (MEATP)
     scheduled_sampling_from_epoch: int = 2
     patience: int = 6
+    min_epochs: int = 15                # no early stop before: see the module docstring
     val_windows: int = 4000
     eval_batch: int = 2048
     max_minutes: float | None = 60.0    # the whole command's wall time; None: no budget
@@ -278,7 +282,7 @@ def train(model_name: str, data: DataSplits, settings: TrainSettings, ckpt_path:
     epochs_this_call = 0
     last_epoch_s = finish_s = 0.0
     while state["epoch"] < settings.epochs:
-        if state["bad_epochs"] >= settings.patience:
+        if state["bad_epochs"] >= settings.patience and state["epoch"] >= settings.min_epochs:
             stopped = "early stopping"
             break
         if deadline is not None and epochs_this_call > 0 and \

@@ -92,6 +92,18 @@ def test_the_time_budget_keeps_room_for_the_finish(tmp_path: Path) -> None:
     assert EXPORT_RESERVE_S >= 30.0
 
 
+@pytest.mark.slow
+def test_early_stopping_waits_for_min_epochs(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    quiet = {"progress": False, "log": lambda m: None}
+    # learning rate 0: every epoch after the first is no better, so patience 1 would stop at epoch 2
+    frozen = replace(SETTINGS, epochs=5, samples_per_epoch=64, lr=0.0, patience=1)
+    _, state = train("meatp", data(), replace(frozen, min_epochs=0), tmp_path / "a.pt", **quiet)
+    assert (state["epoch"], state["stopped"]) == (2, "early stopping")
+    _, state = train("meatp", data(), replace(frozen, min_epochs=4), tmp_path / "b.pt", **quiet)
+    assert (state["epoch"], state["stopped"]) == (4, "early stopping")
+
+
 def test_scheduled_sampling_feeds_own_means_to_a_share_of_the_batch() -> None:
     from models.meatp import MEATP, MEATPConfig
 
