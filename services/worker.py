@@ -1104,8 +1104,8 @@ class Worker:
         tracks: dict[str, TrackState],
     ) -> None:
         # which region steps still need a prediction: a step this wave has just committed has none
-        # (every worker predicts a step only after committing it, and a step commits once); a
-        # redelivered step may have one already (one round trip asks)
+        # (every worker predicts a step only after committing it, and a step commits once; were one
+        # there, recomputing it gives the same); a redelivered step may have one (one round trip asks)
         redelivered = [it for it in wave if not (it.detect and states[it.region].step == it.step)]
         predicted: set[tuple[str, int]] = set()
         if redelivered:
