@@ -38,54 +38,55 @@ class ScriptCall:
     args: Sequence[Any]
 
 
-def _queue(pipe: Any, calls: list[ScriptCall], todo: list[int]) -> None:
-    for i in todo:
-        c = calls[i]
-        pipe.evalsha(c.script.sha, len(c.keys), *c.keys, *c.args)
+class _Rounds:
+    """The rounds of one `run_scripts`: which calls to send next, their replies so far, and which
+    scripts to load before the next round (the logic both runners share; only their I/O differs)."""
 
+    def __init__(self, calls: list[ScriptCall]) -> None:
+        self.calls = calls
+        self.results: list[Any] = [None] * len(calls)
+        self.todo = list(range(len(calls)))
+        self.rounds = 0
 
-def _sort(replies: list[Any], todo: list[int], results: list[Any]) -> list[int]:
-    """Store the replies of `todo` into `results`; return the calls answered NOSCRIPT."""
-    missing = []
-    for i, reply in zip(todo, replies, strict=True):
-        if isinstance(reply, NoScriptError):
-            missing.append(i)
-        elif isinstance(reply, Exception):
-            raise reply
-        else:
-            results[i] = reply
-    return missing
+    def queue(self, pipe: Any) -> None:
+        for i in self.todo:
+            c = self.calls[i]
+            pipe.evalsha(c.script.sha, len(c.keys), *c.keys, *c.args)
+        self.rounds += 1
+
+    def take(self, replies: list[Any]) -> set[LuaScript]:
+        """Store the replies; return the scripts to load before resending the NOSCRIPT calls."""
+        missing = []
+        for i, reply in zip(self.todo, replies, strict=True):
+            if isinstance(reply, NoScriptError):
+                missing.append(i)
+            elif isinstance(reply, Exception):
+                raise reply
+            else:
+                self.results[i] = reply
+        self.todo = missing
+        if missing and self.rounds >= ATTEMPTS:
+            raise NoScriptError(f"{len(missing)} script calls still answered NOSCRIPT after loading")
+        return {self.calls[i].script for i in missing}
 
 
 def run_scripts(client: redis.Redis, calls: list[ScriptCall]) -> list[Any]:
     """The reply of every call, in order, sent as one pipeline (not a transaction)."""
-    results: list[Any] = [None] * len(calls)
-    todo = list(range(len(calls)))
-    for _ in range(ATTEMPTS):
-        if not todo:
-            break
+    rounds = _Rounds(calls)
+    while rounds.todo:
         pipe = client.pipeline(transaction=False)
-        _queue(pipe, calls, todo)
-        todo = _sort(pipe.execute(raise_on_error=False), todo, results)
-        for script in {calls[i].script for i in todo}:
+        rounds.queue(pipe)
+        for script in rounds.take(pipe.execute(raise_on_error=False)):
             client.script_load(script.source)
-    if todo:
-        raise NoScriptError(f"{len(todo)} script calls still answered NOSCRIPT after loading")
-    return results
+    return rounds.results
 
 
 async def run_scripts_async(client: aioredis.Redis, calls: list[ScriptCall]) -> list[Any]:
     """`run_scripts` on an asyncio client."""
-    results: list[Any] = [None] * len(calls)
-    todo = list(range(len(calls)))
-    for _ in range(ATTEMPTS):
-        if not todo:
-            break
+    rounds = _Rounds(calls)
+    while rounds.todo:
         pipe = client.pipeline(transaction=False)
-        _queue(pipe, calls, todo)
-        todo = _sort(await pipe.execute(raise_on_error=False), todo, results)
-        for script in {calls[i].script for i in todo}:
+        rounds.queue(pipe)
+        for script in rounds.take(await pipe.execute(raise_on_error=False)):
             await client.script_load(script.source)
-    if todo:
-        raise NoScriptError(f"{len(todo)} script calls still answered NOSCRIPT after loading")
-    return results
+    return rounds.results
