@@ -183,7 +183,6 @@ def plan_messages(messages: list[ShareMessage], settings: Settings) -> dict[int,
     deg = settings.region_deg
     plans: dict[int, PartitionPlan] = {}
     partition_cache: dict[str, int] = {}
-    floor = math.floor
     for index, msg in enumerate(messages):
         cav = msg.cav_id
         for k, (t_s, own, sensed) in enumerate(msg.samples()):
@@ -192,7 +191,7 @@ def plan_messages(messages: list[ShareMessage], settings: Settings) -> dict[int,
             lons = [own.lon, *(o.lon for o in sensed)]
             lats = [own.lat, *(o.lat for o in sensed)]
             owns = [1] + [0] * len(sensed)
-            tiles = [f"{floor(la / deg)}_{floor(lo / deg)}" for la, lo in zip(lats, lons, strict=True)]
+            tiles = keys.regions_of(lats, lons, deg)
             if len(set(tiles)) == 1:
                 groups = {tiles[0]: (vids, lons, lats, owns)}
             else:

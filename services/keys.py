@@ -1,6 +1,8 @@
 """Every Redis key and stream name of the service, and nothing else names one.
 
-Layout. The world is cut into region tiles of `region_deg` x `region_deg` degrees (lat, lon). A region
+Layout. The world is cut into region tiles of `region_deg` x `region_deg` degrees (lat, lon), named by
+their lat and lon indices; lon indices run over [-n/2, n/2) with n = 360 / region_deg tiles around
+a circle of latitude, so the tiles meet at the antimeridian (`neighbour_regions` stitches them). A region
 maps to exactly one of `partitions` due-work streams by a stable hash (crc32), and every key holding
 a region's data carries that partition's hash tag `{p<k>}`, so under Redis Cluster a partition's keys
 (its due stream, its regions' observations, state and predictions, its replay guards) share one slot
@@ -37,9 +39,29 @@ WORKERS = f"{PREFIX}:workers"
 STATS = f"{PREFIX}:stats"
 
 
+def lon_tiles(region_deg: float) -> int:
+    """Tiles around a circle of latitude (`Settings` requires region_deg to divide 360 exactly)."""
+    return round(360.0 / region_deg)
+
+
+def wrap_lon_index(lon_index: int, n_lon: int) -> int:
+    """A tile's lon index into [-n/2, n/2): across the antimeridian, tile n/2 is tile -n/2."""
+    return (lon_index + n_lon // 2) % n_lon - n_lon // 2
+
+
 def region_of(lat_deg: float, lon_deg: float, region_deg: float) -> str:
-    """The region tile holding a position: "<lat index>_<lon index>"."""
-    return f"{math.floor(lat_deg / region_deg)}_{math.floor(lon_deg / region_deg)}"
+    """The region tile holding a position: "<lat index>_<lon index>" (lon 180 is lon -180's tile)."""
+    return regions_of([lat_deg], [lon_deg], region_deg)[0]
+
+
+def regions_of(lats_deg: list[float], lons_deg: list[float], region_deg: float) -> list[str]:
+    """`region_of` of many positions (the ingest path: plain floats, no numpy per message)."""
+    floor, half = math.floor, lon_tiles(region_deg) // 2
+    out = []
+    for la, lo in zip(lats_deg, lons_deg, strict=True):
+        lon_index = floor(lo / region_deg)
+        out.append(f"{floor(la / region_deg)}_{-half if lon_index >= half else lon_index}")
+    return out
 
 
 def region_indices(region: str) -> tuple[int, int]:
@@ -59,14 +81,16 @@ def region_centre(region: str, region_deg: float) -> tuple[float, float]:
     return (lon + 180.0) % 360.0 - 180.0, lat
 
 
-def neighbour_regions(region: str) -> list[str]:
-    """The 3 x 3 block of tiles around a region, itself first (the worker's halo)."""
+def neighbour_regions(region: str, region_deg: float) -> list[str]:
+    """The 3 x 3 block of tiles around a region, itself first (the worker's halo), stitched across
+    the antimeridian (the tiles east of lon index n/2 - 1 are those of -n/2)."""
     lat_index, lon_index = region_indices(region)
+    n_lon = lon_tiles(region_deg)
     around = [region]
     for dlat in (-1, 0, 1):
         for dlon in (-1, 0, 1):
             if dlat or dlon:
-                around.append(region_name(lat_index + dlat, lon_index + dlon))
+                around.append(region_name(lat_index + dlat, wrap_lon_index(lon_index + dlon, n_lon)))
     return around
 
 

@@ -28,7 +28,10 @@ class Settings(BaseSettings):
     redis_url: str = Field("", description="redis://host:port/db; empty: `hvwatch up` starts its own")
     partitions: int = Field(16, ge=1, le=4096, description="due-work streams; a region maps to exactly one")
     region_deg: float = Field(
-        0.05, gt=0.0, le=1.0, description="side of a region tile in degrees of lat and lon (~5.5 km N-S)"
+        0.05,
+        gt=0.0,
+        le=1.0,
+        description="side of a region tile in degrees of lat and lon (~5.5 km N-S); must divide 360",
     )
 
     # --- auth ------------------------------------------------------------------------------------
@@ -121,6 +124,15 @@ class Settings(BaseSettings):
     def _split_commas(cls, value: object) -> object:
         if isinstance(value, str):
             return tuple(token.strip() for token in value.split(",") if token.strip())
+        return value
+
+    @field_validator("region_deg")
+    @classmethod
+    def _tiles_close_around_the_globe(cls, value: float) -> float:
+        # the tiles of a circle of latitude must meet at the antimeridian (services.keys.lon_tiles)
+        n_lon = round(360.0 / value)
+        if abs(n_lon * value - 360.0) > 1e-9:
+            raise ValueError(f"region_deg must divide 360 exactly (360 / {value} = {360.0 / value:.6g})")
         return value
 
     @property

@@ -43,8 +43,10 @@ Hand-over between regions: a target crossing into another tile continues with th
 (largest last step) found among its new region and the halo, in memory when the same worker holds
 both, else as committed in Redis. Seams, documented: halo tiles become visible to a neighbour
 within one index refresh (`REGIONS_REFRESH_S`); a crossing between regions owned by two workers
-that are out of step can lose (never double-count) the samples at the crossing; the antimeridian
-is not stitched.
+that are out of step can lose (never double-count) the samples at the crossing. The antimeridian is
+stitched: the tiles either side of lon 180 are each other's halo (`keys.neighbour_regions`), every
+frame measures longitude differences modulo 360 (`services.geo`). Not handled: tiles narrower than
+`HALO_MARGIN_M` east-west, i.e. beyond latitude 87.4 degrees at the default `region_deg`.
 """
 
 from __future__ import annotations
@@ -187,17 +189,20 @@ class RegionFrame:
         return local_m_to_lonlat(xy[..., 0], xy[..., 1], self.lon0, self.lat0)
 
     def owns(self, lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
-        return (np.floor(lat / self.deg) == self.lat_index) & (np.floor(lon / self.deg) == self.lon_index)
+        n_lon = keys.lon_tiles(self.deg)
+        lon_index = (np.floor(lon / self.deg).astype(np.int64) + n_lon // 2) % n_lon - n_lon // 2
+        return (np.floor(lat / self.deg) == self.lat_index) & (lon_index == self.lon_index)
 
     def near(self, lon: np.ndarray, lat: np.ndarray, margin_m: float) -> np.ndarray:
         dlat = margin_m / M_PER_DEG_LAT
         dlon = margin_m / (M_PER_DEG_LAT * max(math.cos(math.radians(self.lat0)), 1e-6))
         lat_lo, lon_lo = self.lat_index * self.deg, self.lon_index * self.deg
+        east_of_lo = (lon - lon_lo + 180.0) % 360.0 - 180.0  # degrees east of the tile's west edge
         return (
             (lat >= lat_lo - dlat)
             & (lat < lat_lo + self.deg + dlat)
-            & (lon >= lon_lo - dlon)
-            & (lon < lon_lo + self.deg + dlon)
+            & (east_of_lo >= -dlon)
+            & (east_of_lo < self.deg + dlon)
         )
 
 
@@ -640,7 +645,8 @@ class Worker:
             self._active_at = now
 
     def halo(self, region: str) -> list[str]:
-        return [r for r in keys.neighbour_regions(region) if r == region or r in self.active]
+        return [r for r in keys.neighbour_regions(region, self.settings.region_deg)
+                if r == region or r in self.active]
 
     def _hold_back(self, items: list[Item]) -> list[Item]:
         """Keep back the region steps whose halo neighbour has data at n - 1 but has not committed it.

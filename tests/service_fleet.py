@@ -1,8 +1,8 @@
 """A hand-built fleet for service tests: straight multi-lane road, HVs and CAVs, one HV that swerves.
 
-Pure numpy. Positions in a local metric frame (east, north) around `ORIGIN_LON/LAT`, converted to
-lon/lat with `services.geo` like a real CAV's GPS. Every CAV reports every HV within 60 m (no
-occlusion: the service, not perception, is under test).
+Pure numpy. Positions in a local metric frame (east, north) around `origin` (default
+`ORIGIN_LON/LAT`), converted to lon/lat with `services.geo` like a real CAV's GPS. Every CAV
+reports every HV within 60 m (no occlusion: the service, not perception, is under test).
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ class Fleet:
     abnormal: str | None
     switch_step: int | None  # index into the steps axis
     noise_m: np.ndarray | None = None  # [S, V observer, V observed, 2] report noise (metres), None = exact
+    origin: tuple[float, float] = (ORIGIN_LON, ORIGIN_LAT)  # (lon, lat) of the local frame's origin
 
 
 def build_fleet(
@@ -40,6 +41,7 @@ def build_fleet(
     seed: int = 0,
     noise_mean_m: float = 0.0,
     noise_sd_m: float = 0.0,
+    origin: tuple[float, float] = (ORIGIN_LON, ORIGIN_LAT),
 ) -> Fleet:
     """HVs and CAVs (every 4th vehicle) over 3 lanes heading east; hv-0 turns abnormal at `abnormal_at`.
 
@@ -65,7 +67,7 @@ def build_fleet(
         )
         x[:, 0] += brake
         y[:, 0] += np.where(after, LANE_WIDTH_M * np.sin(np.minimum(ks, 1.0) * np.pi / 2.0), 0.0)
-    lon, lat = local_m_to_lonlat(x, y, ORIGIN_LON, ORIGIN_LAT)
+    lon, lat = local_m_to_lonlat(x, y, *origin)
     is_cav = np.zeros(n, dtype=bool)
     is_cav[np.linspace(1, n - 1, n_cav).round().astype(int)] = True
     hv_rank = np.cumsum(~is_cav) - 1
@@ -74,7 +76,8 @@ def build_fleet(
     noise = None
     if noise_sd_m or noise_mean_m:  # PROTOCOL §2: Gaussian per coordinate per observation
         noise = rng.normal(noise_mean_m, noise_sd_m, size=(steps, n, n, 2))
-    return Fleet(ids, is_cav, x, y, lon, lat, "hv-0" if abnormal_at is not None else None, abnormal_at, noise)
+    return Fleet(ids, is_cav, x, y, lon, lat, "hv-0" if abnormal_at is not None else None, abnormal_at, noise,
+                 origin)
 
 
 def report_m(fleet: Fleet, s: int, cav: int, hv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -94,7 +97,7 @@ def messages_at(fleet: Fleet, s: int, t0_s: float, seq_base: int = 0) -> list[di
         d = np.hypot(fleet.x_m[s, hv] - fleet.x_m[s, c], fleet.y_m[s, hv] - fleet.y_m[s, c])
         seen = hv[d <= SENSOR_RANGE_M]
         rx, ry = report_m(fleet, s, c, seen)
-        lon, lat = local_m_to_lonlat(rx, ry, ORIGIN_LON, ORIGIN_LAT)
+        lon, lat = local_m_to_lonlat(rx, ry, *fleet.origin)
         sensed = [
             {"object_id": fleet.ids[i], "lat": float(la), "lon": float(lo)}
             for i, la, lo in zip(seen, lat, lon, strict=True)

@@ -82,7 +82,11 @@ class Subscriber:
         if self.bbox is not None:
             lon, lat = alarm.get("lon"), alarm.get("lat")
             min_lon, min_lat, max_lon, max_lat = self.bbox
-            if lon is None or lat is None or not (min_lon <= lon <= max_lon and min_lat <= lat <= max_lat):
+            if lon is None or lat is None or not min_lat <= lat <= max_lat:
+                return False
+            # min_lon > max_lon: the box crosses the antimeridian (as in GeoJSON, RFC 7946 5.2)
+            in_lon = min_lon <= lon <= max_lon if min_lon <= max_lon else lon >= min_lon or lon <= max_lon
+            if not in_lon:
                 return False
         return True
 
@@ -171,9 +175,10 @@ def parse_filters(
         if len(parts) != 4 or not all(map(lambda x: x == x and abs(x) != float("inf"), parts)):
             raise ValueError("bbox must be four finite numbers min_lon,min_lat,max_lon,max_lat")
         min_lon, min_lat, max_lon, max_lat = parts
-        if not (-180 <= min_lon <= max_lon <= 180 and -90 <= min_lat <= max_lat <= 90):
+        if not (-180 <= min_lon <= 180 and -180 <= max_lon <= 180 and -90 <= min_lat <= max_lat <= 90):
             raise ValueError(
-                "bbox must satisfy -180 <= min_lon <= max_lon <= 180 and -90 <= min_lat <= max_lat <= 90"
+                "bbox must satisfy -180 <= min_lon, max_lon <= 180 and -90 <= min_lat <= max_lat <= 90 "
+                "(min_lon > max_lon: a box across the antimeridian)"
             )
         bbox = (min_lon, min_lat, max_lon, max_lat)
     since = params.get("since")

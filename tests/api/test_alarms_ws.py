@@ -145,11 +145,16 @@ def test_filters_by_target_and_bbox(live_api: LiveApi) -> None:
     publish(url, 3, target="a", lon=-72.25, lat=41.80)
     publish(url, 3, target="b", lon=10.0, lat=50.0)
     publish(url, 3, target="c", lon=-72.26, lat=41.81)
+    publish(url, 3, target="d", lon=179.99, lat=-17.0)  # Fiji, on both sides of the antimeridian
+    publish(url, 3, target="e", lon=-179.99, lat=-17.0)
     base = f"{live_api.ws_url}/v1/alarms?token={SUB_TOKEN}&since=0"
     _, by_target = asyncio.run(collect(f"{base}&targets=b,zzz", 3))
     _, by_box = asyncio.run(collect(f"{base}&bbox=-73,41,-72,42", 6))
+    # min_lon > max_lon: a box across the antimeridian (GeoJSON's convention)
+    _, across = asyncio.run(collect(f"{base}&bbox=179.9,-17.5,-179.9,-16.5", 6))
     assert {f["target_id"] for f in by_target} == {"b"}
     assert [f["target_id"] for f in by_box] == ["a"] * 3 + ["c"] * 3
+    assert [f["target_id"] for f in across] == ["d"] * 3 + ["e"] * 3
 
 
 @pytest.mark.parametrize(
@@ -159,6 +164,7 @@ def test_filters_by_target_and_bbox(live_api: LiveApi) -> None:
         ("?token=wrong", 4403),
         (f"?token={CAV_TOKEN}", 4403),
         (f"?token={SUB_TOKEN}&bbox=1,2,3", 1008),
+        (f"?token={SUB_TOKEN}&bbox=-181,2,3,4", 1008),
         (f"?token={SUB_TOKEN}&since=yesterday", 1008),
     ],
 )

@@ -42,6 +42,7 @@ def test_defaults_are_usable(monkeypatch: pytest.MonkeyPatch) -> None:
         ("HVWATCH_NOISE_LEVEL", "7"),
         ("HVWATCH_MAX_BODY_BYTES", "10"),
         ("HVWATCH_REGION_DEG", "-1"),
+        ("HVWATCH_REGION_DEG", "0.07"),  # 360 / 0.07 tiles would not meet at the antimeridian
     ],
 )
 def test_bad_values_name_the_field(monkeypatch: pytest.MonkeyPatch, name: str, value: str) -> None:

@@ -96,9 +96,13 @@ def committed_counts(settings: Settings, detector) -> dict[str, int]:
     return {name: n for name, (_s, n) in best.items()}
 
 
-def test_worker_matches_offline_reference(redis_url: str, artifacts: Path) -> None:
+@pytest.mark.parametrize("origin_lon", [-72.2540, 179.9960], ids=["connecticut", "antimeridian"])
+def test_worker_matches_offline_reference(redis_url: str, artifacts: Path, origin_lon: float) -> None:
     settings = make_settings(redis_url, artifacts)
-    fleet = build_fleet(steps=120, abnormal_at=70)
+    # both origins put a tile border ~330 m east of the start: at -72.25, or at 180 where the lon
+    # index wraps from 3599 to -3600 (the halo and the hand-over must stitch the two)
+    fleet = build_fleet(steps=120, abnormal_at=70, origin=(origin_lon, 41.8077))
+    assert (fleet.lon.max() > 179.9) == (fleet.lon.min() < -179.9)  # the antimeridian one crosses
     predictor, detector = load_models(settings)
     expected_alarms, expected_counts = offline_reference(fleet, predictor, detector)
     assert ("hv-0", 71) in expected_alarms  # the swerve is caught within a step by the reference
