@@ -188,6 +188,12 @@ class RegionFrame:
     def to_lonlat(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return local_m_to_lonlat(xy[..., 0], xy[..., 1], self.lon0, self.lat0)
 
+    def unwrap_lon(self, lon: np.ndarray) -> np.ndarray:
+        """lon within 180 degrees of the tile's centre (may pass +-180), so that means of reports
+        straddling the antimeridian stay there; the identity (same floats) everywhere else."""
+        far = np.abs(lon - self.lon0) > 180.0
+        return np.where(far, lon - 360.0 * np.sign(lon - self.lon0), lon) if far.any() else lon
+
     def owns(self, lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
         n_lon = keys.lon_tiles(self.deg)
         lon_index = (np.floor(lon / self.deg).astype(np.int64) + n_lon // 2) % n_lon - n_lon // 2
@@ -204,6 +210,12 @@ class RegionFrame:
             & (east_of_lo >= -dlon)
             & (east_of_lo < self.deg + dlon)
         )
+
+
+def wrap_lon(lon: np.ndarray) -> np.ndarray:
+    """lon into [-180, 180) (the identity, same floats, where it already is)."""
+    out = (lon >= 180.0) | (lon < -180.0)
+    return np.where(out, (lon + 180.0) % 360.0 - 180.0, lon) if out.any() else lon
 
 
 # ------------------------------------------------------------------------------------ observations
@@ -851,9 +863,10 @@ class Worker:
             lat = np.concatenate([ts.lat for _, ts in tiles])
             own = np.concatenate([ts.own for _, ts in tiles])
             near = frame.near(lon, lat, HALO_MARGIN_M)
+            lon = frame.unwrap_lon(lon)
             # fuse in degrees (the local frame is affine in lon/lat, so the mean commutes), then convert
             f = fuse_step(v[near], o[near], lon[near], lat[near], own[near])
-            lonlat = np.stack([f.x_m, f.y_m], axis=-1)
+            lonlat = np.stack([wrap_lon(f.x_m), f.y_m], axis=-1)
             xy = frame.to_m(f.x_m, f.y_m)
             fused = FusedStep(f.vehicle, xy[:, 0].copy(), xy[:, 1].copy(), f.is_cav, f.n_reports)
             result = (fused, lonlat)

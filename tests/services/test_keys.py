@@ -48,3 +48,16 @@ def test_region_frame_owns_and_is_near_across_the_antimeridian() -> None:
     # the tile centres' metric frames agree on the distance across the seam
     xy_w, xy_e = west.to_m(lon[:2], lat[:2]), east.to_m(lon[:2], lat[:2])
     assert np.allclose(np.diff(xy_w, axis=0), np.diff(xy_e, axis=0), atol=1e-6)
+
+
+def test_lon_unwrap_and_wrap_are_the_identity_away_from_the_seam() -> None:
+    from services.worker import wrap_lon
+
+    west = RegionFrame.of("-340_3599", DEG)
+    straddling = np.array([179.9999999, -179.9999999])
+    unwrapped = west.unwrap_lon(straddling)
+    assert np.allclose(unwrapped, [179.9999999, 180.0000001], rtol=0, atol=1e-9)
+    assert np.allclose(wrap_lon(unwrapped.mean(keepdims=True)), [-180.0])
+    usual = np.array([-72.2540123456789, -72.26])
+    frame = RegionFrame.of(keys.region_of(41.8, -72.254, DEG), DEG)
+    assert frame.unwrap_lon(usual) is usual and wrap_lon(usual) is usual

@@ -188,10 +188,17 @@ def test_region_state_blob_round_trip(artifacts: Path, redis_url: str) -> None:
     np.testing.assert_array_equal(back.last_alarm, [-1, 11])
 
 
-def test_worker_matches_offline_reference_with_noisy_reports(redis_url: str, artifacts: Path) -> None:
-    """PROTOCOL noise level 4 (mean 0.6 m, SD 0.4 m per coordinate and report): still exact agreement."""
+@pytest.mark.parametrize(("origin_lon", "speed_mps"), [(-72.2540, 25.0), (179.9988, 3.0)],
+                         ids=["connecticut", "antimeridian"])
+def test_worker_matches_offline_reference_with_noisy_reports(redis_url: str, artifacts: Path,
+                                                             origin_lon: float, speed_mps: float) -> None:
+    """PROTOCOL noise level 4 (mean 0.6 m, SD 0.4 m per coordinate and report): still exact agreement.
+
+    At the antimeridian (the seam ~100 m into a slow fleet) some HVs' reports of one step straddle
+    lon 180 (179.99999.. and -179.99999..): their mean must be taken across the seam, not via lon 0."""
     settings = make_settings(redis_url, artifacts)
-    fleet = build_fleet(steps=110, abnormal_at=70, seed=2, noise_mean_m=0.6, noise_sd_m=0.4)
+    fleet = build_fleet(steps=110, abnormal_at=70, seed=2, noise_mean_m=0.6, noise_sd_m=0.4,
+                        origin=(origin_lon, 41.8077), speed_mps=speed_mps)
     predictor, detector = load_models(settings)
     expected_alarms, expected_counts = offline_reference(fleet, predictor, detector)
     ingest(settings, fleet)
