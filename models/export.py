@@ -287,8 +287,9 @@ def reexport(scenario: str, name: str, directory: Path | str, source: str = "aut
     """Write `<scenario>-<name>`'s two graphs again with this code's exporter, same weights, and
     update its card (files, sha256, parity, provenance). The weights come from the training
     checkpoint (`source` 'checkpoint') or from the shipped 25-point graph ('onnx'); 'auto' takes the
-    checkpoint when there is one. Nothing is replaced unless the weights reproduce the shipped graphs
-    and the new graphs reproduce the weights, each within the parity bound."""
+    checkpoint when there is one and it reproduces the shipped graphs (not a checkpoint of another or
+    of a running training), else the shipped graph. Nothing is replaced unless the weights reproduce
+    the shipped graphs and the new graphs reproduce the weights, each within the parity bound."""
     import json
 
     from loadtest.scenarios import repo_label
@@ -300,27 +301,34 @@ def reexport(scenario: str, name: str, directory: Path | str, source: str = "aut
     card = json.loads(paths["card"].read_text())
     model = build_model(name, card["config"]).eval()
     ckpt = Path(ckpt_dir or DEFAULT_CKPT_DIR) / f"{scenario}-{name}.ckpt.pt"
-    if source == "auto":
-        source = "checkpoint" if ckpt.is_file() else "onnx"
-    if source == "checkpoint":
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
-        model.load_state_dict(state["state"]["best_state"] or state["model"])
-        origin = repo_label(ckpt)
-    elif source == "onnx":
-        model.load_state_dict(weights_from_onnx(paths["onnx"], model), strict=False)
-        origin = f"{paths['onnx'].name} sha256 {sha256_file(paths['onnx'])}"
-    else:
+    tries = {"auto": ["checkpoint", "onnx"] if ckpt.is_file() else ["onnx"],
+             "checkpoint": ["checkpoint"], "onnx": ["onnx"]}.get(source)
+    if tries is None:
         raise ValueError(f"source must be auto, checkpoint or onnx, got {source!r}")
     # the weights must reproduce the shipped graphs (the parity bound of an export), and the new
     # graphs are then held to the same bound against them (`export_predictor`). The 25-point graph
     # is compared on its first second: every weight is used by then, while a float32 graph's
     # rounding has not yet grown (it does by 5 s: module docstring)
     inputs = real_inputs if real_inputs is not None else random_inputs(max(PARITY_BATCHES), seed=2)
-    shipped = max(parity(model, paths["onnx"], inputs, FULL_HORIZON, (len(inputs[0]),),
-                         points=WEIGHTS_CHECK_POINTS),
-                  parity(model, paths["h1"], inputs, 1, (len(inputs[0]),)))
-    log(f"export: {scenario}-{name}: weights from {origin} reproduce the shipped graphs to {shipped:.1e} m")
-    if shipped >= PARITY_TOLERANCE:
+    for attempt, where in enumerate(tries, start=1):
+        if where == "checkpoint":
+            state = torch.load(ckpt, map_location="cpu", weights_only=False)
+            model.load_state_dict(state["state"]["best_state"] or state["model"])
+            origin = repo_label(ckpt)
+        else:
+            model.load_state_dict(weights_from_onnx(paths["onnx"], model), strict=False)
+            origin = f"{paths['onnx'].name} sha256 {sha256_file(paths['onnx'])}"
+        shipped = max(parity(model, paths["onnx"], inputs, FULL_HORIZON, (len(inputs[0]),),
+                             points=WEIGHTS_CHECK_POINTS),
+                      parity(model, paths["h1"], inputs, 1, (len(inputs[0]),)))
+        log(f"export: {scenario}-{name}: weights from {origin} reproduce the shipped graphs "
+            f"to {shipped:.1e} m")
+        if shipped < PARITY_TOLERANCE:
+            break
+        if attempt < len(tries):  # auto: a checkpoint of another training (or one in progress)
+            log(f"export: {scenario}-{name}: {origin} is not the shipped graphs' training; "
+                "reading the weights from the shipped graph instead")
+            continue
         raise ValueError(f"the weights from {origin} differ from the shipped graphs by {shipped:.1e} m "
                          "(not the weights they were exported from; --source onnx reads those)")
     with tempfile.TemporaryDirectory(dir=paths["card"].parent) as tmp:

@@ -107,7 +107,8 @@ def _export(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="models/artifacts", help="artifact folder holding the card and graphs")
     p.add_argument("--source", choices=("auto", "checkpoint", "onnx"), default="auto",
                    help="weights from the training checkpoint or from the shipped 25-point graph "
-                        "(MEATP); auto: the checkpoint when there is one")
+                        "(MEATP); auto: the checkpoint when it reproduces the shipped graphs, "
+                        "else the shipped graph")
     p.add_argument("--data", default=None, help="an `hvwatch simulate` folder: parity on its windows too")
 
 

@@ -23,6 +23,7 @@ from models.export import (
     weights_from_onnx,
 )
 from models.meatp import MEATP, MEATPConfig, MultiEncoderAttention
+from models.train import save_checkpoint
 
 
 def make(name: str) -> torch.nn.Module:
@@ -158,6 +159,20 @@ def test_reexport_from_the_shipped_graph_keeps_its_predictions(tmp_path: Path) -
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in paths.values())
     with pytest.raises(ValueError, match="source"):
         reexport("highway", "meatp", tmp_path, source="nowhere", ckpt_dir=tmp_path)
+    # a checkpoint of another training (or of one still running) beside the graphs: `checkpoint`
+    # refuses it, `auto` says so and reads the weights from the shipped graph instead
+    other = make("meatp")
+    save_checkpoint(tmp_path / "ckpt" / "highway-meatp.ckpt.pt",
+                    {"model": other.state_dict(), "state": {"best_state": None}})
+    with pytest.raises(ValueError, match="differ from the shipped graphs"):
+        reexport("highway", "meatp", tmp_path, source="checkpoint", ckpt_dir=tmp_path / "ckpt",
+                 log=lambda _m: None)
+    said: list[str] = []
+    card = reexport("highway", "meatp", tmp_path, source="auto", ckpt_dir=tmp_path / "ckpt", log=said.append)
+    assert card["exported"]["weights_from"].startswith("highway-meatp.onnx sha256 ")
+    assert any("is not the shipped graphs' training" in m for m in said)
+    (again,) = onnx_session(paths["onnx"]).run(["pred"], feed)
+    np.testing.assert_allclose(again, before, atol=1e-6)
 
 
 @pytest.mark.slow
@@ -172,8 +187,7 @@ def test_export_command_and_its_errors(tmp_path: Path, capsys) -> None:
     export_predictor(model, tmp_path, "urban", "meatp")
     card = artifact_paths(tmp_path, "urban", "meatp")["card"]
     card.write_text(json.dumps({"config": model.cfg.to_dict()}))
-    # (--source onnx: a checkpoint of a real training may be in .cache/train; `auto` would take it,
-    # and refuse it, since its weights are not those of this graph)
+    # (--source onnx: a checkpoint of a real training may be in .cache/train, which `auto` would try first)
     assert main(["export", "--scenario", "urban", "--model", "meatp", "--out", str(tmp_path),
                  "--source", "onnx"]) == 0
     assert "exported" in json.loads(card.read_text())
