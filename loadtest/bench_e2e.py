@@ -24,8 +24,9 @@ on fresh replica ids and regions, and records:
 A level passes when its p99 latency is at most 100 ms: the measured observation-to-alarm p99 when
 the level has at least `MIN_ALARMS` alarms, else the (conservative) observation-to-processed bound;
 and nothing is lost, no request failed, and the client kept its schedule (send lateness p99 at most
-50 ms). `max_targets` is the most targets of a passing level; the ramp
-stops after two failing levels in a row or when the time budget is spent.
+50 ms). `max_targets` is the most targets of a passing level. The ramp stops after two failing
+levels in a row; the levels between the largest passing one and the failing one above it are then
+bisected, one replica apart at the end (`next_replicas`); all within the time budget.
 """
 
 from __future__ import annotations
@@ -391,12 +392,38 @@ def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict
 # the ramp
 
 
+def next_replicas(ramp: list[int], tried: dict[int, bool]) -> int | None:
+    """The next level's replica count, or None when the search is over.
+
+    Up the coarse `ramp` (replica counts, increasing) until two levels in a row fail; then bisect
+    between the largest passing level and the smallest failing one above it, one level at a time, so
+    that `max_targets` is known to one replica (~60 targets) rather than to a ramp step (up to 50 %).
+    `tried` maps the replica counts run so far to pass/fail."""
+    failures = 0
+    for replicas in ramp:
+        if replicas not in tried:
+            return replicas
+        failures = 0 if tried[replicas] else failures + 1
+        if failures >= MAX_CONSECUTIVE_FAILURES:  # one failure may be a hiccup of a shared machine
+            break
+    passing = [r for r, ok in tried.items() if ok]
+    if not passing:
+        return None
+    lo = max(passing)
+    above = [r for r, ok in tried.items() if not ok and r > lo]
+    if not above:
+        return None
+    hi = min(above)
+    return (lo + hi) // 2 if hi - lo > 1 else None
+
+
 def plot(levels: list[dict[str, Any]], max_targets: int | None, png: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    levels = sorted(levels, key=lambda lv: lv["targets"])  # the bisection runs them out of order
     x = [lv["targets"] for lv in levels]
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     ax.plot(x, [lv["p99_processed_ms"] or np.nan for lv in levels], "o-", label="p99 obs→processed (bound)")
@@ -445,11 +472,11 @@ def run(args: Any) -> int:
     print(f"bench-e2e: {per_replica:.0f} HVs per replica of {RUN_DIR.name}; starting `hvwatch up` "
           f"({workers} worker(s)); log in {log}")
     next_replica = 0
-    failures = 0
+    ramp_replicas = sorted({max(1, int(math.ceil(target / per_replica))) for target in ramp})
+    tried: dict[int, bool] = {}
     with ServiceProcess(workers=workers, env=env, log_path=log) as service:
         service.wait_ready()
-        for target in ramp:
-            replicas = max(1, int(math.ceil(target / per_replica)))
+        while (replicas := next_replicas(ramp_replicas, tried)) is not None:
             elapsed = time.monotonic() - t_start
             estimate = (WARM_S + MEASURE_S) + 10 + replicas * 0.4
             if elapsed + estimate > budget_s:
@@ -459,14 +486,12 @@ def run(args: Any) -> int:
             next_replica += replicas
             result = run_level(service, level, timeline)
             levels.append(result)
+            tried[replicas] = bool(result["pass"])
             verdict = "pass" if result["pass"] else "FAIL: " + "; ".join(result["reasons"])
             print(f"  {result['targets']:7.0f} targets ({replicas} replicas): p99 processed "
                   f"{result['p99_processed_ms']} ms, p99 alarm {result['obs_to_alarm_ms']['p99_ms']} ms "
                   f"(n={result['obs_to_alarm_ms']['n']}), lost {result['lost_updates']}, "
                   f"CPU {100 * result['cpu']['machine_busy_frac']:.0f} %: {verdict}")
-            failures = 0 if result["pass"] else failures + 1
-            if failures >= MAX_CONSECUTIVE_FAILURES:  # one failure may be a hiccup of a shared machine
-                break
     passing = [lv["targets"] for lv in levels if lv["pass"]]
     max_targets = int(max(passing)) if passing else 0
     report = {

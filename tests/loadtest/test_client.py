@@ -241,3 +241,25 @@ def test_bench_readers_of_prometheus_and_proc() -> None:
     assert 0 <= busy <= total
     assert proc_cpu_s(os.getpid()) > 0 and proc_cpu_s(2**22 + 7) is None
     assert os.getpid() in process_tree(os.getpid())
+
+
+def test_bench_e2e_ramps_then_bisects_to_one_replica() -> None:
+    from loadtest.bench_e2e import next_replicas
+
+    ramp = [2, 4, 6, 9, 13, 17]
+
+    def search(capacity: int, flaky: frozenset[int] = frozenset()) -> list[int]:
+        tried: dict[int, bool] = {}
+        order = []
+        while (r := next_replicas(ramp, tried)) is not None:
+            order.append(r)
+            tried[r] = r <= capacity and r not in flaky
+        return order
+
+    # up the ramp to two failures in a row, then 7 and 8 between 6 (pass) and 9 (fail)
+    assert search(8) == [2, 4, 6, 9, 13, 7, 8]
+    assert search(6) == [2, 4, 6, 9, 13, 7]  # 7 fails: 6 is the answer, known to one replica
+    assert search(1) == [2, 4]  # nothing passes: nothing to bisect
+    assert search(100) == ramp  # everything passes: the ramp's end is the answer
+    # one failing level (a hiccup) does not stop the ramp; the bisection starts from the largest pass
+    assert search(9, flaky=frozenset({4})) == [2, 4, 6, 9, 13, 17, 11, 10]
