@@ -458,6 +458,7 @@ class Worker:
         self.fused: dict[tuple[str, int], tuple[tuple[Any, ...], FusedStep, np.ndarray]] = {}
         self.preds: dict[tuple[str, int], PredBlob | None] = {}
         self.frames: dict[str, RegionFrame] = {}
+        self.neighbours: dict[str, list[str]] = {}  # region -> its 3 x 3 block (fixed geometry)
         self.owned: set[int] = set()
         self.buffer: dict[tuple[int, str], dict[int, DueEntry]] = defaultdict(dict)
         self.committed: dict[str, int] = {}
@@ -657,8 +658,10 @@ class Worker:
             self._active_at = now
 
     def halo(self, region: str) -> list[str]:
-        return [r for r in keys.neighbour_regions(region, self.settings.region_deg)
-                if r == region or r in self.active]
+        around = self.neighbours.get(region)
+        if around is None:
+            around = self.neighbours[region] = keys.neighbour_regions(region, self.settings.region_deg)
+        return [r for r in around if r == region or r in self.active]
 
     def _hold_back(self, items: list[Item]) -> list[Item]:
         """Keep back the region steps whose halo neighbour has data at n - 1 but has not committed it.
