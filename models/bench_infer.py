@@ -12,6 +12,12 @@ windows (60 % of the slots present, a harder mix). The torch model is the traine
 `.cache/train` has it, else a fresh one of the shipped config (the same cost); torch runs one
 thread per target (a single target has nothing to spread over cores), onnxruntime all cores.
 Also: the runtime's chunk size at batch 2048 (h1), to show the choice of `chunk_targets`.
+
+The ratio to torch eager. The table's figures are taken one after another over a minute or two, and
+this machine's speed drifts within minutes, so the headline ratio is measured A/B: `RATIO_ROUNDS`
+rounds, each timing onnxruntime at the largest batch and then torch eager for `min_seconds` each,
+the ratio of every round kept and their median reported (`ratio_vs_torch_eager`; the best table
+figure over the separately timed eager one is kept as `ratio_best_over_eager`).
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ PAPER_MS_PER_TARGET_STEP = 4.8
 BATCHES = (1, 64, 512, 2048)
 CHUNKS = (64, 128, 256, 512, 2048)
 GOAL_RATIO_VS_TORCH = 100.0
+RATIO_ROUNDS = 5
 GOAL_H1_TARGET_STEPS_PER_S = 30_000.0
 
 
@@ -143,7 +150,22 @@ def bench(scenario: str, predictor: str = "meatp", min_seconds: float = 1.0, dir
     best = {label: max(result["onnxruntime"][label].values()) for label in ("h1", "full")}
     result["best_onnxruntime"] = best
     eager = result["torch_eager_per_target"]
-    result["ratio_vs_torch_eager"] = {k: round(best[k] / eager[k], 1) for k in best}
+    result["ratio_best_over_eager"] = {k: round(best[k] / eager[k], 1) for k in best}
+    result["ratio_rounds"] = {}
+    for label, horizon in (("h1", 1), ("full", 25)):
+        pred = load_predictor(scenario, predictor, horizon, directory=directory, threads=cores)
+        rounds = []
+        for _ in range(RATIO_ROUNDS):
+            ort_rate = _rate(lambda p=pred: p.predict(t, n, m), len(t), min_seconds)
+            with torch.no_grad():
+                eager_rate = _rate(lambda h=horizon: model.decode(*tensors, h), 1, min_seconds)
+            rounds.append({"onnxruntime": round(ort_rate, 1), "torch_eager": round(eager_rate, 1),
+                           "ratio": round(ort_rate / eager_rate, 1)})
+        result["ratio_rounds"][label] = rounds
+        log(f"bench-infer: A/B rounds {label}: ratios {[r['ratio'] for r in rounds]}")
+    result["ratio_vs_torch_eager"] = {
+        k: round(float(sorted(r["ratio"] for r in rounds)[len(rounds) // 2]), 1)
+        for k, rounds in result["ratio_rounds"].items()}
     result["ratio_vs_paper"] = {k: round(best[k] / result["paper_target_steps_per_s"], 1) for k in best}
     result["goals"] = {
         "onnxruntime_vs_torch_eager_at_least_100x": all(v >= GOAL_RATIO_VS_TORCH
@@ -151,8 +173,8 @@ def bench(scenario: str, predictor: str = "meatp", min_seconds: float = 1.0, dir
         "h1_at_least_30000_target_steps_per_s": best["h1"] >= GOAL_H1_TARGET_STEPS_PER_S,
     }
     for k in best:
-        log(f"bench-infer: best onnxruntime {k}: {best[k]:.0f} target-steps/s = "
-            f"{result['ratio_vs_torch_eager'][k]}x torch eager per target, "
+        log(f"bench-infer: best onnxruntime {k}: {best[k]:.0f} target-steps/s; "
+            f"{result['ratio_vs_torch_eager'][k]}x torch eager per target (median of the A/B rounds), "
             f"{result['ratio_vs_paper'][k]}x the paper's {PAPER_MS_PER_TARGET_STEP} ms")
     result["load_average_at_end"] = [round(x, 2) for x in os.getloadavg()]
     log(f"bench-infer: goals {result['goals']} (load average {result['load_average_at_start']} -> "

@@ -158,6 +158,10 @@ def test_bench_infer_reports_every_figure(models_dir, tmp_path: Path, monkeypatc
         assert set(result["onnxruntime"][label]) == {"1", "64"}
         assert result["torch_eager_per_target"][label] > 0
         assert result["ratio_vs_torch_eager"][label] > 0
+        rounds = result["ratio_rounds"][label]
+        assert len(rounds) == bi.RATIO_ROUNDS
+        ratios = sorted(r["ratio"] for r in rounds)
+        assert result["ratio_vs_torch_eager"][label] == ratios[len(ratios) // 2]  # the median round
     assert result["paper_ms_per_target_step"] == 4.8
     assert set(result["goals"]) == {"onnxruntime_vs_torch_eager_at_least_100x",
                                     "h1_at_least_30000_target_steps_per_s"}
