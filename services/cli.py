@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 from collections.abc import Callable
 
@@ -35,6 +36,39 @@ def _positive_float(name: str) -> Callable[[str], float]:
     return parse
 
 
+def _int_at_least(name: str, low: int, high: int | None = None) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a whole number, got {text!r}") from None
+        if value < low or (high is not None and value > high):
+            bound = f"in {low}..{high}" if high is not None else f"at least {low}"
+            raise argparse.ArgumentTypeError(f"{name} must be {bound}, got {text!r}")
+        return value
+
+    return parse
+
+
+def _fraction(name: str) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number in (0, 1], got {text!r}") from None
+        if not 0 < value <= 1:
+            raise argparse.ArgumentTypeError(f"{name} must be in (0, 1], got {text!r}")
+        return value
+
+    return parse
+
+
+def _http_url(text: str) -> str:
+    if not re.match(r"^https?://[^/\s]+", text):
+        raise argparse.ArgumentTypeError(f"--url must be an http:// or https:// URL, got {text!r}")
+    return text.rstrip("/")
+
+
 def _alpha(text: str) -> float:
     try:
         value = float(text)
@@ -51,7 +85,8 @@ def _add_world(p: argparse.ArgumentParser, *, minutes_default: float | None = 60
     p.add_argument("--routes", help="your own SUMO routes (.rou.xml); needs --net")
     p.add_argument("--minutes", type=_positive_float("--minutes"), default=minutes_default,
                    help="simulated minutes")
-    p.add_argument("--seed", type=int, default=0, help="random seed (the run is reproducible from it)")
+    p.add_argument("--seed", type=_int_at_least("--seed", 0), default=0,
+                   help="random seed (the run is reproducible from it)")
 
 
 # name -> (module, function, help, argument builder)
@@ -70,7 +105,8 @@ def command(name: str, module: str, help_text: str, func: str = "run"):
 def _simulate(p: argparse.ArgumentParser) -> None:
     _add_world(p)
     p.add_argument("--out", required=True, help="output folder (trajectories + meta.json)")
-    p.add_argument("--cav-share", type=float, default=0.3, help="share of vehicles that are CAVs")
+    p.add_argument("--cav-share", type=_fraction("--cav-share"),
+                   default=0.3, help="share of vehicles that are CAVs")
 
 
 @command("bench-sim", "loadtest.simulate", "time one simulated hour of a scenario", func="run_bench")
@@ -85,19 +121,22 @@ def _train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", choices=SCENARIOS, required=True)
     p.add_argument("--data", required=True, help="an `hvwatch simulate` output folder")
     p.add_argument("--out", required=True, help="artifact folder (ONNX graphs and model card)")
-    p.add_argument("--epochs", type=int, default=None)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--epochs", type=_int_at_least("--epochs", 1), default=None)
+    p.add_argument("--seed", type=_int_at_least("--seed", 0), default=0)
     p.add_argument("--resume", action="store_true", help="resume from the checkpoint in --ckpt-dir")
     p.add_argument("--ckpt-dir", default=None, help="checkpoint folder (default .cache/train)")
-    p.add_argument("--samples-per-epoch", type=int, default=None,
+    p.add_argument("--samples-per-epoch", type=_int_at_least("--samples-per-epoch", 1), default=None,
                    help="training windows drawn per epoch (default 80000)")
-    p.add_argument("--batch-size", type=int, default=None)
-    p.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the model's)")
-    p.add_argument("--max-minutes", type=float, default=None,
+    p.add_argument("--batch-size", type=_int_at_least("--batch-size", 1), default=None)
+    p.add_argument("--lr", type=_positive_float("--lr"),
+                   default=None, help="peak learning rate (default: the model's)")
+    p.add_argument("--max-minutes", type=_positive_float("--max-minutes"), default=None,
                    help="wall-time budget of the whole command, in minutes (default 60): no epoch starts "
                    "that would not leave time for the final evaluation and export")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
-    p.add_argument("--stride", type=int, default=None, help="t0 every N 10 Hz samples (default 10)")
+    p.add_argument("--threads", type=_int_at_least("--threads", 1),
+                   default=None, help="torch threads (default: all cores)")
+    p.add_argument("--stride", type=_int_at_least("--stride", 1),
+                   default=None, help="t0 every N 10 Hz samples (default 10)")
 
 
 @command("export", "models.export", "write a shipped predictor's ONNX graphs again, same weights")
@@ -168,15 +207,15 @@ def _diagnose_detect(p: argparse.ArgumentParser) -> None:
 
 @command("bench-detect", "services.detectors", "detector target-updates per second", func="run_bench")
 def _bench_detect(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--targets", type=int, default=100_000)
-    p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--targets", type=_int_at_least("--targets", 1), default=100_000)
+    p.add_argument("--steps", type=_int_at_least("--steps", 1), default=50)
     p.add_argument("--json", help="write the figures here")
 
 
 @command("api", "services.run", "serve the HTTP/WebSocket API (uvicorn)", func="run_api")
 def _api(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--port", type=_int_at_least("--port", 1, 65535), default=8000)
 
 
 @command("worker", "services.run", "run one inference worker", func="run_worker")
@@ -187,23 +226,24 @@ def _worker(p: argparse.ArgumentParser) -> None:
 @command("up", "services.run", "everything on one machine: redis (if no URL), API and workers", func="run_up")
 def _up(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--port", type=_int_at_least("--port", 1, 65535), default=8000)
+    p.add_argument("--workers", type=_int_at_least("--workers", 1), default=1)
 
 
 @command("loadtest", "loadtest.client", "play the CAVs from SUMO against a running service")
 def _loadtest(p: argparse.ArgumentParser) -> None:
     _add_world(p, minutes_default=5.0)
-    p.add_argument("--url", default="http://127.0.0.1:8000")
+    p.add_argument("--url", type=_http_url, default="http://127.0.0.1:8000")
     p.add_argument("--token", default=None, help="CAV bearer token (also subscribes unless --sub-token)")
     p.add_argument("--sub-token", default=None, help="subscriber bearer token")
     p.add_argument("--rate", choices=("realtime", "max"), default="max")
     p.add_argument("--noise", type=int, choices=NOISE_LEVELS, default=0)
     p.add_argument("--replay", help="replay a recorded `hvwatch simulate` folder instead of running SUMO")
-    p.add_argument("--replicas", type=int, default=1)
+    p.add_argument("--replicas", type=_int_at_least("--replicas", 1), default=1)
     p.add_argument("--gateway", action="store_true",
                    help="one POST /v1/shares:batch per replica and step instead of one request per CAV")
-    p.add_argument("--connections", type=int, default=32, help="HTTP connection pool size")
+    p.add_argument("--connections", type=_int_at_least("--connections", 1),
+                   default=32, help="HTTP connection pool size")
     p.add_argument("--json", help="write the report here")
 
 
@@ -211,18 +251,23 @@ def _loadtest(p: argparse.ArgumentParser) -> None:
 def _bench_e2e(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", default="reports/bench-e2e.json")
     p.add_argument("--png", default="reports/bench-e2e.png")
-    p.add_argument("--workers", type=int, default=1, help="inference workers `hvwatch up` starts")
-    p.add_argument("--targets", type=int, nargs="+", default=None, help="target counts of the ramp")
-    p.add_argument("--budget-s", type=float, default=None, help="stop ramping after this many seconds")
+    p.add_argument("--workers", type=_int_at_least("--workers", 1), default=1,
+                   help="inference workers `hvwatch up` starts")
+    p.add_argument("--targets", type=_int_at_least("--targets", 1), nargs="+", default=None,
+                   help="target counts of the ramp")
+    p.add_argument("--budget-s", type=_positive_float("--budget-s"),
+                   default=None, help="stop ramping after this many seconds")
 
 
 @command("bench-service", "services.bench_service", "service figures: ingest, inference, obs-to-alarm")
 def _bench_service(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--targets", type=int, default=2000, help="HVs of the synthetic fleet")
+    p.add_argument("--targets", type=_int_at_least("--targets", 1),
+                   default=2000, help="HVs of the synthetic fleet")
     p.add_argument("--seconds", type=_positive_float("--seconds"), default=20.0, help="10 Hz run length")
     p.add_argument("--predictor", choices=PREDICTORS, default="meatp")
-    p.add_argument("--ingest-requests", type=int, default=200, help="batch requests of the ingest figure")
-    p.add_argument("--connections", type=int, default=8)
+    p.add_argument("--ingest-requests", type=_int_at_least("--ingest-requests", 1),
+                   default=200, help="batch requests of the ingest figure")
+    p.add_argument("--connections", type=_int_at_least("--connections", 1), default=8)
     p.add_argument("--json", default="reports/bench-service.json")
 
 
