@@ -69,6 +69,17 @@ def _http_url(text: str) -> str:
     return text.rstrip("/")
 
 
+def _horizons(text: str) -> tuple[int, ...]:
+    """Comma-separated model steps of the horizon study, each in 1..25 (the decoded points)."""
+    try:
+        values = tuple(int(h) for h in text.split(",") if h.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--horizons must be whole numbers like 1,5, got {text!r}") from None
+    if not values or not all(1 <= h <= 25 for h in values):
+        raise argparse.ArgumentTypeError(f"--horizons must be model steps in 1..25, got {text!r}")
+    return values
+
+
 def _alpha(text: str) -> float:
     try:
         value = float(text)
@@ -185,7 +196,7 @@ def _eval_detect(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", help="an `hvwatch simulate` output folder (default: the standard test run)")
     p.add_argument("--json", help="write the result here")
     p.add_argument("--all", action="store_true", help="the full grid into reports/")
-    p.add_argument("--horizons", default="1,5",
+    p.add_argument("--horizons", type=_horizons, default=(1, 5),
                    help="with --all: horizons h (model steps) of the sensitivity study; '1' skips it")
     p.add_argument("--update-scenario", choices=SCENARIOS,
                    help="with --all: recompute this scenario only, keeping the other's cells of the report")

@@ -650,7 +650,7 @@ def run_all(args) -> int:
     only_predictor = getattr(args, "update_predictor", None)
     doc = grid(scenarios=(only,) if only else SCENARIOS, alpha=args.alpha,
                **({"predictors": (only_predictor,)} if only_predictor else {}))
-    horizons = tuple(int(h) for h in str(getattr(args, "horizons", "1,5") or "").split(",") if h.strip())
+    horizons = tuple(getattr(args, "horizons", None) or (1, 5))
     study: list[dict[str, Any]] = []
     for scenario in doc["test_sets"]:
         usable = [r["predictor"] for r in doc["results"] if r["scenario"] == scenario]

@@ -19,6 +19,8 @@ TRAIN = ["train", "--model", "meatp", "--scenario", "highway", "--data", "d", "-
         ([*TRAIN, "--lr", "-1"], "--lr"),
         ([*TRAIN, "--threads", "x"], "--threads"),
         (["eval-detect", "--alpha", "1"], "--alpha"),
+        (["eval-detect", "--all", "--horizons", "abc"], "--horizons"),
+        (["eval-detect", "--all", "--horizons", "1,30"], "--horizons"),
         (["bench-e2e", "--targets", "500", "-5"], "--targets"),
         (["bench-e2e", "--budget-s", "0"], "--budget-s"),
         (["bench-detect", "--targets", "0"], "--targets"),
