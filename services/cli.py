@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import re
+import signal
 import sys
+import threading
 from collections.abc import Callable
 
 SCENARIOS = ("highway", "urban")
@@ -299,6 +301,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     module_name, func_name, _help, _build = _COMMANDS[args.command]
     func = getattr(importlib.import_module(module_name), func_name)
+    # SIGTERM (a timeout, `kill`, a container stop) unwinds like an exception, so the commands'
+    # clean-ups run (a half-written output folder is removed); `up` and `worker` set their own
+    previous = _exit_on_sigterm()
     try:
         result = func(args)
     except CliError as exc:
@@ -306,7 +311,25 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     return int(result or 0)
+
+
+def _exit_on_sigterm():
+    """Install SystemExit(143) on SIGTERM where nothing else handles it; the previous handler."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    previous = signal.getsignal(signal.SIGTERM)
+    if previous is not signal.SIG_DFL:
+        return None
+
+    def on_term(_signum: int, _frame: object) -> None:
+        raise SystemExit(143)
+
+    signal.signal(signal.SIGTERM, on_term)
+    return previous
 
 
 if __name__ == "__main__":

@@ -39,3 +39,28 @@ def test_bad_values_are_refused_naming_the_flag(argv: list[str], flag: str, caps
     err = capsys.readouterr().err
     assert f"argument {flag}" in err and flag in err.splitlines()[-1]
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_sigterm_removes_a_half_written_run(tmp_path) -> None:
+    """A terminated `hvwatch simulate` leaves neither its output folder nor its temporary one."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "simulate", "--scenario", "highway",
+                             "--minutes", "60", "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not list(tmp_path.glob(".run.tmp-*")) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert list(tmp_path.glob(".run.tmp-*")), "the simulation never started writing"
+        time.sleep(2.0)  # well inside the SUMO loop
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 143
+    finally:
+        proc.kill()
+    assert list(tmp_path.iterdir()) == []
