@@ -452,7 +452,7 @@ def plot(levels: list[dict[str, Any]], max_targets: int | None, png: Path) -> No
 
 
 def run(args: Any) -> int:
-    from services.settings import Settings
+    from services.settings import load_settings
 
     t_start = time.monotonic()
     budget_s = float(getattr(args, "budget_s", None) or BUDGET_S)
@@ -466,7 +466,7 @@ def run(args: Any) -> int:
            "HVWATCH_PREDICTOR": shipped_predictor("highway"), "HVWATCH_DETECTOR": "cusum",
            # a gateway posts a region's whole step in one request: it is complete on arrival
            "HVWATCH_DUE_GRACE_MS": str(DUE_GRACE_MS)}
-    region_deg = Settings(**{}).region_deg
+    region_deg = load_settings().region_deg
     levels: list[dict[str, Any]] = []
     log = REPO_ROOT / ".cache" / "bench-e2e" / "service.log"
     print(f"bench-e2e: {per_replica:.0f} HVs per replica of {RUN_DIR.name}; starting `hvwatch up` "

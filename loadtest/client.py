@@ -629,7 +629,7 @@ async def _wait_processed(http: Any, cfg: LoadConfig, targets: tuple[str, ...], 
 
 def summarise(raw: RawRun, source: StepSource, cfg: LoadConfig) -> dict[str, Any]:
     from services.metrics import score_detection
-    from services.settings import Settings
+    from services.settings import load_settings
 
     start_step = grid_step(raw.start_t)
     sim_of_index = np.asarray(raw.sim_steps, dtype=np.int64)
@@ -654,7 +654,7 @@ def summarise(raw: RawRun, source: StepSource, cfg: LoadConfig) -> dict[str, Any
     ours = {aid for aid, a in raw.replayed_alarms.items() if 0 <= a.grid_step - start_step < raw.n_steps_sent}
     lost = sorted(ours - set(raw.alarms.by_id))
     population = scoring_population(dict(raw.row_counts), source.switch_steps())
-    settings = Settings()
+    settings = load_settings()
     threshold = alarms[0].threshold if alarms else float("nan")
     detection = score_detection(pairs, population, alpha=settings.alpha, threshold=threshold)
     http_errors = {str(s): int(c) for s, c in sorted(Counter(status[status != 202].tolist()).items())}

@@ -311,6 +311,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except ValueError as exc:
+        from services.settings import SettingsError  # imported only here: --help stays instant
+
+        if not isinstance(exc, SettingsError):
+            raise
+        print(f"hvwatch {args.command}: error: {exc}", file=sys.stderr)
+        return 2
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

@@ -13,7 +13,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 ARTIFACTS_DIR = Path(__file__).resolve().parent.parent / "models" / "artifacts"
@@ -144,7 +144,23 @@ class Settings(BaseSettings):
         return frozenset(self.subscriber_tokens)
 
 
+class SettingsError(ValueError):
+    """HVWATCH_* variables that do not validate: one reason per variable, named as it is set."""
+
+
+def load_settings(**overrides: object) -> Settings:
+    """Settings from the environment (and `overrides`), or SettingsError naming each bad variable."""
+    try:
+        return Settings(**overrides)
+    except ValidationError as exc:
+        reasons = []
+        for err in exc.errors():
+            name = "HVWATCH_" + "_".join(str(part) for part in err["loc"]).upper()
+            reasons.append(f"{name}: {err['msg']} (got {err.get('input')!r})")
+        raise SettingsError("; ".join(reasons)) from None
+
+
 @lru_cache(maxsize=1)
 def get_settings() -> Settings:
     """The process's settings, read once from the environment."""
-    return Settings()
+    return load_settings()

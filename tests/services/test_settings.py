@@ -50,3 +50,19 @@ def test_bad_values_name_the_field(monkeypatch: pytest.MonkeyPatch, name: str, v
     with pytest.raises(ValidationError) as info:
         Settings()
     assert name.removeprefix("HVWATCH_").lower() in str(info.value)
+
+
+def test_a_command_with_a_bad_variable_names_it_and_exits_2(monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    from services.cli import main
+    from services.settings import get_settings
+
+    monkeypatch.setenv("HVWATCH_PARTITIONS", "abc")
+    monkeypatch.setenv("HVWATCH_ALPHA", "3")
+    get_settings.cache_clear()
+    try:
+        assert main(["worker"]) == 2
+    finally:
+        get_settings.cache_clear()
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("hvwatch worker: error: HVWATCH_PARTITIONS: ") and "'abc'" in err
+    assert "HVWATCH_ALPHA: " in err and "Traceback" not in err
