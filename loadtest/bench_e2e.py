@@ -31,7 +31,6 @@ bisected, one replica apart at the end (`next_replicas`); all within the time bu
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -60,6 +59,7 @@ from loadtest.client import (
 )
 from loadtest.demo import ServiceProcess, shipped_predictor
 from loadtest.replay import ReplicatedRun
+from services.files import write_json
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 RUN_DIR = REPO_ROOT / ".cache" / "loadtest" / "bench-highway-seed0"
@@ -511,7 +511,7 @@ def run(args: Any) -> int:
     json_path = Path(getattr(args, "json", None) or REPO_ROOT / "reports" / "bench-e2e.json")
     png_path = Path(getattr(args, "png", None) or REPO_ROOT / "reports" / "bench-e2e.png")
     json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(report, indent=1))
+    write_json(json_path, report)
     plot(levels, max_targets, png_path)
     print(f"bench-e2e: max_targets {max_targets} (goal 2000) -> {json_path}, {png_path}")
     return 0

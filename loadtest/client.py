@@ -53,6 +53,7 @@ import orjson
 
 from api.schemas import OwnState, SensedObject, ShareBatch, ShareMessage
 from loadtest.replay import StepTruth
+from services.files import write_json
 
 STEP_S = 0.1
 ALARMS_PATH = "/v1/alarms"
@@ -827,7 +828,7 @@ def run(args: Any) -> int:
     print(format_summary(report))
     if getattr(args, "json", None):
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=1, default=_json_default))
+        write_json(args.json, report, default=_json_default)
         print(f"report: {args.json}")
     return 0
 

@@ -17,7 +17,6 @@ Settings the demo chooses and why:
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import signal
@@ -27,6 +26,8 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+
+from services.files import write_json
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEMO_CAV_TOKEN = "demo-cav-token"
@@ -200,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     report["demo_wall_s"] = round(time.monotonic() - t0, 1)
-    out.write_text(json.dumps(report, indent=1))
+    write_json(out, report)
     print("\nhvwatch demo: highway load test against the live service\n")
     print(format_summary(report))
     print(f"\nfull report: {repo_label(out)} "

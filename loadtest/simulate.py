@@ -45,6 +45,7 @@ from loadtest.scenarios import (
     write_routes,
 )
 from services.cli import CliError
+from services.files import write_json
 from services.geo import local_m_to_lonlat
 
 RUN_CACHE = REPO_ROOT / ".cache" / "runs"
@@ -584,5 +585,5 @@ def run_bench(args) -> int:
         print(f"{key}: {value}")
     if getattr(args, "json", None):
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(figures, indent=1))
+        write_json(args.json, figures)
     return 0

@@ -28,6 +28,8 @@ import sys
 import time
 from pathlib import Path
 
+from services.files import write_atomic
+
 PAPER_MS_PER_TARGET_STEP = 4.8
 BATCHES = (1, 64, 512, 2048)
 CHUNKS = (64, 128, 256, 512, 2048)
@@ -194,7 +196,7 @@ def run(args) -> int:
     text = json.dumps(result, indent=1)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(text + "\n")
+        write_atomic(args.json, text + "\n")
     else:
         print(text)
     return 0

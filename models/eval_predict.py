@@ -27,6 +27,7 @@ import numpy as np
 from models.cv import ConstantVelocity
 from models.dataset import REPO_ROOT, Windows, load_windows, run_split
 from services.cli import LEARNT_PREDICTORS, PREDICTORS, CliError
+from services.files import write_atomic, write_json
 from services.metrics import prediction_metrics
 
 EVAL_STRIDE = 10
@@ -144,9 +145,9 @@ def write_report(
     sections = json.loads(store.read_text()) if store.is_file() else {}
     sections[section] = results
     sections = dict(sorted(sections.items()))
-    store.write_text(json.dumps(sections, indent=2) + "\n")
+    write_json(store, sections, indent=2)
     md = reports / f"prediction-{key}.md"
-    md.write_text(markdown_report(f"Trajectory prediction: {key}", sections, note) + "\n")
+    write_atomic(md, markdown_report(f"Trajectory prediction: {key}", sections, note) + "\n")
     return md
 
 
@@ -204,7 +205,7 @@ def run(args) -> int:
     text = json.dumps(results, indent=2)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(text + "\n")
+        write_atomic(args.json, text + "\n")
     print(text)
     print(f"eval-predict: wrote {md}", file=sys.stderr)
     return 0

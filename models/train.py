@@ -55,6 +55,7 @@ from torch import nn
 from models.cslstm import CSLSTM, CSLSTMConfig
 from models.export import artifact_paths, export_predictor
 from models.meatp import MEATP, MEATPConfig, trajectory_loss
+from services.files import write_json
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CKPT_DIR = REPO_ROOT / ".cache" / "train"
@@ -364,10 +365,7 @@ def _clean(x):
 
 
 def write_card(path: Path, card: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(_clean(card), indent=1) + "\n")
-    tmp.replace(path)
+    write_json(path, _clean(card))
 
 
 def train_and_ship(model_name: str, scenario: str, data_dir: Path, out_dir: Path, settings: TrainSettings,

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 import orjson
 
+from services.files import write_json
 from services.geo import local_m_to_lonlat
 
 ORIGIN_LON, ORIGIN_LAT = -72.2540, 41.8077
@@ -405,7 +406,7 @@ def run(args: Any) -> int:
     _print(report)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=1))
+        write_json(args.json, report)
         print(f"written {args.json}")
     return 0
 

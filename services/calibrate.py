@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from services.detectors import GLRT_DEFAULT_WINDOW, Detector, build_detector
+from services.files import write_json
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = REPO_ROOT / "models" / "artifacts"
@@ -173,10 +174,7 @@ def calibration_doc(run, scenario: str, predictor: str, series_by_level: dict[in
 
 
 def write_doc(doc: dict[str, Any], path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    tmp.replace(path)
+    write_json(path, doc)
 
 
 def calibrate(run, scenario: str, predictors: list[str], noise_levels=NOISE_LEVELS, *, progress: bool = True,

@@ -19,7 +19,6 @@ Pure cores (`acceleration_class`, `polynomial_errors_m`, `ground_truth_series`) 
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from services.errors import ErrorSeries
+from services.files import write_atomic, write_json
 from services.windows import HIST_POINTS, STEP_STRIDE
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -269,10 +269,10 @@ def run(args) -> int:
     print(text)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(doc, indent=1) + "\n")
+        write_json(args.json, doc)
     if args.all:
         REPORTS.mkdir(exist_ok=True)
-        (REPORTS / "detection-diagnosis.md").write_text(text)
-        (REPORTS / "detection-diagnosis.json").write_text(json.dumps(doc, indent=1) + "\n")
+        write_atomic(REPORTS / "detection-diagnosis.md", text)
+        write_json(REPORTS / "detection-diagnosis.json", doc)
         print(f"wrote {REPORTS / 'detection-diagnosis.md'}", file=sys.stderr)
     return 0

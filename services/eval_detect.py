@@ -32,6 +32,7 @@ import numpy as np
 
 from services.calibrate import ARTIFACTS, NOISE_LEVELS, detector_path, load_detector, resolve_run
 from services.detectors import KINDS, Detector
+from services.files import write_atomic, write_json
 from services.metrics import DETECTION_KEYS, score_detection
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -222,7 +223,7 @@ def run(args) -> int:
           f"ADD {'n/a' if add is None else f'{add:.1f}'} samples")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+        write_json(args.json, result)
         print(f"wrote {args.json}")
     return 0
 
@@ -668,8 +669,8 @@ def run_all(args) -> int:
     if previous is not None:
         doc = merge_scenario(previous, doc, only, only_predictor)
     slim = {k: v for k, v in doc.items() if k != "example"}  # the example traces live in the plot
-    out_json.write_text(json.dumps(slim, indent=1) + "\n")
-    (REPORTS / "detection.md").write_text(markdown(doc))
+    write_json(out_json, slim)
+    write_atomic(REPORTS / "detection.md", markdown(doc))
     written = plots(doc, REPORTS)
     for s in doc["skipped"]:
         print(f"skipped {s['scenario']} {s['predictor']}: {s['why']}")
