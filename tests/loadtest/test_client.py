@@ -263,3 +263,11 @@ def test_bench_e2e_ramps_then_bisects_to_one_replica() -> None:
     assert search(100) == ramp  # everything passes: the ramp's end is the answer
     # one failing level (a hiccup) does not stop the ramp; the bisection starts from the largest pass
     assert search(9, flaky=frozenset({4})) == [2, 4, 6, 9, 13, 17, 11, 10]
+
+
+def test_bench_e2e_measures_the_machine_scheduling_jitter() -> None:
+    from loadtest.bench_e2e import scheduling_jitter_ms
+
+    jitter = scheduling_jitter_ms(seconds=0.2, nap_s=0.002)
+    assert jitter["n"] > 10 and jitter["sleep_ms"] == 2.0
+    assert jitter["p50_ms"] <= jitter["p99_ms"] <= jitter["max_ms"]
