@@ -25,20 +25,24 @@ class CliError(Exception):
     """A user mistake: printed as one line naming the bad field, exit status 2."""
 
 
-def _positive_float(name: str) -> Callable[[str], float]:
+def _positive_float(name: str, at_most: float | None = None) -> Callable[[str], float]:
+    """A number > 0 (and <= `at_most` when given), or argparse's error naming `name`."""
+    bound = "positive" if at_most is None else f"in (0, {at_most:g}]"
+
     def parse(text: str) -> float:
         try:
             value = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"{name} must be positive, got {text!r}")
+        if not (value > 0 and (at_most is None or value <= at_most)):
+            raise argparse.ArgumentTypeError(f"{name} must be {bound}, got {text!r}")
         return value
 
     return parse
 
 
 def _int_at_least(name: str, low: int, high: int | None = None) -> Callable[[str], int]:
+    """A whole number >= `low` (and <= `high` when given), or argparse's error naming `name`."""
     def parse(text: str) -> int:
         try:
             value = int(text)
@@ -47,19 +51,6 @@ def _int_at_least(name: str, low: int, high: int | None = None) -> Callable[[str
         if value < low or (high is not None and value > high):
             bound = f"in {low}..{high}" if high is not None else f"at least {low}"
             raise argparse.ArgumentTypeError(f"{name} must be {bound}, got {text!r}")
-        return value
-
-    return parse
-
-
-def _fraction(name: str) -> Callable[[str], float]:
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number in (0, 1], got {text!r}") from None
-        if not 0 < value <= 1:
-            raise argparse.ArgumentTypeError(f"{name} must be in (0, 1], got {text!r}")
         return value
 
     return parse
@@ -118,7 +109,7 @@ def command(name: str, module: str, help_text: str, func: str = "run"):
 def _simulate(p: argparse.ArgumentParser) -> None:
     _add_world(p)
     p.add_argument("--out", required=True, help="output folder (trajectories + meta.json)")
-    p.add_argument("--cav-share", type=_fraction("--cav-share"),
+    p.add_argument("--cav-share", type=_positive_float("--cav-share", at_most=1.0),
                    default=0.3, help="share of vehicles that are CAVs")
 
 
