@@ -4,6 +4,7 @@
 - `routers/alarms.py`: WS /v1/alarms (the alarm fan-out hub lives there).
 - `routers/targets.py`: GET /v1/targets/{id}.
 - `routers/ops.py`: /healthz, /readyz, /metrics.
+- `routers/operator.py`: GET /operator, the live alarm page (`api/static/`).
 
 Body size: FastAPI's own `max_body_size` (Starlette's RequestBodyLimitMiddleware) answers 413 from
 the Content-Length header before a byte of the body is read, and counts a body without one
@@ -26,7 +27,7 @@ from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 
 from api.metrics import ApiMetrics
-from api.routers import alarms, ops, shares, targets
+from api.routers import alarms, operator, ops, shares, targets
 from api.schemas import ShareBatch
 from services.ingest import ShareStore
 from services.settings import Settings, get_settings
@@ -103,7 +104,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.metrics = ApiMetrics()
     app.add_exception_handler(RequestValidationError, validation_error)
-    for module in (shares, alarms, targets, ops):
+    for module in (shares, alarms, targets, ops, operator):
         app.include_router(module.router)
 
     def openapi() -> dict[str, Any]:

@@ -183,6 +183,7 @@ def run_up(args: Any) -> int:
             f"hvwatch up: API at http://{host}:{args.port} with {args.workers} worker(s); Ctrl-C stops all",
             flush=True,
         )
+        print(f"hvwatch up: live alarms page at http://{host}:{args.port}/operator", flush=True)
         while not stopping:
             for name, proc in children:
                 if proc.poll() is not None:
