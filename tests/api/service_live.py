@@ -8,9 +8,11 @@ import time
 from dataclasses import dataclass
 
 import httpx
+import redis
 import uvicorn
 
 from api.app import create_app
+from services import keys
 from services.settings import ARTIFACTS_DIR, Settings
 
 CAV_TOKEN = "test-cav-token"
@@ -78,3 +80,29 @@ def start_api(settings: Settings) -> tuple[uvicorn.Server, threading.Thread, str
             raise RuntimeError("uvicorn did not start")
         time.sleep(0.02)
     return server, thread, f"http://127.0.0.1:{port}"
+
+
+def publish(redis_url: str, n: int, target: str = "t1", lon: float = -72.25, lat: float = 41.8) -> list[str]:
+    """XADD n alarms the way the worker's commit script does (fields of api.schemas.Alarm)."""
+    client = redis.Redis.from_url(redis_url)
+    pipe = client.pipeline(transaction=False)
+    now_ms = int(time.time() * 1000)
+    for i in range(n):
+        pipe.xadd(
+            keys.ALARMS,
+            {
+                "target_id": target,
+                "step": 17656000000 + i,
+                "t": 1765600000.0 + i / 10,
+                "lat": lat,
+                "lon": lon,
+                "statistic": 7.5,
+                "threshold": 6.9,
+                "detector": "cusum",
+                "predictor": "cv",
+                "region": "836_-1446",
+                "obs_ms": now_ms,
+                "emitted_ms": now_ms,
+            },
+        )
+    return [i.decode() for i in pipe.execute()]

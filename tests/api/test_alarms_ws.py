@@ -9,38 +9,9 @@ import time
 
 import httpx
 import pytest
-import redis
 import websockets
 from service_fleet import build_fleet, messages_at
-from service_live import CAV_TOKEN, SUB_TOKEN, LiveApi, service_settings, start_api
-
-from services import keys
-
-
-def publish(redis_url: str, n: int, target: str = "t1", lon: float = -72.25, lat: float = 41.8) -> list[str]:
-    """XADD n alarms the way the worker's commit script does (fields of api.schemas.Alarm)."""
-    client = redis.Redis.from_url(redis_url)
-    pipe = client.pipeline(transaction=False)
-    now_ms = int(time.time() * 1000)
-    for i in range(n):
-        pipe.xadd(
-            keys.ALARMS,
-            {
-                "target_id": target,
-                "step": 17656000000 + i,
-                "t": 1765600000.0 + i / 10,
-                "lat": lat,
-                "lon": lon,
-                "statistic": 7.5,
-                "threshold": 6.9,
-                "detector": "cusum",
-                "predictor": "cv",
-                "region": "836_-1446",
-                "obs_ms": now_ms,
-                "emitted_ms": now_ms,
-            },
-        )
-    return [i.decode() for i in pipe.execute()]
+from service_live import CAV_TOKEN, SUB_TOKEN, LiveApi, publish, service_settings, start_api
 
 
 async def collect(url: str, want: int, timeout_s: float = 20.0) -> tuple[dict, list[dict]]:

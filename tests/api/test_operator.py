@@ -10,8 +10,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from service_live import SUB_TOKEN, LiveApi
-from test_alarms_ws import publish
+from service_live import SUB_TOKEN, LiveApi, publish
 
 MODULE = Path(__file__).resolve().parents[2] / "api" / "static" / "operator.js"
 DRIVER = Path(__file__).resolve().parent / "operator_feed.mjs"
