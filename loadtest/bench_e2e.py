@@ -409,6 +409,25 @@ def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict
 # the ramp
 
 
+def cpu_projection(levels: list[dict[str, Any]], cores: int) -> dict[str, float] | None:
+    """The stack's CPU per target and the most targets the machine's cores could carry at all.
+
+    A least-squares line through the origin of the stack's cores (API + worker(s) + Redis + client,
+    from /proc) against targets over the levels run; `targets_at_all_cores` is where that line
+    reaches every core of the machine: an upper bound on `max_targets` whatever the latency, since
+    the load is linear in the targets (each brings its own observations, windows and inference)."""
+    def stack_cores(cpu: dict[str, float]) -> float:
+        return sum(v for k, v in cpu.items() if k.endswith("_cores") and k != "machine_cores")
+
+    points = [(lv["targets"], stack_cores(lv["cpu"])) for lv in levels if lv.get("targets")]
+    if not points:
+        return None
+    slope = sum(t * c for t, c in points) / sum(t * t for t, _ in points)  # cores per target
+    return {"stack_cores_per_1000_targets": round(1000 * slope, 3),
+            "targets_at_all_cores": round(cores / slope) if slope > 0 else None,
+            "levels": len(points)}
+
+
 def next_replicas(ramp: list[int], tried: dict[int, bool]) -> int | None:
     """The next level's replica count, or None when the search is over.
 
@@ -528,6 +547,7 @@ def run(args: Any) -> int:
                  "mode": "gateway batch per replica",
                  "rate": "realtime 10 Hz, open loop", "noise_level": 0},
         "levels": levels,
+        "cpu_projection": cpu_projection(levels, os.cpu_count() or 1),
         "wall_s": round(time.monotonic() - t_start, 1),
     }
     json_path = Path(getattr(args, "json", None) or REPO_ROOT / "reports" / "bench-e2e.json")
@@ -535,6 +555,10 @@ def run(args: Any) -> int:
     json_path.parent.mkdir(parents=True, exist_ok=True)
     write_json(json_path, report)
     plot(levels, max_targets, png_path)
+    projection = report["cpu_projection"]
+    if projection:
+        print(f"bench-e2e: the stack uses {projection['stack_cores_per_1000_targets']} cores per 1,000 "
+              f"targets: all {os.cpu_count()} cores would carry at most {projection['targets_at_all_cores']}")
     print(f"bench-e2e: max_targets {max_targets} (goal 2000) -> {json_path}, {png_path}")
     return 0
 

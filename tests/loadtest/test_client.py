@@ -271,3 +271,17 @@ def test_bench_e2e_measures_the_machine_scheduling_jitter() -> None:
     jitter = scheduling_jitter_ms(seconds=0.2, nap_s=0.002)
     assert jitter["n"] > 10 and jitter["sleep_ms"] == 2.0
     assert jitter["p50_ms"] <= jitter["p99_ms"] <= jitter["max_ms"]
+
+
+def test_bench_e2e_projects_the_targets_all_cores_could_carry() -> None:
+    from loadtest.bench_e2e import cpu_projection
+
+    def level(targets: float, per_1000: float) -> dict:
+        share = targets * per_1000 / 1000
+        return {"targets": targets, "cpu": {"api_cores": share / 4, "worker_cores": share / 2,
+                                            "client_cores": share / 4, "machine_busy_frac": 0.5,
+                                            "machine_cores": 2}}
+
+    projection = cpu_projection([level(100, 2.0), level(200, 2.0), level(400, 2.0)], cores=2)
+    assert projection == {"stack_cores_per_1000_targets": 2.0, "targets_at_all_cores": 1000, "levels": 3}
+    assert cpu_projection([], cores=2) is None
