@@ -64,3 +64,34 @@ def test_sigterm_removes_a_half_written_run(tmp_path) -> None:
     finally:
         proc.kill()
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_the_next_run_removes_what_a_killed_one_left(tmp_path) -> None:
+    """SIGKILL leaves no chance to clean up: the next writer of the same folder removes the dead
+    process's temporary folder, and never a live one's."""
+    import shutil
+    import subprocess
+    import sys
+    import time
+
+    from loadtest.simulate import _atomic_dir
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "simulate", "--scenario", "highway",
+                             "--minutes", "60", "--out", str(out)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while not (left := list(tmp_path.glob(".run.tmp-*"))) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert left, "the simulation never started writing"
+        live = _atomic_dir(out)  # while it runs: its folder is kept
+        assert left[0].exists()
+        shutil.rmtree(live)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert left[0].exists()  # SIGKILL: nothing cleaned up
+    mine = _atomic_dir(out)
+    assert list(tmp_path.iterdir()) == [mine]
