@@ -29,6 +29,12 @@ from __future__ import annotations
 
 import math
 import zlib
+from typing import TYPE_CHECKING, TypeVar
+
+if TYPE_CHECKING:
+    import numpy as np
+
+LonIndex = TypeVar("LonIndex", int, "np.ndarray")
 
 PREFIX = "hv"
 GROUP = "workers"  # the one consumer group on every due stream
@@ -44,8 +50,9 @@ def lon_tiles(region_deg: float) -> int:
     return round(360.0 / region_deg)
 
 
-def wrap_lon_index(lon_index: int, n_lon: int) -> int:
-    """A tile's lon index into [-n/2, n/2): across the antimeridian, tile n/2 is tile -n/2."""
+def wrap_lon_index(lon_index: LonIndex, n_lon: int) -> LonIndex:
+    """A tile's lon index (an int or a numpy array of them) into [-n/2, n/2): across the antimeridian,
+    tile n/2 is tile -n/2."""
     return (lon_index + n_lon // 2) % n_lon - n_lon // 2
 
 

@@ -195,8 +195,7 @@ class RegionFrame:
         return np.where(far, lon - 360.0 * np.sign(lon - self.lon0), lon) if far.any() else lon
 
     def owns(self, lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
-        n_lon = keys.lon_tiles(self.deg)
-        lon_index = (np.floor(lon / self.deg).astype(np.int64) + n_lon // 2) % n_lon - n_lon // 2
+        lon_index = keys.wrap_lon_index(np.floor(lon / self.deg).astype(np.int64), keys.lon_tiles(self.deg))
         return (np.floor(lat / self.deg) == self.lat_index) & (lon_index == self.lon_index)
 
     def near(self, lon: np.ndarray, lat: np.ndarray, margin_m: float) -> np.ndarray:
