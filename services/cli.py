@@ -41,7 +41,7 @@ def _positive_float(name: str, at_most: float | None = None) -> Callable[[str], 
     return parse
 
 
-def _int_at_least(name: str, low: int, high: int | None = None) -> Callable[[str], int]:
+def _int_in(name: str, low: int, high: int | None = None) -> Callable[[str], int]:
     """A whole number >= `low` (and <= `high` when given), or argparse's error naming `name`."""
     def parse(text: str) -> int:
         try:
@@ -89,7 +89,7 @@ def _add_world(p: argparse.ArgumentParser, *, minutes_default: float | None = 60
     p.add_argument("--routes", help="your own SUMO routes (.rou.xml); needs --net")
     p.add_argument("--minutes", type=_positive_float("--minutes"), default=minutes_default,
                    help="simulated minutes")
-    p.add_argument("--seed", type=_int_at_least("--seed", 0), default=0,
+    p.add_argument("--seed", type=_int_in("--seed", 0), default=0,
                    help="random seed (the run is reproducible from it)")
 
 
@@ -125,21 +125,21 @@ def _train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", choices=SCENARIOS, required=True)
     p.add_argument("--data", required=True, help="an `hvwatch simulate` output folder")
     p.add_argument("--out", required=True, help="artifact folder (ONNX graphs and model card)")
-    p.add_argument("--epochs", type=_int_at_least("--epochs", 1), default=None)
-    p.add_argument("--seed", type=_int_at_least("--seed", 0), default=0)
+    p.add_argument("--epochs", type=_int_in("--epochs", 1), default=None)
+    p.add_argument("--seed", type=_int_in("--seed", 0), default=0)
     p.add_argument("--resume", action="store_true", help="resume from the checkpoint in --ckpt-dir")
     p.add_argument("--ckpt-dir", default=None, help="checkpoint folder (default .cache/train)")
-    p.add_argument("--samples-per-epoch", type=_int_at_least("--samples-per-epoch", 1), default=None,
+    p.add_argument("--samples-per-epoch", type=_int_in("--samples-per-epoch", 1), default=None,
                    help="training windows drawn per epoch (default 80000)")
-    p.add_argument("--batch-size", type=_int_at_least("--batch-size", 1), default=None)
+    p.add_argument("--batch-size", type=_int_in("--batch-size", 1), default=None)
     p.add_argument("--lr", type=_positive_float("--lr"),
                    default=None, help="peak learning rate (default: the model's)")
     p.add_argument("--max-minutes", type=_positive_float("--max-minutes"), default=None,
                    help="wall-time budget of the whole command, in minutes (default 60): no epoch starts "
                    "that would not leave time for the final evaluation and export")
-    p.add_argument("--threads", type=_int_at_least("--threads", 1),
+    p.add_argument("--threads", type=_int_in("--threads", 1),
                    default=None, help="torch threads (default: all cores)")
-    p.add_argument("--stride", type=_int_at_least("--stride", 1),
+    p.add_argument("--stride", type=_int_in("--stride", 1),
                    default=None, help="t0 every N 10 Hz samples (default 10)")
 
 
@@ -211,15 +211,15 @@ def _diagnose_detect(p: argparse.ArgumentParser) -> None:
 
 @command("bench-detect", "services.detectors", "detector target-updates per second", func="run_bench")
 def _bench_detect(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--targets", type=_int_at_least("--targets", 1), default=100_000)
-    p.add_argument("--steps", type=_int_at_least("--steps", 1), default=50)
+    p.add_argument("--targets", type=_int_in("--targets", 1), default=100_000)
+    p.add_argument("--steps", type=_int_in("--steps", 1), default=50)
     p.add_argument("--json", help="write the figures here")
 
 
 @command("api", "services.run", "serve the HTTP/WebSocket API (uvicorn)", func="run_api")
 def _api(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=_int_at_least("--port", 1, 65535), default=8000)
+    p.add_argument("--port", type=_int_in("--port", 1, 65535), default=8000)
 
 
 @command("worker", "services.run", "run one inference worker", func="run_worker")
@@ -230,8 +230,8 @@ def _worker(p: argparse.ArgumentParser) -> None:
 @command("up", "services.run", "everything on one machine: redis (if no URL), API and workers", func="run_up")
 def _up(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=_int_at_least("--port", 1, 65535), default=8000)
-    p.add_argument("--workers", type=_int_at_least("--workers", 1), default=1)
+    p.add_argument("--port", type=_int_in("--port", 1, 65535), default=8000)
+    p.add_argument("--workers", type=_int_in("--workers", 1), default=1)
 
 
 @command("loadtest", "loadtest.client", "play the CAVs from SUMO against a running service")
@@ -243,10 +243,10 @@ def _loadtest(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", choices=("realtime", "max"), default="max")
     p.add_argument("--noise", type=int, choices=NOISE_LEVELS, default=0)
     p.add_argument("--replay", help="replay a recorded `hvwatch simulate` folder instead of running SUMO")
-    p.add_argument("--replicas", type=_int_at_least("--replicas", 1), default=1)
+    p.add_argument("--replicas", type=_int_in("--replicas", 1), default=1)
     p.add_argument("--gateway", action="store_true",
                    help="one POST /v1/shares:batch per replica and step instead of one request per CAV")
-    p.add_argument("--connections", type=_int_at_least("--connections", 1),
+    p.add_argument("--connections", type=_int_in("--connections", 1),
                    default=32, help="HTTP connection pool size")
     p.add_argument("--json", help="write the report here")
 
@@ -255,9 +255,9 @@ def _loadtest(p: argparse.ArgumentParser) -> None:
 def _bench_e2e(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", default="reports/bench-e2e.json")
     p.add_argument("--png", default="reports/bench-e2e.png")
-    p.add_argument("--workers", type=_int_at_least("--workers", 1), default=1,
+    p.add_argument("--workers", type=_int_in("--workers", 1), default=1,
                    help="inference workers `hvwatch up` starts")
-    p.add_argument("--targets", type=_int_at_least("--targets", 1), nargs="+", default=None,
+    p.add_argument("--targets", type=_int_in("--targets", 1), nargs="+", default=None,
                    help="target counts of the ramp")
     p.add_argument("--budget-s", type=_positive_float("--budget-s"),
                    default=None, help="stop ramping after this many seconds")
@@ -265,13 +265,13 @@ def _bench_e2e(p: argparse.ArgumentParser) -> None:
 
 @command("bench-service", "services.bench_service", "service figures: ingest, inference, obs-to-alarm")
 def _bench_service(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--targets", type=_int_at_least("--targets", 1),
+    p.add_argument("--targets", type=_int_in("--targets", 1),
                    default=2000, help="HVs of the synthetic fleet")
     p.add_argument("--seconds", type=_positive_float("--seconds"), default=20.0, help="10 Hz run length")
     p.add_argument("--predictor", choices=PREDICTORS, default="meatp")
-    p.add_argument("--ingest-requests", type=_int_at_least("--ingest-requests", 1),
+    p.add_argument("--ingest-requests", type=_int_in("--ingest-requests", 1),
                    default=200, help="batch requests of the ingest figure")
-    p.add_argument("--connections", type=_int_at_least("--connections", 1), default=8)
+    p.add_argument("--connections", type=_int_in("--connections", 1), default=8)
     p.add_argument("--json", default="reports/bench-service.json")
 
 
