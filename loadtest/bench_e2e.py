@@ -552,7 +552,6 @@ def run(args: Any) -> int:
     }
     json_path = Path(getattr(args, "json", None) or REPO_ROOT / "reports" / "bench-e2e.json")
     png_path = Path(getattr(args, "png", None) or REPO_ROOT / "reports" / "bench-e2e.png")
-    json_path.parent.mkdir(parents=True, exist_ok=True)
     write_json(json_path, report)
     plot(levels, max_targets, png_path)
     projection = report["cpu_projection"]

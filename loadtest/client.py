@@ -827,7 +827,6 @@ def run(args: Any) -> int:
         raise CliError(str(exc)) from exc
     print(format_summary(report))
     if getattr(args, "json", None):
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         write_json(args.json, report, default=_json_default)
         print(f"report: {args.json}")
     return 0

@@ -199,7 +199,6 @@ def main(argv: list[str] | None = None) -> int:
         code = service.stop()
         print(f"demo: service stopped (exit status {code})")
     out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
     report["demo_wall_s"] = round(time.monotonic() - t0, 1)
     write_json(out, report)
     print("\nhvwatch demo: highway load test against the live service\n")

@@ -602,6 +602,5 @@ def run_bench(args) -> int:
     for key, value in figures.items():
         print(f"{key}: {value}")
     if getattr(args, "json", None):
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         write_json(args.json, figures)
     return 0

@@ -195,7 +195,6 @@ def run(args) -> int:
         raise CliError(f"--scenario {args.scenario}: {exc} (train and export it first)") from None
     text = json.dumps(result, indent=1)
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         write_atomic(args.json, text + "\n")
     else:
         print(text)

@@ -204,7 +204,6 @@ def run(args) -> int:
         print(f"eval-predict: not evaluated (missing artifacts): {', '.join(missing)}", file=sys.stderr)
     text = json.dumps(results, indent=2)
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         write_atomic(args.json, text + "\n")
     print(text)
     print(f"eval-predict: wrote {md}", file=sys.stderr)

@@ -405,7 +405,6 @@ def run(args: Any) -> int:
             print(stack.worker_log_tail(), file=sys.stderr)
     _print(report)
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         write_json(args.json, report)
         print(f"written {args.json}")
     return 0

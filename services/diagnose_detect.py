@@ -268,10 +268,8 @@ def run(args) -> int:
     text = markdown(doc)
     print(text)
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         write_json(args.json, doc)
     if args.all:
-        REPORTS.mkdir(exist_ok=True)
         write_atomic(REPORTS / "detection-diagnosis.md", text)
         write_json(REPORTS / "detection-diagnosis.json", doc)
         print(f"wrote {REPORTS / 'detection-diagnosis.md'}", file=sys.stderr)

@@ -222,7 +222,6 @@ def run(args) -> int:
           f"{result['n_normal']} normal), "
           f"ADD {'n/a' if add is None else f'{add:.1f}'} samples")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         write_json(args.json, result)
         print(f"wrote {args.json}")
     return 0
