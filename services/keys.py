@@ -63,12 +63,9 @@ def region_of(lat_deg: float, lon_deg: float, region_deg: float) -> str:
 
 def regions_of(lats_deg: list[float], lons_deg: list[float], region_deg: float) -> list[str]:
     """`region_of` of many positions (the ingest path: plain floats, no numpy per message)."""
-    floor, half = math.floor, lon_tiles(region_deg) // 2
-    out = []
-    for la, lo in zip(lats_deg, lons_deg, strict=True):
-        lon_index = floor(lo / region_deg)
-        out.append(f"{floor(la / region_deg)}_{-half if lon_index >= half else lon_index}")
-    return out
+    floor, n_lon = math.floor, lon_tiles(region_deg)
+    return [f"{floor(la / region_deg)}_{wrap_lon_index(floor(lo / region_deg), n_lon)}"
+            for la, lo in zip(lats_deg, lons_deg, strict=True)]
 
 
 def region_indices(region: str) -> tuple[int, int]:
