@@ -44,6 +44,12 @@ def local_m_to_lonlat(
     return lon, lat
 
 
+def wrap_lon(lon: np.ndarray) -> np.ndarray:
+    """lon into [-180, 180) (the identity, same floats, where it already is)."""
+    out = (lon >= 180.0) | (lon < -180.0)
+    return np.where(out, (lon + 180.0) % 360.0 - 180.0, lon) if out.any() else lon
+
+
 def to_target_frame(
     x_m: np.ndarray, y_m: np.ndarray, origin_x_m: np.ndarray, origin_y_m: np.ndarray, heading_rad: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:

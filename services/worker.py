@@ -69,7 +69,7 @@ import redis
 from services import blobs, keys, windows
 from services.detectors import Detector, State, state_concat, state_take
 from services.fusion import FusedStep, empty_step, fuse_step, tracks_of
-from services.geo import from_target_frame, local_m_to_lonlat, lonlat_to_local_m, to_target_frame
+from services.geo import from_target_frame, local_m_to_lonlat, lonlat_to_local_m, to_target_frame, wrap_lon
 from services.lua import LuaScript, ScriptCall, run_scripts
 from services.settings import Settings
 from services.worker_stats import BATCH_BUCKETS, LATENCY_BUCKETS_S, Stats
@@ -209,12 +209,6 @@ class RegionFrame:
             & (east_of_lo >= -dlon)
             & (east_of_lo < self.deg + dlon)
         )
-
-
-def wrap_lon(lon: np.ndarray) -> np.ndarray:
-    """lon into [-180, 180) (the identity, same floats, where it already is)."""
-    out = (lon >= 180.0) | (lon < -180.0)
-    return np.where(out, (lon + 180.0) % 360.0 - 180.0, lon) if out.any() else lon
 
 
 # ------------------------------------------------------------------------------------ observations

@@ -51,7 +51,7 @@ def test_region_frame_owns_and_is_near_across_the_antimeridian() -> None:
 
 
 def test_lon_unwrap_and_wrap_are_the_identity_away_from_the_seam() -> None:
-    from services.worker import wrap_lon
+    from services.geo import wrap_lon
 
     west = RegionFrame.of("-340_3599", DEG)
     straddling = np.array([179.9999999, -179.9999999])
