@@ -2,7 +2,9 @@
 
 The page holds nothing but code: it asks for a subscriber token and reads `WS /v1/alarms` like any
 other subscriber, so it needs no auth of its own. Its Content-Security-Policy lets it run only its
-own script and talk only to this origin; alarm fields are written as text, never as HTML.
+own script (connect-src also allows `ws:`/`wss:`, for browsers whose 'self' does not cover
+WebSockets; the only code that runs opens this origin's socket); alarm fields are written as text,
+never as HTML.
 """
 
 from __future__ import annotations
