@@ -29,6 +29,7 @@ from fastapi.responses import JSONResponse
 from api.metrics import ApiMetrics
 from api.routers import alarms, operator, ops, shares, targets
 from api.schemas import ShareBatch
+from services import heap
 from services.ingest import ShareStore
 from services.settings import Settings, get_settings
 
@@ -87,6 +88,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.store = ShareStore(client, settings)
         app.state.hub = alarms.AlarmHub(client, settings, app.state.metrics)
         app.state.models = await asyncio.to_thread(_models_check, settings)
+        heap.freeze_startup_heap()  # start-up's objects out of the collector's full scans
         try:
             yield
         finally:

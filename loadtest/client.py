@@ -53,6 +53,7 @@ import orjson
 
 from api.schemas import OwnState, SensedObject, ShareBatch, ShareMessage
 from loadtest.replay import StepTruth
+from services import heap
 from services.files import write_json
 
 STEP_S = 0.1
@@ -518,6 +519,7 @@ async def _drive(cfg: LoadConfig, steps: Iterable[PreparedStep], n_steps: int, t
                            f"{raw.ws_closes[-1] if raw.ws_closes else 'timeout'}") from None
     if raw.fatal:
         raise RuntimeError(raw.fatal)
+    heap.freeze_startup_heap()  # the prepared steps out of the collector's full scans while sending
     base_url = cfg.url.rstrip("/")
     semaphore = asyncio.Semaphore(cfg.connections)
     pending: set[asyncio.Task] = set()

@@ -66,7 +66,7 @@ import numpy as np
 import orjson
 import redis
 
-from services import blobs, keys, windows
+from services import blobs, heap, keys, windows
 from services.detectors import Detector, State, state_concat, state_take
 from services.fusion import FusedStep, empty_step, fuse_step, tracks_of
 from services.geo import from_target_frame, local_m_to_lonlat, lonlat_to_local_m, to_target_frame, wrap_lon
@@ -1350,6 +1350,7 @@ def target_view(
 
 def run(settings: Settings, name: str | None = None) -> int:
     worker = Worker(settings, name)
+    heap.freeze_startup_heap()  # the models and modules out of the collector's full scans
 
     def stop(signum: int, _frame: Any) -> None:
         log(f"{worker.name}: signal {signum}, stopping after the current batch")
