@@ -210,7 +210,7 @@ class Stack:
 async def bench_ingest(
     url: str, bodies: list[bytes], single: list[bytes], connections: int, n_obs: int
 ) -> dict[str, Any]:
-    import httpx
+    import aiohttp  # a tenth of httpx's CPU per request: the client shares the cores it measures
 
     headers = {"Authorization": f"Bearer {CAV_TOKEN}", "content-type": "application/json"}
     out: dict[str, Any] = {}
@@ -222,18 +222,19 @@ async def bench_ingest(
         codes: dict[int, int] = {}
 
         async def run(
-            client: httpx.AsyncClient,
+            client: aiohttp.ClientSession,
             queue: list[bytes] = queue,
             path: str = path,
             codes: dict[int, int] = codes,
         ) -> None:
             while queue:
                 body = queue.pop()
-                r = await client.post(path, content=body, headers=headers)
-                codes[r.status_code] = codes.get(r.status_code, 0) + 1
+                async with client.post(url + path, data=body, headers=headers) as r:
+                    await r.read()
+                    codes[r.status] = codes.get(r.status, 0) + 1
 
-        limits = httpx.Limits(max_connections=connections)
-        async with httpx.AsyncClient(base_url=url, limits=limits, timeout=60) as client:
+        async with aiohttp.ClientSession(connector=aiohttp.TCPConnector(limit=connections),
+                                         timeout=aiohttp.ClientTimeout(total=60)) as client:
             started = time.perf_counter()
             await asyncio.gather(*(run(client) for _ in range(connections)))
             elapsed = time.perf_counter() - started
@@ -269,7 +270,7 @@ def bench_inference(settings: Any, repeats: int = 7) -> dict[str, Any]:
 
 
 async def bench_latency(url: str, fleet: SyntheticFleet, seconds: float) -> dict[str, Any]:
-    import httpx
+    import aiohttp
     import websockets
 
     steps = fleet.lon.shape[0]
@@ -296,19 +297,21 @@ async def bench_latency(url: str, fleet: SyntheticFleet, seconds: float) -> dict
                 if alarm.get("type") == "alarm":
                     arrivals.append((int(alarm["step"]), time.time(), alarm["target_id"]))
 
-    async def post(client: httpx.AsyncClient, s: int) -> None:
+    async def post(client: aiohttp.ClientSession, s: int) -> None:
         sent_at[round(t0 * 10) + s] = time.time()
-        r = await client.post(
-            "/v1/shares:batch",
-            content=bodies[s],
+        async with client.post(
+            url + "/v1/shares:batch",
+            data=bodies[s],
             headers={"Authorization": f"Bearer {CAV_TOKEN}", "content-type": "application/json"},
-        )
-        codes[r.status_code] = codes.get(r.status_code, 0) + 1
+        ) as r:
+            await r.read()
+            codes[r.status] = codes.get(r.status, 0) + 1
 
     ready = asyncio.Event()
     sub = asyncio.create_task(subscriber(ready))
     await asyncio.wait_for(ready.wait(), 10)
-    async with httpx.AsyncClient(base_url=url, timeout=30, limits=httpx.Limits(max_connections=8)) as client:
+    async with aiohttp.ClientSession(connector=aiohttp.TCPConnector(limit=8),
+                                     timeout=aiohttp.ClientTimeout(total=30)) as client:
         tasks = []
         start = time.monotonic()
         for s in range(n_steps):
