@@ -493,6 +493,14 @@ def prepare_steps(source: StepSource, builder: MessageBuilder, timeline: Timelin
 
 
 async def _drive(cfg: LoadConfig, steps: Iterable[PreparedStep], n_steps: int, timeline: Timeline) -> RawRun:
+    """`_send_and_collect` with this process's heap frozen meanwhile (`services.heap`): a full
+    collection of the prepared steps would stall the sending and the alarm clock for tens of ms."""
+    with heap.frozen_heap():
+        return await _send_and_collect(cfg, steps, n_steps, timeline)
+
+
+async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_steps: int,
+                            timeline: Timeline) -> RawRun:
     """Send the steps on the pacer's schedule while subscribed to alarms; drain; read the stream back.
 
     HTTP through aiohttp: its client costs about a tenth of httpx's CPU per request (0.09 against
@@ -519,7 +527,6 @@ async def _drive(cfg: LoadConfig, steps: Iterable[PreparedStep], n_steps: int, t
                            f"{raw.ws_closes[-1] if raw.ws_closes else 'timeout'}") from None
     if raw.fatal:
         raise RuntimeError(raw.fatal)
-    heap.freeze_startup_heap()  # the prepared steps out of the collector's full scans while sending
     base_url = cfg.url.rstrip("/")
     semaphore = asyncio.Semaphore(cfg.connections)
     pending: set[asyncio.Task] = set()

@@ -28,3 +28,12 @@ def test_freeze_excludes_survivors_and_keeps_collecting_new_cycles() -> None:
         assert gone() is None
     finally:
         gc.unfreeze()  # leave the test process as it was
+
+
+def test_frozen_heap_thaws_after_the_block() -> None:
+    from services.heap import frozen_heap
+
+    before = gc.get_freeze_count()
+    with frozen_heap():
+        assert gc.get_freeze_count() > before
+    assert gc.get_freeze_count() == 0
