@@ -60,6 +60,7 @@ from loadtest.client import (
 from loadtest.demo import ServiceProcess, shipped_predictor
 from loadtest.replay import ReplicatedRun
 from services.files import write_json
+from services.host import reference_work_ms, scheduling_jitter_ms
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 RUN_DIR = REPO_ROOT / ".cache" / "loadtest" / "bench-highway-seed0"
@@ -293,23 +294,6 @@ def cpu_snapshot(pids: dict[int, str]) -> tuple[dict[str, float], tuple[float, f
     return dict(per_role), machine_cpu_s(), time.monotonic()
 
 
-def scheduling_jitter_ms(seconds: float = 5.0, nap_s: float = 0.005) -> dict[str, float]:
-    """How late this idle process wakes from short sleeps (p50 / p99 / max overshoot, ms).
-
-    Measured before the service starts: on a quiet machine the p99 is well under a millisecond;
-    where the host is oversubscribed it reaches tens of ms, and then no level can meet a 100 ms p99
-    whatever the service does (the JSON records it so a reader can tell which machine it was)."""
-    overshoot = []
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        t = time.monotonic()
-        time.sleep(nap_s)
-        overshoot.append((time.monotonic() - t - nap_s) * 1000.0)
-    q = np.percentile(overshoot, [50, 99])
-    return {"p50_ms": round(float(q[0]), 2), "p99_ms": round(float(q[1]), 2),
-            "max_ms": round(float(max(overshoot)), 2), "sleep_ms": nap_s * 1000.0, "n": len(overshoot)}
-
-
 def cpu_delta(before: tuple, after: tuple) -> dict[str, float]:
     roles_b, (busy_b, total_b), t_b = before
     roles_a, (busy_a, total_a), t_a = after
@@ -509,8 +493,9 @@ def run(args: Any) -> int:
     print(f"bench-e2e: {per_replica:.0f} HVs per replica of {RUN_DIR.name}; starting `hvwatch up` "
           f"({workers} worker(s)); log in {log}")
     jitter = scheduling_jitter_ms()
+    work_ms = reference_work_ms()
     print(f"bench-e2e: scheduling jitter of an idle process (5 ms sleeps): p99 {jitter['p99_ms']} ms, "
-          f"max {jitter['max_ms']} ms")
+          f"max {jitter['max_ms']} ms; reference work {work_ms} ms (services.host: lower is a faster host)")
     next_replica = 0
     ramp_replicas = sorted({max(1, int(math.ceil(target / per_replica))) for target in ramp})
     tried: dict[int, bool] = {}
@@ -532,6 +517,7 @@ def run(args: Any) -> int:
                   f"{result['p99_processed_ms']} ms, p99 alarm {result['obs_to_alarm_ms']['p99_ms']} ms "
                   f"(n={result['obs_to_alarm_ms']['n']}), lost {result['lost_updates']}, "
                   f"CPU {100 * result['cpu']['machine_busy_frac']:.0f} %: {verdict}")
+    work_ms_at_end = reference_work_ms()
     passing = [lv["targets"] for lv in levels if lv["pass"]]
     max_targets = int(max(passing)) if passing else 0
     report = {
@@ -540,9 +526,11 @@ def run(args: Any) -> int:
         "criteria": {"p99_latency_ms": LATENCY_LIMIT_MS, "lost_updates": 0,
                      "lateness_p99_ms": LATENESS_LIMIT_MS, "min_alarms_for_alarm_p99": MIN_ALARMS},
         "machine": {"cores": os.cpu_count(), "workers": workers, "scheduling_jitter": jitter,
+                    "reference_work_ms": {"start": work_ms, "end": work_ms_at_end},
                     "load_average_at_start": [round(x, 2) for x in load_at_start]},
         "service": {"predictor": env["HVWATCH_PREDICTOR"], "detector": "cusum"},
-        "load": {"run": str(RUN_DIR.relative_to(REPO_ROOT)), "first_step": FIRST_STEP, "warm_s": WARM_S,
+        "load": {"run": str(RUN_DIR.relative_to(REPO_ROOT) if RUN_DIR.is_relative_to(REPO_ROOT) else RUN_DIR),
+                 "first_step": FIRST_STEP, "warm_s": WARM_S,
                  "measure_s": MEASURE_S, "hvs_per_replica": round(per_replica, 1),
                  "mode": "gateway batch per replica",
                  "rate": "realtime 10 Hz, open loop", "noise_level": 0},

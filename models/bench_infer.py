@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 from services.files import write_atomic
+from services.host import reference_work_ms
 
 PAPER_MS_PER_TARGET_STEP = 4.8
 BATCHES = (1, 64, 512, 2048)
@@ -111,6 +112,7 @@ def bench(scenario: str, predictor: str = "meatp", min_seconds: float = 1.0, dir
         "paper_target_steps_per_s": round(1000.0 / PAPER_MS_PER_TARGET_STEP, 1),
         "onnxruntime": {}, "onnxruntime_one_pass": {}, "torch_eager_per_target": {},
         "load_average_at_start": [round(x, 2) for x in os.getloadavg()],
+        "reference_work_ms": {"start": reference_work_ms()},  # services.host: the host's speed now
     }
     log(f"bench-infer: {scenario}-{predictor}, {cores} cores; paper: {PAPER_MS_PER_TARGET_STEP} ms per "
         f"target-step = {result['paper_target_steps_per_s']} target-steps/s")
@@ -179,8 +181,10 @@ def bench(scenario: str, predictor: str = "meatp", min_seconds: float = 1.0, dir
             f"{result['ratio_vs_torch_eager'][k]}x torch eager per target (median of the A/B rounds), "
             f"{result['ratio_vs_paper'][k]}x the paper's {PAPER_MS_PER_TARGET_STEP} ms")
     result["load_average_at_end"] = [round(x, 2) for x in os.getloadavg()]
+    result["reference_work_ms"]["end"] = reference_work_ms()
     log(f"bench-infer: goals {result['goals']} (load average {result['load_average_at_start']} -> "
-        f"{result['load_average_at_end']}: other work on the machine lowers the wall-clock figures)")
+        f"{result['load_average_at_end']}: other work on the machine lowers the wall-clock figures; "
+        f"reference work {result['reference_work_ms']['start']} -> {result['reference_work_ms']['end']} ms)")
     return result
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -266,11 +267,35 @@ def test_bench_e2e_ramps_then_bisects_to_one_replica() -> None:
 
 
 def test_bench_e2e_measures_the_machine_scheduling_jitter() -> None:
-    from loadtest.bench_e2e import scheduling_jitter_ms
+    from services.host import scheduling_jitter_ms
 
     jitter = scheduling_jitter_ms(seconds=0.2, nap_s=0.002)
     assert jitter["n"] > 10 and jitter["sleep_ms"] == 2.0
     assert jitter["p50_ms"] <= jitter["p99_ms"] <= jitter["max_ms"]
+
+
+def test_reference_work_slows_down_with_a_busy_core() -> None:
+    """The host-speed reading rises when the process must share its core (it measures the host)."""
+    import os
+    import subprocess
+    import sys
+
+    from services.host import reference_work_ms
+
+    quiet = reference_work_ms(rounds=5)
+    assert quiet > 0
+    # two busy loops pinned to this process's core: its share of the core falls to about a third
+    os.sched_setaffinity(0, {0})
+    spinner = "import os; os.sched_setaffinity(0, {0})\nwhile True: pass"
+    spin = [subprocess.Popen([sys.executable, "-c", spinner]) for _ in range(2)]
+    try:
+        time.sleep(0.5)  # the spinners' interpreters start
+        busy = reference_work_ms(rounds=5)
+    finally:
+        for proc in spin:
+            proc.kill()
+        os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
+    assert busy > 1.5 * quiet
 
 
 def test_bench_e2e_projects_the_targets_all_cores_could_carry() -> None:
@@ -285,3 +310,29 @@ def test_bench_e2e_projects_the_targets_all_cores_could_carry() -> None:
     projection = cpu_projection([level(100, 2.0), level(200, 2.0), level(400, 2.0)], cores=2)
     assert projection == {"stack_cores_per_1000_targets": 2.0, "targets_at_all_cores": 1000, "levels": 3}
     assert cpu_projection([], cores=2) is None
+
+
+def test_bench_e2e_one_level_end_to_end(tmp_path, monkeypatch) -> None:
+    """One small level of `hvwatch bench-e2e` against the real stack: nothing lost, every figure there."""
+    import shutil
+    from types import SimpleNamespace
+
+    import loadtest.bench_e2e as bench
+
+    if shutil.which("redis-server") is None:
+        pytest.skip("redis-server not installed")
+    monkeypatch.setattr(bench, "RUN_DIR", tmp_path / "bench-run")
+    monkeypatch.setattr(bench, "RUN_MINUTES", 1.4)  # FIRST_STEP (60 s) + one level (18.5 s)
+    args = SimpleNamespace(json=tmp_path / "e2e.json", png=tmp_path / "e2e.png", workers=1, targets=[50],
+                           budget_s=300)
+    assert bench.run(args) == 0
+    report = json.loads((tmp_path / "e2e.json").read_text())
+    (level,) = report["levels"]
+    assert level["replicas"] == 1 and level["targets"] > 20
+    assert level["lost_updates"] == 0 and level["http_errors"] == 0
+    assert level["region_steps_processed"] == level["region_steps_posted"] > 0
+    assert level["obs_to_alarm_ms"]["n"] > 0  # the replica's abnormal HVs alarm within the level
+    assert report["max_targets"] == (int(level["targets"]) if level["pass"] else 0)
+    machine = report["machine"]
+    assert machine["reference_work_ms"]["start"] > 0 and machine["scheduling_jitter"]["n"] > 0
+    assert (tmp_path / "e2e.png").stat().st_size > 1000

@@ -163,6 +163,7 @@ def test_bench_infer_reports_every_figure(models_dir, tmp_path: Path, monkeypatc
         ratios = sorted(r["ratio"] for r in rounds)
         assert result["ratio_vs_torch_eager"][label] == ratios[len(ratios) // 2]  # the median round
     assert result["paper_ms_per_target_step"] == 4.8
+    assert result["reference_work_ms"]["start"] > 0 and result["reference_work_ms"]["end"] > 0
     assert set(result["goals"]) == {"onnxruntime_vs_torch_eager_at_least_100x",
                                     "h1_at_least_30000_target_steps_per_s"}
     assert main(["bench-infer", "--scenario", "urban", "--seconds", "0.05"]) == 2  # no urban graph there
