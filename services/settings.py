@@ -110,7 +110,13 @@ class Settings(BaseSettings):
     detector: Literal["cusum", "mcusum", "glrt"] = "cusum"
     alpha: float = Field(1e-3, gt=0.0, lt=1.0)
     noise_level: int = Field(0, ge=0, le=4, description="which detector calibration (PROTOCOL §2 levels)")
-    onnx_threads: int = Field(1, ge=1, le=64, description="onnxruntime intra-op threads per worker")
+    onnx_threads: int = Field(
+        1,
+        ge=1,
+        le=64,
+        description="single-threaded onnxruntime sessions per worker, running a batch's chunks in "
+        "parallel (`models.runtime`); 1 leaves the other core to the API and Redis",
+    )
 
     # --- alarms ----------------------------------------------------------------------------------
     alarms_maxlen: int = Field(100_000, ge=100, description="the capped alarm stream keeps about this many")
