@@ -285,16 +285,20 @@ def test_reference_work_slows_down_with_a_busy_core() -> None:
     quiet = reference_work_ms(rounds=5)
     assert quiet > 0
     # two busy loops pinned to this process's core: its share of the core falls to about a third
-    os.sched_setaffinity(0, {0})
-    spinner = "import os; os.sched_setaffinity(0, {0})\nwhile True: pass"
-    spin = [subprocess.Popen([sys.executable, "-c", spinner]) for _ in range(2)]
+    allowed = os.sched_getaffinity(0)
+    cpu = min(allowed)
+    spinner = f"import os; os.sched_setaffinity(0, {{{cpu}}})\nwhile True: pass"
+    spin: list[subprocess.Popen] = []
     try:
+        os.sched_setaffinity(0, {cpu})
+        spin = [subprocess.Popen([sys.executable, "-c", spinner]) for _ in range(2)]
         time.sleep(0.5)  # the spinners' interpreters start
         busy = reference_work_ms(rounds=5)
     finally:
         for proc in spin:
             proc.kill()
-        os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
+            proc.wait()
+        os.sched_setaffinity(0, allowed)
     assert busy > 1.5 * quiet
 
 
