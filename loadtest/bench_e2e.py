@@ -9,8 +9,8 @@ the thing measured; the observations are the same). Open loop at 10 Hz (`rate=re
 step arrives whole in one request, so the service runs with `HVWATCH_DUE_GRACE_MS=10` (a region step
 is processed 10 ms after it arrived rather than the default 30 ms meant for per-CAV requests).
 
-Each level of the ramp (more replicas each time) runs `WARM_S` of history then `MEASURE_S` measured,
-on fresh replica ids and regions, and records:
+Each level of the ramp (more replicas each time) runs `WARM_S` of history then `MEASURE_S` measured
+(`--measure-s`), on fresh replica ids and regions, and records:
 - `targets`: HVs observed per step (mean over the measured steps): targets the service tracks;
 - `p99_processed_ms`: a bound on the p99 observation-to-processed latency: the client's p99 request
   time (send to 202: the observations are stored) plus the worker's p99 first-observation-to-commit
@@ -480,7 +480,8 @@ def run(args: Any) -> int:
     workers = int(getattr(args, "workers", None) or 1)
     ramp = tuple(getattr(args, "targets", None) or TARGET_RAMP)
     columns, meta = run_columns(recorded_run())
-    n_steps = int(round((WARM_S + MEASURE_S) / 0.1))
+    measure_s = float(getattr(args, "measure_s", None) or MEASURE_S)  # the recorded run holds 60 s
+    n_steps = int(round((WARM_S + measure_s) / 0.1))
     per_replica = hvs_per_replica(columns, FIRST_STEP, n_steps)
     env = {"HVWATCH_CAV_TOKENS": BENCH_CAV_TOKEN, "HVWATCH_SUBSCRIBER_TOKENS": BENCH_SUB_TOKEN,
            "HVWATCH_MAX_CLOCK_SKEW_S": "0", "HVWATCH_SCENARIO": "highway", "HVWATCH_NOISE_LEVEL": "0",
@@ -503,7 +504,7 @@ def run(args: Any) -> int:
         service.wait_ready()
         while (replicas := next_replicas(ramp_replicas, tried)) is not None:
             elapsed = time.monotonic() - t_start
-            estimate = (WARM_S + MEASURE_S) + 10 + replicas * 0.4
+            estimate = (WARM_S + measure_s) + 10 + replicas * 0.4
             if elapsed + estimate > budget_s:
                 print(f"bench-e2e: time budget reached ({elapsed:.0f} s), stopping the ramp")
                 break
@@ -531,7 +532,7 @@ def run(args: Any) -> int:
         "service": {"predictor": env["HVWATCH_PREDICTOR"], "detector": "cusum"},
         "load": {"run": str(RUN_DIR.relative_to(REPO_ROOT) if RUN_DIR.is_relative_to(REPO_ROOT) else RUN_DIR),
                  "first_step": FIRST_STEP, "warm_s": WARM_S,
-                 "measure_s": MEASURE_S, "hvs_per_replica": round(per_replica, 1),
+                 "measure_s": measure_s, "hvs_per_replica": round(per_replica, 1),
                  "mode": "gateway batch per replica",
                  "rate": "realtime 10 Hz, open loop", "noise_level": 0},
         "levels": levels,

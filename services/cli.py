@@ -261,6 +261,8 @@ def _bench_e2e(p: argparse.ArgumentParser) -> None:
                    help="target counts of the ramp")
     p.add_argument("--budget-s", type=_positive_float("--budget-s"),
                    default=None, help="stop ramping after this many seconds")
+    p.add_argument("--measure-s", type=_positive_float("--measure-s", at_most=55.0), default=None,
+                   help="measured seconds per level (default 15; longer narrows the p99's noise)")
 
 
 @command("bench-service", "services.bench_service", "service figures: ingest, inference, obs-to-alarm")

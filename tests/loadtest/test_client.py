@@ -326,11 +326,12 @@ def test_bench_e2e_one_level_end_to_end(tmp_path, monkeypatch) -> None:
     if shutil.which("redis-server") is None:
         pytest.skip("redis-server not installed")
     monkeypatch.setattr(bench, "RUN_DIR", tmp_path / "bench-run")
-    monkeypatch.setattr(bench, "RUN_MINUTES", 1.4)  # FIRST_STEP (60 s) + one level (18.5 s)
+    monkeypatch.setattr(bench, "RUN_MINUTES", 1.2)  # FIRST_STEP (60 s) + one level (9.5 s)
     args = SimpleNamespace(json=tmp_path / "e2e.json", png=tmp_path / "e2e.png", workers=1, targets=[50],
-                           budget_s=300)
+                           budget_s=300, measure_s=6.0)
     assert bench.run(args) == 0
     report = json.loads((tmp_path / "e2e.json").read_text())
+    assert report["load"]["measure_s"] == 6.0
     (level,) = report["levels"]
     assert level["replicas"] == 1 and level["targets"] > 20
     assert level["lost_updates"] == 0 and level["http_errors"] == 0

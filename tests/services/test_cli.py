@@ -23,6 +23,7 @@ TRAIN = ["train", "--model", "meatp", "--scenario", "highway", "--data", "d", "-
         (["eval-detect", "--all", "--horizons", "1,30"], "--horizons"),
         (["bench-e2e", "--targets", "500", "-5"], "--targets"),
         (["bench-e2e", "--budget-s", "0"], "--budget-s"),
+        (["bench-e2e", "--measure-s", "90"], "--measure-s"),
         (["bench-detect", "--targets", "0"], "--targets"),
         (["loadtest", "--scenario", "highway", "--url", "notaurl"], "--url"),
         (["loadtest", "--scenario", "highway", "--replicas", "0"], "--replicas"),
