@@ -173,10 +173,6 @@ def calibration_doc(run, scenario: str, predictor: str, series_by_level: dict[in
     }
 
 
-def write_doc(doc: dict[str, Any], path: Path) -> None:
-    write_json(path, doc)
-
-
 def calibrate(run, scenario: str, predictors: list[str], noise_levels=NOISE_LEVELS, *, progress: bool = True,
               artifacts: Path = ARTIFACTS, cache_dir: Path | None = None, horizon_points: int = 1,
               write: bool = True) -> dict[str, dict[str, Any]]:
@@ -200,7 +196,7 @@ def calibrate(run, scenario: str, predictors: list[str], noise_levels=NOISE_LEVE
     for p in predictors:
         doc = calibration_doc(run, scenario, p, by_predictor[p], sets, horizon_points)
         if write:
-            write_doc(doc, detector_path(scenario, p, artifacts))
+            write_json(detector_path(scenario, p, artifacts), doc)
         docs[p] = doc
     return docs
 

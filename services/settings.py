@@ -16,6 +16,8 @@ from typing import Annotated, Literal
 from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from services import keys
+
 ARTIFACTS_DIR = Path(__file__).resolve().parent.parent / "models" / "artifacts"
 
 CommaList = Annotated[tuple[str, ...], NoDecode]
@@ -135,9 +137,8 @@ class Settings(BaseSettings):
     @field_validator("region_deg")
     @classmethod
     def _tiles_close_around_the_globe(cls, value: float) -> float:
-        # the tiles of a circle of latitude must meet at the antimeridian (services.keys.lon_tiles)
-        n_lon = round(360.0 / value)
-        if abs(n_lon * value - 360.0) > 1e-9:
+        # the tiles of a circle of latitude must meet at the antimeridian
+        if abs(keys.lon_tiles(value) * value - 360.0) > 1e-9:
             raise ValueError(f"region_deg must divide 360 exactly (360 / {value} = {360.0 / value:.6g})")
         return value
 
