@@ -1,10 +1,11 @@
 """How fast and how quiet this machine is right now, recorded beside every speed figure.
 
-The development machine's speed drifts by up to 2x between days and by 15-30 % within an hour (two
-vCPUs on a shared host), so a benchmark's JSON carries two readings taken when it starts and ends:
-`reference_work_ms`, the time of a fixed CPU workload in the service's mix (interpreted Python and
-small numpy arrays), which compares runs taken at different times; and `scheduling_jitter_ms`, how
-late an idle process wakes from short sleeps, which tells whether latency can be measured at all.
+The development machine's speed drifts by up to 2x between days and by 40-90 % within minutes (two
+vCPUs on a shared host), so a benchmark's JSON carries two readings: `reference_work_ms`, the time
+of a fixed CPU workload in the service's mix (interpreted Python and small numpy arrays), taken when
+it starts and ends, which compares runs taken at different times; and (bench-e2e) the
+`scheduling_jitter_ms` before it starts, how late an idle process wakes from short sleeps, which
+tells whether latency can be measured at all.
 """
 
 from __future__ import annotations
