@@ -323,13 +323,17 @@ def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict
     due = np.asarray(raw.req_due)
     status = np.asarray(raw.req_status)
     start_step = grid_step(raw.start_t)
-    alarm_lat = []
+    alarm_lat, stages = [], []
     for a in raw.alarms.unique():
         i = a.grid_step - start_step
         if warm <= i < raw.n_steps_sent:
             at = raw.clock.sent_at(i, a.target_id)
             if at is not None:
                 alarm_lat.append(a.arrival_wall_s - at)
+                # one host, one wall clock: the service's own stamps split the latency
+                stages.append((a.obs_ms / 1e3 - at, (a.emitted_ms - a.obs_ms) / 1e3,
+                               a.arrival_wall_s - a.emitted_ms / 1e3))
+    stage_ms = np.asarray(stages).reshape(-1, 3)
     request_ms = latency_summary_ms(done - sent)
     lateness = latency_summary_ms(sent - due)
     name = "hvwatch_worker_obs_to_commit_seconds"
@@ -379,6 +383,11 @@ def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict
         "request_ms": request_ms,
         "lateness_ms": lateness,
         "obs_to_alarm_ms": alarms,
+        # where an alarm's time goes: send -> its region step stored (the API), stored -> committed
+        # with its alarm (due grace, queue, fusion, detector: the worker), committed -> received over
+        # the WebSocket (the API's fan-out)
+        "alarm_stages_ms": {stage: latency_summary_ms(stage_ms[:, k])
+                            for k, stage in enumerate(("ingest", "worker", "delivery"))},
         "http_errors": errors,
         "error_samples": raw.error_samples[:3],
         "cpu": cpu_delta(cpu0, cpu1),

@@ -90,6 +90,11 @@ class Settings(BaseSettings):
         description="a region step waits at most this long for a lagging neighbour region "
         "(a target may cross from it)",
     )
+    worker_defer_predictions: bool = Field(
+        True,
+        description="a detected wave's predictions (needed two steps later) wait while other region "
+        "steps are due, so every due step is detected first; off: each wave predicts at once",
+    )
     worker_fault_pause_s: float = Field(
         0.0,
         ge=0.0,

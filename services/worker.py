@@ -32,12 +32,19 @@ replay at max rate) is worked off in the same order as live data, each wave bein
    committed once, with all its targets.
 4. Predict: model inputs from `services.windows.build_region_inputs` for every target seen at n and
    at n-30 (the offline rule of `services.errors`), the heading fallback being the target's last
-   heading estimated from motion (as `models.dataset` does), all region steps of the wave in ONE
-   predictor call (`models.runtime`, onnxruntime), the first point stored for step n + 2.
+   heading estimated from motion (as `models.dataset` does), in ONE predictor call (`models.runtime`,
+   onnxruntime), the first point stored for step n + 2. A prediction is needed only two steps later,
+   so with `worker_defer_predictions` (the default) the wave's predictions wait in `pending` while
+   other region steps are due: every due step is detected and committed first, and the waiting
+   predictions run, oldest first, in chunks of about `PREDICT_CHUNK_TARGETS` targets whenever nothing
+   is due (all of them before a wave whose detector reads them, a rebalance, or shutdown). Under a
+   fleet's burst (many regions falling due within a few ms) the last region's alarms no longer wait
+   for the first regions' inference.
 
-Then the batch's entries are XACKed. A crash anywhere before XACK leaves them pending: the next
-owner reclaims them, skips the detector for committed steps and recomputes missing predictions
-(deterministic), so at-least-once delivery never loses or double-counts a step.
+Then the batch's entries are XACKed, once its predictions are stored (in the same round trip as the
+last of them). A crash anywhere before XACK leaves them pending: the next owner reclaims them, skips
+the detector for committed steps and recomputes missing predictions (deterministic), so
+at-least-once delivery never loses or double-counts a step.
 
 Hand-over between regions: a target crossing into another tile continues with the freshest state
 (largest last step) found among its new region and the halo, in memory when the same worker holds
@@ -58,7 +65,7 @@ import socket
 import sys
 import threading
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -82,6 +89,7 @@ REGIONS_REFRESH_S = 0.25
 WARM_STEPS = HIST - 1 + HORIZON_STEPS  # a target's first error comes 3.2 s after it is first seen
 M_PER_DEG_LAT = 111_320.0
 POLL_NAP_S = 0.002  # while a region step waits for its grace deadline
+PREDICT_CHUNK_TARGETS = 128  # waiting predictions run in chunks of about this many targets
 
 COMMIT_LUA = LuaScript("""
 local cur = redis.call('HGET', KEYS[1], 'step')
@@ -431,6 +439,16 @@ class Item:
     predict: bool = True
 
 
+@dataclass
+class PendingWave:
+    """A detected and committed wave whose predictions wait (`Worker._predict_pending`)."""
+
+    step: int
+    items: list[Item]  # its region steps still without a prediction
+    snapshots: dict[tuple[str, int], tuple]
+    batch: int  # the batch (`Worker.process` call) whose due entries wait for it
+
+
 class Worker:
     def __init__(
         self,
@@ -461,6 +479,11 @@ class Worker:
         self._rebalance_at = 0.0
         self.stats = Stats()
         self.stop_event = threading.Event()
+        # detected waves waiting for their predictions, oldest first, and the due entries of each batch
+        # that still has one there (acknowledged once its predictions are stored)
+        self.pending: deque[PendingWave] = deque()
+        self.pending_acks: dict[int, dict[int, list[bytes]]] = {}
+        self._batch = 0
 
     # ----------------------------------------------------------------------------- partitions
 
@@ -472,6 +495,7 @@ class Worker:
 
     def rebalance(self) -> None:
         """Heartbeat, then hold exactly the partitions of this worker's rank among the live ones."""
+        self._predict_pending()  # the waiting predictions belong to partitions this may release
         now_ms = int(time.time() * 1000)
         ttl = self.settings.lease_ttl_ms
         pipe = self.client.pipeline(transaction=False)
@@ -556,12 +580,19 @@ class Worker:
                     log(f"{self.name}: redis unavailable ({exc}); retrying in 1 s")
                     self.owned.clear()
                     self.buffer.clear()
+                    # entries whose predictions were waiting stay pending: recomputed on redelivery
+                    self.pending.clear()
+                    self.pending_acks.clear()
                     self._rebalance_at = 0.0
                     time.sleep(1.0)
         finally:
             self.shutdown()
 
     def shutdown(self) -> None:
+        try:
+            self._predict_pending()
+        except redis.RedisError:
+            pass  # their entries stay pending: the next owner recomputes them
         for p in sorted(self.owned):
             try:
                 self._release(keys=[keys.lease(p)], args=[self.name])
@@ -585,7 +616,7 @@ class Worker:
             # when nothing waits: Redis times blocked reads out at its `hz` resolution (100 ms by
             # default), too coarse for a grace deadline, so then poll and nap locally instead.
             streams = {keys.due_stream(p): ">" for p in sorted(self.owned)}
-            block = self.settings.worker_block_ms if not self.buffer else None
+            block = self.settings.worker_block_ms if not (self.buffer or self.pending) else None
             try:
                 reply = self.client.xreadgroup(
                     keys.GROUP, self.name, streams, count=self.settings.worker_batch_max, block=block
@@ -606,7 +637,11 @@ class Worker:
             time.sleep(self.settings.worker_block_ms / 1000.0)
         now_ms = int(time.time() * 1000)
         items = self._due_items(now_ms)
-        if not items:
+        if not items and self.pending:
+            # nothing to detect right now: the waiting predictions, a chunk at a time so that a step
+            # falling due meanwhile waits at most one chunk
+            self._predict_pending(PREDICT_CHUNK_TARGETS)
+        elif not items:
             deadline = self._next_deadline_ms()
             if deadline is not None:
                 time.sleep(min(POLL_NAP_S, max(0.0, (deadline - now_ms) / 1000.0)))
@@ -714,8 +749,9 @@ class Worker:
         if not items:
             time.sleep(POLL_NAP_S)
             return
+        self._batch += 1
         regions = sorted({(it.partition, it.region) for it in items})
-        states, tracks = self._load_states(regions)
+        states = self._load_states(regions)
         for it in items:
             committed = states[it.region].step
             it.detect = it.step > committed
@@ -729,7 +765,7 @@ class Worker:
         for it in sorted(items, key=lambda i: (i.step, i.region)):
             by_step[it.step].append(it)
         for step in sorted(by_step):
-            self._wave(by_step[step], states, tracks)
+            self._wave(by_step[step], states)
         if self.settings.worker_fault_pause_s > 0:
             log(f"{self.name}: fault pause {self.settings.worker_fault_pause_s} s before XACK")
             time.sleep(self.settings.worker_fault_pause_s)
@@ -743,61 +779,63 @@ class Worker:
         self.stats.add("batches")
         self.stats.add("region_steps", len(items))
         self.stats.observe("batch_seconds_total", time.perf_counter() - started, LATENCY_BUCKETS_S)
-        # the acknowledgements and the batch's counts in one round trip (a crash before it leaves the
-        # entries pending and the counts unsent: both are redone with the redelivery)
-        pipe = self.client.pipeline(transaction=False)
-        for partition, ids in acks.items():
-            pipe.xack(keys.due_stream(partition), keys.GROUP, *ids)
-        self.stats.queue(pipe)
-        pipe.execute()
+        if any(w.batch == self._batch for w in self.pending):
+            self.pending_acks[self._batch] = dict(acks)  # acknowledged once its predictions are stored
+        else:
+            self._acknowledge(self.client.pipeline(transaction=False), acks)
         for key in [k for k, slot in self.buffer.items() if not slot]:
             del self.buffer[key]
         self._prune(items)
 
-    def _load_states(
-        self, regions: list[tuple[int, str]]
-    ) -> tuple[dict[str, RegionState], dict[str, TrackState]]:
+    def _acknowledge(self, pipe: Any, acks: dict[int, list[bytes]]) -> None:
+        """XACK a batch's due entries, with the batch's counts, in one round trip (a crash before it
+        leaves the entries pending and the counts unsent: both are redone with the redelivery)."""
+        for partition, ids in acks.items():
+            pipe.xack(keys.due_stream(partition), keys.GROUP, *ids)
+        self.stats.queue(pipe)
+        pipe.execute()
+
+    def _load_states(self, regions: list[tuple[int, str]]) -> dict[str, RegionState]:
         pipe = self.client.pipeline(transaction=False)
         for partition, region in regions:
             pipe.hmget(keys.region_state(partition, region), ["step", "blob"])
-            pipe.get(self._track_key(partition, region))
-        replies = pipe.execute()
         states: dict[str, RegionState] = {}
-        tracks: dict[str, TrackState] = {}
-        for i, (_partition, region) in enumerate(regions):
-            (step, blob), track_blob = replies[2 * i], replies[2 * i + 1]
+        for (_partition, region), (step, blob) in zip(regions, pipe.execute(), strict=True):
             if blob is None:
                 states[region] = RegionState.empty(self.detector)
             else:
                 states[region] = RegionState.from_blob(int(step), blob, self.detector)[0]
-            tracks[region] = TrackState.empty() if track_blob is None else TrackState.from_blob(track_blob)
-        return states, tracks
+        return states
+
+    def _load_tracks(self, regions: list[str], tracks: dict[str, TrackState]) -> None:
+        """The track states of `regions` not in `tracks` yet (`_predict_pending` writes them back)."""
+        missing = [r for r in dict.fromkeys(regions) if r not in tracks]
+        if not missing:
+            return
+        pipe = self.client.pipeline(transaction=False)
+        for r in missing:
+            pipe.get(self._track_key(keys.partition_of(r, self.settings.partitions), r))
+        for r, blob in zip(missing, pipe.execute(), strict=True):
+            tracks[r] = TrackState.empty() if blob is None else TrackState.from_blob(blob)
 
     def _track_key(self, partition: int, region: str) -> str:
         return keys.region_track(partition, region)
 
-    def _load_halo_states(
-        self, region: str, states: dict[str, RegionState], tracks: dict[str, TrackState]
-    ) -> None:
+    def _load_halo_states(self, region: str, states: dict[str, RegionState]) -> None:
         """Committed states of the active halo regions not loaded yet (for targets crossing tiles)."""
         missing = [r for r in self.halo(region) if r not in states]
         if not missing:
             return
         pipe = self.client.pipeline(transaction=False)
         for r in missing:
-            p = keys.partition_of(r, self.settings.partitions)
-            pipe.hmget(keys.region_state(p, r), ["step", "blob"])
-            pipe.get(self._track_key(p, r))
-        replies = pipe.execute()
-        for i, r in enumerate(missing):
-            (step, blob), track_blob = replies[2 * i], replies[2 * i + 1]
+            pipe.hmget(keys.region_state(keys.partition_of(r, self.settings.partitions), r), ["step", "blob"])
+        for r, (step, blob) in zip(missing, pipe.execute(), strict=True):
             states[r] = (
                 RegionState.empty(self.detector)
                 if blob is None
                 else RegionState.from_blob(int(step), blob, self.detector)[0]
             )
             states[r].step = -2  # loaded for reading only: never committed by this batch
-            tracks[r] = TrackState.empty() if track_blob is None else TrackState.from_blob(track_blob)
 
     # ------------------------------------------------------------------------------ obs windows
 
@@ -901,7 +939,9 @@ class Worker:
         for key, blob in zip(wanted, pipe.execute(), strict=True):
             self.preds[key] = None if blob is None else PredBlob.from_blob(blob)
 
-    def _wave(self, wave: list[Item], states: dict[str, RegionState], tracks: dict[str, TrackState]) -> None:
+    def _wave(self, wave: list[Item], states: dict[str, RegionState]) -> None:
+        if any(w.step <= wave[0].step - HORIZON_STEPS for w in self.pending):
+            self._predict_pending()  # this wave's detector reads those predictions
         self._refresh_obs(wave)
         self._prefetch_preds(wave)
         alarms: dict[str, list[dict[str, Any]]] = defaultdict(list)
@@ -914,24 +954,18 @@ class Worker:
             rows = np.flatnonzero(owned)
             snapshots[(it.region, it.step)] = (fused, lonlat, xy, valid, rows)
             if it.detect and rows.size:
-                alarms[it.region].extend(self._detect(it, fused, lonlat, rows, states, tracks))
+                alarms[it.region].extend(self._detect(it, fused, lonlat, rows, states))
         self._commit_wave(wave, states, alarms)
-        self._predict_wave(wave, snapshots, states, tracks)
+        self._defer_predictions(wave, snapshots, states)
 
-    def _adopt(
-        self,
-        region: str,
-        names: list[str],
-        step: int,
-        states: dict[str, RegionState],
-        tracks: dict[str, TrackState],
-    ) -> None:
-        """Bring the freshest state of targets new to `region` (crossing from a halo tile) into it."""
+    def _adopt(self, region: str, names: list[str], step: int, states: dict[str, RegionState]) -> None:
+        """Bring the freshest detector state of targets new to `region` (crossing from a halo tile)
+        into it (their track rows follow when the wave predicts: `_adopt_tracks`)."""
         own = states[region]
         stale = [n for n in names if own.index.get(n) is None or own.last_step[own.index[n]] < step - 1]
         if not stale:
             return
-        self._load_halo_states(region, states, tracks)
+        self._load_halo_states(region, states)
         for other in self.halo(region):
             if other == region:
                 continue
@@ -941,9 +975,6 @@ class Worker:
             take = _fresher_rows(stale, own.index, own.last_step, st.index, st.last_step)
             if take:
                 self._merge_rows(own, st, take)
-            tr = tracks.get(other)
-            if tr is not None and tr.ids:
-                _adopt_fresher_rows(tracks[region], tr, stale)
 
     @staticmethod
     def _merge_rows(own: RegionState, src: RegionState, take: list[tuple[str, int]]) -> None:
@@ -966,10 +997,9 @@ class Worker:
         lonlat: np.ndarray,
         rows: np.ndarray,
         states: dict[str, RegionState],
-        tracks: dict[str, TrackState],
     ) -> list[dict[str, Any]]:
         names = self.interner.names_of(fused.vehicle[rows])
-        self._adopt(it.region, names, it.step, states, tracks)
+        self._adopt(it.region, names, it.step, states)
         st = states[it.region]
         # append rows for targets never seen before
         new = [n for n in names if n not in st.index]
@@ -1111,13 +1141,10 @@ class Worker:
         step, blob = self.client.hmget(keys.region_state(p, region), ["step", "blob"])
         return int(step), blob
 
-    def _predict_wave(
-        self,
-        wave: list[Item],
-        snapshots: dict[tuple[str, int], tuple],
-        states: dict[str, RegionState],
-        tracks: dict[str, TrackState],
+    def _defer_predictions(
+        self, wave: list[Item], snapshots: dict[tuple[str, int], tuple], states: dict[str, RegionState]
     ) -> None:
+        """Queue the wave's predictions (`_predict_pending`), or run them now when not deferring."""
         # which region steps still need a prediction: a step this wave has just committed has none
         # (every worker predicts a step only after committing it, and a step commits once; were one
         # there, recomputing it gives the same); a redelivered step may have one (one round trip asks)
@@ -1129,31 +1156,51 @@ class Worker:
                 pipe.exists(keys.region_pred(it.partition, it.region, it.step))
             predicted = {(it.region, it.step) for it, n in zip(redelivered, pipe.execute(), strict=True) if n}
         todo = [it for it in wave if (it.region, it.step) not in predicted]
+        if todo:
+            self.pending.append(PendingWave(wave[0].step, todo, snapshots, self._batch))
+        if not self.settings.worker_defer_predictions:
+            self._predict_pending()
+
+    def _predict_pending(self, max_targets: int | None = None) -> None:
+        """Predict the waiting waves, oldest first (all, or about `max_targets` targets' worth): model
+        inputs, ONE predictor call, then in one round trip the first points (`hv:{p}:pred:...`, read
+        by the detector two steps later), the regions' track states, and the acknowledgement of every
+        batch that has nothing left waiting."""
+        waves: list[PendingWave] = []
+        n_targets = 0
+        while self.pending and (max_targets is None or not waves or n_targets < max_targets):
+            waves.append(self.pending.popleft())
+            n_targets += sum(int(waves[-1].snapshots[(it.region, it.step)][4].size) for it in waves[-1].items)
+        if not waves:
+            return
+        tracks: dict[str, TrackState] = {}
+        self._load_tracks([it.region for w in waves for it in w.items], tracks)
         parts = []
-        for it in todo:
-            fused, lonlat, xy, valid, rows = snapshots[(it.region, it.step)]
-            rows = rows[valid[rows, 0]]  # 3 s of history: seen at n - 30 (and at n)
-            if rows.size == 0:
-                parts.append((it, rows, None))
-                continue
-            names = self.interner.names_of(fused.vehicle[rows])
-            self._adopt_tracks(it.region, names, tracks, states)
-            tr = tracks[it.region]
-            idx = _track_rows(tr, names)
-            previous = tr.heading[idx]
-            fallback = np.where(np.isfinite(previous), previous, 0.0)
-            inputs = windows.build_region_inputs(xy, valid, rows, fallback_heading_rad=fallback,
-                                                 lane_width_m=self.settings.lane_width_m)
-            parts.append((it, rows, inputs))
-            # the chain of headings from motion, as models.dataset's fallback
-            tr.heading[idx] = np.where(inputs.heading_from_history, inputs.heading_rad, previous)
-            tr.window_step[idx] = np.maximum(tr.window_step[idx], it.step)
-        batch = [p for p in parts if p[2] is not None]
+        for w in waves:
+            for it in w.items:
+                fused, lonlat, xy, valid, rows = w.snapshots[(it.region, it.step)]
+                rows = rows[valid[rows, 0]]  # 3 s of history: seen at n - 30 (and at n)
+                if rows.size == 0:
+                    parts.append((it, fused, rows, None))
+                    continue
+                names = self.interner.names_of(fused.vehicle[rows])
+                self._adopt_tracks(it.region, names, it.step, tracks)
+                tr = tracks[it.region]
+                idx = _track_rows(tr, names)
+                previous = tr.heading[idx]
+                fallback = np.where(np.isfinite(previous), previous, 0.0)
+                inputs = windows.build_region_inputs(xy, valid, rows, fallback_heading_rad=fallback,
+                                                     lane_width_m=self.settings.lane_width_m)
+                parts.append((it, fused, rows, inputs))
+                # the chain of headings from motion, as models.dataset's fallback
+                tr.heading[idx] = np.where(inputs.heading_from_history, inputs.heading_rad, previous)
+                tr.window_step[idx] = np.maximum(tr.window_step[idx], it.step)
+        batch = [p for p in parts if p[3] is not None]
         pred = np.zeros((0, 1, 5), dtype=np.float32)
         if batch:
-            target_hist = np.concatenate([p[2].target_hist for p in batch])
-            nbr_hist = np.concatenate([p[2].nbr_hist for p in batch])
-            nbr_mask = np.concatenate([p[2].nbr_mask for p in batch])
+            target_hist = np.concatenate([p[3].target_hist for p in batch])
+            nbr_hist = np.concatenate([p[3].nbr_hist for p in batch])
+            nbr_mask = np.concatenate([p[3].nbr_mask for p in batch])
             t0 = time.perf_counter()
             pred = np.asarray(self.predictor.predict(target_hist, nbr_hist, nbr_mask))
             self.stats.observe("inference_seconds", time.perf_counter() - t0, LATENCY_BUCKETS_S)
@@ -1162,8 +1209,8 @@ class Worker:
         pipe = self.client.pipeline(transaction=False)
         offset = 0
         ttl_ms = int(self.settings.obs_ttl_s * 1000)
-        touched: dict[str, int] = {}
-        for it, rows, inputs in parts:
+        newest: dict[str, tuple[int, int]] = {}  # region -> (partition, newest step predicted)
+        for it, fused, rows, inputs in parts:
             if inputs is None:
                 blob = PredBlob([], np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, 5), np.float32))
             else:
@@ -1173,7 +1220,7 @@ class Worker:
                 frame = self.frame(it.region)
                 o_lon, o_lat = frame.to_lonlat(inputs.origin_xy)
                 blob = PredBlob(
-                    self.interner.names_of(snapshots[(it.region, it.step)][0].vehicle[rows]),
+                    self.interner.names_of(fused.vehicle[rows]),
                     np.asarray(o_lon),
                     np.asarray(o_lat),
                     inputs.heading_rad,
@@ -1190,36 +1237,43 @@ class Worker:
                 p_lon, p_lat = frame.to_lonlat(np.stack([wx, wy], axis=-1))
                 tr = tracks[it.region]
                 idx = _track_rows(tr, blob.ids)
-                tr.window_step[idx] = np.maximum(tr.window_step[idx], it.step)
                 tr.pred[idx] = np.column_stack([p_lon, p_lat, first[:, 2], first[:, 3], first[:, 4]])
             self.preds[(it.region, it.step)] = blob
             pipe.set(keys.region_pred(it.partition, it.region, it.step), blob.to_blob(), px=ttl_ms)
-            touched[it.region] = it.partition
+            newest[it.region] = (it.partition, max(it.step, newest.get(it.region, (0, it.step))[1]))
         forget = self.settings.target_forget_steps
-        for region, partition in touched.items():
+        for region, (partition, step) in newest.items():
             tr = tracks[region]
-            newest = max(it.step for it in wave if it.region == region)
-            keep = np.flatnonzero(tr.window_step >= newest - forget)
+            keep = np.flatnonzero(tr.window_step >= step - forget)
             if keep.size < len(tr.ids):
-                tracks[region] = tr = TrackState(
+                tr = TrackState(
                     [tr.ids[i] for i in keep], tr.heading[keep], tr.window_step[keep], tr.pred[keep]
                 )
             pipe.set(
                 self._track_key(partition, region), tr.to_blob(), px=int(self.settings.state_ttl_s * 1000)
             )
-        pipe.execute()
+        waiting = {w.batch for w in self.pending}
+        acks: dict[int, list[bytes]] = defaultdict(list)
+        for batch_id in [b for b in self.pending_acks if b not in waiting]:
+            for partition, ids in self.pending_acks.pop(batch_id).items():
+                acks[partition].extend(ids)
+        if acks:
+            self._acknowledge(pipe, acks)
+        else:
+            pipe.execute()
 
-    def _adopt_tracks(
-        self, region: str, names: list[str], tracks: dict[str, TrackState], states: dict[str, RegionState]
-    ) -> None:
+    def _adopt_tracks(self, region: str, names: list[str], step: int, tracks: dict[str, TrackState]) -> None:
+        """Bring the freshest track rows (heading chain) of targets not predicted in `region` at the
+        step before (crossing from a halo tile) into it."""
         tr = tracks[region]
-        if all(n in tr.index for n in names):
+        index, window_step = tr.index, tr.window_step
+        stale = [n for n in names if (i := index.get(n)) is None or window_step[i] < step - 1]
+        if not stale:
             return
-        self._load_halo_states(region, states, tracks)
-        for other in self.halo(region):
-            if other == region or other not in tracks:
-                continue
-            _adopt_fresher_rows(tr, tracks[other], names)
+        halo = [r for r in self.halo(region) if r != region]
+        self._load_tracks(halo, tracks)
+        for other in halo:
+            _adopt_fresher_rows(tr, tracks[other], stale)
 
     def _prune(self, items: list[Item]) -> None:
         newest = max(it.step for it in items)

@@ -337,6 +337,12 @@ def test_bench_e2e_one_level_end_to_end(tmp_path, monkeypatch) -> None:
     assert level["lost_updates"] == 0 and level["http_errors"] == 0
     assert level["region_steps_processed"] == level["region_steps_posted"] > 0
     assert level["obs_to_alarm_ms"]["n"] > 0  # the replica's abnormal HVs alarm within the level
+    # the stages split each alarm's latency: their means add up to the whole one's
+    stages = level["alarm_stages_ms"]
+    assert all(stages[s]["n"] == level["obs_to_alarm_ms"]["n"] for s in ("ingest", "worker", "delivery"))
+    assert stages["worker"]["p50_ms"] > 0
+    assert sum(stages[s]["mean_ms"] for s in stages) == pytest.approx(level["obs_to_alarm_ms"]["mean_ms"],
+                                                                       abs=0.01)
     assert report["max_targets"] == (int(level["targets"]) if level["pass"] else 0)
     machine = report["machine"]
     assert machine["reference_work_ms"]["start"] > 0 and machine["scheduling_jitter"]["n"] > 0

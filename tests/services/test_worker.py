@@ -250,3 +250,71 @@ def test_worker_with_the_shipped_meatp_matches_offline(redis_url: str, noise: tu
     counts = committed_counts(settings, detector)
     assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
     assert any(name == "hv-0" and step >= 70 for name, step in expected_alarms)  # the swerve is caught
+
+
+def test_predictions_waiting_when_the_worker_dies_are_recomputed(redis_url: str, artifacts: Path) -> None:
+    """A batch's entries are acknowledged only once its predictions are stored: a worker lost while
+    they wait leaves the entries pending, and the next owner recomputes the predictions (the detector
+    steps are already committed), so the result is the uninterrupted one."""
+    settings = make_settings(redis_url, artifacts, worker_batch_max=3)
+    fleet = build_fleet(steps=100, abnormal_at=60, seed=6)
+    predictor, detector = load_models(settings)
+    expected_alarms, expected_counts = offline_reference(fleet, predictor, detector)
+    ingest(settings, fleet)
+    client = redis.Redis.from_url(redis_url)
+    lost = Worker(settings, "w-lost", models=(predictor, detector))
+    while not (lost.run_once() and lost.pending and lost.pending[-1].step - STEP0 >= 40):
+        pass  # a few batches in, with targets to predict (3 s of history)
+    waiting = lost.pending[-1]
+    for it in waiting.items:
+        assert not client.exists(keys.region_pred(it.partition, it.region, it.step))
+    assert lost.pending_acks[waiting.batch], "the batch's entries wait for its predictions"
+    for partition, ids in lost.pending_acks[waiting.batch].items():  # delivered, never acknowledged
+        for entry_id in ids:
+            assert client.xpending_range(keys.due_stream(partition), keys.GROUP, entry_id, entry_id, 1)
+    # the worker is gone: its leases and heartbeat expire
+    client.zrem(keys.WORKERS, lost.name)
+    client.delete(*[keys.lease(p) for p in range(settings.partitions)])
+    drain(Worker(settings, "w-next", models=(predictor, detector)), settings)
+    assert service_alarms(settings) == expected_alarms
+    counts = committed_counts(settings, detector)
+    assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
+
+
+@pytest.mark.parametrize("defer", [True, False], ids=["deferred", "at-once"])
+def test_due_steps_are_detected_before_waiting_predictions(redis_url: str, artifacts: Path,
+                                                           defer: bool) -> None:
+    """`worker_defer_predictions`: a step that falls due is detected and committed before the
+    predictions of the step before it are made (they are needed only two steps later); the result
+    is the same either way."""
+    settings = make_settings(redis_url, artifacts, worker_defer_predictions=defer)
+    fleet = build_fleet(steps=50, abnormal_at=None, seed=8)
+    predictor, detector = load_models(settings)
+    _, expected_counts = offline_reference(fleet, predictor, detector)
+    worker = Worker(settings, "w-defer", models=(predictor, detector))
+    client = redis.Redis.from_url(redis_url)
+
+    def committed_step() -> int:
+        return max(int(s) for _r, s in client.zrange(keys.REGIONS, 0, -1, withscores=True)) - STEP0
+
+    def predicted(step: int) -> bool:
+        regions = [r.decode() for r in client.zrange(keys.REGIONS, 0, -1)]
+        return any(client.exists(keys.region_pred(keys.partition_of(r, settings.partitions), r, STEP0 + step))
+                   for r in regions)
+
+    last = 40  # targets have 3 s of history from step 30 on: there is something to predict
+    ingest(settings, fleet, range(0, last))
+    drain(worker, settings)
+    ingest(settings, fleet, range(last, last + 1))
+    while committed_step() < last:
+        worker.run_once()
+    assert predicted(last) != defer
+    ingest(settings, fleet, range(last + 1, last + 2))
+    while committed_step() < last + 1:
+        worker.run_once()
+    assert predicted(last) != defer and predicted(last + 1) != defer  # both still waiting when deferred
+    ingest(settings, fleet, range(last + 2, fleet.x_m.shape[0]))
+    drain(worker, settings)
+    assert predicted(last) and predicted(last + 1)
+    counts = committed_counts(settings, detector)
+    assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
