@@ -484,6 +484,7 @@ class Worker:
         self.pending: deque[PendingWave] = deque()
         self.pending_acks: dict[int, dict[int, list[bytes]]] = {}
         self._batch = 0
+        self._chunk_ms = 0.0  # how long the last chunk of waiting predictions took
 
     # ----------------------------------------------------------------------------- partitions
 
@@ -637,22 +638,27 @@ class Worker:
             time.sleep(self.settings.worker_block_ms / 1000.0)
         now_ms = int(time.time() * 1000)
         items = self._due_items(now_ms)
-        if not items and self.pending:
-            # nothing to detect right now: the waiting predictions, a chunk at a time so that a step
-            # falling due meanwhile waits at most one chunk
-            self._predict_pending(PREDICT_CHUNK_TARGETS)
-        elif not items:
-            deadline = self._next_deadline_ms()
-            if deadline is not None:
+        if not items:
+            deadline = self._next_deadline_ms(now_ms)
+            if self.pending and (deadline is None or deadline - now_ms >= self._chunk_ms):
+                # nothing to detect before a chunk of the waiting predictions would be done: one chunk
+                # (a step of a fleet's burst, due in a few ms, is detected first)
+                started = time.perf_counter()
+                self._predict_pending(PREDICT_CHUNK_TARGETS)
+                self._chunk_ms = (time.perf_counter() - started) * 1000.0
+            elif deadline is not None:
                 time.sleep(min(POLL_NAP_S, max(0.0, (deadline - now_ms) / 1000.0)))
         if items:
             self.process(items)
         return len(items)
 
-    def _next_deadline_ms(self) -> int | None:
+    def _next_deadline_ms(self, now_ms: int) -> int | None:
+        """The next grace deadline after now of a buffered step (None: none ahead; a step past its
+        deadline and still not due waits for something else: its predecessor, a neighbour)."""
         grace = self.settings.due_grace_ms
-        firsts = [e.first_ms for slot in self.buffer.values() for e in slot.values()]
-        return min(firsts) + grace if firsts else None
+        ahead = [e.first_ms + grace for slot in self.buffer.values() for e in slot.values()
+                 if e.first_ms + grace > now_ms]
+        return min(ahead) if ahead else None
 
     def _due_items(self, now_ms: int) -> list[Item]:
         grace = self.settings.due_grace_ms
