@@ -36,8 +36,9 @@ replay at max rate) is worked off in the same order as live data, each wave bein
    onnxruntime), the first point stored for step n + 2. A prediction is needed only two steps later,
    so with `worker_defer_predictions` (the default) the wave's predictions wait in `pending` while
    other region steps are due: every due step is detected and committed first, and the waiting
-   predictions run, oldest first, in chunks of about `PREDICT_CHUNK_TARGETS` targets whenever nothing
-   is due (all of them before a wave whose detector reads them, a rebalance, or shutdown). Under a
+   predictions run, oldest first, in chunks of about `PREDICT_CHUNK_TARGETS` targets whenever no
+   buffered step falls due before a chunk would be done (all of them before a wave whose detector
+   reads them, before a partition is given up, and at shutdown). Under a
    fleet's burst (many regions falling due within a few ms) the last region's alarms no longer wait
    for the first regions' inference.
 
@@ -496,7 +497,6 @@ class Worker:
 
     def rebalance(self) -> None:
         """Heartbeat, then hold exactly the partitions of this worker's rank among the live ones."""
-        self._predict_pending()  # the waiting predictions belong to partitions this may release
         now_ms = int(time.time() * 1000)
         ttl = self.settings.lease_ttl_ms
         pipe = self.client.pipeline(transaction=False)
@@ -509,6 +509,7 @@ class Worker:
         rank = alive.index(self.name)
         desired = {p for p in range(self.settings.partitions) if p % len(alive) == rank}
         for p in sorted(self.owned - desired):
+            self._predict_pending()  # waiting predictions may be of this partition's steps
             self._release(keys=[keys.lease(p)], args=[self.name])
             self.owned.discard(p)
             self._drop_partition(p)
@@ -518,6 +519,7 @@ class Worker:
                     self.owned.add(p)
                     self._take_over(p)
             elif p in self.owned:
+                self._predict_pending()  # (its lease lapsed: another worker may already redo them)
                 self.owned.discard(p)
                 self._drop_partition(p)
 
