@@ -59,6 +59,7 @@ from loadtest.client import (
 )
 from loadtest.demo import ServiceProcess, shipped_predictor
 from loadtest.replay import ReplicatedRun
+from loadtest.scenarios import repo_label
 from services.files import write_json
 from services.host import reference_work_ms, scheduling_jitter_ms
 
@@ -539,7 +540,7 @@ def run(args: Any) -> int:
                     "reference_work_ms": {"start": work_ms, "end": work_ms_at_end},
                     "load_average_at_start": [round(x, 2) for x in load_at_start]},
         "service": {"predictor": env["HVWATCH_PREDICTOR"], "detector": "cusum"},
-        "load": {"run": str(RUN_DIR.relative_to(REPO_ROOT) if RUN_DIR.is_relative_to(REPO_ROOT) else RUN_DIR),
+        "load": {"run": repo_label(RUN_DIR),
                  "first_step": FIRST_STEP, "warm_s": WARM_S,
                  "measure_s": measure_s, "hvs_per_replica": round(per_replica, 1),
                  "mode": "gateway batch per replica",

@@ -447,7 +447,10 @@ class PendingWave:
     step: int
     items: list[Item]  # its region steps still without a prediction
     snapshots: dict[tuple[str, int], tuple]
-    batch: int  # the batch (`Worker.process` call) whose due entries wait for it
+    batch: int  # the batch (`Worker.process` call) that detected it
+    # the batch's due entries, on its last wave: acknowledged once that wave (and so, oldest first,
+    # every wave before it) is predicted and stored
+    acks: dict[int, list[bytes]] = field(default_factory=dict)
 
 
 class Worker:
@@ -480,10 +483,8 @@ class Worker:
         self._rebalance_at = 0.0
         self.stats = Stats()
         self.stop_event = threading.Event()
-        # detected waves waiting for their predictions, oldest first, and the due entries of each batch
-        # that still has one there (acknowledged once its predictions are stored)
+        # detected waves waiting for their predictions, oldest first
         self.pending: deque[PendingWave] = deque()
-        self.pending_acks: dict[int, dict[int, list[bytes]]] = {}
         self._batch = 0
         self._chunk_ms = 0.0  # how long the last chunk of waiting predictions took
 
@@ -585,7 +586,6 @@ class Worker:
                     self.buffer.clear()
                     # entries whose predictions were waiting stay pending: recomputed on redelivery
                     self.pending.clear()
-                    self.pending_acks.clear()
                     self._rebalance_at = 0.0
                     time.sleep(1.0)
         finally:
@@ -787,8 +787,8 @@ class Worker:
         self.stats.add("batches")
         self.stats.add("region_steps", len(items))
         self.stats.observe("batch_seconds_total", time.perf_counter() - started, LATENCY_BUCKETS_S)
-        if any(w.batch == self._batch for w in self.pending):
-            self.pending_acks[self._batch] = dict(acks)  # acknowledged once its predictions are stored
+        if self.pending and self.pending[-1].batch == self._batch:
+            self.pending[-1].acks = dict(acks)  # acknowledged once its predictions are stored
         else:
             self._acknowledge(self.client.pipeline(transaction=False), acks)
         for key in [k for k, slot in self.buffer.items() if not slot]:
@@ -1217,7 +1217,8 @@ class Worker:
         pipe = self.client.pipeline(transaction=False)
         offset = 0
         ttl_ms = int(self.settings.obs_ttl_s * 1000)
-        newest: dict[str, tuple[int, int]] = {}  # region -> (partition, newest step predicted)
+        partition_of: dict[str, int] = {}
+        newest: dict[str, int] = {}  # region -> its newest step predicted here
         for it, fused, rows, inputs in parts:
             if inputs is None:
                 blob = PredBlob([], np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, 5), np.float32))
@@ -1248,9 +1249,10 @@ class Worker:
                 tr.pred[idx] = np.column_stack([p_lon, p_lat, first[:, 2], first[:, 3], first[:, 4]])
             self.preds[(it.region, it.step)] = blob
             pipe.set(keys.region_pred(it.partition, it.region, it.step), blob.to_blob(), px=ttl_ms)
-            newest[it.region] = (it.partition, max(it.step, newest.get(it.region, (0, it.step))[1]))
+            partition_of[it.region] = it.partition
+            newest[it.region] = max(it.step, newest.get(it.region, it.step))
         forget = self.settings.target_forget_steps
-        for region, (partition, step) in newest.items():
+        for region, step in newest.items():
             tr = tracks[region]
             keep = np.flatnonzero(tr.window_step >= step - forget)
             if keep.size < len(tr.ids):
@@ -1258,12 +1260,12 @@ class Worker:
                     [tr.ids[i] for i in keep], tr.heading[keep], tr.window_step[keep], tr.pred[keep]
                 )
             pipe.set(
-                self._track_key(partition, region), tr.to_blob(), px=int(self.settings.state_ttl_s * 1000)
+                self._track_key(partition_of[region], region), tr.to_blob(),
+                px=int(self.settings.state_ttl_s * 1000),
             )
-        waiting = {w.batch for w in self.pending}
         acks: dict[int, list[bytes]] = defaultdict(list)
-        for batch_id in [b for b in self.pending_acks if b not in waiting]:
-            for partition, ids in self.pending_acks.pop(batch_id).items():
+        for w in waves:
+            for partition, ids in w.acks.items():
                 acks[partition].extend(ids)
         if acks:
             self._acknowledge(pipe, acks)

@@ -268,8 +268,8 @@ def test_predictions_waiting_when_the_worker_dies_are_recomputed(redis_url: str,
     waiting = lost.pending[-1]
     for it in waiting.items:
         assert not client.exists(keys.region_pred(it.partition, it.region, it.step))
-    assert lost.pending_acks[waiting.batch], "the batch's entries wait for its predictions"
-    for partition, ids in lost.pending_acks[waiting.batch].items():  # delivered, never acknowledged
+    assert waiting.acks, "the batch's entries wait for its predictions"
+    for partition, ids in waiting.acks.items():  # delivered, never acknowledged
         for entry_id in ids:
             assert client.xpending_range(keys.due_stream(partition), keys.GROUP, entry_id, entry_id, 1)
     # the worker is gone: its leases and heartbeat expire
