@@ -822,12 +822,9 @@ class Worker:
             return
         pipe = self.client.pipeline(transaction=False)
         for r in missing:
-            pipe.get(self._track_key(keys.partition_of(r, self.settings.partitions), r))
+            pipe.get(keys.region_track(keys.partition_of(r, self.settings.partitions), r))
         for r, blob in zip(missing, pipe.execute(), strict=True):
             tracks[r] = TrackState.empty() if blob is None else TrackState.from_blob(blob)
-
-    def _track_key(self, partition: int, region: str) -> str:
-        return keys.region_track(partition, region)
 
     def _load_halo_states(self, region: str, states: dict[str, RegionState]) -> None:
         """Committed states of the active halo regions not loaded yet (for targets crossing tiles)."""
@@ -1260,7 +1257,7 @@ class Worker:
                     [tr.ids[i] for i in keep], tr.heading[keep], tr.window_step[keep], tr.pred[keep]
                 )
             pipe.set(
-                self._track_key(partition_of[region], region), tr.to_blob(),
+                keys.region_track(partition_of[region], region), tr.to_blob(),
                 px=int(self.settings.state_ttl_s * 1000),
             )
         acks: dict[int, list[bytes]] = defaultdict(list)
