@@ -447,6 +447,14 @@ def next_replicas(ramp: list[int], tried: dict[int, bool]) -> int | None:
     return (lo + hi) // 2 if hi - lo > 1 else None
 
 
+def output_paths(args: Any) -> tuple[Path, Path]:
+    """(JSON, PNG) of a run: the PNG goes beside the JSON unless given (a run written elsewhere
+    never overwrites the shipped curve)."""
+    json_path = Path(getattr(args, "json", None) or REPO_ROOT / "reports" / "bench-e2e.json")
+    png = getattr(args, "png", None)
+    return json_path, Path(png) if png else json_path.with_suffix(".png")
+
+
 def plot(levels: list[dict[str, Any]], max_targets: int | None, png: Path) -> None:
     import matplotlib
 
@@ -549,8 +557,7 @@ def run(args: Any) -> int:
         "cpu_projection": cpu_projection(levels, os.cpu_count() or 1),
         "wall_s": round(time.monotonic() - t_start, 1),
     }
-    json_path = Path(getattr(args, "json", None) or REPO_ROOT / "reports" / "bench-e2e.json")
-    png_path = Path(getattr(args, "png", None) or REPO_ROOT / "reports" / "bench-e2e.png")
+    json_path, png_path = output_paths(args)
     write_json(json_path, report)
     plot(levels, max_targets, png_path)
     projection = report["cpu_projection"]

@@ -254,7 +254,7 @@ def _loadtest(p: argparse.ArgumentParser) -> None:
 @command("bench-e2e", "loadtest.bench_e2e", "largest number of targets one machine sustains at 10 Hz")
 def _bench_e2e(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", default="reports/bench-e2e.json")
-    p.add_argument("--png", default="reports/bench-e2e.png")
+    p.add_argument("--png", default=None, help="the curve (default: beside the JSON, with .png)")
     p.add_argument("--workers", type=_int_in("--workers", 1), default=1,
                    help="inference workers `hvwatch up` starts")
     p.add_argument("--targets", type=_int_in("--targets", 1), nargs="+", default=None,

@@ -347,3 +347,19 @@ def test_bench_e2e_one_level_end_to_end(tmp_path, monkeypatch) -> None:
     machine = report["machine"]
     assert machine["reference_work_ms"]["start"] > 0 and machine["scheduling_jitter"]["n"] > 0
     assert (tmp_path / "e2e.png").stat().st_size > 1000
+
+
+def test_bench_e2e_writes_its_curve_beside_its_json(tmp_path) -> None:
+    """A run written elsewhere (`--json OUT`) never overwrites the shipped `reports/bench-e2e.png`."""
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from loadtest.bench_e2e import output_paths
+    from services.cli import build_parser
+
+    args = build_parser().parse_args(["bench-e2e", "--json", str(tmp_path / "run.json")])
+    assert output_paths(args) == (tmp_path / "run.json", tmp_path / "run.png")
+    args = build_parser().parse_args(["bench-e2e"])
+    assert output_paths(args) == (Path("reports/bench-e2e.json"), Path("reports/bench-e2e.png"))
+    given = SimpleNamespace(json=tmp_path / "a.json", png=tmp_path / "curve.png")
+    assert output_paths(given) == (tmp_path / "a.json", tmp_path / "curve.png")
