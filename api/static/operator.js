@@ -54,7 +54,8 @@ export class AlarmFeed {
     this.stopped = false;
     const socket = this.makeSocket(this.url());
     this.socket = socket;
-    socket.onopen = () => this.onStatus("connected", { resumedAfter: this.lastId });
+    // "connected" on the server's hello, not on open: the server subscribes between the two, and
+    // an alarm raised in that moment would be neither replayed (no `since` yet) nor sent live
     socket.onmessage = (event) => this.receive(JSON.parse(event.data));
     socket.onclose = (event) => this.closed(event.code, event.reason);
   }
@@ -62,6 +63,7 @@ export class AlarmFeed {
   receive(frame) {
     if (frame.type === "hello") {
       this.attempt = 0;
+      this.onStatus("connected", { resumedAfter: this.lastId });
       if (frame.gap) this.onStatus("gap", { since: frame.since, oldestId: frame.oldest_id });
       return;
     }
