@@ -6,8 +6,11 @@ a circle of latitude, so the tiles meet at the antimeridian (`neighbour_regions`
 maps to exactly one of `partitions` due-work streams by a stable hash (crc32), and every key holding
 a region's data carries that partition's hash tag `{p<k>}`, so under Redis Cluster a partition's keys
 (its due stream, its regions' observations, state and predictions, its replay guards) share one slot
-and the ingest and commit scripts touch one slot only. The alarm stream, the region index, worker
-heartbeats and the stats hash are global (one key each).
+and the ingest script touches one slot only. The alarm stream, the region index, worker heartbeats
+and the stats hash are global (one key each). Not Cluster-ready yet: the worker's commit script
+writes a region's state together with its alarms (`hv:alarms`) and its entry in `hv:regions`, three
+slots, which Redis Cluster refuses (CROSSSLOT); the alarm stream and the region index would first
+have to become per partition, with the API's alarm hub and `since` cursor merging them.
 
 | key | type | holds | lifetime |
 |---|---|---|---|
