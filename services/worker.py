@@ -831,16 +831,10 @@ class Worker:
         missing = [r for r in self.halo(region) if r not in states]
         if not missing:
             return
-        pipe = self.client.pipeline(transaction=False)
-        for r in missing:
-            pipe.hmget(keys.region_state(keys.partition_of(r, self.settings.partitions), r), ["step", "blob"])
-        for r, (step, blob) in zip(missing, pipe.execute(), strict=True):
-            states[r] = (
-                RegionState.empty(self.detector)
-                if blob is None
-                else RegionState.from_blob(int(step), blob, self.detector)[0]
-            )
-            states[r].step = -2  # loaded for reading only: never committed by this batch
+        loaded = self._load_states([(keys.partition_of(r, self.settings.partitions), r) for r in missing])
+        for r, state in loaded.items():
+            state.step = -2  # loaded for reading only: never committed by this batch
+            states[r] = state
 
     # ------------------------------------------------------------------------------ obs windows
 
