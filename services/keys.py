@@ -5,12 +5,17 @@ their lat and lon indices; lon indices run over [-n/2, n/2) with n = 360 / regio
 a circle of latitude, so the tiles meet at the antimeridian (`neighbour_regions` stitches them). A region
 maps to exactly one of `partitions` due-work streams by a stable hash (crc32), and every key holding
 a region's data carries that partition's hash tag `{p<k>}`, so under Redis Cluster a partition's keys
-(its due stream, its regions' observations, state and predictions, its replay guards) share one slot
-and the ingest script touches one slot only. The alarm stream, the region index, worker heartbeats
-and the stats hash are global (one key each). Not Cluster-ready yet: the worker's commit script
-writes a region's state together with its alarms (`hv:alarms`) and its entry in `hv:regions`, three
-slots, which Redis Cluster refuses (CROSSSLOT); the alarm stream and the region index would first
-have to become per partition, with the API's alarm hub and `since` cursor merging them.
+(its due stream, its regions' observations, state, predictions and index entries, its replay guards)
+share one slot. The alarm stream and its publication marks share the tag `{g}`; worker heartbeats and
+the stats hash are one key each.
+
+Cluster slot discipline: every Lua script and every multi-key command touches keys of one slot (the
+ingest script one partition's, the worker's commit script a region's state and its partition's region
+index, the publish script the alarm stream and its marks), and the worker reads the due streams one
+slot at a time when Redis runs in cluster mode. Tested against a one-node Redis Cluster, which refuses
+a cross-slot request (CROSSSLOT) as a real one does (`tests/services/test_cluster.py`). Not done: a
+cluster-aware client routing keys to several nodes (redis-py `RedisCluster`); the service talks to one
+node.
 
 | key | type | holds | lifetime |
 |---|---|---|---|
@@ -22,8 +27,9 @@ have to become per partition, with the API's alarm hub and `since` cursor mergin
 | `hv:{p<k>}:track:<region>` | string | heading chain and latest prediction per target | `state_ttl_s` |
 | `hv:{p<k>}:pred:<region>:<step>` | string | first predicted point of targets at `step` | `obs_ttl_s` |
 | `hv:{p<k>}:lease` | string | the consumer that owns the partition | `lease_ttl_ms` |
-| `hv:alarms` | stream | alarms, capped at about `alarms_maxlen` | capped |
-| `hv:regions` | zset | region -> last committed step (index for `GET /v1/targets/{id}`) | pruned |
+| `hv:{p<k>}:regions` | zset | its regions -> last committed step (index of tiles) | `state_ttl_s` |
+| `hv:{g}:alarms` | stream | alarms, capped at about `alarms_maxlen` | capped |
+| `hv:{g}:published` | hash | region -> newest step whose alarms are in the stream | `state_ttl_s` |
 | `hv:workers` | zset | consumer name -> last heartbeat (ms) | pruned |
 | `hv:stats` | hash | counters the workers add to (batches, inference time, histograms) | forever |
 """
@@ -42,8 +48,9 @@ LonIndex = TypeVar("LonIndex", int, "np.ndarray")
 PREFIX = "hv"
 GROUP = "workers"  # the one consumer group on every due stream
 
-ALARMS = f"{PREFIX}:alarms"
-REGIONS = f"{PREFIX}:regions"
+GLOBAL_TAG = "{g}"  # the one slot of the alarm stream and its publication marks
+ALARMS = f"{PREFIX}:{GLOBAL_TAG}:alarms"
+PUBLISHED = f"{PREFIX}:{GLOBAL_TAG}:published"
 WORKERS = f"{PREFIX}:workers"
 STATS = f"{PREFIX}:stats"
 
@@ -140,3 +147,12 @@ def region_pred(partition: int, region: str, step: int) -> str:
 
 def lease(partition: int) -> str:
     return f"{PREFIX}:{tag(partition)}:lease"
+
+
+def region_index(partition: int) -> str:
+    return f"{PREFIX}:{tag(partition)}:regions"
+
+
+def region_indexes(partitions: int) -> list[str]:
+    """Every partition's region index: together, every region with its last committed step."""
+    return [region_index(p) for p in range(partitions)]

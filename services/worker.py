@@ -24,12 +24,19 @@ replay at max rate) is worked off in the same order as live data, each wave bein
    first point of the prediction made at n-2 (stored in `hv:{p}:pred:<region>:<n-2>`), computed as
    `services.errors` does offline (target frame of n-2, float32); the detector state of each
    target (`services.detectors`, shipped calibration) is updated; alarms are built.
-3. Commit, one Lua script per region (`COMMIT_LUA`): only if the stored state is still at the step
-   this worker read (`hv:{p}:state:<region>` field `step`), write the new state with the new step
-   and XADD the alarms to the capped `hv:alarms` stream, atomically. A redelivered entry whose step
-   is at or below the committed step is never counted again; a state that moved on under us (a
-   zombie worker) is not overwritten. This is the per-(target, step) idempotence: one region step is
-   committed once, with all its targets.
+3. Publish, then commit, in one pipeline. The wave's alarms go first to the capped alarm stream
+   `hv:{g}:alarms` through `PUBLISH_LUA`, at most once per region step: a region's alarms of step n
+   are XADDed only if its publication mark (`hv:{g}:published`, field region) is below n, and the
+   mark moves to n with them. Then one `COMMIT_LUA` per region: only if the stored state is still
+   at the step this worker read (`hv:{p}:state:<region>` field `step`), write the new state with
+   the new step and the region's entry in its partition's index `hv:{p}:regions`, atomically. A
+   redelivered entry whose step is at or below the committed step is never counted again; a state
+   that moved on under us (a zombie worker) is not overwritten. This is the per-(target, step)
+   idempotence: one region step is committed once, with all its targets, and its alarms are
+   published once (a crash between the two scripts leaves the step to be redone: its alarms, the
+   same, find the mark and are not published again). Two scripts because each touches one slot
+   (Redis Cluster: `services.keys`); publishing first is what makes the crash safe, committing first
+   could lose the alarms of a committed step.
 4. Predict: model inputs from `services.windows.build_region_inputs` for every target seen at n and
    at n-30 (the offline rule of `services.errors`), the heading fallback being the target's last
    heading estimated from motion (as `models.dataset` does), in ONE predictor call (`models.runtime`,
@@ -91,23 +98,49 @@ WARM_STEPS = HIST - 1 + HORIZON_STEPS  # a target's first error comes 3.2 s afte
 M_PER_DEG_LAT = 111_320.0
 POLL_NAP_S = 0.002  # while a region step waits for its grace deadline
 PREDICT_CHUNK_TARGETS = 128  # waiting predictions run in chunks of about this many targets
+CLUSTER_POLL_S = 0.005  # in cluster mode the due streams are polled (no blocking read across slots)
 
+# KEYS: the region's state, its partition's region index (one slot). ARGV: step read, new step,
+# state blob, TTL ms, region. Returns 1, or 0 when the stored state is not at the step read.
 COMMIT_LUA = LuaScript("""
 local cur = redis.call('HGET', KEYS[1], 'step')
 if not cur then cur = '-1' end
-if cur ~= ARGV[1] then return {0} end
+if cur ~= ARGV[1] then return 0 end
 redis.call('HSET', KEYS[1], 'step', ARGV[2], 'blob', ARGV[3])
 redis.call('PEXPIRE', KEYS[1], ARGV[4])
-redis.call('ZADD', KEYS[3], 'GT', ARGV[2], ARGV[6])
-local out = {1}
-local a = 8
-for i = 1, tonumber(ARGV[7]) do
-  local n = tonumber(ARGV[a]); a = a + 1
-  local fields = {}
-  for j = 1, n do fields[j] = ARGV[a + j - 1] end
-  a = a + n
-  out[#out + 1] = redis.call('XADD', KEYS[2], 'MAXLEN', '~', ARGV[5], '*', unpack(fields))
+redis.call('ZADD', KEYS[2], 'GT', ARGV[2], ARGV[5])
+redis.call('PEXPIRE', KEYS[2], ARGV[4])
+return 1
+""")
+
+# KEYS: the alarm stream, the publication marks (one slot). ARGV: stream cap, marks' TTL ms, number
+# of region steps, then per region step: region, step, number of alarms, and per alarm its number of
+# fields and the fields. Returns per region step the alarms' stream ids, or 0 when already published.
+PUBLISH_LUA = LuaScript("""
+local out = {}
+local a = 4
+for r = 1, tonumber(ARGV[3]) do
+  local region, step, n_alarms = ARGV[a], tonumber(ARGV[a + 1]), tonumber(ARGV[a + 2])
+  a = a + 3
+  local mark = tonumber(redis.call('HGET', KEYS[2], region) or '-1')
+  local ids = {}
+  for i = 1, n_alarms do
+    local n = tonumber(ARGV[a]); a = a + 1
+    if step > mark then
+      local fields = {}
+      for j = 1, n do fields[j] = ARGV[a + j - 1] end
+      ids[i] = redis.call('XADD', KEYS[1], 'MAXLEN', '~', ARGV[1], '*', unpack(fields))
+    end
+    a = a + n
+  end
+  if step > mark then
+    redis.call('HSET', KEYS[2], region, step)
+    out[r] = ids
+  else
+    out[r] = 0
+  end
 end
+redis.call('PEXPIRE', KEYS[2], ARGV[2])
 return out
 """)
 
@@ -129,6 +162,11 @@ def log(message: str) -> None:
 
 
 # ----------------------------------------------------------------------------------------- models
+
+
+def redis_cluster_enabled(client: redis.Redis) -> bool:
+    """Whether the Redis behind `client` runs in cluster mode (it then refuses cross-slot requests)."""
+    return bool(int(client.info("cluster").get("cluster_enabled", 0)))
 
 
 def load_models(settings: Settings) -> tuple[Any, Detector]:
@@ -487,6 +525,7 @@ class Worker:
         self.pending: deque[PendingWave] = deque()
         self._batch = 0
         self._chunk_ms = 0.0  # how long the last chunk of waiting predictions took
+        self.cluster_mode: bool | None = None  # Redis in cluster mode (asked at the first read)
 
     # ----------------------------------------------------------------------------- partitions
 
@@ -580,16 +619,21 @@ class Worker:
                 try:
                     self.run_once()
                 except redis.ConnectionError as exc:
-                    # Redis gone for a moment: nothing is lost (entries stay pending, commits are CAS)
                     log(f"{self.name}: redis unavailable ({exc}); retrying in 1 s")
-                    self.owned.clear()
-                    self.buffer.clear()
-                    # entries whose predictions were waiting stay pending: recomputed on redelivery
-                    self.pending.clear()
-                    self._rebalance_at = 0.0
+                    self.forget_in_flight()
                     time.sleep(1.0)
         finally:
             self.shutdown()
+
+    def forget_in_flight(self) -> None:
+        """After a lost connection: drop what was read and not acknowledged, and take the partitions
+        over again at the next round. Nothing is lost: the entries stay pending and are redelivered,
+        commits are compare-and-set, alarms are published once per region step."""
+        self.owned.clear()
+        self.buffer.clear()
+        # entries whose predictions were waiting stay pending: recomputed on redelivery
+        self.pending.clear()
+        self._rebalance_at = 0.0
 
     def shutdown(self) -> None:
         try:
@@ -618,12 +662,9 @@ class Worker:
             # Read every round (held-back steps must not stop newer entries from arriving). Block only
             # when nothing waits: Redis times blocked reads out at its `hz` resolution (100 ms by
             # default), too coarse for a grace deadline, so then poll and nap locally instead.
-            streams = {keys.due_stream(p): ">" for p in sorted(self.owned)}
             block = self.settings.worker_block_ms if not (self.buffer or self.pending) else None
             try:
-                reply = self.client.xreadgroup(
-                    keys.GROUP, self.name, streams, count=self.settings.worker_batch_max, block=block
-                )
+                reply = self._read_due(block)
             except redis.ResponseError as exc:
                 if "NOGROUP" not in str(exc):
                     raise
@@ -653,6 +694,24 @@ class Worker:
         if items:
             self.process(items)
         return len(items)
+
+    def _read_due(self, block_ms: int | None) -> list[Any]:
+        """New entries of every owned due stream: one XREADGROUP over all of them, or in cluster mode
+        (where a multi-key read must stay within one slot) one per stream in a pipeline, not blocking:
+        then a nap of at most `CLUSTER_POLL_S` stands for the block."""
+        count = self.settings.worker_batch_max
+        if self.cluster_mode is None:
+            self.cluster_mode = redis_cluster_enabled(self.client)
+        if not self.cluster_mode:
+            streams = {keys.due_stream(p): ">" for p in sorted(self.owned)}
+            return self.client.xreadgroup(keys.GROUP, self.name, streams, count=count, block=block_ms) or []
+        pipe = self.client.pipeline(transaction=False)
+        for p in sorted(self.owned):
+            pipe.xreadgroup(keys.GROUP, self.name, {keys.due_stream(p): ">"}, count=count)
+        reply = [stream for streams in pipe.execute() for stream in (streams or [])]
+        if not reply and block_ms is not None:
+            time.sleep(min(block_ms / 1000.0, CLUSTER_POLL_S))
+        return reply
 
     def _next_deadline_ms(self, now_ms: int) -> int | None:
         """The next grace deadline after now of a buffered step (None: none ahead; a step past its
@@ -690,7 +749,10 @@ class Worker:
     def _refresh_active(self) -> None:
         now = time.monotonic()
         if now - self._active_at >= REGIONS_REFRESH_S:
-            self.active |= {r.decode() for r in self.client.zrange(keys.REGIONS, 0, -1)}
+            pipe = self.client.pipeline(transaction=False)
+            for index in keys.region_indexes(self.settings.partitions):
+                pipe.zrange(index, 0, -1)
+            self.active |= {r.decode() for members in pipe.execute() for r in members}
             self._active_at = now
 
     def halo(self, region: str) -> list[str]:
@@ -709,7 +771,6 @@ class Worker:
         """
         now = time.monotonic()
         wait_s = self.settings.handoff_wait_ms / 1000.0
-        committed: dict[str, int] | None = None
         blocked: dict[str, int] = {}
         while True:
             kept = [it for it in items if it.step < blocked.get(it.region, 1 << 62)]
@@ -722,19 +783,16 @@ class Worker:
             ]
             if not checks:
                 break
-            if committed is None:
-                committed = {
-                    r.decode(): int(sc) for r, sc in self.client.zrange(keys.REGIONS, 0, -1, withscores=True)
-                }
-            need = [(it, h) for it, h in checks if committed.get(h, -1) < it.step - 1]
-            if not need:
-                break
+            # per check, in one round trip: the neighbour's committed step and whether it has data at n - 1
             pipe = self.client.pipeline(transaction=False)
-            for it, h in need:
-                pipe.exists(keys.step_mark(keys.partition_of(h, self.settings.partitions), h, it.step - 1))
+            for it, h in checks:
+                p = keys.partition_of(h, self.settings.partitions)
+                pipe.zscore(keys.region_index(p), h)
+                pipe.exists(keys.step_mark(p, h, it.step - 1))
+            replies = pipe.execute()
             changed = False
-            for (it, _h), has_data in zip(need, pipe.execute(), strict=True):
-                if not has_data:
+            for (it, _h), committed, has_data in zip(checks, replies[0::2], replies[1::2], strict=True):
+                if (committed is not None and int(committed) >= it.step - 1) or not has_data:
                     continue
                 since = self.held_since.setdefault((it.region, it.step), now)
                 if now - since >= wait_s:
@@ -1096,36 +1154,40 @@ class Worker:
                     st.z_lat[keep],
                 )
                 states[region] = st = pruned
-            argv: list[Any] = [
-                str(st.step),
-                str(new_step),
-                st.to_blob(self.detector, region),
-                int(self.settings.state_ttl_s * 1000),
-                self.settings.alarms_maxlen,
-                region,
-            ]
-            region_alarms = alarms.get(region, [])
-            argv.append(len(region_alarms))
-            for alarm in region_alarms:
-                alarm["emitted_ms"] = emitted_ms
-                fields: list[Any] = []
-                for k_, v_ in alarm.items():
-                    fields.extend((k_, v_))
-                argv.append(len(fields))
-                argv.extend(fields)
-            commit_keys = [keys.region_state(it.partition, region), keys.ALARMS, keys.REGIONS]
+            ttl_ms = int(self.settings.state_ttl_s * 1000)
+            argv: list[Any] = [str(st.step), str(new_step), st.to_blob(self.detector, region), ttl_ms, region]
+            commit_keys = [keys.region_state(it.partition, region), keys.region_index(it.partition)]
             calls.append(ScriptCall(COMMIT_LUA, commit_keys, argv))
-            order.append((region, new_step, region_alarms))
+            order.append((region, new_step))
+        published = [(r, it.step, alarms[r]) for r, it in regions.items() if alarms.get(r)]
+        if published:
+            # before the commits: a crash between the two leaves the step to redo, its alarms marked
+            argv = [self.settings.alarms_maxlen, int(self.settings.state_ttl_s * 1000), len(published)]
+            for region, step, region_alarms in published:
+                argv.extend((region, step, len(region_alarms)))
+                for alarm in region_alarms:
+                    alarm["emitted_ms"] = emitted_ms
+                    fields: list[Any] = []
+                    for k_, v_ in alarm.items():
+                        fields.extend((k_, v_))
+                    argv.append(len(fields))
+                    argv.extend(fields)
+            calls.insert(0, ScriptCall(PUBLISH_LUA, [keys.ALARMS, keys.PUBLISHED], argv))
         # one pipeline of EVALSHAs (`services.lua`: no SCRIPT EXISTS round trip per commit)
         replies = run_scripts(self.client, calls)
-        for (region, new_step, region_alarms), reply in zip(order, replies, strict=True):
-            if int(reply[0]) == 1:
-                states[region].step = new_step
+        if published:
+            for (_region, _step, region_alarms), ids in zip(published, replies[0], strict=True):
+                if ids == 0:
+                    continue  # published before (a redone step): not again
                 self.stats.add("alarms", len(region_alarms))
                 for alarm in region_alarms:
                     self.stats.observe(
                         "obs_to_alarm_seconds", (emitted_ms - alarm["obs_ms"]) / 1000.0, LATENCY_BUCKETS_S
                     )
+            replies = replies[1:]
+        for (region, new_step), reply in zip(order, replies, strict=True):
+            if int(reply) == 1:
+                states[region].step = new_step
             else:
                 log(f"{self.name}: region {region} moved on under us; step {new_step} not committed again")
                 states[region] = RegionState.from_blob(*self._reload(region), self.detector)[0]

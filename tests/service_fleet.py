@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services import keys
 from services.geo import local_m_to_lonlat
 
 ORIGIN_LON, ORIGIN_LAT = -72.2540, 41.8077
@@ -174,3 +175,11 @@ def offline_reference(fleet: Fleet, predictor, detector) -> tuple[set[tuple[str,
     found = {(fleet.ids[v], int(s)) for v, s in zip(*np.nonzero(alarms), strict=True)}
     counts = {fleet.ids[v]: int(np.isfinite(errors[:, v]).sum()) for v in hv}
     return found, counts
+
+
+def committed_regions(client, partitions: int) -> dict[str, int]:
+    """Every region in the partitions' indexes, with its last committed step."""
+    pipe = client.pipeline(transaction=False)
+    for index in keys.region_indexes(partitions):
+        pipe.zrange(index, 0, -1, withscores=True)
+    return {r.decode(): int(s) for members in pipe.execute() for r, s in members}

@@ -3,7 +3,7 @@
 Query parameters: `token` (or header `Authorization: Bearer ...`): a subscriber token;
 `targets=id1,id2` (only these targets); `bbox=min_lon,min_lat,max_lon,max_lat` (only alarms inside);
 `since=<alarm id>`: first every retained alarm after that id, then live, with no gap and no
-duplicate (the alarms live in the capped stream `hv:alarms`).
+duplicate (the alarms live in the capped stream `hv:{g}:alarms`, `services.keys`).
 
 Frames (JSON text): first `{"type": "hello", "since": ..., "oldest_id": ..., "gap": bool}` (`gap`:
 alarms after `since` were already trimmed from the capped stream), then one

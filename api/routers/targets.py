@@ -30,7 +30,10 @@ async def get_target(
     client: RedisDep,
     settings: SettingsDep,
 ) -> TargetView:
-    regions = [r.decode() for r in await client.zrange(keys.REGIONS, 0, -1)]
+    pipe = client.pipeline(transaction=False)
+    for index in keys.region_indexes(settings.partitions):
+        pipe.zrange(index, 0, -1)
+    regions = [r.decode() for members in await pipe.execute() for r in members]
     pipe = client.pipeline(transaction=False)
     for region in regions:
         p = keys.partition_of(region, settings.partitions)

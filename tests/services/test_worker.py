@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import redis
 import redis.asyncio as aioredis
-from service_fleet import build_fleet, messages_at, offline_reference
+from service_fleet import build_fleet, committed_regions, messages_at, offline_reference
 
 from api.schemas import ShareMessage
 from services import keys
@@ -84,8 +84,7 @@ def committed_counts(settings: Settings, detector) -> dict[str, int]:
     """n_updates per target from the committed region states (the freshest copy of each)."""
     client = redis.Redis.from_url(settings.redis_url)
     best: dict[str, tuple[int, int]] = {}
-    for region in client.zrange(keys.REGIONS, 0, -1):
-        region = region.decode()
+    for region in committed_regions(client, settings.partitions):
         step, blob = client.hmget(
             keys.region_state(keys.partition_of(region, settings.partitions), region), ["step", "blob"]
         )
@@ -113,7 +112,7 @@ def test_worker_matches_offline_reference(redis_url: str, artifacts: Path, origi
     counts = committed_counts(settings, detector)
     assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
     # the fleet drives across a region border: more than one region was used
-    assert redis.Redis.from_url(redis_url).zcard(keys.REGIONS) >= 2
+    assert len(committed_regions(redis.Redis.from_url(redis_url), settings.partitions)) >= 2
 
 
 def test_worker_live_steps_match_backlog(redis_url: str, artifacts: Path) -> None:
@@ -228,7 +227,8 @@ def test_a_step_arriving_after_its_successor_is_waited_for(redis_url: str, artif
     drain(worker, settings)
     client = redis.Redis.from_url(redis_url)
     # only a region's very first step cannot be waited for (nothing says a step is missing yet)
-    assert float(client.hget(keys.STATS, "late_steps") or 0) <= client.zcard(keys.REGIONS)
+    n_regions = len(committed_regions(client, settings.partitions))
+    assert float(client.hget(keys.STATS, "late_steps") or 0) <= n_regions
     assert service_alarms(settings) == expected_alarms
 
 
@@ -295,10 +295,10 @@ def test_due_steps_are_detected_before_waiting_predictions(redis_url: str, artif
     client = redis.Redis.from_url(redis_url)
 
     def committed_step() -> int:
-        return max(int(s) for _r, s in client.zrange(keys.REGIONS, 0, -1, withscores=True)) - STEP0
+        return max(committed_regions(client, settings.partitions).values()) - STEP0
 
     def predicted(step: int) -> bool:
-        regions = [r.decode() for r in client.zrange(keys.REGIONS, 0, -1)]
+        regions = list(committed_regions(client, settings.partitions))
         return any(client.exists(keys.region_pred(keys.partition_of(r, settings.partitions), r, STEP0 + step))
                    for r in regions)
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 import redis
-from service_fleet import build_fleet
+from service_fleet import build_fleet, committed_regions
 from test_worker import artifacts as artifacts  # noqa: F401  (fixture)
 from test_worker import committed_counts, drain, ingest, make_settings, service_alarms
 
@@ -69,7 +69,7 @@ def pending_total(client: redis.Redis, partitions: int) -> int:
 
 
 def region_steps(client: redis.Redis, settings) -> dict[str, int]:
-    return {r.decode(): int(s) for r, s in client.zrange(keys.REGIONS, 0, -1, withscores=True)}
+    return committed_regions(client, settings.partitions)
 
 
 @pytest.mark.slow

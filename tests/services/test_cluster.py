@@ -1,0 +1,107 @@
+"""Redis Cluster slot discipline, and alarms published once per region step.
+
+The service on a one-node Redis Cluster (every slot on one `redis-server --cluster-enabled yes`):
+such a node refuses a request whose keys lie in two slots (CROSSSLOT) exactly as a many-node
+cluster does, so every script, pipeline and read of the ingest, the worker and the API is checked
+here against the real rule (the API's share: `tests/api/test_on_cluster.py`). Routing keys to
+several nodes needs a cluster-aware client: not done (`services.keys`).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+import redis
+from service_fleet import build_fleet, committed_regions, offline_reference
+from test_worker import artifacts, drain, ingest, make_settings, service_alarms  # noqa: F401 (fixture)
+
+from services import keys
+from services import worker as worker_module
+from services.lua import ScriptCall, run_scripts
+from services.worker import PUBLISH_LUA, Worker, load_models, redis_cluster_enabled
+
+T0_S = 1_765_600_000.0
+STEP0 = round(T0_S * 10)
+
+
+def test_the_cluster_node_refuses_cross_slot_requests(redis_cluster_url: str, redis_url: str) -> None:
+    """What the tests below rely on: a request across two slots fails on this server."""
+    client = redis.Redis.from_url(redis_cluster_url)
+    assert redis_cluster_enabled(client)
+    assert not redis_cluster_enabled(redis.Redis.from_url(redis_url))
+    with pytest.raises(redis.ResponseError, match="same slot"):
+        client.eval("return 1", 2, keys.region_state(0, "a"), keys.ALARMS)
+    with pytest.raises(redis.ResponseError, match="same slot"):
+        client.xreadgroup("workers", "c", {keys.due_stream(0): ">", keys.due_stream(1): ">"})
+
+
+def test_worker_matches_offline_reference_on_a_cluster_node(redis_cluster_url: str, artifacts: Path) -> None:  # noqa: F811
+    settings = make_settings(redis_cluster_url, artifacts)
+    fleet = build_fleet(steps=120, abnormal_at=70, origin=(-72.2540, 41.8077))
+    predictor, detector = load_models(settings)
+    expected_alarms, _ = offline_reference(fleet, predictor, detector)
+    ingest(settings, fleet)
+    worker = Worker(settings, "w-cluster", models=(predictor, detector))
+    drain(worker, settings)
+    assert worker.cluster_mode is True  # it read the due streams one slot at a time
+    assert service_alarms(settings) == expected_alarms
+    assert len(committed_regions(redis.Redis.from_url(redis_cluster_url), settings.partitions)) >= 2
+
+
+def test_publish_script_publishes_a_region_step_once(redis_url: str) -> None:
+    client = redis.Redis.from_url(redis_url)
+
+    def publish(region: str, step: int, n: int) -> list:
+        argv: list = [1000, 60_000, 1, region, step, n]
+        for i in range(n):
+            argv.extend((4, "target_id", f"t{i}", "step", step))
+        return run_scripts(client, [ScriptCall(PUBLISH_LUA, [keys.ALARMS, keys.PUBLISHED], argv)])[0]
+
+    first = publish("r1", 100, 2)
+    assert len(first) == 1 and len(first[0]) == 2
+    assert publish("r1", 100, 2) == [0]  # the same step again (redone after a crash): not published
+    assert publish("r1", 99, 1) == [0]  # an older step: published before, or never had alarms
+    assert len(publish("r2", 100, 1)[0]) == 1  # another region's marks are its own
+    assert len(publish("r1", 101, 1)[0]) == 1
+    assert client.xlen(keys.ALARMS) == 4
+    assert 0 < client.pttl(keys.PUBLISHED) <= 60_000
+
+
+def test_a_crash_between_publish_and_commit_publishes_each_alarm_once(
+    redis_url: str, artifacts: Path, monkeypatch: pytest.MonkeyPatch  # noqa: F811
+) -> None:
+    """The connection drops after the alarms of a wave are published and before its commits ran: the
+    worker redoes those region steps from their redelivered entries and publishes nothing twice."""
+    settings = make_settings(redis_url, artifacts)
+    fleet = build_fleet(steps=120, abnormal_at=70, origin=(-72.2540, 41.8077))
+    predictor, detector = load_models(settings)
+    expected_alarms, _ = offline_reference(fleet, predictor, detector)
+    ingest(settings, fleet)
+    real_run_scripts = worker_module.run_scripts
+    crashed = []
+
+    def publish_then_drop(client, calls):
+        if not crashed and calls and calls[0].script is PUBLISH_LUA:
+            crashed.append(len(calls) - 1)
+            real_run_scripts(client, calls[:1])  # the alarms are out, the commits never run
+            raise redis.ConnectionError("connection lost (test)")
+        return real_run_scripts(client, calls)
+
+    monkeypatch.setattr(worker_module, "run_scripts", publish_then_drop)
+    worker = Worker(settings, "w-crash", models=(predictor, detector))
+    deadline = time.monotonic() + 30
+    while not crashed and time.monotonic() < deadline:
+        try:
+            worker.run_once()
+        except redis.ConnectionError:
+            worker.forget_in_flight()
+    assert crashed and crashed[0] >= 1  # a wave with alarms and commits was cut in between
+    drain(worker, settings)
+    ids_and_alarms = [
+        (f[b"target_id"].decode(), int(f[b"step"]) - STEP0)
+        for _id, f in redis.Redis.from_url(redis_url).xrange(keys.ALARMS)
+    ]
+    assert len(ids_and_alarms) == len(set(ids_and_alarms))  # no alarm twice
+    assert service_alarms(settings) == expected_alarms
