@@ -20,7 +20,6 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
-import redis.asyncio as aioredis
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
@@ -29,7 +28,7 @@ from fastapi.responses import JSONResponse
 from api.metrics import ApiMetrics
 from api.routers import alarms, operator, ops, shares, targets
 from api.schemas import ShareBatch
-from services import heap
+from services import heap, redis_client
 from services.ingest import ShareStore
 from services.settings import Settings, get_settings
 
@@ -83,7 +82,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        client = aioredis.Redis.from_url(settings.redis_url, health_check_interval=10)
+        client = redis_client.async_client(settings, health_check_interval=10)
         app.state.redis = client
         app.state.store = ShareStore(client, settings)
         app.state.hub = alarms.AlarmHub(client, settings, app.state.metrics)

@@ -11,11 +11,11 @@ from __future__ import annotations
 import hmac
 from typing import Annotated
 
-import redis.asyncio as aioredis
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from services.ingest import ShareStore
+from services.redis_client import AsyncClient
 from services.settings import Settings
 
 _bearer = HTTPBearer(auto_error=False, description="CAV or subscriber bearer token")
@@ -25,7 +25,7 @@ async def get_app_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-async def get_redis(request: Request) -> aioredis.Redis:
+async def get_redis(request: Request) -> AsyncClient:
     return request.app.state.redis
 
 
@@ -67,7 +67,7 @@ async def require_subscriber(
 
 
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
-RedisDep = Annotated[aioredis.Redis, Depends(get_redis)]
+RedisDep = Annotated[AsyncClient, Depends(get_redis)]
 StoreDep = Annotated[ShareStore, Depends(get_store)]
 CavToken = Annotated[str, Depends(require_cav)]
 SubscriberToken = Annotated[str, Depends(require_subscriber)]

@@ -40,12 +40,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import orjson
-import redis.asyncio as aioredis
 
 from api.schemas import ShareMessage
 from services import keys
 from services.association import target_ids
 from services.lua import LuaScript, ScriptCall, run_scripts_async
+from services.redis_client import AsyncClient
 from services.settings import Settings
 
 INGEST_LUA = LuaScript("""
@@ -221,7 +221,7 @@ def decode_element(element: bytes) -> list[list[Any]]:
 class ShareStore:
     """Applies validated messages to Redis (see the module docstring)."""
 
-    def __init__(self, client: aioredis.Redis, settings: Settings) -> None:
+    def __init__(self, client: AsyncClient, settings: Settings) -> None:
         self.client = client
         self.settings = settings
 

@@ -12,10 +12,10 @@ the stats hash are one key each.
 Cluster slot discipline: every Lua script and every multi-key command touches keys of one slot (the
 ingest script one partition's, the worker's commit script a region's state and its partition's region
 index, the publish script the alarm stream and its marks), and the worker reads the due streams one
-slot at a time when Redis runs in cluster mode. Tested against a one-node Redis Cluster, which refuses
-a cross-slot request (CROSSSLOT) as a real one does (`tests/services/test_cluster.py`). Not done: a
-cluster-aware client routing keys to several nodes (redis-py `RedisCluster`); the service talks to one
-node.
+slot at a time when Redis runs in cluster mode. With `HVWATCH_REDIS_CLUSTER=1` the clients route every
+key to its slot's node (`services.redis_client`). Tested on a three-node Redis Cluster and on a
+one-node one, which refuses a cross-slot request (CROSSSLOT) as any cluster does
+(`tests/services/test_cluster.py`).
 
 | key | type | holds | lifetime |
 |---|---|---|---|

@@ -15,9 +15,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import redis
-import redis.asyncio as aioredis
 from redis.exceptions import NoScriptError
+
+from services.redis_client import AsyncClient, SyncClient
 
 ATTEMPTS = 3  # a script flushed again between loading it and the retry: try once more, then give up
 
@@ -70,7 +70,7 @@ class _Rounds:
         return {self.calls[i].script for i in missing}
 
 
-def run_scripts(client: redis.Redis, calls: list[ScriptCall]) -> list[Any]:
+def run_scripts(client: SyncClient, calls: list[ScriptCall]) -> list[Any]:
     """The reply of every call, in order, sent as one pipeline (not a transaction)."""
     rounds = _Rounds(calls)
     while rounds.todo:
@@ -81,7 +81,7 @@ def run_scripts(client: redis.Redis, calls: list[ScriptCall]) -> list[Any]:
     return rounds.results
 
 
-async def run_scripts_async(client: aioredis.Redis, calls: list[ScriptCall]) -> list[Any]:
+async def run_scripts_async(client: AsyncClient, calls: list[ScriptCall]) -> list[Any]:
     """`run_scripts` on an asyncio client."""
     rounds = _Rounds(calls)
     while rounds.todo:

@@ -157,6 +157,8 @@ def run_up(args: Any) -> int:
     try:
         if settings.redis_url:
             redis_url = settings.redis_url
+        elif settings.redis_cluster:
+            raise CliError("HVWATCH_REDIS_CLUSTER=1 needs HVWATCH_REDIS_URL: a node of the cluster")
         else:
             redis_proc, redis_url = start_redis(workdir)
             print(f"hvwatch up: started redis-server at {redis_url}", flush=True)

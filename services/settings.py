@@ -28,6 +28,9 @@ class Settings(BaseSettings):
 
     # --- Redis and partitioning -------------------------------------------------------------------
     redis_url: str = Field("", description="redis://host:port/db; empty: `hvwatch up` starts its own")
+    redis_cluster: bool = Field(
+        False, description="redis_url names one node of a Redis Cluster: keys are routed to their slot's node"
+    )
     partitions: int = Field(16, ge=1, le=4096, description="due-work streams; a region maps to exactly one")
     region_deg: float = Field(
         0.05,

@@ -81,7 +81,7 @@ import numpy as np
 import orjson
 import redis
 
-from services import blobs, heap, keys, windows
+from services import blobs, heap, keys, redis_client, windows
 from services.detectors import Detector, State, state_concat, state_take
 from services.fusion import FusedStep, empty_step, fuse_step, tracks_of
 from services.geo import from_target_frame, local_m_to_lonlat, lonlat_to_local_m, to_target_frame, wrap_lon
@@ -162,11 +162,6 @@ def log(message: str) -> None:
 
 
 # ----------------------------------------------------------------------------------------- models
-
-
-def redis_cluster_enabled(client: redis.Redis) -> bool:
-    """Whether the Redis behind `client` runs in cluster mode (it then refuses cross-slot requests)."""
-    return bool(int(client.info("cluster").get("cluster_enabled", 0)))
 
 
 def load_models(settings: Settings) -> tuple[Any, Detector]:
@@ -501,7 +496,7 @@ class Worker:
     ) -> None:
         self.settings = settings
         self.name = name or f"{socket.gethostname()}-{os.getpid()}"
-        self.client = client or redis.Redis.from_url(settings.redis_url)
+        self.client = client or redis_client.sync_client(settings)
         self.predictor, self.detector = models or load_models(settings)
         self._lease = self.client.register_script(LEASE_LUA)
         self._release = self.client.register_script(RELEASE_LUA)
@@ -701,7 +696,7 @@ class Worker:
         then a nap of at most `CLUSTER_POLL_S` stands for the block."""
         count = self.settings.worker_batch_max
         if self.cluster_mode is None:
-            self.cluster_mode = redis_cluster_enabled(self.client)
+            self.cluster_mode = redis_client.cluster_enabled(self.client)
         if not self.cluster_mode:
             streams = {keys.due_stream(p): ">" for p in sorted(self.owned)}
             return self.client.xreadgroup(keys.GROUP, self.name, streams, count=count, block=block_ms) or []

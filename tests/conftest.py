@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import random
 import shutil
 import socket
 import subprocess
@@ -18,11 +19,29 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_redis_server(workdir: Path, *extra: str) -> tuple[subprocess.Popen[bytes], int]:
+def free_cluster_port() -> int:
+    """A free port whose cluster-bus port (port + 10000, Redis Cluster's node-to-node link) is free too."""
+    for _ in range(100):
+        port = random.randint(20_000, 55_000)
+        try:
+            for p in (port, port + 10_000):
+                with socket.socket() as s:
+                    s.bind(("127.0.0.1", p))
+        except OSError:
+            continue
+        return port
+    pytest.fail("no free port pair for a Redis Cluster node")
+
+
+def start_redis_server(
+    workdir: Path, *extra: str, cluster: bool = False
+) -> tuple[subprocess.Popen[bytes], int]:
     exe = shutil.which("redis-server")
     if exe is None:
         pytest.fail("redis-server is not installed (make test installs it with apt)")
-    port = free_port()
+    port = free_cluster_port() if cluster else free_port()
+    if cluster:
+        extra = ("--cluster-enabled", "yes", "--cluster-config-file", str(workdir / "nodes.conf"), *extra)
     proc = subprocess.Popen(
         [exe, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no",
          "--dir", str(workdir), *extra],
@@ -57,9 +76,7 @@ def redis_cluster_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[s
     import redis
 
     workdir = tmp_path_factory.mktemp("redis-cluster")
-    proc, port = start_redis_server(
-        workdir, "--cluster-enabled", "yes", "--cluster-config-file", str(workdir / "nodes.conf")
-    )
+    proc, port = start_redis_server(workdir, cluster=True)
     client = redis.Redis(port=port)
     client.execute_command("CLUSTER", "ADDSLOTSRANGE", 0, 16383)
     deadline = time.monotonic() + 10
@@ -72,6 +89,55 @@ def redis_cluster_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[s
     yield f"redis://127.0.0.1:{port}/0"
     proc.terminate()
     proc.wait(timeout=10)
+
+
+@pytest.fixture(scope="session")
+def redis_cluster3_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A private three-node Redis Cluster (a third of the slots on each node, no replicas) for this
+    test session; yields the URL of its first node (a cluster client finds the others from it)."""
+    import redis
+
+    procs, clients = [], []
+    for i in range(3):
+        workdir = tmp_path_factory.mktemp(f"redis-cluster3-{i}")
+        proc, port = start_redis_server(workdir, cluster=True)
+        procs.append(proc)
+        clients.append(redis.Redis(port=port))
+    try:
+        bounds = [0, 5461, 10923, 16384]
+        for i, client in enumerate(clients):
+            client.execute_command("CLUSTER", "ADDSLOTSRANGE", bounds[i], bounds[i + 1] - 1)
+        first_port = clients[0].connection_pool.connection_kwargs["port"]
+        for client in clients[1:]:
+            client.execute_command("CLUSTER", "MEET", "127.0.0.1", first_port)
+        deadline = time.monotonic() + 20
+
+        def ready(client: redis.Redis) -> bool:
+            info = client.cluster("info")
+            return info["cluster_state"] == "ok" and int(info["cluster_known_nodes"]) == 3
+
+        while not all(ready(c) for c in clients):
+            if time.monotonic() > deadline:
+                pytest.fail("the three-node Redis Cluster did not become ready")
+            time.sleep(0.1)
+        yield f"redis://127.0.0.1:{first_port}/0"
+    finally:
+        for client in clients:
+            client.close()
+        for proc in procs:
+            proc.terminate()
+            proc.wait(timeout=10)
+
+
+@pytest.fixture()
+def redis_cluster3_url(redis_cluster3_server: str) -> Iterator[str]:
+    """The session's three-node Redis Cluster, flushed (every node) before each test."""
+    from redis.cluster import RedisCluster
+
+    client = RedisCluster.from_url(redis_cluster3_server)
+    client.flushall()
+    client.close()
+    yield redis_cluster3_server
 
 
 @pytest.fixture()

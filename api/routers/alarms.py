@@ -26,11 +26,11 @@ import re
 from typing import Any
 
 import orjson
-import redis.asyncio as aioredis
 from fastapi import APIRouter, WebSocket
 
 from api.deps import token_allowed
 from services import keys
+from services.redis_client import AsyncClient
 from services.settings import Settings
 
 router = APIRouter(tags=["alarms"])
@@ -94,7 +94,7 @@ class Subscriber:
 class AlarmHub:
     """One XREAD loop per process, fanning out to bounded subscriber queues."""
 
-    def __init__(self, client: aioredis.Redis, settings: Settings, metrics: Any) -> None:
+    def __init__(self, client: AsyncClient, settings: Settings, metrics: Any) -> None:
         self.client = client
         self.settings = settings
         self.metrics = metrics
@@ -211,7 +211,7 @@ async def alarms_ws(websocket: WebSocket) -> None:
     except ValueError as exc:
         await websocket.close(CLOSE_BAD_FILTER, str(exc)[:120])
         return
-    client: aioredis.Redis = app.state.redis
+    client: AsyncClient = app.state.redis
     hub: AlarmHub = app.state.hub
     sub = Subscriber(targets, bbox, settings.ws_queue_max)
     await hub.subscribe(sub)

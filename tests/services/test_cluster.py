@@ -1,10 +1,9 @@
-"""Redis Cluster slot discipline, and alarms published once per region step.
+"""Redis Cluster: slot discipline and routing, and alarms published once per region step.
 
-The service on a one-node Redis Cluster (every slot on one `redis-server --cluster-enabled yes`):
-such a node refuses a request whose keys lie in two slots (CROSSSLOT) exactly as a many-node
-cluster does, so every script, pipeline and read of the ingest, the worker and the API is checked
-here against the real rule (the API's share: `tests/api/test_on_cluster.py`). Routing keys to
-several nodes needs a cluster-aware client: not done (`services.keys`).
+Two clusters: one node holding every slot, talked to with a plain client (such a node refuses any
+request whose keys lie in two slots, CROSSSLOT, exactly as a many-node cluster does: the slot rule
+alone), and three nodes through redis-py's RedisCluster (`HVWATCH_REDIS_CLUSTER=1`: the routing
+too). The API's share: `tests/api/test_on_cluster.py`.
 """
 
 from __future__ import annotations
@@ -17,10 +16,11 @@ import redis
 from service_fleet import build_fleet, committed_regions, offline_reference
 from test_worker import artifacts, drain, ingest, make_settings, service_alarms  # noqa: F401 (fixture)
 
-from services import keys
+from services import keys, redis_client
 from services import worker as worker_module
 from services.lua import ScriptCall, run_scripts
-from services.worker import PUBLISH_LUA, Worker, load_models, redis_cluster_enabled
+from services.redis_client import cluster_enabled
+from services.worker import PUBLISH_LUA, Worker, load_models
 
 T0_S = 1_765_600_000.0
 STEP0 = round(T0_S * 10)
@@ -29,16 +29,33 @@ STEP0 = round(T0_S * 10)
 def test_the_cluster_node_refuses_cross_slot_requests(redis_cluster_url: str, redis_url: str) -> None:
     """What the tests below rely on: a request across two slots fails on this server."""
     client = redis.Redis.from_url(redis_cluster_url)
-    assert redis_cluster_enabled(client)
-    assert not redis_cluster_enabled(redis.Redis.from_url(redis_url))
+    assert cluster_enabled(client)
+    assert not cluster_enabled(redis.Redis.from_url(redis_url))
     with pytest.raises(redis.ResponseError, match="same slot"):
         client.eval("return 1", 2, keys.region_state(0, "a"), keys.ALARMS)
     with pytest.raises(redis.ResponseError, match="same slot"):
         client.xreadgroup("workers", "c", {keys.due_stream(0): ">", keys.due_stream(1): ">"})
 
 
-def test_worker_matches_offline_reference_on_a_cluster_node(redis_cluster_url: str, artifacts: Path) -> None:  # noqa: F811
-    settings = make_settings(redis_cluster_url, artifacts)
+CLUSTERS = {
+    # a plain client on a one-node cluster: the slot rule without the routing
+    "one-node": ("redis_cluster_url", False),
+    # redis-py's RedisCluster on three nodes: partitions 0 and 1 on the third, 2 on the second (with
+    # the alarm stream), 3 on the first
+    "three-nodes": ("redis_cluster3_url", True),
+}
+
+
+def cluster_settings(request: pytest.FixtureRequest, kind: str, artifacts: Path, **extra):  # noqa: F811
+    fixture, routed = CLUSTERS[kind]
+    return make_settings(request.getfixturevalue(fixture), artifacts, redis_cluster=routed, **extra)
+
+
+@pytest.mark.parametrize("kind", list(CLUSTERS))
+def test_worker_matches_offline_reference_on_a_cluster(
+    request: pytest.FixtureRequest, kind: str, artifacts: Path  # noqa: F811
+) -> None:
+    settings = cluster_settings(request, kind, artifacts)
     fleet = build_fleet(steps=120, abnormal_at=70, origin=(-72.2540, 41.8077))
     predictor, detector = load_models(settings)
     expected_alarms, _ = offline_reference(fleet, predictor, detector)
@@ -47,7 +64,7 @@ def test_worker_matches_offline_reference_on_a_cluster_node(redis_cluster_url: s
     drain(worker, settings)
     assert worker.cluster_mode is True  # it read the due streams one slot at a time
     assert service_alarms(settings) == expected_alarms
-    assert len(committed_regions(redis.Redis.from_url(redis_cluster_url), settings.partitions)) >= 2
+    assert len(committed_regions(redis_client.sync_client(settings), settings.partitions)) >= 2
 
 
 def test_publish_script_publishes_a_region_step_once(redis_url: str) -> None:

@@ -135,6 +135,16 @@ def test_up_rejects_bad_arguments() -> None:
         timeout=60,
     )
     assert out.returncode == 2 and "HVWATCH_REDIS_URL" in out.stderr
+    out = subprocess.run(
+        [sys.executable, "-m", "services.cli", "up"],
+        cwd=REPO,
+        env=env | {"HVWATCH_REDIS_CLUSTER": "1"},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    # its own redis-server is no cluster: refused before anything starts
+    assert out.returncode == 2 and "HVWATCH_REDIS_CLUSTER=1 needs HVWATCH_REDIS_URL" in out.stderr
 
 
 def test_compose_file_structure() -> None:

@@ -10,11 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import redis
-import redis.asyncio as aioredis
 from service_fleet import build_fleet, committed_regions, messages_at, offline_reference
 
 from api.schemas import ShareMessage
-from services import keys
+from services import keys, redis_client
 from services.ingest import ShareStore
 from services.settings import Settings
 from services.worker import RegionState, Worker, load_models
@@ -48,7 +47,7 @@ def make_settings(redis_url: str, artifacts: Path, **extra) -> Settings:
 
 def ingest(settings: Settings, fleet, steps: range | None = None) -> None:
     async def go() -> None:
-        client = aioredis.Redis.from_url(settings.redis_url)
+        client = redis_client.async_client(settings)
         store = ShareStore(client, settings)
         for s in steps or range(fleet.x_m.shape[0]):
             await store.apply([ShareMessage(**m) for m in messages_at(fleet, s, T0_S)])
@@ -59,7 +58,7 @@ def ingest(settings: Settings, fleet, steps: range | None = None) -> None:
 
 def drain(worker: Worker, settings: Settings, timeout_s: float = 30.0) -> None:
     """Run the worker until every due entry of every partition is acknowledged."""
-    client = redis.Redis.from_url(settings.redis_url)
+    client = redis_client.sync_client(settings)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         worker.run_once()
@@ -76,7 +75,7 @@ def drain(worker: Worker, settings: Settings, timeout_s: float = 30.0) -> None:
 
 
 def service_alarms(settings: Settings) -> set[tuple[str, int]]:
-    client = redis.Redis.from_url(settings.redis_url)
+    client = redis_client.sync_client(settings)
     return {(f[b"target_id"].decode(), int(f[b"step"]) - STEP0) for _id, f in client.xrange(keys.ALARMS)}
 
 
