@@ -16,7 +16,9 @@ For each message, in order:
 2. else its chunks join those of the request's other new messages: per region step ONE list element
    `[chunk, chunk, ...]` is RPUSHed on `hv:{p}:obs:<region>:<step>` (TTL `obs_ttl_s`; the worker
    reads each element once), and for a region step seen for the first time (`SET NX` of its mark),
-   or any that holds a past sample (a late notice), `{r, s, ms}` is XADDed to the due stream.
+   or any that holds a past sample (a late notice), `{r, s, ms}` is XADDed to the due stream; a
+   region step seen for the first time also puts its region in the partition's index
+   `hv:{p}:regions` (score -1 until a worker commits it), so the workers' halos know it.
 
 Because the guard and the data are written in one script, a message is applied to a partition
 exactly once or not at all; validation happens before any write, so nothing of a rejected message
@@ -82,6 +84,11 @@ for s = 1, n_slots do
     redis.call('RPUSH', obs_key, '[' .. table.concat(list, ',') .. ']')
     redis.call('PEXPIRE', obs_key, obs_ttl)
     local first = redis.call('SET', mark_key, now_ms, 'NX', 'PX', obs_ttl)
+    if first then
+      -- the region is known to the workers' halos (score -1: nothing committed yet) from its first data
+      redis.call('ZADD', KEYS[#KEYS], 'NX', -1, slot_region[s])
+      if redis.call('PTTL', KEYS[#KEYS]) < 0 then redis.call('PEXPIRE', KEYS[#KEYS], obs_ttl) end
+    end
     if first or slot_past[s] == '1' then
       redis.call('XADD', KEYS[1], 'MAXLEN', '~', maxlen, '*',
                  'r', slot_region[s], 's', slot_step[s], 'ms', now_ms)
@@ -249,6 +256,7 @@ class ShareStore:
             for slot, chunk in chunks:
                 argv.append(slot + 1)
                 argv.append(chunk)
+        key_list.append(keys.region_index(partition))
         return key_list, argv
 
     async def apply(self, messages: list[ShareMessage], now_ms: int | None = None) -> list[dict[str, Any]]:

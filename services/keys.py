@@ -27,7 +27,7 @@ one-node one, which refuses a cross-slot request (CROSSSLOT) as any cluster does
 | `hv:{p<k>}:track:<region>` | string | heading chain and latest prediction per target | `state_ttl_s` |
 | `hv:{p<k>}:pred:<region>:<step>` | string | first predicted point of targets at `step` | `obs_ttl_s` |
 | `hv:{p<k>}:lease` | string | the consumer that owns the partition | `lease_ttl_ms` |
-| `hv:{p<k>}:regions` | zset | its regions -> last committed step (index of tiles) | `state_ttl_s` |
+| `hv:{p<k>}:regions` | zset | its regions -> last committed step (-1: data, no commit yet) | `state_ttl_s` |
 | `hv:{g}:alarms` | stream | alarms, capped at about `alarms_maxlen` | capped |
 | `hv:{g}:published` | hash | region -> newest step whose alarms are in the stream | `state_ttl_s` |
 | `hv:workers` | zset | consumer name -> last heartbeat (ms) | pruned |

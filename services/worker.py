@@ -56,9 +56,14 @@ at-least-once delivery never loses or double-counts a step.
 
 Hand-over between regions: a target crossing into another tile continues with the freshest state
 (largest last step) found among its new region and the halo, in memory when the same worker holds
-both, else as committed in Redis. Seams, documented: halo tiles become visible to a neighbour
-within one index refresh (`REGIONS_REFRESH_S`); a crossing between regions owned by two workers
-that are out of step can lose (never double-count) the samples at the crossing. The antimeridian is
+both, else as committed in Redis, and only rows of steps before the one processed (a halo region
+ahead in time, owned by a worker further on, holds later rows, which would count twice). A region
+enters its partition's index with its first data (the ingest script, score -1 until its first
+commit), so a worker's hold-back waits for a neighbour tile owned by another worker even before
+that tile's first commit. Seams, documented: halo tiles become visible to a neighbour within one
+index refresh (`REGIONS_REFRESH_S`); a crossing between regions owned by two workers that are out of
+step (one waited `handoff_wait_ms` for the other) can lose (never double-count) the samples at the
+crossing; two workers in step hand over exactly (tested). The antimeridian is
 stitched: the tiles either side of lon 180 are each other's halo (`keys.neighbour_regions`), every
 frame measures longitude differences modulo 360 (`services.geo`). Not handled: tiles narrower than
 `HALO_MARGIN_M` east-west, i.e. beyond latitude 87.4 degrees at the default `region_deg`.
@@ -1024,7 +1029,7 @@ class Worker:
             st = states.get(other)
             if st is None or not st.ids:
                 continue
-            take = _fresher_rows(stale, own.index, own.last_step, st.index, st.last_step)
+            take = _fresher_rows(stale, own.index, own.last_step, st.index, st.last_step, step)
             if take:
                 self._merge_rows(own, st, take)
 
@@ -1331,7 +1336,7 @@ class Worker:
         halo = [r for r in self.halo(region) if r != region]
         self._load_tracks(halo, tracks)
         for other in halo:
-            _adopt_fresher_rows(tr, tracks[other], stale)
+            _adopt_fresher_rows(tr, tracks[other], stale, step)
 
     def _prune(self, items: list[Item]) -> None:
         newest = max(it.step for it in items)
@@ -1368,13 +1373,15 @@ def _track_rows(tr: TrackState, names: list[str]) -> np.ndarray:
 
 
 def _fresher_rows(names: list[str], dst_index: dict[str, int], dst_step: np.ndarray,
-                  src_index: dict[str, int], src_step: np.ndarray) -> list[tuple[str, int]]:
+                  src_index: dict[str, int], src_step: np.ndarray, before_step: int) -> list[tuple[str, int]]:
     """The hand-over rule: (name, row in the source) of each of `names` that the source holds at a
-    later step than the destination, or that the destination lacks."""
+    later step than the destination, or that the destination lacks, and before `before_step` (the
+    step being processed: a source region ahead in time, owned by a worker further on, holds rows of
+    later steps, which must not be carried back into the past, where they would count twice)."""
     take = []
     for name in names:
         j = src_index.get(name)
-        if j is None:
+        if j is None or src_step[j] >= before_step:
             continue
         i = dst_index.get(name)
         if i is None or dst_step[i] < src_step[j]:
@@ -1382,9 +1389,10 @@ def _fresher_rows(names: list[str], dst_index: dict[str, int], dst_step: np.ndar
     return take
 
 
-def _adopt_fresher_rows(dst: TrackState, src: TrackState, names: list[str]) -> None:
-    """Copy into `dst` the rows of `names` that `src` holds with a newer window step (a tile hand-over)."""
-    for name, j in _fresher_rows(names, dst.index, dst.window_step, src.index, src.window_step):
+def _adopt_fresher_rows(dst: TrackState, src: TrackState, names: list[str], before_step: int) -> None:
+    """Copy into `dst` the rows of `names` that `src` holds with a newer window step before
+    `before_step` (a tile hand-over)."""
+    for name, j in _fresher_rows(names, dst.index, dst.window_step, src.index, src.window_step, before_step):
         _set_track_row(dst, name, src.heading[j], src.window_step[j], src.pred[j])
 
 

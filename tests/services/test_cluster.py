@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import redis
 from service_fleet import build_fleet, committed_regions, offline_reference
-from test_worker import artifacts, drain, ingest, make_settings, service_alarms  # noqa: F401 (fixture)
+from test_worker import artifacts, committed_counts, drain, due_backlog, ingest, make_settings, service_alarms  # noqa: F401 (fixture)
 
 from services import keys, redis_client
 from services import worker as worker_module
@@ -122,3 +122,34 @@ def test_a_crash_between_publish_and_commit_publishes_each_alarm_once(
     ]
     assert len(ids_and_alarms) == len(set(ids_and_alarms))  # no alarm twice
     assert service_alarms(settings) == expected_alarms
+
+
+def test_two_workers_on_three_nodes_match_the_offline_reference(
+    redis_cluster3_url: str, artifacts: Path  # noqa: F811
+) -> None:
+    """Two workers share the partitions (leases on the cluster) while the fleet crosses a tile border:
+    together they find exactly what one offline pass finds."""
+    # 5 partitions: the fleet's two tiles fall in partitions 0 and 1, so one worker each
+    settings = make_settings(redis_cluster3_url, artifacts, redis_cluster=True, partitions=5)
+    fleet = build_fleet(steps=120, abnormal_at=70, origin=(-72.2540, 41.8077))
+    predictor, detector = load_models(settings)
+    expected_alarms, expected_counts = offline_reference(fleet, predictor, detector)
+    workers = [Worker(settings, f"w-{i}", models=(predictor, detector)) for i in range(2)]
+    for _ in range(2):
+        for w in workers:
+            w.rebalance()
+    assert workers[0].owned and workers[1].owned and not workers[0].owned & workers[1].owned
+    ingest(settings, fleet)
+    client = redis_client.sync_client(settings)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        for w in workers:
+            w.run_once()
+        if all(not w.buffer and not w.pending for w in workers) and due_backlog(client, range(5)) == 0:
+            break
+    used = committed_regions(client, settings.partitions)
+    owners = {i for r in used for i, w in enumerate(workers) if keys.partition_of(r, 5) in w.owned}
+    assert len(used) == 2 and owners == {0, 1}  # the crossing is handed over between the two workers
+    assert service_alarms(settings) == expected_alarms
+    counts = committed_counts(settings, detector)
+    assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}

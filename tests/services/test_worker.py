@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,7 @@ from api.schemas import ShareMessage
 from services import keys, redis_client
 from services.ingest import ShareStore
 from services.settings import Settings
-from services.worker import RegionState, Worker, load_models
+from services.worker import WARM_STEPS, RegionState, Worker, load_models
 
 T0_S = 1_765_600_000.0
 STEP0 = round(T0_S * 10)
@@ -62,16 +63,21 @@ def drain(worker: Worker, settings: Settings, timeout_s: float = 30.0) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         worker.run_once()
-        busy = 0
-        for p in range(settings.partitions):
-            stream = keys.due_stream(p)
-            if not client.exists(stream):
-                continue
-            groups = client.xinfo_groups(stream)
-            busy += sum(int(g["pending"]) + int(g.get("lag") or 0) for g in groups) if groups else 1
-        if busy == 0 and not worker.buffer:
+        if due_backlog(client, range(settings.partitions)) == 0 and not worker.buffer:
             return
     raise AssertionError("the worker did not drain the due streams in time")
+
+
+def due_backlog(client, partitions: Iterable[int]) -> int:
+    """Due entries not yet acknowledged (pending or not delivered yet) over these partitions."""
+    busy = 0
+    for p in partitions:
+        stream = keys.due_stream(p)
+        if not client.exists(stream):
+            continue
+        groups = client.xinfo_groups(stream)
+        busy += sum(int(g["pending"]) + int(g.get("lag") or 0) for g in groups) if groups else 1
+    return busy
 
 
 def service_alarms(settings: Settings) -> set[tuple[str, int]]:
@@ -81,7 +87,7 @@ def service_alarms(settings: Settings) -> set[tuple[str, int]]:
 
 def committed_counts(settings: Settings, detector) -> dict[str, int]:
     """n_updates per target from the committed region states (the freshest copy of each)."""
-    client = redis.Redis.from_url(settings.redis_url)
+    client = redis_client.sync_client(settings)
     best: dict[str, tuple[int, int]] = {}
     for region in committed_regions(client, settings.partitions):
         step, blob = client.hmget(
@@ -166,6 +172,37 @@ def test_two_workers_split_partitions(redis_url: str, artifacts: Path) -> None:
     b._rebalance_at = 0
     b.rebalance()
     assert b.owned == set(range(8))
+
+
+def test_a_worker_behind_never_carries_rows_back_from_a_region_ahead(redis_url: str, artifacts: Path) -> None:
+    """Two workers, the fleet's two tiles one each (5 partitions), the second started only once the first
+    has worked off its whole tile without waiting for it (`handoff_wait_ms` 0). The second then meets
+    the targets that will cross into the first tile already there at later steps: it must not take
+    those rows back into the past (each would count its later updates twice). Crossings between
+    workers that are out of step may lose samples (documented), never count one twice."""
+    settings = make_settings(redis_url, artifacts, partitions=5, handoff_wait_ms=0)
+    fleet = build_fleet(steps=120, abnormal_at=None, origin=(-72.2540, 41.8077))
+    predictor, detector = load_models(settings)
+    ahead, behind = (Worker(settings, f"w-{i}", models=(predictor, detector)) for i in range(2))
+    for _ in range(2):
+        ahead.rebalance()
+        behind.rebalance()
+    ingest(settings, fleet)
+    client = redis_client.sync_client(settings)
+    deadline = time.monotonic() + 30
+    while due_backlog(client, ahead.owned) and time.monotonic() < deadline:
+        ahead.run_once()
+    drain(behind, settings)
+    copies = 0
+    for region in committed_regions(client, settings.partitions):
+        step, blob = client.hmget(keys.region_state(keys.partition_of(region, 5), region), ["step", "blob"])
+        state, _ = RegionState.from_blob(int(step), blob, detector)
+        for i in range(len(state.ids)):
+            # every target is there from step 0: by its last step it can have had this many errors
+            possible = max(0, int(state.last_step[i]) - STEP0 - WARM_STEPS + 1)
+            assert int(state.det["n_updates"][i]) <= possible, (region, state.ids[i])
+            copies += 1
+    assert copies > fleet.x_m.shape[1]  # the crossing targets have a copy in each tile
 
 
 def test_region_state_blob_round_trip(artifacts: Path, redis_url: str) -> None:
