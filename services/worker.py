@@ -27,7 +27,8 @@ replay at max rate) is worked off in the same order as live data, each wave bein
 3. Publish, then commit, in one pipeline. The wave's alarms go first to the capped alarm stream
    `hv:{g}:alarms` through `PUBLISH_LUA`, at most once per region step: a region's alarms of step n
    are XADDed only if its publication mark (`hv:{g}:published`, field region) is below n, and the
-   mark moves to n with them. Then one `COMMIT_LUA` per region: only if the stored state is still
+   mark moves to n (with alarms or none: a zombie worker whose commit is refused finds the step
+   decided and publishes nothing). Then one `COMMIT_LUA` per region: only if the stored state is still
    at the step this worker read (`hv:{p}:state:<region>` field `step`), write the new state with
    the new step and the region's entry in its partition's index `hv:{p}:regions`, atomically. A
    redelivered entry whose step is at or below the committed step is never counted again; a state
@@ -1159,32 +1160,32 @@ class Worker:
             commit_keys = [keys.region_state(it.partition, region), keys.region_index(it.partition)]
             calls.append(ScriptCall(COMMIT_LUA, commit_keys, argv))
             order.append((region, new_step))
-        published = [(r, it.step, alarms[r]) for r, it in regions.items() if alarms.get(r)]
-        if published:
-            # before the commits: a crash between the two leaves the step to redo, its alarms marked
-            argv = [self.settings.alarms_maxlen, int(self.settings.state_ttl_s * 1000), len(published)]
-            for region, step, region_alarms in published:
-                argv.extend((region, step, len(region_alarms)))
-                for alarm in region_alarms:
-                    alarm["emitted_ms"] = emitted_ms
-                    fields: list[Any] = []
-                    for k_, v_ in alarm.items():
-                        fields.extend((k_, v_))
-                    argv.append(len(fields))
-                    argv.extend(fields)
-            calls.insert(0, ScriptCall(PUBLISH_LUA, [keys.ALARMS, keys.PUBLISHED], argv))
+        # every committed region step, with its alarms or none: the mark then also keeps a zombie
+        # worker (its commit refused) from publishing alarms of a step already decided
+        published = [(r, it.step, alarms.get(r, [])) for r, it in regions.items()]
+        argv = [self.settings.alarms_maxlen, int(self.settings.state_ttl_s * 1000), len(published)]
+        for region, step, region_alarms in published:
+            argv.extend((region, step, len(region_alarms)))
+            for alarm in region_alarms:
+                alarm["emitted_ms"] = emitted_ms
+                fields: list[Any] = []
+                for k_, v_ in alarm.items():
+                    fields.extend((k_, v_))
+                argv.append(len(fields))
+                argv.extend(fields)
+        # publish before the commits: a crash between the two leaves the step to redo, its alarms marked
+        calls.insert(0, ScriptCall(PUBLISH_LUA, [keys.ALARMS, keys.PUBLISHED], argv))
         # one pipeline of EVALSHAs (`services.lua`: no SCRIPT EXISTS round trip per commit)
         replies = run_scripts(self.client, calls)
-        if published:
-            for (_region, _step, region_alarms), ids in zip(published, replies[0], strict=True):
-                if ids == 0:
-                    continue  # published before (a redone step): not again
-                self.stats.add("alarms", len(region_alarms))
-                for alarm in region_alarms:
-                    self.stats.observe(
-                        "obs_to_alarm_seconds", (emitted_ms - alarm["obs_ms"]) / 1000.0, LATENCY_BUCKETS_S
-                    )
-            replies = replies[1:]
+        for (_region, _step, region_alarms), ids in zip(published, replies[0], strict=True):
+            if ids == 0 or not region_alarms:
+                continue  # published before (a redone step): not again
+            self.stats.add("alarms", len(region_alarms))
+            for alarm in region_alarms:
+                self.stats.observe(
+                    "obs_to_alarm_seconds", (emitted_ms - alarm["obs_ms"]) / 1000.0, LATENCY_BUCKETS_S
+                )
+        replies = replies[1:]
         for (region, new_step), reply in zip(order, replies, strict=True):
             if int(reply) == 1:
                 states[region].step = new_step

@@ -98,12 +98,12 @@ def redis_cluster3_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[
     import redis
 
     procs, clients = [], []
-    for i in range(3):
-        workdir = tmp_path_factory.mktemp(f"redis-cluster3-{i}")
-        proc, port = start_redis_server(workdir, cluster=True)
-        procs.append(proc)
-        clients.append(redis.Redis(port=port))
     try:
+        for i in range(3):  # inside the try: a node that fails to start stops the ones started
+            workdir = tmp_path_factory.mktemp(f"redis-cluster3-{i}")
+            proc, port = start_redis_server(workdir, cluster=True)
+            procs.append(proc)
+            clients.append(redis.Redis(port=port))
         bounds = [0, 5461, 10923, 16384]
         for i, client in enumerate(clients):
             client.execute_command("CLUSTER", "ADDSLOTSRANGE", bounds[i], bounds[i + 1] - 1)
