@@ -20,10 +20,12 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
+import redis
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
+from redis.exceptions import RedisClusterException
 
 from api.metrics import ApiMetrics
 from api.routers import alarms, operator, ops, shares, targets
@@ -77,6 +79,16 @@ def _models_check(settings: Settings) -> tuple[bool, str]:
     )
 
 
+async def storage_unavailable(_request: Request, exc: Exception) -> JSONResponse:
+    """503 when Redis cannot be reached (or a cluster node is down): nothing of the request is lost
+    by retrying it as it was, since a message is applied once per partition (its replay guard)."""
+    return JSONResponse(
+        {"detail": f"storage unavailable ({type(exc).__name__}); retry the same request"},
+        status_code=503,
+        headers={"Retry-After": "1"},
+    )
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
 
@@ -105,6 +117,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.metrics = ApiMetrics()
     app.add_exception_handler(RequestValidationError, validation_error)
+    for error in (redis.RedisError, RedisClusterException):
+        app.add_exception_handler(error, storage_unavailable)
     for module in (shares, alarms, targets, ops, operator):
         app.include_router(module.router)
 

@@ -105,6 +105,13 @@ M_PER_DEG_LAT = 111_320.0
 POLL_NAP_S = 0.002  # while a region step waits for its grace deadline
 PREDICT_CHUNK_TARGETS = 128  # waiting predictions run in chunks of about this many targets
 CLUSTER_POLL_S = 0.005  # in cluster mode the due streams are polled (no blocking read across slots)
+# Redis unreachable, or a cluster without a node for some slot: wait and take the partitions over again
+REDIS_AWAY = (
+    redis.ConnectionError,
+    redis.TimeoutError,
+    redis.exceptions.ClusterError,
+    redis.exceptions.RedisClusterException,
+)
 
 # KEYS: the region's state, its partition's region index (one slot). ARGV: step read, new step,
 # state blob, TTL ms, region. Returns 1, or 0 when the stored state is not at the step read.
@@ -619,8 +626,8 @@ class Worker:
             while not self.stop_event.is_set():
                 try:
                     self.run_once()
-                except redis.ConnectionError as exc:
-                    log(f"{self.name}: redis unavailable ({exc}); retrying in 1 s")
+                except REDIS_AWAY as exc:
+                    log(f"{self.name}: redis unavailable ({type(exc).__name__}: {exc}); retrying in 1 s")
                     self.forget_in_flight()
                     time.sleep(1.0)
         finally:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -10,6 +9,7 @@ from dataclasses import dataclass
 import httpx
 import redis
 import uvicorn
+from redis_servers import free_port
 
 from api.app import create_app
 from services import keys
@@ -17,12 +17,6 @@ from services.settings import ARTIFACTS_DIR, Settings
 
 CAV_TOKEN = "test-cav-token"
 SUB_TOKEN = "test-sub-token"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def shipped_predictor() -> str:

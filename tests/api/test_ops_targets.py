@@ -29,6 +29,13 @@ def test_not_ready_without_models_or_redis(redis_url: str, tmp_path) -> None:
             r = httpx.get(f"{url}/readyz", timeout=10)
             assert r.status_code == 503 and r.json()["ready"] is False
             assert httpx.get(f"{url}/healthz").status_code == 200
+            if settings.redis_url.endswith(":1/0"):
+                # a share while Redis is away: 503 with the reason and when to retry, not a bare 500
+                share = {"cav_id": "cav-1", "seq": 1, "t": time.time(), "own": {"lat": 41.81, "lon": -72.26}}
+                auth = {"Authorization": f"Bearer {CAV_TOKEN}"}
+                r = httpx.post(f"{url}/v1/shares", json=share, headers=auth, timeout=30)
+                assert r.status_code == 503 and r.headers["retry-after"] == "1"
+                assert "storage unavailable" in r.json()["detail"]
         finally:
             server.should_exit = True
             thread.join(timeout=10)

@@ -8,11 +8,13 @@ too). The API's share: `tests/api/test_on_cluster.py`.
 
 from __future__ import annotations
 
+import threading
 import time
 from pathlib import Path
 
 import pytest
 import redis
+from redis_servers import start_redis_server
 from service_fleet import build_fleet, committed_regions, offline_reference
 from test_worker import artifacts, committed_counts, drain, due_backlog, ingest, make_settings, service_alarms  # noqa: F401 (fixture)
 
@@ -153,3 +155,43 @@ def test_two_workers_on_three_nodes_match_the_offline_reference(
     assert service_alarms(settings) == expected_alarms
     counts = committed_counts(settings, detector)
     assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
+
+
+def test_the_worker_rides_out_a_cluster_without_its_slots(tmp_path: Path, artifacts: Path) -> None:  # noqa: F811
+    """The cluster loses the node serving the slots (here: the slots are taken off the one node,
+    CLUSTERDOWN): the worker keeps running, and once they are served again it works the fleet off
+    exactly as if nothing had happened."""
+    (tmp_path / "redis").mkdir()
+    proc, port = start_redis_server(tmp_path / "redis", cluster=True)
+    node = redis.Redis(port=port)
+    try:
+        node.execute_command("CLUSTER", "ADDSLOTSRANGE", 0, 16383)
+        while node.cluster("info")["cluster_state"] != "ok":
+            time.sleep(0.05)
+        settings = make_settings(f"redis://127.0.0.1:{port}/0", artifacts)
+        fleet = build_fleet(steps=120, abnormal_at=70, origin=(-72.2540, 41.8077))
+        predictor, detector = load_models(settings)
+        expected_alarms, _ = offline_reference(fleet, predictor, detector)
+        worker = Worker(settings, "w-outage", models=(predictor, detector))
+        thread = threading.Thread(target=worker.run, daemon=True)
+        thread.start()
+        time.sleep(0.3)
+        node.execute_command("CLUSTER", "DELSLOTSRANGE", 0, 16383)
+        with pytest.raises(redis.exceptions.ClusterDownError):
+            node.get(keys.lease(0))
+        time.sleep(1.5)  # the worker meets CLUSTERDOWN (its lease renewal, its reads) and waits
+        assert thread.is_alive()
+        node.execute_command("CLUSTER", "ADDSLOTSRANGE", 0, 16383)
+        while node.cluster("info")["cluster_state"] != "ok":
+            time.sleep(0.05)
+        ingest(settings, fleet)
+        deadline = time.monotonic() + 60
+        while due_backlog(node, range(settings.partitions)) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        worker.stop_event.set()
+        thread.join(timeout=20)
+        assert service_alarms(settings) == expected_alarms
+    finally:
+        node.close()
+        proc.terminate()
+        proc.wait(timeout=10)
