@@ -26,6 +26,7 @@ _ERRORS = {
     403: {"description": "the token is not a CAV token"},
     413: {"description": "body over the size limit (checked before parsing)"},
     422: {"description": "invalid message: the reason names the field"},
+    503: {"description": "storage unavailable: retry the same request (`Retry-After`), it is applied once"},
 }
 
 
