@@ -6,7 +6,7 @@ import time
 from collections.abc import Iterator
 
 import pytest
-from redis_servers import start_redis_server
+from redis_servers import flush, serve_all_slots, start_redis_server
 
 
 @pytest.fixture(scope="session")
@@ -24,22 +24,13 @@ def redis_cluster_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[s
 
     It refuses any request whose keys lie in two slots (CROSSSLOT), as a many-node cluster does.
     """
-    import redis
-
-    workdir = tmp_path_factory.mktemp("redis-cluster")
-    proc, port = start_redis_server(workdir, cluster=True)
-    client = redis.Redis(port=port)
-    client.execute_command("CLUSTER", "ADDSLOTSRANGE", 0, 16383)
-    deadline = time.monotonic() + 10
-    while client.cluster("info")["cluster_state"] != "ok":
-        if time.monotonic() > deadline:
-            proc.kill()
-            pytest.fail("the one-node Redis Cluster did not become ready")
-        time.sleep(0.05)
-    client.close()
-    yield f"redis://127.0.0.1:{port}/0"
-    proc.terminate()
-    proc.wait(timeout=10)
+    proc, port = start_redis_server(tmp_path_factory.mktemp("redis-cluster"), cluster=True)
+    try:
+        serve_all_slots(port)
+        yield f"redis://127.0.0.1:{port}/0"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
 
 
 @pytest.fixture(scope="session")
@@ -83,31 +74,19 @@ def redis_cluster3_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[
 @pytest.fixture()
 def redis_cluster3_url(redis_cluster3_server: str) -> Iterator[str]:
     """The session's three-node Redis Cluster, flushed (every node) before each test."""
-    from redis.cluster import RedisCluster
-
-    client = RedisCluster.from_url(redis_cluster3_server)
-    client.flushall()
-    client.close()
+    flush(redis_cluster3_server, cluster=True)
     yield redis_cluster3_server
 
 
 @pytest.fixture()
 def redis_cluster_url(redis_cluster_server: str) -> Iterator[str]:
     """The session's one-node Redis Cluster, flushed before each test."""
-    import redis
-
-    client = redis.Redis.from_url(redis_cluster_server)
-    client.flushall()
-    client.close()
+    flush(redis_cluster_server)
     yield redis_cluster_server
 
 
 @pytest.fixture()
 def redis_url(redis_server: str) -> Iterator[str]:
     """The session's Redis, flushed before each test so tests never share state."""
-    import redis
-
-    client = redis.Redis.from_url(redis_server)
-    client.flushall()
-    client.close()
+    flush(redis_server)
     yield redis_server

@@ -55,3 +55,29 @@ def start_redis_server(
             time.sleep(0.05)
     proc.kill()
     pytest.fail("redis-server did not start")
+
+
+def serve_all_slots(port: int, timeout_s: float = 10.0) -> None:
+    """Make the cluster-mode server on `port` a one-node cluster: every slot on it, state ok."""
+    import redis
+
+    client = redis.Redis(port=port)
+    try:
+        client.execute_command("CLUSTER", "ADDSLOTSRANGE", 0, 16383)
+        deadline = time.monotonic() + timeout_s
+        while client.cluster("info")["cluster_state"] != "ok":
+            if time.monotonic() > deadline:
+                pytest.fail("the one-node Redis Cluster did not become ready")
+            time.sleep(0.05)
+    finally:
+        client.close()
+
+
+def flush(url: str, cluster: bool = False) -> None:
+    """Empty a test server (every node of a cluster)."""
+    import redis
+    from redis.cluster import RedisCluster
+
+    client = RedisCluster.from_url(url) if cluster else redis.Redis.from_url(url)
+    client.flushall()
+    client.close()

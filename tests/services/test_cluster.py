@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 import redis
-from redis_servers import start_redis_server
+from redis_servers import serve_all_slots, start_redis_server
 from service_fleet import build_fleet, committed_regions, offline_reference
 from test_worker import artifacts, committed_counts, drain, due_backlog, ingest, make_settings, service_alarms  # noqa: F401 (fixture)
 
@@ -165,9 +165,7 @@ def test_the_worker_rides_out_a_cluster_without_its_slots(tmp_path: Path, artifa
     proc, port = start_redis_server(tmp_path / "redis", cluster=True)
     node = redis.Redis(port=port)
     try:
-        node.execute_command("CLUSTER", "ADDSLOTSRANGE", 0, 16383)
-        while node.cluster("info")["cluster_state"] != "ok":
-            time.sleep(0.05)
+        serve_all_slots(port)
         settings = make_settings(f"redis://127.0.0.1:{port}/0", artifacts)
         fleet = build_fleet(steps=120, abnormal_at=70, origin=(-72.2540, 41.8077))
         predictor, detector = load_models(settings)
@@ -181,9 +179,7 @@ def test_the_worker_rides_out_a_cluster_without_its_slots(tmp_path: Path, artifa
             node.get(keys.lease(0))
         time.sleep(1.5)  # the worker meets CLUSTERDOWN (its lease renewal, its reads) and waits
         assert thread.is_alive()
-        node.execute_command("CLUSTER", "ADDSLOTSRANGE", 0, 16383)
-        while node.cluster("info")["cluster_state"] != "ok":
-            time.sleep(0.05)
+        serve_all_slots(port)
         ingest(settings, fleet)
         deadline = time.monotonic() + 60
         while due_backlog(node, range(settings.partitions)) and time.monotonic() < deadline:
