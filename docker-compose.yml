@@ -3,7 +3,10 @@
 name: hvwatch
 
 x-service-env: &service-env
-  HVWATCH_REDIS_URL: redis://redis:6379/0
+  # the bundled Redis; or an existing Redis Cluster: HVWATCH_REDIS_URL=redis://<any node>:6379/0
+  # with HVWATCH_REDIS_CLUSTER=1 (README, "Scaling out")
+  HVWATCH_REDIS_URL: ${HVWATCH_REDIS_URL:-redis://redis:6379/0}
+  HVWATCH_REDIS_CLUSTER: ${HVWATCH_REDIS_CLUSTER:-0}
   HVWATCH_CAV_TOKENS: ${HVWATCH_CAV_TOKENS:-change-me-cav}
   HVWATCH_SUBSCRIBER_TOKENS: ${HVWATCH_SUBSCRIBER_TOKENS:-change-me-sub}
   HVWATCH_SCENARIO: ${HVWATCH_SCENARIO:-highway}
@@ -59,7 +62,7 @@ services:
     healthcheck:
       # healthy while this container's worker keeps its heartbeat in hv:workers fresh
       test: ["CMD", "python", "-c",
-             "import os, sys, time, redis; r = redis.Redis.from_url(os.environ['HVWATCH_REDIS_URL']); host = os.uname().nodename; now = time.time() * 1000; sys.exit(0 if any(n.decode().startswith(host + '-') and now - s < 10000 for n, s in r.zrange('hv:workers', 0, -1, withscores=True)) else 1)"]
+             "import os, sys, time; from services import keys, redis_client; from services.settings import Settings; r = redis_client.sync_client(Settings()); host = os.uname().nodename; now = time.time() * 1000; sys.exit(0 if any(n.decode().startswith(host + '-') and now - s < 10000 for n, s in r.zrange(keys.WORKERS, 0, -1, withscores=True)) else 1)"]
       interval: 10s
       timeout: 5s
       retries: 6

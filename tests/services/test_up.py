@@ -156,7 +156,9 @@ def test_compose_file_structure() -> None:
     assert services["api"]["depends_on"]["redis"]["condition"] == "service_healthy"
     for name in ("api", "worker"):
         env = services[name]["environment"]
-        assert env["HVWATCH_REDIS_URL"] == "redis://redis:6379/0"
+        # the bundled Redis unless the environment names another (a cluster node)
+        assert env["HVWATCH_REDIS_URL"] == "${HVWATCH_REDIS_URL:-redis://redis:6379/0}"
+        assert env["HVWATCH_REDIS_CLUSTER"] == "${HVWATCH_REDIS_CLUSTER:-0}"
         assert {"HVWATCH_CAV_TOKENS", "HVWATCH_SUBSCRIBER_TOKENS", "HVWATCH_PREDICTOR"} <= set(env)
     assert services["loadtest"]["command"][:2] == ["hvwatch", "loadtest"]
     assert "http://api:8000" in services["loadtest"]["command"]
