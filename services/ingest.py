@@ -123,8 +123,10 @@ def check_limits(
     """
     errors: list[dict[str, Any]] = []
     skew = settings.max_clock_skew_s
+    max_lat = keys.covered_lat_deg(settings.region_deg)
     for i, msg in enumerate(messages):
         loc = (*loc_prefix, i) if indexed else loc_prefix
+        errors.extend(_beyond_coverage(msg, loc, max_lat))
         if skew > 0 and abs(msg.t - now_s) > skew:
             errors.append(
                 _error(
@@ -158,6 +160,23 @@ def check_limits(
                         len(past.sensed),
                     )
                 )
+    return errors
+
+
+def _beyond_coverage(msg: ShareMessage, loc: tuple[Any, ...], max_lat: float) -> list[dict[str, Any]]:
+    """Positions poleward of the covered latitudes (`keys.covered_lat_deg`), one reason each."""
+    if abs(msg.own.lat) <= max_lat and all(abs(o.lat) <= max_lat for o in msg.sensed) and not msg.past:
+        return []  # the hot path: nothing to report, no reasons built
+    samples: list[tuple[tuple[Any, ...], Any]] = [(loc, msg)]
+    samples += [((*loc, "past", j), past) for j, past in enumerate(msg.past)]
+    errors = []
+    for where, sample in samples:
+        positions = [((*where, "own", "lat"), sample.own.lat)]
+        positions += [((*where, "sensed", k, "lat"), obj.lat) for k, obj in enumerate(sample.sensed)]
+        for field_loc, lat in positions:
+            if abs(lat) > max_lat:
+                reason = f"latitude {lat:g} is beyond the covered +-{max_lat:.1f} degrees (tiles too narrow)"
+                errors.append(_error(field_loc, reason, lat))
     return errors
 
 

@@ -48,6 +48,11 @@ LonIndex = TypeVar("LonIndex", int, "np.ndarray")
 PREFIX = "hv"
 GROUP = "workers"  # the one consumer group on every due stream
 
+# How far beyond its tile a worker reads (`services.worker`'s halo): 3.1 s of history at 60 m/s plus
+# a neighbour radius. A tile must be at least this wide east-west for its 3 x 3 halo to hold it.
+HALO_MARGIN_M = 250.0
+M_PER_DEG = 111_320.0
+
 GLOBAL_TAG = "{g}"  # the one slot of the alarm stream and its publication marks
 ALARMS = f"{PREFIX}:{GLOBAL_TAG}:alarms"
 PUBLISHED = f"{PREFIX}:{GLOBAL_TAG}:published"
@@ -76,6 +81,12 @@ def regions_of(lats_deg: list[float], lons_deg: list[float], region_deg: float) 
     floor, n_lon = math.floor, lon_tiles(region_deg)
     return [f"{floor(la / region_deg)}_{wrap_lon_index(floor(lo / region_deg), n_lon)}"
             for la, lo in zip(lats_deg, lons_deg, strict=True)]
+
+
+def covered_lat_deg(region_deg: float) -> float:
+    """The service covers latitudes up to this (either side): poleward of it a tile is narrower
+    east-west than `HALO_MARGIN_M` (87.4 degrees at the default 0.05-degree tiles, 77.0 at 0.01)."""
+    return math.degrees(math.acos(min(1.0, HALO_MARGIN_M / (region_deg * M_PER_DEG))))
 
 
 def region_indices(region: str) -> tuple[int, int]:

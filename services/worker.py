@@ -66,8 +66,9 @@ index refresh (`REGIONS_REFRESH_S`); a crossing between regions owned by two wor
 step (one waited `handoff_wait_ms` for the other) can lose (never double-count) the samples at the
 crossing; two workers in step hand over exactly (tested). The antimeridian is
 stitched: the tiles either side of lon 180 are each other's halo (`keys.neighbour_regions`), every
-frame measures longitude differences modulo 360 (`services.geo`). Not handled: tiles narrower than
-`HALO_MARGIN_M` east-west, i.e. beyond latitude 87.4 degrees at the default `region_deg`.
+frame measures longitude differences modulo 360 (`services.geo`). Tiles narrower than
+`HALO_MARGIN_M` east-west (beyond latitude 87.4 degrees at the default `region_deg`,
+`keys.covered_lat_deg`) are outside the service: the API refuses such positions (422).
 """
 
 from __future__ import annotations
@@ -98,7 +99,7 @@ from services.worker_stats import BATCH_BUCKETS, LATENCY_BUCKETS_S, Stats
 HIST = windows.HIST_SAMPLES  # 31 samples, n-30 ... n
 HORIZON_STEPS = 2  # the detector's prediction is for n + 2 (h = 1 model step)
 FRESH_STEPS = 10  # raw lists of the last 1 s are re-read for late reports
-HALO_MARGIN_M = 250.0  # outside a tile still in its windows: 3.1 s of history at 60 m/s + a neighbour radius
+HALO_MARGIN_M = keys.HALO_MARGIN_M  # outside a tile still in its windows
 REGIONS_REFRESH_S = 0.25
 WARM_STEPS = HIST - 1 + HORIZON_STEPS  # a target's first error comes 3.2 s after it is first seen
 M_PER_DEG_LAT = 111_320.0

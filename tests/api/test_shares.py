@@ -78,6 +78,8 @@ def test_past_samples_are_stored_on_their_steps(live_api: LiveApi) -> None:
     [
         (message(own={"lat": 91.0, "lon": 0.0}), ["body", "own", "lat"]),
         (message(own={"lat": 0.0, "lon": -180.5}), ["body", "own", "lon"]),
+        (message(own={"lat": 88.0, "lon": 0.0}), ["body", "own", "lat"]),  # beyond the covered latitudes
+        (message(sensed=[{"object_id": "o1", "lat": -87.9, "lon": 0.0}]), ["body", "sensed", 0, "lat"]),
         (message(sensed=[{"object_id": "o1", "lat": 41.8, "lon": 200.0}]), ["body", "sensed", 0, "lon"]),
         (message(t=time.time() + 3600), ["body", "t"]),
         (message(t=time.time() - 3600), ["body", "t"]),

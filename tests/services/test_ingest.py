@@ -58,6 +58,24 @@ def test_limits() -> None:
     assert check_limits([ok], Settings(max_clock_skew_s=0), NOW + 1e6) == []  # 0 disables the skew check
 
 
+def test_positions_beyond_the_covered_latitudes_are_refused() -> None:
+    """Poleward of `keys.covered_lat_deg` a tile is narrower than the worker's halo: refused by name."""
+    assert round(keys.covered_lat_deg(0.05), 1) == 87.4 and round(keys.covered_lat_deg(0.01), 1) == 77.0
+    s = Settings(max_clock_skew_s=0)
+    polar = msg(lat=87.5, lon=10.0, sensed=[{"object_id": "o1", "lat": -88.0, "lon": 10.0}],
+                past=[{"t": NOW - 0.1, "own": {"lat": 89.0, "lon": 10.0}}])
+    reasons = check_limits([polar], s, NOW)
+    assert [r["loc"] for r in reasons] == [
+        ("body", "own", "lat"), ("body", "sensed", 0, "lat"), ("body", "past", 0, "own", "lat"),
+    ]
+    assert "87.4" in reasons[0]["msg"] and reasons[1]["input"] == -88.0
+    assert check_limits([msg(lat=87.3, lon=10.0)], s, NOW) == []
+    # smaller tiles cover less
+    small_tiles = Settings(max_clock_skew_s=0, region_deg=0.01)
+    (narrow,) = check_limits([msg(lat=78.2, lon=15.6, sensed=[])], small_tiles, NOW)
+    assert narrow["loc"] == ("body", "own", "lat") and "77.0" in narrow["msg"]
+
+
 def test_plan_splits_by_region_and_flags_past_samples() -> None:
     s = Settings(partitions=64, region_deg=0.05)
     # the CAV sits in one tile, one object across the tile border in the next one east
