@@ -67,7 +67,7 @@ step (one waited `handoff_wait_ms` for the other) can lose (never double-count) 
 crossing; two workers in step hand over exactly (tested). The antimeridian is
 stitched: the tiles either side of lon 180 are each other's halo (`keys.neighbour_regions`), every
 frame measures longitude differences modulo 360 (`services.geo`). Tiles narrower than
-`HALO_MARGIN_M` east-west (beyond latitude 87.4 degrees at the default `region_deg`,
+`keys.HALO_MARGIN_M` east-west (beyond latitude 87.4 degrees at the default `region_deg`,
 `keys.covered_lat_deg`) are outside the service: the API refuses such positions (422).
 """
 
@@ -99,10 +99,8 @@ from services.worker_stats import BATCH_BUCKETS, LATENCY_BUCKETS_S, Stats
 HIST = windows.HIST_SAMPLES  # 31 samples, n-30 ... n
 HORIZON_STEPS = 2  # the detector's prediction is for n + 2 (h = 1 model step)
 FRESH_STEPS = 10  # raw lists of the last 1 s are re-read for late reports
-HALO_MARGIN_M = keys.HALO_MARGIN_M  # outside a tile still in its windows
 REGIONS_REFRESH_S = 0.25
 WARM_STEPS = HIST - 1 + HORIZON_STEPS  # a target's first error comes 3.2 s after it is first seen
-M_PER_DEG_LAT = 111_320.0
 POLL_NAP_S = 0.002  # while a region step waits for its grace deadline
 PREDICT_CHUNK_TARGETS = 128  # waiting predictions run in chunks of about this many targets
 CLUSTER_POLL_S = 0.005  # in cluster mode the due streams are polled (no blocking read across slots)
@@ -255,8 +253,8 @@ class RegionFrame:
         return (np.floor(lat / self.deg) == self.lat_index) & (lon_index == self.lon_index)
 
     def near(self, lon: np.ndarray, lat: np.ndarray, margin_m: float) -> np.ndarray:
-        dlat = margin_m / M_PER_DEG_LAT
-        dlon = margin_m / (M_PER_DEG_LAT * max(math.cos(math.radians(self.lat0)), 1e-6))
+        dlat = margin_m / keys.M_PER_DEG
+        dlon = margin_m / (keys.M_PER_DEG * max(math.cos(math.radians(self.lat0)), 1e-6))
         lat_lo, lon_lo = self.lat_index * self.deg, self.lon_index * self.deg
         east_of_lo = (lon - lon_lo + 180.0) % 360.0 - 180.0  # degrees east of the tile's west edge
         return (
@@ -962,7 +960,7 @@ class Worker:
             lon = np.concatenate([ts.lon for _, ts in tiles])
             lat = np.concatenate([ts.lat for _, ts in tiles])
             own = np.concatenate([ts.own for _, ts in tiles])
-            near = frame.near(lon, lat, HALO_MARGIN_M)
+            near = frame.near(lon, lat, keys.HALO_MARGIN_M)
             lon = frame.unwrap_lon(lon)
             # fuse in degrees (the local frame is affine in lon/lat, so the mean commutes), then convert
             f = fuse_step(v[near], o[near], lon[near], lat[near], own[near])
@@ -1147,6 +1145,7 @@ class Worker:
         order = []
         emitted_ms = int(time.time() * 1000)
         forget = self.settings.target_forget_steps
+        ttl_ms = int(self.settings.state_ttl_s * 1000)  # of the states, the index and the marks
         for region, it in regions.items():
             st = states[region]
             new_step = it.step
@@ -1163,7 +1162,6 @@ class Worker:
                     st.z_lat[keep],
                 )
                 states[region] = st = pruned
-            ttl_ms = int(self.settings.state_ttl_s * 1000)
             argv: list[Any] = [str(st.step), str(new_step), st.to_blob(self.detector, region), ttl_ms, region]
             commit_keys = [keys.region_state(it.partition, region), keys.region_index(it.partition)]
             calls.append(ScriptCall(COMMIT_LUA, commit_keys, argv))
@@ -1171,7 +1169,7 @@ class Worker:
         # every committed region step, with its alarms or none: the mark then also keeps a zombie
         # worker (its commit refused) from publishing alarms of a step already decided
         published = [(r, it.step, alarms.get(r, [])) for r, it in regions.items()]
-        argv = [self.settings.alarms_maxlen, int(self.settings.state_ttl_s * 1000), len(published)]
+        argv = [self.settings.alarms_maxlen, ttl_ms, len(published)]
         for region, step, region_alarms in published:
             argv.extend((region, step, len(region_alarms)))
             for alarm in region_alarms:
