@@ -29,7 +29,7 @@ from redis.exceptions import RedisClusterException
 
 from api.metrics import ApiMetrics
 from api.routers import alarms, operator, ops, shares, targets
-from api.schemas import ShareBatch
+from api.schemas import ShareBatch, ShareMessage
 from services import heap, redis_client
 from services.ingest import ShareStore
 from services.settings import Settings, get_settings
@@ -127,12 +127,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             schema = get_openapi(
                 title=app.title, version=app.version, description=app.description, routes=app.routes
             )
-            # /v1/shares:batch parses its own body: add its schema (and what it refers to)
-            batch = ShareBatch.model_json_schema(ref_template="#/components/schemas/{model}")
+            # the share endpoints parse their own bodies: add their schemas (and what they refer to)
             components = schema.setdefault("components", {}).setdefault("schemas", {})
-            for name, definition in batch.pop("$defs", {}).items():
-                components.setdefault(name, definition)
-            components["ShareBatch"] = batch
+            for model in (ShareMessage, ShareBatch):
+                body = model.model_json_schema(ref_template="#/components/schemas/{model}")
+                for name, definition in body.pop("$defs", {}).items():
+                    components.setdefault(name, definition)
+                components[model.__name__] = body
             app.openapi_schema = schema
         return app.openapi_schema
 

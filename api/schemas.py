@@ -5,7 +5,8 @@ Rules checked here need no configuration (finite numbers, lat/lon ranges, id syn
 ids, past samples before `t`); rules that depend on settings (clock skew, object and batch limits)
 are checked by `services.ingest.check_limits`, which reports in the same 422 format.
 
-Time `t` is unix seconds; the service maps it onto the global 10 Hz grid, step = round(t * 10).
+Time `t` is unix seconds; the service maps it onto the global 10 Hz grid, `step_of(t)` = round(t * 10),
+half up (the one definition: the past-sample rule here and the store use it alike).
 Positions are WGS84 degrees. `heading_deg` (compass, clockwise from north) and `speed_mps` are
 optional and validated, but the predictors estimate heading from the observed history, as the
 paper does, so they are not used yet.
@@ -13,9 +14,11 @@ paper does, so they are not used yet.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+import math
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
 # Hard caps of the wire format; the operational limits in `services.settings` are at most these.
 MAX_SENSED_WIRE = 1024
@@ -37,9 +40,25 @@ Lon = Annotated[float, Field(ge=-180.0, le=180.0, description="WGS84 longitude, 
 UnixTime = Annotated[float, Field(gt=0.0, lt=1e10, description="unix seconds (UTC)")]
 
 
+def step_of(t_s: float) -> int:
+    """The global 10 Hz grid: round(t * 10), half up."""
+    return math.floor(t_s * 10.0 + 0.5)
+
+
 class _Strict(BaseModel):
-    # NaN and infinity are rejected everywhere; unknown fields are refused so typos surface.
-    model_config = ConfigDict(allow_inf_nan=False, extra="forbid")
+    # NaN and infinity are rejected everywhere; unknown fields are refused so typos surface; strict
+    # types: `true` or `"41.8"` is no coordinate and `"12"` no seq (lax mode would coerce and store them)
+    model_config = ConfigDict(allow_inf_nan=False, extra="forbid", strict=True)
+
+
+def _field_error(loc: tuple[Any, ...], msg: str, value: Any) -> InitErrorDetails:
+    return InitErrorDetails(type=PydanticCustomError("value_error", msg), loc=loc, input=value)
+
+
+def _raise_if(errors: list[InitErrorDetails], model: str) -> None:
+    """A model rule's reasons, each at its field's `loc` (a plain ValueError would point at the body)."""
+    if errors:
+        raise ValidationError.from_exception_data(model, errors)
 
 
 class OwnState(_Strict):
@@ -62,12 +81,21 @@ class SensedObject(_Strict):
     speed_mps: float | None = Field(None, ge=0.0, le=100.0)
 
 
-def _check_unique_objects(sensed: list[SensedObject]) -> None:
-    seen: set[str] = set()
-    for obj in sensed:
+def _object_errors(sensed: list[SensedObject], cav_id: str | None,
+                   loc: tuple[Any, ...] = ()) -> list[InitErrorDetails]:
+    """Each object once per sample, and never the sharing CAV itself (its own fix is `own`: fusion
+    would take a sensed copy of it for a human-driven vehicle at that position)."""
+    errors, seen = [], set()
+    for k, obj in enumerate(sensed):
+        where = (*loc, "sensed", k, "object_id")
         if obj.object_id in seen:
-            raise ValueError(f"repeated object_id {obj.object_id!r} in sensed")
+            errors.append(_field_error(where, f"repeated object_id {obj.object_id!r} in sensed",
+                                       obj.object_id))
+        elif obj.object_id == cav_id:
+            errors.append(_field_error(where, f"object_id {obj.object_id!r} is the sharing CAV itself "
+                                              "(its position goes in own)", obj.object_id))
         seen.add(obj.object_id)
+    return errors
 
 
 class PastSample(_Strict):
@@ -79,7 +107,7 @@ class PastSample(_Strict):
 
     @model_validator(mode="after")
     def _unique(self) -> PastSample:
-        _check_unique_objects(self.sensed)
+        _raise_if(_object_errors(self.sensed, None), "PastSample")
         return self
 
 
@@ -115,17 +143,23 @@ class ShareMessage(_Strict):
 
     @model_validator(mode="after")
     def _consistent(self) -> ShareMessage:
-        _check_unique_objects(self.sensed)
-        steps = {round(self.t * 10)}
+        errors = _object_errors(self.sensed, self.cav_id)
+        steps = {step_of(self.t)}
         for index, sample in enumerate(self.past):
+            errors += _object_errors(sample.sensed, self.cav_id, ("past", index))
+            where = ("past", index, "t")
             if not sample.t < self.t:
-                raise ValueError(f"past[{index}].t must be before t")
-            if self.t - sample.t > PAST_MAX_AGE_S:
-                raise ValueError(f"past[{index}].t is more than {PAST_MAX_AGE_S:g} s before t")
-            step = round(sample.t * 10)
-            if step in steps:
-                raise ValueError(f"past[{index}] falls on a 10 Hz step already in this message")
-            steps.add(step)
+                reason = f"past[{index}].t must be before t"
+            elif self.t - sample.t > PAST_MAX_AGE_S:
+                reason = f"past[{index}].t is more than {PAST_MAX_AGE_S:g} s before t"
+            elif step_of(sample.t) in steps:
+                reason = f"past[{index}] falls on a 10 Hz step already in this message"
+            else:
+                reason = ""
+            if reason:
+                errors.append(_field_error(where, reason, sample.t))
+            steps.add(step_of(sample.t))
+        _raise_if(errors, "ShareMessage")
         return self
 
     def samples(self) -> list[tuple[float, OwnState, list[SensedObject]]]:
@@ -156,14 +190,31 @@ class ShareBatch(_Strict):
 
     messages: list[ShareMessage] = Field(min_length=1, max_length=MAX_BATCH_WIRE)
 
+    @model_validator(mode="after")
+    def _each_message_once(self) -> ShareBatch:
+        # a (cav_id, seq) names one message: twice in a body is a sender's bug, whichever copy
+        # would be applied (a retry sends the whole body again, which the replay guards absorb)
+        first: dict[tuple[str, int], int] = {}
+        errors = []
+        for i, m in enumerate(self.messages):
+            j = first.setdefault((m.cav_id, m.seq), i)
+            if j != i:
+                errors.append(_field_error(("messages", i, "seq"), f"messages[{i}] repeats (cav_id, seq) = "
+                                           f"({m.cav_id!r}, {m.seq}) of messages[{j}]", m.seq))
+        _raise_if(errors, "ShareBatch")
+        return self
+
 
 class ShareAck(BaseModel):
     """What was done with one message."""
 
     cav_id: str
     seq: int
-    status: Literal["accepted", "duplicate"] = Field(
-        description="duplicate: this (cav_id, seq) was applied before and was not applied again"
+    status: Literal["accepted", "duplicate", "conflict"] = Field(
+        description="duplicate: this (cav_id, seq) was applied before with the same content and was "
+        "not applied again; conflict: it was applied before with OTHER content, so this one was "
+        "refused (a seq must not be reused; `observations` counts what was stored anyway, in a "
+        "region the first message did not touch)"
     )
     observations: int = Field(description="positions stored (own and sensed, all samples)")
 
@@ -171,6 +222,7 @@ class ShareAck(BaseModel):
 class BatchAck(BaseModel):
     accepted: int
     duplicates: int
+    conflicts: int
     observations: int
     results: list[ShareAck]
 

@@ -11,8 +11,11 @@ Store (`ShareStore.apply`): one Lua script call per partition touched (one slot:
 the partition's hash tag), atomic per partition, all of a request's in one pipeline (`services.lua`).
 For each message, in order:
 
-1. `SET hv:{p}:seen:<cav>:<seq> NX PX replay_ttl`: if the guard exists the message was applied to
-   this partition before -> nothing more (acknowledged as a duplicate, never applied twice).
+1. `SET hv:{p}:seen:<cav>:<seq> <digest> NX PX replay_ttl`, the digest being a hash of what the
+   message writes in this partition: if the guard exists the message was applied to this partition
+   before -> nothing more: a duplicate when the digests match (a retry, never applied twice), a
+   conflict when they differ (the sender reused a seq for other content, e.g. a CAV restarted with
+   its counter at 0: refused, said so, instead of dropped as a "duplicate").
 2. else its chunks join those of the request's other new messages: per region step ONE list element
    `[chunk, chunk, ...]` is RPUSHed on `hv:{p}:obs:<region>:<step>` (TTL `obs_ttl_s`; the worker
    reads each element once), and for a region step seen for the first time (`SET NX` of its mark),
@@ -23,7 +26,10 @@ For each message, in order:
 Because the guard and the data are written in one script, a message is applied to a partition
 exactly once or not at all; validation happens before any write, so nothing of a rejected message
 is stored. A message whose positions span two partitions (a region border) is applied per
-partition; a crash between the two calls leaves the retry to apply only the missing part.
+partition; a crash between the two calls leaves the retry to apply only the missing part. Per
+partition too is the conflict check: a reused seq is caught in each partition where the first
+message wrote, and applied in one where it did not (no cross-partition guard: that would cost every
+request a second round trip; the ack then says "conflict" with the positions it stored).
 Fusion additionally keeps only a CAV's latest report of a vehicle per step (`services.fusion`).
 
 When is a step due? Observations of step n arrive from many CAVs in separate requests. The due
@@ -36,14 +42,14 @@ but the step's detector update is not redone.
 
 from __future__ import annotations
 
-import math
+import hashlib
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import orjson
 
-from api.schemas import ShareMessage
+from api.schemas import ShareMessage, step_of
 from services import keys
 from services.association import target_ids
 from services.lua import LuaScript, ScriptCall, run_scripts_async
@@ -62,8 +68,8 @@ end
 local guards = 1 + 2 * n_slots
 local parts, out = {}, {}
 for m = 1, n_msg do
-  local n = tonumber(ARGV[a]); a = a + 1
-  if redis.call('SET', KEYS[guards + m], '1', 'NX', 'PX', replay_ttl) then
+  local n, digest = tonumber(ARGV[a]), ARGV[a + 1]; a = a + 2
+  if redis.call('SET', KEYS[guards + m], digest, 'NX', 'PX', replay_ttl) then
     for c = 1, n do
       local s = tonumber(ARGV[a])
       local list = parts[s]
@@ -74,7 +80,8 @@ for m = 1, n_msg do
     out[m] = 1
   else
     a = a + 2 * n
-    out[m] = 0
+    -- 0: applied before with this content (a retry); -1: other content under a used seq
+    if redis.call('GET', KEYS[guards + m]) == digest then out[m] = 0 else out[m] = -1 end
   end
 end
 for s = 1, n_slots do
@@ -99,11 +106,6 @@ return out
 """)
 
 DUE_STREAM_MAXLEN = 1_000_000
-
-
-def step_of(t_s: float) -> int:
-    """The global 10 Hz grid: round(t * 10), half up."""
-    return math.floor(t_s * 10.0 + 0.5)
 
 
 def _error(loc: tuple[Any, ...], msg: str, value: Any = None) -> dict[str, Any]:
@@ -244,6 +246,16 @@ def decode_element(element: bytes) -> list[list[Any]]:
     return orjson.loads(element)
 
 
+def _digest(slot_names: list[bytes], chunks: list[tuple[int, bytes]]) -> bytes:
+    """What a message writes in one partition, hashed (its replay guard's value): the same content
+    gives the same chunks (orjson of the same floats), whatever request carries it."""
+    h = hashlib.blake2b(digest_size=12)
+    for slot, chunk in chunks:
+        h.update(slot_names[slot])
+        h.update(chunk)
+    return h.digest()
+
+
 class ShareStore:
     """Applies validated messages to Redis (see the module docstring)."""
 
@@ -268,10 +280,12 @@ class ShareStore:
             key_list.append(keys.obs_list(partition, region, step))
             key_list.append(keys.step_mark(partition, region, step))
             argv.extend((region, step, int(plan.past[slot])))
+        slot_names = [f"{region}:{step}:".encode() for region, step in plan.slots]
         for index, chunks in zip(plan.messages, plan.chunks, strict=True):
             msg = messages[index]
             key_list.append(keys.replay_guard(partition, msg.cav_id, msg.seq))
             argv.append(len(chunks))
+            argv.append(_digest(slot_names, chunks))
             for slot, chunk in chunks:
                 argv.append(slot + 1)
                 argv.append(chunk)
@@ -292,13 +306,17 @@ class ShareStore:
             order.append(plan)
         # one pipeline of EVALSHAs (`services.lua`: no SCRIPT EXISTS round trip per request)
         results = await run_scripts_async(self.client, calls) if calls else []
+        conflict = [False] * len(messages)
         for plan, flags in zip(order, results, strict=True):
             for index, n_rows, flag in zip(plan.messages, plan.rows, flags, strict=True):
-                if int(flag):
+                if int(flag) == 1:
                     applied[index] = True
                     rows[index] += n_rows
+                elif int(flag) == -1:
+                    conflict[index] = True
         return [
-            {"cav_id": m.cav_id, "seq": m.seq, "status": "accepted" if applied[i] else "duplicate",
+            {"cav_id": m.cav_id, "seq": m.seq,
+             "status": "conflict" if conflict[i] else "accepted" if applied[i] else "duplicate",
              "observations": rows[i]}
             for i, m in enumerate(messages)
         ]

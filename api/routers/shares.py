@@ -1,19 +1,22 @@
 """POST /v1/shares and /v1/shares:batch: CAV messages in, 202 with what was accepted.
 
 Order of checks: body size (413, FastAPI's `max_body_size`, before anything is parsed), bearer token
-(401 none, 403 not a CAV token), wire schema (422, `api.schemas`), settings limits (422,
-`services.ingest.check_limits`). Only then is anything written; see `services.ingest` for replay
-idempotency and what a partition write does.
+(401 none, 403 not a CAV token), content type (415 unless `application/json`), wire schema (422,
+`api.schemas`, strict types), settings limits (422, `services.ingest.check_limits`). Only then is
+anything written; see `services.ingest` for replay idempotency and what a partition write does.
+Both endpoints parse their own body (pydantic's JSON parser, no dict stage), so a body too deep or a
+number too long for it is a 422 with the parser's reason, checked after the token like any other.
 """
 
 from __future__ import annotations
 
 import time
+from typing import TypeVar
 
 import orjson
-from fastapi import APIRouter, Request, Response, status
+from fastapi import APIRouter, HTTPException, Request, Response, status
 from fastapi.exceptions import RequestValidationError
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from api.deps import CavToken, SettingsDep, StoreDep
 from api.schemas import BatchAck, ShareAck, ShareBatch, ShareMessage
@@ -25,17 +28,44 @@ _ERRORS = {
     401: {"description": "no bearer token"},
     403: {"description": "the token is not a CAV token"},
     413: {"description": "body over the size limit (checked before parsing)"},
+    409: {"description": "(/v1/shares) this (cav_id, seq) was applied before with other content"},
+    415: {"description": "the body is not declared `application/json`"},
     422: {"description": "invalid message: the reason names the field"},
     503: {"description": "storage unavailable: retry the same request (`Retry-After`), it is applied once"},
 }
 
 
+Body = TypeVar("Body", bound=BaseModel)
+
+
+def _documented(schema: str) -> dict:
+    """The OpenAPI request body of an endpoint that parses its own (the schema is added to the
+    components in api.app)."""
+    return {"requestBody": {"required": True, "content": {
+        "application/json": {"schema": {"$ref": f"#/components/schemas/{schema}"}}}}}
+
+
+async def _parse(request: Request, model: type[Body]) -> Body:
+    """The body as `model`, or 415 (not JSON) / 422 (the parser's or the schema's reasons, `loc` from
+    "body")."""
+    declared = request.headers.get("content-type", "")
+    if declared.split(";", 1)[0].strip().lower() != "application/json":
+        raise HTTPException(status.HTTP_415_UNSUPPORTED_MEDIA_TYPE,
+                            detail=f"content-type must be application/json, got {declared or 'none'!r}")
+    body = await request.body()  # FastAPI's max_body_size counts the bytes as they stream in
+    try:
+        return model.model_validate_json(body)
+    except ValidationError as exc:
+        raise RequestValidationError(
+            [{**err, "loc": ("body", *err["loc"])} for err in exc.errors(include_url=False)]
+        ) from None
+
+
 def _count(request: Request, endpoint: str, code: int, acks: list[dict]) -> None:
     metrics = request.app.state.metrics
     metrics.requests.labels(endpoint, str(code)).inc()
-    accepted = sum(a["status"] == "accepted" for a in acks)
-    metrics.messages.labels("accepted").inc(accepted)
-    metrics.messages.labels("duplicate").inc(len(acks) - accepted)
+    for outcome in ("accepted", "duplicate", "conflict"):
+        metrics.messages.labels(outcome).inc(sum(a["status"] == outcome for a in acks))
     metrics.observations.inc(sum(a["observations"] for a in acks))
 
 
@@ -45,15 +75,21 @@ def _count(request: Request, endpoint: str, code: int, acks: list[dict]) -> None
     response_model=ShareAck,
     responses=_ERRORS,
     summary="share one CAV message",
+    openapi_extra=_documented("ShareMessage"),
 )
-async def post_share(
-    message: ShareMessage, request: Request, _token: CavToken, settings: SettingsDep, store: StoreDep
-) -> ShareAck:
+async def post_share(request: Request, _token: CavToken, settings: SettingsDep, store: StoreDep) -> ShareAck:
     started = time.perf_counter()
+    message = await _parse(request, ShareMessage)
     errors = check_limits([message], settings, time.time())
     if errors:
         raise RequestValidationError(errors)
     acks = await store.apply([message])
+    if acks[0]["status"] == "conflict":
+        _count(request, "shares", 409, acks)
+        raise HTTPException(status.HTTP_409_CONFLICT, detail=(
+            f"seq {message.seq} of {message.cav_id!r} was applied before with other content; not "
+            f"applied (a seq must not be reused; {acks[0]['observations']} positions stored in a "
+            "region the first message did not touch)"))
     _count(request, "shares", 202, acks)
     request.app.state.metrics.ingest_seconds.observe(time.perf_counter() - started)
     return ShareAck(**acks[0])
@@ -65,26 +101,13 @@ async def post_share(
     response_model=BatchAck,
     responses=_ERRORS,
     summary="share many CAV messages at once (a gateway, or one 10 Hz step of a fleet)",
-    # the body is parsed here (pydantic's JSON parser, no dict stage: the hot path), so it is
-    # documented by hand; the schema itself is added to the components in api.app
-    openapi_extra={
-        "requestBody": {
-            "required": True,
-            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ShareBatch"}}},
-        }
-    },
+    openapi_extra=_documented("ShareBatch"),
 )
 async def post_share_batch(
     request: Request, _token: CavToken, settings: SettingsDep, store: StoreDep
 ) -> Response:
     started = time.perf_counter()
-    body = await request.body()  # FastAPI's max_body_size counts the bytes as they stream in
-    try:
-        batch = ShareBatch.model_validate_json(body)
-    except ValidationError as exc:
-        raise RequestValidationError(
-            [{**err, "loc": ("body", *err["loc"])} for err in exc.errors(include_url=False)]
-        ) from None
+    batch = await _parse(request, ShareBatch)
     if len(batch.messages) > settings.max_batch_messages:
         raise RequestValidationError(
             [
@@ -104,10 +127,12 @@ async def post_share_batch(
     acks = await store.apply(batch.messages)
     _count(request, "shares:batch", 202, acks)
     accepted = sum(a["status"] == "accepted" for a in acks)
+    conflicts = sum(a["status"] == "conflict" for a in acks)
     reply = orjson.dumps(
         {
             "accepted": accepted,
-            "duplicates": len(acks) - accepted,
+            "duplicates": len(acks) - accepted - conflicts,
+            "conflicts": conflicts,
             "observations": sum(a["observations"] for a in acks),
             "results": acks,
         }

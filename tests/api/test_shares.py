@@ -5,11 +5,14 @@ from __future__ import annotations
 import time
 
 import httpx
+import orjson
 import pytest
 import redis
 from service_live import CAV_TOKEN, SUB_TOKEN, LiveApi, service_settings, start_api
 
 from services import keys
+
+PAST_OWN = {"lat": 41.8, "lon": -72.2}
 
 
 def message(seq: int = 1, t: float | None = None, **extra) -> dict:
@@ -56,6 +59,64 @@ def test_replay_is_acknowledged_not_applied_twice(live_api: LiveApi) -> None:
     assert client.llen(obs) == 2  # seq 42 once, seq 43 once
 
 
+def test_a_reused_seq_with_other_content_is_a_conflict_not_a_duplicate(live_api: LiveApi) -> None:
+    now = round(time.time(), 1)
+    first = message(seq=7, t=now)
+    moved = message(seq=7, t=now, own={"lat": 41.8077, "lon": -72.25401})  # a CAV restarted at seq 7
+    with live_api.client() as c:
+        assert c.post("/v1/shares", json=first).json()["status"] == "accepted"
+        single = c.post("/v1/shares", json=moved)
+        batch = c.post("/v1/shares:batch", json={"messages": [moved, message(seq=8, t=now)]})
+        retry = c.post("/v1/shares", json=first)
+    assert single.status_code == 409 and "other content" in single.json()["detail"], single.text
+    assert batch.status_code == 202, batch.text
+    counts = batch.json()
+    assert (counts["conflicts"], counts["accepted"], counts["duplicates"]) == (1, 1, 0)
+    assert [r["status"] for r in batch.json()["results"]] == ["conflict", "accepted"]
+    assert retry.status_code == 202 and retry.json()["status"] == "duplicate"  # the same content is a retry
+    client = redis.Redis.from_url(live_api.settings.redis_url)
+    (obs,) = client.keys("hv:*:obs:*")
+    assert client.llen(obs) == 2  # seq 7 (first content) once, seq 8 once
+
+
+def test_a_batch_holding_one_seq_twice_is_422(live_api: LiveApi) -> None:
+    with live_api.client() as c:
+        r = c.post("/v1/shares:batch", json={"messages": [message(seq=5), message(seq=6), message(seq=5)]})
+    assert r.status_code == 422
+    (detail,) = r.json()["detail"]
+    assert detail["loc"] == ["body", "messages", 2, "seq"] and "messages[0]" in detail["msg"]
+    assert dbsize(live_api) == 0
+
+
+@pytest.mark.parametrize("path", ["/v1/shares", "/v1/shares:batch"])
+def test_a_body_not_declared_json_is_415(live_api: LiveApi, path: str) -> None:
+    body = orjson.dumps(message() if path == "/v1/shares" else {"messages": [message()]})
+    with live_api.client() as c:
+        for declared in ("text/plain", "application/x-www-form-urlencoded", None):
+            headers = {} if declared is None else {"content-type": declared}
+            r = c.post(path, content=body, headers=headers)
+            assert r.status_code == 415 and "application/json" in r.json()["detail"], (headers, r.text)
+        ok = c.post(path, content=body, headers={"content-type": "application/json; charset=utf-8"})
+    assert ok.status_code == 202, ok.text
+    assert dbsize(live_api) > 0
+
+
+@pytest.mark.parametrize("path", ["/v1/shares", "/v1/shares:batch"])
+def test_bodies_the_parser_refuses_are_422_with_its_reason_after_the_token(live_api: LiveApi,
+                                                                          path: str) -> None:
+    deep = b"[" * 100_000
+    long_number = b'{"cav_id": "c", "seq": ' + b"9" * 5000 + b"}"
+    headers = {"content-type": "application/json"}
+    with live_api.client() as c:
+        for raw in (deep, long_number):
+            r = c.post(path, content=raw, headers=headers)
+            assert r.status_code == 422, r.text
+            assert r.json()["detail"][0]["msg"], r.text
+    with live_api.client(token=None) as c:
+        assert c.post(path, content=b"{not json", headers=headers).status_code == 401
+    assert dbsize(live_api) == 0
+
+
 def test_past_samples_are_stored_on_their_steps(live_api: LiveApi) -> None:
     now = time.time()
     past = [
@@ -87,7 +148,16 @@ def test_past_samples_are_stored_on_their_steps(live_api: LiveApi) -> None:
             message(sensed=[{"object_id": f"o{i}", "lat": 41.8, "lon": -72.2} for i in range(65)]),
             ["body", "sensed"],
         ),
-        (message(sensed=[{"object_id": "o1", "lat": 41.8, "lon": -72.2}] * 2), ["body"]),
+        (message(sensed=[{"object_id": "o1", "lat": 41.8, "lon": -72.2}] * 2),
+         ["body", "sensed", 1, "object_id"]),
+        # the sharing CAV itself as a sensed object (fusion would take it for an HV's position)
+        (message(sensed=[{"object_id": "cav-17", "lat": 41.8, "lon": -72.2}]),
+         ["body", "sensed", 0, "object_id"]),
+        # strict types: lax mode stored `true` as latitude 1.0 and "12" as seq 12
+        (message(own={"lat": True, "lon": -72.25}), ["body", "own", "lat"]),
+        (message(own={"lat": "41.8077", "lon": -72.25}), ["body", "own", "lat"]),
+        (message(seq="12"), ["body", "seq"]),
+        (message(seq=True), ["body", "seq"]),
         (message(seq=-1), ["body", "seq"]),
         (message(cav_id="has space"), ["body", "cav_id"]),
         (
@@ -95,7 +165,9 @@ def test_past_samples_are_stored_on_their_steps(live_api: LiveApi) -> None:
             ["body", "sensed", 0, "sd_m"],
         ),
         (message(extra_field=1), ["body", "extra_field"]),
-        (message(past=[{"t": time.time() + 1.0, "own": {"lat": 41.8, "lon": -72.2}}]), ["body"]),
+        (message(past=[{"t": time.time() + 1.0, "own": PAST_OWN}]), ["body", "past", 0, "t"]),
+        (message(t=int(time.time()) + 0.26, past=[{"t": int(time.time()) + 0.25, "own": PAST_OWN}]),
+         ["body", "past", 0, "t"]),  # both on one step (half up): the past sample would overwrite t's
     ],
 )
 def test_invalid_messages_are_422_with_reason_and_store_nothing(
