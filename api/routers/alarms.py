@@ -9,8 +9,10 @@ Frames (JSON text): first `{"type": "hello", "since": ..., "oldest_id": ..., "ga
 alarms after `since` were already trimmed from the capped stream), then one
 `{"type": "alarm", ...api.schemas.Alarm}` per alarm.
 
-Close codes: 4401 no token, 4403 not a subscriber token, 1008 a malformed filter, 1013 the
-subscriber fell `ws_queue_max` alarms behind (reconnect with `since` = the last id received).
+Close codes: 4401 no token, 4403 not a subscriber token, 1008 a malformed filter (also an unknown or
+repeated query parameter: a typo must not silently subscribe to every alarm), 1011 the alarm stream
+is unavailable (Redis unreachable; reconnect), 1013 the subscriber fell `ws_queue_max` alarms
+behind (reconnect with `since` = the last id received).
 
 Fan-out: one `AlarmHub` task per API process XREADs the stream and puts each alarm on the bounded
 queue of every matching subscriber without ever waiting (put_nowait): a full queue marks that
@@ -40,7 +42,13 @@ CLOSE_BAD_TOKEN = 4403
 CLOSE_BAD_FILTER = 1008
 CLOSE_TOO_SLOW = 1013
 MAX_FILTER_TARGETS = 10_000
-_ID = re.compile(r"^\d{1,20}(-\d{1,20})?$")
+HUB_START_TIMEOUT_S = 5.0
+QUERY_PARAMETERS = ("token", "targets", "bbox", "since")
+# ASCII digits only (\d takes any Unicode digit) and no trailing newline (`$` would allow one)
+_ID = re.compile(r"[0-9]{1,20}(-[0-9]{1,20})?\Z")
+_TARGET = re.compile(r"[!-~]{1,64}\Z")  # api.schemas.Id
+_NUMBER = re.compile(r"[+-]?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][+-]?[0-9]+)?\Z")  # no "1_0", no "inf"
+U64_MAX = 2**64 - 1
 _INT_FIELDS = ("step", "obs_ms", "emitted_ms")
 _FLOAT_FIELDS = ("t", "lat", "lon", "statistic", "threshold")
 
@@ -104,10 +112,18 @@ class AlarmHub:
         self.last_id = "0-0"
 
     async def subscribe(self, sub: Subscriber) -> None:
+        """Join the fan-out; ConnectionError when the hub cannot start (Redis unreachable)."""
         if self._task is None or self._task.done():
             self._ready.clear()
             self._task = asyncio.create_task(self._run())
-        await self._ready.wait()
+        ready = asyncio.create_task(self._ready.wait())
+        await asyncio.wait({ready, self._task}, timeout=HUB_START_TIMEOUT_S,
+                           return_when=asyncio.FIRST_COMPLETED)
+        if not self._ready.is_set():
+            ready.cancel()
+            failure = self._task.exception() if self._task.done() else None  # retrieved: no warning
+            why = type(failure).__name__ if failure else f"no reply in {HUB_START_TIMEOUT_S:g} s"
+            raise ConnectionError(f"alarm stream unavailable ({why})")
         self.subscribers.add(sub)
         self.metrics.subscribers.set(len(self.subscribers))
 
@@ -160,20 +176,29 @@ def parse_filters(
     params: Any,
 ) -> tuple[frozenset[str] | None, tuple[float, float, float, float] | None, str | None]:
     """(targets, bbox, since) from the query, ValueError naming the bad parameter."""
+    for name in params.keys():
+        if name not in QUERY_PARAMETERS:
+            allowed = ", ".join(QUERY_PARAMETERS)
+            raise ValueError(f"unknown query parameter {name[:40]!r} (allowed: {allowed})")
+        if len(params.getlist(name)) > 1:
+            raise ValueError(f"{name} is given more than once")
     targets = None
-    if params.get("targets"):
-        names = [t for t in params["targets"].split(",") if t]
+    if "targets" in params:
+        names = [n for n in params["targets"].split(",") if n]  # "o5,o9," is o5 and o9
+        if not names:
+            raise ValueError("targets: no target id (omit the parameter for every target)")
         if len(names) > MAX_FILTER_TARGETS:
             raise ValueError(f"targets: at most {MAX_FILTER_TARGETS} ids")
+        bad = next((n for n in names if not _TARGET.match(n)), None)
+        if bad is not None:
+            raise ValueError(f"targets: {bad[:40]!r} is no target id (1-64 printable ASCII, comma-separated)")
         targets = frozenset(names)
     bbox = None
-    if params.get("bbox"):
-        try:
-            parts = [float(x) for x in params["bbox"].split(",")]
-        except ValueError:
-            raise ValueError("bbox must be min_lon,min_lat,max_lon,max_lat numbers") from None
-        if len(parts) != 4 or not all(map(lambda x: x == x and abs(x) != float("inf"), parts)):
+    if "bbox" in params:
+        texts = params["bbox"].split(",")
+        if len(texts) != 4 or not all(_NUMBER.match(x) for x in texts):
             raise ValueError("bbox must be four finite numbers min_lon,min_lat,max_lon,max_lat")
+        parts = [float(x) for x in texts]
         min_lon, min_lat, max_lon, max_lat = parts
         if not (-180 <= min_lon <= 180 and -180 <= max_lon <= 180 and -90 <= min_lat <= max_lat <= 90):
             raise ValueError(
@@ -183,8 +208,8 @@ def parse_filters(
         bbox = (min_lon, min_lat, max_lon, max_lat)
     since = params.get("since")
     if since is not None:
-        if not _ID.match(since):
-            raise ValueError("since must be an alarm id like 1765600000412-0")
+        if not _ID.match(since) or max(id_tuple(since)) > U64_MAX:
+            raise ValueError("since must be an alarm id like 1765600000412-0 (two 64-bit numbers)")
         since = since if "-" in since else f"{since}-0"
     return targets, bbox, since
 
@@ -214,7 +239,11 @@ async def alarms_ws(websocket: WebSocket) -> None:
     client: AsyncClient = app.state.redis
     hub: AlarmHub = app.state.hub
     sub = Subscriber(targets, bbox, settings.ws_queue_max)
-    await hub.subscribe(sub)
+    try:
+        await hub.subscribe(sub)
+    except ConnectionError as exc:
+        await websocket.close(1011, f"{exc}; reconnect"[:120])
+        return
     closed = asyncio.Event()
 
     async def watch_client() -> None:

@@ -137,6 +137,15 @@ def test_filters_by_target_and_bbox(live_api: LiveApi) -> None:
         (f"?token={SUB_TOKEN}&bbox=1,2,3", 1008),
         (f"?token={SUB_TOKEN}&bbox=-181,2,3,4", 1008),
         (f"?token={SUB_TOKEN}&since=yesterday", 1008),
+        # each of these was accepted: the wrong filter, or a hello and then 1011 from Redis
+        (f"?token={SUB_TOKEN}&since=123%0A", 1008),  # a trailing newline
+        (f"?token={SUB_TOKEN}&since=%D9%A1%D9%A2", 1008),  # Arabic-Indic digits
+        (f"?token={SUB_TOKEN}&since=99999999999999999999", 1008),  # beyond 64 bits
+        (f"?token={SUB_TOKEN}&targets=,", 1008),  # an empty id: a filter matching nothing
+        (f"?token={SUB_TOKEN}&targets=o5&targets=o9", 1008),  # repeated: only the last one held
+        (f"?token={SUB_TOKEN}&targets=o%205", 1008),  # not an id
+        (f"?token={SUB_TOKEN}&bbox=1_0,2,3,4", 1008),  # Python's float() reads 10
+        (f"?token={SUB_TOKEN}&target=o5", 1008),  # a typo would subscribe to every alarm
     ],
 )
 def test_refusals_have_clear_close_codes(live_api: LiveApi, query: str, code: int) -> None:

@@ -17,6 +17,22 @@ def test_health_and_readiness(live_api: LiveApi) -> None:
     assert live_api.settings.predictor in body["detail"]
 
 
+def _ws_close(url: str) -> int:
+    import asyncio
+
+    import websockets
+
+    async def go() -> int:
+        async with websockets.connect(url) as ws:
+            try:
+                await asyncio.wait_for(ws.recv(), 15)
+            except websockets.ConnectionClosed as closed:
+                return closed.rcvd.code
+        return -1  # a frame came instead
+
+    return asyncio.run(go())
+
+
 def test_not_ready_without_models_or_redis(redis_url: str, tmp_path) -> None:
     for settings in (
         service_settings(redis_url, artifacts_dir=tmp_path),  # no detector calibration here
@@ -36,6 +52,9 @@ def test_not_ready_without_models_or_redis(redis_url: str, tmp_path) -> None:
                 r = httpx.post(f"{url}/v1/shares", json=share, headers=auth, timeout=30)
                 assert r.status_code == 503 and r.headers["retry-after"] == "1"
                 assert "storage unavailable" in r.json()["detail"]
+                # a subscriber while Redis is away: closed with 1011 and the reason, not left hanging
+                # (the alarm hub's first read failed and no hello frame ever came)
+                assert _ws_close(url.replace("http://", "ws://") + f"/v1/alarms?token={SUB_TOKEN}") == 1011
         finally:
             server.should_exit = True
             thread.join(timeout=10)
