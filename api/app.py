@@ -6,10 +6,11 @@
 - `routers/ops.py`: /healthz, /readyz, /metrics.
 - `routers/operator.py`: GET /operator, the live alarm page (`api/static/`).
 
-Body size: FastAPI's own `max_body_size` (Starlette's RequestBodyLimitMiddleware) answers 413 from
-the Content-Length header before a byte of the body is read, and counts a body without one
-(chunked) as it streams in, answering 413 as soon as the count passes the limit; so no oversized
-body is ever parsed or buffered whole.
+Body size (`BodyLimit`): 413 from the Content-Length header before a byte of the body is read, and a
+body without one (chunked) is counted as it streams in, 413 as soon as the count passes the limit;
+so no oversized body is ever parsed or buffered whole. Either way the reply is JSON like every other
+error, with the limit (FastAPI's own `max_body_size` answered "Content Too Large" in plain text or
+in JSON, depending on the case, and never said the limit).
 """
 
 from __future__ import annotations
@@ -21,11 +22,12 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 import redis
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from redis.exceptions import RedisClusterException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api.metrics import ApiMetrics
 from api.routers import alarms, operator, ops, shares, targets
@@ -63,6 +65,36 @@ async def validation_error(_request: Request, exc: Exception) -> JSONResponse:
             item["input"] = echo
         detail.append(item)
     return JSONResponse({"detail": detail}, status_code=422)
+
+
+class BodyLimit:
+    """413 for a request body over `max_bytes`: declared (Content-Length) before reading, or counted
+    as it streams in (raised from `receive`, inside the endpoint: FastAPI's handler answers JSON)."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+        self.detail = f"request body over the limit of {max_bytes} bytes (HVWATCH_MAX_BODY_BYTES)"
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        declared = dict(scope["headers"]).get(b"content-length", b"")
+        if declared.isdigit() and int(declared) > self.max_bytes:
+            await JSONResponse({"detail": self.detail}, status_code=413)(scope, receive, send)
+            return
+        received = 0
+
+        async def counted() -> Message:
+            nonlocal received
+            message = await receive()
+            received += len(message.get("body", b""))
+            if received > self.max_bytes:
+                raise HTTPException(413, detail=self.detail)
+            return message
+
+        await self.app(scope, counted, send)
 
 
 def _models_check(settings: Settings) -> tuple[bool, str]:
@@ -112,8 +144,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description="CAVs share GPS tracks of the vehicles around them; the service predicts every "
         "human-driven vehicle's next position and raises an alarm when one turns dangerous.",
         lifespan=lifespan,
-        max_body_size=settings.max_body_bytes,
     )
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.state.settings = settings
     app.state.metrics = ApiMetrics()
     app.add_exception_handler(RequestValidationError, validation_error)

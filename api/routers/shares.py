@@ -1,6 +1,6 @@
 """POST /v1/shares and /v1/shares:batch: CAV messages in, 202 with what was accepted.
 
-Order of checks: body size (413, FastAPI's `max_body_size`, before anything is parsed), bearer token
+Order of checks: body size (413, `api.app.BodyLimit`, before anything is parsed), bearer token
 (401 none, 403 not a CAV token), content type (415 unless `application/json`), wire schema (422,
 `api.schemas`, strict types), settings limits (422, `services.ingest.check_limits`). Only then is
 anything written; see `services.ingest` for replay idempotency and what a partition write does.
@@ -52,7 +52,7 @@ async def _parse(request: Request, model: type[Body]) -> Body:
     if declared.split(";", 1)[0].strip().lower() != "application/json":
         raise HTTPException(status.HTTP_415_UNSUPPORTED_MEDIA_TYPE,
                             detail=f"content-type must be application/json, got {declared or 'none'!r}")
-    body = await request.body()  # FastAPI's max_body_size counts the bytes as they stream in
+    body = await request.body()  # api.app.BodyLimit counts the bytes as they stream in
     try:
         return model.model_validate_json(body)
     except ValidationError as exc:

@@ -233,8 +233,8 @@ def test_body_over_the_limit_is_413_before_parsing(live_api: LiveApi) -> None:
                 yield b" " * 65536
 
         streamed = c.post("/v1/shares:batch", content=chunks(), headers={"content-type": "application/json"})
-    assert declared.status_code == 413 and "Too Large" in declared.text
-    assert streamed.status_code == 413
+    for r in (declared, streamed):  # JSON like every other error, with the limit
+        assert r.status_code == 413 and f"limit of {limit} bytes" in r.json()["detail"], r.text
     assert dbsize(live_api) == 0
 
 
