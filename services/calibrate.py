@@ -10,8 +10,11 @@ Per noise level 0-4 (noise changes f and g, not the switch, paper §4.3.4):
   of sigma1, every combination (mu1 + a_i, sigma1 + c_j), i, j in {1, 2}; each perturbation is
   Gaussian noise of SD `MCUSUM_NOISE_SD` = 0.15 drawn until its magnitude is < 0.3
   (`numpy.random.default_rng([MCUSUM_SEED, noise_level])`), so the candidates are reproducible.
-  A candidate sigma is floored at half of sigma1 (a perturbation of -0.29 would otherwise make a
-  small sigma1 vanish or turn negative); a candidate mean at 0 (errors are distances).
+  A perturbation is also drawn again until its candidate is valid: a sigma of at least half of
+  sigma1 (a perturbation of -0.29 would otherwise make a small sigma1 vanish or turn negative), a
+  mean above 0 (errors are distances). Drawn so, not clamped: clamping made two of the four
+  candidates equal wherever both sigma draws fell below the floor (every shipped noise-1
+  calibration), leaving three, while b = log(M / alpha) still counts four.
 - GLRT: the minimum changes nu_m = `GLRT_FRACTION` x (mu1 - mu0) and
   delta_m = `GLRT_FRACTION` x max(sigma1 - sigma0, 0), with GLRT_FRACTION = 0.5 (the GLRT knows
   only that the change is at least half the one seen in training), floored at `NU_M_FLOOR_M`
@@ -97,20 +100,21 @@ def fit_gaussian(errors: np.ndarray) -> dict[str, float | int]:
     return {"mu": float(x.mean()), "sigma": sigma, "n_samples": int(len(x))}
 
 
-def _small_noise(rng: np.random.Generator, n: int) -> np.ndarray:
-    out = []
+def _small_noise(rng: np.random.Generator, n: int, above: float) -> np.ndarray:
+    """n draws of N(0, MCUSUM_NOISE_SD) with |e| < MCUSUM_NOISE_MAX and e > `above`."""
+    out: list[float] = []
     while len(out) < n:
         e = float(rng.normal(0.0, MCUSUM_NOISE_SD))
-        if abs(e) < MCUSUM_NOISE_MAX:
+        if abs(e) < MCUSUM_NOISE_MAX and e > above:
             out.append(e)
     return np.asarray(out)
 
 
 def mcusum_candidates(mu1: float, sigma1: float, noise_level: int) -> list[list[float]]:
     rng = np.random.default_rng([MCUSUM_SEED, int(noise_level)])
-    d_mu = _small_noise(rng, 2)
-    d_sigma = _small_noise(rng, 2)
-    return [[max(mu1 + a, 0.0), max(sigma1 + c, MCUSUM_SIGMA_FLOOR * sigma1)] for a in d_mu for c in d_sigma]
+    d_mu = _small_noise(rng, 2, above=-mu1)  # candidate mean > 0
+    d_sigma = _small_noise(rng, 2, above=(MCUSUM_SIGMA_FLOOR - 1.0) * sigma1)  # sigma >= floor sigma1
+    return [[float(mu1 + a), float(sigma1 + c)] for a in d_mu for c in d_sigma]
 
 
 def level_section(f_errors: np.ndarray, g_errors: np.ndarray, noise_level: int,
@@ -133,8 +137,8 @@ CHOICES = {
     "f": "Gaussian mean/SD (ddof 1) of every valid error of the normal validation vehicles",
     "g": "Gaussian mean/SD (ddof 1) of the errors at or after the switch of abnormal training vehicles",
     "mcusum": (f"M = 4: (mu1 + a_i, sigma1 + c_j), i, j in {{1, 2}}; a, c ~ N(0, {MCUSUM_NOISE_SD}) "
-               f"drawn until |.| < {MCUSUM_NOISE_MAX}, rng seed [{MCUSUM_SEED}, noise level]; sigma >= "
-               f"{MCUSUM_SIGMA_FLOOR} sigma1, mu >= 0"),
+               f"drawn until |.| < {MCUSUM_NOISE_MAX} and the candidate has sigma >= {MCUSUM_SIGMA_FLOOR} "
+               f"sigma1 and mu > 0, rng seed [{MCUSUM_SEED}, noise level]"),
     "glrt": (f"nu_m = {GLRT_FRACTION} (mu1 - mu0) (>= {NU_M_FLOOR_M} m), delta_m = {GLRT_FRACTION} "
              f"max(sigma1 - sigma0, 0), window = {GLRT_DEFAULT_WINDOW} samples"),
 }

@@ -6,10 +6,11 @@ the target at n (noisy at noise levels 1-4; never ground truth), both in the tar
 
 - Inputs: `models.dataset` windows at stride 1 (every sample), i.e. `services.windows` on the
   observed tracks of `loadtest.perception.observe_run`; a prediction exists at t0 when the target
-  is observed at t0 and at t0 − 30 (3 s of history). `meatp-noshare` gets windows without sharing
-  (each vehicle as the CAV nearest it perceives it on its own, also for Z), every other predictor
-  with sharing (fused over all CAVs in range). e_n is missing (NaN) when no prediction was made at
-  n − 2 or the target is not observed at n.
+  is observed at t0 and at t0 − 30 (3 s of history). `meatp-noshare` gets its inputs without sharing
+  (each vehicle as the CAV nearest it perceives it on its own), every other predictor with sharing
+  (fused over all CAVs in range); Z is the fleet's fused observation for every predictor (PROTOCOL
+  §2: "the true position Z(t) revealed to the detector is the (noisy) fused observation").
+  e_n is missing (NaN) when no prediction was made at n − 2 or the target is not observed at n.
 - Predictions: `models.runtime.load_predictor(scenario, predictor, horizon_points=1)`, batched
   over a chunk of windows; the windows of one (noise level, sharing) are built once and fed to every
   predictor that uses them.
@@ -20,8 +21,9 @@ the target at n (noisy at noise levels 1-4; never ground truth), both in the tar
   permutation (all of them if fewer; the caller reports it); a normal vehicle qualifies when it is
   in the run for at least `MIN_NORMAL_SAMPLES` (6.2 s: 3 s of history, the 0.2 s horizon and 3 s
   of errors) so vehicles cut off by the start or end of the simulation do not count. Calibration:
-  every normal vehicle of the validation split (f) and up to `N_CALIB_ABNORMAL` abnormal vehicles
-  of the training split (g, post-switch errors).
+  every normal vehicle of the validation split (f) and every abnormal vehicle of the training split
+  (g, post-switch errors; PROTOCOL §4 names no subset, and g is fitted on ~630 vehicles so, where
+  300 drawn of them were used before session 11).
 
 Cache: `.cache/errors/<key>.npz`, the key over the run's stamp, the predictor's artifact (sha256
 of the ONNX, or of `models/cv.py`), the noise level, the sharing, the vehicle ids,
@@ -44,7 +46,7 @@ ARTIFACTS = REPO_ROOT / "models" / "artifacts"
 ERRORS_VERSION = 1
 HORIZON_STEPS = 2  # 10 Hz samples per model step: the error at n uses the prediction made at n - 2 h
 N_TEST_EACH = 300
-N_CALIB_ABNORMAL = 300
+N_CALIB_ABNORMAL: int | None = None  # every abnormal training vehicle
 MIN_NORMAL_SAMPLES = 62
 SHARING = {"cv": True, "cslstm": True, "meatp": True, "meatp-noshare": False}
 PERCEPTION_SEED = 0
@@ -202,7 +204,7 @@ def _draw(ids: np.ndarray, n: int | None, seed: int, salt: int) -> list[str]:
 
 
 def detection_vehicle_sets(run, seed: int = 0, n_each: int = N_TEST_EACH,
-                           n_calib_abnormal: int = N_CALIB_ABNORMAL) -> VehicleSets:
+                           n_calib_abnormal: int | None = N_CALIB_ABNORMAL) -> VehicleSets:
     """The test and calibration vehicles of a run (module docstring). Deterministic by seed."""
     from models.dataset import CAV_KIND, run_split, switch_steps
 

@@ -46,9 +46,14 @@ def test_mcusum_candidates_are_four_small_seeded_perturbations(level: int) -> No
     assert mcusum_candidates(mu1, s1, level) != mcusum_candidates(mu1, s1, (level + 1) % 5)
 
 
-def test_mcusum_candidate_sigma_stays_positive_for_small_sigma1() -> None:
-    for level in range(5):
-        assert all(s >= 0.5 * 0.05 for _, s in mcusum_candidates(0.1, 0.05, level))
+def test_mcusum_candidates_stay_valid_and_distinct_for_small_mu1_and_sigma1() -> None:
+    # the shipped fits are of this size (mu1, sigma1 of a few centimetres to decimetres): clamped
+    # perturbations made two of the four candidates equal at noise 1 (M = 3 under b = log(4 / alpha))
+    for mu1, s1 in ((0.1, 0.05), (0.284, 0.183), (0.02, 0.01)):
+        for level in range(5):
+            c = mcusum_candidates(mu1, s1, level)
+            assert len({tuple(x) for x in c}) == 4
+            assert all(s >= 0.5 * s1 and m > 0 for m, s in c)
 
 
 def test_level_section_feeds_every_detector() -> None:
