@@ -536,6 +536,11 @@ def run(args: Any) -> int:
                   f"{result['p99_processed_ms']} ms, p99 alarm {result['obs_to_alarm_ms']['p99_ms']} ms "
                   f"(n={result['obs_to_alarm_ms']['n']}), lost {result['lost_updates']}, "
                   f"CPU {100 * result['cpu']['machine_busy_frac']:.0f} %: {verdict}")
+    if not levels:  # nothing measured: an empty report must not replace the last real one
+        from services.cli import CliError
+
+        raise CliError(f"--budget-s: {budget_s:g} s is too short for one level (about "
+                       f"{WARM_S + measure_s + 10:.0f} s each after start-up); nothing written")
     work_ms_at_end = reference_work_ms()
     passing = [lv["targets"] for lv in levels if lv["pass"]]
     max_targets = int(max(passing)) if passing else 0

@@ -58,6 +58,7 @@ from services.files import write_json
 
 STEP_S = 0.1
 ALARMS_PATH = "/v1/alarms"
+LIVE_MINUTES = 5.0  # simulated minutes of a live run unless --minutes says otherwise
 SHARES_PATH = "/v1/shares"
 BATCH_PATH = "/v1/shares:batch"
 PERCEPTION_SEED = 0  # as services.errors: the live noise is the offline noise, draw for draw
@@ -827,13 +828,20 @@ def run(args: Any) -> int:
     if getattr(args, "replay", None):
         if not (Path(args.replay) / "meta.json").is_file():
             raise CliError(f"--replay: {args.replay} is not an `hvwatch simulate` folder (no meta.json)")
+        given = [flag for flag, value in (("--scenario", getattr(args, "scenario", None)),
+                                          ("--net", getattr(args, "net", None)),
+                                          ("--routes", getattr(args, "routes", None)),
+                                          ("--minutes", getattr(args, "minutes", None))) if value]
+        if given:  # silently ignored before: the recorded run decides all of them
+            raise CliError(f"{given[0]}: not with --replay (the recorded run decides its world and length)")
         source = replay_source(args.replay, replicas)
     else:
         if replicas != 1:
             raise CliError("--replicas: only with --replay")
         from loadtest.scenarios import resolve_world
 
-        source = live_source(resolve_world(args), args.minutes, args.seed)
+        minutes = LIVE_MINUTES if getattr(args, "minutes", None) is None else args.minutes
+        source = live_source(resolve_world(args), minutes, args.seed)
     cfg = LoadConfig(url=args.url, cav_token=args.token,
                      sub_token=getattr(args, "sub_token", None) or args.token,
                      rate=args.rate, noise_level=args.noise, gateway=bool(getattr(args, "gateway", False)),

@@ -65,9 +65,9 @@ def _rate(fn, targets: int, min_seconds: float, min_reps: int = 3) -> float:
 def torch_model(scenario: str, predictor: str, directory: Path):
     import torch
 
-    from models.train import DEFAULT_CKPT_DIR, build_model
+    from models.train import DEFAULT_CKPT_DIR, build_model, checkpoint_path
 
-    ckpt = DEFAULT_CKPT_DIR / f"{scenario}-{predictor}.ckpt.pt"
+    ckpt = checkpoint_path(DEFAULT_CKPT_DIR, scenario, predictor)
     if ckpt.is_file():
         state = torch.load(ckpt, map_location="cpu", weights_only=False)
         model = build_model(predictor, state["config"])

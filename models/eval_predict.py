@@ -173,10 +173,9 @@ def run(args) -> int:
                 "gets the full windows too. RMSE/ADE/FDE in metres (PROTOCOL §3).")  # fmt: skip
         md = write_report("ngsim", section, results, note)
     else:
-        from loadtest.simulate import load_run, standard_run
+        from services.calibrate import resolve_run
 
-        data = args.data or standard_run(args.scenario)
-        run_ = load_run(data)
+        run_ = resolve_run(args.scenario, args.data)
         split = run_split(run_)
         kind = np.full(len(run_.vehicle_ids), -1)
         kind[run_.vid_code] = run_.kind
@@ -198,7 +197,13 @@ def run(args) -> int:
         note = (f"Ours: SUMO {args.scenario} run `{Path(run_.path).name}`, test normal vehicles "
                 f"({len(test_normal)}), t0 every 1 s, observed inputs and futures (PROTOCOL §2-3). "
                 "Theirs: the paper's Table 1, on NGSIM. RMSE/ADE/FDE in metres.")  # fmt: skip
-        md = write_report(args.scenario, section, results, note)
+        if args.data is None:
+            md = write_report(args.scenario, section, results, note)
+        else:
+            # another run's figures: beside --json, or only printed; the shipped report (the standard
+            # run's, same section names) is not overwritten
+            md = None if not args.json else write_report(args.scenario, section, results, note,
+                                                         Path(args.json).parent)
     missing = [n for n in names if n not in results and n in LEARNT_PREDICTORS]
     if missing:
         print(f"eval-predict: not evaluated (missing artifacts): {', '.join(missing)}", file=sys.stderr)
@@ -206,5 +211,6 @@ def run(args) -> int:
     if args.json:
         write_atomic(args.json, text + "\n")
     print(text)
-    print(f"eval-predict: wrote {md}", file=sys.stderr)
+    if md is not None:
+        print(f"eval-predict: wrote {md}", file=sys.stderr)
     return 0

@@ -293,14 +293,14 @@ def reexport(scenario: str, name: str, directory: Path | str, source: str = "aut
     import json
 
     from loadtest.scenarios import repo_label
-    from models.train import DEFAULT_CKPT_DIR, build_model, write_card
+    from models.train import DEFAULT_CKPT_DIR, build_model, checkpoint_path, write_card
 
     paths = artifact_paths(directory, scenario, name)
     if not paths["card"].is_file():
         raise FileNotFoundError(f"no model card {paths['card']}")
     card = json.loads(paths["card"].read_text())
     model = build_model(name, card["config"]).eval()
-    ckpt = Path(ckpt_dir or DEFAULT_CKPT_DIR) / f"{scenario}-{name}.ckpt.pt"
+    ckpt = checkpoint_path(ckpt_dir or DEFAULT_CKPT_DIR, scenario, name)
     tries = {"auto": ["checkpoint", "onnx"] if ckpt.is_file() else ["onnx"],
              "checkpoint": ["checkpoint"], "onnx": ["onnx"]}.get(source)
     if tries is None:
@@ -312,7 +312,11 @@ def reexport(scenario: str, name: str, directory: Path | str, source: str = "aut
     inputs = real_inputs if real_inputs is not None else random_inputs(max(PARITY_BATCHES), seed=2)
     for attempt, where in enumerate(tries, start=1):
         if where == "checkpoint":
-            state = torch.load(ckpt, map_location="cpu", weights_only=False)
+            try:
+                state = torch.load(ckpt, map_location="cpu", weights_only=False)
+            except Exception as exc:  # torch raises whatever unpickling a damaged file raises
+                raise ValueError(f"checkpoint {ckpt} is not readable ({type(exc).__name__}: {exc}); "
+                                 "--source onnx reads the weights from the shipped graph") from None
             model.load_state_dict(state["state"]["best_state"] or state["model"])
             origin = repo_label(ckpt)
         else:
@@ -352,6 +356,10 @@ def run(args) -> int:
     if data is not None and not (data / "meta.json").is_file():
         raise CliError(f"--data: {data} is not an `hvwatch simulate` folder (no meta.json)")
     for name in args.model:
+        card = artifact_paths(args.out, args.scenario, name)["card"]
+        if not card.is_file():  # checked before any work, and named as the folder it is
+            raise CliError(f"--out: {args.out} holds no model card {card.name} (it must be the folder of "
+                           "the shipped card and graphs, default models/artifacts)")
         inputs = None
         if data is not None:
             from models.dataset import sample_inputs

@@ -242,6 +242,10 @@ def load_checkpoint(path: Path) -> dict:
 EXPORT_RESERVE_S = 60.0  # the export's parity checks and the card, kept free of the time budget
 
 
+def checkpoint_path(ckpt_dir: Path | str, scenario: str, model_name: str) -> Path:
+    return Path(ckpt_dir) / f"{scenario}-{model_name}.ckpt.pt"
+
+
 def train(model_name: str, data: DataSplits, settings: TrainSettings, ckpt_path: Path, resume: bool = False,
           progress: bool = True, log=print, started: float | None = None) -> tuple[nn.Module, dict]:
     """Train with validation each epoch, early stopping and checkpoints; returns the best model.
@@ -378,7 +382,7 @@ def train_and_ship(model_name: str, scenario: str, data_dir: Path, out_dir: Path
     data = load_splits(data_dir, model_name, settings, progress=progress)
     log(f"train: {model_name} on {scenario}: {data.info['windows_train']} train / {data.info['windows_val']} "
         f"val / {data.info['windows_test']} test windows, {threads} thread(s)")
-    ckpt_path = Path(ckpt_dir) / f"{scenario}-{model_name}.ckpt.pt"
+    ckpt_path = checkpoint_path(ckpt_dir, scenario, model_name)
     model, state = train(model_name, data, settings, ckpt_path, resume=resume, progress=progress, log=log,
                          started=started)
     val_metrics = evaluate(model, data.val, settings.eval_batch) if len(data.val) else {}
@@ -429,8 +433,12 @@ def run(args) -> int:
                 raise CliError(f"--{name.replace('_', '-')} must be positive, got {value}")
             overrides[name] = value
     settings = replace(TrainSettings(seed=args.seed), **overrides)
+    ckpt_dir = Path(getattr(args, "ckpt_dir", None) or DEFAULT_CKPT_DIR)
+    ckpt = checkpoint_path(ckpt_dir, args.scenario, args.model)
+    if args.resume and not ckpt.is_file():  # trained from scratch, silently, before
+        raise CliError(f"--resume: no checkpoint {ckpt} (--ckpt-dir {ckpt_dir}); drop --resume to start anew")
     command = "hvwatch " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else None
     train_and_ship(args.model, args.scenario, data_dir, Path(args.out), settings,
-                   ckpt_dir=Path(getattr(args, "ckpt_dir", None) or DEFAULT_CKPT_DIR), resume=args.resume,
+                   ckpt_dir=ckpt_dir, resume=args.resume,
                    command=command, log=lambda m: print(m, file=sys.stderr))
     return 0

@@ -360,11 +360,11 @@ def _hist_quantile(text: str, name: str, q: float) -> float | None:
 
 
 def run(args: Any) -> int:
-    from services.settings import Settings
+    from services.settings import load_settings
 
     predictor = args.predictor
     env = {"HVWATCH_PREDICTOR": predictor, "HVWATCH_MAX_CLOCK_SKEW_S": "0", "HVWATCH_DUE_GRACE_MS": "30"}
-    settings = Settings(predictor=predictor)
+    settings = load_settings(predictor=predictor)  # SettingsError names a bad HVWATCH_* variable
     report: dict[str, Any] = {"targets": args.targets, "predictor": predictor, "machine_cpus": os.cpu_count()}
     print(f"bench-service: building a synthetic fleet of {args.targets} HVs ...", flush=True)
     fleet = synthetic_fleet(args.targets, steps=max(60, int(args.seconds * 10) + 10))

@@ -206,9 +206,17 @@ def calibrate(run, scenario: str, predictors: list[str], noise_levels=NOISE_LEVE
 
 
 def resolve_run(scenario: str, data: str | None):
+    """The run at `data` (default: the scenario's standard run). A run of the OTHER built-in scenario
+    is refused (`--data` naming it): its cells would be filed under `scenario`; a user's own network
+    (any other name) is what `--data` is for."""
     from loadtest.simulate import load_run, standard_run
+    from services.cli import SCENARIOS, CliError
 
-    return load_run(data if data else standard_run(scenario))
+    run_ = load_run(data if data else standard_run(scenario))
+    run_scenario = run_.meta.get("scenario")
+    if data and run_scenario in SCENARIOS and run_scenario != scenario:
+        raise CliError(f"--data: {data} is a {run_scenario} run, not --scenario {scenario}")
+    return run_
 
 
 def run(args) -> int:

@@ -8,17 +8,21 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
+import os
 import re
 import signal
 import sys
 import threading
 from collections.abc import Callable
+from pathlib import Path
 
 SCENARIOS = ("highway", "urban")
 PREDICTORS = ("cv", "cslstm", "meatp-noshare", "meatp")
 LEARNT_PREDICTORS = ("meatp", "meatp-noshare", "cslstm")
 DETECTORS = ("cusum", "mcusum", "glrt")
 NOISE_LEVELS = (0, 1, 2, 3, 4)
+SUMO_MAX_SEED = 2**31 - 1  # SUMO's --seed is a C int
 
 
 class CliError(Exception):
@@ -27,14 +31,14 @@ class CliError(Exception):
 
 def _positive_float(name: str, at_most: float | None = None) -> Callable[[str], float]:
     """A number > 0 (and <= `at_most` when given), or argparse's error naming `name`."""
-    bound = "positive" if at_most is None else f"in (0, {at_most:g}]"
+    bound = "positive and finite" if at_most is None else f"in (0, {at_most:g}]"
 
     def parse(text: str) -> float:
         try:
             value = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not (value > 0 and (at_most is None or value <= at_most)):
+        if not (math.isfinite(value) and value > 0 and (at_most is None or value <= at_most)):
             raise argparse.ArgumentTypeError(f"{name} must be {bound}, got {text!r}")
         return value
 
@@ -52,6 +56,48 @@ def _int_in(name: str, low: int, high: int | None = None) -> Callable[[str], int
             bound = f"in {low}..{high}" if high is not None else f"at least {low}"
             raise argparse.ArgumentTypeError(f"{name} must be {bound}, got {text!r}")
         return value
+
+    return parse
+
+
+def _creatable(name: str, path: Path) -> None:
+    """argparse's error naming `name` unless `path` can be made: its first existing ancestor is a
+    folder this process may write in (checked before the work, not after an hour of it)."""
+    ancestor = path.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    why = ("is not a folder" if not ancestor.is_dir() else
+           "is not writable" if not os.access(ancestor, os.W_OK | os.X_OK) else "")
+    if why:
+        raise argparse.ArgumentTypeError(f"{name}: cannot create {str(path)!r}: {str(ancestor)!r} {why}")
+
+
+def _out_file(name: str) -> Callable[[str], str]:
+    """A file path to write (a report, a figure): not a folder, and its folder can be made."""
+    def parse(text: str) -> str:
+        path = Path(text)
+        if path.is_dir():
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} is a folder; give a file path")
+        if path.exists() and not os.access(path, os.W_OK):
+            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not writable")
+        _creatable(name, path)
+        return text
+
+    return parse
+
+
+def _out_dir(name: str) -> Callable[[str], str]:
+    """A folder to write into: a folder if it exists, else one that can be made."""
+    def parse(text: str) -> str:
+        path = Path(text)
+        if path.exists():
+            if not path.is_dir():
+                raise argparse.ArgumentTypeError(f"{name}: {text!r} exists and is not a folder")
+            if not os.access(path, os.W_OK | os.X_OK):
+                raise argparse.ArgumentTypeError(f"{name}: {text!r} is not writable")
+            return text
+        _creatable(name, path)
+        return text
 
     return parse
 
@@ -89,7 +135,7 @@ def _add_world(p: argparse.ArgumentParser, *, minutes_default: float | None = 60
     p.add_argument("--routes", help="your own SUMO routes (.rou.xml); needs --net")
     p.add_argument("--minutes", type=_positive_float("--minutes"), default=minutes_default,
                    help="simulated minutes")
-    p.add_argument("--seed", type=_int_in("--seed", 0), default=0,
+    p.add_argument("--seed", type=_int_in("--seed", 0, SUMO_MAX_SEED), default=0,
                    help="random seed (the run is reproducible from it)")
 
 
@@ -108,7 +154,8 @@ def command(name: str, module: str, help_text: str, func: str = "run"):
 @command("simulate", "loadtest.simulate", "run a SUMO scenario and write its 10 Hz ground truth")
 def _simulate(p: argparse.ArgumentParser) -> None:
     _add_world(p)
-    p.add_argument("--out", required=True, help="output folder (trajectories + meta.json)")
+    p.add_argument("--out", type=_out_dir("--out"), required=True,
+                   help="output folder (trajectories + meta.json)")
     p.add_argument("--cav-share", type=_positive_float("--cav-share", at_most=1.0),
                    default=0.3, help="share of vehicles that are CAVs")
 
@@ -116,7 +163,7 @@ def _simulate(p: argparse.ArgumentParser) -> None:
 @command("bench-sim", "loadtest.simulate", "time one simulated hour of a scenario", func="run_bench")
 def _bench_sim(p: argparse.ArgumentParser) -> None:
     _add_world(p)
-    p.add_argument("--json", help="write the figures here as JSON")
+    p.add_argument("--json", type=_out_file("--json"), help="write the figures here as JSON")
 
 
 @command("train", "models.train", "train a learnt predictor on simulated windows")
@@ -124,7 +171,8 @@ def _train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", choices=LEARNT_PREDICTORS, required=True)
     p.add_argument("--scenario", choices=SCENARIOS, required=True)
     p.add_argument("--data", required=True, help="an `hvwatch simulate` output folder")
-    p.add_argument("--out", required=True, help="artifact folder (ONNX graphs and model card)")
+    p.add_argument("--out", type=_out_dir("--out"), required=True,
+                   help="artifact folder (ONNX graphs and model card)")
     p.add_argument("--epochs", type=_int_in("--epochs", 1), default=None)
     p.add_argument("--seed", type=_int_in("--seed", 0), default=0)
     p.add_argument("--resume", action="store_true", help="resume from the checkpoint in --ckpt-dir")
@@ -161,13 +209,13 @@ def _eval_predict(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", help="an `hvwatch simulate` output folder")
     p.add_argument("--ngsim", help="an NGSIM trajectory file (feet, 10 Hz) instead of --data")
     p.add_argument("--noise", type=int, choices=NOISE_LEVELS, default=0)
-    p.add_argument("--json", help="write the result here")
+    p.add_argument("--json", type=_out_file("--json"), help="write the result here")
 
 
 @command("bench-infer", "models.bench_infer", "predictor inference throughput")
 def _bench_infer(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", choices=SCENARIOS, default="highway")
-    p.add_argument("--json", help="write the figures here")
+    p.add_argument("--json", type=_out_file("--json"), help="write the figures here")
     p.add_argument("--predictor", choices=LEARNT_PREDICTORS, default="meatp")
     p.add_argument("--seconds", type=_positive_float("--seconds"), default=1.0, help="time per figure")
 
@@ -187,10 +235,11 @@ def _eval_detect(p: argparse.ArgumentParser) -> None:
     p.add_argument("--noise", type=int, choices=NOISE_LEVELS, default=0)
     p.add_argument("--alpha", type=_alpha, default=1e-3)
     p.add_argument("--data", help="an `hvwatch simulate` output folder (default: the standard test run)")
-    p.add_argument("--json", help="write the result here")
+    p.add_argument("--json", type=_out_file("--json"), help="write the result here")
     p.add_argument("--all", action="store_true", help="the full grid into reports/")
-    p.add_argument("--horizons", type=_horizons, default=(1, 5),
-                   help="with --all: horizons h (model steps) of the sensitivity study; '1' skips it")
+    p.add_argument("--horizons", type=_horizons, default=None,
+                   help="with --all: horizons h (model steps) of the sensitivity study, default 1,5; "
+                        "'1' skips it")
     p.add_argument("--update-scenario", choices=SCENARIOS,
                    help="with --all: recompute this scenario only, keeping the other's cells of the report")
     p.add_argument("--update-predictor", choices=PREDICTORS,
@@ -205,15 +254,15 @@ def _diagnose_detect(p: argparse.ArgumentParser) -> None:
     p.add_argument("--detector", choices=DETECTORS, default="cusum")
     p.add_argument("--alpha", type=_alpha, default=1e-3)
     p.add_argument("--data", help="an `hvwatch simulate` output folder (default: the standard run)")
-    p.add_argument("--json", help="write the result here")
+    p.add_argument("--json", type=_out_file("--json"), help="write the result here")
     p.add_argument("--all", action="store_true", help="both scenarios into reports/detection-diagnosis.*")
 
 
 @command("bench-detect", "services.detectors", "detector target-updates per second", func="run_bench")
 def _bench_detect(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--targets", type=_int_in("--targets", 1), default=100_000)
+    p.add_argument("--targets", type=_int_in("--targets", 1, 10_000_000), default=100_000)
     p.add_argument("--steps", type=_int_in("--steps", 1), default=50)
-    p.add_argument("--json", help="write the figures here")
+    p.add_argument("--json", type=_out_file("--json"), help="write the figures here")
 
 
 @command("api", "services.run", "serve the HTTP/WebSocket API (uvicorn)", func="run_api")
@@ -236,7 +285,7 @@ def _up(p: argparse.ArgumentParser) -> None:
 
 @command("loadtest", "loadtest.client", "play the CAVs from SUMO against a running service")
 def _loadtest(p: argparse.ArgumentParser) -> None:
-    _add_world(p, minutes_default=5.0)
+    _add_world(p, minutes_default=None)  # live: 5 minutes unless given (`loadtest.client.LIVE_MINUTES`)
     p.add_argument("--url", type=_http_url, default="http://127.0.0.1:8000")
     p.add_argument("--token", default=None, help="CAV bearer token (also subscribes unless --sub-token)")
     p.add_argument("--sub-token", default=None, help="subscriber bearer token")
@@ -248,13 +297,14 @@ def _loadtest(p: argparse.ArgumentParser) -> None:
                    help="one POST /v1/shares:batch per replica and step instead of one request per CAV")
     p.add_argument("--connections", type=_int_in("--connections", 1),
                    default=32, help="HTTP connection pool size")
-    p.add_argument("--json", help="write the report here")
+    p.add_argument("--json", type=_out_file("--json"), help="write the report here")
 
 
 @command("bench-e2e", "loadtest.bench_e2e", "largest number of targets one machine sustains at 10 Hz")
 def _bench_e2e(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--json", default="reports/bench-e2e.json")
-    p.add_argument("--png", default=None, help="the curve (default: beside the JSON, with .png)")
+    p.add_argument("--json", type=_out_file("--json"), default="reports/bench-e2e.json")
+    p.add_argument("--png", type=_out_file("--png"), default=None,
+                   help="the curve (default: beside the JSON, with .png)")
     p.add_argument("--workers", type=_int_in("--workers", 1), default=1,
                    help="inference workers `hvwatch up` starts")
     p.add_argument("--targets", type=_int_in("--targets", 1), nargs="+", default=None,
@@ -274,7 +324,7 @@ def _bench_service(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ingest-requests", type=_int_in("--ingest-requests", 1),
                    default=200, help="batch requests of the ingest figure")
     p.add_argument("--connections", type=_int_in("--connections", 1), default=8)
-    p.add_argument("--json", default="reports/bench-service.json")
+    p.add_argument("--json", type=_out_file("--json"), default="reports/bench-service.json")
 
 
 def build_parser() -> argparse.ArgumentParser:

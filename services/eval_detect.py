@@ -190,6 +190,8 @@ def run(args) -> int:
         raise CliError("--update-scenario: goes with --all (it updates the full report)")
     if getattr(args, "update_predictor", None) and not getattr(args, "update_scenario", None):
         raise CliError("--update-predictor: goes with --all --update-scenario S")
+    if getattr(args, "horizons", None) is not None and not args.all:
+        raise CliError("--horizons: goes with --all (the sensitivity study of the full report)")
     if args.all:
         if args.data:
             raise CliError("--data: --all evaluates the scenarios' standard runs; drop --data or --all")
@@ -643,7 +645,12 @@ def run_all(args) -> int:
 
         if not out_json.is_file():
             raise CliError(f"--update-scenario: no {out_json} to update; run --all once")
-        previous = json.loads(out_json.read_text())
+        try:
+            previous = json.loads(out_json.read_text())
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise CliError(f"--json: {out_json} is not a detection report to update ({exc})") from None
+        if not isinstance(previous, dict) or not isinstance(previous.get("results"), list):
+            raise CliError(f"--json: {out_json} is not a detection report to update (no results list)")
         if previous.get("alpha") != args.alpha:
             raise CliError(f"--alpha: the existing report is at alpha {previous.get('alpha')}, "
                            f"not {args.alpha}")
@@ -664,16 +671,20 @@ def run_all(args) -> int:
         if len(horizons) > 1:
             study += horizon_study(scenario, _best(usable), horizons, STUDY_NOISE_LEVELS, alpha=args.alpha)
     doc["horizon_study"] = study
-    REPORTS.mkdir(parents=True, exist_ok=True)
+    # with --json elsewhere, the markdown and the plots go beside it: the shipped reports/ stay
+    # as they are (they would no longer match reports/detection.json)
+    out_dir = REPORTS if args.json is None else out_json.parent
+    out_md = out_dir / "detection.md" if args.json is None else out_json.with_suffix(".md")
+    out_dir.mkdir(parents=True, exist_ok=True)
     if previous is not None:
         doc = merge_scenario(previous, doc, only, only_predictor)
     slim = {k: v for k, v in doc.items() if k != "example"}  # the example traces live in the plot
     write_json(out_json, slim)
-    write_atomic(REPORTS / "detection.md", markdown(doc))
-    written = plots(doc, REPORTS)
+    write_atomic(out_md, markdown(doc))
+    written = plots(doc, out_dir)
     for s in doc["skipped"]:
         print(f"skipped {s['scenario']} {s['predictor']}: {s['why']}")
     for note in doc["notes"]:
         print(note)
-    print(f"wrote {out_json}, {REPORTS / 'detection.md'}" + "".join(f", {p}" for p in written))
+    print(f"wrote {out_json}, {out_md}" + "".join(f", {p}" for p in written))
     return 0

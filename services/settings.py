@@ -142,6 +142,15 @@ class Settings(BaseSettings):
             return tuple(token.strip() for token in value.split(",") if token.strip())
         return value
 
+    @field_validator("redis_url")
+    @classmethod
+    def _redis_scheme(cls, value: str) -> str:
+        # checked here, once, so every command says which variable is wrong (redis-py's own error
+        # came as a traceback from the worker, and the API's from uvicorn)
+        if value and not value.startswith(("redis://", "rediss://", "unix://")):
+            raise ValueError("must be a redis://, rediss:// or unix:// URL (empty: `hvwatch up` starts one)")
+        return value
+
     @field_validator("region_deg")
     @classmethod
     def _tiles_close_around_the_globe(cls, value: float) -> float:

@@ -347,6 +347,13 @@ def test_bench_e2e_one_level_end_to_end(tmp_path, monkeypatch) -> None:
     machine = report["machine"]
     assert machine["reference_work_ms"]["start"] > 0 and machine["scheduling_jitter"]["n"] > 0
     assert (tmp_path / "e2e.png").stat().st_size > 1000
+    # a budget too short for one level: refused, and the last report is not replaced by an empty one
+    before = (tmp_path / "e2e.json").read_bytes()
+    from services.cli import CliError
+
+    with pytest.raises(CliError, match="--budget-s"):
+        bench.run(SimpleNamespace(**{**vars(args), "budget_s": 1.0}))
+    assert (tmp_path / "e2e.json").read_bytes() == before
 
 
 def test_bench_e2e_writes_its_curve_beside_its_json(tmp_path) -> None:

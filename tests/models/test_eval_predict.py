@@ -90,4 +90,6 @@ def test_eval_predict_on_a_short_simulation(tmp_path: Path, reports_dir: Path) -
     assert cv["n_samples"] > 50
     rmse = np.array(cv["rmse_m"])
     assert (np.diff(rmse) > 0).all() and 0.05 < rmse[0] < 5.0, rmse  # error grows with the horizon
-    assert (reports_dir / "prediction-highway.md").is_file()
+    # another run's figures go beside --json: the shipped report (the standard run's) is not replaced
+    assert not (reports_dir / "prediction-highway.md").exists()
+    assert (tmp_path / "prediction-highway.md").is_file()

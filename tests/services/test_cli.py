@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import pytest
 
 from services.cli import main
@@ -29,6 +32,15 @@ TRAIN = ["train", "--model", "meatp", "--scenario", "highway", "--data", "d", "-
         (["loadtest", "--scenario", "highway", "--replicas", "0"], "--replicas"),
         (["up", "--port", "70000"], "--port"),
         (["up", "--workers", "0"], "--workers"),
+        # found by an audit: each of these started the work and ended in a traceback
+        (["simulate", "--scenario", "highway", "--minutes", "inf", "--out", "x"], "--minutes"),
+        (["simulate", "--scenario", "highway", "--seed", "2147483648", "--out", "x"], "--seed"),
+        (["simulate", "--scenario", "highway", "--out", "/dev/null/run"], "--out"),
+        (["bench-detect", "--targets", "1000000000000"], "--targets"),
+        (["bench-detect", "--json", "/dev/null/x.json"], "--json"),  # its folder cannot be made
+        (["eval-detect", "--json", "/"], "--json"),  # a folder, not a file
+        (["bench-e2e", "--png", "/"], "--png"),
+        ([*TRAIN[:-1], "/dev/null/o"], "--out"),  # not after an hour of training
     ],
 )
 def test_bad_values_are_refused_naming_the_flag(argv: list[str], flag: str, capsys, tmp_path,
@@ -40,6 +52,45 @@ def test_bad_values_are_refused_naming_the_flag(argv: list[str], flag: str, caps
     err = capsys.readouterr().err
     assert f"argument {flag}" in err and flag in err.splitlines()[-1]
     assert list(tmp_path.iterdir()) == []
+
+
+def _fake_run(folder: Path, scenario: str) -> Path:
+    folder.mkdir(parents=True)
+    (folder / "meta.json").write_text(json.dumps({"scenario": scenario}))
+    return folder
+
+
+@pytest.mark.parametrize(
+    ("argv", "flag"),
+    [
+        (["eval-detect", "--horizons", "3"], "--horizons"),  # was ignored without --all
+        (["loadtest", "--replay", "{run}", "--minutes", "3"], "--minutes"),  # ignored: the run decides
+        (["loadtest", "--replay", "{run}", "--scenario", "urban"], "--scenario"),
+        # trained from scratch, silently, when the checkpoint was not there
+        (["train", "--model", "cslstm", "--scenario", "highway", "--data", "{run}", "--out", "o", "--resume",
+          "--ckpt-dir", "{tmp}/none"], "--resume"),
+        (["export", "--scenario", "highway", "--model", "cslstm", "--out", "{tmp}"], "--out"),  # no card
+    ],
+)
+def test_conflicting_or_missing_inputs_are_refused_before_any_work(argv: list[str], flag: str, capsys,
+                                                                  tmp_path: Path, monkeypatch) -> None:
+    run = _fake_run(tmp_path / "run", "highway")
+    monkeypatch.chdir(tmp_path)
+    before = sorted(tmp_path.rglob("*"))
+    code = main([a.format(run=run, tmp=tmp_path) for a in argv])
+    assert code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith(f"hvwatch {argv[0]}: error: {flag}"), last
+    assert sorted(tmp_path.rglob("*")) == before
+
+
+def test_a_run_of_the_other_scenario_is_refused(short_highway_run, capsys) -> None:
+    """calibrate, eval-detect and eval-predict filed another scenario's run under --scenario (and
+    calibrate replaced the shipped urban calibration with it)."""
+    for command in (["calibrate", "--predictor", "cv"], ["eval-detect"], ["eval-predict"]):
+        assert main([*command, "--scenario", "urban", "--data", str(short_highway_run.path)]) == 2
+        last = capsys.readouterr().err.strip().splitlines()[-1]
+        assert "--data" in last and "is a highway run, not --scenario urban" in last, last
 
 
 @pytest.mark.slow

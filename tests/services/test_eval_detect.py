@@ -292,7 +292,12 @@ def test_cli_update_scenario_checks_the_report_before_the_grid(tmp_path: Path,
     assert main(["eval-detect", "--all", "--update-scenario", "highway", "--json",
                  str(tmp_path / "none.json")]) == 2
     assert "run --all once" in capsys.readouterr().err
-    (tmp_path / "old.json").write_text('{"alpha": 0.01}')
+    (tmp_path / "old.json").write_text('{"alpha": 0.01, "results": []}')
     assert main(["eval-detect", "--all", "--update-scenario", "highway", "--json",
                  str(tmp_path / "old.json")]) == 2
     assert "--alpha" in capsys.readouterr().err
+    for damaged in ('{"alpha": 0.0', "[1, 2]"):  # a JSONDecodeError and an AttributeError before
+        (tmp_path / "old.json").write_text(damaged)
+        assert main(["eval-detect", "--all", "--update-scenario", "highway", "--json",
+                     str(tmp_path / "old.json")]) == 2
+        assert "--json" in capsys.readouterr().err.strip().splitlines()[-1]

@@ -43,6 +43,8 @@ def test_defaults_are_usable(monkeypatch: pytest.MonkeyPatch) -> None:
         ("HVWATCH_MAX_BODY_BYTES", "10"),
         ("HVWATCH_REGION_DEG", "-1"),
         ("HVWATCH_REGION_DEG", "0.07"),  # 360 / 0.07 tiles would not meet at the antimeridian
+        ("HVWATCH_REDIS_URL", "garbage"),  # was a redis-py traceback in the worker, uvicorn's in the API
+        ("HVWATCH_REDIS_URL", "http://127.0.0.1:6379"),
     ],
 )
 def test_bad_values_name_the_field(monkeypatch: pytest.MonkeyPatch, name: str, value: str) -> None:
