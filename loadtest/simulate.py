@@ -282,8 +282,8 @@ class Simulation:
             else:
                 routes = w.routes_file
             _active = True
-            libsumo.start(self._command(routes))
             try:
+                self._sumo_call(libsumo.start, self._command(routes))
                 if not w.builtin:
                     self._ensure_custom_vtypes()
                 if w.geo_pending:
@@ -291,7 +291,7 @@ class Simulation:
                 heading_offset = w.heading_offset_rad
                 libsumo.simulation.subscribe([tc.VAR_DEPARTED_VEHICLES_IDS])
                 for _ in range(self.n_steps):
-                    libsumo.simulationStep()
+                    self._sumo_call(libsumo.simulationStep)  # SUMO reads routes as it goes
                     step = int(round(libsumo.simulation.getTime() / STEP_S))
                     departed = libsumo.simulation.getSubscriptionResults()[tc.VAR_DEPARTED_VEHICLES_IDS]
                     for vid in departed:
@@ -325,6 +325,22 @@ class Simulation:
                 libsumo.close()
                 _active = False
 
+    def _sumo_call(self, call, *args) -> None:
+        """`call(*args)`; SUMO rejecting the user's net or routes (malformed XML, an unknown edge) is a
+        CliError naming the file's option. For a built-in world it is a bug and propagates as is."""
+        import libsumo
+
+        try:
+            call(*args)
+        except libsumo.TraCIException as exc:
+            if self.world.builtin:
+                raise
+            detail = " ".join(str(exc).split())  # SUMO's message spans lines; the CLI prints one
+            net = str(self.world.net_file)
+            if net in detail and str(self.world.routes_file) not in detail:
+                raise CliError(f"--net: SUMO cannot load {net}: {detail}") from None
+            raise CliError(f"--routes: SUMO cannot load {self.world.routes_file}: {detail}") from None
+
     def _edge(self, name: str) -> int:
         code = self._edge_code.get(name)
         if code is None:
@@ -343,6 +359,19 @@ class Simulation:
 
 _COLUMNS = ("step", "vid", "x_m", "y_m", "lon", "lat", "speed_mps", "lane", "edge", "heading_rad", "kind",
             "switched")
+_DICTIONARY_COLUMNS = ("vid", "edge")
+# the meta.json keys readers of a run rely on (replay, windows, training, reports), with their types
+_META_TYPES: dict[str, type | tuple[type, ...]] = {
+    "scenario": str, "seed": int, "minutes": (int, float), "step_s": (int, float), "n_rows": int,
+    "origin_lon": (int, float), "origin_lat": (int, float), "lane_width_m": (int, float), "cavs": list,
+    "abnormal": list,
+}
+_RUN_FILES = {"meta.json", "trajectories.parquet"}
+
+
+class RunFormatError(ValueError):
+    """A simulate output folder whose meta.json or trajectories.parquet is unreadable, incomplete or
+    inconsistent; the message names the folder and what is wrong."""
 
 
 @dataclass
@@ -414,8 +443,36 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def _out_problem(out: Path) -> str | None:
+    """Why `out` must not be replaced by a new run, or None: absent, empty, or exactly an earlier
+    simulate output (any other file in it is the user's and would be deleted with the folder)."""
+    if not out.exists() and not out.is_symlink():
+        return None
+    if out.is_symlink() or not out.is_dir():
+        return "it is not a folder"
+    names = {p.name for p in out.iterdir()}
+    if not names:
+        return None
+    if names - _RUN_FILES:
+        return f"it holds other files: {', '.join(sorted(names - _RUN_FILES)[:3])}"
+    if not (out / "trajectories.parquet").is_file() or not (out / "meta.json").is_file():
+        return "it lacks meta.json or trajectories.parquet"
+    try:
+        _read_meta(out)
+    except RunFormatError as exc:
+        return str(exc).removeprefix(f"{out}: ")
+    return None
+
+
+def _check_out(out: Path) -> None:
+    problem = _out_problem(out)
+    if problem:
+        raise CliError(f"--out: {out} is not an `hvwatch simulate` folder ({problem}); not overwriting it")
+
+
 def _publish(tmp: Path, out: Path) -> None:
     """Move a finished output folder into place without ever leaving a half-written `out`."""
+    _check_out(out)  # again: files may have appeared in it while the simulation ran
     if out.exists():
         old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
         out.rename(old)
@@ -496,8 +553,7 @@ def simulate(world: World, minutes: float, seed: int, out: str | Path, cav_share
 
     _validate(minutes, cav_share)
     out = Path(out)
-    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "meta.json").exists())):
-        raise CliError(f"--out: {out} exists and is not an `hvwatch simulate` folder; not overwriting it")
+    _check_out(out)
     sim = Simulation(world, minutes, seed, cav_share)
     names = ("step", "vcode", "x_m", "y_m", "lon", "lat", "speed_mps", "lane", "edge_code", "heading_rad",
              "switched")
@@ -513,6 +569,13 @@ def simulate(world: World, minutes: float, seed: int, out: str | Path, cav_share
                         parts[k].append(getattr(snap, k))
                 if snap.step % 100 == 0:
                     bar.update(100)
+        if not sim.vehicle_ids:
+            # an empty run is of no use to any reader (and has no rows to write)
+            none = f"no vehicle entered the network in {minutes:g} minutes"
+            if world.builtin:
+                raise CliError(f"--minutes: {none} (simulate longer)")
+            raise CliError(f"--routes: {none} ({world.routes_file} defines no vehicle or flow departing "
+                           "in that time on that network)")
         meta = write_run(sim, parts, tmp, world.name)
         _publish(tmp, out)
     except BaseException:
@@ -521,18 +584,71 @@ def simulate(world: World, minutes: float, seed: int, out: str | Path, cav_share
     return meta
 
 
-def load_run(path: str | Path) -> Run:
+def _read_meta(folder: Path) -> dict:
+    """A run's meta.json, checked for the keys (and their types) that readers of a run use."""
+    try:
+        meta = json.loads((folder / "meta.json").read_text())
+    except (OSError, ValueError) as exc:  # ValueError: bad JSON or not UTF-8
+        raise RunFormatError(f"{folder}: meta.json is not readable JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise RunFormatError(f"{folder}: meta.json is not a JSON object")
+    missing = [k for k in _META_TYPES if k not in meta]
+    if missing:
+        raise RunFormatError(f"{folder}: meta.json lacks {', '.join(missing)} (not a simulate meta.json)")
+    for key, kind in _META_TYPES.items():
+        if isinstance(meta[key], bool) or not isinstance(meta[key], kind):
+            raise RunFormatError(f"{folder}: meta.json {key} has the wrong type ({meta[key]!r})")
+    for item in meta["abnormal"]:
+        if not (isinstance(item, dict) and "id" in item and isinstance(item.get("switch_step"), int | None)):
+            raise RunFormatError(f"{folder}: meta.json abnormal entry {item!r} needs an id and a switch_step")
+    return meta
+
+
+def _read_trajectories(folder: Path, n_rows: int):
+    """trajectories.parquet as a table, checked for every column `Run` needs, without nulls."""
+    import pyarrow as pa
     import pyarrow.parquet as pq
+
+    traj_path = folder / "trajectories.parquet"
+    try:
+        table = pq.read_table(traj_path).unify_dictionaries()
+    except (pa.ArrowException, OSError) as exc:  # truncated or not parquet at all
+        raise RunFormatError(f"{folder}: trajectories.parquet is not readable ({exc})") from None
+    missing = [c for c in _COLUMNS if c not in table.column_names]
+    if missing:
+        raise RunFormatError(f"{folder}: trajectories.parquet lacks column(s) {', '.join(missing)}")
+    for name in _COLUMNS:
+        col_type = table.schema.field(name).type
+        if name in _DICTIONARY_COLUMNS:
+            ok = pa.types.is_dictionary(col_type) or pa.types.is_string(col_type)
+        else:
+            numeric = (pa.types.is_integer, pa.types.is_floating, pa.types.is_boolean)
+            ok = any(test(col_type) for test in numeric)
+        if not ok or table.column(name).null_count:
+            raise RunFormatError(f"{folder}: trajectories.parquet column {name} has the wrong type "
+                                 f"({col_type}) or missing values")
+    if table.num_rows != n_rows:
+        raise RunFormatError(f"{folder}: trajectories.parquet has {table.num_rows} rows, meta.json n_rows "
+                             f"says {n_rows} (files from different runs?)")
+    return table
+
+
+def load_run(path: str | Path) -> Run:
+    """A simulate output folder. Raises CliError (naming --data) when it is not one at all, and
+    `RunFormatError` when its files are corrupt, incomplete or disagree."""
+    import pyarrow as pa
 
     path = Path(path)
     meta_path, traj_path = path / "meta.json", path / "trajectories.parquet"
     if not meta_path.is_file() or not traj_path.is_file():
         raise CliError(f"--data: {path} is not a simulate folder (needs meta.json, trajectories.parquet)")
-    meta = json.loads(meta_path.read_text())
-    table = pq.read_table(traj_path).unify_dictionaries()
+    meta = _read_meta(path)
+    table = _read_trajectories(path, meta["n_rows"])
 
     def dictionary(name: str) -> tuple[np.ndarray, np.ndarray]:
         arr = table.column(name).combine_chunks()
+        if not pa.types.is_dictionary(arr.type):  # plain strings (a run written by other tools)
+            arr = arr.dictionary_encode()
         return (arr.indices.to_numpy(zero_copy_only=False).astype(np.int32),
                 np.asarray(arr.dictionary.to_pylist(), dtype=object))
 
@@ -541,7 +657,10 @@ def load_run(path: str | Path) -> Run:
 
     vid_code, vehicle_ids = dictionary("vid")
     edge_code, edge_names = dictionary("edge")
-    return Run(path=path, meta=meta, step=num("step"), vid_code=vid_code, vehicle_ids=vehicle_ids,
+    step = num("step")
+    if step.size and np.any(np.diff(step) < 0):  # `Run.step_bounds` and the windows rely on the order
+        raise RunFormatError(f"{path}: trajectories.parquet rows are not sorted by step")
+    return Run(path=path, meta=meta, step=step, vid_code=vid_code, vehicle_ids=vehicle_ids,
                x_m=num("x_m"), y_m=num("y_m"), lon=num("lon"), lat=num("lat"), speed_mps=num("speed_mps"),
                lane=num("lane"), edge_code=edge_code, edge_names=edge_names, heading_rad=num("heading_rad"),
                kind=num("kind"), switched=num("switched"))

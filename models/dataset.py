@@ -64,6 +64,11 @@ VAL_SHARE_OF_TRAIN = 0.1
 CAV_KIND = 2
 
 
+class NoWindowsError(ValueError):
+    """A run (or its chosen vehicles) gives no window: no HV was watched for 3 s of history (and,
+    when the future is needed, 5 s after); the message names the run."""
+
+
 # ------------------------------------------------------------------------------------------- split
 
 
@@ -203,11 +208,13 @@ class Tracks:
     ) -> Tracks:
         step = np.asarray(step, dtype=np.int64)
         vehicle = np.asarray(vehicle, dtype=np.int64)
+        if len(vehicle) and (vehicle.min() < 0 or vehicle.max() >= n_vehicles):
+            raise ValueError(f"vehicle codes are in [0, {n_vehicles}), got {vehicle.min()}...{vehicle.max()}")
         first = np.full(n_vehicles, np.iinfo(np.int64).max)
-        last = np.full(n_vehicles, -1)
+        last = np.full(n_vehicles, np.iinfo(np.int64).min)
         np.minimum.at(first, vehicle, step)
         np.maximum.at(last, vehicle, step)
-        has = last >= 0
+        has = np.bincount(vehicle, minlength=n_vehicles) > 0  # (steps may be negative)
         start = np.where(has, first, -1)
         length = np.where(has, last - first + 1, 0)
         offset = np.concatenate([[0], np.cumsum(length)[:-1]])
@@ -264,6 +271,8 @@ def _fallback_headings(
 ) -> np.ndarray:
     """Each window's most recent earlier heading of the same vehicle that came from motion, else
     `initial` (default 0, east)."""
+    if len(vehicle) == 0:  # no window at all (a run or file too short for 3 s of history)
+        return np.zeros(0)
     order = np.lexsort((t0, vehicle))
     v, h, m = vehicle[order], heading[order], moved[order]
     idx = np.maximum.accumulate(np.where(m, np.arange(len(v)), -1))
@@ -723,6 +732,12 @@ def load_windows(
         ego_noise_level=noise_level,
         ego_seed=perception_seed,
     )
+    if len(windows) == 0:
+        # say so here rather than let every caller fail on empty arrays (and cache nothing)
+        whose = "none of the chosen vehicles" if vehicles is not None else "no vehicle"
+        future = " and 5 s of future" if need_future else ""
+        raise NoWindowsError(f"{run.path}: no window: {whose} has 3 s of observed history{future} "
+                             "(simulate longer or with more traffic)")
     if path is not None:
         windows.save(path)
     return windows

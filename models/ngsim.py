@@ -76,6 +76,33 @@ def _is_number(text: str) -> bool:
     return True
 
 
+def _to_float(value: object) -> float:
+    try:
+        return float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def _numbers(path: Path, name: str, values: np.ndarray, *, whole: bool = False) -> np.ndarray:
+    """Column `name` as float64. A value that is missing, not a number or (`whole`) not a whole number
+    >= 0 is an NgsimFormatError naming the file, the column and the first bad row (1 = the first
+    row after any header)."""
+    try:
+        arr = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):  # text in a numeric column (pyarrow kept it as strings)
+        arr = np.array([_to_float(v) for v in values], dtype=np.float64)
+    bad = ~np.isfinite(arr)
+    if whole:
+        bad |= (arr != np.round(arr)) | (arr < 0)
+    if bad.any():
+        i = int(np.argmax(bad))
+        what = "a whole number >= 0" if whole else "a number"
+        value = values[i].item() if isinstance(values[i], np.generic) else values[i]
+        shown = "an empty cell" if value is None else repr(value)
+        raise NgsimFormatError(f"{path}: column {name}, row {i + 1}: {shown} is not {what}")
+    return arr
+
+
 def read_ngsim(path: str | Path) -> NgsimRows:
     """Read an NGSIM trajectory file (see the module docstring for the accepted layouts)."""
     path = Path(path)
@@ -85,9 +112,13 @@ def read_ngsim(path: str | Path) -> NgsimRows:
     columns: dict[str, np.ndarray]
     location: np.ndarray | None = None
     if "," in first and not _is_number(first.split(",")[0].strip()):
+        import pyarrow as pa
         import pyarrow.csv as pacsv
 
-        table = pacsv.read_csv(path)
+        try:
+            table = pacsv.read_csv(path)
+        except pa.ArrowInvalid as exc:  # a ragged row, a bad quote
+            raise NgsimFormatError(f"{path}: not a valid CSV file ({exc})") from None
         names = {n.strip().lower(): n for n in table.column_names}
         for need in REQUIRED:
             if need.lower() not in names:
@@ -100,23 +131,34 @@ def read_ngsim(path: str | Path) -> NgsimRows:
             location = np.asarray(table.column(names["location"]).to_pylist(), dtype=object).astype(str)
     else:
         sep = "," if "," in first else None
-        with open(path, encoding="utf-8") as f:
-            text = f.read()
+        data = path.read_bytes()
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            line = data.count(b"\n", 0, exc.start) + 1
+            raise NgsimFormatError(f"{path}: line {line} is not UTF-8 text (byte {exc.start})") from None
         tokens = text.replace(",", " ").split() if sep else text.split()
         try:
             values = np.array(tokens, dtype=np.float64)
-        except ValueError as exc:
-            raise NgsimFormatError(f"{path}: a value is not a number ({exc})") from None
+        except ValueError:
+            i = next(i for i, t in enumerate(tokens) if not _is_number(t))  # only on error: name it
+            row, col = divmod(i, len(COLUMNS))
+            where = f"column {COLUMNS[col]}, row {row + 1}"
+            raise NgsimFormatError(f"{path}: {where}: {tokens[i]!r} is not a number") from None
         if len(values) % len(COLUMNS):
             raise NgsimFormatError(f"{path}: expected {len(COLUMNS)} columns per row ({', '.join(COLUMNS)})")
         table_values = values.reshape(-1, len(COLUMNS))
         columns = {c: table_values[:, i] for i, c in enumerate(COLUMNS)}
+    # every value used must be a number (ids and frames whole and >= 0) before any cast to int
     for need in REQUIRED:
-        arr = np.asarray(columns[need], dtype=np.float64)
-        if not np.isfinite(arr).all():
-            raise NgsimFormatError(f"{path}: column {need} has missing or non-numeric values")
-    frame = np.asarray(columns["Frame_ID"], dtype=np.int64)
-    global_ms = np.asarray(columns["Global_Time"], dtype=np.float64)
+        columns[need] = _numbers(path, need, columns[need], whole=need in ("Vehicle_ID", "Frame_ID"))
+    if "Lane_ID" in columns:
+        columns["Lane_ID"] = _numbers(path, "Lane_ID", columns["Lane_ID"], whole=True)
+    frame = columns["Frame_ID"].astype(np.int64)
+    if frame.max(initial=0) >= RECORDING_STEP_SPACING:
+        row = int(np.argmax(frame >= RECORDING_STEP_SPACING))
+        raise NgsimFormatError(f"{path}: column Frame_ID, row {row + 1}: not below {RECORDING_STEP_SPACING}")
+    global_ms = columns["Global_Time"]
     start_s = np.round((global_ms - FRAME_MS * frame) / 1000.0).astype(np.int64)
     source = location if location is not None else np.full(len(frame), path.stem, dtype=object).astype(str)
     recording = np.char.add(np.char.add(source.astype(str), "@"), start_s.astype(str))
@@ -153,7 +195,10 @@ def ngsim_windows(
 ) -> Windows:
     """Windows (as `models.dataset`) of every vehicle of an NGSIM file; t0_step is the frame."""
     rows = read_ngsim(path)
-    tracks, keys = ngsim_tracks(rows)
+    try:
+        tracks, keys = ngsim_tracks(rows)
+    except NgsimFormatError as exc:
+        raise NgsimFormatError(f"{path}: {exc}") from None
     n = len(keys)
     w = build_windows(
         tracks,

@@ -355,16 +355,33 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
     except ValueError as exc:
-        from services.settings import SettingsError  # imported only here: --help stays instant
-
-        if not isinstance(exc, SettingsError):
+        message = _input_error(exc, args)
+        if message is None:
             raise
-        print(f"hvwatch {args.command}: error: {exc}", file=sys.stderr)
+        print(f"hvwatch {args.command}: error: {message}", file=sys.stderr)
         return 2
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
     return int(result or 0)
+
+
+def _input_error(exc: ValueError, args: argparse.Namespace) -> str | None:
+    """The one-line message of a bad input found below the CLI, or None for any other ValueError (a
+    bug: its traceback is wanted): a bad HVWATCH_* variable, a damaged run folder, a run too short
+    for any window (the last two prefixed with the flag that named the folder)."""
+    from services.settings import SettingsError  # imported only here: --help stays instant
+
+    if isinstance(exc, SettingsError):
+        return str(exc)
+    # only the modules already imported can have raised theirs (no SUMO import on this path)
+    simulate, dataset = sys.modules.get("loadtest.simulate"), sys.modules.get("models.dataset")
+    kinds = tuple(getattr(m, name) for m, name in ((simulate, "RunFormatError"), (dataset, "NoWindowsError"))
+                  if m is not None)
+    if not isinstance(exc, kinds):
+        return None
+    flag = next((f"--{name}" for name in ("data", "replay") if getattr(args, name, None)), None)
+    return f"{flag}: {exc}" if flag else str(exc)
 
 
 def _exit_on_sigterm():

@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from loadtest.scenarios import builtin_world, custom_world
-from loadtest.simulate import Simulation, load_run, run, run_bench, simulate
+from loadtest.simulate import RunFormatError, Simulation, load_run, run, run_bench, simulate
 from services.cli import CliError, main
 from services.geo import local_m_to_lonlat
 
@@ -254,3 +254,98 @@ def test_a_run_is_labelled_relative_to_the_repository(highway_run: Path) -> None
     assert run.label == str(highway_run)  # outside the repository: as given
     inside = replace(run, path=REPO_ROOT / ".cache" / "runs" / "highway-seed0")
     assert inside.label == ".cache/runs/highway-seed0"  # no machine's absolute path in artifacts
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sim") / "tiny"
+    simulate(builtin_world("highway"), 0.01, seed=0, out=out, progress=False)  # 1 vehicle, 5 rows
+    return out
+
+
+def _copy_run(src: Path, dst: Path) -> Path:
+    dst.mkdir()
+    for name in ("meta.json", "trajectories.parquet"):
+        (dst / name).write_bytes((src / name).read_bytes())
+    return dst
+
+
+@pytest.mark.slow
+def test_corrupt_run_folders_are_a_run_format_error(tiny_run: Path, tmp_path: Path) -> None:
+    table = pq.read_table(tiny_run / "trajectories.parquet")
+    meta = json.loads((tiny_run / "meta.json").read_text())
+    truncated = _copy_run(tiny_run, tmp_path / "truncated")
+    data = (truncated / "trajectories.parquet").read_bytes()
+    (truncated / "trajectories.parquet").write_bytes(data[: len(data) // 2])
+    broken = _copy_run(tiny_run, tmp_path / "broken")
+    (broken / "meta.json").write_text('{"scenario": ')
+    empty = _copy_run(tiny_run, tmp_path / "empty")
+    (empty / "meta.json").write_text("{}")
+    no_lane = _copy_run(tiny_run, tmp_path / "no_lane")
+    pq.write_table(table.drop(["lane"]), no_lane / "trajectories.parquet")
+    other_rows = _copy_run(tiny_run, tmp_path / "other_rows")
+    (other_rows / "meta.json").write_text(json.dumps({**meta, "n_rows": meta["n_rows"] + 1}))
+    unsorted = _copy_run(tiny_run, tmp_path / "unsorted")
+    pq.write_table(table.take(list(range(table.num_rows))[::-1]), unsorted / "trajectories.parquet")
+    for folder, what in [(truncated, "trajectories.parquet is not readable"),
+                         (broken, "meta.json is not readable JSON"), (empty, "meta.json lacks scenario"),
+                         (no_lane, "lacks column.*lane"), (other_rows, "n_rows"), (unsorted, "not sorted")]:
+        with pytest.raises(RunFormatError, match=what) as err:
+            load_run(folder)
+        assert str(folder) in str(err.value)
+    assert load_run(tiny_run).n_rows == meta["n_rows"]
+
+
+def test_out_with_other_files_is_refused_and_kept(tmp_path: Path) -> None:
+    world = builtin_world("highway")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "meta.json").write_text('{"not": "a simulate meta"}')
+    (mine / "notes.txt").write_text("mine")
+    only_meta = tmp_path / "only_meta"
+    only_meta.mkdir()
+    (only_meta / "meta.json").write_text('{"not": "a simulate meta"}')
+    for folder in (mine, only_meta):
+        with pytest.raises(CliError, match=f"--out: {folder} is not an `hvwatch simulate` folder"):
+            simulate(world, 0.01, 0, folder, progress=False)
+    assert (mine / "notes.txt").read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine", "only_meta"]  # no temporary left
+
+
+@pytest.mark.slow
+def test_an_earlier_run_is_replaced_but_not_a_folder_with_a_fake_meta(tiny_run: Path, tmp_path: Path) -> None:
+    world = builtin_world("highway")
+    again = _copy_run(tiny_run, tmp_path / "again")
+    simulate(world, 0.01, 1, again, progress=False)
+    assert json.loads((again / "meta.json").read_text())["seed"] == 1
+    fake = _copy_run(tiny_run, tmp_path / "fake")
+    (fake / "meta.json").write_text('{"not": "a simulate meta"}')
+    with pytest.raises(CliError, match="--out:.*meta.json lacks"):
+        simulate(world, 0.01, 1, fake, progress=False)
+    assert (fake / "meta.json").read_text() == '{"not": "a simulate meta"}'
+
+
+@pytest.mark.slow
+def test_runs_without_vehicles_and_bad_routes_name_the_field(tmp_path: Path, geo_net_file: Path,
+                                                             capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(CliError, match="--minutes: no vehicle entered the network"):
+        simulate(builtin_world("highway"), 1e-9, 0, tmp_path / "x", progress=False)
+    with pytest.raises(CliError, match="--routes: no vehicle entered the network"):
+        simulate(custom_world(geo_net_file, geo_net_file), 0.1, 0, tmp_path / "x", progress=False)
+    not_xml = tmp_path / "not.rou.xml"
+    not_xml.write_text("hello\n")
+    unknown_edge = tmp_path / "edge.rou.xml"
+    unknown_edge.write_text('<routes><route id="r" edges="nosuchedge"/><vehicle id="v" route="r" depart="0"/>'
+                            "</routes>")
+    for routes, what in [(not_xml, "invalid document structure"), (unknown_edge, "nosuchedge")]:
+        rc = main(["simulate", "--net", str(geo_net_file), "--routes", str(routes), "--minutes", "0.1",
+                   "--out", str(tmp_path / "x")])
+        err = capsys.readouterr().err.strip().splitlines()[-1]  # after the progress bar
+        assert rc == 2 and err.startswith(f"hvwatch simulate: error: --routes: SUMO cannot load {routes}")
+        assert what in err
+    assert not (tmp_path / "x").exists()
+    # libsumo was closed after each failure: a good run still works in this process
+    good = tmp_path / "good.rou.xml"
+    good.write_text('<routes><flow id="f" begin="0" end="60" vehsPerHour="1800" from="ab" to="ab"/></routes>')
+    meta = simulate(custom_world(geo_net_file, good), 0.1, 0, tmp_path / "x", progress=False)
+    assert meta["n_vehicles"] > 0

@@ -180,3 +180,34 @@ def test_windows_of_a_short_simulation_with_and_without_sharing(tmp_path) -> Non
     assert (shared.target_hist[:, -1] == 0).all() and np.abs(shared.target_hist[:, 0, 1]).mean() > 10
     split = run_split(run)
     assert not set(split.test) & set(split.train)
+
+
+def test_no_window_is_empty_not_an_index_error() -> None:
+    # one vehicle seen for 1 s only: no 3 s history, so no window (build_windows used to fail on this)
+    step, veh, xy, seen = rows_of([{"first": 0, "last": 9, "x0": 0.0, "speed": 20.0, "y": 0.0}])
+    tracks = Tracks.from_rows(step, veh, xy, seen, 1)
+    w = build_windows(tracks, np.array(["A"]), np.zeros(1), np.full(1, -1), np.arange(1), stride=1,
+                      need_future=False)
+    assert len(w) == 0 and w.target_hist.shape == (0, 16, 2)
+
+
+def test_tracks_accept_negative_steps_and_reject_bad_vehicle_codes() -> None:
+    tracks = Tracks.from_rows(np.array([-3, -2]), np.array([0, 0]), np.zeros((2, 2)), np.ones(2, bool), 1)
+    assert tracks.start.tolist() == [-3] and tracks.length.tolist() == [2]
+    with pytest.raises(ValueError, match="vehicle codes"):
+        Tracks.from_rows(np.array([1]), np.array([-1]), np.zeros((1, 2)), np.ones(1, bool), 1)
+
+
+@pytest.mark.slow
+def test_a_run_without_windows_says_so(tmp_path) -> None:
+    from loadtest.scenarios import builtin_world
+    from loadtest.simulate import simulate
+    from models.dataset import NoWindowsError, load_windows, sample_inputs
+
+    simulate(builtin_world("highway"), 0.01, 0, tmp_path / "run", progress=False)  # 1 vehicle, 0.6 s
+    cache = tmp_path / "cache"
+    with pytest.raises(NoWindowsError, match="no window.*3 s of observed history"):
+        load_windows(tmp_path / "run", cache_dir=cache, progress=False)
+    assert not cache.exists() or not list(cache.iterdir())  # nothing cached
+    with pytest.raises(NoWindowsError, match=str(tmp_path / "run")):
+        sample_inputs(tmp_path / "run", 8)  # what `export --data` and `bench-infer` read

@@ -117,3 +117,71 @@ def test_bad_files_name_the_field(tmp_path: Path) -> None:
     dup = write_txt(tmp_path / "dup.txt", recordings()[:5] + recordings()[:1])
     with pytest.raises(NgsimFormatError, match="Frame_ID"):
         ngsim_windows(dup)
+
+
+HEADER = ",".join(COLUMNS)
+ROW = "1,10,100,1118846981000,6,100,6000000,2000000,15,6,2,60,0,1,0,0,0,0"
+
+
+def _csv(*rows: str) -> str:
+    return "\n".join([HEADER, *rows]) + "\n"
+
+
+def _txt(*rows: str) -> str:
+    return "\n".join(r.replace(",", " ") for r in rows) + "\n"
+
+
+LANE_A = ROW.replace(",1,0,0,0,0", ",a,0,0,0,0")
+
+
+@pytest.mark.parametrize(
+    ("name", "text", "match"),
+    [
+        ("ragged.csv", _csv(ROW, "1,11,100"), "not a valid CSV.*Expected 18 columns"),
+        ("frame.csv", _csv(ROW, ROW.replace("1,10,", "1,x,", 1)), "column Frame_ID, row 2: 'x'"),
+        ("lane.csv", _csv(ROW, LANE_A), "column Lane_ID, row 2: 'a'"),
+        ("neg_vehicle.csv", _csv(ROW.replace("1,10,", "-5,10,", 1)), "column Vehicle_ID, row 1: -5"),
+        ("neg_frame.txt", _txt(ROW.replace("1,10,", "1,-10,", 1)), "column Frame_ID, row 1"),
+        ("half_frame.csv", _csv(ROW.replace("1,10,", "1,10.5,", 1)), "Frame_ID.*whole number"),
+        ("empty_cell.csv", _csv(ROW.replace("1,10,", "1,,", 1)), "Frame_ID, row 1: an empty cell"),
+        ("word.txt", _txt(ROW, LANE_A), "column Lane_ID, row 2: 'a' is not a number"),
+    ],
+)
+def test_malformed_values_name_file_column_and_row(tmp_path: Path, name: str, text: str, match: str) -> None:
+    path = tmp_path / name
+    path.write_text(text)
+    with pytest.raises(NgsimFormatError, match=match) as err:
+        ngsim_windows(path)
+    assert str(path) in str(err.value)
+
+
+def test_non_utf8_bytes_are_a_format_error(tmp_path: Path) -> None:
+    txt = tmp_path / "latin.txt"
+    txt.write_bytes(ROW.replace(",", " ").encode() + b"\n1 10\xff 3\n")
+    with pytest.raises(NgsimFormatError, match="line 2 is not UTF-8"):
+        read_ngsim(txt)
+    csv = tmp_path / "latin.csv"
+    csv.write_bytes(f"{HEADER}\n".encode() + ROW.encode().replace(b"1,10,", b"\xff\xfe,10,", 1) + b"\n")
+    with pytest.raises(NgsimFormatError, match="column Vehicle_ID, row 1"):
+        read_ngsim(csv)
+
+
+@pytest.mark.parametrize("text", [f"{HEADER}\n", f"{HEADER}\n{ROW}\n", ROW.replace(",", " ") + "\n"])
+def test_too_short_files_give_no_windows(tmp_path: Path, text: str) -> None:
+    # eval-predict turns an empty result into "has no track with 3 s of history"
+    path = tmp_path / "short.csv"
+    path.write_text(text)
+    assert len(ngsim_windows(path)) == 0
+
+
+def test_eval_predict_names_the_bad_ngsim_file(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from services.cli import main
+
+    path = tmp_path / "one.csv"
+    path.write_text(f"{HEADER}\n{ROW}\n")
+    assert main(["eval-predict", "--scenario", "highway", "--ngsim", str(path)]) == 2
+    assert "no track with 3 s of history" in capsys.readouterr().err
+    path.write_text(f"{HEADER}\n{ROW.replace('1,10,', '1,x,', 1)}\n")
+    assert main(["eval-predict", "--scenario", "highway", "--ngsim", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "Frame_ID" in err and str(path) in err and "\n" not in err

@@ -84,6 +84,16 @@ def test_conflicting_or_missing_inputs_are_refused_before_any_work(argv: list[st
     assert sorted(tmp_path.rglob("*")) == before
 
 
+@pytest.mark.parametrize("command", [["calibrate", "--scenario", "highway", "--predictor", "cv", "--data"],
+                                     ["eval-detect", "--data"], ["loadtest", "--replay"]])
+def test_a_damaged_run_folder_is_one_line_naming_the_flag(command: list[str], tmp_path: Path, capsys) -> None:
+    run = _fake_run(tmp_path / "run", "highway")  # a meta.json without the simulate keys
+    (run / "trajectories.parquet").write_bytes(b"PAR1 truncated")
+    assert main([*command, str(run)]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith(f"hvwatch {command[0]}: error: {command[-1]}: {run}: meta.json"), last
+
+
 def test_a_run_of_the_other_scenario_is_refused(short_highway_run, capsys) -> None:
     """calibrate, eval-detect and eval-predict filed another scenario's run under --scenario (and
     calibrate replaced the shipped urban calibration with it)."""
