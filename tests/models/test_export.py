@@ -195,7 +195,7 @@ def test_export_command_and_its_errors(tmp_path: Path, capsys) -> None:
                  "--data", str(tmp_path / "nowhere")]) == 2
     assert "--data" in capsys.readouterr().err
     assert main(["export", "--scenario", "highway", "--model", "meatp", "--out", str(tmp_path)]) == 2
-    assert "--model meatp: no model card" in capsys.readouterr().err
+    assert "--out: " in capsys.readouterr().err  # the folder without the card is named, not --model
 
 
 
