@@ -27,8 +27,8 @@ router = APIRouter(prefix="/v1", tags=["shares"])
 _ERRORS = {
     401: {"description": "no bearer token"},
     403: {"description": "the token is not a CAV token"},
-    413: {"description": "body over the size limit (checked before parsing)"},
     409: {"description": "(/v1/shares) this (cav_id, seq) was applied before with other content"},
+    413: {"description": "body over the size limit (checked before parsing)"},
     415: {"description": "the body is not declared `application/json`"},
     422: {"description": "invalid message: the reason names the field"},
     503: {"description": "storage unavailable: retry the same request (`Retry-After`), it is applied once"},
@@ -86,10 +86,12 @@ async def post_share(request: Request, _token: CavToken, settings: SettingsDep, 
     acks = await store.apply([message])
     if acks[0]["status"] == "conflict":
         _count(request, "shares", 409, acks)
+        stored = acks[0]["observations"]
+        partly = (f"; {stored} of its positions, in a region the first did not touch, were stored"
+                  if stored else "")
         raise HTTPException(status.HTTP_409_CONFLICT, detail=(
-            f"seq {message.seq} of {message.cav_id!r} was applied before with other content; not "
-            f"applied (a seq must not be reused; {acks[0]['observations']} positions stored in a "
-            "region the first message did not touch)"))
+            f"seq {message.seq} of {message.cav_id!r} was applied before with other content, so this "
+            f"message was not applied (a seq must not be reused){partly}"))
     _count(request, "shares", 202, acks)
     request.app.state.metrics.ingest_seconds.observe(time.perf_counter() - started)
     return ShareAck(**acks[0])
