@@ -85,6 +85,9 @@ def _object_errors(sensed: list[SensedObject], cav_id: str | None,
                    loc: tuple[Any, ...] = ()) -> list[InitErrorDetails]:
     """Each object once per sample, and never the sharing CAV itself (its own fix is `own`: fusion
     would take a sensed copy of it for a human-driven vehicle at that position)."""
+    ids = {obj.object_id for obj in sensed}
+    if len(ids) == len(sensed) and cav_id not in ids:
+        return []  # the hot path: no reason built
     errors, seen = [], set()
     for k, obj in enumerate(sensed):
         where = (*loc, "sensed", k, "object_id")
