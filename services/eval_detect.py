@@ -409,7 +409,7 @@ WHY = [
     "every observation, which cancels in Z - mu. The sensitivity table below shows longer horizons.",
     "",
     "Evidence (`hvwatch diagnose-detect --all`, reports/detection-diagnosis.md): every highway normal "
-    "vehicle's false alarm follows braking or accelerating in the 1.5 s before it (64 % hard braking, "
+    "vehicle's false alarm follows braking or accelerating in the 1.5 s before it (65 % hard braking, "
     "< -3 m/s², which fills 20 % of their time), and a constant-acceleration extrapolation of the exact "
     "positions, with no predictor at all, still raises ~270 false alarms: the bursts of 0.2 s errors "
     "at braking onsets, not the predictor, break the Gaussian CuSum here.",
