@@ -26,12 +26,16 @@ MAX_PAST_WIRE = 64
 MAX_BATCH_WIRE = 100_000
 PAST_MAX_AGE_S = 10.0  # a past sample older than this before `t` is no history anyone needs
 
+# an id's syntax, also of the WebSocket's targets filter and of GET /v1/targets/{id}
+ID_CHARS = "[!-~]"  # printable ASCII, no spaces
+ID_PATTERN = f"^{ID_CHARS}+$"
+ID_MAX_LENGTH = 64
 Id = Annotated[
     str,
     Field(
         min_length=1,
-        max_length=64,
-        pattern=r"^[!-~]+$",
+        max_length=ID_MAX_LENGTH,
+        pattern=ID_PATTERN,
         description="printable ASCII, no spaces, at most 64 characters",
     ),
 ]
@@ -107,11 +111,7 @@ class PastSample(_Strict):
     t: UnixTime
     own: OwnState
     sensed: list[SensedObject] = Field(default_factory=list, max_length=MAX_SENSED_WIRE)
-
-    @model_validator(mode="after")
-    def _unique(self) -> PastSample:
-        _raise_if(_object_errors(self.sensed, None), "PastSample")
-        return self
+    # its objects' rule (each once, never the CAV itself) is checked by ShareMessage, which knows the CAV
 
 
 class ShareMessage(_Strict):
@@ -150,18 +150,18 @@ class ShareMessage(_Strict):
         steps = {step_of(self.t)}
         for index, sample in enumerate(self.past):
             errors += _object_errors(sample.sensed, self.cav_id, ("past", index))
-            where = ("past", index, "t")
+            step = step_of(sample.t)
             if not sample.t < self.t:
                 reason = f"past[{index}].t must be before t"
             elif self.t - sample.t > PAST_MAX_AGE_S:
                 reason = f"past[{index}].t is more than {PAST_MAX_AGE_S:g} s before t"
-            elif step_of(sample.t) in steps:
+            elif step in steps:
                 reason = f"past[{index}] falls on a 10 Hz step already in this message"
             else:
                 reason = ""
             if reason:
-                errors.append(_field_error(where, reason, sample.t))
-            steps.add(step_of(sample.t))
+                errors.append(_field_error(("past", index, "t"), reason, sample.t))
+            steps.add(step)
         _raise_if(errors, "ShareMessage")
         return self
 

@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 import orjson
 
-from api.schemas import OwnState, SensedObject, ShareBatch, ShareMessage
+from api.schemas import OwnState, SensedObject, ShareBatch, ShareMessage, step_of
 from loadtest.replay import StepTruth
 from services import heap
 from services.files import write_json
@@ -80,7 +80,8 @@ def share_t(start_t: float, i: int) -> float:
 
 
 def grid_step(t: float) -> int:
-    return int(round(t * 10.0))
+    """The service's 10 Hz grid step of a share time (`api.schemas.step_of`: one definition)."""
+    return step_of(t)
 
 
 class Pacer:

@@ -22,8 +22,7 @@ the target at n (noisy at noise levels 1-4; never ground truth), both in the tar
   in the run for at least `MIN_NORMAL_SAMPLES` (6.2 s: 3 s of history, the 0.2 s horizon and 3 s
   of errors) so vehicles cut off by the start or end of the simulation do not count. Calibration:
   every normal vehicle of the validation split (f) and every abnormal vehicle of the training split
-  (g, post-switch errors; PROTOCOL §4 names no subset, and g is fitted on ~630 vehicles so, where
-  300 drawn of them were used before session 11).
+  (g, post-switch errors; PROTOCOL §4 names no subset).
 
 Cache: `.cache/errors/<key>.npz`, the key over the run's stamp, the predictor's artifact (sha256
 of the ONNX, or of `models/cv.py`), the noise level, the sharing, the vehicle ids,

@@ -31,6 +31,7 @@ import orjson
 from fastapi import APIRouter, WebSocket
 
 from api.deps import token_allowed
+from api.schemas import ID_CHARS, ID_MAX_LENGTH
 from services import keys
 from services.redis_client import AsyncClient
 from services.settings import Settings
@@ -46,7 +47,8 @@ HUB_START_TIMEOUT_S = 5.0
 QUERY_PARAMETERS = ("token", "targets", "bbox", "since")
 # ASCII digits only (\d takes any Unicode digit) and no trailing newline (`$` would allow one)
 _ID = re.compile(r"[0-9]{1,20}(-[0-9]{1,20})?\Z")
-_TARGET = re.compile(r"[!-~]{1,64}\Z")  # api.schemas.Id
+# api.schemas.Id; `\Z`, not `$`, which Python's re lets match before a trailing newline
+_TARGET = re.compile(f"{ID_CHARS}{{1,{ID_MAX_LENGTH}}}\\Z")
 _NUMBER = re.compile(r"[+-]?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][+-]?[0-9]+)?\Z")  # no "1_0", no "inf"
 U64_MAX = 2**64 - 1
 _INT_FIELDS = ("step", "obs_ms", "emitted_ms")

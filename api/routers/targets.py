@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Path
 
 from api.deps import RedisDep, SettingsDep, SubscriberToken
-from api.schemas import TargetView
+from api.schemas import ID_MAX_LENGTH, ID_PATTERN, TargetView
 from services import keys
 from services.worker import target_view
 
@@ -25,7 +25,7 @@ router = APIRouter(prefix="/v1", tags=["targets"])
     summary="what the service currently knows about one target",
 )
 async def get_target(
-    target_id: Annotated[str, Path(min_length=1, max_length=64, pattern=r"^[!-~]+$")],
+    target_id: Annotated[str, Path(min_length=1, max_length=ID_MAX_LENGTH, pattern=ID_PATTERN)],
     _token: SubscriberToken,
     client: RedisDep,
     settings: SettingsDep,
