@@ -57,9 +57,10 @@ from services.redis_client import AsyncClient
 from services.settings import Settings
 
 INGEST_LUA = LuaScript("""
-local now_ms, obs_ttl, replay_ttl, maxlen = ARGV[1], ARGV[2], ARGV[3], ARGV[4]
-local n_slots, n_msg = tonumber(ARGV[5]), tonumber(ARGV[6])
-local a = 7
+local now_ms, obs_ttl, replay_ttl, maxlen, due_keep = ARGV[1], ARGV[2], ARGV[3], ARGV[4], ARGV[5]
+local n_slots, n_msg = tonumber(ARGV[6]), tonumber(ARGV[7])
+local a = 8
+local due_added = false
 local slot_region, slot_step, slot_past = {}, {}, {}
 for s = 1, n_slots do
   slot_region[s], slot_step[s], slot_past[s] = ARGV[a], ARGV[a + 1], ARGV[a + 2]
@@ -89,7 +90,9 @@ for s = 1, n_slots do
   if list then
     local obs_key, mark_key = KEYS[2 * s], KEYS[2 * s + 1]
     redis.call('RPUSH', obs_key, '[' .. table.concat(list, ',') .. ']')
-    redis.call('PEXPIRE', obs_key, obs_ttl)
+    -- NX: the TTL runs from the step's first chunk; a later write (a late or re-sent sample of the
+    -- same step) must not keep its raw positions alive past obs_ttl (privacy)
+    redis.call('PEXPIRE', obs_key, obs_ttl, 'NX')
     local first = redis.call('SET', mark_key, now_ms, 'NX', 'PX', obs_ttl)
     if first then
       -- the region is known to the workers' halos (score -1: nothing committed yet) from its first data
@@ -99,8 +102,17 @@ for s = 1, n_slots do
     if first or slot_past[s] == '1' then
       redis.call('XADD', KEYS[1], 'MAXLEN', '~', maxlen, '*',
                  'r', slot_region[s], 's', slot_step[s], 'ms', now_ms)
+      due_added = true
     end
   end
+end
+if due_added then
+  -- acknowledged entries stay in a stream: without this cut the due stream would be a log of where
+  -- CAVs posted, kept up to maxlen entries (days at low traffic). Entries older than due_keep point at
+  -- data long expired. The ids are the server's clock (TIME), '~' trims whole nodes only: cheap.
+  local now = redis.call('TIME')
+  local oldest_ms = tonumber(now[1]) * 1000 + math.floor(tonumber(now[2]) / 1000) - tonumber(due_keep)
+  redis.call('XTRIM', KEYS[1], 'MINID', '~', string.format('%.0f', oldest_ms))
 end
 return out
 """)
@@ -273,6 +285,7 @@ class ShareStore:
             int(s.obs_ttl_s * 1000),
             int(s.replay_ttl_s * 1000),
             DUE_STREAM_MAXLEN,
+            int(s.state_ttl_s * 1000),  # due entries kept (acknowledged or not) at most this long
             len(plan.past),
             len(plan.messages),
         ]

@@ -19,19 +19,24 @@ one-node one, which refuses a cross-slot request (CROSSSLOT) as any cluster does
 
 | key | type | holds | lifetime |
 |---|---|---|---|
-| `hv:{p<k>}:due` | stream | one entry per (region, step) at its first observation | capped |
-| `hv:{p<k>}:obs:<region>:<step>` | list | raw observation chunks of a 10 Hz step | `obs_ttl_s` |
+| `hv:{p<k>}:due` | stream | an entry per (region, step) at its first report | capped; `state_ttl_s` |
+| `hv:{p<k>}:obs:<region>:<step>` | list | raw observation chunks of a 10 Hz step | `obs_ttl_s` (1st chunk) |
 | `hv:{p<k>}:mark:<region>:<step>` | string | first-arrival time (ms) of a region step | `obs_ttl_s` |
 | `hv:{p<k>}:seen:<cav>:<seq>` | string | replay guard: (cav_id, seq) applied here | `replay_ttl_s` |
-| `hv:{p<k>}:state:<region>` | hash | `step` (last committed) and `blob` (detector state) | `state_ttl_s` |
-| `hv:{p<k>}:track:<region>` | string | heading chain and latest prediction per target | `state_ttl_s` |
+| `hv:{p<k>}:state:<region>` | hash | `step` (last committed), `blob` (detector state) | `region_data_ttl_s` |
+| `hv:{p<k>}:track:<region>` | string | heading chain and latest prediction per target | `region_data_ttl_s` |
 | `hv:{p<k>}:pred:<region>:<step>` | string | first predicted point of targets at `step` | `obs_ttl_s` |
 | `hv:{p<k>}:lease` | string | the consumer that owns the partition | `lease_ttl_ms` |
-| `hv:{p<k>}:regions` | zset | its regions -> last committed step (-1: data, no commit yet) | `state_ttl_s` |
-| `hv:{g}:alarms` | stream | alarms, capped at about `alarms_maxlen` | capped |
+| `hv:{p<k>}:regions` | zset | its regions -> last committed step (-1: no commit yet) | `region_data_ttl_s` |
+| `hv:{g}:alarms` | stream | alarms | ~`alarms_maxlen`; `alarms_ttl_s` |
 | `hv:{g}:published` | hash | region -> newest step whose alarms are in the stream | `state_ttl_s` |
 | `hv:workers` | zset | consumer name -> last heartbeat (ms) | pruned |
 | `hv:stats` | hash | counters the workers add to (batches, inference time, histograms) | forever |
+
+`region_data_ttl_s` (`services.settings`) is `state_ttl_s`, but at most the forget window
+(`target_forget_steps`): an idle region's targets (ids, statistics, last positions) go when the next
+commit would have dropped them anyway. Lifetimes count from a key's last write, except the raw
+chunks' (from the step's first chunk: a late sample does not keep the others alive).
 """
 
 from __future__ import annotations

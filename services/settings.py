@@ -60,7 +60,8 @@ class Settings(BaseSettings):
         15.0, gt=0.0, description="raw observations of a region step live this long (3.2 s needed)"
     )
     state_ttl_s: float = Field(
-        600.0, gt=0.0, description="a region's detector state expires when idle this long"
+        600.0, gt=0.0, description="a region's detector state expires when idle this long (its "
+        "per-target rows no later than the forget window: `region_data_ttl_s`)"
     )
     target_forget_steps: int = Field(
         600,
@@ -130,6 +131,10 @@ class Settings(BaseSettings):
 
     # --- alarms ----------------------------------------------------------------------------------
     alarms_maxlen: int = Field(100_000, ge=100, description="the capped alarm stream keeps about this many")
+    alarms_ttl_s: float = Field(
+        3600.0, gt=0.0, description="alarms (a target id and its position) leave the stream after this "
+        "long, however few there are; a `since` resume reaches back at most this far"
+    )
     ws_queue_max: int = Field(1000, ge=1, description="alarms buffered per subscriber before it is closed")
     alarm_mode_s: float = Field(
         3.0, ge=0.0, description="a target reads mode 'alarm' this long after an alarm"
@@ -158,6 +163,14 @@ class Settings(BaseSettings):
         if abs(keys.lon_tiles(value) * value - 360.0) > 1e-9:
             raise ValueError(f"region_deg must divide 360 exactly (360 / {value} = {360.0 / value:.6g})")
         return value
+
+    @property
+    def region_data_ttl_s(self) -> float:
+        """How long a region's per-target data (detector state, tracks: ids, positions, statistics)
+        outlives the region's last commit: `state_ttl_s`, but never past the forget window, after
+        which the next commit would drop every one of its targets anyway (privacy: an idle region's
+        last positions must not outlive the forget rule)."""
+        return min(self.state_ttl_s, self.target_forget_steps / 10.0)
 
     @property
     def cav_token_set(self) -> frozenset[str]:

@@ -125,13 +125,16 @@ redis.call('PEXPIRE', KEYS[2], ARGV[4])
 return 1
 """)
 
-# KEYS: the alarm stream, the publication marks (one slot). ARGV: stream cap, marks' TTL ms, number
-# of region steps, then per region step: region, step, number of alarms, and per alarm its number of
-# fields and the fields. Returns per region step the alarms' stream ids, or 0 when already published.
+# KEYS: the alarm stream, the publication marks (one slot). ARGV: stream cap, marks' TTL ms, alarms'
+# lifetime ms, number of region steps, then per region step: region, step, number of alarms, and per
+# alarm its number of fields and the fields. Returns per region step the alarms' stream ids, or 0 when
+# already published. Alarms older than their lifetime are trimmed by id (the ids are the server's
+# clock in ms, so the cut is the server's TIME too), and the stream expires that long after its last.
 PUBLISH_LUA = LuaScript("""
 local out = {}
-local a = 4
-for r = 1, tonumber(ARGV[3]) do
+local added = false
+local a = 5
+for r = 1, tonumber(ARGV[4]) do
   local region, step, n_alarms = ARGV[a], tonumber(ARGV[a + 1]), tonumber(ARGV[a + 2])
   a = a + 3
   local mark = tonumber(redis.call('HGET', KEYS[2], region) or '-1')
@@ -142,6 +145,7 @@ for r = 1, tonumber(ARGV[3]) do
       local fields = {}
       for j = 1, n do fields[j] = ARGV[a + j - 1] end
       ids[i] = redis.call('XADD', KEYS[1], 'MAXLEN', '~', ARGV[1], '*', unpack(fields))
+      added = true
     end
     a = a + n
   end
@@ -153,6 +157,14 @@ for r = 1, tonumber(ARGV[3]) do
   end
 end
 redis.call('PEXPIRE', KEYS[2], ARGV[2])
+if added then
+  local now = redis.call('TIME')
+  local oldest_ms = tonumber(now[1]) * 1000 + math.floor(tonumber(now[2]) / 1000) - tonumber(ARGV[3])
+  -- exact (no '~'): a node of 100 entries would otherwise keep alarms past their lifetime; the cost
+  -- is the entries trimmed, about one per alarm added
+  redis.call('XTRIM', KEYS[1], 'MINID', string.format('%.0f', oldest_ms))
+  redis.call('PEXPIRE', KEYS[1], ARGV[3])
+end
 return out
 """)
 
@@ -1145,7 +1157,8 @@ class Worker:
         order = []
         emitted_ms = int(time.time() * 1000)
         forget = self.settings.target_forget_steps
-        ttl_ms = int(self.settings.state_ttl_s * 1000)  # of the states, the index and the marks
+        data_ttl_ms = int(self.settings.region_data_ttl_s * 1000)  # of the states and the index
+        marks_ttl_ms = int(self.settings.state_ttl_s * 1000)  # outlive the states: never republish
         for region, it in regions.items():
             st = states[region]
             new_step = it.step
@@ -1162,14 +1175,16 @@ class Worker:
                     st.z_lat[keep],
                 )
                 states[region] = st = pruned
-            argv: list[Any] = [str(st.step), str(new_step), st.to_blob(self.detector, region), ttl_ms, region]
+            argv: list[Any] = [str(st.step), str(new_step), st.to_blob(self.detector, region), data_ttl_ms,
+                               region]
             commit_keys = [keys.region_state(it.partition, region), keys.region_index(it.partition)]
             calls.append(ScriptCall(COMMIT_LUA, commit_keys, argv))
             order.append((region, new_step))
         # every committed region step, with its alarms or none: the mark then also keeps a zombie
         # worker (its commit refused) from publishing alarms of a step already decided
         published = [(r, it.step, alarms.get(r, [])) for r, it in regions.items()]
-        argv = [self.settings.alarms_maxlen, ttl_ms, len(published)]
+        alarms_ttl_ms = int(self.settings.alarms_ttl_s * 1000)
+        argv = [self.settings.alarms_maxlen, marks_ttl_ms, alarms_ttl_ms, len(published)]
         for region, step, region_alarms in published:
             argv.extend((region, step, len(region_alarms)))
             for alarm in region_alarms:
@@ -1321,7 +1336,7 @@ class Worker:
                 )
             pipe.set(
                 keys.region_track(partition_of[region], region), tr.to_blob(),
-                px=int(self.settings.state_ttl_s * 1000),
+                px=int(self.settings.region_data_ttl_s * 1000),
             )
         acks: dict[int, list[bytes]] = defaultdict(list)
         for w in waves:

@@ -60,6 +60,22 @@ def id_tuple(entry_id: str) -> tuple[int, int]:
     return int(ms), int(seq or 0)
 
 
+def alarms_lost_after(since: str, oldest_id: str, info: dict) -> bool:
+    """Whether alarms after `since` may be gone from the stream (`XINFO STREAM` reply `info`).
+
+    Trimming (by length or age) does not move Redis's `max-deleted-entry-id`, only XDEL does; what
+    trimming leaves is a stream that added more entries than it holds, all the missing ones older than
+    its first. So: an entry after `since` was deleted, or some were trimmed and `since` is older than
+    the oldest kept (conservative: the trimmed ones may all have been at or before `since`)."""
+    def text(value: object) -> str:
+        return value.decode() if isinstance(value, bytes) else str(value or "0-0")
+
+    if id_tuple(text(info.get("max-deleted-entry-id"))) > id_tuple(since):
+        return True
+    trimmed = int(info.get("entries-added") or 0) > int(info.get("length") or 0)
+    return trimmed and id_tuple(since) < id_tuple(oldest_id)
+
+
 def decode_alarm(entry_id: bytes | str, fields: dict[bytes, bytes]) -> dict[str, Any]:
     alarm: dict[str, Any] = {
         "type": "alarm",
@@ -264,9 +280,7 @@ async def alarms_ws(websocket: WebSocket) -> None:
         gap = False
         if since is not None and oldest_id is not None:
             info = await client.xinfo_stream(keys.ALARMS)
-            deleted = info.get("max-deleted-entry-id")
-            deleted = deleted.decode() if isinstance(deleted, bytes) else deleted
-            gap = bool(deleted) and id_tuple(deleted) > id_tuple(since)
+            gap = alarms_lost_after(since, oldest_id, info)
         await _send(websocket, {"type": "hello", "since": since, "oldest_id": oldest_id, "gap": gap})
         last_sent = (0, 0)
         if since is not None:

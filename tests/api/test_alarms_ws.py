@@ -13,6 +13,8 @@ import websockets
 from service_fleet import build_fleet, messages_at
 from service_live import CAV_TOKEN, SUB_TOKEN, LiveApi, publish, service_settings, start_api
 
+from services import keys
+
 
 async def collect(url: str, want: int, timeout_s: float = 20.0) -> tuple[dict, list[dict]]:
     frames: list[dict] = []
@@ -87,6 +89,23 @@ def test_since_resumes_with_no_gap_and_no_duplicate(live_api: LiveApi) -> None:
     later = frames.pop()["later"]
     assert hello == {"type": "hello", "since": since, "oldest_id": ids[0], "gap": False}
     assert [f["id"] for f in frames] == ids[20:] + later
+
+
+def test_since_reports_a_gap_when_alarms_after_it_were_trimmed(live_api: LiveApi) -> None:
+    """The capped stream trims its oldest alarms (by length, or by age in the worker's script); Redis's
+    max-deleted-entry-id does not move on a trim, so a resume from a trimmed id must still say `gap`."""
+    import redis
+
+    ids = publish(live_api.settings.redis_url, 300)
+    redis.Redis.from_url(live_api.settings.redis_url).xtrim(keys.ALARMS, maxlen=100, approximate=False)
+
+    async def hello_for(since: str) -> dict:
+        async with websockets.connect(f"{live_api.ws_url}/v1/alarms?token={SUB_TOKEN}&since={since}") as ws:
+            return json.loads(await ws.recv())
+
+    trimmed, kept = asyncio.run(hello_for(ids[10])), asyncio.run(hello_for(ids[250]))
+    assert trimmed["gap"] is True and trimmed["oldest_id"] == ids[200]
+    assert kept["gap"] is False  # everything after ids[250] is still there
 
 
 def test_since_while_alarms_keep_coming(live_api: LiveApi) -> None:

@@ -73,7 +73,7 @@ def test_publish_script_publishes_a_region_step_once(redis_url: str) -> None:
     client = redis.Redis.from_url(redis_url)
 
     def publish(region: str, step: int, n: int) -> list:
-        argv: list = [1000, 60_000, 1, region, step, n]
+        argv: list = [1000, 60_000, 3_600_000, 1, region, step, n]
         for i in range(n):
             argv.extend((4, "target_id", f"t{i}", "step", step))
         return run_scripts(client, [ScriptCall(PUBLISH_LUA, [keys.ALARMS, keys.PUBLISHED], argv)])[0]
@@ -86,6 +86,22 @@ def test_publish_script_publishes_a_region_step_once(redis_url: str) -> None:
     assert len(publish("r1", 101, 1)[0]) == 1
     assert client.xlen(keys.ALARMS) == 4
     assert 0 < client.pttl(keys.PUBLISHED) <= 60_000
+    assert 0 < client.pttl(keys.ALARMS) <= 3_600_000  # the stream expires an hour after its last alarm
+
+
+def test_publish_script_trims_alarms_older_than_their_lifetime(redis_url: str) -> None:
+    """Privacy: an alarm (a target id and its position) leaves the stream after `alarms_ttl_s`,
+    however few alarms there are (the length cap alone kept them for days)."""
+    client = redis.Redis.from_url(redis_url)
+    client.delete(keys.ALARMS, keys.PUBLISHED)
+    now_ms = int(client.time()[0]) * 1000
+    for age_s in (7200, 5000, 3000, 10):  # alarms written that long ago (explicit ids = their times)
+        client.xadd(keys.ALARMS, {"target_id": f"old-{age_s}"}, id=f"{now_ms - age_s * 1000}-0")
+    argv: list = [100_000, 60_000, 3_600_000, 1, "r1", 5, 1, 2, "target_id", "new"]
+    run_scripts(client, [ScriptCall(PUBLISH_LUA, [keys.ALARMS, keys.PUBLISHED], argv)])
+    kept = [f[b"target_id"].decode() for _id, f in client.xrange(keys.ALARMS)]
+    assert kept == ["old-3000", "old-10", "new"]
+    assert 0 < client.pttl(keys.ALARMS) <= 3_600_000
 
 
 def test_a_crash_between_publish_and_commit_publishes_each_alarm_once(
@@ -171,13 +187,23 @@ def test_the_worker_rides_out_a_cluster_without_its_slots(tmp_path: Path, artifa
         predictor, detector = load_models(settings)
         expected_alarms, _ = offline_reference(fleet, predictor, detector)
         worker = Worker(settings, "w-outage", models=(predictor, detector))
+        met_the_outage = threading.Event()
+        forget_in_flight = worker.forget_in_flight
+
+        def note_and_forget() -> None:  # the worker's own handler, observed (called when it meets the outage)
+            met_the_outage.set()
+            forget_in_flight()
+
+        worker.forget_in_flight = note_and_forget  # type: ignore[method-assign]
         thread = threading.Thread(target=worker.run, daemon=True)
         thread.start()
         time.sleep(0.3)
         node.execute_command("CLUSTER", "DELSLOTSRANGE", 0, 16383)
         with pytest.raises(redis.exceptions.ClusterDownError):
             node.get(keys.lease(0))
-        time.sleep(1.5)  # the worker meets CLUSTERDOWN (its lease renewal, its reads) and waits
+        # the worker meets CLUSTERDOWN (its lease renewal, its reads), and waits instead of dying
+        assert met_the_outage.wait(30), "the worker never met the outage"
+        time.sleep(0.2)
         assert thread.is_alive()
         serve_all_slots(port)
         ingest(settings, fleet)

@@ -135,3 +135,43 @@ def test_store_applies_once_per_partition_and_reports_duplicates(redis_url: str)
     due = [f for p in range(8) for _id, f in r.xrange(keys.due_stream(p))]
     assert len(due) == 2 and all(int(f[b"s"]) == step_of(NOW) for f in due)
     assert all(0 < r.pttl(k) <= s.obs_ttl_s * 1000 for k in obs_keys)
+
+
+def test_a_later_write_does_not_keep_a_steps_raw_positions_alive(redis_url: str) -> None:
+    """Privacy: a step's raw chunks expire obs_ttl_s after its FIRST chunk; a late or re-sent sample of
+    the same step (any t within the clock-skew limit) must not restart the clock."""
+    s = Settings(redis_url=redis_url, partitions=1)
+
+    async def apply(m: ShareMessage) -> None:
+        client = aioredis.Redis.from_url(redis_url)
+        await ShareStore(client, s).apply([m])
+        await client.aclose()
+
+    asyncio.run(apply(msg(seq=1, cav="cav-1")))
+    r = redis.Redis.from_url(redis_url)
+    (obs_key,) = r.keys("hv:*:obs:*")
+    r.pexpire(obs_key, 2000)  # as if 13 of its 15 s had passed
+    asyncio.run(apply(msg(seq=1, cav="cav-2")))  # another CAV's report of the same step, later
+    assert r.llen(obs_key) == 2 and 0 < r.pttl(obs_key) <= 2000
+
+
+def test_the_due_stream_forgets_entries_older_than_the_state_ttl(redis_url: str) -> None:
+    """Acknowledged due entries stay in a stream: the ingest script trims those older than
+    state_ttl_s (by the server's clock), so the stream is no long-lived log of where CAVs posted."""
+    s = Settings(redis_url=redis_url, partitions=1, state_ttl_s=600)
+    r = redis.Redis.from_url(redis_url)
+    stream = keys.due_stream(0)
+    old_ms = int(r.time()[0]) * 1000 - 7200 * 1000
+    for i in range(250):  # two hours old, more than two of the stream's 100-entry nodes
+        r.xadd(stream, {"r": "x", "s": i, "ms": old_ms}, id=f"{old_ms}-{i + 1}")
+
+    async def apply() -> None:
+        client = aioredis.Redis.from_url(redis_url)
+        await ShareStore(client, s).apply([msg(seq=1)])
+        await client.aclose()
+
+    asyncio.run(apply())
+    entries = r.xrange(stream)
+    old = [e for e in entries if e[1][b"r"] == b"x"]
+    assert len(old) < 100  # '~' cuts whole nodes: at most the youngest node's worth is left
+    assert len(entries) - len(old) == 1  # the new entry is there

@@ -17,7 +17,7 @@ from api.schemas import ShareMessage
 from services import keys, redis_client
 from services.ingest import ShareStore
 from services.settings import Settings
-from services.worker import WARM_STEPS, RegionState, Worker, load_models
+from services.worker import WARM_STEPS, RegionState, TrackState, Worker, load_models, target_view
 
 T0_S = 1_765_600_000.0
 STEP0 = round(T0_S * 10)
@@ -118,6 +118,27 @@ def test_worker_matches_offline_reference(redis_url: str, artifacts: Path, origi
     assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
     # the fleet drives across a region border: more than one region was used
     assert len(committed_regions(redis.Redis.from_url(redis_url), settings.partitions)) >= 2
+
+
+def test_an_idle_regions_targets_expire_with_the_forget_window(redis_url: str, artifacts: Path) -> None:
+    """Privacy: a region that stops getting data keeps its targets' ids, statistics and last positions
+    no longer than the forget window (the next commit would drop them all), not the whole state TTL;
+    the publication marks outlive the states (a redone step must find its mark); alarms expire."""
+    settings = make_settings(redis_url, artifacts, state_ttl_s=600, target_forget_steps=300, alarms_ttl_s=900)
+    assert settings.region_data_ttl_s == 30.0
+    fleet = build_fleet(steps=90, abnormal_at=60, seed=1)
+    predictor, detector = load_models(settings)
+    ingest(settings, fleet)
+    drain(Worker(settings, "w-ttl", models=(predictor, detector)), settings)
+    client = redis.Redis.from_url(redis_url)
+    regions = committed_regions(client, settings.partitions)
+    assert regions
+    for region in regions:
+        p = keys.partition_of(region, settings.partitions)
+        for key in (keys.region_state(p, region), keys.region_track(p, region), keys.region_index(p)):
+            assert 0 < client.pttl(key) <= 30_000, key
+    assert 30_000 < client.pttl(keys.PUBLISHED) <= 600_000
+    assert client.xlen(keys.ALARMS) > 0 and 0 < client.pttl(keys.ALARMS) <= 900_000
 
 
 def test_worker_live_steps_match_backlog(redis_url: str, artifacts: Path) -> None:
@@ -221,6 +242,38 @@ def test_region_state_blob_round_trip(artifacts: Path, redis_url: str) -> None:
     assert back.ids == ["a", "b"] and meta["threshold"] == detector.threshold
     np.testing.assert_array_equal(back.det["w"], [0.5, 1.5])
     np.testing.assert_array_equal(back.last_alarm, [-1, 11])
+
+
+def test_target_view_reads_mode_alarm_and_prediction_from_the_blobs(artifacts: Path, redis_url: str) -> None:
+    """GET /v1/targets/{id}'s fields from a region's committed blobs: the mode rule (warming until the
+    first error, 'alarm' for alarm_mode_steps after an alarm, else normal), the last alarm, the
+    prediction (its step is the window's + 2, the detector's horizon) and the fused position."""
+    settings = make_settings(redis_url, artifacts)
+    _, detector = load_models(settings)
+    st = RegionState.empty(detector)
+    st.ids = ["new", "alarmed", "quiet", "long-ago"]
+    st.det = detector.init(4)
+    st.det["stat"][:] = [0.0, 7.5, 0.2, 0.1]
+    st.det["n_updates"][:] = [0, 40, 40, 400]
+    st.last_step = np.array([105, 200, 200, 200])
+    st.first_step = np.array([100, 100, 100, 100])
+    st.last_alarm = np.array([-1, 190, -1, 100])
+    st.z_lon = np.array([-72.1, -72.2, -72.3, -72.4])
+    st.z_lat = np.array([41.1, 41.2, 41.3, 41.4])
+    blob = st.to_blob(detector, "r")
+    tr = TrackState(["alarmed"], np.array([0.5]), np.array([199]), np.array([[-72.19, 41.21, 0.3, 0.4, 0.1]]))
+    views = {name: target_view("r", 200, blob, tr.to_blob(), name, alarm_mode_steps=30) for name in st.ids}
+    assert {n: v["mode"] for n, v in views.items()} == {
+        "new": "warming", "alarmed": "alarm", "quiet": "normal", "long-ago": "normal"}
+    assert [views[n]["last_alarm_step"] for n in st.ids] == [None, 190, None, 100]
+    alarmed = views["alarmed"]
+    assert (alarmed["lon"], alarmed["lat"]) == (-72.2, 41.2)
+    assert (alarmed["statistic"], alarmed["n_samples"]) == (7.5, 40)
+    assert alarmed["threshold"] == detector.threshold and alarmed["step"] == 200 and alarmed["t"] == 20.0
+    assert alarmed["prediction"] == {"step": 201, "lat": 41.21, "lon": -72.19, "sigma_x_m": 0.3,
+                                     "sigma_y_m": 0.4, "rho": pytest.approx(0.1)}
+    assert views["quiet"]["prediction"] is None  # no track row
+    assert target_view("r", 200, blob, None, "nobody") is None
 
 
 @pytest.mark.parametrize(("origin_lon", "speed_mps"), [(-72.2540, 25.0), (179.9988, 3.0)],
