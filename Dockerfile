@@ -11,7 +11,10 @@ COPY api api
 COPY services services
 COPY models models
 COPY loadtest loadtest
-RUN pip install ".${EXTRAS:+[$EXTRAS]}" && useradd --create-home hvwatch
+# editable: the code keeps its caches beside itself (`/app/.cache`: the load test's SUMO networks and
+# runs), which a site-packages install would put where the service user cannot write
+RUN pip install -e ".${EXTRAS:+[$EXTRAS]}" && useradd --create-home hvwatch \
+    && mkdir -p /app/.cache /home/hvwatch/reports && chown hvwatch /app/.cache /home/hvwatch/reports
 USER hvwatch
 
 ENV HVWATCH_REDIS_URL=redis://redis:6379/0

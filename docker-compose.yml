@@ -19,10 +19,10 @@ x-service-env: &service-env
 services:
   redis:
     image: redis:7.2
-    # AOF on: the due streams, windows and detector states survive a Redis restart (fsync every second)
-    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec", "--hz", "100"]
-    volumes:
-      - redis-data:/data
+    # nothing on disk (privacy by design, README): an AOF or RDB file would keep raw positions after
+    # their TTL, until the next rewrite. A restart loses the windows (15 s of data) and the detector
+    # states (targets start their statistic again); turn AOF on only with that trade-off in mind.
+    command: ["redis-server", "--appendonly", "no", "--save", "", "--hz", "100"]
     healthcheck:
       test: ["CMD", "redis-cli", "ping"]
       interval: 5s
@@ -51,6 +51,7 @@ services:
 
   worker:
     # no container_name and no ports, so `--scale worker=N` works; partitions are spread by lease
+    build: .  # the api's image (cached): without a build of its own, compose would try to pull it
     image: hvwatch:latest
     command: ["hvwatch", "worker"]
     environment: *service-env
@@ -79,9 +80,13 @@ services:
     image: hvwatch-loadtest:latest
     command: ["hvwatch", "loadtest", "--scenario", "highway", "--minutes", "5", "--rate", "realtime",
               "--gateway", "--url", "http://api:8000",
-              "--token", "${HVWATCH_CAV_TOKENS:-change-me-cav}",
-              "--sub-token", "${HVWATCH_SUBSCRIBER_TOKENS:-change-me-sub}",
-              "--json", "/tmp/loadtest.json"]
+              # ONE token each (the service's variables may list several, comma-separated)
+              "--token", "${HVWATCH_LOADTEST_CAV_TOKEN:-${HVWATCH_CAV_TOKENS:-change-me-cav}}",
+              "--sub-token", "${HVWATCH_LOADTEST_SUB_TOKEN:-${HVWATCH_SUBSCRIBER_TOKENS:-change-me-sub}}",
+              "--json", "/home/hvwatch/reports/loadtest.json"]
+    # the report: `docker compose cp loadtest:/home/hvwatch/reports/loadtest.json .`
+    volumes:
+      - loadtest-reports:/home/hvwatch/reports
     depends_on:
       api:
         condition: service_healthy
@@ -89,4 +94,4 @@ services:
         condition: service_healthy
 
 volumes:
-  redis-data:
+  loadtest-reports:

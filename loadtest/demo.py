@@ -171,10 +171,12 @@ def main(argv: list[str] | None = None) -> int:
 
     from loadtest.client import LoadConfig, format_summary, live_source, run_load
     from loadtest.scenarios import builtin_world, repo_label
+    from services.host import reference_work_ms
 
     env = demo_env()
     os.environ.update(env)  # the client reads the same settings (alpha for the report)
     t0 = time.monotonic()
+    host_speed_ms = {"start": reference_work_ms()}  # the host's speed beside the figures (services.host)
     log_path = REPO_ROOT / ".cache" / "demo" / "service.log"
     print(f"demo: starting `hvwatch up` (embedded redis, API, 1 worker; "
           f"predictor {env['HVWATCH_PREDICTOR']}, "
@@ -203,6 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"demo: service stopped (exit status {code})")
     out = Path(args.json)
     report["demo_wall_s"] = round(time.monotonic() - t0, 1)
+    report["machine"] = {"reference_work_ms": {**host_speed_ms, "end": reference_work_ms()}}
     write_json(out, report)
     print("\nhvwatch demo: highway load test against the live service\n")
     print(format_summary(report))

@@ -15,7 +15,9 @@ router = APIRouter(prefix="/v1", tags=["targets"])
 
 
 @router.get(
-    "/targets/{target_id}",
+    # `:path`: an id may hold '/' (printable ASCII, `api.schemas.ID_CHARS`), which the server decodes
+    # from %2F before routing; without it such a target got the router's bare 404
+    "/targets/{target_id:path}",
     response_model=TargetView,
     responses={
         401: {"description": "no bearer token"},

@@ -70,8 +70,11 @@ def test_metrics_cover_ingest_streams_and_workers(live_api: LiveApi, worker_thre
     }
     with live_api.client(CAV_TOKEN) as c:
         assert c.post("/v1/shares", json=body).status_code == 202
-        time.sleep(1.5)
+        deadline = time.monotonic() + 30  # until the worker thread has processed the step (a busy host)
         text = c.get("/metrics").text
+        while "hvwatch_worker_region_steps_total 1.0" not in text and time.monotonic() < deadline:
+            time.sleep(0.1)
+            text = c.get("/metrics").text
     for name in (
         "hvwatch_ingest_requests_total",
         "hvwatch_ingest_messages_total",
@@ -99,3 +102,7 @@ def test_unknown_target_is_404_and_tokens_are_checked(live_api: LiveApi) -> None
         cav = c.get("/v1/targets/nobody")
     assert missing.status_code == 404 and "nobody" in missing.json()["detail"]
     assert anonymous.status_code == 401 and cav.status_code == 403
+    with live_api.client(SUB_TOKEN) as c:  # ids may hold '/' (and the client may escape it or not)
+        escaped, plain = c.get("/v1/targets/lane%2F7"), c.get("/v1/targets/lane/7")
+    for reply in (escaped, plain):
+        assert reply.status_code == 404 and "'lane/7'" in reply.json()["detail"], reply.text

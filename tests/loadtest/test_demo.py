@@ -34,3 +34,5 @@ def test_demo_runs_end_to_end(tmp_path: Path) -> None:
     assert set(report["detection"]) >= {"n_abnormal", "n_normal", "detected", "fa_abnormal", "fa_normal",
                                         "false_alarms", "add_samples", "detection_rate", "alpha", "threshold"}
     assert report["detection"]["n_normal"] > 0
+    speed = report["machine"]["reference_work_ms"]  # the host's speed, beside the figures
+    assert speed["start"] > 0 and speed["end"] > 0
