@@ -21,6 +21,17 @@ async def healthz() -> Health:
     return Health(status="ok")
 
 
+# the scripts use PEXPIRE ... NX, XTRIM MINID and XAUTOCLAIM's deleted-entries reply
+MIN_REDIS_VERSION = (7, 0)
+
+
+def redis_version(info: dict) -> tuple[int, ...]:
+    """(major, minor) from an `INFO server` reply (a cluster client's may be keyed by node: the oldest)."""
+    if "redis_version" not in info:
+        return min(redis_version(node) for node in info.values() if isinstance(node, dict))
+    return tuple(int(part) for part in str(info["redis_version"]).split(".")[:2])
+
+
 @router.get(
     "/readyz",
     response_model=Readiness,
@@ -29,8 +40,10 @@ async def healthz() -> Health:
 )
 async def readyz(request: Request, client: RedisDep) -> JSONResponse:
     try:
-        redis_ok = bool(await client.ping())
-        redis_detail = "redis ok"
+        version = redis_version(await client.info("server"))
+        redis_ok = version >= MIN_REDIS_VERSION
+        redis_detail = f"redis {'.'.join(map(str, version))}" + (
+            "" if redis_ok else f": {'.'.join(map(str, MIN_REDIS_VERSION))} or newer needed")
     except Exception as exc:  # unreachable, auth, timeout: all mean "not ready"
         redis_ok, redis_detail = False, f"redis unreachable: {type(exc).__name__}"
     models_ok, models_detail = request.app.state.models

@@ -15,6 +15,16 @@ def test_health_and_readiness(live_api: LiveApi) -> None:
     body = ready.json()
     assert body["ready"] and body["redis"] and body["models"]
     assert live_api.settings.predictor in body["detail"]
+    assert "redis 7." in body["detail"]
+
+
+def test_redis_version_rule() -> None:
+    from api.routers.ops import MIN_REDIS_VERSION, redis_version
+
+    assert redis_version({"redis_version": "7.0.15"}) == (7, 0) >= MIN_REDIS_VERSION
+    assert redis_version({"redis_version": "6.2.14"}) < MIN_REDIS_VERSION
+    by_node = {"n1:7000": {"redis_version": "7.2.4"}, "n2:7001": {"redis_version": "6.2.0"}}
+    assert redis_version(by_node) == (6, 2)  # a cluster is as old as its oldest node
 
 
 def _ws_close(url: str) -> int:
