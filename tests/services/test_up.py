@@ -146,7 +146,9 @@ def test_compose_file_structure() -> None:
     services = doc["services"]
     assert set(services) >= {"redis", "api", "worker", "loadtest"}
     redis_cmd = " ".join(services["redis"]["command"])
-    assert "--appendonly yes" in redis_cmd
+    # nothing on disk: an AOF or RDB file keeps positions past their TTL (privacy by design)
+    assert "--appendonly no" in redis_cmd and services["redis"]["command"][-4:-2] == ["--save", ""]
+    assert "volumes" not in services["redis"]
     for name in ("redis", "api", "worker"):
         assert services[name]["healthcheck"]["test"][0] == "CMD", name
     assert "readyz" in " ".join(services["api"]["healthcheck"]["test"])
@@ -163,7 +165,11 @@ def test_compose_file_structure() -> None:
     assert services["loadtest"]["command"][:2] == ["hvwatch", "loadtest"]
     assert "http://api:8000" in services["loadtest"]["command"]
     assert services["loadtest"]["depends_on"]["api"]["condition"] == "service_healthy"
-    assert "redis-data" in doc["volumes"]
+    assert worker["build"] == services["api"]["build"] and worker["image"] == services["api"]["image"]
+    command = services["loadtest"]["command"]
+    report_dir = command[command.index("--json") + 1].rsplit("/", 1)[0]
+    assert services["loadtest"]["volumes"] == [f"loadtest-reports:{report_dir}"]  # the report outlives it
+    assert set(doc["volumes"]) == {"loadtest-reports"}
     dockerfile = (REPO / "Dockerfile").read_text()
     assert "FROM python:3.11" in dockerfile and "pip install" in dockerfile
     from services.settings import Settings
