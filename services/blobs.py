@@ -20,8 +20,9 @@ def pack(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> bytes:
     specs = []
     parts = []
     for name, arr in arrays.items():
+        shape = np.shape(arr)  # before ascontiguousarray, which makes a 0-d array 1-d
         arr = np.ascontiguousarray(arr)
-        specs.append([name, arr.dtype.str, list(arr.shape)])
+        specs.append([name, arr.dtype.str, list(shape)])
         parts.append(arr.tobytes())
     header = orjson.dumps({"meta": meta, "arrays": specs}, option=orjson.OPT_SERIALIZE_NUMPY)
     return b"".join([_LEN.pack(len(header)), header, *parts])

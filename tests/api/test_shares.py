@@ -168,6 +168,16 @@ def test_past_samples_are_stored_on_their_steps(live_api: LiveApi) -> None:
         (message(past=[{"t": time.time() + 1.0, "own": PAST_OWN}]), ["body", "past", 0, "t"]),
         (message(t=int(time.time()) + 0.26, past=[{"t": int(time.time()) + 0.25, "own": PAST_OWN}]),
          ["body", "past", 0, "t"]),  # both on one step (half up): the past sample would overwrite t's
+        (message(t=time.time(), past=[{"t": time.time() - 10.5, "own": PAST_OWN}]),
+         ["body", "past", 0, "t"]),  # older than PAST_MAX_AGE_S = 10 s before t
+        (message(past=[{"t": time.time() - 1.0, "own": PAST_OWN,
+                        "sensed": [{"object_id": "o1", "lat": 41.8, "lon": -72.2}] * 2}]),
+         ["body", "past", 0, "sensed", 1, "object_id"]),
+        (message(past=[{"t": time.time() - 1.0, "own": PAST_OWN,
+                        "sensed": [{"object_id": "cav-17", "lat": 41.8, "lon": -72.2}]}]),
+         ["body", "past", 0, "sensed", 0, "object_id"]),
+        (message(own={"lat": 41.8077, "lon": -72.2540, "heading_deg": 360.0}),
+         ["body", "own", "heading_deg"]),  # compass heading in [0, 360)
     ],
 )
 def test_invalid_messages_are_422_with_reason_and_store_nothing(

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -274,32 +273,69 @@ def test_bench_e2e_measures_the_machine_scheduling_jitter() -> None:
     assert jitter["p50_ms"] <= jitter["p99_ms"] <= jitter["max_ms"]
 
 
-def test_reference_work_slows_down_with_a_busy_core() -> None:
-    """The host-speed reading rises when the process must share its core (it measures the host)."""
-    import os
-    import subprocess
-    import sys
+class ScriptedClock:
+    """Stands in for `time` inside `services.host`: every sleep lasts the nap plus a scripted lateness,
+    every timed workload a scripted duration, so the readings' arithmetic is checked on known times."""
 
-    from services.host import reference_work_ms
+    def __init__(self, late_s: list[float] | None = None, work_s: list[float] | None = None) -> None:
+        self.now = 1000.0
+        self.late_s = list(late_s or [])
+        self.work_s = list(work_s or [])
+        self.perf_calls = 0
 
-    quiet = reference_work_ms(rounds=5)
-    assert quiet > 0
-    # two busy loops pinned to this process's core: its share of the core falls to about a third
-    allowed = os.sched_getaffinity(0)
-    cpu = min(allowed)
-    spinner = f"import os; os.sched_setaffinity(0, {{{cpu}}})\nwhile True: pass"
-    spin: list[subprocess.Popen] = []
-    try:
-        os.sched_setaffinity(0, {cpu})
-        spin = [subprocess.Popen([sys.executable, "-c", spinner]) for _ in range(2)]
-        time.sleep(0.5)  # the spinners' interpreters start
-        busy = reference_work_ms(rounds=5)
-    finally:
-        for proc in spin:
-            proc.kill()
-            proc.wait()
-        os.sched_setaffinity(0, allowed)
-    assert busy > 1.5 * quiet
+    def monotonic(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += seconds + self.late_s.pop(0)
+
+    def perf_counter(self) -> float:
+        # called in (start, end) pairs: the end of the i-th timing is its scripted duration later
+        self.perf_calls += 1
+        if self.perf_calls % 2 == 0:
+            self.now += self.work_s.pop(0)
+        return self.now
+
+
+def test_scheduling_jitter_reports_the_lateness_not_the_sleep(monkeypatch: pytest.MonkeyPatch) -> None:
+    from services import host
+
+    late_ms = [0.5, 0.1, 0.3, 2.0, 0.2]
+    clock = ScriptedClock(late_s=[ms / 1000.0 for ms in late_ms])
+    monkeypatch.setattr(host, "time", clock)
+    nap_s = 0.002
+    # the loop stops at the first wake-up at or after `seconds`: the fifth one
+    seconds = 4 * nap_s + sum(late_ms[:4]) / 1000.0 + nap_s / 2
+    jitter = host.scheduling_jitter_ms(seconds=seconds, nap_s=nap_s)
+    assert not clock.late_s and jitter["n"] == len(late_ms)
+    p50, p99 = np.percentile(late_ms, [50, 99])
+    assert jitter["p50_ms"] == pytest.approx(round(p50, 2)) == 0.3
+    assert jitter["p99_ms"] == pytest.approx(round(p99, 2))
+    assert jitter["max_ms"] == pytest.approx(2.0)
+    assert jitter["sleep_ms"] == 2.0
+
+
+def test_reference_work_reports_the_median_round_in_ms(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The warm-up run is not timed; the reading is the median of the timed rounds, in ms to 0.1."""
+    from services import host
+
+    clock = ScriptedClock(work_s=[0.0312, 0.0101, 0.0504, 0.0256, 0.0999])
+    monkeypatch.setattr(host, "time", clock)
+    assert host.reference_work_ms(rounds=5) == 31.2
+    assert clock.perf_calls == 10 and not clock.work_s
+
+
+def test_reference_work_is_a_fixed_workload_with_a_positive_reading() -> None:
+    """The workload computes the same thing every time (what makes readings comparable across runs),
+    and its real reading is a positive finite number of ms."""
+    import math
+
+    from services.host import _reference_work, reference_work_ms
+
+    tracks = np.random.default_rng(0).random((64, 31, 2))
+    assert _reference_work(tracks) == _reference_work(tracks.copy())
+    ms = reference_work_ms(rounds=1)
+    assert math.isfinite(ms) and ms > 0
 
 
 def test_bench_e2e_projects_the_targets_all_cores_could_carry() -> None:

@@ -315,3 +315,39 @@ def test_empty_batches_and_all_invalid_steps(kind: str) -> None:
     assert not alarms.any()
     for name in state:
         assert np.array_equal(new[name], state[name])
+
+
+@pytest.mark.parametrize("every_third_invalid", [False, True])
+def test_glrt_in_row_blocks_equals_glrt_in_one_block(every_third_invalid: bool) -> None:
+    """The update runs over blocks of `chunk_rows` targets: blocks of 3 must give what one block gives,
+    with all targets valid (contiguous blocks) and with gaps (blocks of scattered rows)."""
+    rng = np.random.default_rng(4)
+    k, t = 10, 80
+    errors = np.abs(rng.normal(0.9, 0.7, (k, t)))
+    valid = np.ones((k, t), dtype=bool)
+    if every_third_invalid:
+        valid[::3] = False
+    one_block = build_detector("glrt", PARAMS, 0.01)
+    small_blocks = GLRT(**PARAMS["glrt"], threshold=one_block.threshold, chunk_rows=3)
+    assert one_block.chunk_rows >= k > small_blocks.chunk_rows
+    s_one, s_small = one_block.init(k), small_blocks.init(k)
+    n_alarms = 0
+    for n in range(t):
+        s_one, a_one = one_block.update(s_one, errors[:, n], valid[:, n])
+        s_small, a_small = small_blocks.update(s_small, errors[:, n], valid[:, n])
+        assert np.array_equal(a_one, a_small), n
+        for name in s_one:
+            assert np.array_equal(s_one[name], s_small[name]), (n, name)
+        n_alarms += int(a_one.sum())
+    assert n_alarms > 0  # the comparison covered resets too
+    assert (s_one["n_updates"] == valid.sum(axis=1)).all()
+
+
+def test_glrt_updates_every_target_of_a_batch_larger_than_one_block() -> None:
+    det = build_detector("glrt", PARAMS, 0.01)
+    k = 5000
+    assert k > det.chunk_rows
+    state, alarms = det.update(det.init(k), np.full(k, 3.0))
+    assert (det.statistic(state) > 0).all()
+    assert (det.statistic(state) == det.statistic(state)[0]).all() and alarms.all()
+    assert (state["n_updates"] == 1).all()

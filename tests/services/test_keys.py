@@ -61,3 +61,24 @@ def test_lon_unwrap_and_wrap_are_the_identity_away_from_the_seam() -> None:
     usual = np.array([-72.2540123456789, -72.26])
     frame = RegionFrame.of(keys.region_of(41.8, -72.254, DEG), DEG)
     assert frame.unwrap_lon(usual) is usual and wrap_lon(usual) is usual
+
+
+def test_region_centre_is_lon_lat_of_the_tile_middle() -> None:
+    # tile 836_-1446: lat [41.80, 41.85), lon [-72.30, -72.25)
+    assert keys.region_centre("836_-1446", DEG) == pytest.approx((-72.275, 41.825), abs=1e-9)
+    assert keys.region_of(41.825, -72.275, DEG) == "836_-1446"
+    # the last tile west of the antimeridian and the first east of it
+    assert keys.region_centre("-340_3599", DEG) == pytest.approx((179.975, -16.975), abs=1e-9)
+    assert keys.region_centre("-340_-3600", DEG) == pytest.approx((-179.975, -16.975), abs=1e-9)
+
+
+def test_partitions_are_crc32_of_the_region_name() -> None:
+    """Every process (API, workers, any machine) must agree on a region's partition: crc32, never
+    Python's hash(), which is salted per process."""
+    import zlib
+
+    assert keys.partition_of("836_-1446", 16) == 3
+    assert keys.partition_of("-340_-3600", 16) == zlib.crc32(b"-340_-3600") % 16
+    regions = [f"{lat}_{lon}" for lat in range(-3, 4) for lon in range(-3600, 3600, 450)]
+    assert [keys.partition_of(r, 16) for r in regions] == [zlib.crc32(r.encode()) % 16 for r in regions]
+    assert [keys.partition_of(r, 5) for r in regions] == [zlib.crc32(r.encode()) % 5 for r in regions]

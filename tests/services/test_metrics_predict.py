@@ -57,3 +57,19 @@ def test_no_valid_point_gives_nan_and_bad_shapes_raise() -> None:
         prediction_metrics(np.zeros((1, 25, 5)), np.zeros((1, 24, 2)))
     with pytest.raises(ValueError, match="25 future points"):
         prediction_metrics(np.zeros((1, 10, 5)), np.zeros((1, 10, 2)))
+
+
+def test_non_finite_predictions_are_left_out_not_propagated() -> None:
+    """A predictor that emits NaN for one sample must not turn every figure into NaN."""
+    future = np.zeros((3, 25, 2))
+    pred = np.zeros((3, 25, 5))
+    pred[0, :, 0] = 1.0
+    pred[1, :, 0] = 3.0
+    pred[2, :, 0] = np.nan  # one whole sample is NaN
+    pred[1, 24, 1] = np.inf  # and one point of another
+    m = prediction_metrics(pred, future)
+    assert m["n_samples"] == 2
+    assert m["ade_m"] == pytest.approx((25 * 1.0 + 24 * 3.0) / 49)
+    assert m["fde_m"] == pytest.approx(1.0)
+    np.testing.assert_allclose(m["rmse_m"][:4], [math.sqrt(5.0)] * 4)
+    assert m["rmse_m"][4] == pytest.approx(1.0)

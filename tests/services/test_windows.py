@@ -210,3 +210,34 @@ def test_select_neighbours_handles_no_candidates() -> None:
     tracks = straight_tracks([(0.0, 0.0)], [20.0])
     inp = build(tracks, np.ones((1, HIST_SAMPLES), dtype=bool), np.array([0]))
     assert inp.nbr_mask.sum() == 0 and (inp.nbr_index == -1).all()
+
+
+def test_lateral_window_follows_the_lane_width_parameter() -> None:
+    """|x| <= 1.5 lane widths with the caller's lane width: 5 m to the side is inside at 3.5 m lanes
+    (5.25 m) and outside at the default 3.2 m lanes (4.8 m)."""
+    origin, heading = np.zeros((1, 2)), np.zeros(1)  # heading east: 5 m north is 5 m to the left
+    cand = np.array([[[4.0, 5.0], [0.0, -5.0]]])
+    ok = np.ones((1, 2), dtype=bool)
+    slot, mask = select_neighbours(origin, heading, cand, ok, lane_width_m=3.5)
+    assert slot[0, :2].tolist() == [1, 0] and mask[0].sum() == 2  # nearest first: 5 m, then 6.4 m
+    slot, mask = select_neighbours(origin, heading, cand, ok, lane_width_m=3.2)
+    assert not mask.any() and (slot == -1).all()
+    # and through build_region_inputs, which passes its lane width on
+    tracks = straight_tracks([(0.0, 0.0), (0.0, 5.0)], [20.0, 20.0])
+    valid = np.ones(tracks.shape[:2], dtype=bool)
+    assert build(tracks, valid, np.array([0]), lane_width_m=3.5).nbr_index[0, 0] == 1
+    assert build(tracks, valid, np.array([0]), lane_width_m=3.2).nbr_index[0, 0] == -1
+
+
+def test_a_target_whose_group_has_no_vehicles_gets_no_candidates() -> None:
+    """Groups 0 and 2 hold vehicles at the target's position; targets of groups -1, 1 and 3 (before,
+    between and after them) must not borrow a neighbouring group's vehicles."""
+    all_xy = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [2.0, 2.0]])
+    all_group = np.array([0, 0, 2, 2])
+    target_xy = np.zeros((4, 2))
+    cand = neighbour_candidates(target_xy, all_xy, target_group=np.array([0, -1, 1, 3]), all_group=all_group)
+    assert sorted(cand[0][cand[0] >= 0].tolist()) == [0, 1]
+    assert (cand[1:] == -1).all()
+    # with only empty groups asked for, there is nothing at all
+    cand = neighbour_candidates(target_xy[:2], all_xy, target_group=np.array([1, 5]), all_group=all_group)
+    assert cand.shape == (2, 0)
