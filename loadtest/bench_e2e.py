@@ -2,7 +2,7 @@
 
 Everything runs here together, over loopback: `hvwatch up` (its own redis-server, the API, the
 worker(s)) and this client. The load is real shares through the real HTTP API: replicas of a
-recorded highway run (`loadtest.replay`, each copy 5 km from the next, its own region tiles), the
+recorded highway run (`loadtest.replay`, each copy 12 km from the next, on region tiles of its own), the
 CAVs' perception applied per step (noise level 0), posted as one `POST /v1/shares:batch` per replica
 and step (a roadside gateway per road: per-CAV requests would make the HTTP stack, not the pipeline,
 the thing measured; the observations are the same). Open loop at 10 Hz (`rate=realtime`). A region's
@@ -12,17 +12,19 @@ is processed 10 ms after it arrived rather than the default 30 ms meant for per-
 Each level of the ramp (more replicas each time) runs `WARM_S` of history then `MEASURE_S` measured
 (`--measure-s`), on fresh replica ids and regions, and records:
 - `targets`: HVs observed per step (mean over the measured steps): targets the service tracks;
-- `p99_processed_ms`: a bound on the p99 observation-to-processed latency: the client's p99 request
-  time (send to 202: the observations are stored) plus the worker's p99 first-observation-to-commit
-  (`hvwatch_worker_obs_to_commit_seconds`, upper bucket edge: conservative);
-- `p99_alarm_ms`: the client's observation-to-alarm p99 over the level's alarms (send of the step's
-  last observation of the target to arrival over WebSocket), with its count;
+- `p99_processed_ms`: an estimate of the p99 observation-to-processed latency: the client's p99
+  request time (send to 202: the observations are stored) plus the worker's p99
+  first-observation-to-commit (`hvwatch_worker_obs_to_commit_seconds`, upper bucket edge); no bound
+  (a sum of p99s is not the p99 of the sum, and the WebSocket delivery is not in it);
+- `p99_alarm_ms`: the client's observation-to-alarm p99 over the level's alarms (from the step's due
+  time, so time a request waited in the client counts, to arrival over WebSocket), with its count;
 - `lost_updates`: region steps posted minus region steps the workers processed
   (`hvwatch_worker_region_steps`) plus those they skipped as late (`hvwatch_worker_late_steps`:
   a later step of the region was already committed), after the level drained;
-- CPU: per process (API, worker(s), redis-server, client) and the whole machine, from /proc.
+- CPU: per process (API, worker(s), redis-server, client) and the whole machine, from /proc, over
+  the loaded window (the first measured step's due time to the last reply: `LoadConfig.on_step`).
 A level passes when its p99 latency is at most 100 ms: the measured observation-to-alarm p99 when
-the level has at least `MIN_ALARMS` alarms, else the (conservative) observation-to-processed bound;
+the level has at least `MIN_ALARMS` alarms, else the observation-to-processed estimate;
 and nothing is lost, no request failed, and the client kept its schedule (send lateness p99 at most
 50 ms). `max_targets` is the most targets of a passing level. The ramp stops after two failing
 levels in a row; the levels between the largest passing one and the failing one above it are then
@@ -308,17 +310,26 @@ def cpu_delta(before: tuple, after: tuple) -> dict[str, float]:
 
 
 def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict[str, Any]:
-    cfg = LoadConfig(url=service.url, cav_token=BENCH_CAV_TOKEN, sub_token=BENCH_SUB_TOKEN, rate="realtime",
-                     gateway=True, connections=64, drain_timeout_s=15.0, quiet_s=0.5, progress=False)
     assert service.proc is not None
     pids = process_tree(service.proc.pid)
+    warm = int(round(WARM_S / 0.1))
+    cpu: dict[str, Any] = {}
+
+    def bracket_cpu(i: int) -> None:
+        # the CPU of the loaded window only: from the first measured step's due time to the last
+        # request's reply (not the warm-up, whose targets have no history yet, nor the drain)
+        if i == warm:
+            cpu["start"] = cpu_snapshot(pids)
+        elif i == len(level.steps):
+            cpu["end"] = cpu_snapshot(pids)
+
+    cfg = LoadConfig(url=service.url, cav_token=BENCH_CAV_TOKEN, sub_token=BENCH_SUB_TOKEN, rate="realtime",
+                     gateway=True, connections=64, drain_timeout_s=15.0, quiet_s=0.5, progress=False,
+                     on_step=bracket_cpu)
     before = scrape(service.url)
-    cpu0 = cpu_snapshot(pids)
     raw: RawRun = event_loop_runner()(_drive(cfg, level.steps, len(level.steps), timeline))
-    cpu1 = cpu_snapshot(pids)
     idle = wait_idle(service.url)
     after = scrape(service.url)
-    warm = int(round(WARM_S / 0.1))
     sent = np.asarray(raw.req_sent)
     done = np.asarray(raw.req_done)
     due = np.asarray(raw.req_due)
@@ -328,12 +339,11 @@ def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict
     for a in raw.alarms.unique():
         i = a.grid_step - start_step
         if warm <= i < raw.n_steps_sent:
-            at = raw.clock.sent_at(i, a.target_id)
-            if at is not None:
-                alarm_lat.append(a.arrival_wall_s - at)
-                # one host, one wall clock: the service's own stamps split the latency
-                stages.append((a.obs_ms / 1e3 - at, (a.emitted_ms - a.obs_ms) / 1e3,
-                               a.arrival_wall_s - a.emitted_ms / 1e3))
+            due_s = raw.step_due[i]  # the observation's time: client-side waiting counts (no omission)
+            alarm_lat.append(a.arrival_wall_s - due_s)
+            # one host, one wall clock: the service's own stamps split the latency
+            stages.append((a.obs_ms / 1e3 - due_s, (a.emitted_ms - a.obs_ms) / 1e3,
+                           a.arrival_wall_s - a.emitted_ms / 1e3))
     stage_ms = np.asarray(stages).reshape(-1, 3)
     request_ms = latency_summary_ms(done - sent)
     lateness = latency_summary_ms(sent - due)
@@ -348,7 +358,7 @@ def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict
     alarms = latency_summary_ms(np.asarray(alarm_lat))
     p99_processed_ms = (None if commit_p99_s is None or request_ms["p99_ms"] is None
                         else request_ms["p99_ms"] + commit_p99_s * 1e3)
-    errors = int(np.sum(status != 202)) + sum(raw.transport_errors.values())
+    errors = int(np.sum(status != 202))  # transport errors are status 0: counted once
     # a step whose due entry came after a later step of its region was committed is skipped (late):
     # its observations never reached the detector, so it counts as lost too
     lost = level.region_steps - int(round(processed)) + int(round(late))
@@ -357,10 +367,10 @@ def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict
         criterion = "p99_alarm_ms"
         if alarms["p99_ms"] > LATENCY_LIMIT_MS:
             reasons.append(f"p99 observation-to-alarm {alarms['p99_ms']} ms > {LATENCY_LIMIT_MS:g}")
-    else:  # too few alarms to measure: the conservative bound decides
+    else:  # too few alarms to measure: the estimate decides
         criterion = "p99_processed_ms"
         if p99_processed_ms is None or p99_processed_ms > LATENCY_LIMIT_MS:
-            reasons.append(f"p99 observation-to-processed bound {p99_processed_ms} ms > {LATENCY_LIMIT_MS:g}")
+            reasons.append(f"p99 observation-to-processed estimate {p99_processed_ms} ms > {LATENCY_LIMIT_MS:g}")
     if lost != 0:
         reasons.append(f"{lost} region steps not processed")
     if errors:
@@ -384,14 +394,14 @@ def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict
         "request_ms": request_ms,
         "lateness_ms": lateness,
         "obs_to_alarm_ms": alarms,
-        # where an alarm's time goes: send -> its region step stored (the API), stored -> committed
-        # with its alarm (due grace, queue, fusion, detector: the worker), committed -> received over
-        # the WebSocket (the API's fan-out)
+        # where an alarm's time goes: due -> its region step stored (client queue + the API), stored ->
+        # committed with its alarm (due grace, queue, fusion, detector: the worker), committed ->
+        # received over the WebSocket (the API's fan-out)
         "alarm_stages_ms": {stage: latency_summary_ms(stage_ms[:, k])
                             for k, stage in enumerate(("ingest", "worker", "delivery"))},
         "http_errors": errors,
         "error_samples": raw.error_samples[:3],
-        "cpu": cpu_delta(cpu0, cpu1),
+        "cpu": cpu_delta(cpu["start"], cpu["end"]),
         "build_s": round(level.build_s, 2),
         "latency_criterion": criterion,
         "pass": not reasons,

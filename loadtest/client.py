@@ -22,14 +22,19 @@ Pacing (`Pacer`):
   measured (time a request waited for a free connection).
 
 Measures (`LiveReport`, JSON with `--json`):
-- observation-to-alarm latency: alarm arrival (client wall clock) minus the send time of the last
-  request of that step that carried the target (its last observation); p50/p95/p99/max ms.
-  Also the service's own share of it: `emitted_ms - obs_ms` of the alarm.
-- requests/s and observations/s over the sending period, HTTP errors by status, transport errors.
+- observation-to-alarm latency (`obs_to_alarm_ms`): alarm arrival (client wall clock) minus the time
+  the alarm's step was due to leave (its observation time), so a request waiting in the client for a
+  free connection counts (no coordinated omission in the latency either); p50/p95/p99/max ms. At
+  `max` rate the due time is when the step's sending began (a closed loop: a throughput run, its
+  latency is no service-level figure). Also from the send of the last request of that step that
+  carried the target (`sent_to_alarm_ms`), and the service's own share: `emitted_ms - obs_ms`.
+- requests/s and observations/s over the sending period, HTTP errors by status (4xx/5xx) and
+  transport errors (no reply: refused, timed out, dropped) apart.
 - alarms: received, unique, `duplicate_ids` (the same alarm id delivered twice), `duplicate_steps`
   (distinct alarm ids for the same (target, step): the service alarmed twice), `lost` (alarms the
   service's stream holds for this run, read back at the end with a fresh subscription from the run's
-  start, that the live subscription never delivered).
+  start, that the live subscription never delivered; None when the read-back failed), and
+  `trimmed_before_read` (hello frames saying alarms after `since` were trimmed before they were read).
 - detection: PROTOCOL §4 over this run's HVs: abnormal = switched during the run, normal = the rest
   with at least `MIN_NORMAL_SAMPLES` rows (as `services.errors.detection_vehicle_sets`, no split).
 """
@@ -158,6 +163,15 @@ def stream_id_key(alarm_id: str) -> tuple[int, int]:
     """Order of Redis stream ids 'ms-seq'."""
     ms, _, seq = alarm_id.partition("-")
     return int(ms), int(seq or 0)
+
+
+def hello_gap(text: str | bytes) -> bool:
+    """Whether a frame is the service's hello saying alarms after `since` were already trimmed."""
+    try:
+        payload = json.loads(text)
+    except (TypeError, ValueError):
+        return False
+    return isinstance(payload, dict) and payload.get("type") == "hello" and payload.get("gap") is True
 
 
 def parse_alarm(text: str | bytes, arrival_wall_s: float) -> ReceivedAlarm | None:
@@ -338,6 +352,9 @@ class LoadConfig:
     quiet_s: float = 1.0
     progress: bool = True
     request_timeout_s: float = 30.0
+    # called with each step's index i as it is due, and with n (the steps sent) once every request is
+    # done: a benchmark brackets its CPU readings with it (`loadtest.bench_e2e`)
+    on_step: Callable[[int], None] | None = None
 
 
 @dataclass
@@ -366,10 +383,13 @@ class RawRun:
     req_done: list[float] = field(default_factory=list)
     req_status: list[int] = field(default_factory=list)  # 0: transport error
     req_obs: list[int] = field(default_factory=list)
+    step_due: list[float] = field(default_factory=list)  # when step i was due to leave (its observation time)
     transport_errors: Counter = field(default_factory=Counter)
     error_samples: list[str] = field(default_factory=list)
     alarms: AlarmLog = field(default_factory=AlarmLog)
     replayed_alarms: dict[str, ReceivedAlarm] = field(default_factory=dict)
+    read_back_ok: bool = True
+    alarm_gaps: int = 0  # hello frames saying alarms after `since` were trimmed before we read them
     ws_connects: int = 0
     fatal: str | None = None  # a refusal that makes the run meaningless (bad token)
     ws_closes: list[str] = field(default_factory=list)
@@ -421,6 +441,7 @@ async def _subscribe(cfg: LoadConfig, raw: RawRun, connected: asyncio.Event, sto
                             connected.set()
                             return
                         raise
+                    raw.alarm_gaps += hello_gap(first)
                     alarm = parse_alarm(first, time.time())
                     if alarm is not None:
                         raw.alarms.add(alarm)
@@ -435,6 +456,7 @@ async def _subscribe(cfg: LoadConfig, raw: RawRun, connected: asyncio.Event, sto
                             await recv
                         break
                     stopper.cancel()
+                    raw.alarm_gaps += hello_gap(recv.result())  # a reconnect's hello
                     alarm = parse_alarm(recv.result(), time.time())
                     if alarm is not None:
                         raw.alarms.add(alarm)
@@ -448,7 +470,7 @@ async def _subscribe(cfg: LoadConfig, raw: RawRun, connected: asyncio.Event, sto
             await asyncio.sleep(0.2)
 
 
-async def _read_back_alarms(cfg: LoadConfig, since: str, idle_s: float = 1.0,
+async def _read_back_alarms(cfg: LoadConfig, since: str, raw: RawRun, idle_s: float = 1.0,
                             timeout_s: float = 30.0) -> dict[str, ReceivedAlarm]:
     """Every alarm the service's stream holds after `since`: a fresh subscription read until idle."""
     import websockets
@@ -461,6 +483,7 @@ async def _read_back_alarms(cfg: LoadConfig, since: str, idle_s: float = 1.0,
                 text = await asyncio.wait_for(ws.recv(), timeout=idle_s)
             except TimeoutError:
                 break
+            raw.alarm_gaps += hello_gap(text)
             alarm = parse_alarm(text, time.time())
             if alarm is not None:
                 out[alarm.alarm_id] = alarm
@@ -544,7 +567,7 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
                     reply = await resp.read()  # read to the end: the connection goes back to the pool
                 if status != 202 and len(raw.error_samples) < 10:
                     raw.error_samples.append(f"{status}: {reply[:300].decode(errors='replace')}")
-            except (aiohttp.ClientError, TimeoutError) as exc:
+            except Exception as exc:  # noqa: BLE001 - any failure is a failed request, counted, never lost
                 status = 0
                 raw.transport_errors[type(exc).__name__] += 1
                 if len(raw.error_samples) < 10:
@@ -576,9 +599,12 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
                 raw.kinds[v] = k
             requests = prepared.requests
             due = pacer.due_wall_s(i, previous_done)
+            raw.step_due.append(due)
             delay = due - time.time()
             if delay > 0:
                 await asyncio.sleep(delay)
+            if cfg.on_step is not None:
+                cfg.on_step(i)
             step_tasks = [asyncio.create_task(post(http, r, i, due)) for r in requests]
             if requests:
                 last_targets = tuple(sorted({tg for r in requests for tg in r.targets}))
@@ -600,6 +626,8 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
         bar.close()
         if pending:
             await asyncio.gather(*list(pending))
+        if cfg.on_step is not None:
+            cfg.on_step(raw.n_steps_sent)
         raw.send_wall_s = time.time() - t_send0
         # drain: the service has processed the last step when targets of that step report it
         t_drain = time.time()
@@ -616,8 +644,9 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
     with contextlib.suppress(Exception):
         await asyncio.wait_for(sub, timeout=5)
     try:
-        raw.replayed_alarms = await _read_back_alarms(cfg, since)
+        raw.replayed_alarms = await _read_back_alarms(cfg, since, raw)
     except Exception as exc:  # noqa: BLE001 - reported, the run's figures still stand
+        raw.read_back_ok = False  # lost alarms unknown, not zero
         raw.ws_closes.append(f"read-back failed: {type(exc).__name__}: {exc}")
     return raw
 
@@ -661,7 +690,7 @@ def summarise(raw: RawRun, source: StepSource, cfg: LoadConfig) -> dict[str, Any
     lateness = sent - np.asarray(raw.req_due)
     window_s = float(done.max() - sent.min()) if sent.size else 0.0
     alarms = raw.alarms.unique()
-    latencies, server_latencies, pairs = [], [], []
+    latencies, sent_latencies, server_latencies, pairs = [], [], [], []
     out_of_run = 0
     for a in alarms:
         i = a.grid_step - start_step
@@ -669,9 +698,12 @@ def summarise(raw: RawRun, source: StepSource, cfg: LoadConfig) -> dict[str, Any
             out_of_run += 1
             continue
         pairs.append((a.target_id, int(sim_of_index[i])))
+        # from when the observation was due to leave the CAV: a request waiting for a connection
+        # in the client is latency too (measured from the send, it would be coordinated omission)
+        latencies.append(a.arrival_wall_s - raw.step_due[i])
         sent_at = raw.clock.sent_at(i, a.target_id)
         if sent_at is not None:
-            latencies.append(a.arrival_wall_s - sent_at)
+            sent_latencies.append(a.arrival_wall_s - sent_at)
         server_latencies.append((a.emitted_ms - a.obs_ms) / 1e3)
     ours = {aid for aid, a in raw.replayed_alarms.items() if 0 <= a.grid_step - start_step < raw.n_steps_sent}
     lost = sorted(ours - set(raw.alarms.by_id))
@@ -679,7 +711,9 @@ def summarise(raw: RawRun, source: StepSource, cfg: LoadConfig) -> dict[str, Any
     settings = load_settings()
     threshold = alarms[0].threshold if alarms else float("nan")
     detection = score_detection(pairs, population, alpha=settings.alpha, threshold=threshold)
-    http_errors = {str(s): int(c) for s, c in sorted(Counter(status[status != 202].tolist()).items())}
+    # status 0 is a transport error, counted in transport_errors (not twice)
+    failed = status[(status != 202) & (status != 0)]
+    http_errors = {str(s): int(c) for s, c in sorted(Counter(failed.tolist()).items())}
     report = {
         "world": source.description,
         "rate": cfg.rate,
@@ -702,6 +736,7 @@ def summarise(raw: RawRun, source: StepSource, cfg: LoadConfig) -> dict[str, Any
         "lateness_ms": latency_summary_ms(lateness),
         "request_ms": latency_summary_ms(done - sent),
         "obs_to_alarm_ms": latency_summary_ms(np.asarray(latencies)),
+        "sent_to_alarm_ms": latency_summary_ms(np.asarray(sent_latencies)),
         "service_obs_to_emit_ms": latency_summary_ms(np.asarray(server_latencies)),
         "alarms": {
             "deliveries": raw.alarms.deliveries,
@@ -710,8 +745,9 @@ def summarise(raw: RawRun, source: StepSource, cfg: LoadConfig) -> dict[str, Any
             "duplicate_ids": raw.alarms.duplicate_ids,
             "duplicate_steps": raw.alarms.duplicate_steps(),
             "in_stream": len(ours),
-            "lost": len(lost),
+            "lost": len(lost) if raw.read_back_ok else None,  # None: the stream could not be read back
             "lost_ids": lost[:20],
+            "trimmed_before_read": raw.alarm_gaps,
             "alarmed_targets": len({p[0] for p in pairs}),
         },
         "detection": detection,
@@ -749,9 +785,10 @@ def format_summary(report: dict[str, Any]) -> str:
         ("HVs seen / CAV requests", f"{report['hvs']} / {report['requests']} "
                                     f"({fmt(report['requests_per_s'])} req/s, "
                                     f"{fmt(report['observations_per_s'])} obs/s)"),
-        ("HTTP errors", f"{sum(report['http_errors'].values()) + sum(report['transport_errors'].values())}"),
+        ("HTTP errors (incl. transport)",
+         f"{sum(report['http_errors'].values()) + sum(report['transport_errors'].values())}"),
         ("alarms (unique / dup / lost)", f"{al['unique']} / {al['duplicate_ids'] + al['duplicate_steps']} / "
-                                         f"{al['lost']}"),
+                                         f"{fmt(al['lost'])}"),
         ("abnormal HVs detected", f"{d['detected']} of {d['n_abnormal']} "
                                   f"(rate {fmt(d['detection_rate'], '.3f')})"),
         ("false alarms (abnormal / normal)", f"{d['false_alarms']} ({d['fa_abnormal']} / {d['fa_normal']} "

@@ -2,10 +2,11 @@
 
 K replicas load the service with K times the targets without K simulations. Each replica `k` gets the
 id prefix `r{k}-` (vehicles and edges, so lanes of different copies are never confused) and a fixed
-offset in the run's local metric frame. Replicas sit on a square grid `REPLICA_SPACING_M` apart: far
-beyond the communication range, so copies never see or fuse each other, and spread over several km so
-the service's region tiles are exercised. Positions are re-projected to lon/lat from the shifted local
-coordinates around the run's own origin, so every replica is a faithful rigid copy on the Earth.
+offset in the run's local metric frame. Replicas sit on a grid `REPLICA_SPACING_M` apart: far beyond
+the communication range, so copies never see or fuse each other, and each on region tiles of its own
+(about two tiles apart), so the service's tiles are exercised as a fleet spread over a country
+would. Positions are re-projected to lon/lat from the shifted local coordinates around the run's own
+origin, so every replica is a faithful rigid copy on the Earth.
 
 Pure numpy over the run's columns; perception is applied later on each replayed step, exactly as on
 a live simulation step.
@@ -13,7 +14,6 @@ a live simulation step.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -21,17 +21,24 @@ import numpy as np
 
 from services.geo import local_m_to_lonlat
 
-REPLICA_SPACING_M = 5_000.0
+# Two region tiles apart at the default `region_deg` (0.05 degrees: 5.6 km north-south, 3.7-4.2 km
+# east-west where runs are placed) plus a run's own extent (1 km): no two replicas ever share a tile,
+# whose steps would then come from two gateways (the second request can miss the processed step).
+# (5 km, before, put replicas of neighbouring rows in one tile about 10 % of the time.)
+REPLICA_SPACING_M = 12_000.0
+# a fixed grid width: replica k has one place whatever batch it comes in (a later bench level's
+# fresh replicas never land on an earlier level's tiles, whose states would carry its targets)
+REPLICA_COLUMNS = 16
 
 
 def replica_offsets_m(replicas: int, spacing_m: float = REPLICA_SPACING_M, first: int = 0) -> np.ndarray:
     """[replicas, 2] east/north offsets of replicas first .. first + replicas - 1.
 
-    Replica k sits at column k % n, row k // n of an n x n grid, n = ceil(sqrt(first + replicas)).
+    Replica k sits at column k % REPLICA_COLUMNS, row k // REPLICA_COLUMNS.
     """
     if replicas < 1 or first < 0:
         raise ValueError(f"replicas must be >= 1 and first >= 0, got {replicas}, {first}")
-    columns = math.ceil(math.sqrt(first + replicas))
+    columns = REPLICA_COLUMNS
     k = first + np.arange(replicas)
     return np.stack([(k % columns) * spacing_m, (k // columns) * spacing_m], axis=1).astype(np.float64)
 

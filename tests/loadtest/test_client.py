@@ -10,19 +10,24 @@ import pytest
 from api.schemas import ShareBatch, ShareMessage
 from loadtest.client import (
     AlarmLog,
+    LoadConfig,
     MessageBuilder,
     ObservationClock,
     Pacer,
+    RawRun,
     ReceivedAlarm,
+    StepSource,
     format_summary,
     grid_start_t,
     grid_step,
+    hello_gap,
     latency_summary_ms,
     parse_alarm,
     replica_group,
     scoring_population,
     share_t,
     stream_id_key,
+    summarise,
 )
 from loadtest.replay import ReplicatedRun
 from services.geo import local_m_to_lonlat, lonlat_to_local_m
@@ -93,6 +98,34 @@ def test_observation_clock_keeps_the_last_send_per_target() -> None:
     clock.record(3, ["a"], 10.2)
     assert clock.sent_at(3, "a") == 10.2 and clock.sent_at(3, "b") == 10.5
     assert clock.sent_at(4, "a") is None
+
+
+def test_summary_measures_latency_from_the_due_time_and_counts_each_failure_once() -> None:
+    """A request that waited 300 ms for a free connection: its alarm's latency counts the wait (from
+    the step's due time, no coordinated omission), the send-based figure is kept beside it; a
+    transport error (status 0) is counted once; a failed read-back leaves `lost` unknown, not 0."""
+    start_t = grid_start_t(1_765_600_000.0)
+    start = grid_step(start_t)
+    raw = RawRun(start_t=start_t, first_sim_step=0, n_steps_sent=2, sim_steps=[0, 1])
+    raw.step_due = [100.0, 100.1]
+    raw.clock.record(1, ["v1"], 100.4)  # step 1 left 300 ms late
+    raw.req_due, raw.req_sent = [100.0, 100.1, 100.1], [100.0, 100.4, 100.4]
+    raw.req_done = [100.01, 100.5, 100.5]
+    raw.req_status, raw.req_obs = [202, 0, 503], [3, 3, 3]
+    raw.transport_errors["ServerDisconnectedError"] += 1
+    raw.alarms.add(ReceivedAlarm("5-0", "v1", start + 1, 100.45, 0, 0, 6.9, "cusum"))
+    raw.row_counts.update({"v1": 2})
+    raw.read_back_ok = False
+    source = StepSource(steps=[], n_steps=2, origin_lon=LON0, origin_lat=LAT0, switch_steps=dict)
+    report = summarise(raw, source, LoadConfig(rate="realtime"))
+    assert report["obs_to_alarm_ms"]["p50_ms"] == pytest.approx(350.0)
+    assert report["sent_to_alarm_ms"]["p50_ms"] == pytest.approx(50.0)
+    assert report["http_errors"] == {"503": 1}
+    assert report["transport_errors"] == {"ServerDisconnectedError": 1}
+    (errors_row,) = [r for r in format_summary(report).splitlines() if "HTTP errors" in r]
+    assert errors_row.split()[-1] == "2"
+    assert report["alarms"]["lost"] is None
+    assert hello_gap('{"type": "hello", "gap": true}') and not hello_gap('{"type": "hello", "gap": false}')
 
 
 def test_scoring_population_follows_the_offline_rules() -> None:

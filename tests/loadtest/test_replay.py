@@ -41,6 +41,26 @@ def test_offsets_form_a_grid_far_apart() -> None:
         replica_offsets_m(0)
 
 
+def test_replicas_never_share_a_region_tile_nor_a_place_across_batches() -> None:
+    """Each replica of a 1 km run lies on region tiles of its own (a shared tile's step would come
+    from two gateways), and a later batch (`first`) never reuses an earlier batch's places."""
+    from services.keys import regions_of
+    from services.settings import Settings
+
+    region_deg = Settings().region_deg
+    batches = [replica_offsets_m(9), replica_offsets_m(10, first=9), replica_offsets_m(40, first=19)]
+    offsets = np.concatenate(batches)
+    assert len({tuple(o) for o in offsets}) == len(offsets)
+    tiles = []
+    for east, north in offsets:  # the run's corners: 1 km of road, 20 m across
+        lon, lat = local_m_to_lonlat(east + np.array([0.0, 1000.0, 0.0, 1000.0]),
+                                     north + np.array([0.0, 0.0, 20.0, 20.0]), LON0, LAT0)
+        tiles.append(set(regions_of(list(lat), list(lon), region_deg)))
+    for i in range(len(tiles)):
+        for j in range(i):
+            assert not tiles[i] & tiles[j], (i, j)
+
+
 def test_replicas_are_rigid_copies_with_prefixed_ids() -> None:
     cols = _columns()
     rep = ReplicatedRun(cols, LON0, LAT0, replicas=3)
