@@ -28,9 +28,13 @@ Statistics (e = prediction error in metres; f = N(mu0, sigma0), g = N(mu1, sigma
     last `window` samples since the last alarm only (Lai's window-limited GLRT), so each step
     costs O(m) and the state is a fixed-size buffer. Default m = 50 samples (5 s at 10 Hz): Lai
     shows window-limiting keeps first-order optimality when m is large compared with the expected
-    delay |log alpha| / KL(g, f); at alpha = 1e-3 (b = 6.9) and the per-sample KL our calibrations
-    give (>= 0.3) that delay is ~20 samples (the paper's GLRT ADD is 21-25 samples), so 50 leaves
-    a 2x margin while costing 50 multiply-adds per target-step.
+    delay |log alpha| / KL(g, f). At alpha = 1e-3 (b = 6.9) the paper's GLRT ADD is 21-25 samples,
+    which 50 covers twice. Our noise-0 calibrations give KL(g, f) from 0.02 (urban cv) to 5; at
+    noise >= 1 it is below 0.05 in every shipped calibration (f and g nearly coincide, see
+    `reports/detection.md`), an expected delay of hundreds of samples that no window of seconds
+    reaches: Lai's condition does not hold there. Measured on those calibrations (synthetic g), m =
+    50 and m = 400 detect the same (the statistic lives on short bursts, not slow accumulation), so
+    50 stays, at 50 multiply-adds per target-step.
   - The per-sample term uses (e_i - mu0), the estimate nu_k uses |e_i - mu0|, exactly as the paper
     writes. nu_k is then the exact constrained maximiser (nu >= nu_m) of the sum whenever the
     suffix has e_i >= mu0; otherwise it over-estimates the mean shift and S_k^n is a lower bound of
@@ -82,10 +86,18 @@ def _check_alpha(alpha: float) -> None:
         raise ValueError(f"alpha must be in (0, 1), got {alpha!r}")
 
 
+# Below 1 um a standard deviation is no calibration (the fits floor theirs at 1 mm) and, with errors
+# clipped at MAX_ERROR_M, keeps every square of the likelihood ratios finite.
+SIGMA_MIN_M = 1e-6
+# Errors are clipped to +-1000 km before the arithmetic: any error that large is the same overwhelming
+# evidence, and a square of 1e160 m would overflow to inf - inf = NaN and freeze a CuSum for good.
+MAX_ERROR_M = 1e6
+
+
 def _check_sigma(name: str, sigma: float) -> float:
     sigma = float(sigma)
-    if not (math.isfinite(sigma) and sigma > 0):
-        raise ValueError(f"{name} must be a positive finite number, got {sigma!r}")
+    if not (math.isfinite(sigma) and sigma >= SIGMA_MIN_M):
+        raise ValueError(f"{name} must be a finite number >= {SIGMA_MIN_M:g}, got {sigma!r}")
     return sigma
 
 
@@ -115,7 +127,7 @@ def _prepare(errors: np.ndarray, valid: np.ndarray | None, k: int) -> tuple[np.n
             raise ValueError(f"valid must have shape ({k},), got {valid.shape}")
         valid = valid & np.isfinite(errors)
     # Invalid entries may hold NaN: replace them so no warning or NaN leaks into arithmetic.
-    errors = np.where(valid, errors, 0.0)
+    errors = np.clip(np.where(valid, errors, 0.0), -MAX_ERROR_M, MAX_ERROR_M)
     return errors, valid
 
 
@@ -376,8 +388,15 @@ def state_to_bytes(kind: str, state: State) -> bytes:
     """Versioned, compact bytes of a detector state (see the module docstring)."""
     if kind not in _FIELDS:
         raise ValueError(f"unknown detector kind {kind!r}")
+    names = {name for name, _dtype in _FIELDS[kind]}
+    if set(state) != names:
+        raise ValueError(f"a {kind} state has the fields {sorted(names)}, got {sorted(state)}")
     k = _n_targets(state)
     width = _width_of(kind, state)
+    for name, _dtype in _FIELDS[kind]:
+        want = (k, width) if _TWO_D.get(kind) == name else (k,)
+        if np.shape(state[name]) != want:
+            raise ValueError(f"{kind} state field {name!r} has shape {np.shape(state[name])}, want {want}")
     parts = [_HEADER.pack(STATE_MAGIC, STATE_VERSION, _KIND_CODE[kind], k, width)]
     for name, dtype in _FIELDS[kind]:
         parts.append(np.ascontiguousarray(state[name], dtype=dtype).tobytes())
@@ -398,6 +417,10 @@ def state_from_bytes(blob: bytes) -> tuple[str, State]:
     if code not in kinds:
         raise ValueError(f"detector state has unknown kind code {code}")
     kind = kinds[code]
+    if kind == "cusum" and width != 1:
+        raise ValueError(f"a cusum state has width 1, got {width}")
+    if k * width > len(blob):  # Python ints: a forged header cannot overflow the size check
+        raise ValueError(f"detector state header claims {k} x {width} entries, more than its bytes")
     offset = _HEADER.size
     state: State = {}
     for name, dtype in _FIELDS[kind]:
@@ -410,6 +433,8 @@ def state_from_bytes(blob: bytes) -> tuple[str, State]:
         offset += n_bytes
     if offset != len(blob):
         raise ValueError(f"detector state bytes have {len(blob) - offset} trailing bytes")
+    if kind == "glrt" and not ((state["count"] >= 0) & (state["count"] <= width)).all():
+        raise ValueError(f"a glrt state's sample counts must lie in 0..{width}")
     return kind, state
 
 

@@ -351,3 +351,57 @@ def test_glrt_updates_every_target_of_a_batch_larger_than_one_block() -> None:
     assert (det.statistic(state) > 0).all()
     assert (det.statistic(state) == det.statistic(state)[0]).all() and alarms.all()
     assert (state["n_updates"] == 1).all()
+
+
+@pytest.mark.parametrize("alpha", [0.02, 0.005])
+def test_cusum_false_alarm_run_length_matches_siegmund(alpha: float) -> None:
+    """A calibrated check of the run length under f (the 1/alpha bound above is loose: halving b
+    still passes it). For a Gaussian mean shift theta (f = N(0, 1), g = N(theta, 1)) Siegmund's
+    approximation gives ARL0 = (exp(b + 1.166 theta) - b - 1.166 theta - 1) / (theta^2 / 2), within
+    a few % here: 671 samples at b = |log 0.02|, 2,807 at |log 0.005|. A wrong threshold (b - 1 gives
+    -60 %), a missing log(sigma0/sigma1) term or a sign error lands far outside +-15 %."""
+    theta = 0.5
+    det = build_detector("cusum", {"mu0": 0.0, "sigma0": 1.0, "mu1": theta, "sigma1": 1.0}, alpha)
+    b = det.threshold
+    expected = (math.exp(b + 1.166 * theta) - b - 1.166 * theta - 1) / (theta**2 / 2)
+    rng = np.random.default_rng(3)
+    k, t = 2000, int(0.5 * expected)  # about 500+ alarms: a relative standard error of ~4 %
+    state, n_alarms = det.init(k), 0
+    for _ in range(t):
+        state, alarms = det.update(state, rng.normal(0.0, 1.0, k))
+        n_alarms += int(alarms.sum())
+    assert abs(k * t / n_alarms / expected - 1) < 0.15, (k * t / n_alarms, expected, n_alarms)
+
+
+def test_enormous_errors_alarm_instead_of_freezing_the_statistic() -> None:
+    """An error of 1e160 m squared overflowed to inf - inf = NaN, and a NaN statistic never alarms
+    again: errors are clipped (MAX_ERROR_M), so such a sample is overwhelming evidence, finitely."""
+    for kind in ("cusum", "mcusum", "glrt"):
+        det = build_detector(kind, PARAMS, 0.01)
+        state, alarms = det.update(det.init(3), np.array([1e160, 1e300, 0.4]))
+        assert np.isfinite(state["stat"]).all() and alarms.tolist() == [True, True, False], kind
+
+
+def test_sigmas_too_small_for_the_arithmetic_are_refused() -> None:
+    with pytest.raises(ValueError, match="sigma0"):
+        build_detector("cusum", {**PARAMS["cusum"], "sigma0": 1e-200}, 0.01)
+    with pytest.raises(ValueError, match="sigma"):
+        build_detector("mcusum", {**PARAMS["mcusum"], "candidates": [[0.9, 1e-160]]}, 0.01)
+
+
+def test_state_bytes_refuse_a_state_that_does_not_fit_its_kind() -> None:
+    cusum = build_detector("cusum", PARAMS, 0.01)
+    mcusum = build_detector("mcusum", PARAMS, 0.01)
+    glrt = build_detector("glrt", PARAMS, 0.01)
+    with pytest.raises(ValueError, match="fields"):
+        state_to_bytes("mcusum", glrt.init(2))  # a GLRT state written as MCuSum
+    with pytest.raises(ValueError, match="shape"):
+        state_to_bytes("cusum", mcusum.init(2))  # an MCuSum state (w is [K, 4]) written as CuSum
+    forged = bytearray(cusum.state_to_bytes(cusum.init(2)))
+    forged[12:16] = (999).to_bytes(4, "little")  # the header's width
+    with pytest.raises(ValueError, match="width"):
+        state_from_bytes(bytes(forged))
+    state = glrt.init(2)
+    state["count"][0] = -5  # a sample count outside 0..m would read W = 0 for 5 valid steps
+    with pytest.raises(ValueError, match="counts"):
+        state_from_bytes(glrt.state_to_bytes(state))
