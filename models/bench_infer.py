@@ -5,7 +5,9 @@ GPU). Measured in one run, on this machine:
   * onnxruntime through `models.runtime` (the service's path), batched at 1, 64, 512 and 2048
     targets, for the h1 graph (the detector's decode length: the first point only) and for the
     full 25-point graph; also the raw session on the whole batch at once (no chunking);
-  * torch eager, one target at a time (the paper's way), same two decode lengths.
+  * torch eager, one target at a time (the paper's way), same two decode lengths, cycling through
+    the first `EAGER_WINDOWS` of the same windows (one fixed window would set the baseline's cost by
+    its own neighbour count).
 Inputs: windows of the scenario's standard run when it is in `.cache/runs` (the real mix of
 neighbour counts matters: MEATP's graphs encode the present neighbours only), else plausible random
 windows (60 % of the slots present, a harder mix). The torch model is the trained checkpoint when
@@ -36,6 +38,7 @@ BATCHES = (1, 64, 512, 2048)
 CHUNKS = (64, 128, 256, 512, 2048)
 GOAL_RATIO_VS_TORCH = 100.0
 RATIO_ROUNDS = 5
+EAGER_WINDOWS = 256  # windows torch eager cycles through, one target at a time
 GOAL_H1_TARGET_STEPS_PER_S = 30_000.0
 
 
@@ -144,10 +147,19 @@ def bench(scenario: str, predictor: str = "meatp", min_seconds: float = 1.0, dir
     torch.set_num_threads(1)
     model, source = torch_model(scenario, predictor, directory)
     result["torch_model"] = source
-    tensors = [torch.from_numpy(a[:1]) for a in inputs]
+    # one target at a time over the first EAGER_WINDOWS windows, so that torch sees the same mix of
+    # neighbour counts as onnxruntime (its cost grows with the neighbours present, as the graphs' does)
+    singles = [tuple(torch.from_numpy(a[i:i + 1]) for a in inputs) for i in range(min(EAGER_WINDOWS, len(t)))]
+    result["torch_eager_windows"] = len(singles)
+    result["torch_eager_mean_neighbours"] = round(float(m[:len(singles)].sum(axis=1).mean()), 2)
+
+    def eager_one_by_one(horizon: int) -> None:
+        for one_target in singles:
+            model.decode(*one_target, horizon)
+
     for label, horizon in (("h1", 1), ("full", 25)):
         with torch.no_grad():
-            rate = _rate(lambda horizon=horizon: model.decode(*tensors, horizon), 1, min_seconds)
+            rate = _rate(lambda horizon=horizon: eager_one_by_one(horizon), len(singles), min_seconds)
         result["torch_eager_per_target"][label] = round(rate, 1)
         log(f"bench-infer: torch eager {label:4s} one target at a time: {rate:8.0f} target-steps/s "
             f"({1000 / rate:.3f} ms per target-step)")
@@ -162,7 +174,7 @@ def bench(scenario: str, predictor: str = "meatp", min_seconds: float = 1.0, dir
         for _ in range(RATIO_ROUNDS):
             ort_rate = _rate(lambda p=pred: p.predict(t, n, m), len(t), min_seconds)
             with torch.no_grad():
-                eager_rate = _rate(lambda h=horizon: model.decode(*tensors, h), 1, min_seconds)
+                eager_rate = _rate(lambda h=horizon: eager_one_by_one(h), len(singles), min_seconds)
             rounds.append({"onnxruntime": round(ort_rate, 1), "torch_eager": round(eager_rate, 1),
                            "ratio": round(ort_rate / eager_rate, 1)})
         result["ratio_rounds"][label] = rounds
