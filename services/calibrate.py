@@ -19,7 +19,13 @@ Per noise level 0-4 (noise changes f and g, not the switch, paper §4.3.4):
   delta_m = `GLRT_FRACTION` x max(sigma1 - sigma0, 0), with GLRT_FRACTION = 0.5 (the GLRT knows
   only that the change is at least half the one seen in training), floored at `NU_M_FLOOR_M`
   (a degenerate fit with mu1 <= mu0 would otherwise give a GLRT that never detects); window
-  m = `services.detectors.GLRT_DEFAULT_WINDOW`.
+  m = `services.detectors.GLRT_DEFAULT_WINDOW`. At noise >= 1 every shipped calibration has
+  mu1 - mu0 below 2 cm, so the floor binds there (nu_m = 1 cm, up to 5x half the change): harmless
+  for the statistic, whose nu_k = max(mean |e - mu0|, nu_m) and mean |e - mu0| ~ 0.8 sigma0 >> 1 cm.
+- Known and left (it would change every MCuSum figure): the draws are seeded by (`MCUSUM_SEED`, noise
+  level) alone, so every calibration gets the same perturbations at a level; at level 3 the two
+  sigma perturbations are within 2 mm of each other, two nearly equal pairs of candidates while b
+  counts four (conservative: a higher threshold than the candidates' spread needs).
 
 File `models/artifacts/<scenario>-<predictor>.detector.json` (schema "hvwatch.detector/1"):
 
