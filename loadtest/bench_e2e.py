@@ -370,7 +370,8 @@ def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict
     else:  # too few alarms to measure: the estimate decides
         criterion = "p99_processed_ms"
         if p99_processed_ms is None or p99_processed_ms > LATENCY_LIMIT_MS:
-            reasons.append(f"p99 observation-to-processed estimate {p99_processed_ms} ms > {LATENCY_LIMIT_MS:g}")
+            reasons.append(
+                f"p99 observation-to-processed estimate {p99_processed_ms} ms > {LATENCY_LIMIT_MS:g}")
     if lost != 0:
         reasons.append(f"{lost} region steps not processed")
     if errors:
