@@ -90,6 +90,29 @@ class TrainSettings:
 
 
 LEARNING_RATES = {"meatp": 0.01, "meatp-noshare": 0.01, "cslstm": 0.001}
+# what a resumed run may change: the time budget and the threads (neither changes what is learnt;
+# anything else, the data, the seed, the epochs of the LR schedule, would make the resumed run
+# another run than the one checkpointed, its best score compared with another validation set)
+PARITY_REAL_WINDOWS = 64
+RESUME_MAY_CHANGE = frozenset({"max_minutes", "threads"})
+
+
+class ResumeMismatch(ValueError):
+    """--resume against a checkpoint of another model, other data or other settings."""
+
+
+def resume_mismatch(ckpt: dict, settings: TrainSettings, data_info: dict) -> list[str]:
+    """'name: checkpoint's -> now's' for each training setting and data field that differs."""
+    out = []
+    saved, now = ckpt.get("settings", {}), settings.to_dict()
+    for key in sorted(set(saved) | set(now)):
+        if key not in RESUME_MAY_CHANGE and saved.get(key) != now.get(key):
+            out.append(f"{key}: {saved.get(key)!r} -> {now.get(key)!r}")
+    saved_data = ckpt.get("data", {})
+    for key in sorted(set(saved_data) | set(data_info)):
+        if saved_data.get(key) != data_info.get(key):
+            out.append(f"data {key}: {saved_data.get(key)!r} -> {data_info.get(key)!r}")
+    return out
 
 
 def build_model(name: str, config: dict | None = None, lane_width_m: float | None = None) -> nn.Module:
@@ -274,7 +297,11 @@ def train(model_name: str, data: DataSplits, settings: TrainSettings, ckpt_path:
              "bad_epochs": 0, "history": [], "train_seconds": 0.0}
     if ckpt is not None:
         if ckpt["model_name"] != model_name:
-            raise ValueError(f"checkpoint {ckpt_path} is of {ckpt['model_name']}, not {model_name}")
+            raise ResumeMismatch(f"checkpoint {ckpt_path} is of {ckpt['model_name']}, not {model_name}")
+        differ = resume_mismatch(ckpt, settings, data.info)
+        if differ:
+            raise ResumeMismatch(f"checkpoint {ckpt_path} was trained with other " + "; ".join(differ)
+                                 + ": resume with the same data and settings, or drop --resume")
         model.load_state_dict(ckpt["model"])
         optimiser.load_state_dict(ckpt["optimiser"])
         state = ckpt["state"]
@@ -387,7 +414,11 @@ def train_and_ship(model_name: str, scenario: str, data_dir: Path, out_dir: Path
                          started=started)
     val_metrics = evaluate(model, data.val, settings.eval_batch) if len(data.val) else {}
     test_metrics = evaluate(model, data.test, settings.eval_batch) if len(data.test) else {}
-    real = tuple(t[:64].numpy() for t in data.test.inputs())
+    # real windows for the parity check: 64 drawn across the test split (its first 64 were the first
+    # seconds of the run, a few vehicles on an emptier road)
+    inputs = data.test.inputs()
+    rows = np.random.default_rng([settings.seed, 11]).permutation(len(data.test))[:PARITY_REAL_WINDOWS]
+    real = tuple(t[np.sort(rows)].numpy() for t in inputs)
     export = export_predictor(model, out_dir, scenario, model_name, real_inputs=real)
     card = {
         "predictor": model_name, "scenario": scenario,
@@ -438,7 +469,10 @@ def run(args) -> int:
     if args.resume and not ckpt.is_file():  # trained from scratch, silently, before
         raise CliError(f"--resume: no checkpoint {ckpt} (--ckpt-dir {ckpt_dir}); drop --resume to start anew")
     command = "hvwatch " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else None
-    train_and_ship(args.model, args.scenario, data_dir, Path(args.out), settings,
-                   ckpt_dir=ckpt_dir, resume=args.resume,
-                   command=command, log=lambda m: print(m, file=sys.stderr))
+    try:
+        train_and_ship(args.model, args.scenario, data_dir, Path(args.out), settings,
+                       ckpt_dir=ckpt_dir, resume=args.resume,
+                       command=command, log=lambda m: print(m, file=sys.stderr))
+    except ResumeMismatch as exc:
+        raise CliError(f"--resume: {exc}") from None
     return 0

@@ -14,6 +14,7 @@ import torch
 from models.train import (
     EXPORT_RESERVE_S,
     DataSplits,
+    ResumeMismatch,
     Tensors,
     TrainSettings,
     decoder_truth,
@@ -75,6 +76,26 @@ def test_resume_continues_exactly(tmp_path: Path) -> None:
     assert state["epoch"] == 2
     for (k, a), (_, b) in zip(straight.state_dict().items(), resumed.state_dict().items(), strict=True):
         assert torch.equal(a, b), k
+
+
+def test_resume_refuses_other_settings_or_data(tmp_path: Path) -> None:
+    """A resume with another batch size, seed, epoch count or dataset would continue another run
+    (another LR schedule, a best score from another validation set): refused, naming what differs.
+    The time budget and the threads may change."""
+    torch.set_num_threads(1)
+    settings = replace(SETTINGS, epochs=2, samples_per_epoch=128)
+    ckpt = tmp_path / "c.pt"
+    train("meatp", data(), replace(settings, max_minutes=1e-9), ckpt, progress=False, log=lambda m: None)
+    with pytest.raises(ResumeMismatch, match="batch_size: 64 -> 128"):
+        train("meatp", data(), replace(settings, batch_size=128), ckpt, resume=True, progress=False,
+              log=lambda m: None)
+    base = data()
+    other = DataSplits(base.train, base.val, base.test, info={"lane_width_m": 3.5})
+    with pytest.raises(ResumeMismatch, match="data lane_width_m"):
+        train("meatp", other, settings, ckpt, resume=True, progress=False, log=lambda m: None)
+    _, state = train("meatp", data(), replace(settings, threads=2, max_minutes=None), ckpt, resume=True,
+                     progress=False, log=lambda m: None)
+    assert state["epoch"] == 2
 
 
 @pytest.mark.slow
