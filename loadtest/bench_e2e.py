@@ -26,8 +26,11 @@ Each level of the ramp (more replicas each time) runs `WARM_S` of history then `
 A level passes when its p99 latency is at most 100 ms: the measured observation-to-alarm p99 when
 the level has at least `MIN_ALARMS` alarms, else the observation-to-processed estimate;
 and nothing is lost, no request failed, and the client kept its schedule (send lateness p99 at most
-50 ms). `max_targets` is the most targets of a passing level. The ramp stops after two failing
-levels in a row; the levels between the largest passing one and the failing one above it are then
+50 ms). `max_targets` is the most targets of a passing level below which no level failed
+(`sustained_answer`; `max_passing_targets` is the largest pass at all, `censored` says the largest
+level tried passed). A level overloaded by less than a few % can pass: its backlog grows by too
+little within `MEASURE_S` to show (lengthen `--measure-s` near the answer). The ramp stops after two
+failing levels in a row; the levels between the largest passing one and the failing one above it are then
 bisected, one replica apart at the end (`next_replicas`); all within the time budget.
 """
 
@@ -433,6 +436,21 @@ def cpu_projection(levels: list[dict[str, Any]], cores: int) -> dict[str, float]
             "levels": len(points)}
 
 
+def sustained_answer(levels: list[dict[str, Any]]) -> dict[str, Any]:
+    """`max_targets`: the most targets of a passing level below which every level passed (a lucky
+    pass above a failure is no answer on a shared machine); also the largest passing level at all,
+    and whether the answer is censored (the largest level tried passed: more might pass too)."""
+    ordered = sorted(levels, key=lambda lv: lv["targets"])
+    answer = 0
+    for lv in ordered:
+        if not lv["pass"]:
+            break
+        answer = int(lv["targets"])
+    passing = [int(lv["targets"]) for lv in ordered if lv["pass"]]
+    return {"max_targets": answer, "max_passing_targets": max(passing, default=0),
+            "censored": bool(ordered) and bool(ordered[-1]["pass"])}
+
+
 def next_replicas(ramp: list[int], tried: dict[int, bool]) -> int | None:
     """The next level's replica count, or None when the search is over.
 
@@ -553,10 +571,10 @@ def run(args: Any) -> int:
         raise CliError(f"--budget-s: {budget_s:g} s is too short for one level (about "
                        f"{WARM_S + measure_s + 10:.0f} s each after start-up); nothing written")
     work_ms_at_end = reference_work_ms()
-    passing = [lv["targets"] for lv in levels if lv["pass"]]
-    max_targets = int(max(passing)) if passing else 0
+    answer = sustained_answer(levels)
+    max_targets = answer["max_targets"]
     report = {
-        "max_targets": max_targets,
+        **answer,
         "goal_targets": 2000,
         "criteria": {"p99_latency_ms": LATENCY_LIMIT_MS, "lost_updates": 0,
                      "lateness_p99_ms": LATENESS_LIMIT_MS, "min_alarms_for_alarm_p99": MIN_ALARMS},

@@ -89,6 +89,9 @@ def grid_step(t: float) -> int:
     return step_of(t)
 
 
+DRAIN_PROBES = 32  # targets of the last step polled until processed (one per request, the first ones)
+
+
 class Pacer:
     """When step i is due, for `rate` realtime (fixed schedule) or max (after the previous step's acks)."""
 
@@ -607,7 +610,9 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
                 cfg.on_step(i)
             step_tasks = [asyncio.create_task(post(http, r, i, due)) for r in requests]
             if requests:
-                last_targets = tuple(sorted({tg for r in requests for tg in r.targets}))
+                # one target of each request (a replica's gateway, or a CAV), not the first few by
+                # name (all of one replica): the drain check then covers the regions of every sender
+                last_targets = tuple(dict.fromkeys(min(r.targets) for r in requests if r.targets))
             if pacer.waits_for_acks:
                 if step_tasks:
                     await asyncio.gather(*step_tasks)
@@ -633,7 +638,7 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
         t_drain = time.time()
         if raw.n_steps_sent:
             last_step = grid_step(share_t(raw.start_t, raw.n_steps_sent - 1))
-            raw.drained = await _wait_processed(http, base_url, cfg, last_targets[:5], last_step)
+            raw.drained = await _wait_processed(http, base_url, cfg, last_targets[:DRAIN_PROBES], last_step)
         # then let alarms in flight arrive: quiet for `quiet_s`
         seen = -1
         while time.time() - t_drain < cfg.drain_timeout_s and seen != raw.alarms.deliveries:

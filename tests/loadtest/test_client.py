@@ -276,6 +276,21 @@ def test_bench_readers_of_prometheus_and_proc() -> None:
     assert os.getpid() in process_tree(os.getpid())
 
 
+def test_bench_e2e_answer_is_the_largest_pass_with_no_failure_below() -> None:
+    from loadtest.bench_e2e import sustained_answer
+
+    def levels(*outcomes: tuple[float, bool]) -> list[dict]:
+        return [{"targets": t, "pass": ok} for t, ok in outcomes]
+
+    # run out of order (the bisection): a lucky pass at 911 above the failure at 857 is no answer
+    lucky = sustained_answer(levels((107, True), (911, True), (696, True), (857, False), (803.7, True)))
+    assert lucky == {"max_targets": 803, "max_passing_targets": 911, "censored": True}
+    clean = sustained_answer(levels((107, True), (214, True), (322, False), (268, False)))
+    assert clean == {"max_targets": 214, "max_passing_targets": 214, "censored": False}
+    assert sustained_answer(levels((107, False), (214, True)))["max_targets"] == 0
+    assert sustained_answer([]) == {"max_targets": 0, "max_passing_targets": 0, "censored": False}
+
+
 def test_bench_e2e_ramps_then_bisects_to_one_replica() -> None:
     from loadtest.bench_e2e import next_replicas
 
