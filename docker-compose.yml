@@ -7,8 +7,10 @@ x-service-env: &service-env
   # with HVWATCH_REDIS_CLUSTER=1 (README, "Scaling out")
   HVWATCH_REDIS_URL: ${HVWATCH_REDIS_URL:-redis://redis:6379/0}
   HVWATCH_REDIS_CLUSTER: ${HVWATCH_REDIS_CLUSTER:-0}
-  HVWATCH_CAV_TOKENS: ${HVWATCH_CAV_TOKENS:-change-me-cav}
-  HVWATCH_SUBSCRIBER_TOKENS: ${HVWATCH_SUBSCRIBER_TOKENS:-change-me-sub}
+  # no default tokens: a published port with a well-known token is an open door (compose refuses to
+  # start without them; put them in .env)
+  HVWATCH_CAV_TOKENS: ${HVWATCH_CAV_TOKENS:?set HVWATCH_CAV_TOKENS (comma-separated CAV tokens)}
+  HVWATCH_SUBSCRIBER_TOKENS: ${HVWATCH_SUBSCRIBER_TOKENS:?set HVWATCH_SUBSCRIBER_TOKENS (comma-separated)}
   HVWATCH_SCENARIO: ${HVWATCH_SCENARIO:-highway}
   HVWATCH_PREDICTOR: ${HVWATCH_PREDICTOR:-meatp}
   HVWATCH_DETECTOR: ${HVWATCH_DETECTOR:-cusum}
@@ -81,8 +83,8 @@ services:
     command: ["hvwatch", "loadtest", "--scenario", "highway", "--minutes", "5", "--rate", "realtime",
               "--gateway", "--url", "http://api:8000",
               # ONE token each (the service's variables may list several, comma-separated)
-              "--token", "${HVWATCH_LOADTEST_CAV_TOKEN:-${HVWATCH_CAV_TOKENS:-change-me-cav}}",
-              "--sub-token", "${HVWATCH_LOADTEST_SUB_TOKEN:-${HVWATCH_SUBSCRIBER_TOKENS:-change-me-sub}}",
+              "--token", "${HVWATCH_LOADTEST_CAV_TOKEN:-${HVWATCH_CAV_TOKENS}}",
+              "--sub-token", "${HVWATCH_LOADTEST_SUB_TOKEN:-${HVWATCH_SUBSCRIBER_TOKENS}}",
               "--json", "/home/hvwatch/reports/loadtest.json"]
     # the report: `docker compose cp loadtest:/home/hvwatch/reports/loadtest.json .`
     volumes:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -103,8 +104,10 @@ def _models_check(settings: Settings) -> tuple[bool, str]:
         from services.worker import load_models
 
         predictor, detector = load_models(settings)
-    except Exception as exc:  # any failure means "not ready", with the reason
-        return False, f"models not loadable: {type(exc).__name__}: {exc}"
+    except Exception as exc:  # any failure means "not ready"
+        # the whole reason (it names files) goes to the log; /readyz, open to anyone, says its kind
+        print(f"api: models not loadable: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+        return False, f"models not loadable: {type(exc).__name__} (the API's log says why)"
     return (
         True,
         f"{settings.scenario}-{settings.predictor} with {detector.kind} (b = {detector.threshold:.3f})",

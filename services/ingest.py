@@ -43,6 +43,7 @@ but the step's detector update is not redone.
 from __future__ import annotations
 
 import hashlib
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -131,7 +132,8 @@ def check_limits(
     loc_prefix: tuple[Any, ...] = ("body",),
     indexed: bool = False,
 ) -> list[dict[str, Any]]:
-    """The settings-dependent 422 reasons (clock skew, objects per sample, past samples), [] if none.
+    """The settings-dependent 422 reasons (coverage, sense range, clock skew, objects per sample, past
+    samples), [] if none.
 
     `loc` of each reason: `loc_prefix` (+ the message's index when `indexed`) + the field.
     """
@@ -141,6 +143,7 @@ def check_limits(
     for i, msg in enumerate(messages):
         loc = (*loc_prefix, i) if indexed else loc_prefix
         errors.extend(_beyond_coverage(msg, loc, max_lat))
+        errors.extend(_beyond_sense_range(msg, loc, settings.max_sense_range_m))
         if skew > 0 and abs(msg.t - now_s) > skew:
             errors.append(
                 _error(
@@ -191,6 +194,31 @@ def _beyond_coverage(msg: ShareMessage, loc: tuple[Any, ...], max_lat: float) ->
             if abs(lat) > max_lat:
                 reason = f"latitude {lat:g} is beyond the covered +-{max_lat:.1f} degrees (tiles too narrow)"
                 errors.append(_error(field_loc, reason, lat))
+    return errors
+
+
+def _beyond_sense_range(msg: ShareMessage, loc: tuple[Any, ...], range_m: float) -> list[dict[str, Any]]:
+    """Sensed objects more than `range_m` north-south or east-west of their sample's own fix, one
+    reason each. No sensor sees that far, and an object costs the store a region tile step of its
+    own: without the check one 4 MB request could spread 90,000 objects over as many tiles (and the
+    worker's backlog for minutes)."""
+    errors = []
+    samples: list[tuple[tuple[Any, ...], Any]] = [(loc, msg)]
+    samples += [((*loc, "past", j), past) for j, past in enumerate(msg.past)]
+    for where, sample in samples:
+        lat0, lon0 = sample.own.lat, sample.own.lon
+        max_dlat = range_m / keys.M_PER_DEG
+        max_dlon = max_dlat / max(math.cos(math.radians(lat0)), 1e-6)
+        for k, obj in enumerate(sample.sensed):
+            dlon = obj.lon - lon0
+            if dlon > 180.0:  # across the antimeridian
+                dlon -= 360.0
+            elif dlon < -180.0:
+                dlon += 360.0
+            if abs(obj.lat - lat0) > max_dlat or abs(dlon) > max_dlon:
+                reason = (f"sensed object is more than {range_m:g} m from the CAV's own fix "
+                          f"(HVWATCH_MAX_SENSE_RANGE_M)")
+                errors.append(_error((*where, "sensed", k), reason, {"lat": obj.lat, "lon": obj.lon}))
     return errors
 
 

@@ -29,9 +29,16 @@ def sync_client(settings: Settings) -> SyncClient:
 
 
 def async_client(settings: Settings, **options: Any) -> AsyncClient:
+    """The API's client. A burst of requests beyond `redis_max_connections` waits for a connection
+    (a blocking pool, up to `redis_pool_wait_s`): redis-py's default pool raised at once, so 300
+    concurrent requests got 201 503s and /readyz said Redis was down."""
     if settings.redis_cluster:
-        return AsyncRedisCluster.from_url(settings.redis_url, **options)
-    return aioredis.Redis.from_url(settings.redis_url, **options)
+        return AsyncRedisCluster.from_url(settings.redis_url, max_connections=settings.redis_max_connections,
+                                          **options)
+    pool = aioredis.BlockingConnectionPool.from_url(
+        settings.redis_url, max_connections=settings.redis_max_connections,
+        timeout=settings.redis_pool_wait_s, **options)
+    return aioredis.Redis.from_pool(pool)  # owns the pool: aclose() closes its connections
 
 
 def cluster_enabled(client: SyncClient) -> bool:

@@ -31,6 +31,17 @@ class Settings(BaseSettings):
     redis_cluster: bool = Field(
         False, description="redis_url names one node of a Redis Cluster: keys are routed to their slot's node"
     )
+    redis_max_connections: int = Field(
+        100, ge=1, le=10_000, description="Redis connections an API process opens at most (per node); "
+        "a request beyond them waits for one (up to redis_pool_wait_s) instead of failing"
+    )
+    redis_pool_wait_s: float = Field(
+        5.0, gt=0.0, description="how long a request waits for a free Redis connection before its 503"
+    )
+    max_sense_range_m: float = Field(
+        300.0, gt=0.0, description="a sensed object (or past sample's) farther than this from the CAV's own "
+        "fix is refused (422): no sensor sees that far, and each far object costs a region tile step"
+    )
     partitions: int = Field(16, ge=1, le=4096, description="due-work streams; a region maps to exactly one")
     region_deg: float = Field(
         0.05,
@@ -136,6 +147,10 @@ class Settings(BaseSettings):
         "long, however few there are; a `since` resume reaches back at most this far"
     )
     ws_queue_max: int = Field(1000, ge=1, description="alarms buffered per subscriber before it is closed")
+    ws_max_subscribers: int = Field(
+        1000, ge=1, description="WebSocket subscribers per API process; one more is closed with 1013 (the "
+        "fan-out costs every alarm a filter check per subscriber)"
+    )
     alarm_mode_s: float = Field(
         3.0, ge=0.0, description="a target reads mode 'alarm' this long after an alarm"
     )
@@ -185,6 +200,9 @@ class SettingsError(ValueError):
     """HVWATCH_* variables that do not validate: one reason per variable, named as it is set."""
 
 
+SECRET_VARIABLES = frozenset({"HVWATCH_REDIS_URL", "HVWATCH_CAV_TOKENS", "HVWATCH_SUBSCRIBER_TOKENS"})
+
+
 def load_settings(**overrides: object) -> Settings:
     """Settings from the environment (and `overrides`), or SettingsError naming each bad variable."""
     try:
@@ -193,7 +211,10 @@ def load_settings(**overrides: object) -> Settings:
         reasons = []
         for err in exc.errors():
             name = "HVWATCH_" + "_".join(str(part) for part in err["loc"]).upper()
-            reasons.append(f"{name}: {err['msg']} (got {err.get('input')!r})")
+            shown = err.get("input")
+            if name in SECRET_VARIABLES:  # a URL may hold a password, a token list is secret
+                shown = "<hidden>"
+            reasons.append(f"{name}: {err['msg']} (got {shown!r})")
         raise SettingsError("; ".join(reasons)) from None
 
 

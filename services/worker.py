@@ -113,7 +113,10 @@ REDIS_AWAY = (
 )
 
 # KEYS: the region's state, its partition's region index (one slot). ARGV: step read, new step,
-# state blob, TTL ms, region. Returns 1, or 0 when the stored state is not at the step read.
+# state blob, TTL ms, region, oldest step the index keeps. Returns 1, or 0 when the stored state is
+# not at the step read. The index forgets regions committed last before the forget window (their
+# targets would all be dropped at their next commit): it would otherwise only grow while its
+# partition is busy, and every GET /v1/targets walks it (also a log of when a tile had traffic).
 COMMIT_LUA = LuaScript("""
 local cur = redis.call('HGET', KEYS[1], 'step')
 if not cur then cur = '-1' end
@@ -121,6 +124,7 @@ if cur ~= ARGV[1] then return 0 end
 redis.call('HSET', KEYS[1], 'step', ARGV[2], 'blob', ARGV[3])
 redis.call('PEXPIRE', KEYS[1], ARGV[4])
 redis.call('ZADD', KEYS[2], 'GT', ARGV[2], ARGV[5])
+redis.call('ZREMRANGEBYSCORE', KEYS[2], 0, '(' .. ARGV[6])
 redis.call('PEXPIRE', KEYS[2], ARGV[4])
 return 1
 """)
@@ -1176,7 +1180,7 @@ class Worker:
                 )
                 states[region] = st = pruned
             argv: list[Any] = [str(st.step), str(new_step), st.to_blob(self.detector, region), data_ttl_ms,
-                               region]
+                               region, str(new_step - forget)]
             commit_keys = [keys.region_state(it.partition, region), keys.region_index(it.partition)]
             calls.append(ScriptCall(COMMIT_LUA, commit_keys, argv))
             order.append((region, new_step))

@@ -11,7 +11,8 @@ alarms after `since` were already trimmed from the capped stream), then one
 
 Close codes: 4401 no token, 4403 not a subscriber token, 1008 a malformed filter (also an unknown or
 repeated query parameter: a typo must not silently subscribe to every alarm), 1011 the alarm stream
-is unavailable (Redis unreachable; reconnect), 1013 the subscriber fell `ws_queue_max` alarms
+is unavailable (Redis unreachable; reconnect), 1013 the process has `ws_max_subscribers` already, or
+the subscriber fell `ws_queue_max` alarms
 behind (reconnect with `since` = the last id received).
 
 Fan-out: one `AlarmHub` task per API process XREADs the stream and puts each alarm on the bounded
@@ -42,6 +43,7 @@ CLOSE_NO_TOKEN = 4401
 CLOSE_BAD_TOKEN = 4403
 CLOSE_BAD_FILTER = 1008
 CLOSE_TOO_SLOW = 1013
+CLOSE_TRY_LATER = 1013  # also: the process has `ws_max_subscribers` subscribers already
 MAX_FILTER_TARGETS = 10_000
 HUB_START_TIMEOUT_S = 5.0
 QUERY_PARAMETERS = ("token", "targets", "bbox", "since")
@@ -256,6 +258,10 @@ async def alarms_ws(websocket: WebSocket) -> None:
         return
     client: AsyncClient = app.state.redis
     hub: AlarmHub = app.state.hub
+    if len(hub.subscribers) >= settings.ws_max_subscribers:
+        await websocket.close(CLOSE_TRY_LATER, f"{settings.ws_max_subscribers} subscribers already "
+                              "(HVWATCH_WS_MAX_SUBSCRIBERS); try again later")
+        return
     sub = Subscriber(targets, bbox, settings.ws_queue_max)
     try:
         await hub.subscribe(sub)

@@ -232,3 +232,29 @@ def test_a_slow_subscriber_is_closed_and_ingestion_goes_on(redis_url: str) -> No
     finally:
         server.should_exit = True
         thread.join(timeout=10)
+
+
+def test_subscribers_beyond_the_cap_are_told_to_try_later(redis_url: str) -> None:
+    """Each subscriber costs every alarm a filter check: past `ws_max_subscribers` a new one is closed
+    with 1013 and a reason, and the ones connected keep their alarms."""
+    server, thread, url = start_api(service_settings(redis_url, ws_max_subscribers=2))
+    ws_url = "ws://" + url[len("http://"):] + f"/v1/alarms?token={SUB_TOKEN}"
+    try:
+        async def go() -> tuple[int, str, bool]:
+            async with websockets.connect(ws_url) as first, websockets.connect(ws_url) as second:
+                await first.recv(), await second.recv()  # their hellos: both subscribed
+                async with websockets.connect(ws_url) as third:
+                    try:
+                        await asyncio.wait_for(third.recv(), 10)
+                        return -1, "", False
+                    except websockets.ConnectionClosed as exc:
+                        closed = (exc.rcvd.code, exc.rcvd.reason)
+                (alarm_id,) = await asyncio.to_thread(publish, redis_url, 1)
+                frame = json.loads(await asyncio.wait_for(first.recv(), 10))
+                return closed[0], closed[1], frame["id"] == alarm_id
+
+        code, reason, first_got_it = asyncio.run(go())
+        assert code == 1013 and "HVWATCH_WS_MAX_SUBSCRIBERS" in reason and first_got_it
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)

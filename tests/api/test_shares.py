@@ -178,6 +178,8 @@ def test_past_samples_are_stored_on_their_steps(live_api: LiveApi) -> None:
          ["body", "past", 0, "sensed", 0, "object_id"]),
         (message(own={"lat": 41.8077, "lon": -72.2540, "heading_deg": 360.0}),
          ["body", "own", "heading_deg"]),  # compass heading in [0, 360)
+        # beyond HVWATCH_MAX_SENSE_RANGE_M (300 m): no sensor sees it, and each costs a tile step
+        (message(sensed=[{"object_id": "o1", "lat": 41.8177, "lon": -72.2540}]), ["body", "sensed", 0]),
     ],
 )
 def test_invalid_messages_are_422_with_reason_and_store_nothing(

@@ -49,7 +49,7 @@ def test_limits() -> None:
     assert check_limits([ok], s, NOW + 4.9) == []
     (skew,) = check_limits([ok], s, NOW + 6)
     assert skew["loc"] == ("body", "t") and "-6.0 s" in skew["msg"]
-    many = msg(sensed=[{"object_id": f"o{i}", "lat": 41.8, "lon": -72.2} for i in range(3)])
+    many = msg(sensed=[{"object_id": f"o{i}", "lat": 41.8078, "lon": -72.2540} for i in range(3)])
     (too_many,) = check_limits([many], s, NOW)
     assert too_many["loc"] == ("body", "sensed")
     past = [{"t": NOW - 0.1 * k, "own": {"lat": 41.8, "lon": -72.2}} for k in (1, 2)]
@@ -58,17 +58,35 @@ def test_limits() -> None:
     assert check_limits([ok], Settings(max_clock_skew_s=0), NOW + 1e6) == []  # 0 disables the skew check
 
 
+def test_sensed_objects_beyond_the_sense_range_are_refused() -> None:
+    """An object far from the CAV (one region tile step each, for ~45 bytes of body) is a 422; the
+    range is measured across the antimeridian and in past samples too."""
+    s = Settings(max_sense_range_m=300)
+    near = msg(sensed=[{"object_id": "o1", "lat": 41.8077 + 250 / 111_320, "lon": -72.2540}])
+    assert check_limits([near], s, NOW) == []
+    far = msg(sensed=[{"object_id": "o1", "lat": 41.8077, "lon": -72.2540},
+                      {"object_id": "o2", "lat": -33.87, "lon": 151.21}])  # Sydney, from Connecticut
+    (reason,) = check_limits([far], s, NOW)
+    assert reason["loc"] == ("body", "sensed", 1) and "300 m" in reason["msg"]
+    across = msg(lon=179.9999, sensed=[{"object_id": "o1", "lat": 41.8077, "lon": -179.9999}])  # 17 m
+    assert check_limits([across], s, NOW) == []
+    past = [{"t": NOW - 0.1, "own": {"lat": 41.8, "lon": -72.2},
+             "sensed": [{"object_id": "o9", "lat": 41.81, "lon": -72.2}]}]  # 1.1 km north
+    (reason,) = check_limits([msg(past=past)], s, NOW, loc_prefix=("body", "messages"), indexed=True)
+    assert reason["loc"] == ("body", "messages", 0, "past", 0, "sensed", 0)
+
+
 def test_positions_beyond_the_covered_latitudes_are_refused() -> None:
     """Poleward of `keys.covered_lat_deg` a tile is narrower than the worker's halo: refused by name."""
     assert round(keys.covered_lat_deg(0.05), 1) == 87.4 and round(keys.covered_lat_deg(0.01), 1) == 77.0
     s = Settings(max_clock_skew_s=0)
-    polar = msg(lat=87.5, lon=10.0, sensed=[{"object_id": "o1", "lat": -88.0, "lon": 10.0}],
+    polar = msg(lat=87.5, lon=10.0, sensed=[{"object_id": "o1", "lat": 87.501, "lon": 10.0}],
                 past=[{"t": NOW - 0.1, "own": {"lat": 89.0, "lon": 10.0}}])
     reasons = check_limits([polar], s, NOW)
     assert [r["loc"] for r in reasons] == [
         ("body", "own", "lat"), ("body", "sensed", 0, "lat"), ("body", "past", 0, "own", "lat"),
     ]
-    assert "87.4" in reasons[0]["msg"] and reasons[1]["input"] == -88.0
+    assert "87.4" in reasons[0]["msg"] and reasons[1]["input"] == 87.501
     assert check_limits([msg(lat=87.3, lon=10.0)], s, NOW) == []
     # smaller tiles cover less
     small_tiles = Settings(max_clock_skew_s=0, region_deg=0.01)

@@ -68,3 +68,13 @@ def test_a_command_with_a_bad_variable_names_it_and_exits_2(monkeypatch: pytest.
     err = capsys.readouterr().err.strip()
     assert err.startswith("hvwatch worker: error: HVWATCH_PARTITIONS: ") and "'abc'" in err
     assert "HVWATCH_ALPHA: " in err and "Traceback" not in err
+
+
+def test_a_bad_secret_variable_is_named_but_not_echoed(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A Redis URL may carry a password: the error names the variable, not its value."""
+    from services.settings import SettingsError, load_settings
+
+    monkeypatch.setenv("HVWATCH_REDIS_URL", "http://admin:S3cretPw@redis.internal:6379/0")
+    with pytest.raises(SettingsError) as info:
+        load_settings()
+    assert "HVWATCH_REDIS_URL" in str(info.value) and "S3cretPw" not in str(info.value)

@@ -141,6 +141,21 @@ def test_an_idle_regions_targets_expire_with_the_forget_window(redis_url: str, a
     assert client.xlen(keys.ALARMS) > 0 and 0 < client.pttl(keys.ALARMS) <= 900_000
 
 
+def test_the_commit_forgets_regions_idle_past_the_forget_window(redis_url: str) -> None:
+    """The partition's region index drops regions whose last commit is older than the new step minus
+    the forget window (GET /v1/targets walks the index); data-only regions (-1) stay."""
+    from services.lua import ScriptCall, run_scripts
+    from services.worker import COMMIT_LUA
+
+    client = redis.Redis.from_url(redis_url)
+    index = keys.region_index(0)
+    client.zadd(index, {"r-old": 100, "r-waiting": -1, "r-recent": 900})
+    argv = ["-1", "1000", b"blob", 60_000, "r-new", "400"]  # new step 1000, forget window 600
+    assert run_scripts(client, [ScriptCall(COMMIT_LUA, [keys.region_state(0, "r-new"), index], argv)]) == [1]
+    assert dict(client.zrange(index, 0, -1, withscores=True)) == {
+        b"r-waiting": -1.0, b"r-recent": 900.0, b"r-new": 1000.0}
+
+
 def test_worker_live_steps_match_backlog(redis_url: str, artifacts: Path) -> None:
     """Fed step by step (as live data arrive) the worker finds exactly what it finds on a backlog."""
     settings = make_settings(redis_url, artifacts)
