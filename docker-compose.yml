@@ -1,5 +1,5 @@
 # hvwatch on docker: `docker compose up --build --scale worker=3`; the load test with
-# `docker compose --profile loadtest up --build`. Tokens come from the environment (or .env).
+# `docker compose --profile loadtest up --build`. Tokens come from the environment (or .env): required.
 name: hvwatch
 
 x-service-env: &service-env
