@@ -280,7 +280,8 @@ def _worker(p: argparse.ArgumentParser) -> None:
 def _up(p: argparse.ArgumentParser) -> None:
     p.epilog = ("Configuration from HVWATCH_* variables (services/settings.py): HVWATCH_CAV_TOKENS and "
                 "HVWATCH_SUBSCRIBER_TOKENS (comma-separated; random ones are made and printed when unset), "
-                "HVWATCH_REDIS_URL (unset: a private redis-server on a free port, nothing on disk).")
+                "HVWATCH_REDIS_URL (unset: a private redis-server on a unix socket only this user can "
+                "open, nothing on disk).")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=_int_in("--port", 1, 65535), default=8000)
     p.add_argument("--workers", type=_int_in("--workers", 1), default=1)

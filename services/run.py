@@ -72,19 +72,24 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 
 def start_redis(workdir: Path) -> tuple[subprocess.Popen[bytes], str]:
+    """A private redis-server: no TCP port, a unix socket in `workdir` (mode 0700, as mkdtemp makes
+    it) that only this user can open, and nothing written to disk. On 127.0.0.1 without a password,
+    any local user could read the raw positions or forge alarms."""
     exe = shutil.which("redis-server")
     if exe is None:
         raise CliError(
             "redis-server is not installed (apt-get install redis-server) and HVWATCH_REDIS_URL is unset"
         )
-    port = free_port()
+    sock = workdir / "redis.sock"
     proc = subprocess.Popen(
         [
             exe,
             "--port",
-            str(port),
-            "--bind",
-            "127.0.0.1",
+            "0",
+            "--unixsocket",
+            str(sock),
+            "--unixsocketperm",
+            "700",
             "--save",
             "",
             "--appendonly",
@@ -101,8 +106,10 @@ def start_redis(workdir: Path) -> tuple[subprocess.Popen[bytes], str]:
         if proc.poll() is not None:
             raise CliError(f"redis-server exited with status {proc.returncode}")
         try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return proc, f"redis://127.0.0.1:{port}/0"
+            with socket.socket(socket.AF_UNIX) as probe:
+                probe.settimeout(0.2)
+                probe.connect(str(sock))
+                return proc, f"unix://{sock}?db=0"
         except OSError:
             time.sleep(0.05)
     proc.kill()

@@ -75,7 +75,11 @@ def test_up_runs_everything_and_ctrl_c_stops_it_all(tmp_path: Path) -> None:
         else:
             raise AssertionError("hvwatch up did not become ready")
         text = (tmp_path / "up.log").read_text()
-        assert "started redis-server at redis://127.0.0.1:" in text
+        # its own Redis listens on a unix socket in a 0700 folder only, no TCP port: no other local
+        # user can read the positions
+        (line,) = [ln for ln in text.splitlines() if "started redis-server at" in ln]
+        sock = Path(line.split("unix://", 1)[1].split("?", 1)[0])
+        assert sock.is_socket() and (sock.parent.stat().st_mode & 0o077) == 0
         body = {
             "cav_id": "cav-1",
             "seq": 1,
