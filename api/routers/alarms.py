@@ -1,6 +1,8 @@
 """WS /v1/alarms: alarms as they are published, filtered, resumable, and bounded per subscriber.
 
-Query parameters: `token` (or header `Authorization: Bearer ...`): a subscriber token;
+Query parameters: `token` (or header `Authorization: Bearer ...`, or the subprotocols
+`hvwatch.v1, bearer.<token>`, which a browser can send and which keep the token out of URLs and
+access logs): a subscriber token;
 `targets=id1,id2` (only these targets); `bbox=min_lon,min_lat,max_lon,max_lat` (only alarms inside);
 `since=<alarm id>`: first every retained alarm after that id, then live, with no gap and no
 duplicate (the alarms live in the capped stream `hv:{g}:alarms`, `services.keys`).
@@ -39,6 +41,8 @@ from services.settings import Settings
 
 router = APIRouter(tags=["alarms"])
 
+SUBPROTOCOL = "hvwatch.v1"  # selected when offered; the token may ride beside it as `bearer.<token>`
+TOKEN_PROTOCOL_PREFIX = "bearer."
 CLOSE_NO_TOKEN = 4401
 CLOSE_BAD_TOKEN = 4403
 CLOSE_BAD_FILTER = 1008
@@ -183,13 +187,26 @@ class AlarmHub:
                 await self._task
 
 
+def _offered_protocols(websocket: WebSocket) -> list[str]:
+    header = websocket.headers.get("sec-websocket-protocol", "")
+    return [p.strip() for p in header.split(",") if p.strip()]
+
+
 def _token_of(websocket: WebSocket) -> str | None:
+    """The subscriber token: `token=` in the query, `Authorization: Bearer`, or (what a browser can
+    send, and what keeps it out of URLs and access logs) the subprotocol `bearer.<token>` offered
+    beside `hvwatch.v1`."""
     token = websocket.query_params.get("token")
     if token:
         return token
     auth = websocket.headers.get("authorization", "")
     scheme, _, value = auth.partition(" ")
-    return value.strip() if scheme.lower() == "bearer" and value.strip() else None
+    if scheme.lower() == "bearer" and value.strip():
+        return value.strip()
+    for offered in _offered_protocols(websocket):
+        if offered.startswith(TOKEN_PROTOCOL_PREFIX) and len(offered) > len(TOKEN_PROTOCOL_PREFIX):
+            return offered[len(TOKEN_PROTOCOL_PREFIX):]
+    return None
 
 
 def parse_filters(
@@ -243,7 +260,8 @@ async def alarms_ws(websocket: WebSocket) -> None:
     app = websocket.app
     settings: Settings = app.state.settings
     metrics = app.state.metrics
-    await websocket.accept()
+    # a client that offers subprotocols must get one of them back, or the browser drops the socket
+    await websocket.accept(subprotocol=SUBPROTOCOL if SUBPROTOCOL in _offered_protocols(websocket) else None)
     token = _token_of(websocket)
     if not token:
         await websocket.close(CLOSE_NO_TOKEN, "a subscriber token is required (token=... or Authorization)")

@@ -5,12 +5,23 @@
 export const MAX_ROWS = 500; // the table keeps the newest alarms; the rest stay in the capped stream
 export const PERMANENT_CLOSE_CODES = new Set([4401, 4403, 1008]); // no token, wrong token, bad filter
 const RETRY_MS = [500, 1000, 2000, 5000, 10000];
+export const SUBPROTOCOL = "hvwatch.v1";
+const PROTOCOL_TOKEN = /^[!#$%&'*+\-.^_`|~0-9A-Za-z]+$/; // what a subprotocol may hold (RFC 7230 token)
 
-/** The alarms WebSocket URL for a page served at `base`, with the filters and resume point. */
+/**
+ * The subprotocols that carry the token (`hvwatch.v1`, `bearer.<token>`): it then stays out of the
+ * URL, so out of access logs and proxies' logs. null for a token no subprotocol can hold.
+ */
+export function socketProtocols(token) {
+  return PROTOCOL_TOKEN.test(token) ? [SUBPROTOCOL, `bearer.${token}`] : null;
+}
+
+/** The alarms WebSocket URL for a page served at `base`, with the filters and resume point (and the
+ * token only when no subprotocol can carry it). */
 export function alarmsUrl(base, token, { targets = "", bbox = "", since = null } = {}) {
   const url = new URL("/v1/alarms", base);
   url.protocol = url.protocol === "https:" ? "wss:" : "ws:";
-  url.searchParams.set("token", token);
+  if (!socketProtocols(token)) url.searchParams.set("token", token);
   const clean = (text) => text.replace(/\s+/g, "");
   if (clean(targets)) url.searchParams.set("targets", clean(targets));
   if (clean(bbox)) url.searchParams.set("bbox", clean(bbox));
@@ -33,7 +44,8 @@ export function alarmCells(alarm) {
 /**
  * A subscription that survives disconnects: after a drop it reconnects with `since` = the last
  * alarm id it delivered, so the server replays what was missed and nothing comes twice. It stops on
- * the close codes that retrying cannot fix (auth, filters). `makeSocket(url)` returns a WebSocket.
+ * the close codes that retrying cannot fix (auth, filters). `makeSocket(url, protocols)` returns a
+ * WebSocket.
  */
 export class AlarmFeed {
   constructor({ base, token, targets = "", bbox = "", makeSocket, onAlarm, onStatus = () => {} }) {
@@ -52,7 +64,7 @@ export class AlarmFeed {
 
   start() {
     this.stopped = false;
-    const socket = this.makeSocket(this.url());
+    const socket = this.makeSocket(this.url(), socketProtocols(this.token) ?? undefined);
     this.socket = socket;
     // "connected" on the server's hello, not on open: the server subscribes between the two, and
     // an alarm raised in that moment would be neither replayed (no `since` yet) nor sent live
@@ -145,7 +157,7 @@ function wirePage(doc, win) {
     win.sessionStorage.setItem("hvwatch-token", token);
     feed = new AlarmFeed({
       base: win.location.href, token, targets: $("targets").value, bbox: $("bbox").value,
-      makeSocket: (url) => new win.WebSocket(url), onAlarm: addAlarm, onStatus,
+      makeSocket: (url, protocols) => new win.WebSocket(url, protocols), onAlarm: addAlarm, onStatus,
     });
     say("connecting…");
     $("connect").textContent = "Disconnect";

@@ -2,7 +2,8 @@
 // tests/api/test_operator.py. Usage: node operator_feed.mjs MODULE_URL BASE TOKEN MODE WANT
 //   MODE resume: after the 3rd alarm, drop the connection (code 4000) once; stop after WANT alarms.
 //   MODE once:   stop at the first status that ends the feed (e.g. refused).
-// Prints one JSON line per event: {"status": ..., ...} or {"alarm": id}, then {"done": [ids]}.
+// Prints one JSON line per event: {"url", "protocols"} per connection, {"status": ..., ...} or
+// {"alarm": id}, then {"done": [ids]}.
 const [moduleUrl, base, token, mode, wantText] = process.argv.slice(2);
 const { AlarmFeed } = await import(moduleUrl);
 const want = Number(wantText || "0");
@@ -12,7 +13,7 @@ const say = (obj) => process.stdout.write(JSON.stringify(obj) + "\n");
 const finish = (code = 0) => { say({ done: ids }); feed.stop(); setTimeout(() => process.exit(code), 50); };
 const feed = new AlarmFeed({
   base, token,
-  makeSocket: (url) => new WebSocket(url),
+  makeSocket: (url, protocols) => { say({ url, protocols: protocols ?? null }); return new WebSocket(url, protocols); },
   onAlarm: (alarm) => {
     ids.push(alarm.id);
     say({ alarm: alarm.id });

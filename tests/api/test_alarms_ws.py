@@ -234,6 +234,23 @@ def test_a_slow_subscriber_is_closed_and_ingestion_goes_on(redis_url: str) -> No
         thread.join(timeout=10)
 
 
+def test_the_token_can_ride_as_a_subprotocol(live_api: LiveApi) -> None:
+    """What a browser can send instead of a query parameter: `hvwatch.v1, bearer.<token>`; the
+    server selects `hvwatch.v1` (a browser drops a socket whose offered protocols got no answer)."""
+    url = f"{live_api.ws_url}/v1/alarms"
+
+    async def go(token: str) -> tuple[str | None, dict | int]:
+        async with websockets.connect(url, subprotocols=["hvwatch.v1", f"bearer.{token}"]) as ws:
+            try:
+                return ws.subprotocol, json.loads(await asyncio.wait_for(ws.recv(), 10))
+            except websockets.ConnectionClosed as exc:
+                return ws.subprotocol, exc.rcvd.code
+
+    chosen, hello = asyncio.run(go(SUB_TOKEN))
+    assert chosen == "hvwatch.v1" and hello["type"] == "hello"
+    assert asyncio.run(go("not-a-subscriber")) == ("hvwatch.v1", 4403)
+
+
 def test_subscribers_beyond_the_cap_are_told_to_try_later(redis_url: str) -> None:
     """Each subscriber costs every alarm a filter check: past `ws_max_subscribers` a new one is closed
     with 1013 and a reason, and the ones connected keep their alarms."""

@@ -52,8 +52,11 @@ def test_the_page_feed_resumes_after_a_drop_without_gap_or_duplicate(live_api: L
                              "resume", "8"], stdout=subprocess.PIPE, text=True)
     published: list[str] = []
     statuses: list[dict] = []
+    sockets: list[dict] = []
     try:
         for event in _events(proc):
+            if "url" in event:
+                sockets.append(event)
             if "status" in event:
                 statuses.append(event)
                 connects = sum(s["status"] == "connected" for s in statuses)
@@ -72,6 +75,9 @@ def test_the_page_feed_resumes_after_a_drop_without_gap_or_duplicate(live_api: L
     assert received == published  # every alarm once, in order, the missed ones replayed
     assert [s["status"] for s in statuses][:3] == ["connected", "reconnecting", "connected"]
     assert statuses[1]["code"] == 4000
+    # the token rides as a subprotocol, never in the URL (access logs, proxies)
+    assert len(sockets) == 2 and all("token" not in sk["url"] for sk in sockets)
+    assert all(sk["protocols"] == ["hvwatch.v1", f"bearer.{SUB_TOKEN}"] for sk in sockets)
 
 
 def test_the_page_feed_stops_on_a_refused_token(live_api: LiveApi) -> None:
