@@ -1,7 +1,7 @@
 """`hvwatch api`, `hvwatch worker` and `hvwatch up` (everything on one machine).
 
-`up`: with no `HVWATCH_REDIS_URL` it starts a private `redis-server` child on a free port (no
-persistence, data in a temporary folder), then the API (uvicorn) and N workers as child processes,
+`up`: with no `HVWATCH_REDIS_URL` it starts a private `redis-server` child on a unix socket in a
+0700 temporary folder (no TCP port, no persistence), then the API (uvicorn) and N workers as child processes,
 each in its own session so that only `up` signals them. With no `HVWATCH_CAV_TOKENS` /
 `HVWATCH_SUBSCRIBER_TOKENS` it makes random ones and prints them. Ctrl-C (SIGINT) or SIGTERM stops
 the API, then the workers (each finishes its batch), then Redis; if any child dies, `up` stops the

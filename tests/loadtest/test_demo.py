@@ -1,6 +1,6 @@
 """`make demo` in small: the demo script end to end on a short live highway simulation.
 
-It starts `hvwatch up` with its embedded redis-server (a private one on a free port, as the demo
+It starts `hvwatch up` with its embedded redis-server (a private one on a unix socket, as the demo
 does), plays 30 simulated seconds at max rate per CAV, prints the table and writes the report, and
 stops everything.
 """
