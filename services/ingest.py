@@ -53,11 +53,11 @@ import orjson
 from api.schemas import ShareMessage, step_of
 from services import keys
 from services.association import target_ids
-from services.lua import LuaScript, ScriptCall, run_scripts_async
+from services.lua import SERVER_MS_LUA, LuaScript, ScriptCall, run_scripts_async
 from services.redis_client import AsyncClient
 from services.settings import Settings
 
-INGEST_LUA = LuaScript("""
+INGEST_LUA = LuaScript(SERVER_MS_LUA + """
 local now_ms, obs_ttl, replay_ttl, maxlen, due_keep = ARGV[1], ARGV[2], ARGV[3], ARGV[4], ARGV[5]
 local n_slots, n_msg = tonumber(ARGV[6]), tonumber(ARGV[7])
 local a = 8
@@ -110,10 +110,8 @@ end
 if due_added then
   -- acknowledged entries stay in a stream: without this cut the due stream would be a log of where
   -- CAVs posted, kept up to maxlen entries (days at low traffic). Entries older than due_keep point at
-  -- data long expired. The ids are the server's clock (TIME), '~' trims whole nodes only: cheap.
-  local now = redis.call('TIME')
-  local oldest_ms = tonumber(now[1]) * 1000 + math.floor(tonumber(now[2]) / 1000) - tonumber(due_keep)
-  redis.call('XTRIM', KEYS[1], 'MINID', '~', string.format('%.0f', oldest_ms))
+  -- data long expired. '~' trims whole nodes only: cheap.
+  redis.call('XTRIM', KEYS[1], 'MINID', '~', string.format('%.0f', server_ms() - tonumber(due_keep)))
 end
 return out
 """)

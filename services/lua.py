@@ -21,6 +21,15 @@ from services.redis_client import AsyncClient, SyncClient
 
 ATTEMPTS = 3  # a script flushed again between loading it and the retry: try once more, then give up
 
+# A Lua prelude for scripts that trim streams by age: the server's clock in ms, the clock its stream
+# ids ('*') are made of, so a MINID cut never depends on the client's clock.
+SERVER_MS_LUA = """
+local function server_ms()
+  local now = redis.call('TIME')
+  return tonumber(now[1]) * 1000 + math.floor(tonumber(now[2]) / 1000)
+end
+"""
+
 
 @dataclass(frozen=True)
 class LuaScript:

@@ -92,7 +92,7 @@ from services import blobs, heap, keys, redis_client, windows
 from services.detectors import Detector, State, state_concat, state_take
 from services.fusion import FusedStep, empty_step, fuse_step, tracks_of
 from services.geo import from_target_frame, local_m_to_lonlat, lonlat_to_local_m, to_target_frame, wrap_lon
-from services.lua import LuaScript, ScriptCall, run_scripts
+from services.lua import SERVER_MS_LUA, LuaScript, ScriptCall, run_scripts
 from services.settings import Settings
 from services.worker_stats import BATCH_BUCKETS, LATENCY_BUCKETS_S, Stats
 
@@ -134,7 +134,7 @@ return 1
 # alarm its number of fields and the fields. Returns per region step the alarms' stream ids, or 0 when
 # already published. Alarms older than their lifetime are trimmed by id (the ids are the server's
 # clock in ms, so the cut is the server's TIME too), and the stream expires that long after its last.
-PUBLISH_LUA = LuaScript("""
+PUBLISH_LUA = LuaScript(SERVER_MS_LUA + """
 local out = {}
 local added = false
 local a = 5
@@ -162,11 +162,9 @@ for r = 1, tonumber(ARGV[4]) do
 end
 redis.call('PEXPIRE', KEYS[2], ARGV[2])
 if added then
-  local now = redis.call('TIME')
-  local oldest_ms = tonumber(now[1]) * 1000 + math.floor(tonumber(now[2]) / 1000) - tonumber(ARGV[3])
   -- exact (no '~'): a node of 100 entries would otherwise keep alarms past their lifetime; the cost
   -- is the entries trimmed, about one per alarm added
-  redis.call('XTRIM', KEYS[1], 'MINID', string.format('%.0f', oldest_ms))
+  redis.call('XTRIM', KEYS[1], 'MINID', string.format('%.0f', server_ms() - tonumber(ARGV[3])))
   redis.call('PEXPIRE', KEYS[1], ARGV[3])
 end
 return out
