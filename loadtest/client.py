@@ -168,29 +168,40 @@ def stream_id_key(alarm_id: str) -> tuple[int, int]:
     return int(ms), int(seq or 0)
 
 
-def hello_gap(text: str | bytes) -> bool:
-    """Whether a frame is the service's hello saying alarms after `since` were already trimmed."""
-    try:
-        payload = json.loads(text)
-    except (TypeError, ValueError):
-        return False
-    return isinstance(payload, dict) and payload.get("type") == "hello" and payload.get("gap") is True
-
-
-def parse_alarm(text: str | bytes, arrival_wall_s: float) -> ReceivedAlarm | None:
-    """An `api.schemas.Alarm` frame -> ReceivedAlarm; None for frames that are not alarms."""
-    from api.schemas import Alarm
-
+def _payload(text: str | bytes) -> dict | None:
+    """A frame's JSON object, None for anything else."""
     try:
         payload = json.loads(text)
     except (TypeError, ValueError):
         return None
-    if not isinstance(payload, dict) or "target_id" not in payload:
+    return payload if isinstance(payload, dict) else None
+
+
+def _is_gap(payload: dict | None) -> bool:
+    return payload is not None and payload.get("type") == "hello" and payload.get("gap") is True
+
+
+def _alarm_of(payload: dict | None, arrival_wall_s: float) -> ReceivedAlarm | None:
+    from api.schemas import Alarm
+
+    if payload is None or "target_id" not in payload:
         return None
     a = Alarm.model_validate(payload)
     return ReceivedAlarm(alarm_id=a.id, target_id=a.target_id, grid_step=a.step,
                          arrival_wall_s=arrival_wall_s, obs_ms=a.obs_ms, emitted_ms=a.emitted_ms,
                          threshold=a.threshold, detector=a.detector)
+
+
+def parse_alarm(text: str | bytes, arrival_wall_s: float) -> ReceivedAlarm | None:
+    """An `api.schemas.Alarm` frame -> ReceivedAlarm; None for frames that are not alarms."""
+    return _alarm_of(_payload(text), arrival_wall_s)
+
+
+def read_frame(text: str | bytes, arrival_wall_s: float, raw: RawRun) -> ReceivedAlarm | None:
+    """One received frame, decoded once: a hello's trimmed gap is counted in `raw`, an alarm returned."""
+    payload = _payload(text)
+    raw.alarm_gaps += _is_gap(payload)
+    return _alarm_of(payload, arrival_wall_s)
 
 
 class ObservationClock:
@@ -444,8 +455,7 @@ async def _subscribe(cfg: LoadConfig, raw: RawRun, connected: asyncio.Event, sto
                             connected.set()
                             return
                         raise
-                    raw.alarm_gaps += hello_gap(first)
-                    alarm = parse_alarm(first, time.time())
+                    alarm = read_frame(first, time.time(), raw)
                     if alarm is not None:
                         raw.alarms.add(alarm)
                 connected.set()
@@ -459,8 +469,7 @@ async def _subscribe(cfg: LoadConfig, raw: RawRun, connected: asyncio.Event, sto
                             await recv
                         break
                     stopper.cancel()
-                    raw.alarm_gaps += hello_gap(recv.result())  # a reconnect's hello
-                    alarm = parse_alarm(recv.result(), time.time())
+                    alarm = read_frame(recv.result(), time.time(), raw)  # a reconnect's hello counts too
                     if alarm is not None:
                         raw.alarms.add(alarm)
         except (TimeoutError, OSError) as exc:
@@ -486,8 +495,7 @@ async def _read_back_alarms(cfg: LoadConfig, since: str, raw: RawRun, idle_s: fl
                 text = await asyncio.wait_for(ws.recv(), timeout=idle_s)
             except TimeoutError:
                 break
-            raw.alarm_gaps += hello_gap(text)
-            alarm = parse_alarm(text, time.time())
+            alarm = read_frame(text, time.time(), raw)
             if alarm is not None:
                 out[alarm.alarm_id] = alarm
     return out

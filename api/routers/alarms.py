@@ -192,7 +192,7 @@ def _offered_protocols(websocket: WebSocket) -> list[str]:
     return [p.strip() for p in header.split(",") if p.strip()]
 
 
-def _token_of(websocket: WebSocket) -> str | None:
+def _token_of(websocket: WebSocket, offered: list[str]) -> str | None:
     """The subscriber token: `token=` in the query, `Authorization: Bearer`, or (what a browser can
     send, and what keeps it out of URLs and access logs) the subprotocol `bearer.<token>` offered
     beside `hvwatch.v1`."""
@@ -203,9 +203,9 @@ def _token_of(websocket: WebSocket) -> str | None:
     scheme, _, value = auth.partition(" ")
     if scheme.lower() == "bearer" and value.strip():
         return value.strip()
-    for offered in _offered_protocols(websocket):
-        if offered.startswith(TOKEN_PROTOCOL_PREFIX) and len(offered) > len(TOKEN_PROTOCOL_PREFIX):
-            return offered[len(TOKEN_PROTOCOL_PREFIX):]
+    for protocol in offered:
+        if protocol.startswith(TOKEN_PROTOCOL_PREFIX) and len(protocol) > len(TOKEN_PROTOCOL_PREFIX):
+            return protocol[len(TOKEN_PROTOCOL_PREFIX):]
     return None
 
 
@@ -260,9 +260,10 @@ async def alarms_ws(websocket: WebSocket) -> None:
     app = websocket.app
     settings: Settings = app.state.settings
     metrics = app.state.metrics
+    offered = _offered_protocols(websocket)
     # a client that offers subprotocols must get one of them back, or the browser drops the socket
-    await websocket.accept(subprotocol=SUBPROTOCOL if SUBPROTOCOL in _offered_protocols(websocket) else None)
-    token = _token_of(websocket)
+    await websocket.accept(subprotocol=SUBPROTOCOL if SUBPROTOCOL in offered else None)
+    token = _token_of(websocket, offered)
     if not token:
         await websocket.close(CLOSE_NO_TOKEN, "a subscriber token is required (token=... or Authorization)")
         return

@@ -20,9 +20,9 @@ from loadtest.client import (
     format_summary,
     grid_start_t,
     grid_step,
-    hello_gap,
     latency_summary_ms,
     parse_alarm,
+    read_frame,
     replica_group,
     scoring_population,
     share_t,
@@ -125,7 +125,9 @@ def test_summary_measures_latency_from_the_due_time_and_counts_each_failure_once
     (errors_row,) = [r for r in format_summary(report).splitlines() if "HTTP errors" in r]
     assert errors_row.split()[-1] == "2"
     assert report["alarms"]["lost"] is None
-    assert hello_gap('{"type": "hello", "gap": true}') and not hello_gap('{"type": "hello", "gap": false}')
+    gaps = RawRun(start_t=start_t, first_sim_step=0, n_steps_sent=0, sim_steps=[])
+    assert read_frame('{"type": "hello", "gap": true}', 0.0, gaps) is None and gaps.alarm_gaps == 1
+    assert read_frame('{"type": "hello", "gap": false}', 0.0, gaps) is None and gaps.alarm_gaps == 1
 
 
 def test_scoring_population_follows_the_offline_rules() -> None:
