@@ -90,10 +90,10 @@ class TrainSettings:
 
 
 LEARNING_RATES = {"meatp": 0.01, "meatp-noshare": 0.01, "cslstm": 0.001}
+PARITY_REAL_WINDOWS = 64  # test windows drawn for the export's parity check on real inputs
 # what a resumed run may change: the time budget and the threads (neither changes what is learnt;
 # anything else, the data, the seed, the epochs of the LR schedule, would make the resumed run
 # another run than the one checkpointed, its best score compared with another validation set)
-PARITY_REAL_WINDOWS = 64
 RESUME_MAY_CHANGE = frozenset({"max_minutes", "threads"})
 
 

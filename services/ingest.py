@@ -178,14 +178,17 @@ def check_limits(
     return errors
 
 
+def _samples(msg: ShareMessage, loc: tuple[Any, ...]) -> list[tuple[tuple[Any, ...], Any]]:
+    """(loc, sample) of the message's own sample and of each past one: where their reasons point."""
+    return [(loc, msg)] + [((*loc, "past", j), past) for j, past in enumerate(msg.past)]
+
+
 def _beyond_coverage(msg: ShareMessage, loc: tuple[Any, ...], max_lat: float) -> list[dict[str, Any]]:
     """Positions poleward of the covered latitudes (`keys.covered_lat_deg`), one reason each."""
     if abs(msg.own.lat) <= max_lat and all(abs(o.lat) <= max_lat for o in msg.sensed) and not msg.past:
         return []  # the hot path: nothing to report, no reasons built
-    samples: list[tuple[tuple[Any, ...], Any]] = [(loc, msg)]
-    samples += [((*loc, "past", j), past) for j, past in enumerate(msg.past)]
     errors = []
-    for where, sample in samples:
+    for where, sample in _samples(msg, loc):
         positions = [((*where, "own", "lat"), sample.own.lat)]
         positions += [((*where, "sensed", k, "lat"), obj.lat) for k, obj in enumerate(sample.sensed)]
         for field_loc, lat in positions:
@@ -201,11 +204,9 @@ def _beyond_sense_range(msg: ShareMessage, loc: tuple[Any, ...], range_m: float)
     own: without the check one 4 MB request could spread 90,000 objects over as many tiles (and the
     worker's backlog for minutes)."""
     errors = []
-    samples: list[tuple[tuple[Any, ...], Any]] = [(loc, msg)]
-    samples += [((*loc, "past", j), past) for j, past in enumerate(msg.past)]
-    for where, sample in samples:
+    max_dlat = range_m / keys.M_PER_DEG
+    for where, sample in _samples(msg, loc):
         lat0, lon0 = sample.own.lat, sample.own.lon
-        max_dlat = range_m / keys.M_PER_DEG
         max_dlon = max_dlat / max(math.cos(math.radians(lat0)), 1e-6)
         for k, obj in enumerate(sample.sensed):
             dlon = obj.lon - lon0
