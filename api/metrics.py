@@ -84,6 +84,7 @@ class RedisView:
             ("alarms", "alarms published"),
             ("reclaimed", "pending entries taken over with XAUTOCLAIM"),
             ("late_steps", "due steps skipped because already committed"),
+            ("states_restarted", "region states summed under another calibration, restarted at zero"),
         ):
             yield CounterMetricFamily(f"hvwatch_worker_{name}", help_text, value=stats.get(name, 0.0))
         for name, help_text, buckets in (

@@ -50,11 +50,12 @@ and checked on load (magic, version, kind, width, length).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import struct
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -135,6 +136,9 @@ def _n_targets(state: State) -> int:
     return int(state["stat"].shape[0])
 
 
+_NOT_IDENTITY = ("threshold", "chunk_rows")  # fields that do not change what W_n means
+
+
 @dataclass(frozen=True)
 class Detector:
     """Common interface. Subclasses implement `init` and `_update`."""
@@ -176,6 +180,13 @@ class Detector:
 
     def width(self) -> int:
         return 1
+
+    def identity(self) -> str:
+        """A digest of what the statistic means: the kind and the distributions, not the threshold (a
+        new alpha keeps every W_n valid) nor the speed knobs. A stored state whose identity differs was
+        summed under other f and g: it must restart, not resume (`services.worker.RegionState`)."""
+        params = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in _NOT_IDENTITY}
+        return hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest()[:16]
 
     def state_to_bytes(self, state: State) -> bytes:
         return state_to_bytes(self.kind, state)

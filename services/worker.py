@@ -372,7 +372,8 @@ class RegionState:
         return RegionState(-1, [], detector.init(0), z, z.copy(), z.copy(), np.zeros(0), np.zeros(0))
 
     def to_blob(self, detector: Detector, region: str) -> bytes:
-        meta = {"ids": self.ids, "region": region, "detector": detector.kind, "threshold": detector.threshold}
+        meta = {"ids": self.ids, "region": region, "detector": detector.kind, "threshold": detector.threshold,
+                "detector_id": detector.identity()}
         det = np.frombuffer(detector.state_to_bytes(self.det), dtype=np.uint8)
         return blobs.pack(
             meta,
@@ -388,8 +389,13 @@ class RegionState:
 
     @staticmethod
     def from_blob(step: int, blob: bytes, detector: Detector | None) -> tuple[RegionState, dict[str, Any]]:
+        """The committed state; with `detector`, statistics summed under another calibration (a
+        redeployed worker: other kind, f or g) restart at zero, and `meta["restarted"]` says so."""
         meta, arr = blobs.unpack(blob)
-        if detector is not None:
+        meta["restarted"] = detector is not None and meta.get("detector_id") != detector.identity()
+        if meta["restarted"]:
+            det = detector.init(len(meta["ids"]))
+        elif detector is not None:
             det = detector.state_from_bytes(arr["det"].tobytes())
         else:
             from services.detectors import state_from_bytes
@@ -891,8 +897,16 @@ class Worker:
             if blob is None:
                 states[region] = RegionState.empty(self.detector)
             else:
-                states[region] = RegionState.from_blob(int(step), blob, self.detector)[0]
+                states[region] = self._state_from_blob(region, int(step), blob)
         return states
+
+    def _state_from_blob(self, region: str, step: int, blob: bytes) -> RegionState:
+        state, meta = RegionState.from_blob(step, blob, self.detector)
+        if meta["restarted"]:
+            self.stats.add("states_restarted")
+            log(f"{self.name}: region {region}'s statistics were summed under another calibration "
+                f"({meta.get('detector')}, b = {meta.get('threshold')}): restarted at zero")
+        return state
 
     def _load_tracks(self, regions: list[str], tracks: dict[str, TrackState]) -> None:
         """The track states of `regions` not in `tracks` yet (`_predict_pending` writes them back)."""
@@ -1214,7 +1228,7 @@ class Worker:
                 states[region].step = new_step
             else:
                 log(f"{self.name}: region {region} moved on under us; step {new_step} not committed again")
-                states[region] = RegionState.from_blob(*self._reload(region), self.detector)[0]
+                states[region] = self._state_from_blob(region, *self._reload(region))
         for it in wave:
             if it.detect:
                 self.stats.observe(

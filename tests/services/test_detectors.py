@@ -405,3 +405,17 @@ def test_state_bytes_refuse_a_state_that_does_not_fit_its_kind() -> None:
     state["count"][0] = -5  # a sample count outside 0..m would read W = 0 for 5 valid steps
     with pytest.raises(ValueError, match="counts"):
         state_from_bytes(glrt.state_to_bytes(state))
+
+
+def test_identity_names_the_distributions_not_the_threshold_or_speed_knobs() -> None:
+    """A stored statistic may resume only under the same f and g (the worker restarts it otherwise);
+    a new alpha or a GLRT block size does not change what W_n means."""
+    ids = {kind: build_detector(kind, PARAMS[kind], 1e-3).identity() for kind in PARAMS}
+    assert len(set(ids.values())) == 3
+    for kind in PARAMS:
+        assert build_detector(kind, PARAMS[kind], 1e-2).identity() == ids[kind]
+    moved = {**PARAMS["cusum"], "sigma1": 0.7000001}
+    assert build_detector("cusum", moved, 1e-3).identity() != ids["cusum"]
+    glrt = build_detector("glrt", PARAMS["glrt"], 1e-3)
+    assert GLRT(**{**glrt.__dict__, "chunk_rows": 7}).identity() == ids["glrt"]
+    assert build_detector("glrt", {**PARAMS["glrt"], "window": 13}, 1e-3).identity() != ids["glrt"]

@@ -15,6 +15,7 @@ from service_fleet import build_fleet, committed_regions, messages_at, offline_r
 
 from api.schemas import ShareMessage
 from services import keys, redis_client
+from services.detectors import GLRT, CuSum
 from services.ingest import ShareStore
 from services.settings import Settings
 from services.worker import WARM_STEPS, RegionState, TrackState, Worker, load_models, target_view
@@ -257,6 +258,39 @@ def test_region_state_blob_round_trip(artifacts: Path, redis_url: str) -> None:
     assert back.ids == ["a", "b"] and meta["threshold"] == detector.threshold
     np.testing.assert_array_equal(back.det["w"], [0.5, 1.5])
     np.testing.assert_array_equal(back.last_alarm, [-1, 11])
+    assert not meta["restarted"]
+
+
+def test_a_state_summed_under_another_calibration_restarts_at_zero(artifacts: Path, redis_url: str) -> None:
+    """A worker redeployed with a new calibration (other f and g, or another detector kind) must not
+    add its log-likelihood ratios to a sum made with the old ones, nor crash on a foreign state: the
+    statistics restart, the targets' other fields (ids, alarms, positions) are kept."""
+    settings = make_settings(redis_url, artifacts)
+    _, detector = load_models(settings)
+    st = RegionState.empty(detector)
+    st.ids = ["a", "b"]
+    st.det = detector.init(2)
+    st.det["w"][:] = [0.5, 1.5]
+    st.last_step = np.array([10, 11])
+    st.first_step = np.array([1, 2])
+    st.last_alarm = np.array([-1, 11])
+    st.z_lon = np.array([1.0, 2.0])
+    st.z_lat = np.array([3.0, 4.0])
+    blob = st.to_blob(detector, "r")
+    same_meaning = type(detector)(**{**detector.__dict__, "threshold": detector.threshold + 1.0})
+    kept, meta = RegionState.from_blob(11, blob, same_meaning)
+    assert not meta["restarted"]
+    np.testing.assert_array_equal(kept.det["w"], [0.5, 1.5])
+    recalibrated = CuSum(threshold=detector.threshold, mu0=0.1, sigma0=0.2, mu1=0.9, sigma1=0.5)
+    other_kind = GLRT(threshold=detector.threshold, mu0=0.1, sigma0=0.2, nu_m=0.3, delta_m=0.1, window=8)
+    for new in (recalibrated, other_kind):
+        back, meta = RegionState.from_blob(11, blob, new)
+        assert meta["restarted"] and back.ids == ["a", "b"]
+        for name, value in back.det.items():
+            np.testing.assert_array_equal(value, new.init(2)[name])
+        np.testing.assert_array_equal(back.last_alarm, [-1, 11])
+        np.testing.assert_array_equal(back.z_lat, [3.0, 4.0])
+        assert new.state_from_bytes(new.state_to_bytes(back.det))["stat"].shape == (2,)
 
 
 def test_target_view_reads_mode_alarm_and_prediction_from_the_blobs(artifacts: Path, redis_url: str) -> None:
