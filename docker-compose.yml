@@ -8,7 +8,9 @@ x-service-env: &service-env
   HVWATCH_REDIS_URL: ${HVWATCH_REDIS_URL:-redis://redis:6379/0}
   HVWATCH_REDIS_CLUSTER: ${HVWATCH_REDIS_CLUSTER:-0}
   # no default tokens: a published port with a well-known token is an open door (compose refuses to
-  # start without them; put them in .env)
+  # start without them; put them in .env). A CAV token may be bound to the cav_ids it posts as,
+  # token@cav-id|cav-id|prefix* (tokA@cav-1|cav-2,tokB@fleet-a/*); a bare token may post as any
+  # (README, "The API"). With bound tokens, give the load test a bare one: HVWATCH_LOADTEST_CAV_TOKEN
   HVWATCH_CAV_TOKENS: ${HVWATCH_CAV_TOKENS:?set HVWATCH_CAV_TOKENS (comma-separated CAV tokens)}
   HVWATCH_SUBSCRIBER_TOKENS: ${HVWATCH_SUBSCRIBER_TOKENS:?set HVWATCH_SUBSCRIBER_TOKENS (comma-separated)}
   HVWATCH_SCENARIO: ${HVWATCH_SCENARIO:-highway}
@@ -82,7 +84,8 @@ services:
     image: hvwatch-loadtest:latest
     command: ["hvwatch", "loadtest", "--scenario", "highway", "--minutes", "5", "--rate", "realtime",
               "--gateway", "--url", "http://api:8000",
-              # ONE token each (the service's variables may list several, comma-separated)
+              # ONE bare token each (the service's variables may list several, comma-separated, and
+              # a bound CAV token, token@..., is not what a client sends; it plays many CAVs)
               "--token", "${HVWATCH_LOADTEST_CAV_TOKEN:-${HVWATCH_CAV_TOKENS}}",
               "--sub-token", "${HVWATCH_LOADTEST_SUB_TOKEN:-${HVWATCH_SUBSCRIBER_TOKENS}}",
               "--json", "/home/hvwatch/reports/loadtest.json"]

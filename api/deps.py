@@ -16,7 +16,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from services.ingest import ShareStore
 from services.redis_client import AsyncClient
-from services.settings import Settings
+from services.settings import CavIds, Settings
 
 _bearer = HTTPBearer(auto_error=False, description="CAV or subscriber bearer token")
 
@@ -55,8 +55,11 @@ def _check(credentials: HTTPAuthorizationCredentials | None, allowed: frozenset[
 async def require_cav(
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
     settings: Annotated[Settings, Depends(get_app_settings)],
-) -> str:
-    return _check(credentials, settings.cav_token_set, "CAV")
+) -> CavIds | None:
+    """The cav_ids the request's CAV token may post as (None: any), or 401/403. The routers check
+    each message's cav_id against them once the body is parsed (`api.routers.shares`)."""
+    token = _check(credentials, settings.cav_token_set, "CAV")
+    return settings.cav_token_ids[token]  # a known token by now: the lookup leaks nothing
 
 
 async def require_subscriber(
@@ -69,5 +72,5 @@ async def require_subscriber(
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 RedisDep = Annotated[AsyncClient, Depends(get_redis)]
 StoreDep = Annotated[ShareStore, Depends(get_store)]
-CavToken = Annotated[str, Depends(require_cav)]
+CavAuth = Annotated[CavIds | None, Depends(require_cav)]  # the cav_ids it may post as
 SubscriberToken = Annotated[str, Depends(require_subscriber)]

@@ -279,7 +279,8 @@ def _worker(p: argparse.ArgumentParser) -> None:
 @command("up", "services.run", "everything on one machine: redis (if no URL), API and workers", func="run_up")
 def _up(p: argparse.ArgumentParser) -> None:
     p.epilog = ("Configuration from HVWATCH_* variables (services/settings.py): HVWATCH_CAV_TOKENS and "
-                "HVWATCH_SUBSCRIBER_TOKENS (comma-separated; random ones are made and printed when unset), "
+                "HVWATCH_SUBSCRIBER_TOKENS (comma-separated; random ones are made and printed when unset; "
+                "a CAV token may be bound to its cav_ids: token@cav-id|prefix*), "
                 "HVWATCH_REDIS_URL (unset: a private redis-server on a unix socket only this user can "
                 "open, nothing on disk).")
     p.add_argument("--host", default="127.0.0.1")

@@ -4,30 +4,102 @@
 Lists (`HVWATCH_CAV_TOKENS`, `HVWATCH_SUBSCRIBER_TOKENS`) are comma-separated. An empty
 `HVWATCH_REDIS_URL` means "none given": `hvwatch up` then starts its own redis-server child.
 
+A CAV token may be bound to the cav_ids it may post as: `token@cav-id|cav-id|prefix*`. The part
+after the first `@` is a `|`-separated list of cav_ids (`api.schemas.Id` syntax), each either exact
+or ending in one `*`, a prefix (`fleet-a/*`: every cav_id that starts with `fleet-a/`). A bare token
+may post as any cav_id (the original form). So a token cannot contain `@` (RFC 6750 bearer tokens
+never do), and a bound cav_id cannot contain `,`, `|` or `*`. Example:
+`HVWATCH_CAV_TOKENS="tokA@cav-1|cav-2,tokB@fleet-a/*,tokC"` (`tok@*` is the same as the bare
+`tok`). A bad entry is refused at start-up, named by its position (never echoed: it holds a
+token). A token given twice must have the same cav_ids. A message posted with a bound token as
+another cav_id is refused (403) before anything is written (`api.routers.shares`).
+
+`repr(settings)` leaves out the secrets (the Redis URL may hold a password, and the token lists).
+
 Time on the wire is unix seconds; the service works on the global 10 Hz grid `step = round(t * 10)`.
 """
 
 from __future__ import annotations
 
-from functools import lru_cache
+import re
+from dataclasses import dataclass
+from functools import cached_property, lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from api.schemas import ID_CHARS, ID_MAX_LENGTH
 from services import keys
 
 ARTIFACTS_DIR = Path(__file__).resolve().parent.parent / "models" / "artifacts"
 
 CommaList = Annotated[tuple[str, ...], NoDecode]
 
+CAV_TOKEN_SYNTAX = "token, or token@cav-id|cav-id|prefix* (e.g. tok@cav-1|fleet-a/*)"
+_CAV_ID = re.compile(f"{ID_CHARS}{{1,{ID_MAX_LENGTH}}}\\Z")  # api.schemas.Id; `\Z`: no trailing newline
+
+
+@dataclass(frozen=True)
+class CavIds:
+    """The cav_ids a bound CAV token may post as: exact ids and prefixes (O(1) per message)."""
+
+    exact: frozenset[str]
+    prefixes: tuple[str, ...]
+
+    def allows(self, cav_id: str) -> bool:
+        return cav_id in self.exact or cav_id.startswith(self.prefixes)
+
+
+def parse_cav_tokens(entries: tuple[str, ...]) -> dict[str, CavIds | None]:
+    """Each CAV token with the cav_ids it may post as (None: any, a bare token), or ValueError.
+
+    The reasons name an entry and a cav-id by position only: a malformed entry may hold a token
+    (a wrong separator puts the next token among the cav_ids), and errors end up in logs."""
+    tokens: dict[str, CavIds | None] = {}
+    for n, entry in enumerate(entries, start=1):
+        token, bound, patterns = entry.partition("@")
+        where = f"non-empty entry {n} of the comma-separated list"
+        if not token:
+            raise ValueError(f"{where} has no token before '@' (syntax: {CAV_TOKEN_SYNTAX})")
+        ids: CavIds | None = None
+        if bound:
+            if token != token.rstrip():  # "tok @cav-1": a token no client sends
+                raise ValueError(f"{where} has white space before '@' (syntax: {CAV_TOKEN_SYNTAX})")
+            exact: set[str] = set()
+            prefixes: set[str] = set()
+            for k, pattern in enumerate(patterns.split("|"), start=1):
+                what = f"{where}: cav-id {k} after '@'"
+                if not pattern:
+                    raise ValueError(f"{what} is empty (syntax: {CAV_TOKEN_SYNTAX})")
+                stem = pattern.removesuffix("*")
+                if "*" in stem:
+                    raise ValueError(f"{what} has a '*' before its end (a '*' may only end a prefix)")
+                if stem and not _CAV_ID.match(stem):
+                    raise ValueError(f"{what} is no cav_id: printable ASCII without spaces, at most "
+                                     f"{ID_MAX_LENGTH} characters")
+                (prefixes if pattern.endswith("*") else exact).add(stem)
+            ids = CavIds(frozenset(exact), tuple(sorted(prefixes)))
+        if token in tokens and tokens[token] != ids:
+            # two bindings of one token: which one was meant cannot be guessed
+            raise ValueError(f"{where} lists a token again with other cav_ids (give each token once)")
+        tokens[token] = ids
+    return tokens
+
 
 class Settings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="HVWATCH_", extra="ignore", frozen=True)
+    # hide_input_in_errors: a ValidationError's text (a traceback of a bare `Settings()`) must not
+    # echo a secret variable; `load_settings` shows the inputs of the others
+    model_config = SettingsConfigDict(
+        env_prefix="HVWATCH_", extra="ignore", frozen=True, hide_input_in_errors=True
+    )
 
     # --- Redis and partitioning -------------------------------------------------------------------
-    redis_url: str = Field("", description="redis://host:port/db; empty: `hvwatch up` starts its own")
+    # repr=False on the secrets: a URL may hold a password, and settings get printed and logged
+    redis_url: str = Field(
+        "", repr=False, description="redis://host:port/db; empty: `hvwatch up` starts its own"
+    )
     redis_cluster: bool = Field(
         False, description="redis_url names one node of a Redis Cluster: keys are routed to their slot's node"
     )
@@ -51,8 +123,13 @@ class Settings(BaseSettings):
     )
 
     # --- auth ------------------------------------------------------------------------------------
-    cav_tokens: CommaList = Field((), description="bearer tokens allowed to POST shares")
-    subscriber_tokens: CommaList = Field((), description="bearer tokens allowed to read alarms and targets")
+    cav_tokens: CommaList = Field(
+        (), repr=False, description="bearer tokens allowed to POST shares, each as written: a bare token "
+        "(any cav_id) or token@cav-id|prefix* (only those cav_ids; see the module docstring)"
+    )
+    subscriber_tokens: CommaList = Field(
+        (), repr=False, description="bearer tokens allowed to read alarms and targets"
+    )
 
     # --- ingestion limits ------------------------------------------------------------------------
     max_body_bytes: int = Field(
@@ -162,6 +239,12 @@ class Settings(BaseSettings):
             return tuple(token.strip() for token in value.split(",") if token.strip())
         return value
 
+    @field_validator("cav_tokens")
+    @classmethod
+    def _cav_token_syntax(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        parse_cav_tokens(value)  # refused here, at start-up, rather than on the first request
+        return value
+
     @field_validator("redis_url")
     @classmethod
     def _redis_scheme(cls, value: str) -> str:
@@ -187,9 +270,14 @@ class Settings(BaseSettings):
         last positions must not outlive the forget rule)."""
         return min(self.state_ttl_s, self.target_forget_steps / 10.0)
 
-    @property
+    @cached_property
+    def cav_token_ids(self) -> dict[str, CavIds | None]:
+        """Each CAV token (bare, without its `@...`) and the cav_ids it may post as (None: any)."""
+        return parse_cav_tokens(self.cav_tokens)
+
+    @cached_property
     def cav_token_set(self) -> frozenset[str]:
-        return frozenset(self.cav_tokens)
+        return frozenset(self.cav_token_ids)
 
     @property
     def subscriber_token_set(self) -> frozenset[str]:

@@ -2,8 +2,11 @@
 
 Order of checks: body size (413, `api.app.BodyLimit`, before anything is parsed), bearer token
 (401 none, 403 not a CAV token), content type (415 unless `application/json`), wire schema (422,
-`api.schemas`, strict types), settings limits (422, `services.ingest.check_limits`). Only then is
-anything written; see `services.ingest` for replay idempotency and what a partition write does.
+`api.schemas`, strict types), the token's cav_ids (403 when the token is bound,
+`token@cav-id|prefix*` in HVWATCH_CAV_TOKENS, and a message's cav_id is not among them: for a batch,
+one such message refuses the whole batch), settings limits (422, `services.ingest.check_limits`).
+Only then is anything written; see `services.ingest` for replay idempotency and what a partition
+write does.
 Both endpoints parse their own body (pydantic's JSON parser, no dict stage), so a body too deep or a
 number too long for it is a 422 with the parser's reason, checked after the token like any other.
 """
@@ -18,15 +21,17 @@ from fastapi import APIRouter, HTTPException, Request, Response, status
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ValidationError
 
-from api.deps import CavToken, SettingsDep, StoreDep
+from api.deps import CavAuth, SettingsDep, StoreDep
 from api.schemas import BatchAck, ShareAck, ShareBatch, ShareMessage
 from services.ingest import check_limits
+from services.settings import CavIds
 
 router = APIRouter(prefix="/v1", tags=["shares"])
 
 _ERRORS = {
     401: {"description": "no bearer token"},
-    403: {"description": "the token is not a CAV token"},
+    403: {"description": "the token is not a CAV token, or is bound to cav_ids and a message's cav_id "
+                         "is not one of them (a batch is then refused whole: nothing is stored)"},
     409: {"description": "(/v1/shares) this (cav_id, seq) was applied before with other content"},
     413: {"description": "body over the size limit (checked before parsing)"},
     415: {"description": "the body is not declared `application/json`"},
@@ -61,6 +66,26 @@ async def _parse(request: Request, model: type[Body]) -> Body:
         ) from None
 
 
+def _refuse_foreign_cav_ids(allowed: CavIds | None, messages: list[ShareMessage], batch: bool) -> None:
+    """403 naming the first cav_id the token may not post as (never the token), before any write.
+
+    A batch is refused whole: storing its other messages would leave the sender to work out which
+    were applied, and one foreign cav_id means the token is misused or the gateway misconfigured."""
+    if allowed is None:
+        return  # a bare token: any cav_id (the original form)
+    foreign = [k for k, m in enumerate(messages) if not allowed.allows(m.cav_id)]
+    if not foreign:
+        return
+    first = foreign[0]
+    refused = f"this token may not post as cav_id {messages[first].cav_id!r}"
+    if batch:
+        more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
+        detail = f"messages[{first}]{more}: {refused}; nothing of the batch was stored"
+    else:
+        detail = f"{refused}; nothing was stored"
+    raise HTTPException(status.HTTP_403_FORBIDDEN, detail=detail)
+
+
 def _count(request: Request, endpoint: str, code: int, acks: list[dict]) -> None:
     metrics = request.app.state.metrics
     metrics.requests.labels(endpoint, str(code)).inc()
@@ -77,9 +102,10 @@ def _count(request: Request, endpoint: str, code: int, acks: list[dict]) -> None
     summary="share one CAV message",
     openapi_extra=_documented("ShareMessage"),
 )
-async def post_share(request: Request, _token: CavToken, settings: SettingsDep, store: StoreDep) -> ShareAck:
+async def post_share(request: Request, allowed: CavAuth, settings: SettingsDep, store: StoreDep) -> ShareAck:
     started = time.perf_counter()
     message = await _parse(request, ShareMessage)
+    _refuse_foreign_cav_ids(allowed, [message], batch=False)
     errors = check_limits([message], settings, time.time())
     if errors:
         raise RequestValidationError(errors)
@@ -106,7 +132,7 @@ async def post_share(request: Request, _token: CavToken, settings: SettingsDep, 
     openapi_extra=_documented("ShareBatch"),
 )
 async def post_share_batch(
-    request: Request, _token: CavToken, settings: SettingsDep, store: StoreDep
+    request: Request, allowed: CavAuth, settings: SettingsDep, store: StoreDep
 ) -> Response:
     started = time.perf_counter()
     batch = await _parse(request, ShareBatch)
@@ -121,6 +147,7 @@ async def post_share_batch(
                 }
             ]
         )
+    _refuse_foreign_cav_ids(allowed, batch.messages, batch=True)
     errors = check_limits(
         batch.messages, settings, time.time(), loc_prefix=("body", "messages"), indexed=True
     )

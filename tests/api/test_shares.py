@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 
 import httpx
 import orjson
@@ -261,3 +262,69 @@ def test_bearer_tokens(live_api: LiveApi) -> None:
     assert wrong.status_code == 403
     assert subscriber.status_code == 403
     assert dbsize(live_api) == 0
+
+
+BOUND_TOKEN = "bound-cav-token"  # may post as cav-1 or any fleet-a/... only
+
+
+@pytest.fixture()
+def bound_api(redis_url: str) -> Iterator[LiveApi]:
+    """An API with a bare token (any cav_id) and one bound to `cav-1|fleet-a/*`."""
+    settings = service_settings(redis_url, cav_tokens=(CAV_TOKEN, f"{BOUND_TOKEN}@cav-1|fleet-a/*"))
+    server, thread, url = start_api(settings)
+    yield LiveApi(url, settings)
+    server.should_exit = True
+    thread.join(timeout=10)
+
+
+def test_a_bound_token_posts_as_its_own_cav_ids(bound_api: LiveApi) -> None:
+    with bound_api.client(token=BOUND_TOKEN) as c:
+        exact = c.post("/v1/shares", json=message(cav_id="cav-1"))
+        prefixed = c.post("/v1/shares:batch", json={"messages": [message(cav_id="fleet-a/7", seq=s)
+                                                                 for s in (1, 2)]})
+    assert exact.status_code == 202 and exact.json()["status"] == "accepted", exact.text
+    assert prefixed.status_code == 202 and prefixed.json()["accepted"] == 2, prefixed.text
+    assert exact.json()["observations"] + prefixed.json()["observations"] == 6
+    client = redis.Redis.from_url(bound_api.settings.redis_url)
+    # one observation list element per request and region step: both requests are stored
+    assert sum(client.llen(k) for k in client.keys("hv:*:obs:*")) >= 2
+    assert sum(client.xlen(keys.due_stream(p)) for p in range(bound_api.settings.partitions)) >= 1
+
+
+def test_a_bound_token_posting_as_another_cav_id_is_403_and_stores_nothing(bound_api: LiveApi) -> None:
+    foreign = message(cav_id="cav-17", seq=5)
+    with bound_api.client(token=BOUND_TOKEN) as c:
+        single = c.post("/v1/shares", json=foreign)
+        # a prefix is no substring match: "fleet-a" itself and "fleet-ab/1" are not under fleet-a/
+        near = [c.post("/v1/shares", json=message(cav_id=cav)) for cav in ("fleet-a", "fleet-ab/1", "cav-10")]
+    assert single.status_code == 403, single.text
+    assert "'cav-17'" in single.json()["detail"] and BOUND_TOKEN not in single.text
+    assert [r.status_code for r in near] == [403, 403, 403]
+    assert dbsize(bound_api) == 0
+    with bound_api.client() as c:  # the real cav-17's (bare token) seq 5 was not pre-claimed
+        real = c.post("/v1/shares", json=foreign)
+    assert real.status_code == 202 and real.json()["status"] == "accepted", real.text
+
+
+def test_one_foreign_cav_id_refuses_the_whole_batch(bound_api: LiveApi) -> None:
+    messages = [message(cav_id="cav-1", seq=1), message(cav_id="fleet-a/2", seq=1),
+                message(cav_id="cav-9", seq=1), message(cav_id="cav-8", seq=1)]
+    with bound_api.client(token=BOUND_TOKEN) as c:
+        r = c.post("/v1/shares:batch", json={"messages": messages})
+        # the bound check comes before the limits: a foreign and invalid batch is still a 403
+        late = c.post("/v1/shares:batch", json={"messages": [message(cav_id="cav-9", t=time.time() - 3600)]})
+    assert r.status_code == 403, r.text
+    detail = r.json()["detail"]
+    assert "messages[2] and 1 more" in detail and "'cav-9'" in detail and "nothing of the batch" in detail
+    assert BOUND_TOKEN not in r.text
+    assert late.status_code == 403, late.text
+    assert dbsize(bound_api) == 0
+    with bound_api.client(token=BOUND_TOKEN) as c:  # the CAV's own messages alone go through
+        ok = c.post("/v1/shares:batch", json={"messages": messages[:2]})
+    assert ok.status_code == 202 and ok.json()["accepted"] == 2, ok.text
+
+
+def test_a_bare_token_beside_bound_ones_still_posts_as_any_cav_id(bound_api: LiveApi) -> None:
+    with bound_api.client() as c:
+        r = c.post("/v1/shares:batch", json={"messages": [message(cav_id=f"cav-{i}") for i in range(3)]})
+    assert r.status_code == 202 and r.json()["accepted"] == 3, r.text

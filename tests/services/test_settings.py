@@ -78,3 +78,63 @@ def test_a_bad_secret_variable_is_named_but_not_echoed(monkeypatch: pytest.Monke
     with pytest.raises(SettingsError) as info:
         load_settings()
     assert "HVWATCH_REDIS_URL" in str(info.value) and "S3cretPw" not in str(info.value)
+
+
+def test_cav_tokens_may_be_bound_to_cav_ids(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("HVWATCH_CAV_TOKENS", "tokA@cav-1|cav-2, tokB@fleet-a/*|cav@home, tokC,tokD@*")
+    s = Settings()
+    assert s.cav_token_set == frozenset({"tokA", "tokB", "tokC", "tokD"})  # the bare tokens
+    ids = s.cav_token_ids
+    assert ids["tokC"] is None  # bare: any cav_id
+    assert ids["tokA"].allows("cav-1") and ids["tokA"].allows("cav-2")
+    assert not ids["tokA"].allows("cav-10") and not ids["tokA"].allows("cav-")
+    # an '@' after the first belongs to a cav_id
+    assert ids["tokB"].allows("fleet-a/7") and ids["tokB"].allows("cav@home")
+    assert not ids["tokB"].allows("fleet-a") and not ids["tokB"].allows("fleet-b/7")
+    assert ids["tokD"].allows("anything")  # tok@* is the bare tok
+    assert Settings(cav_tokens=("t@cav-1", "t@cav-1")).cav_token_ids["t"].allows("cav-1")  # same twice: fine
+
+
+SECRET = "Xq7Zk2secretTok"
+
+
+@pytest.mark.parametrize(
+    "value",
+    [
+        f"{SECRET}@",  # '@' with no cav_id
+        f"{SECRET}@cav-1||cav-2",
+        f"{SECRET}@cav-*-1",  # '*' only ends a prefix
+        f"{SECRET}@cav-1**",
+        f"{SECRET}@{'c' * 65}",  # longer than any cav_id
+        "@cav-1",  # no token
+        f"{SECRET} @cav-1",
+        f"ok,{SECRET}@cav-1;other-{SECRET}@cav 2",  # a wrong separator: the next token among the cav_ids
+        f"{SECRET}@cav-1,{SECRET}@cav-2",  # one token, two bindings
+    ],
+)
+def test_a_bad_cav_token_binding_is_named_but_not_echoed(monkeypatch: pytest.MonkeyPatch, value: str) -> None:
+    from services.settings import SettingsError, load_settings
+
+    monkeypatch.setenv("HVWATCH_CAV_TOKENS", value)
+    with pytest.raises(SettingsError) as info:
+        load_settings()
+    message = str(info.value)
+    assert message.startswith("HVWATCH_CAV_TOKENS: ") and "entry " in message, message
+    assert SECRET not in message and "cav 2" not in message and "cav-*-1" not in message, message
+    with pytest.raises(ValidationError) as raw:  # a bare Settings() (a traceback) does not echo it either
+        Settings()
+    assert "cav_tokens" in str(raw.value) and SECRET not in str(raw.value)
+
+
+def test_repr_and_str_show_no_secret() -> None:
+    s = Settings(
+        redis_url="redis://admin:UrlPw9sec@redis.internal:6379/0",
+        cav_tokens=("cavTok1sec@cav-1", "cavTok2sec"),
+        subscriber_tokens=("subTok1sec",),
+        partitions=7,
+    )
+    for shown in (repr(s), str(s), f"{s!r}", f"{s}"):
+        assert "partitions=7" in shown  # the other settings are still shown
+        for secret in ("UrlPw9sec", "redis.internal", "cavTok1sec", "cavTok2sec", "subTok1sec"):
+            assert secret not in shown, shown
+    assert s.redis_url.startswith("redis://admin:") and s.cav_token_set == {"cavTok1sec", "cavTok2sec"}
