@@ -1,12 +1,13 @@
 """End to end against offline: the live service's alarms are the offline pipeline's, target by target.
 
-One short recorded highway run (`hvwatch simulate`), replayed through the real service (`hvwatch up`
+One short recorded run per scenario (`hvwatch simulate`; highway at noise 0 and 1, urban, with its
+signals, branch roads and two directions, at noise 2), replayed through the real service (`hvwatch up`
 on the test Redis: API, worker, WebSocket) by the load-test client, and the same run through the
 offline pipeline (`services.errors.error_series` + the shipped detector, as `hvwatch eval-detect`
 does). Same run, same perception seed, same noise level, same predictor and detector calibration:
 every HV's first alarm step must be the same, and the set of alarmed HVs too.
 
-The predictor is the shipped one with a detector calibration for the highway (`cv` at least: it
+The predictor is the shipped one with a detector calibration for the scenario (`cv` at least: it
 needs no ONNX, so the test runs on any checkout). Tolerance: none. Positions cross the wire as
 WGS84 degrees and are re-projected by the service around its region tile's origin; the round trip
 moves a position by well under a micrometre, far below anything the detector can resolve, so
@@ -36,25 +37,30 @@ ALPHA = 1e-3
 MINUTES = 1.0
 
 
-def _predictor() -> str:
+def _predictor(scenario: str) -> str:
     for name in ("meatp", "cv"):
-        onnx_ok = name == "cv" or (ARTIFACTS / f"highway-{name}.h1.onnx").is_file()
-        if onnx_ok and (ARTIFACTS / f"highway-{name}.detector.json").is_file():
+        onnx_ok = name == "cv" or (ARTIFACTS / f"{scenario}-{name}.h1.onnx").is_file()
+        if onnx_ok and (ARTIFACTS / f"{scenario}-{name}.detector.json").is_file():
             return name
-    pytest.fail("no highway detector calibration in models/artifacts (hvwatch calibrate makes one)")
+    pytest.fail(f"no {scenario} detector calibration in models/artifacts (hvwatch calibrate makes one)")
 
 
-@pytest.fixture(scope="module")
-def recorded_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from loadtest.scenarios import builtin_world
-    from loadtest.simulate import simulate
-
-    out = tmp_path_factory.mktemp("e2e") / "run"
-    simulate(builtin_world("highway"), MINUTES, 3, out, progress=False)
-    return out
+_RUNS: dict[str, Path] = {}
 
 
-def _offline_first_alarms(run_dir: Path, predictor: str, vehicles: list[str],
+def _recorded_run(scenario: str, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One short run per scenario, shared by its noise levels."""
+    if scenario not in _RUNS:
+        from loadtest.scenarios import builtin_world
+        from loadtest.simulate import simulate
+
+        out = tmp_path_factory.mktemp(f"e2e-{scenario}") / "run"
+        simulate(builtin_world(scenario), MINUTES, 3, out, progress=False)
+        _RUNS[scenario] = out
+    return _RUNS[scenario]
+
+
+def _offline_first_alarms(run_dir: Path, scenario: str, predictor: str, vehicles: list[str],
                           noise_level: int) -> dict[str, int]:
     from loadtest.simulate import load_run
     from services.calibrate import load_detector
@@ -63,20 +69,21 @@ def _offline_first_alarms(run_dir: Path, predictor: str, vehicles: list[str],
     from services.metrics import first_alarm_steps
 
     run = load_run(run_dir)
-    series = error_series(run, "highway", [predictor], noise_level, vehicles, cache_dir=None,
+    series = error_series(run, scenario, [predictor], noise_level, vehicles, cache_dir=None,
                           progress=False)[predictor]
-    detector = load_detector("highway", predictor, "cusum", noise_level, ALPHA)
+    detector = load_detector(scenario, predictor, "cusum", noise_level, ALPHA)
     (vids, steps), _, _ = detect(series, detector)
     return first_alarm_steps(vids, steps)
 
 
-@pytest.mark.parametrize("noise_level", [0, 1])
-def test_live_alarms_match_offline_target_by_target(recorded_run: Path, redis_url: str, tmp_path: Path,
-                                                    noise_level: int) -> None:
-    predictor = _predictor()
+@pytest.mark.parametrize(("scenario", "noise_level"), [("highway", 0), ("highway", 1), ("urban", 2)])
+def test_live_alarms_match_offline_target_by_target(tmp_path_factory: pytest.TempPathFactory, redis_url: str,
+                                                    tmp_path: Path, scenario: str, noise_level: int) -> None:
+    recorded_run = _recorded_run(scenario, tmp_path_factory)
+    predictor = _predictor(scenario)
     env = {"HVWATCH_REDIS_URL": redis_url, "HVWATCH_CAV_TOKENS": "cav-t",
            "HVWATCH_SUBSCRIBER_TOKENS": "sub-t",
-           "HVWATCH_MAX_CLOCK_SKEW_S": "0", "HVWATCH_DUE_GRACE_MS": "1000", "HVWATCH_SCENARIO": "highway",
+           "HVWATCH_MAX_CLOCK_SKEW_S": "0", "HVWATCH_DUE_GRACE_MS": "1000", "HVWATCH_SCENARIO": scenario,
            "HVWATCH_PREDICTOR": predictor, "HVWATCH_DETECTOR": "cusum", "HVWATCH_ALPHA": str(ALPHA),
            "HVWATCH_NOISE_LEVEL": str(noise_level)}
     with ServiceProcess(env=env, log_path=tmp_path / "service.log") as service:
@@ -93,7 +100,7 @@ def test_live_alarms_match_offline_target_by_target(recorded_run: Path, redis_ur
 
     run = load_run(recorded_run)
     hvs = sorted({str(v) for v, k in zip(run.vid.tolist(), run.kind.tolist(), strict=True) if k != 2})
-    offline = _offline_first_alarms(recorded_run, predictor, hvs, noise_level)
+    offline = _offline_first_alarms(recorded_run, scenario, predictor, hvs, noise_level)
     assert len(offline) >= 3, "too few alarms in the short run for the comparison to mean anything"
     mismatched = {v: (offline.get(v), live.get(v)) for v in sorted(set(offline) | set(live))
                   if offline.get(v) != live.get(v)}
