@@ -1,7 +1,8 @@
 """End to end against offline: the live service's alarms are the offline pipeline's, target by target.
 
 One short recorded run per scenario (`hvwatch simulate`; highway at noise 0 and 1, urban, with its
-signals, branch roads and two directions, at noise 2), replayed through the real service (`hvwatch up`
+signals, branch roads and two directions, at noise 2; MCuSum and GLRT, whose states are wider, on
+the highway at noise 0), replayed through the real service (`hvwatch up`
 on the test Redis: API, worker, WebSocket) by the load-test client, and the same run through the
 offline pipeline (`services.errors.error_series` + the shipped detector, as `hvwatch eval-detect`
 does). Same run, same perception seed, same noise level, same predictor and detector calibration:
@@ -60,8 +61,8 @@ def _recorded_run(scenario: str, tmp_path_factory: pytest.TempPathFactory) -> Pa
     return _RUNS[scenario]
 
 
-def _offline_first_alarms(run_dir: Path, scenario: str, predictor: str, vehicles: list[str],
-                          noise_level: int) -> dict[str, int]:
+def _offline_first_alarms(run_dir: Path, scenario: str, predictor: str, detector_kind: str,
+                          vehicles: list[str], noise_level: int) -> dict[str, int]:
     from loadtest.simulate import load_run
     from services.calibrate import load_detector
     from services.errors import error_series
@@ -71,20 +72,25 @@ def _offline_first_alarms(run_dir: Path, scenario: str, predictor: str, vehicles
     run = load_run(run_dir)
     series = error_series(run, scenario, [predictor], noise_level, vehicles, cache_dir=None,
                           progress=False)[predictor]
-    detector = load_detector(scenario, predictor, "cusum", noise_level, ALPHA)
+    detector = load_detector(scenario, predictor, detector_kind, noise_level, ALPHA)
     (vids, steps), _, _ = detect(series, detector)
     return first_alarm_steps(vids, steps)
 
 
-@pytest.mark.parametrize(("scenario", "noise_level"), [("highway", 0), ("highway", 1), ("urban", 2)])
+@pytest.mark.parametrize(
+    ("scenario", "noise_level", "detector"),
+    [("highway", 0, "cusum"), ("highway", 1, "cusum"), ("urban", 2, "cusum"),
+     ("highway", 0, "mcusum"), ("highway", 0, "glrt")],
+)
 def test_live_alarms_match_offline_target_by_target(tmp_path_factory: pytest.TempPathFactory, redis_url: str,
-                                                    tmp_path: Path, scenario: str, noise_level: int) -> None:
+                                                    tmp_path: Path, scenario: str, noise_level: int,
+                                                    detector: str) -> None:
     recorded_run = _recorded_run(scenario, tmp_path_factory)
     predictor = _predictor(scenario)
     env = {"HVWATCH_REDIS_URL": redis_url, "HVWATCH_CAV_TOKENS": "cav-t",
            "HVWATCH_SUBSCRIBER_TOKENS": "sub-t",
            "HVWATCH_MAX_CLOCK_SKEW_S": "0", "HVWATCH_DUE_GRACE_MS": "1000", "HVWATCH_SCENARIO": scenario,
-           "HVWATCH_PREDICTOR": predictor, "HVWATCH_DETECTOR": "cusum", "HVWATCH_ALPHA": str(ALPHA),
+           "HVWATCH_PREDICTOR": predictor, "HVWATCH_DETECTOR": detector, "HVWATCH_ALPHA": str(ALPHA),
            "HVWATCH_NOISE_LEVEL": str(noise_level)}
     with ServiceProcess(env=env, log_path=tmp_path / "service.log") as service:
         service.wait_ready()
@@ -100,7 +106,7 @@ def test_live_alarms_match_offline_target_by_target(tmp_path_factory: pytest.Tem
 
     run = load_run(recorded_run)
     hvs = sorted({str(v) for v, k in zip(run.vid.tolist(), run.kind.tolist(), strict=True) if k != 2})
-    offline = _offline_first_alarms(recorded_run, scenario, predictor, hvs, noise_level)
+    offline = _offline_first_alarms(recorded_run, scenario, predictor, detector, hvs, noise_level)
     assert len(offline) >= 3, "too few alarms in the short run for the comparison to mean anything"
     mismatched = {v: (offline.get(v), live.get(v)) for v in sorted(set(offline) | set(live))
                   if offline.get(v) != live.get(v)}
