@@ -533,6 +533,7 @@ class Worker:
         self._lease = self.client.register_script(LEASE_LUA)
         self._release = self.client.register_script(RELEASE_LUA)
         self.interner = Interner()
+        self.restarted_regions: set[str] = set()  # logged once each (`_state_from_blob`)
         self.tiles: dict[tuple[str, int], TileStep] = {}
         self.final: set[tuple[str, int]] = set()
         self.fused: dict[tuple[str, int], tuple[tuple[Any, ...], FusedStep, np.ndarray]] = {}
@@ -904,8 +905,10 @@ class Worker:
         state, meta = RegionState.from_blob(step, blob, self.detector)
         if meta["restarted"]:
             self.stats.add("states_restarted")
-            log(f"{self.name}: region {region}'s statistics were summed under another calibration "
-                f"({meta.get('detector')}, b = {meta.get('threshold')}): restarted at zero")
+            if region not in self.restarted_regions:  # once per region: a rolling update flips them all
+                self.restarted_regions.add(region)
+                log(f"{self.name}: region {region}'s statistics were summed under another calibration "
+                    f"({meta.get('detector')}, b = {meta.get('threshold')}): restarted at zero")
         return state
 
     def _load_tracks(self, regions: list[str], tracks: dict[str, TrackState]) -> None:

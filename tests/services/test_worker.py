@@ -293,6 +293,35 @@ def test_a_state_summed_under_another_calibration_restarts_at_zero(artifacts: Pa
         assert new.state_from_bytes(new.state_to_bytes(back.det))["stat"].shape == (2,)
 
 
+def test_the_worker_counts_and_restarts_a_state_of_another_calibration(
+    artifacts: Path, redis_url: str
+) -> None:
+    """The wiring of the rule above: a region state committed by a worker with other f and g is
+    loaded at zero by this one and counted in hv:stats (`hvwatch_worker_states_restarted`)."""
+    settings = make_settings(redis_url, artifacts)
+    predictor, detector = load_models(settings)
+    other = CuSum(threshold=detector.threshold, mu0=0.1, sigma0=0.2, mu1=0.9, sigma1=0.5)
+    st = RegionState.empty(other)
+    st.ids, st.det = ["a"], other.init(1)
+    st.det["w"][:] = [3.0]
+    st.last_step, st.first_step, st.last_alarm = np.array([10]), np.array([1]), np.array([-1])
+    st.z_lon, st.z_lat = np.array([1.0]), np.array([3.0])
+    client = redis.Redis.from_url(redis_url)
+    region = "r-test"
+    partition = keys.partition_of(region, settings.partitions)
+    client.hset(keys.region_state(partition, region), mapping={"step": 10, "blob": st.to_blob(other, region)})
+    worker = Worker(settings, "w-recal", models=(predictor, detector))
+    for _ in range(2):  # counted each load, logged once
+        loaded = worker._load_states([(partition, region)])[region]
+        np.testing.assert_array_equal(loaded.det["w"], [0.0])
+        assert loaded.ids == ["a"] and loaded.step == 10
+    worker.stats.flush(client)
+    assert float(client.hget(keys.STATS, "states_restarted")) == 2.0
+    assert worker.restarted_regions == {region}
+    client.hset(keys.region_state(partition, region), "blob", st.to_blob(detector, region))
+    assert worker._load_states([(partition, region)])[region].det["w"].tolist() == [3.0]  # same f, g: kept
+
+
 def test_target_view_reads_mode_alarm_and_prediction_from_the_blobs(artifacts: Path, redis_url: str) -> None:
     """GET /v1/targets/{id}'s fields from a region's committed blobs: the mode rule (warming until the
     first error, 'alarm' for alarm_mode_steps after an alarm, else normal), the last alarm, the
