@@ -11,11 +11,12 @@ Store (`ShareStore.apply`): one Lua script call per partition touched (one slot:
 the partition's hash tag), atomic per partition, all of a request's in one pipeline (`services.lua`).
 For each message, in order:
 
-1. `SET hv:{p}:seen:<cav>:<seq> <digest> NX PX replay_ttl`, the digest being a hash of what the
-   message writes in this partition: if the guard exists the message was applied to this partition
-   before -> nothing more: a duplicate when the digests match (a retry, never applied twice), a
-   conflict when they differ (the sender reused a seq for other content, e.g. a CAV restarted with
-   its counter at 0: refused, said so, instead of dropped as a "duplicate").
+1. `HSETNX hv:{p}:seen:<cav>:<seq // 64> <seq> <digest>` (then `PEXPIRE` replay_ttl: a seq is
+   remembered at least replay_ttl_s, its 64-seq bucket's newest a little longer), the digest being a
+   hash of what the message writes in this partition: if the guard exists the message was applied to
+   this partition before -> nothing more: a duplicate when the digests match (a retry, never applied
+   twice), a conflict when they differ (the sender reused a seq for other content, e.g. a CAV
+   restarted with its counter at 0: refused, said so, instead of dropped as a "duplicate").
 2. else its chunks join those of the request's other new messages: per region step ONE list element
    `[chunk, chunk, ...]` is RPUSHed on `hv:{p}:obs:<region>:<step>` (TTL `obs_ttl_s`; the worker
    reads each element once), and for a region step seen for the first time (`SET NX` of its mark),
@@ -70,8 +71,10 @@ end
 local guards = 1 + 2 * n_slots
 local parts, out = {}, {}
 for m = 1, n_msg do
-  local n, digest = tonumber(ARGV[a]), ARGV[a + 1]; a = a + 2
-  if redis.call('SET', KEYS[guards + m], digest, 'NX', 'PX', replay_ttl) then
+  local n, seq, digest = tonumber(ARGV[a]), ARGV[a + 1], ARGV[a + 2]; a = a + 3
+  local guard = KEYS[guards + m]
+  if redis.call('HSETNX', guard, seq, digest) == 1 then
+    redis.call('PEXPIRE', guard, replay_ttl)
     for c = 1, n do
       local s = tonumber(ARGV[a])
       local list = parts[s]
@@ -83,7 +86,7 @@ for m = 1, n_msg do
   else
     a = a + 2 * n
     -- 0: applied before with this content (a retry); -1: other content under a used seq
-    if redis.call('GET', KEYS[guards + m]) == digest then out[m] = 0 else out[m] = -1 end
+    if redis.call('HGET', guard, seq) == digest then out[m] = 0 else out[m] = -1 end
   end
 end
 for s = 1, n_slots do
@@ -323,8 +326,10 @@ class ShareStore:
         slot_names = [f"{region}:{step}:".encode() for region, step in plan.slots]
         for index, chunks in zip(plan.messages, plan.chunks, strict=True):
             msg = messages[index]
-            key_list.append(keys.replay_guard(partition, msg.cav_id, msg.seq))
+            guard_key, guard_field = keys.replay_guard(partition, msg.cav_id, msg.seq)
+            key_list.append(guard_key)
             argv.append(len(chunks))
+            argv.append(guard_field)
             argv.append(_digest(slot_names, chunks))
             for slot, chunk in chunks:
                 argv.append(slot + 1)

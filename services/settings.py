@@ -141,7 +141,10 @@ class Settings(BaseSettings):
     max_objects: int = Field(64, ge=1, le=1024, description="sensed objects per sample")
     max_past_samples: int = Field(31, ge=0, le=64, description="past samples a message may carry")
     max_batch_messages: int = Field(5000, ge=1, le=100_000, description="messages per /v1/shares:batch")
-    replay_ttl_s: float = Field(120.0, gt=0.0, description="how long a (cav_id, seq) is remembered")
+    replay_ttl_s: float = Field(
+        120.0, gt=0.0, description="how long a (cav_id, seq) is remembered, at least (its bucket of 64 "
+        "seqs lives this long after its newest seq: `services.keys.replay_guard`)"
+    )
 
     # --- windows in Redis ------------------------------------------------------------------------
     obs_ttl_s: float = Field(

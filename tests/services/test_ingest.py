@@ -193,3 +193,32 @@ def test_the_due_stream_forgets_entries_older_than_the_state_ttl(redis_url: str)
     old = [e for e in entries if e[1][b"r"] == b"x"]
     assert len(old) < 100  # '~' cuts whole nodes: at most the youngest node's worth is left
     assert len(entries) - len(old) == 1  # the new entry is there
+
+
+def test_replay_guards_share_a_small_hash_per_64_seqs(redis_url: str) -> None:
+    """One guard key per message was 150 bytes of Redis memory for replay_ttl_s at 10 Hz per CAV;
+    a hash per 64 consecutive seqs keeps every guard (duplicates and conflicts still told apart,
+    whichever bucket) in a fraction of that, each bucket expiring replay_ttl_s after its newest seq."""
+    s = Settings(redis_url=redis_url, partitions=4, region_deg=0.05)
+    first_batch = [msg(seq=q, t=NOW + q / 10) for q in range(130)]
+
+    async def go():
+        client = aioredis.Redis.from_url(redis_url)
+        store = ShareStore(client, s)
+        first = await store.apply(first_batch)
+        again = await store.apply([msg(seq=5, t=NOW + 0.5), msg(seq=129, t=NOW + 12.9),
+                                   msg(seq=70, t=NOW + 7.0, lat=41.8078)])
+        await client.aclose()
+        return first, again
+
+    first, again = asyncio.run(go())
+    assert all(a["status"] == "accepted" for a in first)
+    assert [a["status"] for a in again] == ["duplicate", "duplicate", "conflict"]
+    r = redis.Redis.from_url(redis_url)
+    guards = sorted(k.decode() for k in r.keys("hv:*:seen:*"))
+    partition = keys.partition_of(keys.region_of(41.8077, -72.2540, s.region_deg), s.partitions)
+    assert guards == sorted(keys.replay_guard(partition, "cav-1", q)[0] for q in (0, 64, 128))
+    assert [r.hlen(k) for k in sorted(guards, key=lambda k: int(k.rsplit(":", 1)[1]))] == [64, 64, 2]
+    assert all(0 < r.pttl(k) <= s.replay_ttl_s * 1000 for k in guards)
+    full = keys.replay_guard(partition, "cav-1", 0)[0]
+    assert r.memory_usage(full) / 64 < 40  # bytes per guard (21 measured; a key each: 150)
