@@ -11,7 +11,7 @@ Store (`ShareStore.apply`): one Lua script call per partition touched (one slot:
 the partition's hash tag), atomic per partition, all of a request's in one pipeline (`services.lua`).
 For each message, in order:
 
-1. `HSETNX hv:{p}:seen:<cav>:<seq // 64> <seq> <digest>` (then `PEXPIRE` replay_ttl: a seq is
+1. `HSETNX hv:{p}:guards:<cav>:<seq // 64> <seq> <digest>` (then `PEXPIRE` replay_ttl: a seq is
    remembered at least replay_ttl_s, its 64-seq bucket's newest a little longer), the digest being a
    hash of what the message writes in this partition: if the guard exists the message was applied to
    this partition before -> nothing more: a duplicate when the digests match (a retry, never applied

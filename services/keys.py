@@ -22,7 +22,7 @@ one-node one, which refuses a cross-slot request (CROSSSLOT) as any cluster does
 | `hv:{p<k>}:due` | stream | an entry per (region, step) at its first report | capped; `state_ttl_s` |
 | `hv:{p<k>}:obs:<region>:<step>` | list | raw observation chunks of a 10 Hz step | `obs_ttl_s` (1st chunk) |
 | `hv:{p<k>}:mark:<region>:<step>` | string | first-arrival time (ms) of a region step | `obs_ttl_s` |
-| `hv:{p<k>}:seen:<cav>:<seq // 64>` | hash | replay guards: seq -> digest of its writes | `replay_ttl_s` |
+| `hv:{p<k>}:guards:<cav>:<seq // 64>` | hash | replay guards: seq -> digest of its writes | `replay_ttl_s` |
 | `hv:{p<k>}:state:<region>` | hash | `step` (last committed), `blob` (detector state) | `region_data_ttl_s` |
 | `hv:{p<k>}:track:<region>` | string | heading chain and latest prediction per target | `region_data_ttl_s` |
 | `hv:{p<k>}:pred:<region>:<step>` | string | first predicted point of targets at `step` | `obs_ttl_s` |
@@ -152,7 +152,9 @@ def replay_guard(partition: int, cav_id: str, seq: int) -> tuple[str, str]:
     """(key, field) of a (cav_id, seq)'s guard: one small hash per 64 consecutive seqs of a CAV. A key
     per message cost 150 bytes of Redis memory (key, value, expiry entry; Redis 7.0's used_memory)
     for replay_ttl_s, ~1.8 GB for 10,000 CAVs at 10 Hz; a hash of 64 fields (listpack) 21 per seq."""
-    return f"{PREFIX}:{tag(partition)}:seen:{cav_id}:{seq // REPLAY_BUCKET_SEQS}", str(seq)
+    # not `seen:`, the string keys of one guard per message before: an upgrade without a flush must
+    # not meet a string where it expects a hash (WRONGTYPE)
+    return f"{PREFIX}:{tag(partition)}:guards:{cav_id}:{seq // REPLAY_BUCKET_SEQS}", str(seq)
 
 
 def region_state(partition: int, region: str) -> str:

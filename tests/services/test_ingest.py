@@ -201,6 +201,10 @@ def test_replay_guards_share_a_small_hash_per_64_seqs(redis_url: str) -> None:
     whichever bucket) in a fraction of that, each bucket expiring replay_ttl_s after its newest seq."""
     s = Settings(redis_url=redis_url, partitions=4, region_deg=0.05)
     first_batch = [msg(seq=q, t=NOW + q / 10) for q in range(130)]
+    partition = keys.partition_of(keys.region_of(41.8077, -72.2540, s.region_deg), s.partitions)
+    # a guard of the former layout (a string per message), left by a service upgraded without a
+    # flush, under the name the bucket of seqs 64-127 would have had with the old prefix
+    redis.Redis.from_url(redis_url).set(f"hv:{keys.tag(partition)}:seen:cav-1:1", b"x", px=60_000)
 
     async def go():
         client = aioredis.Redis.from_url(redis_url)
@@ -215,8 +219,7 @@ def test_replay_guards_share_a_small_hash_per_64_seqs(redis_url: str) -> None:
     assert all(a["status"] == "accepted" for a in first)
     assert [a["status"] for a in again] == ["duplicate", "duplicate", "conflict"]
     r = redis.Redis.from_url(redis_url)
-    guards = sorted(k.decode() for k in r.keys("hv:*:seen:*"))
-    partition = keys.partition_of(keys.region_of(41.8077, -72.2540, s.region_deg), s.partitions)
+    guards = sorted(k.decode() for k in r.keys("hv:*:guards:*"))
     assert guards == sorted(keys.replay_guard(partition, "cav-1", q)[0] for q in (0, 64, 128))
     assert [r.hlen(k) for k in sorted(guards, key=lambda k: int(k.rsplit(":", 1)[1]))] == [64, 64, 2]
     assert all(0 < r.pttl(k) <= s.replay_ttl_s * 1000 for k in guards)
