@@ -186,7 +186,8 @@ class Detector:
         new alpha keeps every W_n valid) nor the speed knobs. A stored state whose identity differs was
         summed under other f and g: it must restart, not resume (`services.worker.RegionState`)."""
         params = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in _NOT_IDENTITY}
-        return hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest()[:16]
+        # default=float: a numpy scalar given directly (np.float32, np.int64) digests as its value
+        return hashlib.sha256(json.dumps(params, sort_keys=True, default=float).encode()).hexdigest()[:16]
 
     def state_to_bytes(self, state: State) -> bytes:
         return state_to_bytes(self.kind, state)

@@ -12,11 +12,12 @@ the partition's hash tag), atomic per partition, all of a request's in one pipel
 For each message, in order:
 
 1. `HSETNX hv:{p}:guards:<cav>:<seq // 64> <seq> <digest>` (then `PEXPIRE` replay_ttl: a seq is
-   remembered at least replay_ttl_s, its 64-seq bucket's newest a little longer), the digest being a
-   hash of what the message writes in this partition: if the guard exists the message was applied to
-   this partition before -> nothing more: a duplicate when the digests match (a retry, never applied
-   twice), a conflict when they differ (the sender reused a seq for other content, e.g. a CAV
-   restarted with its counter at 0: refused, said so, instead of dropped as a "duplicate").
+   remembered at least replay_ttl_s, at most 64 of the CAV's send intervals longer), the digest
+   being a hash of what the message writes in this partition: if the guard exists the message was
+   applied to this partition before -> nothing more: a duplicate when the digests match (a retry,
+   never applied twice), a conflict when they differ (the sender reused a seq for other content,
+   e.g. a CAV restarted with its counter at 0: refused, said so, instead of dropped as a
+   "duplicate").
 2. else its chunks join those of the request's other new messages: per region step ONE list element
    `[chunk, chunk, ...]` is RPUSHed on `hv:{p}:obs:<region>:<step>` (TTL `obs_ttl_s`; the worker
    reads each element once), and for a region step seen for the first time (`SET NX` of its mark),

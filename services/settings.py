@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from functools import cached_property, lru_cache
+from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -88,6 +88,13 @@ def parse_cav_tokens(entries: tuple[str, ...]) -> dict[str, CavIds | None]:
     return tokens
 
 
+@lru_cache(maxsize=16)
+def _parsed_cav_tokens(entries: tuple[str, ...]) -> dict[str, CavIds | None]:
+    """`parse_cav_tokens`, once per token list (every request asks; keyed by the list itself, so a
+    copy of the settings with other tokens never reads a stale parse)."""
+    return parse_cav_tokens(entries)
+
+
 class Settings(BaseSettings):
     # hide_input_in_errors: a ValidationError's text (a traceback of a bare `Settings()`) must not
     # echo a secret variable; `load_settings` shows the inputs of the others
@@ -143,7 +150,8 @@ class Settings(BaseSettings):
     max_batch_messages: int = Field(5000, ge=1, le=100_000, description="messages per /v1/shares:batch")
     replay_ttl_s: float = Field(
         120.0, gt=0.0, description="how long a (cav_id, seq) is remembered, at least (its bucket of 64 "
-        "seqs lives this long after its newest seq: `services.keys.replay_guard`)"
+        "seqs lives this long after its newest seq, so up to 64 send intervals longer: "
+        "`services.keys.replay_guard`)"
     )
 
     # --- windows in Redis ------------------------------------------------------------------------
@@ -273,14 +281,14 @@ class Settings(BaseSettings):
         last positions must not outlive the forget rule)."""
         return min(self.state_ttl_s, self.target_forget_steps / 10.0)
 
-    @cached_property
+    @property
     def cav_token_ids(self) -> dict[str, CavIds | None]:
         """Each CAV token (bare, without its `@...`) and the cav_ids it may post as (None: any)."""
-        return parse_cav_tokens(self.cav_tokens)
+        return _parsed_cav_tokens(self.cav_tokens)
 
-    @cached_property
+    @property
     def cav_token_set(self) -> frozenset[str]:
-        return frozenset(self.cav_token_ids)
+        return frozenset(_parsed_cav_tokens(self.cav_tokens))
 
     @property
     def subscriber_token_set(self) -> frozenset[str]:

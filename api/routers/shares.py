@@ -2,9 +2,10 @@
 
 Order of checks: body size (413, `api.app.BodyLimit`, before anything is parsed), bearer token
 (401 none, 403 not a CAV token), content type (415 unless `application/json`), wire schema (422,
-`api.schemas`, strict types), the token's cav_ids (403 when the token is bound,
-`token@cav-id|prefix*` in HVWATCH_CAV_TOKENS, and a message's cav_id is not among them: for a batch,
-one such message refuses the whole batch), settings limits (422, `services.ingest.check_limits`).
+`api.schemas`, strict types; for a batch also its `max_batch_messages`), the token's cav_ids (403
+when the token is bound, `token@cav-id|prefix*` in HVWATCH_CAV_TOKENS, and a message's cav_id is
+not among them: for a batch, one such message refuses the whole batch), settings limits (422,
+`services.ingest.check_limits`).
 Only then is anything written; see `services.ingest` for replay idempotency and what a partition
 write does.
 Both endpoints parse their own body (pydantic's JSON parser, no dict stage), so a body too deep or a

@@ -138,3 +138,12 @@ def test_repr_and_str_show_no_secret() -> None:
         for secret in ("UrlPw9sec", "redis.internal", "cavTok1sec", "cavTok2sec", "subTok1sec"):
             assert secret not in shown, shown
     assert s.redis_url.startswith("redis://admin:") and s.cav_token_set == {"cavTok1sec", "cavTok2sec"}
+
+
+def test_a_copy_with_other_tokens_reads_its_own_tokens() -> None:
+    """The parsed token list is cached by the list itself, never on the instance: a copy made with
+    other tokens (pydantic copies an instance's __dict__) must not keep the original's."""
+    s = Settings(cav_tokens=("a", "b@cav-1"))
+    copy = s.model_copy(update={"cav_tokens": ("z@cav-9",)})
+    assert s.cav_token_set == {"a", "b"} and copy.cav_token_set == {"z"}
+    assert copy.cav_token_ids["z"].allows("cav-9") and not copy.cav_token_ids["z"].allows("cav-1")
