@@ -1,5 +1,6 @@
 // The operator page (`GET /operator`): live alarms from `WS /v1/alarms`, resumed without a gap after
-// a dropped connection. The DOM-free parts are exported and tested with node against the live API
+// a dropped connection, drawn on a map, and a target's current state (`GET /v1/targets/{id}`) on a
+// click. The DOM-free parts are exported and tested with node against the live API
 // (tests/api/test_operator.py); the page wiring at the bottom runs only in a browser.
 
 export const MAX_ROWS = 500; // the table keeps the newest alarms; the rest stay in the capped stream
@@ -106,14 +107,182 @@ export class AlarmFeed {
   }
 }
 
+// ------------------------------------------------------------------------- map and target view
+
+export const MAP_ALARMS = 200; // the newest alarms drawn on the map
+const M_PER_DEG = 111_320; // metres per degree of latitude (and of longitude at the equator)
+const MIN_SPAN_M = 200; // one alarm, or alarms on one spot: the map still shows 200 m around them
+
+/**
+ * Where alarms (newest first) fall on a `width` x `height` map in px (y down, north up), with the
+ * same metres per px on both axes: a local equirectangular projection around their mean latitude,
+ * longitudes unwrapped around the newest alarm (a cluster across the antimeridian stays together),
+ * fitted inside `pad` px of margin. Returns { points: [{ x, y, alarm }], metresPerPx }.
+ */
+export function mapLayout(alarms, width, height, pad = 16) {
+  if (!alarms.length) return { points: [], metresPerPx: null };
+  const lon0 = Number(alarms[0].lon);
+  const lat0 = alarms.reduce((sum, a) => sum + Number(a.lat), 0) / alarms.length;
+  const kx = M_PER_DEG * Math.cos((lat0 * Math.PI) / 180);
+  const metres = alarms.map((a) => {
+    const dlon = Number(a.lon) - lon0;
+    return [(dlon - 360 * Math.round(dlon / 360)) * kx, (Number(a.lat) - lat0) * M_PER_DEG];
+  });
+  const xs = metres.map((m) => m[0]);
+  const ys = metres.map((m) => m[1]);
+  const [minX, maxX, minY, maxY] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
+  const innerW = Math.max(1, width - 2 * pad);
+  const innerH = Math.max(1, height - 2 * pad);
+  const metresPerPx = Math.max((maxX - minX) / innerW, (maxY - minY) / innerH, MIN_SPAN_M / Math.min(innerW, innerH));
+  const [cx, cy] = [(minX + maxX) / 2, (minY + maxY) / 2];
+  const points = metres.map(([x, y], i) => ({
+    x: width / 2 + (x - cx) / metresPerPx,
+    y: height / 2 - (y - cy) / metresPerPx,
+    alarm: alarms[i],
+  }));
+  return { points, metresPerPx };
+}
+
+/** The longest round length (1, 2 or 5 x 10^k m) whose bar fits in `maxPx`: { metres, px, label }. */
+export function scaleBar(metresPerPx, maxPx = 120) {
+  let metres = 1;
+  for (let k = -1; k < 8; k += 1) {
+    for (const m of [1, 2, 5]) {
+      const candidate = m * 10 ** k;
+      if (candidate / metresPerPx <= maxPx) metres = candidate;
+    }
+  }
+  const label = metres >= 1000 ? `${metres / 1000} km` : `${metres} m`;
+  return { metres, px: metres / metresPerPx, label };
+}
+
+/** `GET /v1/targets/{id}` for a page served at `base` (ids may hold '/': escaped, the route takes it). */
+export function targetUrl(base, targetId) {
+  return new URL(`/v1/targets/${encodeURIComponent(targetId)}`, base).toString();
+}
+
+/**
+ * What the service knows now about a target: { ok: true, view } or { ok: false, status, reason }
+ * (404: no longer tracked, e.g. forgotten after the forget window). The token goes in the
+ * Authorization header, never the URL.
+ */
+export async function fetchTarget(base, token, targetId, fetchImpl = fetch) {
+  let reply;
+  try {
+    reply = await fetchImpl(targetUrl(base, targetId), { headers: { Authorization: `Bearer ${token}` } });
+  } catch (error) {
+    return { ok: false, status: 0, reason: `the service did not answer (${error.message})` };
+  }
+  const body = await reply.json().catch(() => ({}));
+  if (reply.ok) return { ok: true, view: body };
+  return { ok: false, status: reply.status, reason: typeof body.detail === "string" ? body.detail : reply.statusText };
+}
+
+const utc = (unixSeconds) => new Date(unixSeconds * 1000).toISOString().replace("T", " ").slice(0, 22);
+
+/** A target view as (label, text) rows for the details panel (text only, like the table). */
+export function targetRows(view) {
+  const rows = [
+    ["target", String(view.target_id)],
+    ["mode", String(view.mode)],
+    ["statistic / threshold", `${Number(view.statistic).toFixed(2)} / ${Number(view.threshold).toFixed(2)}`],
+    ["errors seen", String(view.n_samples)],
+    ["last seen (UTC)", utc(view.t)],
+    ["lat, lon", `${Number(view.lat).toFixed(6)}, ${Number(view.lon).toFixed(6)}`],
+    ["last alarm (UTC)", view.last_alarm_step === null ? "none" : utc(view.last_alarm_step / 10)],
+  ];
+  const p = view.prediction;
+  if (p) {
+    rows.push(["predicted (0.2 s)", `${Number(p.lat).toFixed(6)}, ${Number(p.lon).toFixed(6)}`]);
+    rows.push(["σx, σy (m), ρ", `${Number(p.sigma_x_m).toFixed(2)}, ${Number(p.sigma_y_m).toFixed(2)}, ${Number(p.rho).toFixed(2)}`]);
+  }
+  return rows;
+}
+
 // ---------------------------------------------------------------------------------- the page
+
+const SVG_NS = "http://www.w3.org/2000/svg";
+
+function svg(doc, name, attributes) {
+  const element = doc.createElementNS(SVG_NS, name);
+  for (const [key, value] of Object.entries(attributes)) element.setAttribute(key, String(value));
+  return element;
+}
 
 function wirePage(doc, win) {
   const $ = (id) => doc.getElementById(id);
   const rows = $("alarms");
   const status = $("status");
+  const map = $("map");
+  const details = $("details");
   let feed = null;
   let count = 0;
+  let token = "";
+  const mapAlarms = []; // newest first
+
+  let asked = 0; // the newest click wins: a slow earlier reply must not overwrite a later one
+  const showTarget = async (targetId) => {
+    const mine = ++asked;
+    details.replaceChildren(doc.createTextNode(`asking the service about ${targetId}…`));
+    const answer = await fetchTarget(win.location.href, token, targetId);
+    if (mine !== asked) return;
+    const list = doc.createElement("dl");
+    const pairs = answer.ok
+      ? targetRows(answer.view)
+      : [["target", String(targetId)], ["not available", `${answer.status || ""} ${answer.reason}`.trim()]];
+    for (const [label, text] of pairs) {
+      const dt = doc.createElement("dt");
+      dt.textContent = label;
+      const dd = doc.createElement("dd");
+      dd.textContent = text;
+      list.append(dt, dd);
+    }
+    details.replaceChildren(list);
+  };
+
+  const drawMap = () => {
+    const width = Number(map.getAttribute("width"));
+    const height = Number(map.getAttribute("height"));
+    const { points, metresPerPx } = mapLayout(mapAlarms, width, height);
+    const shapes = [svg(doc, "rect", { x: 0, y: 0, width, height, fill: "#f7f7f9" })];
+    // oldest first, so the newest are drawn on top
+    for (let i = points.length - 1; i >= 0; i -= 1) {
+      const { x, y, alarm } = points[i];
+      const dot = svg(doc, "circle", {
+        cx: x.toFixed(1), cy: y.toFixed(1), r: i === 0 ? 6 : 4,
+        fill: i === 0 ? "#d0021b" : "#6b6b73", "fill-opacity": i === 0 ? 1 : Math.max(0.25, 1 - i / points.length),
+      });
+      const title = svg(doc, "title", {});
+      title.textContent = `${alarm.target_id} · ${alarmCells(alarm)[0]} UTC (click: what the service knows now)`;
+      dot.appendChild(title);
+      dot.style.cursor = "pointer";
+      dot.addEventListener("click", () => showTarget(alarm.target_id));
+      shapes.push(dot);
+    }
+    if (metresPerPx) {
+      const bar = scaleBar(metresPerPx);
+      const [x0, x1, y] = [10, 10 + bar.px, height - 10];
+      const ink = { stroke: "#1d1d1f", "stroke-width": 2 };
+      shapes.push(svg(doc, "line", { x1: x0, y1: y, x2: x1, y2: y, ...ink }));
+      for (const x of [x0, x1]) shapes.push(svg(doc, "line", { x1: x, y1: y - 4, x2: x, y2: y + 1, ...ink }));
+      const label = svg(doc, "text", { x: (x0 + x1) / 2, y: y - 6, "font-size": 11, "text-anchor": "middle" });
+      label.textContent = bar.label;
+      const legend = svg(doc, "text", { x: width - 10, y: 16, "font-size": 11, "text-anchor": "end", fill: "#555" });
+      legend.textContent = "north up · newest in red";
+      shapes.push(label, legend);
+    }
+    map.replaceChildren(...shapes);
+    redrawWhenLeft = false;
+  };
+  // A redraw replaces every dot: under the pointer it would swallow the click (pressed on one
+  // element, released on another) and reset the tooltip. Alarms arriving meanwhile are drawn on leave.
+  let pointerOnMap = false;
+  let redrawWhenLeft = false;
+  map.addEventListener("pointerenter", () => { pointerOnMap = true; });
+  map.addEventListener("pointerleave", () => {
+    pointerOnMap = false;
+    if (redrawWhenLeft) drawMap();
+  });
 
   $("token").value = win.sessionStorage.getItem("hvwatch-token") || "";
   const say = (text, kind = "") => {
@@ -128,11 +297,17 @@ function wirePage(doc, win) {
       td.textContent = text;
       tr.appendChild(td);
     }
-    tr.title = `alarm ${alarm.id}, step ${alarm.step}, region ${alarm.region}`;
+    tr.title = `alarm ${alarm.id}, step ${alarm.step}, region ${alarm.region} (click: what the service knows now)`;
+    tr.style.cursor = "pointer";
+    tr.addEventListener("click", () => showTarget(alarm.target_id));
     rows.insertBefore(tr, rows.firstChild);
     while (rows.children.length > MAX_ROWS) rows.removeChild(rows.lastChild);
     count += 1;
     $("count").textContent = String(count);
+    mapAlarms.unshift(alarm);
+    if (mapAlarms.length > MAP_ALARMS) mapAlarms.length = MAP_ALARMS;
+    if (pointerOnMap) redrawWhenLeft = true;
+    else drawMap();
   };
 
   const onStatus = (state, info) => {
@@ -144,6 +319,7 @@ function wirePage(doc, win) {
     $("connect").textContent = state === "refused" || state === "stopped" ? "Connect" : "Disconnect";
   };
 
+  drawMap();
   $("form").addEventListener("submit", (event) => {
     event.preventDefault();
     if (feed && !feed.stopped) {
@@ -152,7 +328,7 @@ function wirePage(doc, win) {
       $("connect").textContent = "Connect";
       return;
     }
-    const token = $("token").value.trim();
+    token = $("token").value.trim();
     if (!token) return say("a subscriber token is required", "err");
     win.sessionStorage.setItem("hvwatch-token", token);
     feed = new AlarmFeed({

@@ -4,12 +4,15 @@ own ES module, run by node against the live API and Redis) resuming without a ga
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import subprocess
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
+import redis
 from service_live import SUB_TOKEN, LiveApi, publish
 
 MODULE = Path(__file__).resolve().parents[2] / "api" / "static" / "operator.js"
@@ -87,3 +90,81 @@ def test_the_page_feed_stops_on_a_refused_token(live_api: LiveApi) -> None:
     refused = [e for e in events if e.get("status") == "refused"]
     assert refused and refused[0]["code"] == 4403
     assert not any(e.get("status") == "reconnecting" for e in events)  # no retry loop on a bad token
+
+
+VIEW = Path(__file__).resolve().parent / "operator_view.mjs"
+
+
+def _view(request: dict) -> dict:
+    out = subprocess.run([*_node(), str(VIEW), MODULE.as_uri(), json.dumps(request)],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+def _alarm(target: str, lat: float, lon: float) -> dict:
+    return {"target_id": target, "lat": lat, "lon": lon, "t": 1765600000.0}
+
+
+def test_the_map_keeps_metres_equal_on_both_axes_and_north_up() -> None:
+    # at 60°N a degree of longitude is half a degree of latitude: 1 km east and 1 km north of "c"
+    d_lat = 1000 / 111_320
+    d_lon = d_lat / math.cos(math.radians(60 + d_lat / 3))  # around the three alarms' mean latitude
+    alarms = [_alarm("c", 60.0, 10.0), _alarm("east", 60.0, 10.0 + d_lon),
+              _alarm("north", 60.0 + d_lat, 10.0)]
+    out = _view({"layout": [alarms, 480, 320]})
+    c, east, north = ({p["target_id"]: p for p in out["points"]}[k] for k in ("c", "east", "north"))
+    assert east["x"] - c["x"] == pytest.approx(north["y"] * -1 + c["y"], rel=1e-6)  # same px per metre
+    assert east["y"] == pytest.approx(c["y"]) and north["x"] == pytest.approx(c["x"])
+    assert north["y"] < c["y"]  # north is up
+    assert out["metresPerPx"] == pytest.approx(1000 / (320 - 2 * 16), rel=1e-6)  # the height binds
+    assert all(16 - 1e-9 <= p["x"] <= 480 - 16 + 1e-9 and 16 - 1e-9 <= p["y"] <= 320 - 16 + 1e-9
+               for p in out["points"])
+
+
+def test_the_map_keeps_a_cluster_across_the_antimeridian_together_and_a_single_alarm_centred() -> None:
+    out = _view({"layout": [[_alarm("w", 0.0, 179.9995), _alarm("e", 0.0, -179.9995)], 480, 320]})
+    w, e = out["points"]
+    # 111 m apart, not 40,000 km
+    assert e["x"] - w["x"] == pytest.approx(111.32 / out["metresPerPx"], rel=1e-3)
+    one = _view({"layout": [[_alarm("only", 41.8, -72.25)], 480, 320]})
+    assert one["points"][0]["x"] == 240 and one["points"][0]["y"] == 160
+    assert one["metresPerPx"] == pytest.approx(200 / 288)  # 200 m across the shorter side
+    assert _view({"layout": [[], 480, 320]}) == {"metresPerPx": None, "points": []}
+
+
+@pytest.mark.parametrize(("metres_per_px", "metres", "label"), [(5.0, 500, "500 m"), (20.0, 2000, "2 km"),
+                                                                (0.3, 20, "20 m")])
+def test_the_scale_bar_is_the_longest_round_length_that_fits(metres_per_px: float, metres: int,
+                                                             label: str) -> None:
+    bar = _view({"scale": [metres_per_px, 120]})
+    assert bar["metres"] == metres and bar["label"] == label and bar["px"] <= 120
+
+
+def test_the_target_view_reads_get_targets_with_the_token_in_a_header(live_api: LiveApi) -> None:
+    from services import keys
+    from services.worker import RegionState, load_models
+
+    settings = live_api.settings
+    _, detector = load_models(settings)
+    region = keys.region_of(41.8, -72.25, settings.region_deg)
+    state = RegionState.empty(detector)
+    state.ids, state.det = ["lane/7"], detector.init(1)
+    state.last_step, state.first_step, state.last_alarm = (np.array([17656000003]), np.array([17656000000]),
+                                                           np.array([-1]))
+    state.z_lon, state.z_lat = np.array([-72.25]), np.array([41.8])
+    client = redis.Redis.from_url(settings.redis_url)
+    partition = keys.partition_of(region, settings.partitions)
+    client.hset(keys.region_state(partition, region), mapping={"step": 17656000003,
+                                                               "blob": state.to_blob(detector, region)})
+    client.zadd(keys.region_index(partition), {region: 17656000003})
+    base = f"{live_api.url}/operator"
+    found = _view({"target": [base, SUB_TOKEN, "lane/7"]})
+    assert found["ok"] and found["view"]["target_id"] == "lane/7" and found["view"]["region"] == region
+    assert found["url"].endswith("/v1/targets/lane%2F7") and SUB_TOKEN not in found["url"]
+    assert ["target", "lane/7"] in found["rows"] and ["last alarm (UTC)", "none"] in found["rows"]
+    missing = _view({"target": [base, SUB_TOKEN, "nobody"]})
+    assert missing == {"ok": False, "status": 404, "url": missing["url"],
+                       "reason": "target 'nobody' is not tracked in any active region"}
+    refused = _view({"target": [base, "wrong", "lane/7"]})
+    assert not refused["ok"] and refused["status"] == 403

@@ -1,0 +1,21 @@
+// Runs the operator page's map and target-view helpers (api/static/operator.js) for
+// tests/api/test_operator.py. Usage: node operator_view.mjs MODULE_URL REQUEST_JSON
+//   {"layout": [alarms, width, height]}     -> mapLayout's points (x, y, target_id) and metresPerPx
+//   {"scale": [metresPerPx, maxPx]}          -> scaleBar
+//   {"target": [base, token, targetId]}      -> fetchTarget against a live API, with targetRows
+// Prints one JSON line.
+const [moduleUrl, requestText] = process.argv.slice(2);
+const page = await import(moduleUrl);
+const request = JSON.parse(requestText);
+let out;
+if (request.layout) {
+  const { points, metresPerPx } = page.mapLayout(...request.layout);
+  out = { metresPerPx, points: points.map((p) => ({ x: p.x, y: p.y, target_id: p.alarm.target_id })) };
+} else if (request.scale) {
+  out = page.scaleBar(...request.scale);
+} else if (request.target) {
+  const answer = await page.fetchTarget(...request.target);
+  out = answer.ok ? { ...answer, rows: page.targetRows(answer.view) } : answer;
+  out.url = page.targetUrl(request.target[0], request.target[2]);
+}
+process.stdout.write(JSON.stringify(out) + "\n");
