@@ -27,11 +27,12 @@ def _static(name: str, media_type: str) -> FileResponse:
                                  "Cache-Control": "no-cache"})
 
 
-@router.get("/operator", include_in_schema=False)
+# HEAD too: uptime checks and link checkers ask with it
+@router.api_route("/operator", methods=["GET", "HEAD"], include_in_schema=False)
 async def operator_page() -> FileResponse:
     return _static("operator.html", "text/html; charset=utf-8")
 
 
-@router.get("/operator/operator.js", include_in_schema=False)
+@router.api_route("/operator/operator.js", methods=["GET", "HEAD"], include_in_schema=False)
 async def operator_script() -> FileResponse:
     return _static("operator.js", "text/javascript; charset=utf-8")

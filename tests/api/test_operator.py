@@ -30,6 +30,8 @@ def test_the_page_and_its_script_are_served_with_a_strict_policy(live_api: LiveA
     assert script.text == MODULE.read_text()
     assert "innerHTML" not in script.text  # alarm fields are only ever written as text
     assert "/operator" not in httpx.get(f"{live_api.url}/openapi.json", timeout=10).text
+    head = httpx.head(f"{live_api.url}/operator", timeout=10)
+    assert head.status_code == 200 and head.content == b"" and "content-security-policy" in head.headers
 
 
 def _node() -> list[str]:
