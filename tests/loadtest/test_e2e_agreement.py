@@ -2,8 +2,9 @@
 
 One short recorded run per scenario (`hvwatch simulate`; highway at noise 0 and 1, urban, with its
 signals, branch roads and two directions, at noise 2; MCuSum and GLRT, whose states are wider, on
-the highway at noise 0), replayed through the real service (`hvwatch up`
-on the test Redis: API, worker, WebSocket) by the load-test client, and the same run through the
+the highway at noise 0; two workers sharing the tiles at noise 1), replayed through the real
+service (`hvwatch up` on the test Redis: API, worker(s), WebSocket) by the load-test client, and
+the same run through the
 offline pipeline (`services.errors.error_series` + the shipped detector, as `hvwatch eval-detect`
 does). Same run, same perception seed, same noise level, same predictor and detector calibration:
 every HV's first alarm step must be the same, and the set of alarmed HVs too.
@@ -78,13 +79,13 @@ def _offline_first_alarms(run_dir: Path, scenario: str, predictor: str, detector
 
 
 @pytest.mark.parametrize(
-    ("scenario", "noise_level", "detector"),
-    [("highway", 0, "cusum"), ("highway", 1, "cusum"), ("urban", 2, "cusum"),
-     ("highway", 0, "mcusum"), ("highway", 0, "glrt")],
+    ("scenario", "noise_level", "detector", "workers"),
+    [("highway", 0, "cusum", 1), ("highway", 1, "cusum", 1), ("urban", 2, "cusum", 1),
+     ("highway", 0, "mcusum", 1), ("highway", 0, "glrt", 1), ("highway", 1, "cusum", 2)],
 )
 def test_live_alarms_match_offline_target_by_target(tmp_path_factory: pytest.TempPathFactory, redis_url: str,
                                                     tmp_path: Path, scenario: str, noise_level: int,
-                                                    detector: str) -> None:
+                                                    detector: str, workers: int) -> None:
     recorded_run = _recorded_run(scenario, tmp_path_factory)
     predictor = _predictor(scenario)
     env = {"HVWATCH_REDIS_URL": redis_url, "HVWATCH_CAV_TOKENS": "cav-t",
@@ -92,7 +93,7 @@ def test_live_alarms_match_offline_target_by_target(tmp_path_factory: pytest.Tem
            "HVWATCH_MAX_CLOCK_SKEW_S": "0", "HVWATCH_DUE_GRACE_MS": "1000", "HVWATCH_SCENARIO": scenario,
            "HVWATCH_PREDICTOR": predictor, "HVWATCH_DETECTOR": detector, "HVWATCH_ALPHA": str(ALPHA),
            "HVWATCH_NOISE_LEVEL": str(noise_level)}
-    with ServiceProcess(env=env, log_path=tmp_path / "service.log") as service:
+    with ServiceProcess(env=env, log_path=tmp_path / "service.log", workers=workers) as service:
         service.wait_ready()
         cfg = LoadConfig(url=service.url, cav_token="cav-t", sub_token="sub-t", rate="max",
                          noise_level=noise_level, gateway=True, progress=False)
