@@ -221,8 +221,12 @@ function wirePage(doc, win) {
   const mapAlarms = []; // newest first
 
   let asked = 0; // the newest click wins: a slow earlier reply must not overwrite a later one
+  let selected = null; // the target the panel shows: its rows and dots are marked
   const showTarget = async (targetId) => {
     const mine = ++asked;
+    selected = String(targetId);
+    for (const tr of rows.children) tr.classList.toggle("selected", tr.dataset.target === selected);
+    if (!pointerOnMap) drawMap();
     details.replaceChildren(doc.createTextNode(`asking the service about ${targetId}…`));
     const answer = await fetchTarget(win.location.href, token, targetId);
     if (mine !== asked) return;
@@ -252,6 +256,10 @@ function wirePage(doc, win) {
         cx: x.toFixed(1), cy: y.toFixed(1), r: i === 0 ? 6 : 4,
         fill: i === 0 ? "#d0021b" : "#6b6b73", "fill-opacity": i === 0 ? 1 : Math.max(0.25, 1 - i / points.length),
       });
+      if (String(alarm.target_id) === selected) {
+        dot.setAttribute("stroke", "#1a56db");
+        dot.setAttribute("stroke-width", "2");
+      }
       const title = svg(doc, "title", {});
       title.textContent = `${alarm.target_id} · ${alarmCells(alarm)[0]} UTC (click: what the service knows now)`;
       dot.appendChild(title);
@@ -299,7 +307,16 @@ function wirePage(doc, win) {
     }
     tr.title = `alarm ${alarm.id}, step ${alarm.step}, region ${alarm.region} (click: what the service knows now)`;
     tr.style.cursor = "pointer";
+    tr.dataset.target = String(alarm.target_id);
+    tr.classList.toggle("selected", tr.dataset.target === selected);
+    tr.tabIndex = 0; // reachable with Tab; Enter or Space opens it like a click
     tr.addEventListener("click", () => showTarget(alarm.target_id));
+    tr.addEventListener("keydown", (event) => {
+      if (event.key === "Enter" || event.key === " ") {
+        event.preventDefault();
+        showTarget(alarm.target_id);
+      }
+    });
     rows.insertBefore(tr, rows.firstChild);
     while (rows.children.length > MAX_ROWS) rows.removeChild(rows.lastChild);
     count += 1;
