@@ -219,6 +219,14 @@ function wirePage(doc, win) {
   let count = 0;
   let token = "";
   const mapAlarms = []; // newest first
+  // A redraw replaces every dot: under the pointer it would swallow the click (pressed on one
+  // element, released on another) and reset the tooltip. What changes meanwhile is drawn on leave.
+  let pointerOnMap = false;
+  let redrawWhenLeft = false;
+  const redraw = () => {
+    if (pointerOnMap) redrawWhenLeft = true;
+    else drawMap();
+  };
 
   let asked = 0; // the newest click wins: a slow earlier reply must not overwrite a later one
   let selected = null; // the target the panel shows: its rows and dots are marked
@@ -226,7 +234,7 @@ function wirePage(doc, win) {
     const mine = ++asked;
     selected = String(targetId);
     for (const tr of rows.children) tr.classList.toggle("selected", tr.dataset.target === selected);
-    if (!pointerOnMap) drawMap();
+    redraw();
     details.replaceChildren(doc.createTextNode(`asking the service about ${targetId}…`));
     const answer = await fetchTarget(win.location.href, token, targetId);
     if (mine !== asked) return;
@@ -282,10 +290,6 @@ function wirePage(doc, win) {
     map.replaceChildren(...shapes);
     redrawWhenLeft = false;
   };
-  // A redraw replaces every dot: under the pointer it would swallow the click (pressed on one
-  // element, released on another) and reset the tooltip. Alarms arriving meanwhile are drawn on leave.
-  let pointerOnMap = false;
-  let redrawWhenLeft = false;
   map.addEventListener("pointerenter", () => { pointerOnMap = true; });
   map.addEventListener("pointerleave", () => {
     pointerOnMap = false;
@@ -323,8 +327,7 @@ function wirePage(doc, win) {
     $("count").textContent = String(count);
     mapAlarms.unshift(alarm);
     if (mapAlarms.length > MAP_ALARMS) mapAlarms.length = MAP_ALARMS;
-    if (pointerOnMap) redrawWhenLeft = true;
-    else drawMap();
+    redraw();
   };
 
   const onStatus = (state, info) => {
