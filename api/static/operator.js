@@ -113,34 +113,50 @@ export const MAP_ALARMS = 200; // the newest alarms drawn on the map
 const M_PER_DEG = 111_320; // metres per degree of latitude (and of longitude at the equator)
 const MIN_SPAN_M = 200; // one alarm, or alarms on one spot: the map still shows 200 m around them
 
+const unwrap = (dlon) => dlon - 360 * Math.round(dlon / 360); // across the antimeridian
+
+/** Alarms on the map of `view` ({ lon, lat: its centre, metresPerPx }): [{ x, y, alarm }] in px. */
+function project(alarms, view, width, height) {
+  const kx = M_PER_DEG * Math.cos((view.lat * Math.PI) / 180);
+  return alarms.map((alarm) => ({
+    x: width / 2 + (unwrap(Number(alarm.lon) - view.lon) * kx) / view.metresPerPx,
+    y: height / 2 - ((Number(alarm.lat) - view.lat) * M_PER_DEG) / view.metresPerPx,
+    alarm,
+  }));
+}
+
 /**
  * Where alarms (newest first) fall on a `width` x `height` map in px (y down, north up), with the
- * same metres per px on both axes: a local equirectangular projection around their mean latitude,
+ * same metres per px on both axes: a local equirectangular projection around their centre,
  * longitudes unwrapped around the newest alarm (a cluster across the antimeridian stays together),
- * fitted inside `pad` px of margin. Returns { points: [{ x, y, alarm }], metresPerPx }.
+ * fitted inside `pad` px of margin. With `keep` (the view returned last time) the map stays put
+ * while every alarm is still inside it and a fresh fit would not zoom in more than twice: a live
+ * map whose scale jumped at every alarm would be hard to read.
+ * Returns { points: [{ x, y, alarm }], metresPerPx, view }.
  */
-export function mapLayout(alarms, width, height, pad = 16) {
-  if (!alarms.length) return { points: [], metresPerPx: null };
+export function mapLayout(alarms, width, height, pad = 16, keep = null) {
+  if (!alarms.length) return { points: [], metresPerPx: null, view: null };
   const lon0 = Number(alarms[0].lon);
-  const lat0 = alarms.reduce((sum, a) => sum + Number(a.lat), 0) / alarms.length;
-  const kx = M_PER_DEG * Math.cos((lat0 * Math.PI) / 180);
-  const metres = alarms.map((a) => {
-    const dlon = Number(a.lon) - lon0;
-    return [(dlon - 360 * Math.round(dlon / 360)) * kx, (Number(a.lat) - lat0) * M_PER_DEG];
-  });
-  const xs = metres.map((m) => m[0]);
-  const ys = metres.map((m) => m[1]);
-  const [minX, maxX, minY, maxY] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
+  const dlons = alarms.map((a) => unwrap(Number(a.lon) - lon0));
+  const lats = alarms.map((a) => Number(a.lat));
+  const [minLon, maxLon] = [Math.min(...dlons), Math.max(...dlons)];
+  const [minLat, maxLat] = [Math.min(...lats), Math.max(...lats)];
+  const lat = (minLat + maxLat) / 2;
+  const kx = M_PER_DEG * Math.cos((lat * Math.PI) / 180);
   const innerW = Math.max(1, width - 2 * pad);
   const innerH = Math.max(1, height - 2 * pad);
-  const metresPerPx = Math.max((maxX - minX) / innerW, (maxY - minY) / innerH, MIN_SPAN_M / Math.min(innerW, innerH));
-  const [cx, cy] = [(minX + maxX) / 2, (minY + maxY) / 2];
-  const points = metres.map(([x, y], i) => ({
-    x: width / 2 + (x - cx) / metresPerPx,
-    y: height / 2 - (y - cy) / metresPerPx,
-    alarm: alarms[i],
-  }));
-  return { points, metresPerPx };
+  const fresh = {
+    lon: unwrap(lon0 + (minLon + maxLon) / 2),
+    lat,
+    metresPerPx: Math.max(((maxLon - minLon) * kx) / innerW, ((maxLat - minLat) * M_PER_DEG) / innerH,
+                          MIN_SPAN_M / Math.min(innerW, innerH)),
+  };
+  if (keep && fresh.metresPerPx >= keep.metresPerPx / 2) {
+    const kept = project(alarms, keep, width, height);
+    const inside = (p) => p.x >= pad / 2 && p.x <= width - pad / 2 && p.y >= pad / 2 && p.y <= height - pad / 2;
+    if (kept.every(inside)) return { points: kept, metresPerPx: keep.metresPerPx, view: keep };
+  }
+  return { points: project(alarms, fresh, width, height), metresPerPx: fresh.metresPerPx, view: fresh };
 }
 
 /** The longest round length (1, 2 or 5 x 10^k m) whose bar fits in `maxPx`: { metres, px, label }. */
@@ -219,6 +235,7 @@ function wirePage(doc, win) {
   let count = 0;
   let token = "";
   const mapAlarms = []; // newest first
+  let mapView = null; // kept from draw to draw while the alarms fit (`mapLayout`)
   // A redraw replaces every dot: under the pointer it would swallow the click (pressed on one
   // element, released on another) and reset the tooltip. What changes meanwhile is drawn on leave.
   let pointerOnMap = false;
@@ -255,7 +272,8 @@ function wirePage(doc, win) {
   const drawMap = () => {
     const width = Number(map.getAttribute("width"));
     const height = Number(map.getAttribute("height"));
-    const { points, metresPerPx } = mapLayout(mapAlarms, width, height);
+    const { points, metresPerPx, view } = mapLayout(mapAlarms, width, height, 16, mapView);
+    mapView = view;
     const shapes = [svg(doc, "rect", { x: 0, y: 0, width, height, fill: "#f7f7f9" })];
     // oldest first, so the newest are drawn on top
     for (let i = points.length - 1; i >= 0; i -= 1) {

@@ -1,6 +1,7 @@
 // Runs the operator page's map and target-view helpers (api/static/operator.js) for
 // tests/api/test_operator.py. Usage: node operator_view.mjs MODULE_URL REQUEST_JSON
-//   {"layout": [alarms, width, height]}     -> mapLayout's points (x, y, target_id) and metresPerPx
+//   {"layout": [alarms, width, height, pad, keep]} -> mapLayout's points (x, y, target_id),
+//                                            metresPerPx and view (pad and keep optional)
 //   {"scale": [metresPerPx, maxPx]}          -> scaleBar
 //   {"target": [base, token, targetId]}      -> fetchTarget against a live API, with targetRows
 // Prints one JSON line.
@@ -9,8 +10,8 @@ const page = await import(moduleUrl);
 const request = JSON.parse(requestText);
 let out;
 if (request.layout) {
-  const { points, metresPerPx } = page.mapLayout(...request.layout);
-  out = { metresPerPx, points: points.map((p) => ({ x: p.x, y: p.y, target_id: p.alarm.target_id })) };
+  const { points, metresPerPx, view } = page.mapLayout(...request.layout);
+  out = { metresPerPx, view, points: points.map((p) => ({ x: p.x, y: p.y, target_id: p.alarm.target_id })) };
 } else if (request.scale) {
   out = page.scaleBar(...request.scale);
 } else if (request.target) {

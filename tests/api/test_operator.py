@@ -111,7 +111,7 @@ def _alarm(target: str, lat: float, lon: float) -> dict:
 def test_the_map_keeps_metres_equal_on_both_axes_and_north_up() -> None:
     # at 60°N a degree of longitude is half a degree of latitude: 1 km east and 1 km north of "c"
     d_lat = 1000 / 111_320
-    d_lon = d_lat / math.cos(math.radians(60 + d_lat / 3))  # around the three alarms' mean latitude
+    d_lon = d_lat / math.cos(math.radians(60 + d_lat / 2))  # around the alarms' middle latitude
     alarms = [_alarm("c", 60.0, 10.0), _alarm("east", 60.0, 10.0 + d_lon),
               _alarm("north", 60.0 + d_lat, 10.0)]
     out = _view({"layout": [alarms, 480, 320]})
@@ -132,7 +132,26 @@ def test_the_map_keeps_a_cluster_across_the_antimeridian_together_and_a_single_a
     one = _view({"layout": [[_alarm("only", 41.8, -72.25)], 480, 320]})
     assert one["points"][0]["x"] == 240 and one["points"][0]["y"] == 160
     assert one["metresPerPx"] == pytest.approx(200 / 288)  # 200 m across the shorter side
-    assert _view({"layout": [[], 480, 320]}) == {"metresPerPx": None, "points": []}
+    assert _view({"layout": [[], 480, 320]}) == {"metresPerPx": None, "points": [], "view": None}
+
+
+def test_the_map_keeps_its_view_while_new_alarms_fit_and_refits_when_one_falls_outside() -> None:
+    """A live map whose scale jumped at every alarm would be hard to read: the last view stays while
+    every alarm is inside it (and a fresh fit would not zoom in more than twice)."""
+    first = [_alarm("a", 41.80, -72.250), _alarm("b", 41.80, -72.260)]  # 830 m apart
+    before = _view({"layout": [first, 480, 320]})
+    inside = [_alarm("c", 41.80, -72.255), *first]
+    kept = _view({"layout": [inside, 480, 320, 16, before["view"]]})
+    assert kept["view"] == before["view"]
+    assert {p["target_id"]: (p["x"], p["y"]) for p in kept["points"]}["a"] == next(
+        (p["x"], p["y"]) for p in before["points"] if p["target_id"] == "a")
+    outside = [_alarm("far", 41.80, -72.300), *first]
+    refit = _view({"layout": [outside, 480, 320, 16, before["view"]]})
+    assert refit["metresPerPx"] > before["metresPerPx"] * 4
+    assert all(16 - 1e-9 <= p["x"] <= 480 - 16 + 1e-9 for p in refit["points"])
+    zoomed_in = [_alarm("d", 41.80, -72.2550), _alarm("e", 41.80, -72.2551)]  # 8 m apart
+    closer = _view({"layout": [zoomed_in, 480, 320, 16, before["view"]]})
+    assert closer["metresPerPx"] == pytest.approx(200 / 288)  # more than 2x closer: refitted
 
 
 @pytest.mark.parametrize(("metres_per_px", "metres", "label"), [(5.0, 500, "500 m"), (20.0, 2000, "2 km"),
