@@ -242,9 +242,8 @@ def test_a_worker_behind_never_carries_rows_back_from_a_region_ahead(redis_url: 
     assert copies > fleet.x_m.shape[1]  # the crossing targets have a copy in each tile
 
 
-def test_region_state_blob_round_trip(artifacts: Path, redis_url: str) -> None:
-    settings = make_settings(redis_url, artifacts)
-    _, detector = load_models(settings)
+def two_target_state(detector) -> RegionState:
+    """Targets a and b with CuSum sums 0.5 and 1.5 (b alarmed at step 11)."""
     st = RegionState.empty(detector)
     st.ids = ["a", "b"]
     st.det = detector.init(2)
@@ -254,6 +253,13 @@ def test_region_state_blob_round_trip(artifacts: Path, redis_url: str) -> None:
     st.last_alarm = np.array([-1, 11])
     st.z_lon = np.array([1.0, 2.0])
     st.z_lat = np.array([3.0, 4.0])
+    return st
+
+
+def test_region_state_blob_round_trip(artifacts: Path, redis_url: str) -> None:
+    settings = make_settings(redis_url, artifacts)
+    _, detector = load_models(settings)
+    st = two_target_state(detector)
     back, meta = RegionState.from_blob(11, st.to_blob(detector, "r"), detector)
     assert back.ids == ["a", "b"] and meta["threshold"] == detector.threshold
     np.testing.assert_array_equal(back.det["w"], [0.5, 1.5])
@@ -267,15 +273,7 @@ def test_a_state_summed_under_another_calibration_restarts_at_zero(artifacts: Pa
     statistics restart, the targets' other fields (ids, alarms, positions) are kept."""
     settings = make_settings(redis_url, artifacts)
     _, detector = load_models(settings)
-    st = RegionState.empty(detector)
-    st.ids = ["a", "b"]
-    st.det = detector.init(2)
-    st.det["w"][:] = [0.5, 1.5]
-    st.last_step = np.array([10, 11])
-    st.first_step = np.array([1, 2])
-    st.last_alarm = np.array([-1, 11])
-    st.z_lon = np.array([1.0, 2.0])
-    st.z_lat = np.array([3.0, 4.0])
+    st = two_target_state(detector)
     blob = st.to_blob(detector, "r")
     same_meaning = type(detector)(**{**detector.__dict__, "threshold": detector.threshold + 1.0})
     kept, meta = RegionState.from_blob(11, blob, same_meaning)
