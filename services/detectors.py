@@ -56,6 +56,7 @@ import math
 import struct
 import time
 from dataclasses import dataclass, field, fields
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -185,9 +186,7 @@ class Detector:
         """A digest of what the statistic means: the kind and the distributions, not the threshold (a
         new alpha keeps every W_n valid) nor the speed knobs. A stored state whose identity differs was
         summed under other f and g: it must restart, not resume (`services.worker.RegionState`)."""
-        params = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in _NOT_IDENTITY}
-        # default=float: a numpy scalar given directly (np.float32, np.int64) digests as its value
-        return hashlib.sha256(json.dumps(params, sort_keys=True, default=float).encode()).hexdigest()[:16]
+        return _identity(self)
 
     def state_to_bytes(self, state: State) -> bytes:
         return state_to_bytes(self.kind, state)
@@ -394,6 +393,14 @@ _TWO_D = {"mcusum": "w", "glrt": "x"}
 def _width_of(kind: str, state: State) -> int:
     name = _TWO_D.get(kind)
     return 1 if name is None else int(state[name].shape[1])
+
+
+@lru_cache(maxsize=64)
+def _identity(detector: Detector) -> str:
+    """`Detector.identity`, once per detector (frozen, hashable): every region commit and load asks."""
+    params = {f.name: getattr(detector, f.name) for f in fields(detector) if f.name not in _NOT_IDENTITY}
+    # default=float: a numpy scalar given directly (np.float32, np.int64) digests as its value
+    return hashlib.sha256(json.dumps(params, sort_keys=True, default=float).encode()).hexdigest()[:16]
 
 
 def state_to_bytes(kind: str, state: State) -> bytes:

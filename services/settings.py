@@ -253,7 +253,7 @@ class Settings(BaseSettings):
     @field_validator("cav_tokens")
     @classmethod
     def _cav_token_syntax(cls, value: tuple[str, ...]) -> tuple[str, ...]:
-        parse_cav_tokens(value)  # refused here, at start-up, rather than on the first request
+        _parsed_cav_tokens(value)  # refused here, at start-up, rather than on the first request
         return value
 
     @field_validator("redis_url")
@@ -288,7 +288,7 @@ class Settings(BaseSettings):
 
     @property
     def cav_token_set(self) -> frozenset[str]:
-        return frozenset(_parsed_cav_tokens(self.cav_tokens))
+        return frozenset(self.cav_token_ids)
 
     @property
     def subscriber_token_set(self) -> frozenset[str]:
