@@ -182,6 +182,7 @@ def _is_gap(payload: dict | None) -> bool:
 
 
 def _alarm_of(payload: dict | None, arrival_wall_s: float) -> ReceivedAlarm | None:
+    """An `api.schemas.Alarm` frame's object -> ReceivedAlarm; None for frames that are not alarms."""
     from api.schemas import Alarm
 
     if payload is None or "target_id" not in payload:
@@ -190,11 +191,6 @@ def _alarm_of(payload: dict | None, arrival_wall_s: float) -> ReceivedAlarm | No
     return ReceivedAlarm(alarm_id=a.id, target_id=a.target_id, grid_step=a.step,
                          arrival_wall_s=arrival_wall_s, obs_ms=a.obs_ms, emitted_ms=a.emitted_ms,
                          threshold=a.threshold, detector=a.detector)
-
-
-def parse_alarm(text: str | bytes, arrival_wall_s: float) -> ReceivedAlarm | None:
-    """An `api.schemas.Alarm` frame -> ReceivedAlarm; None for frames that are not alarms."""
-    return _alarm_of(_payload(text), arrival_wall_s)
 
 
 def read_frame(text: str | bytes, arrival_wall_s: float, raw: RawRun) -> ReceivedAlarm | None:

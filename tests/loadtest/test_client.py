@@ -21,7 +21,6 @@ from loadtest.client import (
     grid_start_t,
     grid_step,
     latency_summary_ms,
-    parse_alarm,
     read_frame,
     replica_group,
     scoring_population,
@@ -80,15 +79,16 @@ def test_alarm_log_counts_repeated_ids_and_repeated_steps() -> None:
     assert stream_id_key("10-2") > stream_id_key("9-99")
 
 
-def test_parse_alarm_reads_the_schema_frame() -> None:
+def test_read_frame_reads_the_schema_frame() -> None:
     frame = json.dumps({"id": "1765600000412-0", "target_id": "r0-v000012", "step": 17656000003,
                         "t": 1765600000.3, "lat": 41.8, "lon": -72.25, "statistic": 7.2, "threshold": 6.91,
                         "detector": "cusum", "predictor": "meatp", "region": "836_-1446",
                         "obs_ms": 1765600000350, "emitted_ms": 1765600000390})
-    a = parse_alarm(frame, 123.0)
+    raw = RawRun(0.0, 0, 0, [])
+    a = read_frame(frame, 123.0, raw)
     assert a is not None and a.target_id == "r0-v000012" and a.grid_step == 17656000003
     assert a.emitted_ms - a.obs_ms == 40 and a.arrival_wall_s == 123.0
-    assert parse_alarm("not json", 0.0) is None and parse_alarm('{"hello": 1}', 0.0) is None
+    assert read_frame("not json", 0.0, raw) is None and read_frame('{"hello": 1}', 0.0, raw) is None
 
 
 def test_observation_clock_keeps_the_last_send_per_target() -> None:
