@@ -30,11 +30,13 @@ export function alarmsUrl(base, token, { targets = "", bbox = "", since = null }
   return url.toString();
 }
 
+/** Unix seconds as "YYYY-MM-DD hh:mm:ss.s" UTC (the table's and the details panel's times). */
+const utc = (unixSeconds) => new Date(unixSeconds * 1000).toISOString().replace("T", " ").slice(0, 22);
+
 /** One alarm as the table's cells (text only: nothing from the wire is ever parsed as HTML). */
 export function alarmCells(alarm) {
-  const time = new Date(alarm.t * 1000).toISOString().replace("T", " ").slice(0, 22);
   return [
-    time,
+    utc(alarm.t),
     String(alarm.target_id),
     `${Number(alarm.lat).toFixed(6)}, ${Number(alarm.lon).toFixed(6)}`,
     `${Number(alarm.statistic).toFixed(2)} / ${Number(alarm.threshold).toFixed(2)}`,
@@ -193,8 +195,6 @@ export async function fetchTarget(base, token, targetId, fetchImpl = fetch) {
   if (reply.ok) return { ok: true, view: body };
   return { ok: false, status: reply.status, reason: typeof body.detail === "string" ? body.detail : reply.statusText };
 }
-
-const utc = (unixSeconds) => new Date(unixSeconds * 1000).toISOString().replace("T", " ").slice(0, 22);
 
 /** A target view as (label, text) rows for the details panel (text only, like the table). */
 export function targetRows(view) {
