@@ -1476,20 +1476,6 @@ def target_view(
         mode = "alarm"
     else:
         mode = "normal"
-    prediction = None
-    if track_blob is not None:
-        tr = TrackState.from_blob(track_blob)
-        j = tr.index.get(target_id)
-        if j is not None and np.isfinite(tr.pred[j]).all():
-            lon, lat, sx, sy, rho = (float(x) for x in tr.pred[j])
-            prediction = {
-                "step": int(tr.window_step[j]) + HORIZON_STEPS,
-                "lat": lat,
-                "lon": lon,
-                "sigma_x_m": sx,
-                "sigma_y_m": sy,
-                "rho": rho,
-            }
     return {
         "target_id": target_id,
         "region": region,
@@ -1502,7 +1488,25 @@ def target_view(
         "mode": mode,
         "n_samples": n_samples,
         "last_alarm_step": None if last_alarm < 0 else last_alarm,
-        "prediction": prediction,
+        "prediction": None if track_blob is None else target_prediction(track_blob, target_id),
+    }
+
+
+def target_prediction(track_blob: bytes, target_id: str) -> dict[str, Any] | None:
+    """The latest first predicted point of a target (`api.schemas.TargetView.prediction`) from its
+    region's track blob, None if it has none."""
+    tr = TrackState.from_blob(track_blob)
+    j = tr.index.get(target_id)
+    if j is None or not np.isfinite(tr.pred[j]).all():
+        return None
+    lon, lat, sx, sy, rho = (float(x) for x in tr.pred[j])
+    return {
+        "step": int(tr.window_step[j]) + HORIZON_STEPS,
+        "lat": lat,
+        "lon": lon,
+        "sigma_x_m": sx,
+        "sigma_y_m": sy,
+        "rho": rho,
     }
 
 

@@ -1,15 +1,24 @@
-"""GET /v1/targets/{id}: a target's latest fused position, last prediction, detector statistic and mode."""
+"""GET /v1/targets/{id}: a target's latest fused position, last prediction, detector statistic and mode.
+
+The target may be in any active region (the last it was seen in, and those it left before the
+forget window): every region's state is read, but only a state whose bytes hold the id (as its JSON
+string: the ids list of the blob's header, `RegionState.to_blob`) is decoded, and only the freshest
+one's track blob is read. Decoding every region's state and track on the event loop cost the API
+milliseconds per request at a city's hundreds of regions, during which no share was ingested.
+"""
 
 from __future__ import annotations
 
 from typing import Annotated
 
+import orjson
 from fastapi import APIRouter, HTTPException, Path
 
 from api.deps import RedisDep, SettingsDep, SubscriberToken
 from api.schemas import ID_MAX_LENGTH, ID_PATTERN, TargetView
 from services import keys
-from services.worker import target_view
+from services.settings import Settings
+from services.worker import target_prediction, target_view
 
 router = APIRouter(prefix="/v1", tags=["targets"])
 
@@ -38,19 +47,24 @@ async def get_target(
     regions = [r.decode() for members in await pipe.execute() for r in members]
     pipe = client.pipeline(transaction=False)
     for region in regions:
-        p = keys.partition_of(region, settings.partitions)
-        pipe.hmget(keys.region_state(p, region), ["step", "blob"])
-        pipe.get(keys.region_track(p, region))
-    replies = await pipe.execute() if regions else []
-    best = None
+        pipe.hmget(keys.region_state(_partition(region, settings), region), ["step", "blob"])
+    states = await pipe.execute() if regions else []
     alarm_mode_steps = round(settings.alarm_mode_s * 10)
-    for i, region in enumerate(regions):
-        (step, blob), track_blob = replies[2 * i], replies[2 * i + 1]
-        if blob is None:
+    needle = orjson.dumps(target_id)  # exactly as the blob's header spells the id (escapes included)
+    best = None
+    for region, (step, blob) in zip(regions, states, strict=True):
+        if blob is None or needle not in blob:
             continue
-        view = target_view(region, int(step), blob, track_blob, target_id, alarm_mode_steps)
+        view = target_view(region, int(step), blob, None, target_id, alarm_mode_steps)
         if view is not None and (best is None or view["step"] > best["step"]):
             best = view
     if best is None:
         raise HTTPException(404, detail=f"target {target_id!r} is not tracked in any active region")
+    track_blob = await client.get(keys.region_track(_partition(best["region"], settings), best["region"]))
+    if track_blob is not None:
+        best["prediction"] = target_prediction(track_blob, target_id)
     return TargetView(**best)
+
+
+def _partition(region: str, settings: Settings) -> int:
+    return keys.partition_of(region, settings.partitions)

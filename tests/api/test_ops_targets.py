@@ -116,3 +116,53 @@ def test_unknown_target_is_404_and_tokens_are_checked(live_api: LiveApi) -> None
         escaped, plain = c.get("/v1/targets/lane%2F7"), c.get("/v1/targets/lane/7")
     for reply in (escaped, plain):
         assert reply.status_code == 404 and "'lane/7'" in reply.json()["detail"], reply.text
+
+
+def _commit_region(client, settings, region: str, step: int, ids: list[str], track_ids: list[str]) -> None:
+    """A region's committed state and track blobs, as a worker writes them (no worker needed)."""
+    import numpy as np
+
+    from services import keys
+    from services.worker import RegionState, TrackState, load_models
+
+    _, detector = load_models(settings)
+    st = RegionState.empty(detector)
+    n = len(ids)
+    st.ids, st.det = list(ids), detector.init(n)
+    st.det["stat"][:] = np.arange(n) + step / 1000
+    st.last_step, st.first_step, st.last_alarm = np.full(n, step), np.full(n, step - 100), np.full(n, -1)
+    st.z_lon, st.z_lat = np.full(n, -72.26), np.full(n, 41.81)
+    p = keys.partition_of(region, settings.partitions)
+    client.hset(keys.region_state(p, region), mapping={"step": step, "blob": st.to_blob(detector, region)})
+    client.zadd(keys.region_index(p), {region: step})
+    k = len(track_ids)
+    pred = np.column_stack([np.full(k, -72.0), np.full(k, step / 10), np.ones(k), np.ones(k), np.zeros(k)])
+    tr = TrackState(list(track_ids), np.zeros(k), np.full(k, step - 1), pred)
+    client.set(keys.region_track(p, region), tr.to_blob())
+
+
+def test_target_lookup_reads_the_freshest_region_that_holds_it(live_api: LiveApi) -> None:
+    """Only states whose bytes hold the id are decoded: the id is matched as its JSON string, so an id
+    that is a prefix of another ("hv-1" of "hv-10") or holds quotes, backslashes or '/' is found exactly;
+    of two regions holding it, the one that processed it last answers, with its own track's prediction."""
+    import urllib.parse
+
+    import redis
+
+    settings = live_api.settings
+    client = redis.Redis.from_url(settings.redis_url)
+    tricky = ['say"hi"', "back\\slash", "lane/7"]
+    _commit_region(client, settings, "1000_2000", 500, ["hv-10", "hv-1", *tricky], ["hv-1", *tricky])
+    _commit_region(client, settings, "1000_2001", 520, ["hv-1", "other"], ["hv-1"])  # hv-1 moved on
+    _commit_region(client, settings, "1000_2002", 530, ["hv-10x"], [])
+    with live_api.client(SUB_TOKEN) as c:
+        views = {t: c.get("/v1/targets/" + urllib.parse.quote(t, safe="")) for t in ["hv-1", "hv-10", *tricky]}
+        missing = c.get("/v1/targets/hv-")
+    assert all(r.status_code == 200 for r in views.values()), {t: r.text for t, r in views.items()}
+    hv1 = views["hv-1"].json()
+    assert (hv1["region"], hv1["step"], hv1["prediction"]["lat"]) == ("1000_2001", 520, 52.0)
+    assert views["hv-10"].json()["region"] == "1000_2000" and views["hv-10"].json()["prediction"] is None
+    for t in tricky:
+        body = views[t].json()
+        assert (body["target_id"], body["region"], body["prediction"]["step"]) == (t, "1000_2000", 501)
+    assert missing.status_code == 404
