@@ -156,7 +156,8 @@ def test_target_lookup_reads_the_freshest_region_that_holds_it(live_api: LiveApi
     _commit_region(client, settings, "1000_2001", 520, ["hv-1", "other"], ["hv-1"])  # hv-1 moved on
     _commit_region(client, settings, "1000_2002", 530, ["hv-10x"], [])
     with live_api.client(SUB_TOKEN) as c:
-        views = {t: c.get("/v1/targets/" + urllib.parse.quote(t, safe="")) for t in ["hv-1", "hv-10", *tricky]}
+        ids = ["hv-1", "hv-10", *tricky]
+        views = {t: c.get("/v1/targets/" + urllib.parse.quote(t, safe="")) for t in ids}
         missing = c.get("/v1/targets/hv-")
     assert all(r.status_code == 200 for r in views.values()), {t: r.text for t, r in views.items()}
     hv1 = views["hv-1"].json()
