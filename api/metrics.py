@@ -84,6 +84,8 @@ class RedisView:
             ("alarms", "alarms published"),
             ("reclaimed", "pending entries taken over with XAUTOCLAIM"),
             ("late_steps", "due steps skipped because already committed"),
+            ("shed_steps", "due steps committed undetected, later than HVWATCH_WORKER_MAX_LAG_S"),
+            ("expired_steps", "due steps detected after their raw observations expired (seen empty)"),
             ("states_restarted", "region states summed under another calibration, restarted at zero"),
         ):
             yield CounterMetricFamily(f"hvwatch_worker_{name}", help_text, value=stats.get(name, 0.0))

@@ -20,7 +20,8 @@ Each level of the ramp (more replicas each time) runs `WARM_S` of history then `
   time, so time a request waited in the client counts, to arrival over WebSocket), with its count;
 - `lost_updates`: region steps posted minus region steps the workers processed
   (`hvwatch_worker_region_steps`) plus those they skipped as late (`hvwatch_worker_late_steps`:
-  a later step of the region was already committed), after the level drained;
+  a later step of the region was already committed) and those they committed undetected
+  (`hvwatch_worker_shed_steps`, `hvwatch_worker_expired_steps`), after the level drained;
 - CPU: per process (API, worker(s), redis-server, client) and the whole machine, from /proc, over
   the loaded window (the first measured step's due time to the last reply: `LoadConfig.on_step`).
 A level passes when its p99 latency is at most 100 ms: the measured observation-to-alarm p99 when
@@ -358,13 +359,15 @@ def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict
 
     processed = delta("hvwatch_worker_region_steps")
     late = delta("hvwatch_worker_late_steps")
+    # steps committed without detection: shed (HVWATCH_WORKER_MAX_LAG_S) or seen after their raw data expired
+    undetected = delta("hvwatch_worker_shed_steps") + delta("hvwatch_worker_expired_steps")
     alarms = latency_summary_ms(np.asarray(alarm_lat))
     p99_processed_ms = (None if commit_p99_s is None or request_ms["p99_ms"] is None
                         else request_ms["p99_ms"] + commit_p99_s * 1e3)
     errors = int(np.sum(status != 202))  # transport errors are status 0: counted once
     # a step whose due entry came after a later step of its region was committed is skipped (late):
     # its observations never reached the detector, so it counts as lost too
-    lost = level.region_steps - int(round(processed)) + int(round(late))
+    lost = level.region_steps - int(round(processed)) + int(round(late)) + int(round(undetected))
     reasons = []
     if alarms["n"] >= MIN_ALARMS:  # measured end to end: the criterion
         criterion = "p99_alarm_ms"

@@ -27,7 +27,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, ValidationError, field_validator
+from pydantic import Field, ValidationError, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from api.schemas import ID_CHARS, ID_MAX_LENGTH
@@ -198,6 +198,16 @@ class Settings(BaseSettings):
         description="a detected wave's predictions (needed two steps later) wait while other region "
         "steps are due, so every due step is detected first; off: each wave predicts at once",
     )
+    worker_max_lag_s: float = Field(
+        0.0,
+        ge=0.0,
+        description="overload shedding: a region step whose first observation arrived longer ago than "
+        "this is committed as it stands, neither detected nor predicted (its targets get no error for "
+        "it and the two steps after), counted in hvwatch_worker_shed_steps, so an overloaded worker "
+        "catches up to real time instead of raising later and later alarms; 0: never shed (every "
+        "step is detected however late; past obs_ttl_s its observations have expired and it is seen "
+        "empty, counted in hvwatch_worker_expired_steps)",
+    )
     worker_fault_pause_s: float = Field(
         0.0,
         ge=0.0,
@@ -263,6 +273,15 @@ class Settings(BaseSettings):
         # came as a traceback from the worker, and the API's from uvicorn)
         if value and not value.startswith(("redis://", "rediss://", "unix://")):
             raise ValueError("must be a redis://, rediss:// or unix:// URL (empty: `hvwatch up` starts one)")
+        return value
+
+    @field_validator("worker_max_lag_s")
+    @classmethod
+    def _shed_before_expiry(cls, value: float, info: ValidationInfo) -> float:
+        obs_ttl_s = info.data.get("obs_ttl_s")
+        if value > 0 and obs_ttl_s is not None and value >= obs_ttl_s:
+            raise ValueError(f"must be below obs_ttl_s ({obs_ttl_s:g} s): a step is seen empty once its "
+                             "observations have expired, shedding it later would change nothing")
         return value
 
     @field_validator("region_deg")

@@ -12,7 +12,10 @@ Due rule. A region step is due `due_grace_ms` after its first observation arrive
 an entry for a later step of the same region has arrived (data arrive in step order from a fleet,
 so a later step means the earlier one is complete). Due entries of a read form a micro-batch,
 processed in waves, one per step with every region due at that step, so a backlog (a restart, a
-replay at max rate) is worked off in the same order as live data, each wave being:
+replay at max rate) is worked off in the same order as live data. With `worker_max_lag_s` set, a
+region step whose first observation is older than that is shed: committed as it stands (its step is
+decided, a neighbour's hold-back does not wait for it), neither fused, detected nor predicted, and
+counted (an overloaded worker returns to real time instead of alarming later and later). Each wave is:
 
 1. Fuse: for every region step, the raw chunks of the region and its 3 x 3 halo of tiles
    (active ones only) for samples n-30 ... n, read incrementally (LRANGE from what is already
@@ -502,7 +505,7 @@ class Item:
     step: int
     first_ms: int
     detect: bool = True
-    predict: bool = True
+    shed: bool = False  # too late (`worker_max_lag_s`): committed unchanged, neither detected nor predicted
 
 
 @dataclass
@@ -846,6 +849,8 @@ class Worker:
         self._batch += 1
         regions = sorted({(it.partition, it.region) for it in items})
         states = self._load_states(regions)
+        now_ms = int(time.time() * 1000)
+        max_lag_ms = self.settings.worker_max_lag_s * 1000.0
         for it in items:
             committed = states[it.region].step
             it.detect = it.step > committed
@@ -854,6 +859,11 @@ class Worker:
                 # a late entry: its tile steps may have new reports (past samples)
                 for tile in self.halo(it.region):
                     self.final.discard((tile, it.step))
+            elif max_lag_ms and now_ms - it.first_ms > max_lag_ms:
+                it.shed = True
+                self.stats.add("shed_steps")
+            elif now_ms - it.first_ms > self.settings.obs_ttl_s * 1000.0:
+                self.stats.add("expired_steps")  # its raw observations had expired: it is seen empty
         # one wave per step, all regions together: a target crossing tiles is handed over in step order
         by_step: dict[int, list[Item]] = defaultdict(list)
         for it in sorted(items, key=lambda i: (i.step, i.region)):
@@ -1037,13 +1047,16 @@ class Worker:
     def _wave(self, wave: list[Item], states: dict[str, RegionState]) -> None:
         if any(w.step <= wave[0].step - HORIZON_STEPS for w in self.pending):
             self._predict_pending()  # this wave's detector reads those predictions
-        self._refresh_obs(wave)
-        self._prefetch_preds(wave)
+        live = [it for it in wave if not it.shed]
+        self._refresh_obs(live)
+        self._prefetch_preds(live)
         alarms: dict[str, list[dict[str, Any]]] = defaultdict(list)
         snapshots: dict[
             tuple[str, int], tuple[FusedStep, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
         ] = {}
         for it in wave:
+            if it.shed:
+                continue  # committed below as it stands: its step is decided, nothing detected
             fused, lonlat, xy, valid = self.tracks_at(it.region, it.step)
             owned = ~fused.is_cav & self.frame(it.region).owns(lonlat[:, 0], lonlat[:, 1])
             rows = np.flatnonzero(owned)
@@ -1257,7 +1270,7 @@ class Worker:
             for it in redelivered:
                 pipe.exists(keys.region_pred(it.partition, it.region, it.step))
             predicted = {(it.region, it.step) for it, n in zip(redelivered, pipe.execute(), strict=True) if n}
-        todo = [it for it in wave if (it.region, it.step) not in predicted]
+        todo = [it for it in wave if not it.shed and (it.region, it.step) not in predicted]
         if todo:
             self.pending.append(PendingWave(wave[0].step, todo, snapshots, self._batch))
         if not self.settings.worker_defer_predictions:

@@ -352,6 +352,53 @@ def test_target_view_reads_mode_alarm_and_prediction_from_the_blobs(artifacts: P
     assert target_view("r", 200, blob, None, "nobody") is None
 
 
+class _ShiftedClock:
+    """The `time` module with `time()` `shift_s` ahead: due entries look that much older to a worker."""
+
+    def __init__(self, shift_s: float) -> None:
+        self.shift_s = shift_s
+
+    def time(self) -> float:
+        return time.time() + self.shift_s
+
+    def __getattr__(self, name: str):
+        return getattr(time, name)
+
+
+def test_an_overloaded_worker_sheds_late_steps_and_resumes(redis_url: str, artifacts: Path,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    """With worker_max_lag_s, region steps older than that are committed as they stand (counted, not
+    detected, not predicted, no alarm); the next fresh steps are detected again, with errors from the
+    third on (the first two find no prediction), on windows that still hold the shed steps' data."""
+    import services.worker as worker_module
+
+    settings = make_settings(redis_url, artifacts, worker_max_lag_s=10.0)
+    fleet = build_fleet(steps=100, abnormal_at=None)
+    predictor, detector = load_models(settings)
+    worker = Worker(settings, "w-shed", models=(predictor, detector))
+    client = redis.Redis.from_url(redis_url)
+    ingest(settings, fleet, range(0, 60))
+    with monkeypatch.context() as m:
+        m.setattr(worker_module, "time", _ShiftedClock(12.0))  # 12 s behind: above the lag, below obs_ttl
+        drain(worker, settings)
+    worker.stats.flush(client)
+    shed = float(client.hget(keys.STATS, "shed_steps"))
+    regions = committed_regions(client, settings.partitions)
+    assert shed >= 60 and float(client.hget(keys.STATS, "region_steps")) == shed
+    assert set(regions.values()) == {STEP0 + 59} and not client.xlen(keys.ALARMS)
+    assert all(n == 0 for n in committed_counts(settings, detector).values())  # nothing detected
+    assert not [k for k in client.scan_iter(match="*pred*")]  # nor predicted
+    ingest(settings, fleet, range(60, 100))
+    drain(worker, settings)
+    worker.stats.flush(client)
+    assert float(client.hget(keys.STATS, "shed_steps")) == shed  # fresh steps: none shed
+    assert client.hget(keys.STATS, "expired_steps") is None
+    counts = committed_counts(settings, detector)
+    # steps 60..99 detected; errors from step 62 on (its prediction was made at 60): 38 per HV at most
+    assert set(committed_regions(client, settings.partitions).values()) == {STEP0 + 99}
+    assert max(counts.values()) == 38 and sum(counts.values()) >= 38 * 10
+
+
 @pytest.mark.parametrize(("origin_lon", "speed_mps"), [(-72.2540, 25.0), (179.9988, 3.0)],
                          ids=["connecticut", "antimeridian"])
 def test_worker_matches_offline_reference_with_noisy_reports(redis_url: str, artifacts: Path,
