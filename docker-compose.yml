@@ -19,6 +19,9 @@ x-service-env: &service-env
   HVWATCH_ALPHA: ${HVWATCH_ALPHA:-0.001}
   HVWATCH_NOISE_LEVEL: ${HVWATCH_NOISE_LEVEL:-0}
   HVWATCH_PARTITIONS: ${HVWATCH_PARTITIONS:-16}
+  # overload: shed region steps older than this many seconds to stay at real time (0: never; README,
+  # "Scaling out")
+  HVWATCH_WORKER_MAX_LAG_S: ${HVWATCH_WORKER_MAX_LAG_S:-0}
 
 services:
   redis:
