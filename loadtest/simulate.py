@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -601,12 +602,22 @@ def _read_meta(folder: Path) -> dict:
     for item in meta["abnormal"]:
         if not (isinstance(item, dict) and "id" in item and isinstance(item.get("switch_step"), int | None)):
             raise RunFormatError(f"{folder}: meta.json abnormal entry {item!r} needs an id and a switch_step")
+    # the numbers the readers compute with (a NaN or a zero gave empty windows or a traceback later)
+    for key in ("minutes", "step_s", "lane_width_m"):
+        if not (math.isfinite(meta[key]) and meta[key] > 0):
+            raise RunFormatError(f"{folder}: meta.json {key} must be a positive number, got {meta[key]!r}")
+    if meta["n_rows"] < 0:
+        raise RunFormatError(f"{folder}: meta.json n_rows must be >= 0, got {meta['n_rows']!r}")
+    if not (-180 <= meta["origin_lon"] <= 180 and -90 <= meta["origin_lat"] <= 90):
+        raise RunFormatError(f"{folder}: meta.json origin_lon, origin_lat ({meta['origin_lon']!r}, "
+                             f"{meta['origin_lat']!r}) is no longitude, latitude")
     return meta
 
 
 def _read_trajectories(folder: Path, n_rows: int):
     """trajectories.parquet as a table, checked for every column `Run` needs, without nulls."""
     import pyarrow as pa
+    import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
     traj_path = folder / "trajectories.parquet"
@@ -627,6 +638,10 @@ def _read_trajectories(folder: Path, n_rows: int):
         if not ok or table.column(name).null_count:
             raise RunFormatError(f"{folder}: trajectories.parquet column {name} has the wrong type "
                                  f"({col_type}) or missing values")
+        # a NaN or infinite position made the windows allocate arrays of billions of rows
+        if pa.types.is_floating(col_type) and pc.any(pc.invert(pc.is_finite(table.column(name)))).as_py():
+            raise RunFormatError(f"{folder}: trajectories.parquet column {name} has a value that is not a "
+                                 "finite number")
     if table.num_rows != n_rows:
         raise RunFormatError(f"{folder}: trajectories.parquet has {table.num_rows} rows, meta.json n_rows "
                              f"says {n_rows} (files from different runs?)")
@@ -660,6 +675,11 @@ def load_run(path: str | Path) -> Run:
     step = num("step")
     if step.size and np.any(np.diff(step) < 0):  # `Run.step_bounds` and the windows rely on the order
         raise RunFormatError(f"{path}: trajectories.parquet rows are not sorted by step")
+    # a vehicle's track spans its first to its last step: a step outside the run sized it by billions
+    n_steps = round(meta["minutes"] * 60.0 / meta["step_s"])
+    if step.size and (step[0] < 0 or step[-1] > n_steps):
+        raise RunFormatError(f"{path}: trajectories.parquet steps {step[0]}..{step[-1]} are outside "
+                             f"0..{n_steps} (meta.json minutes / step_s)")
     return Run(path=path, meta=meta, step=step, vid_code=vid_code, vehicle_ids=vehicle_ids,
                x_m=num("x_m"), y_m=num("y_m"), lon=num("lon"), lat=num("lat"), speed_mps=num("speed_mps"),
                lane=num("lane"), edge_code=edge_code, edge_names=edge_names, heading_rad=num("heading_rad"),

@@ -349,3 +349,43 @@ def test_runs_without_vehicles_and_bad_routes_name_the_field(tmp_path: Path, geo
     good.write_text('<routes><flow id="f" begin="0" end="60" vehsPerHour="1800" from="ab" to="ab"/></routes>')
     meta = simulate(custom_world(geo_net_file, good), 0.1, 0, tmp_path / "x", progress=False)
     assert meta["n_vehicles"] > 0
+
+
+def _hand_made_run(folder: Path, meta: dict | None = None, **columns: list) -> Path:
+    """A two-vehicle, three-step run written directly (no SUMO), `columns` replacing its own."""
+    import pyarrow as pa
+
+    folder.mkdir()
+    cols = {"step": pa.array([1, 1, 2, 2, 3, 3], pa.int32()), "vid": ["a", "b"] * 3,
+            "x_m": [0.0, 5.0, 1.0, 6.0, 2.0, 7.0], "y_m": [0.0] * 6, "lon": [0.0] * 6, "lat": [0.0] * 6,
+            "speed_mps": [10.0] * 6, "lane": [0] * 6, "edge": ["e"] * 6, "heading_rad": [0.0] * 6,
+            "kind": [0] * 6, "switched": [False] * 6}
+    pq.write_table(pa.table({**cols, **columns}), folder / "trajectories.parquet")
+    doc = {"scenario": "mine", "seed": 0, "minutes": 0.005, "step_s": 0.1, "n_rows": 6, "origin_lon": 0.0,
+           "origin_lat": 0.0, "lane_width_m": 3.5, "cavs": [], "abnormal": [], **(meta or {})}
+    (folder / "meta.json").write_text(json.dumps(doc))
+    return folder
+
+
+@pytest.mark.parametrize(
+    ("meta", "columns", "what"),
+    [
+        # found by an audit: each loaded, then an array of billions of rows (a MemoryError or the
+        # OOM killer) or windows computed with a zero lane width
+        ({}, {"x_m": [0.0, float("nan"), 1.0, 6.0, 2.0, 7.0]}, "column x_m has a value that is not a finite"),
+        ({}, {"lat": [0.0, float("inf"), 0.0, 0.0, 0.0, 0.0]}, "column lat has a value that is not a finite"),
+        ({}, {"step": [1, 1, 2, 2, 3, 2_000_000_000]}, r"steps 1\.\.2000000000 are outside 0\.\.3"),
+        ({}, {"step": [-10**9, 1, 2, 2, 3, 3]}, "are outside 0..3"),
+        ({"lane_width_m": 0}, {}, "lane_width_m must be a positive number"),
+        ({"step_s": float("nan")}, {}, "step_s must be a positive number"),
+        ({"n_rows": -1}, {}, "n_rows must be >= 0"),
+        ({"origin_lat": 1e9}, {}, "is no longitude, latitude"),
+    ],
+)
+def test_a_run_with_impossible_numbers_is_a_run_format_error(tmp_path: Path, meta: dict, columns: dict,
+                                                            what: str) -> None:
+    assert load_run(_hand_made_run(tmp_path / "good")).n_rows == 6
+    bad = _hand_made_run(tmp_path / "bad", meta, **columns)
+    with pytest.raises(RunFormatError, match=what) as err:
+        load_run(bad)
+    assert str(err.value).startswith(f"{bad}: ")
