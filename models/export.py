@@ -164,12 +164,12 @@ def onnx_session(path: Path | str, threads: int = 1):
     """A session as `models.runtime` opens it (same optimisation level, so parity is the service's)."""
     import onnxruntime as ort
 
-    from models.runtime import GRAPH_OPTIMIZATION
+    from models.runtime import GRAPH_OPTIMIZATION, inference_session
 
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.graph_optimization_level = getattr(ort.GraphOptimizationLevel, GRAPH_OPTIMIZATION)
-    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    return inference_session(path, options)
 
 
 def onnx_compute_dtype(path: Path | str) -> torch.dtype:
@@ -298,8 +298,16 @@ def reexport(scenario: str, name: str, directory: Path | str, source: str = "aut
     paths = artifact_paths(directory, scenario, name)
     if not paths["card"].is_file():
         raise FileNotFoundError(f"no model card {paths['card']}")
-    card = json.loads(paths["card"].read_text())
-    model = build_model(name, card["config"]).eval()
+    try:
+        card = json.loads(paths["card"].read_text())
+        config = card["config"]
+    except (ValueError, KeyError, TypeError) as exc:  # bad JSON, not UTF-8, no config object
+        raise ValueError(f"{paths['card']} is not a model card ({type(exc).__name__}: {exc})") from None
+    for key in ("onnx", "h1"):  # damaged shipped graphs: refused here, naming the file, before any work
+        if not paths[key].is_file():
+            raise FileNotFoundError(f"no shipped graph {paths[key]}")
+        onnx_session(paths[key])
+    model = build_model(name, config).eval()
     ckpt = checkpoint_path(ckpt_dir or DEFAULT_CKPT_DIR, scenario, name)
     tries = {"auto": ["checkpoint", "onnx"] if ckpt.is_file() else ["onnx"],
              "checkpoint": ["checkpoint"], "onnx": ["onnx"]}.get(source)

@@ -46,6 +46,21 @@ def models_dir(override: Path | str | None = None) -> Path:
     return Path(env) if env else ARTIFACTS_DIR
 
 
+class ModelFileError(ValueError):
+    """A predictor graph onnxruntime cannot load (truncated, empty, not ONNX); the message names the file."""
+
+
+def inference_session(path: Path | str, options):
+    """An onnxruntime CPU session of `path`, or ModelFileError naming it: onnxruntime's own errors
+    (InvalidProtobuf, Fail, ...) share no base class below Exception, and came out as tracebacks."""
+    import onnxruntime as ort
+
+    try:
+        return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    except Exception as exc:
+        raise ModelFileError(f"{path}: not a loadable ONNX graph ({type(exc).__name__}: {exc})") from None
+
+
 def _sha256(path: Path) -> str:
     import hashlib
 
@@ -88,8 +103,7 @@ class OnnxPredictor:
         options.inter_op_num_threads = 1
         options.graph_optimization_level = getattr(ort.GraphOptimizationLevel, GRAPH_OPTIMIZATION)
         n_sessions = max(1, threads or os.cpu_count() or 1)
-        self.sessions = [ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-                         for _ in range(n_sessions)]
+        self.sessions = [inference_session(path, options) for _ in range(n_sessions)]
         self._pool = ThreadPoolExecutor(n_sessions, thread_name_prefix="onnx") if n_sessions > 1 else None
         self.path, self.horizon_points, self.chunk_targets = path, horizon_points, max(1, chunk_targets)
 

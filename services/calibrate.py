@@ -73,14 +73,25 @@ def detector_path(scenario: str, predictor: str, artifacts: Path = ARTIFACTS) ->
     return Path(artifacts) / f"{scenario}-{predictor}.detector.json"
 
 
+class DetectorFileError(ValueError):
+    """A detector calibration file that is unreadable or malformed; the message names the file."""
+
+
 def load_detector_doc(scenario: str, predictor: str, artifacts: Path = ARTIFACTS) -> dict[str, Any]:
     path = detector_path(scenario, predictor, artifacts)
     if not path.is_file():
         raise FileNotFoundError(f"no detector calibration {path}; run `hvwatch calibrate "
                                 f"--scenario {scenario} --predictor {predictor}`")
-    doc = json.loads(path.read_text())
+    try:
+        doc = json.loads(path.read_text())
+    except ValueError as exc:  # bad JSON or not UTF-8
+        raise DetectorFileError(f"{path}: not readable JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise DetectorFileError(f"{path}: not a JSON object")
     if doc.get("schema") != SCHEMA:
-        raise ValueError(f"{path}: schema {doc.get('schema')!r} is not {SCHEMA!r}")
+        raise DetectorFileError(f"{path}: schema {doc.get('schema')!r} is not {SCHEMA!r}")
+    if not isinstance(doc.get("noise_levels"), dict):
+        raise DetectorFileError(f"{path}: noise_levels is not an object of noise level sections")
     return doc
 
 
@@ -91,7 +102,11 @@ def load_detector(scenario: str, predictor: str, kind: str, noise_level: int, al
     section = doc["noise_levels"].get(str(int(noise_level)))
     if section is None:
         raise ValueError(f"detector calibration of {scenario}-{predictor} has no noise level {noise_level}")
-    return build_detector(kind, section, alpha)
+    try:
+        return build_detector(kind, section, alpha)
+    except (ValueError, TypeError, AttributeError, IndexError) as exc:  # a section of the wrong shape
+        raise DetectorFileError(f"{detector_path(scenario, predictor, artifacts)}: noise level "
+                                f"{noise_level}: {exc}") from None
 
 
 # ------------------------------------------------------------------------------------------- fitting

@@ -373,17 +373,23 @@ def main(argv: list[str] | None = None) -> int:
 
 def _input_error(exc: ValueError, args: argparse.Namespace) -> str | None:
     """The one-line message of a bad input found below the CLI, or None for any other ValueError (a
-    bug: its traceback is wanted): a bad HVWATCH_* variable, a damaged run folder, a run too short
-    for any window (the last two prefixed with the flag that named the folder)."""
+    bug: its traceback is wanted): a bad HVWATCH_* variable, a damaged predictor graph or detector
+    calibration (their messages name the file), a damaged run folder, a run too short for any window
+    (the last two prefixed with the flag that named the folder)."""
     from services.settings import SettingsError  # imported only here: --help stays instant
 
     if isinstance(exc, SettingsError):
         return str(exc)
+
     # only the modules already imported can have raised theirs (no SUMO import on this path)
-    simulate, dataset = sys.modules.get("loadtest.simulate"), sys.modules.get("models.dataset")
-    kinds = tuple(getattr(m, name) for m, name in ((simulate, "RunFormatError"), (dataset, "NoWindowsError"))
-                  if m is not None)
-    if not isinstance(exc, kinds):
+    def kinds(*where: tuple[str, str]) -> tuple[type, ...]:
+        return tuple(getattr(sys.modules[m], name) for m, name in where if m in sys.modules)
+
+    if isinstance(exc, kinds(("models.runtime", "ModelFileError"),
+                             ("services.calibrate", "DetectorFileError"))):
+        return str(exc)
+    if not isinstance(exc, kinds(("loadtest.simulate", "RunFormatError"),
+                                 ("models.dataset", "NoWindowsError"))):
         return None
     flag = next((f"--{name}" for name in ("data", "replay") if getattr(args, name, None)), None)
     return f"{flag}: {exc}" if flag else str(exc)

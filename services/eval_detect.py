@@ -183,6 +183,7 @@ def _say_if_short(sets, scenario: str) -> list[str]:
 
 
 def run(args) -> int:
+    from services.calibrate import DetectorFileError
     from services.cli import CliError
     from services.errors import detection_vehicle_sets, error_series, predictor_artifact, predictor_available
 
@@ -203,6 +204,8 @@ def run(args) -> int:
         detector = load_detector(args.scenario, args.predictor, args.detector, args.noise, args.alpha)
     except FileNotFoundError as exc:
         raise CliError(f"--predictor: {exc}") from None
+    except DetectorFileError as exc:  # the file is damaged, not --noise wrong: its message names it
+        raise CliError(str(exc)) from None
     except ValueError as exc:
         raise CliError(f"--noise: {exc}") from None
     run_ = resolve_run(args.scenario, args.data)

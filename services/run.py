@@ -62,7 +62,11 @@ def run_worker(args: Any) -> int:
 
     settings = get_settings()
     _require_redis(settings)
-    return worker.run(settings, args.name)
+    try:
+        models = worker.load_models(settings)
+    except (FileNotFoundError, ValueError) as exc:  # a missing or damaged artifact: one line, no traceback
+        raise CliError(f"HVWATCH_ARTIFACTS_DIR ({settings.artifacts_dir}): {exc}") from None
+    return worker.run(settings, args.name, models)
 
 
 def free_port(host: str = "127.0.0.1") -> int:

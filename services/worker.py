@@ -1526,8 +1526,8 @@ def target_prediction(track_blob: bytes, target_id: str) -> dict[str, Any] | Non
 # ------------------------------------------------------------------------------------------ entry
 
 
-def run(settings: Settings, name: str | None = None) -> int:
-    worker = Worker(settings, name)
+def run(settings: Settings, name: str | None = None, models: tuple[Any, Detector] | None = None) -> int:
+    worker = Worker(settings, name, models=models)
     heap.freeze_startup_heap()  # the models and modules out of the collector's full scans
 
     def stop(signum: int, _frame: Any) -> None:

@@ -93,3 +93,22 @@ def test_eval_predict_on_a_short_simulation(tmp_path: Path, reports_dir: Path) -
     # another run's figures go beside --json: the shipped report (the standard run's) is not replaced
     assert not (reports_dir / "prediction-highway.md").exists()
     assert (tmp_path / "prediction-highway.md").is_file()
+
+
+def test_a_damaged_graph_is_one_line_naming_it(tmp_path: Path, reports_dir: Path, monkeypatch,
+                                               capsys) -> None:
+    """A truncated or non-ONNX graph in the models folder was onnxruntime's InvalidProtobuf traceback."""
+    models = tmp_path / "models"
+    models.mkdir()
+    for name in ("cslstm", "meatp-noshare", "meatp"):
+        (models / f"highway-{name}.onnx").write_bytes(b"not an onnx graph")
+    monkeypatch.setattr(ep, "ARTIFACTS", models)
+    monkeypatch.setenv("HVWATCH_MODELS_DIR", str(models))
+    out = tmp_path / "pred.json"
+    out.write_text('{"kept": true}\n')
+    path = write_ngsim(tmp_path / "trajectories.txt")
+    assert main(["eval-predict", "--ngsim", str(path), "--json", str(out)]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    bad = models / "highway-cslstm.onnx"
+    assert last.startswith(f"hvwatch eval-predict: error: {bad}: not a loadable ONNX graph"), last
+    assert out.read_text() == '{"kept": true}\n' and not reports_dir.exists()

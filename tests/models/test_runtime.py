@@ -167,3 +167,16 @@ def test_bench_infer_reports_every_figure(models_dir, tmp_path: Path, monkeypatc
     assert set(result["goals"]) == {"onnxruntime_vs_torch_eager_at_least_100x",
                                     "h1_at_least_30000_target_steps_per_s"}
     assert main(["bench-infer", "--scenario", "urban", "--seconds", "0.05"]) == 2  # no urban graph there
+
+
+def test_a_damaged_graph_is_a_model_file_error_naming_it(models_dir, tmp_path: Path) -> None:
+    """onnxruntime's own errors (InvalidProtobuf, ...) derive from Exception only: each command that
+    loads a graph showed them as a traceback."""
+    from models.runtime import ModelFileError
+
+    out, _ = models_dir
+    bad = tmp_path / "highway-meatp.h1.onnx"
+    bad.write_bytes((out / "highway-meatp.h1.onnx").read_bytes()[:1000])
+    with pytest.raises(ModelFileError) as info:
+        load_predictor("highway", "meatp", horizon_points=1, directory=tmp_path)
+    assert str(info.value).startswith(f"{bad}: not a loadable ONNX graph")

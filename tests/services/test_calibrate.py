@@ -13,6 +13,7 @@ from services.calibrate import (
     MCUSUM_NOISE_MAX,
     NU_M_FLOOR_M,
     SCHEMA,
+    DetectorFileError,
     calibrate,
     fit_gaussian,
     level_section,
@@ -103,3 +104,18 @@ def test_calibrate_a_short_run_end_to_end(short_highway_run, tmp_path: Path) -> 
         load_detector("highway", "cv", "cusum", 4, 1e-3, artifacts)
     with pytest.raises(FileNotFoundError, match="hvwatch calibrate"):
         load_detector("urban", "cv", "cusum", 0, 1e-3, artifacts)
+
+
+@pytest.mark.parametrize(
+    "text",
+    ['{"schema": ', "", "[1, 2]", json.dumps({"schema": SCHEMA}),
+     json.dumps({"schema": SCHEMA, "noise_levels": {"0": {"cusum": {"mu0": 0.1}}}}),
+     json.dumps({"schema": SCHEMA, "noise_levels": {"0": [1, 2]}})],
+)
+def test_a_damaged_detector_file_is_named(tmp_path: Path, text: str) -> None:
+    """A truncated or malformed calibration was a traceback, or reported as a bad --noise."""
+    path = tmp_path / "highway-cv.detector.json"
+    path.write_text(text)
+    with pytest.raises(DetectorFileError) as info:
+        load_detector("highway", "cv", "cusum", 0, 1e-3, tmp_path)
+    assert str(info.value).startswith(f"{path}: ")

@@ -157,3 +157,47 @@ def test_the_next_run_removes_what_a_killed_one_left(tmp_path) -> None:
     assert left[0].exists()  # SIGKILL: nothing cleaned up
     mine = _atomic_dir(out)
     assert list(tmp_path.iterdir()) == [mine]
+
+
+def test_a_damaged_detector_calibration_is_named_not_blamed_on_noise(tmp_path: Path, monkeypatch,
+                                                                    capsys) -> None:
+    """A truncated detector JSON was reported as `--noise: Unterminated string ...` (no file named)."""
+    import functools
+
+    import services.eval_detect as eval_detect
+    from services.calibrate import load_detector
+
+    (tmp_path / "highway-cv.detector.json").write_text('{"schema": "hvwatch.detector/1", "noise')
+    monkeypatch.setattr(eval_detect, "load_detector", functools.partial(load_detector, artifacts=tmp_path))
+    assert main(["eval-detect", "--predictor", "cv", "--data", str(tmp_path / "unused")]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith(f"hvwatch eval-detect: error: {tmp_path / 'highway-cv.detector.json'}: "), last
+
+
+def test_a_worker_without_its_models_is_one_line(tmp_path: Path, monkeypatch, capsys) -> None:
+    """Missing or damaged artifacts were a FileNotFoundError / InvalidProtobuf traceback at start-up."""
+    from services.settings import get_settings
+
+    (tmp_path / "highway-meatp.h1.onnx").write_bytes(b"truncated")
+    monkeypatch.setenv("HVWATCH_REDIS_URL", "redis://127.0.0.1:1/0")  # never reached: models come first
+    monkeypatch.setenv("HVWATCH_ARTIFACTS_DIR", str(tmp_path))
+    get_settings.cache_clear()
+    try:
+        assert main(["worker"]) == 2
+    finally:
+        get_settings.cache_clear()
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"hvwatch worker: error: HVWATCH_ARTIFACTS_DIR ({tmp_path}): {tmp_path}/"), err
+    assert "not a loadable ONNX graph" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("card", ['{"config": ', '{"no": "config"}'])
+def test_export_refuses_a_damaged_card_naming_it(tmp_path: Path, card: str, capsys) -> None:
+    """A card without its config was a KeyError traceback; a truncated one did not name the file."""
+    (tmp_path / "highway-meatp.card.json").write_text(card)
+    before = sorted(tmp_path.iterdir())
+    assert main(["export", "--scenario", "highway", "--model", "meatp", "--out", str(tmp_path)]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith(f"hvwatch export: error: --model meatp: {tmp_path / 'highway-meatp.card.json'} "
+                           "is not a model card"), last
+    assert sorted(tmp_path.iterdir()) == before
