@@ -97,9 +97,10 @@ def _parsed_cav_tokens(entries: tuple[str, ...]) -> dict[str, CavIds | None]:
 
 class Settings(BaseSettings):
     # hide_input_in_errors: a ValidationError's text (a traceback of a bare `Settings()`) must not
-    # echo a secret variable; `load_settings` shows the inputs of the others
+    # echo a secret variable; `load_settings` shows the inputs of the others. allow_inf_nan=False:
+    # an `inf` TTL or wait passed `gt=0` and failed later, at every request (int(inf * 1000))
     model_config = SettingsConfigDict(
-        env_prefix="HVWATCH_", extra="ignore", frozen=True, hide_input_in_errors=True
+        env_prefix="HVWATCH_", extra="ignore", frozen=True, hide_input_in_errors=True, allow_inf_nan=False
     )
 
     # --- Redis and partitioning -------------------------------------------------------------------
@@ -273,6 +274,13 @@ class Settings(BaseSettings):
         # came as a traceback from the worker, and the API's from uvicorn)
         if value and not value.startswith(("redis://", "rediss://", "unix://")):
             raise ValueError("must be a redis://, rediss:// or unix:// URL (empty: `hvwatch up` starts one)")
+        if value:
+            from redis.connection import parse_url
+
+            try:  # redis-py's own parser: a bad port, host or db was its traceback in the worker
+                parse_url(value)
+            except ValueError as exc:
+                raise ValueError(f"is not a valid Redis URL ({exc})") from None
         return value
 
     @field_validator("worker_max_lag_s")

@@ -45,6 +45,11 @@ def test_defaults_are_usable(monkeypatch: pytest.MonkeyPatch) -> None:
         ("HVWATCH_REGION_DEG", "0.07"),  # 360 / 0.07 tiles would not meet at the antimeridian
         ("HVWATCH_REDIS_URL", "garbage"),  # was a redis-py traceback in the worker, uvicorn's in the API
         ("HVWATCH_REDIS_URL", "http://127.0.0.1:6379"),
+        # found by an audit: accepted, then the worker's redis-py traceback or a 500 at every request
+        ("HVWATCH_REDIS_URL", "redis://[bad"),
+        ("HVWATCH_REDIS_URL", "redis://127.0.0.1:abc/0"),
+        ("HVWATCH_OBS_TTL_S", "inf"),  # int(inf * 1000) in every POST
+        ("HVWATCH_REDIS_POOL_WAIT_S", "inf"),
     ],
 )
 def test_bad_values_name_the_field(monkeypatch: pytest.MonkeyPatch, name: str, value: str) -> None:
