@@ -28,10 +28,30 @@ from services.settings import Settings, get_settings
 
 
 def _require_redis(settings: Settings) -> None:
+    """A Redis URL is set, and the server there, if it answers, accepts it (password, db index).
+
+    A server that does not answer yet is fine (the API answers 503 and the worker waits until it
+    does); one that refuses the credentials or the db would refuse them forever: the API served 503s
+    and a worker crashed with redis-py's traceback (a bad db index) or waited for good (a bad password)."""
+    import redis
+
     if not settings.redis_url:
         raise CliError(
             "HVWATCH_REDIS_URL is not set (e.g. redis://127.0.0.1:6379/0); `hvwatch up` starts one"
         )
+    if settings.redis_cluster:
+        return  # a cluster client connects to its nodes as it is made: the worker's retry loop handles it
+    client = redis.Redis.from_url(settings.redis_url, socket_connect_timeout=2.0, socket_timeout=2.0)
+    try:
+        client.ping()
+    except redis.AuthenticationError as exc:  # a ConnectionError subclass: checked first
+        raise CliError(f"HVWATCH_REDIS_URL: the server refused the credentials ({exc})") from None
+    except (redis.ConnectionError, redis.TimeoutError):
+        pass  # not up yet: the API and the worker wait for it
+    except redis.ResponseError as exc:  # e.g. a db index the server lacks, or NOAUTH
+        raise CliError(f"HVWATCH_REDIS_URL: the server refused it ({exc})") from None
+    finally:
+        client.close()
 
 
 def run_api(args: Any) -> int:

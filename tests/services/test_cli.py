@@ -201,3 +201,31 @@ def test_export_refuses_a_damaged_card_naming_it(tmp_path: Path, card: str, caps
     assert last.startswith(f"hvwatch export: error: --model meatp: {tmp_path / 'highway-meatp.card.json'} "
                            "is not a model card"), last
     assert sorted(tmp_path.iterdir()) == before
+
+
+@pytest.mark.parametrize(("url", "reason"), [
+    ("redis://:wrong@127.0.0.1:{port}/0", "the server refused the credentials"),
+    ("redis://127.0.0.1:{port}/0", "the server refused the credentials"),  # no password at all
+    ("redis://:sekret@127.0.0.1:{port}/99", "the server refused it (DB index is out of range)"),
+])
+def test_a_redis_that_refuses_the_url_stops_api_and_worker(tmp_path: Path, monkeypatch, capsys,
+                                                           url: str, reason: str) -> None:
+    """A bad password or db index would be refused forever: the API served 503s and the worker crashed
+    with redis-py's traceback (db) or waited for good (password). A Redis not up yet is still waited for."""
+    from redis_servers import start_redis_server
+
+    from services.settings import get_settings
+
+    proc, port = start_redis_server(tmp_path, "--requirepass", "sekret")
+    try:
+        for command in (["worker"], ["api", "--port", "1"]):
+            monkeypatch.setenv("HVWATCH_REDIS_URL", url.format(port=port))
+            get_settings.cache_clear()
+            assert main(command) == 2
+            err = capsys.readouterr().err.strip().splitlines()[-1]
+            assert err.startswith(f"hvwatch {command[0]}: error: HVWATCH_REDIS_URL: {reason}"), err
+            assert "sekret" not in err and "wrong" not in err
+    finally:
+        get_settings.cache_clear()
+        proc.terminate()
+        proc.wait(10)
