@@ -2,14 +2,18 @@
 
 `up`: with no `HVWATCH_REDIS_URL` it starts a private `redis-server` child on a unix socket in a
 0700 temporary folder (no TCP port, no persistence), then the API (uvicorn) and N workers as child processes,
-each in its own session so that only `up` signals them. With no `HVWATCH_CAV_TOKENS` /
+each in its own session so that only `up` signals them, and each told by the kernel to stop
+(SIGTERM) when `up` dies, even by SIGKILL (Linux `PR_SET_PDEATHSIG`: orphans held the port and the
+socket, and answered the next `up`'s health check). With no `HVWATCH_CAV_TOKENS` /
 `HVWATCH_SUBSCRIBER_TOKENS` it makes random ones and prints them. Ctrl-C (SIGINT) or SIGTERM stops
-the API, then the workers (each finishes its batch), then Redis; if any child dies, `up` stops the
-others and exits non-zero.
+the API, then the workers (each finishes its batch), then Redis; if any child dies, its own
+redis-server included, `up` stops the others and exits non-zero. A port already in use is refused
+before anything starts.
 """
 
 from __future__ import annotations
 
+import ctypes
 import os
 import secrets
 import shutil
@@ -95,6 +99,28 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_parent() -> None:
+    """Run in each child of `up` before it execs: SIGTERM when `up` dies, however it dies."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):  # not Linux: a killed `up`'s children are left to stop by hand
+        pass
+
+
+def _refuse_busy_port(host: str, port: int) -> None:
+    """`up` waits for its API's /healthz: another process on the port (a stale `up`'s API) answered it."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn: TIME_WAIT is no user
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            raise CliError(f"--port {port}: {host}:{port} is already in use ({exc.strerror})") from None
+
+
 def start_redis(workdir: Path) -> tuple[subprocess.Popen[bytes], str]:
     """A private redis-server: no TCP port, a unix socket in `workdir` (mode 0700, as mkdtemp makes
     it) that only this user can open, and nothing written to disk. On 127.0.0.1 without a password,
@@ -124,6 +150,7 @@ def start_redis(workdir: Path) -> tuple[subprocess.Popen[bytes], str]:
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         start_new_session=True,
+        preexec_fn=_die_with_parent,
     )
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline:
@@ -174,6 +201,7 @@ def run_up(args: Any) -> int:
         raise CliError(f"--workers must be at least 1, got {args.workers}")
     if not 0 < args.port < 65536:
         raise CliError(f"--port must be in 1..65535, got {args.port}")
+    _refuse_busy_port(args.host, args.port)
     env = dict(os.environ)
     redis_proc = None
     workdir = Path(tempfile.mkdtemp(prefix="hvwatch-up-"))
@@ -203,11 +231,13 @@ def run_up(args: Any) -> int:
         cli = [sys.executable, "-m", "services.cli"]
         for i in range(args.workers):
             proc = subprocess.Popen(
-                [*cli, "worker", "--name", f"up-{os.getpid()}-w{i}"], env=env, start_new_session=True
+                [*cli, "worker", "--name", f"up-{os.getpid()}-w{i}"], env=env, start_new_session=True,
+                preexec_fn=_die_with_parent,
             )
             children.append((f"worker {i}", proc))
         api = subprocess.Popen(
-            [*cli, "api", "--host", args.host, "--port", str(args.port)], env=env, start_new_session=True
+            [*cli, "api", "--host", args.host, "--port", str(args.port)], env=env, start_new_session=True,
+            preexec_fn=_die_with_parent,
         )
         children.insert(0, ("api", api))
         host = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
@@ -217,8 +247,9 @@ def run_up(args: Any) -> int:
             flush=True,
         )
         print(f"hvwatch up: live alarms page at http://{host}:{args.port}/operator", flush=True)
+        watched = children + ([("redis-server", redis_proc)] if redis_proc is not None else [])
         while not stopping:
-            for name, proc in children:
+            for name, proc in watched:
                 if proc.poll() is not None:
                     print(
                         f"hvwatch up: {name} exited with status {proc.returncode}; stopping", file=sys.stderr

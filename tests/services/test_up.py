@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -112,6 +113,62 @@ def test_up_runs_everything_and_ctrl_c_stops_it_all(tmp_path: Path) -> None:
             up.wait()
         for pid in descendants(up.pid):
             os.kill(pid, signal.SIGKILL)
+
+
+def _start_up(tmp_path: Path, port: int, name: str) -> tuple[subprocess.Popen[bytes], Path]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("HVWATCH_")}
+    env.update({"HVWATCH_CAV_TOKENS": "up-cav", "HVWATCH_SUBSCRIBER_TOKENS": "up-sub",
+                "HVWATCH_PREDICTOR": "cv"})
+    log = tmp_path / f"{name}.log"
+    up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--port", str(port)], cwd=REPO,
+                          env=env, stdout=log.open("w"), stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 90
+    while "Ctrl-C stops all" not in log.read_text():
+        assert up.poll() is None and time.monotonic() < deadline, log.read_text()
+        time.sleep(0.2)
+    return up, log
+
+
+def _gone(pids: set[int], timeout_s: float = 15.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while any(alive(pid) for pid in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return not any(alive(pid) for pid in pids)
+
+
+@pytest.mark.slow
+def test_up_stops_when_its_redis_dies_and_its_children_die_with_it(tmp_path: Path) -> None:
+    """Found by an operability audit: `up` kept running (every request a 503) after its redis-server
+    died, exiting 0 at Ctrl-C; a SIGKILLed `up` left its redis-server, API and worker running, and the
+    next `up` on the port took the orphaned API's /healthz for its own."""
+    port = free_port()
+    up, log = _start_up(tmp_path, port, "first")
+    kids = descendants(up.pid)
+    try:
+        redis_pid = next(pid for pid in kids if b"redis-server" in Path(f"/proc/{pid}/cmdline").read_bytes())
+        os.kill(redis_pid, signal.SIGKILL)
+        assert up.wait(timeout=30) == 1
+        assert "redis-server exited with status" in log.read_text()
+        assert _gone(kids), "children left running"
+        up, log = _start_up(tmp_path, port, "second")
+        kids = descendants(up.pid)
+        up.kill()  # SIGKILL: `up` cleans nothing up itself
+        up.wait()
+        assert _gone(kids), "a SIGKILLed up left its children running"
+        with socket.socket() as holder:  # someone else on the port: refused before anything starts
+            holder.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # the killed API's TIME_WAITs
+            holder.bind(("127.0.0.1", port))
+            holder.listen()
+            busy = subprocess.run([sys.executable, "-m", "services.cli", "up", "--port", str(port)], cwd=REPO,
+                                  capture_output=True, text=True, timeout=60)
+        assert busy.returncode == 2 and f"--port {port}: 127.0.0.1:{port} is already in use" in busy.stderr
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait()
+        for pid in kids | descendants(up.pid):
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)
 
 
 def test_up_rejects_bad_arguments() -> None:
