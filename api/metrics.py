@@ -42,6 +42,9 @@ class ApiMetrics:
         self.slow_closed = Counter(
             "hvwatch_ws_slow_closed", "subscribers closed for falling behind", registry=r
         )
+        self.redis_up = Gauge(
+            "hvwatch_redis_up", "1 when the last scrape read the workers' figures from Redis, else 0 (Redis "
+            "down or not answering within 2 s: the worker and stream series are then absent)", registry=r)
         self.redis_view = RedisView()
         r.register(self.redis_view)
 

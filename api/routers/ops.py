@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import time
 from typing import Any
 
@@ -23,6 +24,7 @@ async def healthz() -> Health:
 
 # the scripts use PEXPIRE ... NX, XTRIM MINID and XAUTOCLAIM's deleted-entries reply
 MIN_REDIS_VERSION = (7, 0)
+METRICS_REDIS_TIMEOUT_S = 2.0  # the Redis-held part of a scrape, at most (Prometheus' default timeout: 10 s)
 
 
 def redis_version(info: dict) -> tuple[int, ...]:
@@ -87,7 +89,12 @@ async def redis_snapshot(client: Any, partitions: int, lease_ttl_ms: int) -> dic
 async def metrics(request: Request, client: RedisDep, settings: SettingsDep) -> Response:
     m = request.app.state.metrics
     try:
-        m.redis_view.snapshot = await redis_snapshot(client, settings.partitions, settings.lease_ttl_ms)
-    except Exception:  # Redis down: still serve the process's own metrics
+        # bounded: a frozen Redis held a scrape as long as it was frozen (a request that already holds
+        # a connection has no socket timeout), past any scraper's timeout
+        m.redis_view.snapshot = await asyncio.wait_for(
+            redis_snapshot(client, settings.partitions, settings.lease_ttl_ms), METRICS_REDIS_TIMEOUT_S)
+        m.redis_up.set(1)
+    except Exception:  # Redis down or frozen: still serve the process's own metrics, and say so
         m.redis_view.snapshot = {}
+        m.redis_up.set(0)
     return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)

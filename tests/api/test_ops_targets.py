@@ -99,7 +99,7 @@ def test_metrics_cover_ingest_streams_and_workers(live_api: LiveApi, worker_thre
         "hvwatch_alarm_stream_length",
     ):
         assert name in text, name
-    assert "hvwatch_ingest_observations_total 2.0" in text
+    assert "hvwatch_ingest_observations_total 2.0" in text and "hvwatch_redis_up 1.0" in text
     assert "hvwatch_worker_region_steps_total 1.0" in text
 
 
@@ -167,3 +167,28 @@ def test_target_lookup_reads_the_freshest_region_that_holds_it(live_api: LiveApi
         body = views[t].json()
         assert (body["target_id"], body["region"], body["prediction"]["step"]) == (t, "1000_2000", 501)
     assert missing.status_code == 404
+
+
+def test_metrics_answer_while_redis_is_frozen(tmp_path) -> None:
+    """Found by an operability audit: with Redis stopped (SIGSTOP) a scrape waited as long as Redis
+    did. Now the Redis-held part is given 2 s; the process's own series come back, and redis_up 0."""
+    import signal
+
+    import httpx
+    from redis_servers import start_redis_server
+
+    proc, port = start_redis_server(tmp_path)
+    server, thread, url = start_api(service_settings(f"redis://127.0.0.1:{port}/0"))
+    try:
+        assert "hvwatch_redis_up 1.0" in httpx.get(f"{url}/metrics", timeout=10).text
+        proc.send_signal(signal.SIGSTOP)
+        started = time.monotonic()
+        text = httpx.get(f"{url}/metrics", timeout=30).text
+        assert time.monotonic() - started < 10
+        assert "hvwatch_redis_up 0.0" in text and "hvwatch_ws_subscribers" in text
+    finally:
+        proc.send_signal(signal.SIGCONT)
+        server.should_exit = True
+        thread.join(timeout=10)
+        proc.terminate()
+        proc.wait(10)
