@@ -98,6 +98,31 @@ class BodyLimit:
         await self.app(scope, counted, send)
 
 
+class ShareRequestCount:
+    """`hvwatch_ingest_requests{endpoint, code}` for every answer of the share endpoints, refusals
+    included (401/403/413/415/422/503 were raised before the endpoint counted, so a fleet with a
+    revoked token or a Redis outage only showed ingestion falling to zero)."""
+
+    ENDPOINTS = {"/v1/shares": "shares", "/v1/shares:batch": "shares:batch"}
+
+    def __init__(self, app: ASGIApp, metrics: ApiMetrics) -> None:
+        self.app = app
+        self.requests = metrics.requests
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        endpoint = self.ENDPOINTS.get(scope.get("path", "")) if scope["type"] == "http" else None
+        if endpoint is None:
+            await self.app(scope, receive, send)
+            return
+
+        async def counted(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                self.requests.labels(endpoint, str(message["status"])).inc()
+            await send(message)
+
+        await self.app(scope, receive, counted)
+
+
 def _models_check(settings: Settings) -> tuple[bool, str]:
     """Load the configured predictor and detector once, as a worker would (readiness)."""
     try:
@@ -148,9 +173,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         "human-driven vehicle's next position and raises an alarm when one turns dangerous.",
         lifespan=lifespan,
     )
-    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.state.settings = settings
     app.state.metrics = ApiMetrics()
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(ShareRequestCount, metrics=app.state.metrics)  # outermost: sees the 413s too
     app.add_exception_handler(RequestValidationError, validation_error)
     for error in (redis.RedisError, RedisClusterException):
         app.add_exception_handler(error, storage_unavailable)

@@ -87,9 +87,9 @@ def _refuse_foreign_cav_ids(allowed: CavIds | None, messages: list[ShareMessage]
     raise HTTPException(status.HTTP_403_FORBIDDEN, detail=detail)
 
 
-def _count(request: Request, endpoint: str, code: int, acks: list[dict]) -> None:
+def _count(request: Request, acks: list[dict]) -> None:
+    """The stored messages' outcomes and positions (requests are counted by status in `api.app`)."""
     metrics = request.app.state.metrics
-    metrics.requests.labels(endpoint, str(code)).inc()
     for outcome in ("accepted", "duplicate", "conflict"):
         metrics.messages.labels(outcome).inc(sum(a["status"] == outcome for a in acks))
     metrics.observations.inc(sum(a["observations"] for a in acks))
@@ -112,14 +112,14 @@ async def post_share(request: Request, allowed: CavAuth, settings: SettingsDep, 
         raise RequestValidationError(errors)
     acks = await store.apply([message])
     if acks[0]["status"] == "conflict":
-        _count(request, "shares", 409, acks)
+        _count(request, acks)
         stored = acks[0]["observations"]
         partly = (f"; {stored} of its positions, in a region the first did not touch, were stored"
                   if stored else "")
         raise HTTPException(status.HTTP_409_CONFLICT, detail=(
             f"seq {message.seq} of {message.cav_id!r} was applied before with other content, so this "
             f"message was not applied (a seq must not be reused){partly}"))
-    _count(request, "shares", 202, acks)
+    _count(request, acks)
     request.app.state.metrics.ingest_seconds.observe(time.perf_counter() - started)
     return ShareAck(**acks[0])
 
@@ -155,7 +155,7 @@ async def post_share_batch(
     if errors:
         raise RequestValidationError(errors)
     acks = await store.apply(batch.messages)
-    _count(request, "shares:batch", 202, acks)
+    _count(request, acks)
     accepted = sum(a["status"] == "accepted" for a in acks)
     conflicts = sum(a["status"] == "conflict" for a in acks)
     reply = orjson.dumps(

@@ -192,3 +192,26 @@ def test_metrics_answer_while_redis_is_frozen(tmp_path) -> None:
         thread.join(timeout=10)
         proc.terminate()
         proc.wait(10)
+
+
+def test_refused_share_requests_are_counted_by_status(live_api: LiveApi) -> None:
+    """Found by an operability audit: only 202 and 409 were counted; a revoked token (401/403), a bad
+    body (422), a wrong content type (415) or an oversized body (413) left no trace in /metrics."""
+    import re
+
+    good = {"cav_id": "cav-1", "seq": 1, "t": time.time(), "own": {"lat": 41.81, "lon": -72.26}}
+    with live_api.client(None) as anonymous:
+        anonymous.post("/v1/shares", json=good)
+    with live_api.client(SUB_TOKEN) as wrong:
+        wrong.post("/v1/shares:batch", json={"messages": [good]})
+    with live_api.client(CAV_TOKEN) as c:
+        assert c.post("/v1/shares", json=good).status_code == 202
+        c.post("/v1/shares", json={**good, "seq": 2, "own": {"lat": 91.0, "lon": 0.0}})
+        c.post("/v1/shares", content=b"{}", headers={"content-type": "text/plain"})
+        c.post("/v1/shares", content=b"x" * (live_api.settings.max_body_bytes + 1),
+               headers={"content-type": "application/json"})
+        text = c.get("/metrics").text
+    found = re.findall(r'hvwatch_ingest_requests_total\{code="(\d+)",endpoint="([^"]+)"\} (\S+)', text)
+    counts = {(endpoint, code): float(n) for code, endpoint, n in found}
+    assert counts == {("shares", "401"): 1.0, ("shares:batch", "403"): 1.0, ("shares", "202"): 1.0,
+                      ("shares", "422"): 1.0, ("shares", "415"): 1.0, ("shares", "413"): 1.0}, counts
