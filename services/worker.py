@@ -187,7 +187,9 @@ return 0
 
 
 def log(message: str) -> None:
-    print(f"[worker {os.getpid()}] {message}", file=sys.stderr, flush=True)
+    # a UTC timestamp to the ms: an operator reading the log must see when an outage began and ended
+    stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime()) + f".{int(time.time() * 1000) % 1000:03d}Z"
+    print(f"{stamp} [worker {os.getpid()}] {message}", file=sys.stderr, flush=True)
 
 
 # ----------------------------------------------------------------------------------------- models
