@@ -107,6 +107,7 @@ WARM_STEPS = HIST - 1 + HORIZON_STEPS  # a target's first error comes 3.2 s afte
 POLL_NAP_S = 0.002  # while a region step waits for its grace deadline
 PREDICT_CHUNK_TARGETS = 128  # waiting predictions run in chunks of about this many targets
 CLUSTER_POLL_S = 0.005  # in cluster mode the due streams are polled (no blocking read across slots)
+REDIS_RETRY_MIN_S, REDIS_RETRY_MAX_S = 0.5, 5.0  # Redis away: retries back off from 0.5 s to 5 s
 # Redis unreachable, or a cluster without a node for some slot: wait and take the partitions over again
 REDIS_AWAY = (
     redis.ConnectionError,
@@ -647,14 +648,23 @@ class Worker:
             f"{self.name}: predictor {self.settings.scenario}-{self.settings.predictor}, detector "
             f"{self.detector.kind} (b = {self.detector.threshold:.3f}), {self.settings.partitions} partitions"
         )
+        away_since: float | None = None  # an outage is logged when it begins and when it ends
+        wait_s = REDIS_RETRY_MIN_S
         try:
             while not self.stop_event.is_set():
                 try:
                     self.run_once()
+                    if away_since is not None:
+                        log(f"{self.name}: redis reachable again after {time.monotonic() - away_since:.1f} s")
+                        away_since, wait_s = None, REDIS_RETRY_MIN_S
                 except REDIS_AWAY as exc:
-                    log(f"{self.name}: redis unavailable ({type(exc).__name__}: {exc}); retrying in 1 s")
+                    if away_since is None:
+                        away_since = time.monotonic()
+                        log(f"{self.name}: redis unavailable ({type(exc).__name__}: {exc}); retrying, "
+                            f"every {REDIS_RETRY_MIN_S:g} to {REDIS_RETRY_MAX_S:g} s")
                     self.forget_in_flight()
-                    time.sleep(1.0)
+                    self.stop_event.wait(wait_s)
+                    wait_s = min(REDIS_RETRY_MAX_S, wait_s * 2)
         finally:
             self.shutdown()
 

@@ -173,10 +173,12 @@ def test_two_workers_on_three_nodes_match_the_offline_reference(
     assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
 
 
-def test_the_worker_rides_out_a_cluster_without_its_slots(tmp_path: Path, artifacts: Path) -> None:  # noqa: F811
+def test_the_worker_rides_out_a_cluster_without_its_slots(tmp_path: Path, artifacts: Path,  # noqa: F811
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
     """The cluster loses the node serving the slots (here: the slots are taken off the one node,
     CLUSTERDOWN): the worker keeps running, and once they are served again it works the fleet off
-    exactly as if nothing had happened."""
+    exactly as if nothing had happened. Its log says when the outage began and when it ended (it
+    had one line per second of outage, with no time)."""
     (tmp_path / "redis").mkdir()
     proc, port = start_redis_server(tmp_path / "redis", cluster=True)
     node = redis.Redis(port=port)
@@ -213,6 +215,9 @@ def test_the_worker_rides_out_a_cluster_without_its_slots(tmp_path: Path, artifa
         worker.stop_event.set()
         thread.join(timeout=20)
         assert service_alarms(settings) == expected_alarms
+        err = capsys.readouterr().err
+        began, ended = err.count("redis unavailable"), err.count("redis reachable again after")
+        assert began >= 1 and ended == began, err
     finally:
         node.close()
         proc.terminate()
