@@ -65,11 +65,20 @@ class RedisView:
         pending = GaugeMetricFamily(
             "hvwatch_stream_pending", "due entries delivered, not yet acknowledged", labels=["partition"]
         )
+        oldest = GaugeMetricFamily(
+            "hvwatch_stream_oldest_age_seconds",
+            "how long ago the oldest due entry not yet acknowledged arrived (0: none): the workers' lag, "
+            "in time",
+            labels=["partition"],
+        )
         for partition, (lag_n, pending_n) in sorted(snap.get("streams", {}).items()):
             lag.add_metric([str(partition)], lag_n)
             pending.add_metric([str(partition)], pending_n)
+        for partition, age_s in sorted(snap.get("oldest_age_s", {}).items()):
+            oldest.add_metric([str(partition)], age_s)
         yield lag
         yield pending
+        yield oldest
         yield GaugeMetricFamily(
             "hvwatch_alarm_stream_length",
             "alarms retained in the capped stream",
@@ -87,6 +96,7 @@ class RedisView:
             ("alarms", "alarms published"),
             ("reclaimed", "pending entries taken over with XAUTOCLAIM"),
             ("late_steps", "due steps skipped because already committed"),
+            ("held_steps", "due steps held back for a halo neighbour behind them (a crossing target)"),
             ("shed_steps", "due steps committed undetected, later than HVWATCH_WORKER_MAX_LAG_S"),
             ("expired_steps", "due steps detected after their raw observations expired (seen empty)"),
             ("states_restarted", "region states summed under another calibration, restarted at zero"),
@@ -94,6 +104,7 @@ class RedisView:
             yield CounterMetricFamily(f"hvwatch_worker_{name}", help_text, value=stats.get(name, 0.0))
         for name, help_text, buckets in (
             ("batch_targets", "targets per inference batch", BATCH_BUCKETS),
+            ("batch_seconds", "time to process one micro-batch of due steps", LATENCY_BUCKETS_S),
             ("inference_seconds", "ONNX inference time per batch", LATENCY_BUCKETS_S),
             ("obs_to_alarm_seconds", "first observation of a step to its alarm", LATENCY_BUCKETS_S),
             (

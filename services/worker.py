@@ -894,7 +894,7 @@ class Worker:
             self.committed[it.region] = states[it.region].step
         self.stats.add("batches")
         self.stats.add("region_steps", len(items))
-        self.stats.observe("batch_seconds_total", time.perf_counter() - started, LATENCY_BUCKETS_S)
+        self.stats.observe("batch_seconds", time.perf_counter() - started, LATENCY_BUCKETS_S)
         if self.pending and self.pending[-1].batch == self._batch:
             self.pending[-1].acks = dict(acks)  # acknowledged once its predictions are stored
         else:

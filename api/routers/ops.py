@@ -54,6 +54,37 @@ async def readyz(request: Request, client: RedisDep) -> JSONResponse:
     return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
 
 
+def _entry_ms(entry_id: bytes | str) -> int:
+    return int((entry_id.decode() if isinstance(entry_id, bytes) else entry_id).split("-", 1)[0])
+
+
+async def _oldest_work_age_s(client: Any, delivered: dict[int, bytes | str]) -> dict[int, float]:
+    """Per partition, how long ago the oldest due entry not yet acknowledged was added (0: none): the
+    worker's lag in time, which the entry counts do not give (the ids are the server's ms clock)."""
+    if not delivered:
+        return {}
+    pipe = client.pipeline(transaction=False)
+    pipe.time()
+    for p, last in delivered.items():
+        stream = keys.due_stream(p)
+        pipe.xpending(stream, keys.GROUP)  # the oldest delivered, not acknowledged
+        last_id = last.decode() if isinstance(last, bytes) else last
+        pipe.xrange(stream, min=f"({last_id}", max="+", count=1)  # the oldest not delivered yet
+    replies = await pipe.execute(raise_on_error=False)
+    seconds, micros = replies[0]
+    now_ms = int(seconds) * 1000 + int(micros) // 1000
+    ages: dict[int, float] = {}
+    for k, p in enumerate(delivered):
+        pending, waiting = replies[1 + 2 * k], replies[2 + 2 * k]
+        oldest = []
+        if not isinstance(pending, Exception) and pending.get("pending"):
+            oldest.append(_entry_ms(pending["min"]))
+        if not isinstance(waiting, Exception) and waiting:
+            oldest.append(_entry_ms(waiting[0][0]))
+        ages[p] = max(0.0, (now_ms - min(oldest)) / 1000.0) if oldest else 0.0
+    return ages
+
+
 async def redis_snapshot(client: Any, partitions: int, lease_ttl_ms: int) -> dict[str, Any]:
     pipe = client.pipeline(transaction=False)
     for p in range(partitions):
@@ -64,6 +95,7 @@ async def redis_snapshot(client: Any, partitions: int, lease_ttl_ms: int) -> dic
     pipe.hgetall(keys.STATS)
     replies = await pipe.execute(raise_on_error=False)
     streams: dict[int, tuple[float, float]] = {}
+    delivered: dict[int, bytes | str] = {}
     for p in range(partitions):
         groups = replies[p]
         if isinstance(groups, Exception):
@@ -72,9 +104,11 @@ async def redis_snapshot(client: Any, partitions: int, lease_ttl_ms: int) -> dic
             name = g["name"].decode() if isinstance(g["name"], bytes) else g["name"]
             if name == keys.GROUP:
                 streams[p] = (float(g.get("lag") or 0), float(g.get("pending") or 0))
+                delivered[p] = g["last-delivered-id"]
     alarm_len, alive, stats = replies[partitions], replies[partitions + 1], replies[partitions + 2]
     return {
         "streams": streams,
+        "oldest_age_s": await _oldest_work_age_s(client, delivered),
         "alarm_stream_length": 0 if isinstance(alarm_len, Exception) else int(alarm_len),
         "workers_alive": 0 if isinstance(alive, Exception) else int(alive),
         "stats": {} if isinstance(stats, Exception) else {k.decode(): float(v) for k, v in stats.items()},

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 
+import pytest
 from service_live import CAV_TOKEN, SUB_TOKEN, LiveApi, service_settings, start_api
 
 
@@ -97,6 +98,8 @@ def test_metrics_cover_ingest_streams_and_workers(live_api: LiveApi, worker_thre
         "hvwatch_worker_alarms_total",
         "hvwatch_workers_alive",
         "hvwatch_alarm_stream_length",
+        "hvwatch_stream_oldest_age_seconds",
+        "hvwatch_worker_batch_seconds_bucket",
     ):
         assert name in text, name
     assert "hvwatch_ingest_observations_total 2.0" in text and "hvwatch_redis_up 1.0" in text
@@ -215,3 +218,42 @@ def test_refused_share_requests_are_counted_by_status(live_api: LiveApi) -> None
     counts = {(endpoint, code): float(n) for code, endpoint, n in found}
     assert counts == {("shares", "401"): 1.0, ("shares:batch", "403"): 1.0, ("shares", "202"): 1.0,
                       ("shares", "422"): 1.0, ("shares", "415"): 1.0, ("shares", "413"): 1.0}, counts
+
+
+def test_oldest_work_age_is_the_oldest_unacknowledged_entry(redis_url: str) -> None:
+    """hvwatch_stream_oldest_age_seconds: pending (delivered, not acknowledged) or not yet delivered,
+    whichever is older, by the entries' ids (the server's ms clock); 0 once all are acknowledged."""
+    import asyncio
+
+    import redis
+    import redis.asyncio as aioredis
+
+    from api.routers.ops import _oldest_work_age_s
+    from services import keys
+
+    sync = redis.Redis.from_url(redis_url)
+    stream = keys.due_stream(0)
+    seconds, micros = sync.time()
+    now_ms = seconds * 1000 + micros // 1000
+    first = sync.xadd(stream, {"r": "a", "s": 1}, id=f"{now_ms - 5000}-0")
+    sync.xadd(stream, {"r": "a", "s": 2}, id=f"{now_ms - 3000}-0")
+    sync.xgroup_create(stream, keys.GROUP, id="0")
+
+    def age() -> float:
+        async def go() -> float:
+            client = aioredis.Redis.from_url(redis_url)
+            groups = await client.xinfo_groups(stream)
+            ages = await _oldest_work_age_s(client, {0: groups[0]["last-delivered-id"]})
+            await client.aclose()
+            return ages[0]
+
+        return asyncio.run(go())
+
+    assert age() == pytest.approx(5.0, abs=0.5)  # nothing delivered yet: the oldest waiting
+    sync.xreadgroup(keys.GROUP, "w", {stream: ">"}, count=1)
+    assert age() == pytest.approx(5.0, abs=0.5)  # now pending
+    sync.xack(stream, keys.GROUP, first)
+    assert age() == pytest.approx(3.0, abs=0.5)  # the second, not delivered yet
+    for _id, _fields in sync.xreadgroup(keys.GROUP, "w", {stream: ">"})[0][1]:
+        sync.xack(stream, keys.GROUP, _id)
+    assert age() == 0.0
