@@ -42,6 +42,13 @@ class ApiMetrics:
         self.slow_closed = Counter(
             "hvwatch_ws_slow_closed", "subscribers closed for falling behind", registry=r
         )
+        self.ws_refused = Counter(
+            "hvwatch_ws_refused", "subscriptions refused or ended by the service, by reason (no_token, "
+            "bad_token, bad_filter, full: HVWATCH_WS_MAX_SUBSCRIBERS, unavailable: the alarm stream)",
+            ["reason"], registry=r)
+        self.hub_read_errors = Counter(
+            "hvwatch_ws_hub_read_errors", "failed reads of the alarm stream by the fan-out (retried)",
+            registry=r)
         self.redis_up = Gauge(
             "hvwatch_redis_up", "1 when the last scrape read the workers' figures from Redis, else 0 (Redis "
             "down or not answering within 2 s: the worker and stream series are then absent)", registry=r)

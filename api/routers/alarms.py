@@ -165,6 +165,7 @@ class AlarmHub:
             except asyncio.CancelledError:
                 raise
             except Exception:  # Redis hiccup: retry shortly, subscribers keep their queues
+                self.metrics.hub_read_errors.inc()
                 await asyncio.sleep(0.5)
                 continue
             for _stream, entries in reply or []:
@@ -265,19 +266,23 @@ async def alarms_ws(websocket: WebSocket) -> None:
     await websocket.accept(subprotocol=SUBPROTOCOL if SUBPROTOCOL in offered else None)
     token = _token_of(websocket, offered)
     if not token:
+        metrics.ws_refused.labels("no_token").inc()
         await websocket.close(CLOSE_NO_TOKEN, "a subscriber token is required (token=... or Authorization)")
         return
     if not token_allowed(token, settings.subscriber_token_set):
+        metrics.ws_refused.labels("bad_token").inc()
         await websocket.close(CLOSE_BAD_TOKEN, "this token is not a subscriber token")
         return
     try:
         targets, bbox, since = parse_filters(websocket.query_params)
     except ValueError as exc:
+        metrics.ws_refused.labels("bad_filter").inc()
         await websocket.close(CLOSE_BAD_FILTER, str(exc)[:120])
         return
     client: AsyncClient = app.state.redis
     hub: AlarmHub = app.state.hub
     if len(hub.subscribers) >= settings.ws_max_subscribers:
+        metrics.ws_refused.labels("full").inc()
         await websocket.close(CLOSE_TRY_LATER, f"{settings.ws_max_subscribers} subscribers already "
                               "(HVWATCH_WS_MAX_SUBSCRIBERS); try again later")
         return
@@ -285,6 +290,7 @@ async def alarms_ws(websocket: WebSocket) -> None:
     try:
         await hub.subscribe(sub)
     except ConnectionError as exc:
+        metrics.ws_refused.labels("unavailable").inc()
         await websocket.close(1011, f"{exc}; reconnect"[:120])
         return
     closed = asyncio.Event()
@@ -348,6 +354,7 @@ async def alarms_ws(websocket: WebSocket) -> None:
                     5.0,
                 )
         elif pumper in done and pumper.exception() is not None and not closed.is_set():
+            metrics.ws_refused.labels("unavailable").inc()
             with contextlib.suppress(Exception):
                 await websocket.close(1011, "alarm stream unavailable")
     finally:

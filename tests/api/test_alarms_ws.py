@@ -175,6 +175,9 @@ def test_refusals_have_clear_close_codes(live_api: LiveApi, query: str, code: in
             return info.value.rcvd.code
 
     assert asyncio.run(go()) == code
+    reason = {4401: "no_token", 4403: "bad_token", 1008: "bad_filter"}[code]
+    with live_api.client(None) as c:  # counted by reason (the audit found refusals uncounted)
+        assert f'hvwatch_ws_refused_total{{reason="{reason}"}} 1.0' in c.get("/metrics").text
 
 
 def test_token_in_the_authorization_header(live_api: LiveApi) -> None:
@@ -272,6 +275,9 @@ def test_subscribers_beyond_the_cap_are_told_to_try_later(redis_url: str) -> Non
 
         code, reason, first_got_it = asyncio.run(go())
         assert code == 1013 and "HVWATCH_WS_MAX_SUBSCRIBERS" in reason and first_got_it
+        import httpx
+
+        assert 'hvwatch_ws_refused_total{reason="full"} 1.0' in httpx.get(f"{url}/metrics", timeout=10).text
     finally:
         server.should_exit = True
         thread.join(timeout=10)
