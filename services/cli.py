@@ -288,6 +288,12 @@ def _up(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=_int_in("--workers", 1), default=1)
 
 
+@command("settings", "services.settings", "every HVWATCH_* variable: its value here, default, meaning",
+         func="run_show")
+def _settings(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--markdown", action="store_true", help="a markdown table of the defaults (for docs)")
+
+
 @command("loadtest", "loadtest.client", "play the CAVs from SUMO against a running service")
 def _loadtest(p: argparse.ArgumentParser) -> None:
     _add_world(p, minutes_default=None)  # live: 5 minutes unless given (`loadtest.client.LIVE_MINUTES`)
@@ -359,6 +365,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `hvwatch settings | head`: the reader left, nothing is wrong
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+        return 0
     except ValueError as exc:
         message = _input_error(exc, args)
         if message is None:

@@ -22,10 +22,11 @@ Time on the wire is unix seconds; the service works on the global 10 Hz grid `st
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, ValidationError, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -218,7 +219,9 @@ class Settings(BaseSettings):
 
     # --- models ----------------------------------------------------------------------------------
     artifacts_dir: Path = Field(ARTIFACTS_DIR, description="ONNX, model cards and detector JSON")
-    scenario: Literal["highway", "urban"] = "highway"
+    scenario: Literal["highway", "urban"] = Field(
+        "highway", description="which scenario's shipped predictor and detector calibration to serve"
+    )
     lane_width_m: float = Field(
         3.5,
         gt=0.0,
@@ -227,9 +230,16 @@ class Settings(BaseSettings):
         "lanes (|x| <= 1.5 lane widths), as in the predictor's training windows (the built-in "
         "scenarios' 3.5 m; the model card records its data's, and the worker warns on a mismatch)",
     )
-    predictor: Literal["cv", "cslstm", "meatp-noshare", "meatp"] = "meatp"
-    detector: Literal["cusum", "mcusum", "glrt"] = "cusum"
-    alpha: float = Field(1e-3, gt=0.0, lt=1.0)
+    predictor: Literal["cv", "cslstm", "meatp-noshare", "meatp"] = Field(
+        "meatp", description="the trajectory predictor whose errors feed the detector (cv: constant velocity)"
+    )
+    detector: Literal["cusum", "mcusum", "glrt"] = Field(
+        "cusum", description="the quickest-change detector (PROTOCOL §4)"
+    )
+    alpha: float = Field(
+        1e-3, gt=0.0, lt=1.0, description="false-alarm level: threshold |log alpha| (CuSum, GLRT), "
+        "log(M / alpha) (MCuSum)"
+    )
     noise_level: int = Field(0, ge=0, le=4, description="which detector calibration (PROTOCOL §2 levels)")
     onnx_threads: int = Field(
         1,
@@ -348,3 +358,48 @@ def load_settings(**overrides: object) -> Settings:
 def get_settings() -> Settings:
     """The process's settings, read once from the environment."""
     return load_settings()
+
+
+def describe(settings: Settings, environ: Mapping[str, str]) -> list[dict[str, str]]:
+    """One row per setting: its variable, its value here (secrets only as set / unset), where the
+    value comes from, its default and what it means (the field's description)."""
+    rows = []
+    for name, field in Settings.model_fields.items():
+        variable = f"HVWATCH_{name.upper()}"
+        value = getattr(settings, name)
+        if variable in SECRET_VARIABLES:
+            shown = "<set>" if value else "<unset>"
+        elif isinstance(value, tuple):
+            shown = ",".join(map(str, value))
+        else:
+            shown = str(value)
+        default = field.default
+        rows.append({
+            "variable": variable,
+            "value": shown,
+            "source": "environment" if variable in environ else "default",
+            "default": "" if variable in SECRET_VARIABLES else
+                       (",".join(map(str, default)) if isinstance(default, tuple) else str(default)),
+            "meaning": " ".join((field.description or "").split()),
+        })
+    return rows
+
+
+def run_show(args: Any) -> int:
+    """`hvwatch settings`: every HVWATCH_* variable with its value here, its default and its meaning."""
+    import os
+
+    rows = describe(get_settings(), os.environ)
+    if args.markdown:
+        print("| variable | default | meaning |\n|---|---|---|")
+        for r in rows:
+            print(f"| `{r['variable']}` | `{r['default']}` | {r['meaning'].replace('|', '/')} |")
+        return 0
+    width = max(len(r["variable"]) for r in rows)
+    for r in rows:
+        mark = "*" if r["source"] == "environment" else " "
+        print(f"{r['variable']:<{width}} {mark} {r['value']}")
+        if r["meaning"]:
+            print(f"{'':<{width}}     {r['meaning']} (default {r['default'] or '-'})")
+    print("\n* set in the environment; the others are defaults")
+    return 0

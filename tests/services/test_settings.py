@@ -152,3 +152,35 @@ def test_a_copy_with_other_tokens_reads_its_own_tokens() -> None:
     copy = s.model_copy(update={"cav_tokens": ("z@cav-9",)})
     assert s.cav_token_set == {"a", "b"} and copy.cav_token_set == {"z"}
     assert copy.cav_token_ids["z"].allows("cav-9") and not copy.cav_token_ids["z"].allows("cav-1")
+
+
+def test_every_setting_is_described_and_shown_without_its_secrets(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`hvwatch settings`: one reference for operators, made from the settings object itself, so it
+    cannot drift from the code; a secret's value is never printed, only whether it is set."""
+    from services.cli import main
+    from services.settings import Settings, describe, get_settings
+
+    assert [n for n, f in Settings.model_fields.items() if not f.description] == []
+    monkeypatch.setenv("HVWATCH_CAV_TOKENS", "very-secret-token")
+    monkeypatch.setenv("HVWATCH_REDIS_URL", "redis://:hunter2@127.0.0.1:6379/0")
+    monkeypatch.setenv("HVWATCH_ALPHA", "0.01")
+    monkeypatch.delenv("HVWATCH_SUBSCRIBER_TOKENS", raising=False)
+    get_settings.cache_clear()
+    try:
+        rows = {r["variable"]: r for r in describe(get_settings(), {"HVWATCH_ALPHA": "0.01"})}
+        assert main(["settings"]) == 0
+        text = capsys.readouterr().out
+        assert main(["settings", "--markdown"]) == 0
+        table = capsys.readouterr().out
+    finally:
+        get_settings.cache_clear()
+    assert set(rows) == {f"HVWATCH_{n.upper()}" for n in Settings.model_fields}
+    assert rows["HVWATCH_ALPHA"]["value"] == "0.01" and rows["HVWATCH_ALPHA"]["source"] == "environment"
+    assert rows["HVWATCH_CAV_TOKENS"]["value"] == "<set>"
+    assert rows["HVWATCH_SUBSCRIBER_TOKENS"]["value"] == "<unset>"
+    for out in (text, table):
+        assert "very-secret-token" not in out and "hunter2" not in out
+        assert all(variable in out for variable in rows)
+    assert table.count("\n") == len(rows) + 2
