@@ -63,19 +63,21 @@ async def _oldest_work_age_s(client: Any, delivered: dict[int, bytes | str]) -> 
     worker's lag in time, which the entry counts do not give (the ids are the server's ms clock)."""
     if not delivered:
         return {}
+    now = await client.time()  # not in the pipeline: a cluster pipeline refuses keyless commands
+    if isinstance(now, dict):  # a cluster client's reply, keyed by node
+        now = next(iter(now.values()))
+    seconds, micros = now
+    now_ms = int(seconds) * 1000 + int(micros) // 1000
     pipe = client.pipeline(transaction=False)
-    pipe.time()
     for p, last in delivered.items():
         stream = keys.due_stream(p)
         pipe.xpending(stream, keys.GROUP)  # the oldest delivered, not acknowledged
         last_id = last.decode() if isinstance(last, bytes) else last
         pipe.xrange(stream, min=f"({last_id}", max="+", count=1)  # the oldest not delivered yet
     replies = await pipe.execute(raise_on_error=False)
-    seconds, micros = replies[0]
-    now_ms = int(seconds) * 1000 + int(micros) // 1000
     ages: dict[int, float] = {}
     for k, p in enumerate(delivered):
-        pending, waiting = replies[1 + 2 * k], replies[2 + 2 * k]
+        pending, waiting = replies[2 * k], replies[2 * k + 1]
         oldest = []
         if not isinstance(pending, Exception) and pending.get("pending"):
             oldest.append(_entry_ms(pending["min"]))
