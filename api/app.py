@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import math
-import sys
+import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -33,7 +33,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from api.metrics import ApiMetrics
 from api.routers import alarms, operator, ops, shares, targets
 from api.schemas import ShareBatch, ShareMessage
-from services import heap, redis_client
+from services import heap, logs, redis_client
 from services.ingest import ShareStore
 from services.settings import Settings, get_settings
 
@@ -117,7 +117,12 @@ class ShareRequestCount:
 
         async def counted(message: Message) -> None:
             if message["type"] == "http.response.start":
-                self.requests.labels(endpoint, str(message["status"])).inc()
+                status = message["status"]
+                self.requests.labels(endpoint, str(status)).inc()
+                state = scope["app"].state
+                if status in (202, 409) and state.redis_away_since is not None:  # Redis answered again
+                    away_s, state.redis_away_since = time.monotonic() - state.redis_away_since, None
+                    logs.log("api", f"redis reachable again after {away_s:.1f} s")
             await send(message)
 
         await self.app(scope, receive, counted)
@@ -131,7 +136,7 @@ def _models_check(settings: Settings) -> tuple[bool, str]:
         predictor, detector = load_models(settings)
     except Exception as exc:  # any failure means "not ready"
         # the whole reason (it names files) goes to the log; /readyz, open to anyone, says its kind
-        print(f"api: models not loadable: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+        logs.log("api", f"models not loadable: {type(exc).__name__}: {exc}")
         return False, f"models not loadable: {type(exc).__name__} (the API's log says why)"
     return (
         True,
@@ -139,9 +144,14 @@ def _models_check(settings: Settings) -> tuple[bool, str]:
     )
 
 
-async def storage_unavailable(_request: Request, exc: Exception) -> JSONResponse:
+async def storage_unavailable(request: Request, exc: Exception) -> JSONResponse:
     """503 when Redis cannot be reached (or a cluster node is down): nothing of the request is lost
-    by retrying it as it was, since a message is applied once per partition (its replay guard)."""
+    by retrying it as it was, since a message is applied once per partition (its replay guard). The
+    first of an outage is logged; the next share stored logs its end (`ShareRequestCount`)."""
+    state = request.app.state
+    if state.redis_away_since is None:
+        state.redis_away_since = time.monotonic()
+        logs.log("api", f"redis unavailable ({type(exc).__name__}: {exc}); answering 503 until it is back")
     return JSONResponse(
         {"detail": f"storage unavailable ({type(exc).__name__}); retry the same request"},
         status_code=503,
@@ -160,11 +170,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.hub = alarms.AlarmHub(client, settings, app.state.metrics)
         app.state.models = await asyncio.to_thread(_models_check, settings)
         heap.freeze_startup_heap()  # start-up's objects out of the collector's full scans
+        logs.log("api", f"serving; models: {app.state.models[1]}; {settings.partitions} partitions")
         try:
             yield
         finally:
             await app.state.hub.stop()
             await client.aclose()
+            logs.log("api", "stopped")
 
     app = FastAPI(
         title="hvwatch",
@@ -175,6 +187,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.metrics = ApiMetrics()
+    app.state.redis_away_since = None  # monotonic time of an outage's first 503, None while Redis answers
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(ShareRequestCount, metrics=app.state.metrics)  # outermost: sees the 413s too
     app.add_exception_handler(RequestValidationError, validation_error)

@@ -80,7 +80,6 @@ import math
 import os
 import signal
 import socket
-import sys
 import threading
 import time
 from collections import defaultdict, deque
@@ -91,7 +90,7 @@ import numpy as np
 import orjson
 import redis
 
-from services import blobs, heap, keys, redis_client, windows
+from services import blobs, heap, keys, logs, redis_client, windows
 from services.detectors import Detector, State, state_concat, state_take
 from services.fusion import FusedStep, empty_step, fuse_step, tracks_of
 from services.geo import from_target_frame, local_m_to_lonlat, lonlat_to_local_m, to_target_frame, wrap_lon
@@ -188,9 +187,7 @@ return 0
 
 
 def log(message: str) -> None:
-    # a UTC timestamp to the ms: an operator reading the log must see when an outage began and ended
-    stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime()) + f".{int(time.time() * 1000) % 1000:03d}Z"
-    print(f"{stamp} [worker {os.getpid()}] {message}", file=sys.stderr, flush=True)
+    logs.log("worker", message)
 
 
 # ----------------------------------------------------------------------------------------- models

@@ -33,12 +33,13 @@ def free_cluster_port() -> int:
 
 
 def start_redis_server(
-    workdir: Path, *extra: str, cluster: bool = False
+    workdir: Path, *extra: str, cluster: bool = False, port: int | None = None
 ) -> tuple[subprocess.Popen[bytes], int]:
     exe = shutil.which("redis-server")
     if exe is None:
         pytest.fail("redis-server is not installed (make test installs it with apt)")
-    port = free_cluster_port() if cluster else free_port()
+    if port is None:  # a given one: a server restarted where its clients expect it
+        port = free_cluster_port() if cluster else free_port()
     if cluster:
         extra = ("--cluster-enabled", "yes", "--cluster-config-file", str(workdir / "nodes.conf"), *extra)
     proc = subprocess.Popen(

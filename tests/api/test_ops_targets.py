@@ -257,3 +257,36 @@ def test_oldest_work_age_is_the_oldest_unacknowledged_entry(redis_url: str) -> N
     for _id, _fields in sync.xreadgroup(keys.GROUP, "w", {stream: ">"})[0][1]:
         sync.xack(stream, keys.GROUP, _id)
     assert age() == 0.0
+
+
+def test_the_api_logs_a_redis_outage_when_it_begins_and_ends(tmp_path, capsys) -> None:
+    """Found by an operability audit: the API logged nothing, so an outage's 503s left no line."""
+    import httpx
+    from redis_servers import start_redis_server
+
+    proc, port = start_redis_server(tmp_path)
+    server, thread, url = start_api(service_settings(f"redis://127.0.0.1:{port}/0"))
+    auth = {"Authorization": f"Bearer {CAV_TOKEN}"}
+
+    def share(seq: int) -> int:
+        body = {"cav_id": "cav-1", "seq": seq, "t": time.time(), "own": {"lat": 41.81, "lon": -72.26}}
+        return httpx.post(f"{url}/v1/shares", json=body, headers=auth, timeout=30).status_code
+
+    try:
+        assert share(1) == 202
+        proc.terminate()
+        proc.wait(10)
+        assert share(2) == 503 and share(3) == 503
+        proc, _ = start_redis_server(tmp_path, port=port)
+        deadline = time.monotonic() + 20
+        while share(4) != 202:  # the pool reconnects
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+        proc.terminate()
+        proc.wait(10)
+    err = capsys.readouterr().err
+    assert "[api " in err and "serving; models:" in err and "stopped" in err
+    assert err.count("redis unavailable (") == 1 and err.count("redis reachable again after") == 1, err
