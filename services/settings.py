@@ -289,8 +289,11 @@ class Settings(BaseSettings):
 
             try:  # redis-py's own parser: a bad port, host or db was its traceback in the worker
                 parse_url(value)
-            except ValueError as exc:
-                raise ValueError(f"is not a valid Redis URL ({exc})") from None
+            except ValueError:
+                # not the parser's message: for a password holding '/', '#' or '?' it quotes the
+                # password's first characters as the "port"
+                raise ValueError("is not a valid Redis URL (check the host, port and db; '/', '#', '?' "
+                                 "or '@' in a password must be percent-encoded)") from None
         return value
 
     @field_validator("worker_max_lag_s")

@@ -184,3 +184,16 @@ def test_every_setting_is_described_and_shown_without_its_secrets(
         assert "very-secret-token" not in out and "hunter2" not in out
         assert all(variable in out for variable in rows)
     assert table.count("\n") == len(rows) + 2
+
+
+@pytest.mark.parametrize("url", ["redis://:Zq9/ss@db.example:6379/0", "redis://:abc#def@db:6379/0",
+                                 "redis://user:s3cr?et@h:6379"])
+def test_an_unparsable_redis_url_never_shows_its_password(url: str) -> None:
+    """Found by a review: the parser's message quoted a password's first characters as the "port"."""
+    from services.settings import SettingsError, load_settings
+
+    with pytest.raises(SettingsError) as info:
+        load_settings(redis_url=url)
+    text = str(info.value)
+    assert text.startswith("HVWATCH_REDIS_URL: ") and "percent-encoded" in text
+    assert not any(part in text for part in ("Zq9", "abc", "s3cr")), text
