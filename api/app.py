@@ -98,8 +98,37 @@ class BodyLimit:
         await self.app(scope, counted, send)
 
 
+OUTAGE_QUIET_S = 5.0  # an outage ends at the first share stored this long after its last 503
+
+
+class RedisOutage:
+    """Log lines for Redis outages seen by the API: one when the first 503 of an outage is answered,
+    one when a share is stored again `OUTAGE_QUIET_S` after the last 503 (with how many there were).
+    A partial outage (one cluster node down, a full pool) alternates 503s and 202s: that is one
+    outage until it is quiet, not a pair of lines per request."""
+
+    def __init__(self) -> None:
+        self.since: float | None = None  # monotonic time of the outage's first 503
+        self.last = 0.0  # of its latest 503
+        self.count = 0
+
+    def failed(self, exc: Exception) -> None:
+        now = time.monotonic()
+        if self.since is None:
+            self.since, self.count = now, 0
+            logs.log("api", f"redis unavailable ({type(exc).__name__}: {exc}); answering 503 until back")
+        self.last, self.count = now, self.count + 1
+
+    def answered(self) -> None:
+        if self.since is not None and time.monotonic() - self.last >= OUTAGE_QUIET_S:
+            logs.log("api", f"redis reachable again: the outage lasted {self.last - self.since:.1f} s, "
+                     f"{self.count} requests answered 503")
+            self.since = None
+
+
 class ShareRequestCount:
-    """`hvwatch_ingest_requests{endpoint, code}` for every answer of the share endpoints, refusals
+    """`hvwatch_ingest_requests{endpoint, code}` for every answer of the share endpoints (but an
+    unhandled 500, which Starlette's outermost error middleware makes), refusals
     included (401/403/413/415/422/503 were raised before the endpoint counted, so a fleet with a
     revoked token or a Redis outage only showed ingestion falling to zero)."""
 
@@ -119,10 +148,8 @@ class ShareRequestCount:
             if message["type"] == "http.response.start":
                 status = message["status"]
                 self.requests.labels(endpoint, str(status)).inc()
-                state = scope["app"].state
-                if status in (202, 409) and state.redis_away_since is not None:  # Redis answered again
-                    away_s, state.redis_away_since = time.monotonic() - state.redis_away_since, None
-                    logs.log("api", f"redis reachable again after {away_s:.1f} s")
+                if status in (202, 409):  # Redis answered: the end of an outage, once it is quiet
+                    scope["app"].state.redis_outage.answered()
             await send(message)
 
         await self.app(scope, receive, counted)
@@ -148,10 +175,7 @@ async def storage_unavailable(request: Request, exc: Exception) -> JSONResponse:
     """503 when Redis cannot be reached (or a cluster node is down): nothing of the request is lost
     by retrying it as it was, since a message is applied once per partition (its replay guard). The
     first of an outage is logged; the next share stored logs its end (`ShareRequestCount`)."""
-    state = request.app.state
-    if state.redis_away_since is None:
-        state.redis_away_since = time.monotonic()
-        logs.log("api", f"redis unavailable ({type(exc).__name__}: {exc}); answering 503 until it is back")
+    request.app.state.redis_outage.failed(exc)
     return JSONResponse(
         {"detail": f"storage unavailable ({type(exc).__name__}); retry the same request"},
         status_code=503,
@@ -187,7 +211,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.metrics = ApiMetrics()
-    app.state.redis_away_since = None  # monotonic time of an outage's first 503, None while Redis answers
+    app.state.redis_outage = RedisOutage()
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(ShareRequestCount, metrics=app.state.metrics)  # outermost: sees the 413s too
     app.add_exception_handler(RequestValidationError, validation_error)

@@ -259,10 +259,14 @@ def test_oldest_work_age_is_the_oldest_unacknowledged_entry(redis_url: str) -> N
     assert age() == 0.0
 
 
-def test_the_api_logs_a_redis_outage_when_it_begins_and_ends(tmp_path, capsys) -> None:
+def test_the_api_logs_a_redis_outage_when_it_begins_and_ends(tmp_path, capsys, monkeypatch) -> None:
     """Found by an operability audit: the API logged nothing, so an outage's 503s left no line."""
     import httpx
     from redis_servers import start_redis_server
+
+    import api.app
+
+    monkeypatch.setattr(api.app, "OUTAGE_QUIET_S", 0.5)
 
     proc, port = start_redis_server(tmp_path)
     server, thread, url = start_api(service_settings(f"redis://127.0.0.1:{port}/0"))
@@ -282,6 +286,8 @@ def test_the_api_logs_a_redis_outage_when_it_begins_and_ends(tmp_path, capsys) -
         while share(4) != 202:  # the pool reconnects
             assert time.monotonic() < deadline
             time.sleep(0.2)
+        time.sleep(0.6)
+        assert share(5) == 202  # quiet for OUTAGE_QUIET_S: the outage is over
     finally:
         server.should_exit = True
         thread.join(timeout=10)
@@ -289,4 +295,27 @@ def test_the_api_logs_a_redis_outage_when_it_begins_and_ends(tmp_path, capsys) -
         proc.wait(10)
     err = capsys.readouterr().err
     assert "[api " in err and "serving; models:" in err and "stopped" in err
-    assert err.count("redis unavailable (") == 1 and err.count("redis reachable again after") == 1, err
+    assert err.count("redis unavailable (") == 1 and err.count("redis reachable again: the outage") == 1, err
+    import re
+
+    answered_503 = re.search(r"(\d+) requests answered 503", err)
+    assert answered_503 and int(answered_503.group(1)) >= 2, err  # shares 2 and 3, and any retried
+
+
+def test_a_flapping_redis_is_one_outage_not_a_line_per_request(monkeypatch, capsys) -> None:
+    """Found by a review: a partial outage (a cluster node down, a full pool) alternates 503s and
+    202s, and each pair was an outage's begin and end line: thousands a second at fleet rates."""
+    import api.app
+    from api.app import RedisOutage
+
+    monkeypatch.setattr(api.app, "OUTAGE_QUIET_S", 0.3)
+    outage = RedisOutage()
+    for _ in range(50):
+        outage.failed(ConnectionError("pool full"))
+        outage.answered()
+    time.sleep(0.35)
+    outage.answered()
+    outage.answered()
+    err = capsys.readouterr().err
+    assert err.count("redis unavailable") == 1 and err.count("reachable again") == 1, err
+    assert "50 requests answered 503" in err
