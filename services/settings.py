@@ -204,8 +204,8 @@ class Settings(BaseSettings):
         0.0,
         ge=0.0,
         description="overload shedding: a region step whose first observation arrived longer ago than "
-        "this is committed as it stands, neither detected nor predicted (its targets get no error for "
-        "it and the two steps after), counted in hvwatch_worker_shed_steps, so an overloaded worker "
+        "this is committed as it stands, neither detected nor predicted (its targets get no error at "
+        "that step nor two steps later), counted in hvwatch_worker_shed_steps, so an overloaded worker "
         "catches up to real time instead of raising later and later alarms; 0: never shed (every "
         "step is detected however late; past obs_ttl_s its observations have expired and it is seen "
         "empty, counted in hvwatch_worker_expired_steps)",

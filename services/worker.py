@@ -547,6 +547,7 @@ class Worker:
         self.buffer: dict[tuple[int, str], dict[int, DueEntry]] = defaultdict(dict)
         self.committed: dict[str, int] = {}
         self.held_since: dict[tuple[str, int], float] = {}
+        self.held_counted: set[tuple[str, int]] = set()  # region steps held and counted in held_steps
         self.active: set[str] = set()
         self._active_at = 0.0
         self._rebalance_at = 0.0
@@ -842,10 +843,13 @@ class Worker:
                     changed = True
             if not changed:
                 break
-        if blocked:
-            self.stats.add("held_steps", sum(1 for it in items if it.step >= blocked.get(it.region, 1 << 62)))
+        # counted once per region step held, however many polls it waits (one every POLL_NAP_S)
+        held = {(it.region, it.step) for it in items if it.step >= blocked.get(it.region, 1 << 62)}
+        self.stats.add("held_steps", len(held - self.held_counted))
+        self.held_counted |= held
         for it in kept:
             self.held_since.pop((it.region, it.step), None)
+            self.held_counted.discard((it.region, it.step))
         return kept
 
     def process(self, items: list[Item]) -> None:
@@ -863,12 +867,16 @@ class Worker:
         for it in items:
             committed = states[it.region].step
             it.detect = it.step > committed
+            too_late = bool(max_lag_ms) and now_ms - it.first_ms > max_lag_ms
             if not it.detect:
                 self.stats.add("late_steps")
                 # a late entry: its tile steps may have new reports (past samples)
                 for tile in self.halo(it.region):
                     self.final.discard((tile, it.step))
-            elif max_lag_ms and now_ms - it.first_ms > max_lag_ms:
+                # a redelivered step (a crash before XACK) that is too late now: not fused and
+                # predicted by the new owner under the overload that made it late
+                it.shed = too_late
+            elif too_late:
                 it.shed = True
                 self.stats.add("shed_steps")
             elif now_ms - it.first_ms > self.settings.obs_ttl_s * 1000.0:
@@ -1255,7 +1263,7 @@ class Worker:
                 log(f"{self.name}: region {region} moved on under us; step {new_step} not committed again")
                 states[region] = self._state_from_blob(region, *self._reload(region))
         for it in wave:
-            if it.detect:
+            if it.detect and not it.shed:  # a shed step's commit is no detection latency
                 self.stats.observe(
                     "obs_to_commit_seconds", (emitted_ms - it.first_ms) / 1000.0, LATENCY_BUCKETS_S
                 )

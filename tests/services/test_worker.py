@@ -320,6 +320,28 @@ def test_the_worker_counts_and_restarts_a_state_of_another_calibration(
     assert worker._load_states([(partition, region)])[region].det["w"].tolist() == [3.0]  # same f, g: kept
 
 
+def test_a_held_step_is_counted_once_however_long_it_waits(redis_url: str, artifacts: Path) -> None:
+    """held_steps counts region steps held back for a neighbour, not the polls while they wait
+    (found by a review: one step held for handoff_wait_ms counted ~2,500, one per 2 ms poll)."""
+    from services.worker import Item
+
+    settings = make_settings(redis_url, artifacts)
+    worker = Worker(settings, "w-held", models=load_models(settings))
+    client = redis.Redis.from_url(redis_url)
+    region, neighbour, step = "1000_2000", "1000_2001", STEP0 + 100
+    p = keys.partition_of(neighbour, settings.partitions)
+    client.zadd(keys.region_index(p), {neighbour: step - 5})  # behind: not committed at n - 1
+    client.set(keys.step_mark(p, neighbour, step - 1), 1)  # but it has data there
+    worker.active = {region, neighbour}
+    items = [Item(keys.partition_of(region, settings.partitions), region, step, 0)]
+    for _ in range(20):
+        assert worker._hold_back(items) == []
+    worker.stats.flush(client)
+    assert float(client.hget(keys.STATS, "held_steps")) == 1.0
+    client.zadd(keys.region_index(p), {neighbour: step - 1})  # the neighbour caught up
+    assert worker._hold_back(items) == items and not worker.held_counted
+
+
 def test_target_view_reads_mode_alarm_and_prediction_from_the_blobs(artifacts: Path, redis_url: str) -> None:
     """GET /v1/targets/{id}'s fields from a region's committed blobs: the mode rule (warming until the
     first error, 'alarm' for alarm_mode_steps after an alarm, else normal), the last alarm, the
@@ -388,6 +410,18 @@ def test_an_overloaded_worker_sheds_late_steps_and_resumes(redis_url: str, artif
     assert set(regions.values()) == {STEP0 + 59} and not client.xlen(keys.ALARMS)
     assert all(n == 0 for n in committed_counts(settings, detector).values())  # nothing detected
     assert not [k for k in client.scan_iter(match="*pred*")]  # nor predicted
+    # delivered again (as after a crash before XACK), still too late: not fused or predicted either
+    # (found by a review: the redelivery did the full work of the shed steps)
+    for p in range(settings.partitions):
+        if client.exists(keys.due_stream(p)):
+            client.xgroup_setid(keys.due_stream(p), keys.GROUP, id="0")
+    with monkeypatch.context() as m:
+        m.setattr(worker_module, "time", _ShiftedClock(12.0))
+        drain(worker, settings)
+    worker.stats.flush(client)
+    assert float(client.hget(keys.STATS, "late_steps")) == shed  # each one seen again, as late
+    assert not [k for k in client.scan_iter(match="*pred*")]
+    assert set(committed_regions(client, settings.partitions).values()) == {STEP0 + 59}
     ingest(settings, fleet, range(60, 100))
     drain(worker, settings)
     worker.stats.flush(client)
