@@ -14,6 +14,7 @@ before anything starts.
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import secrets
 import shutil
@@ -86,10 +87,14 @@ def run_worker(args: Any) -> int:
 
     settings = get_settings()
     _require_redis(settings)
+    from models.runtime import ModelFileError
+
     try:
         models = worker.load_models(settings)
-    except (FileNotFoundError, ValueError) as exc:  # a missing or damaged artifact: one line, no traceback
+    except (FileNotFoundError, ModelFileError) as exc:  # a missing or damaged artifact: one line
         raise CliError(f"HVWATCH_ARTIFACTS_DIR ({settings.artifacts_dir}): {exc}") from None
+    except ValueError as exc:  # e.g. a calibration without HVWATCH_NOISE_LEVEL's section: its own words
+        raise CliError(str(exc)) from None
     return worker.run(settings, args.name, models)
 
 
@@ -102,12 +107,14 @@ def free_port(host: str = "127.0.0.1") -> int:
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
-def _die_with_parent() -> None:
+def _die_with_parent(parent_pid: int) -> None:
     """Run in each child of `up` before it execs: SIGTERM when `up` dies, however it dies."""
     try:
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     except (OSError, AttributeError):  # not Linux: a killed `up`'s children are left to stop by hand
-        pass
+        return
+    if os.getppid() != parent_pid:  # `up` died between the fork and the prctl: nobody to serve
+        os._exit(1)
 
 
 def _refuse_busy_port(host: str, port: int) -> None:
@@ -117,8 +124,8 @@ def _refuse_busy_port(host: str, port: int) -> None:
         probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn: TIME_WAIT is no user
         try:
             probe.bind((host, port))
-        except OSError as exc:
-            raise CliError(f"--port {port}: {host}:{port} is already in use ({exc.strerror})") from None
+        except OSError as exc:  # in use, most often; or --host is no address of this machine
+            raise CliError(f"--port {port}: cannot listen on {host}:{port} ({exc.strerror})") from None
 
 
 def start_redis(workdir: Path) -> tuple[subprocess.Popen[bytes], str]:
@@ -150,7 +157,7 @@ def start_redis(workdir: Path) -> tuple[subprocess.Popen[bytes], str]:
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         start_new_session=True,
-        preexec_fn=_die_with_parent,
+        preexec_fn=functools.partial(_die_with_parent, os.getpid()),
     )
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline:
@@ -232,12 +239,12 @@ def run_up(args: Any) -> int:
         for i in range(args.workers):
             proc = subprocess.Popen(
                 [*cli, "worker", "--name", f"up-{os.getpid()}-w{i}"], env=env, start_new_session=True,
-                preexec_fn=_die_with_parent,
+                preexec_fn=functools.partial(_die_with_parent, os.getpid()),
             )
             children.append((f"worker {i}", proc))
         api = subprocess.Popen(
             [*cli, "api", "--host", args.host, "--port", str(args.port)], env=env, start_new_session=True,
-            preexec_fn=_die_with_parent,
+            preexec_fn=functools.partial(_die_with_parent, os.getpid()),
         )
         children.insert(0, ("api", api))
         host = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host

@@ -391,13 +391,23 @@ def describe(settings: Settings, environ: Mapping[str, str]) -> list[dict[str, s
 def run_show(args: Any) -> int:
     """`hvwatch settings`: every HVWATCH_* variable with its value here, its default and its meaning."""
     import os
+    import sys
 
     rows = describe(get_settings(), os.environ)
-    if args.markdown:
+    try:
+        _print_settings(rows, args.markdown)
+    except BrokenPipeError:  # `hvwatch settings | head`: the reader left; exit as a killed writer would
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+        return 141
+    return 0
+
+
+def _print_settings(rows: list[dict[str, str]], markdown: bool) -> None:
+    if markdown:
         print("| variable | default | meaning |\n|---|---|---|")
         for r in rows:
             print(f"| `{r['variable']}` | `{r['default']}` | {r['meaning'].replace('|', '/')} |")
-        return 0
+        return
     width = max(len(r["variable"]) for r in rows)
     for r in rows:
         mark = "*" if r["source"] == "environment" else " "
@@ -405,4 +415,3 @@ def run_show(args: Any) -> int:
         if r["meaning"]:
             print(f"{'':<{width}}     {r['meaning']} (default {r['default'] or '-'})")
     print("\n* set in the environment; the others are defaults")
-    return 0

@@ -217,7 +217,7 @@ def test_the_worker_rides_out_a_cluster_without_its_slots(tmp_path: Path, artifa
         assert service_alarms(settings) == expected_alarms
         err = capsys.readouterr().err
         began, ended = err.count("redis unavailable"), err.count("redis reachable again after")
-        assert began >= 1 and ended == began, err
+        assert began == 1 and ended == 1, err  # one outage: one line as it begins, one as it ends
     finally:
         node.close()
         proc.terminate()

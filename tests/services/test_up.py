@@ -161,7 +161,8 @@ def test_up_stops_when_its_redis_dies_and_its_children_die_with_it(tmp_path: Pat
             holder.listen()
             busy = subprocess.run([sys.executable, "-m", "services.cli", "up", "--port", str(port)], cwd=REPO,
                                   capture_output=True, text=True, timeout=60)
-        assert busy.returncode == 2 and f"--port {port}: 127.0.0.1:{port} is already in use" in busy.stderr
+        refused = f"--port {port}: cannot listen on 127.0.0.1:{port} (Address already in use)"
+        assert busy.returncode == 2 and refused in busy.stderr, busy.stderr
     finally:
         if up.poll() is None:
             up.kill()
