@@ -337,3 +337,16 @@ class Readiness(BaseModel):
     redis: bool
     models: bool
     detail: str
+
+
+class ServiceStatus(BaseModel):
+    """`GET /v1/status`: whether alarms are timely (the operator page's status line)."""
+
+    redis: bool = Field(description="the workers' figures could be read from Redis (within 2 s)")
+    workers_alive: int = Field(description="workers with a fresh heartbeat")
+    lag_s: float = Field(description="age of the oldest due work not yet acknowledged, over all partitions")
+    backlog: int = Field(description="due region steps not yet acknowledged (delivered or not)")
+    shed_steps: int = Field(description="region steps shed for lateness since the counters began "
+                            "(HVWATCH_WORKER_MAX_LAG_S)")
+    expired_steps: int = Field(description="region steps detected after their observations expired")
+    alarms_retained: int = Field(description="alarms in the capped stream (a `since` reaches them)")

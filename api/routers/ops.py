@@ -10,8 +10,8 @@ from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from api.deps import RedisDep, SettingsDep
-from api.schemas import Health, Readiness
+from api.deps import RedisDep, SettingsDep, SubscriberToken
+from api.schemas import Health, Readiness, ServiceStatus
 from services import keys
 
 router = APIRouter(tags=["ops"])
@@ -117,6 +117,39 @@ async def redis_snapshot(client: Any, partitions: int, lease_ttl_ms: int) -> dic
     }
 
 
+async def _bounded_snapshot(client: Any, settings: Any) -> dict[str, Any] | None:
+    """The Redis-held figures, or None when Redis is down or does not answer within
+    `METRICS_REDIS_TIMEOUT_S` (a frozen Redis held a request as long as it was frozen)."""
+    try:
+        return await asyncio.wait_for(
+            redis_snapshot(client, settings.partitions, settings.lease_ttl_ms), METRICS_REDIS_TIMEOUT_S)
+    except Exception:
+        return None
+
+
+@router.get(
+    "/v1/status",
+    response_model=ServiceStatus,
+    responses={401: {"description": "no bearer token"}, 403: {"description": "not a subscriber token"}},
+    summary="whether alarms are timely: Redis, live workers, the workers' lag and backlog",
+)
+async def service_status(_token: SubscriberToken, client: RedisDep, settings: SettingsDep) -> ServiceStatus:
+    snap = await _bounded_snapshot(client, settings)
+    if snap is None:
+        return ServiceStatus(redis=False, workers_alive=0, lag_s=0.0, backlog=0, shed_steps=0,
+                             expired_steps=0, alarms_retained=0)
+    stats = snap["stats"]
+    return ServiceStatus(
+        redis=True,
+        workers_alive=snap["workers_alive"],
+        lag_s=round(max(snap["oldest_age_s"].values(), default=0.0), 3),
+        backlog=int(sum(lag + pending for lag, pending in snap["streams"].values())),
+        shed_steps=int(stats.get("shed_steps", 0)),
+        expired_steps=int(stats.get("expired_steps", 0)),
+        alarms_retained=snap["alarm_stream_length"],
+    )
+
+
 @router.get(
     "/metrics",
     summary="Prometheus metrics of the API and, via Redis, of the workers",
@@ -124,13 +157,7 @@ async def redis_snapshot(client: Any, partitions: int, lease_ttl_ms: int) -> dic
 )
 async def metrics(request: Request, client: RedisDep, settings: SettingsDep) -> Response:
     m = request.app.state.metrics
-    try:
-        # bounded: a frozen Redis held a scrape as long as it was frozen (a request that already holds
-        # a connection has no socket timeout), past any scraper's timeout
-        m.redis_view.snapshot = await asyncio.wait_for(
-            redis_snapshot(client, settings.partitions, settings.lease_ttl_ms), METRICS_REDIS_TIMEOUT_S)
-        m.redis_up.set(1)
-    except Exception:  # Redis down or frozen: still serve the process's own metrics, and say so
-        m.redis_view.snapshot = {}
-        m.redis_up.set(0)
+    snap = await _bounded_snapshot(client, settings)  # None: still serve the process's own metrics
+    m.redis_view.snapshot = snap or {}
+    m.redis_up.set(0 if snap is None else 1)
     return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)

@@ -4,6 +4,7 @@
 // (tests/api/test_operator.py); the page wiring at the bottom runs only in a browser.
 
 export const MAX_ROWS = 500; // the table keeps the newest alarms; the rest stay in the capped stream
+export const STATUS_EVERY_MS = 5000; // how often the page asks GET /v1/status while connected
 export const PERMANENT_CLOSE_CODES = new Set([4401, 4403, 1008]); // no token, wrong token, bad filter
 const RETRY_MS = [500, 1000, 2000, 5000, 10000];
 export const SUBPROTOCOL = "hvwatch.v1";
@@ -219,6 +220,36 @@ export function targetRows(view) {
 
 const SVG_NS = "http://www.w3.org/2000/svg";
 
+/**
+ * The service's own state (`GET /v1/status`, token in the header): { ok: true, status } or
+ * { ok: false, status: code, reason }.
+ */
+export async function fetchStatus(base, token, fetchImpl = fetch) {
+  let reply;
+  try {
+    reply = await fetchImpl(new URL("/v1/status", base).toString(), { headers: { Authorization: `Bearer ${token}` } });
+  } catch (error) {
+    return { ok: false, status: 0, reason: `the service did not answer (${error.message})` };
+  }
+  const body = await reply.json().catch(() => ({}));
+  if (reply.ok) return { ok: true, status: body };
+  return { ok: false, status: reply.status, reason: typeof body.detail === "string" ? body.detail : reply.statusText };
+}
+
+export const LAG_WARN_S = 2; // alarms this late are worth an operator's look
+
+/** The page's line about the service: { text, kind } with kind "ok", "warn" or "err". */
+export function serviceLine(status) {
+  if (!status.redis) return { text: "service: Redis unreachable: no alarms can be raised", kind: "err" };
+  if (status.workers_alive === 0) return { text: "service: no worker alive: no alarms are being raised", kind: "err" };
+  const workers = `${status.workers_alive} worker${status.workers_alive === 1 ? "" : "s"}`;
+  const lag = status.lag_s < 1 ? `${Math.round(status.lag_s * 1000)} ms` : `${status.lag_s.toFixed(1)} s`;
+  const parts = [workers, `behind by ${lag}`, `${status.backlog} steps queued`];
+  if (status.shed_steps) parts.push(`${status.shed_steps} steps shed for lateness`);
+  if (status.expired_steps) parts.push(`${status.expired_steps} steps seen after their data expired`);
+  return { text: `service: ${parts.join(" · ")}`, kind: status.lag_s > LAG_WARN_S ? "warn" : "ok" };
+}
+
 function svg(doc, name, attributes) {
   const element = doc.createElementNS(SVG_NS, name);
   for (const [key, value] of Object.entries(attributes)) element.setAttribute(key, String(value));
@@ -320,6 +351,24 @@ function wirePage(doc, win) {
     status.className = kind;
   };
 
+  // the service's line, every STATUS_EVERY_MS while connected (a stalled worker or Redis shows here
+  // before an operator wonders why no alarm came)
+  const service = $("service");
+  let statusTimer = null;
+  const pollStatus = async () => {
+    const answer = await fetchStatus(win.location.href, token);
+    const line = answer.ok ? serviceLine(answer.status)
+      : { text: `service status unavailable (${answer.status || ""} ${answer.reason})`.trim(), kind: "warn" };
+    service.textContent = line.text;
+    service.className = line.kind;
+  };
+  const watchService = (on) => {
+    if (statusTimer) win.clearInterval(statusTimer);
+    statusTimer = on ? win.setInterval(pollStatus, STATUS_EVERY_MS) : null;
+    if (on) pollStatus();
+    else service.textContent = "";
+  };
+
   const addAlarm = (alarm) => {
     const tr = doc.createElement("tr");
     for (const text of alarmCells(alarm)) {
@@ -355,6 +404,7 @@ function wirePage(doc, win) {
     else if (state === "refused") say(`refused by the server (${info.code}: ${info.reason || "see the API docs"})`, "err");
     else say("disconnected");
     $("connect").textContent = state === "refused" || state === "stopped" ? "Connect" : "Disconnect";
+    if (state === "refused" || state === "stopped") watchService(false);
   };
 
   drawMap();
@@ -363,6 +413,7 @@ function wirePage(doc, win) {
     if (feed && !feed.stopped) {
       feed.stop();
       feed = null;
+      watchService(false);
       $("connect").textContent = "Connect";
       return;
     }
@@ -376,6 +427,7 @@ function wirePage(doc, win) {
     say("connecting…");
     $("connect").textContent = "Disconnect";
     feed.start();
+    watchService(true);
   });
 }
 

@@ -4,6 +4,8 @@
 //                                            metresPerPx and view (pad and keep optional)
 //   {"scale": [metresPerPx, maxPx]}          -> scaleBar
 //   {"target": [base, token, targetId]}      -> fetchTarget against a live API, with targetRows
+//   {"status": [base, token]}                -> fetchStatus against a live API, with serviceLine
+//   {"line": status}                         -> serviceLine of a GET /v1/status body
 // Prints one JSON line.
 const [moduleUrl, requestText] = process.argv.slice(2);
 const page = await import(moduleUrl);
@@ -18,5 +20,10 @@ if (request.layout) {
   const answer = await page.fetchTarget(...request.target);
   out = answer.ok ? { ...answer, rows: page.targetRows(answer.view) } : answer;
   out.url = page.targetUrl(request.target[0], request.target[2]);
+} else if (request.status) {
+  const answer = await page.fetchStatus(...request.status);
+  out = answer.ok ? { ...answer, line: page.serviceLine(answer.status) } : answer;
+} else if (request.line) {
+  out = page.serviceLine(request.line);
 }
 process.stdout.write(JSON.stringify(out) + "\n");

@@ -7,6 +7,7 @@ import json
 import math
 import shutil
 import subprocess
+import time
 from pathlib import Path
 
 import httpx
@@ -189,3 +190,25 @@ def test_the_target_view_reads_get_targets_with_the_token_in_a_header(live_api: 
                        "reason": "target 'nobody' is not tracked in any active region"}
     refused = _view({"target": [base, "wrong", "lane/7"]})
     assert not refused["ok"] and refused["status"] == 403
+
+
+def test_the_page_shows_whether_alarms_are_timely(live_api: LiveApi, worker_thread) -> None:
+    """The status line: GET /v1/status (subscriber token, in the header) read by the page's module
+    against the live API with a worker, and its wording and alarm level for the states that matter."""
+    base = f"{live_api.url}/operator"
+    deadline = time.monotonic() + 15
+    while (answer := _view({"status": [base, SUB_TOKEN]}))["status"]["workers_alive"] < 1:
+        assert time.monotonic() < deadline, answer
+        time.sleep(0.2)
+    assert answer["ok"] and answer["status"]["redis"] is True and answer["line"]["kind"] == "ok"
+    assert answer["line"]["text"].startswith("service: 1 worker · behind by ")
+    assert _view({"status": [base, "wrong"]})["status"] == 403
+    ok = {"redis": True, "workers_alive": 2, "lag_s": 0.042, "backlog": 3, "shed_steps": 0,
+          "expired_steps": 0, "alarms_retained": 10}
+    expected = {"text": "service: 2 workers · behind by 42 ms · 3 steps queued", "kind": "ok"}
+    assert _view({"line": ok}) == expected
+    late = _view({"line": {**ok, "lag_s": 7.25, "shed_steps": 40}})
+    assert late == {"kind": "warn", "text": "service: 2 workers · behind by 7.3 s · 3 steps queued · "
+                                            "40 steps shed for lateness"}
+    assert _view({"line": {**ok, "workers_alive": 0}})["kind"] == "err"
+    assert _view({"line": {**ok, "redis": False}})["text"].startswith("service: Redis unreachable")

@@ -106,6 +106,29 @@ def test_metrics_cover_ingest_streams_and_workers(live_api: LiveApi, worker_thre
     assert "hvwatch_worker_region_steps_total 1.0" in text
 
 
+def test_status_says_whether_alarms_are_timely(live_api: LiveApi, worker_thread, redis_url: str) -> None:
+    """GET /v1/status: subscriber token; Redis, live workers, the workers' lag in time and backlog."""
+    with live_api.client(None) as anonymous, live_api.client(CAV_TOKEN) as cav:
+        assert anonymous.get("/v1/status").status_code == 401 and cav.get("/v1/status").status_code == 403
+    with live_api.client(SUB_TOKEN) as c:
+        deadline = time.monotonic() + 15
+        while (body := c.get("/v1/status").json())["workers_alive"] < 1:
+            assert time.monotonic() < deadline, body
+            time.sleep(0.2)
+    assert body["redis"] is True and body["backlog"] == 0 and body["lag_s"] == 0.0
+    assert set(body) == {"redis", "workers_alive", "lag_s", "backlog", "shed_steps", "expired_steps",
+                         "alarms_retained"}
+    server, thread, url = start_api(service_settings("redis://127.0.0.1:1/0"))  # nothing listens there
+    try:
+        import httpx
+
+        down = httpx.get(f"{url}/v1/status", headers={"Authorization": f"Bearer {SUB_TOKEN}"}, timeout=10)
+        assert down.status_code == 200 and down.json()["redis"] is False
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+
+
 def test_unknown_target_is_404_and_tokens_are_checked(live_api: LiveApi) -> None:
     with live_api.client(SUB_TOKEN) as c:
         missing = c.get("/v1/targets/nobody")
