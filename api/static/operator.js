@@ -107,6 +107,7 @@ export class AlarmFeed {
     this.stopped = true;
     clearTimeout(this.timer);
     if (this.socket) this.socket.close(1000, "operator closed the page's feed");
+    else this.onStatus("stopped", {}); // stopped while waiting to reconnect: no close event will say so
   }
 }
 
@@ -229,7 +230,7 @@ export async function fetchStatus(base, token, fetchImpl = fetch) {
   try {
     reply = await fetchImpl(new URL("/v1/status", base).toString(), { headers: { Authorization: `Bearer ${token}` } });
   } catch (error) {
-    return { ok: false, status: 0, reason: `the service did not answer (${error.message})` };
+    return { ok: false, status: 0, reason: error.message };
   }
   const body = await reply.json().catch(() => ({}));
   if (reply.ok) return { ok: true, status: body };
@@ -238,16 +239,31 @@ export async function fetchStatus(base, token, fetchImpl = fetch) {
 
 export const LAG_WARN_S = 2; // alarms this late are worth an operator's look
 
-/** The page's line about the service: { text, kind } with kind "ok", "warn" or "err". */
-export function serviceLine(status) {
+const plural = (n, word) => `${n} ${word}${n === 1 ? "" : "s"}`;
+
+/**
+ * The page's line about the service: { text, kind } with kind "ok", "warn" or "err". `since` is the
+ * first status of this connection: shed and expired steps are counted from it (the server's counts
+ * are totals since its counters began, which would stay on the line for good after one stall).
+ */
+export function serviceLine(status, since = null) {
   if (!status.redis) return { text: "service: Redis unreachable: no alarms can be raised", kind: "err" };
-  if (status.workers_alive === 0) return { text: "service: no worker alive: no alarms are being raised", kind: "err" };
-  const workers = `${status.workers_alive} worker${status.workers_alive === 1 ? "" : "s"}`;
   const lag = status.lag_s < 1 ? `${Math.round(status.lag_s * 1000)} ms` : `${status.lag_s.toFixed(1)} s`;
-  const parts = [workers, `behind by ${lag}`, `${status.backlog} steps queued`];
-  if (status.shed_steps) parts.push(`${status.shed_steps} steps shed for lateness`);
-  if (status.expired_steps) parts.push(`${status.expired_steps} steps seen after their data expired`);
+  const queue = `behind by ${lag} · ${plural(status.backlog, "step")} queued`;
+  // a stalled worker drops out of the alive count within its lease: the lag says how long
+  if (status.workers_alive === 0) return { text: `service: no worker alive: no alarms are being raised (${queue})`, kind: "err" };
+  const parts = [plural(status.workers_alive, "worker"), queue];
+  const shed = status.shed_steps - (since ? since.shed_steps : 0);
+  const expired = status.expired_steps - (since ? since.expired_steps : 0);
+  if (shed > 0) parts.push(`${plural(shed, "step")} shed for lateness since you connected`);
+  if (expired > 0) parts.push(`${plural(expired, "step")} seen after their data expired since you connected`);
   return { text: `service: ${parts.join(" · ")}`, kind: status.lag_s > LAG_WARN_S ? "warn" : "ok" };
+}
+
+/** The line when /v1/status did not answer: the service itself is down (0) or refused the token. */
+export function serviceDownLine(answer) {
+  if (!answer.status) return { text: `service: not answering (${answer.reason})`, kind: "err" };
+  return { text: `service status refused: ${answer.status} ${answer.reason}`, kind: "warn" };
 }
 
 function svg(doc, name, attributes) {
@@ -355,18 +371,27 @@ function wirePage(doc, win) {
   // before an operator wonders why no alarm came)
   const service = $("service");
   let statusTimer = null;
+  let watching = 0; // bumped at every start and stop: a reply to an older watch is dropped
+  let baseline = null; // the first status of this watch (shed and expired steps count from it)
   const pollStatus = async () => {
+    const mine = watching;
     const answer = await fetchStatus(win.location.href, token);
-    const line = answer.ok ? serviceLine(answer.status)
-      : { text: `service status unavailable (${answer.status || ""} ${answer.reason})`.trim(), kind: "warn" };
+    if (mine !== watching || !statusTimer) return; // stopped (or restarted) while it was in flight
+    if (answer.ok && !baseline) baseline = answer.status;
+    const line = answer.ok ? serviceLine(answer.status, baseline) : serviceDownLine(answer);
     service.textContent = line.text;
     service.className = line.kind;
   };
   const watchService = (on) => {
+    watching += 1;
+    baseline = null;
     if (statusTimer) win.clearInterval(statusTimer);
     statusTimer = on ? win.setInterval(pollStatus, STATUS_EVERY_MS) : null;
     if (on) pollStatus();
-    else service.textContent = "";
+    else {
+      service.textContent = "";
+      service.className = "";
+    }
   };
 
   const addAlarm = (alarm) => {
@@ -400,7 +425,10 @@ function wirePage(doc, win) {
   const onStatus = (state, info) => {
     if (state === "connected") say(info.resumedAfter ? `live (resumed after ${info.resumedAfter})` : "live", "ok");
     else if (state === "gap") say("some alarms expired from the capped stream while disconnected", "warn");
-    else if (state === "reconnecting") say(`connection lost (${info.code}); retrying in ${info.delayMs} ms`, "warn");
+    else if (state === "reconnecting") {
+      say(`connection lost (${info.code}); retrying in ${info.delayMs} ms`, "warn");
+      if (statusTimer) pollStatus(); // say now whether the service itself is down, not in up to 5 s
+    }
     else if (state === "refused") say(`refused by the server (${info.code}: ${info.reason || "see the API docs"})`, "err");
     else say("disconnected");
     $("connect").textContent = state === "refused" || state === "stopped" ? "Connect" : "Disconnect";

@@ -5,7 +5,10 @@
 //   {"scale": [metresPerPx, maxPx]}          -> scaleBar
 //   {"target": [base, token, targetId]}      -> fetchTarget against a live API, with targetRows
 //   {"status": [base, token]}                -> fetchStatus against a live API, with serviceLine
-//   {"line": status}                         -> serviceLine of a GET /v1/status body
+//   {"line": [status, since]}                -> serviceLine of a GET /v1/status body (since optional)
+//   {"down": answer}                         -> serviceDownLine of a failed fetchStatus answer
+//   {"stopWhileWaiting": true}               -> the statuses of an AlarmFeed stopped while it waits
+//                                            to reconnect (its socket closed with 1006)
 // Prints one JSON line.
 const [moduleUrl, requestText] = process.argv.slice(2);
 const page = await import(moduleUrl);
@@ -24,6 +27,19 @@ if (request.layout) {
   const answer = await page.fetchStatus(...request.status);
   out = answer.ok ? { ...answer, line: page.serviceLine(answer.status) } : answer;
 } else if (request.line) {
-  out = page.serviceLine(request.line);
+  out = page.serviceLine(...request.line);
+} else if (request.down) {
+  out = page.serviceDownLine(request.down);
+} else if (request.stopWhileWaiting) {
+  const statuses = [];
+  const feed = new page.AlarmFeed({
+    base: "http://127.0.0.1:1/operator", token: "t", onAlarm: () => {},
+    onStatus: (state) => statuses.push(state),
+    makeSocket: () => { const socket = {}; setTimeout(() => socket.onclose({ code: 1006, reason: "" }), 0); return socket; },
+  });
+  feed.start();
+  await new Promise((resolve) => setTimeout(resolve, 20));
+  feed.stop();
+  out = { statuses, stopped: feed.stopped };
 }
 process.stdout.write(JSON.stringify(out) + "\n");

@@ -206,9 +206,27 @@ def test_the_page_shows_whether_alarms_are_timely(live_api: LiveApi, worker_thre
     ok = {"redis": True, "workers_alive": 2, "lag_s": 0.042, "backlog": 3, "shed_steps": 0,
           "expired_steps": 0, "alarms_retained": 10}
     expected = {"text": "service: 2 workers · behind by 42 ms · 3 steps queued", "kind": "ok"}
-    assert _view({"line": ok}) == expected
-    late = _view({"line": {**ok, "lag_s": 7.25, "shed_steps": 40}})
+    assert _view({"line": [ok]}) == expected
+    one = _view({"line": [{**ok, "workers_alive": 1, "backlog": 1}]})["text"]
+    assert one == "service: 1 worker · behind by 42 ms · 1 step queued"
+    # shed and expired steps count from the connection's first status (the server's are totals)
+    late = _view({"line": [{**ok, "lag_s": 7.25, "shed_steps": 140, "expired_steps": 5},
+                           {**ok, "shed_steps": 100, "expired_steps": 5}]})
     assert late == {"kind": "warn", "text": "service: 2 workers · behind by 7.3 s · 3 steps queued · "
-                                            "40 steps shed for lateness"}
-    assert _view({"line": {**ok, "workers_alive": 0}})["kind"] == "err"
-    assert _view({"line": {**ok, "redis": False}})["text"].startswith("service: Redis unreachable")
+                                            "40 steps shed for lateness since you connected"}
+    # found in the browser: a stalled worker leaves the alive count within its lease, and the red
+    # line hid how far behind the service was
+    stalled = _view({"line": [{**ok, "workers_alive": 0, "lag_s": 15.0, "backlog": 150}]})
+    assert stalled == {"kind": "err", "text": "service: no worker alive: no alarms are being raised "
+                                              "(behind by 15.0 s · 150 steps queued)"}
+    assert _view({"line": [{**ok, "redis": False}]})["text"].startswith("service: Redis unreachable")
+    down = _view({"down": {"ok": False, "status": 0, "reason": "Failed to fetch"}})
+    assert down == {"text": "service: not answering (Failed to fetch)", "kind": "err"}
+    assert _view({"down": {"ok": False, "status": 403, "reason": "no"}})["kind"] == "warn"
+
+
+def test_a_feed_stopped_while_waiting_to_reconnect_says_so() -> None:
+    """Found in the browser: Disconnect during a reconnect wait left "retrying in 10000 ms" for good
+    (no socket to close, so no "stopped" came)."""
+    out = _view({"stopWhileWaiting": True})
+    assert out == {"statuses": ["reconnecting", "stopped"], "stopped": True}
