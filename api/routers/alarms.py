@@ -70,16 +70,24 @@ def alarms_lost_after(since: str, oldest_id: str, info: dict) -> bool:
     """Whether alarms after `since` may be gone from the stream (`XINFO STREAM` reply `info`).
 
     Trimming (by length or age) does not move Redis's `max-deleted-entry-id`, only XDEL does; what
-    trimming leaves is a stream that added more entries than it holds, all the missing ones older than
-    its first. So: an entry after `since` was deleted, or some were trimmed and `since` is older than
-    the oldest kept (conservative: the trimmed ones may all have been at or before `since`)."""
+    trimming leaves is a stream whose oldest entry is after `since` (conservative: the trimmed ones
+    may all have been at or before it). A `since` (other than 0-0, "everything kept") older than the
+    oldest entry of a stream that never trimmed, or newer than any id it made, was read from another
+    stream: this one was made anew (a restarted Redis without persistence, as the service runs it),
+    and what the old one held after `since` is gone (found in a browser: a page resumed across a
+    restart said no gap)."""
     def text(value: object) -> str:
         return value.decode() if isinstance(value, bytes) else str(value or "0-0")
 
     if id_tuple(text(info.get("max-deleted-entry-id"))) > id_tuple(since):
         return True
-    trimmed = int(info.get("entries-added") or 0) > int(info.get("length") or 0)
-    return trimmed and id_tuple(since) < id_tuple(oldest_id)
+    if id_tuple(since) > id_tuple(text(info.get("last-generated-id"))):
+        return True
+    if id_tuple(since) >= id_tuple(oldest_id):
+        return False
+    if id_tuple(since) == (0, 0):  # "everything kept": something is missing only if it trimmed
+        return int(info.get("entries-added") or 0) > int(info.get("length") or 0)
+    return True
 
 
 def decode_alarm(entry_id: bytes | str, fields: dict[bytes, bytes]) -> dict[str, Any]:

@@ -108,6 +108,25 @@ def test_since_reports_a_gap_when_alarms_after_it_were_trimmed(live_api: LiveApi
     assert kept["gap"] is False  # everything after ids[250] is still there
 
 
+def test_since_reports_a_gap_when_the_stream_was_made_anew(live_api: LiveApi) -> None:
+    """A page that resumes across a restarted Redis (no persistence: the alarm stream starts anew)
+    holds an id of the old stream; what that stream held after it is gone, so `gap` (it said no gap)."""
+    import redis
+
+    client = redis.Redis.from_url(live_api.settings.redis_url)
+    old = publish(live_api.settings.redis_url, 5)
+    client.delete(keys.ALARMS)  # what a restart without persistence leaves
+    new = publish(live_api.settings.redis_url, 3)
+
+    async def hello_for(since: str) -> dict:
+        async with websockets.connect(f"{live_api.ws_url}/v1/alarms?token={SUB_TOKEN}&since={since}") as ws:
+            return json.loads(await ws.recv())
+
+    assert asyncio.run(hello_for(old[2]))["gap"] is True  # older than the new stream's first
+    assert asyncio.run(hello_for("99999999999999-0"))["gap"] is True  # newer than any id it made
+    assert asyncio.run(hello_for(new[0]))["gap"] is False
+
+
 def test_since_while_alarms_keep_coming(live_api: LiveApi) -> None:
     """Alarms published during the backlog read are delivered exactly once, in order."""
     first = publish(live_api.settings.redis_url, 200)
