@@ -424,7 +424,7 @@ function wirePage(doc, win) {
 
   const onStatus = (state, info) => {
     if (state === "connected") say(info.resumedAfter ? `live (resumed after ${info.resumedAfter})` : "live", "ok");
-    else if (state === "gap") say("some alarms expired from the capped stream while disconnected", "warn");
+    else if (state === "gap") say("some alarms may be missing: the alarm stream was trimmed or restarted while disconnected", "warn");
     else if (state === "reconnecting") {
       say(`connection lost (${info.code}); retrying in ${info.delayMs} ms`, "warn");
       if (statusTimer) pollStatus(); // say now whether the service itself is down, not in up to 5 s
