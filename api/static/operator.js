@@ -256,7 +256,9 @@ export function serviceLine(status, since = null) {
   const shed = status.shed_steps - (since ? since.shed_steps : 0);
   const expired = status.expired_steps - (since ? since.expired_steps : 0);
   if (shed > 0) parts.push(`${plural(shed, "step")} shed for lateness since you connected`);
-  if (expired > 0) parts.push(`${plural(expired, "step")} seen after their data expired since you connected`);
+  if (expired > 0) {
+    parts.push(`${plural(expired, "step")} seen after ${expired === 1 ? "its" : "their"} data expired since you connected`);
+  }
   return { text: `service: ${parts.join(" · ")}`, kind: status.lag_s > LAG_WARN_S ? "warn" : "ok" };
 }
 
@@ -423,7 +425,10 @@ function wirePage(doc, win) {
   };
 
   const onStatus = (state, info) => {
-    if (state === "connected") say(info.resumedAfter ? `live (resumed after ${info.resumedAfter})` : "live", "ok");
+    if (state === "connected") {
+      say(info.resumedAfter ? `live (resumed after ${info.resumedAfter})` : "live", "ok");
+      if (statusTimer) pollStatus(); // a line from while it was down must not wait for the next poll
+    }
     else if (state === "gap") say("some alarms may be missing: the alarm stream was trimmed or restarted while disconnected", "warn");
     else if (state === "reconnecting") {
       say(`connection lost (${info.code}); retrying in ${info.delayMs} ms`, "warn");
@@ -436,21 +441,27 @@ function wirePage(doc, win) {
   };
 
   drawMap();
+  let feedGeneration = 0;
   $("form").addEventListener("submit", (event) => {
     event.preventDefault();
     if (feed && !feed.stopped) {
       feed.stop();
       feed = null;
+      feedGeneration += 1; // its close event may come after a new Connect: ignored then
       watchService(false);
+      say("disconnected");
       $("connect").textContent = "Connect";
       return;
     }
     token = $("token").value.trim();
     if (!token) return say("a subscriber token is required", "err");
     win.sessionStorage.setItem("hvwatch-token", token);
+    const mine = ++feedGeneration; // only the current feed may write the page
     feed = new AlarmFeed({
       base: win.location.href, token, targets: $("targets").value, bbox: $("bbox").value,
-      makeSocket: (url, protocols) => new win.WebSocket(url, protocols), onAlarm: addAlarm, onStatus,
+      makeSocket: (url, protocols) => new win.WebSocket(url, protocols),
+      onAlarm: (alarm) => { if (mine === feedGeneration) addAlarm(alarm); },
+      onStatus: (state, info) => { if (mine === feedGeneration) onStatus(state, info); },
     });
     say("connecting…");
     $("connect").textContent = "Disconnect";

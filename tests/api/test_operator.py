@@ -220,6 +220,8 @@ def test_the_page_shows_whether_alarms_are_timely(live_api: LiveApi, worker_thre
     assert stalled == {"kind": "err", "text": "service: no worker alive: no alarms are being raised "
                                               "(behind by 15.0 s · 150 steps queued)"}
     assert _view({"line": [{**ok, "redis": False}]})["text"].startswith("service: Redis unreachable")
+    one_expired = _view({"line": [{**ok, "expired_steps": 6}, {**ok, "expired_steps": 5}]})["text"]
+    assert one_expired.endswith("· 1 step seen after its data expired since you connected")
     down = _view({"down": {"ok": False, "status": 0, "reason": "Failed to fetch"}})
     assert down == {"text": "service: not answering (Failed to fetch)", "kind": "err"}
     assert _view({"down": {"ok": False, "status": 403, "reason": "no"}})["kind"] == "warn"
