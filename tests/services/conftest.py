@@ -14,3 +14,14 @@ def short_highway_run(tmp_path_factory: pytest.TempPathFactory):
     out = tmp_path_factory.mktemp("detect-sim") / "highway"
     simulate(builtin_world("highway"), 3.0, seed=3, out=out, progress=False)
     return load_run(out)
+
+
+@pytest.fixture()
+def fresh_settings():
+    """The process's settings read anew from the environment the test sets (the cache of
+    `get_settings` cleared before and after it); call the returned function to read them again."""
+    from services.settings import get_settings
+
+    get_settings.cache_clear()
+    yield get_settings.cache_clear
+    get_settings.cache_clear()

@@ -174,18 +174,12 @@ def test_a_damaged_detector_calibration_is_named_not_blamed_on_noise(tmp_path: P
     assert last.startswith(f"hvwatch eval-detect: error: {tmp_path / 'highway-cv.detector.json'}: "), last
 
 
-def test_a_worker_without_its_models_is_one_line(tmp_path: Path, monkeypatch, capsys) -> None:
+def test_a_worker_without_its_models_is_one_line(tmp_path: Path, monkeypatch, capsys, fresh_settings) -> None:
     """Missing or damaged artifacts were a FileNotFoundError / InvalidProtobuf traceback at start-up."""
-    from services.settings import get_settings
-
     (tmp_path / "highway-meatp.h1.onnx").write_bytes(b"truncated")
-    monkeypatch.setenv("HVWATCH_REDIS_URL", "redis://127.0.0.1:1/0")  # never reached: models come first
+    monkeypatch.setenv("HVWATCH_REDIS_URL", "redis://127.0.0.1:1/0")  # not listening: models come next
     monkeypatch.setenv("HVWATCH_ARTIFACTS_DIR", str(tmp_path))
-    get_settings.cache_clear()
-    try:
-        assert main(["worker"]) == 2
-    finally:
-        get_settings.cache_clear()
+    assert main(["worker"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"hvwatch worker: error: HVWATCH_ARTIFACTS_DIR ({tmp_path}): {tmp_path}/"), err
     assert "not a loadable ONNX graph" in err and "Traceback" not in err
@@ -209,23 +203,20 @@ def test_export_refuses_a_damaged_card_naming_it(tmp_path: Path, card: str, caps
     ("redis://:sekret@127.0.0.1:{port}/99", "the server refused it (DB index is out of range)"),
 ])
 def test_a_redis_that_refuses_the_url_stops_api_and_worker(tmp_path: Path, monkeypatch, capsys,
-                                                           url: str, reason: str) -> None:
+                                                           fresh_settings, url: str, reason: str) -> None:
     """A bad password or db index would be refused forever: the API served 503s and the worker crashed
     with redis-py's traceback (db) or waited for good (password). A Redis not up yet is still waited for."""
     from redis_servers import start_redis_server
-
-    from services.settings import get_settings
 
     proc, port = start_redis_server(tmp_path, "--requirepass", "sekret")
     try:
         for command in (["worker"], ["api", "--port", "1"]):
             monkeypatch.setenv("HVWATCH_REDIS_URL", url.format(port=port))
-            get_settings.cache_clear()
+            fresh_settings()
             assert main(command) == 2
             err = capsys.readouterr().err.strip().splitlines()[-1]
             assert err.startswith(f"hvwatch {command[0]}: error: HVWATCH_REDIS_URL: {reason}"), err
             assert "sekret" not in err and "wrong" not in err
     finally:
-        get_settings.cache_clear()
         proc.terminate()
         proc.wait(10)

@@ -59,17 +59,13 @@ def test_bad_values_name_the_field(monkeypatch: pytest.MonkeyPatch, name: str, v
     assert name.removeprefix("HVWATCH_").lower() in str(info.value)
 
 
-def test_a_command_with_a_bad_variable_names_it_and_exits_2(monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+def test_a_command_with_a_bad_variable_names_it_and_exits_2(monkeypatch: pytest.MonkeyPatch, capsys,
+                                                            fresh_settings) -> None:
     from services.cli import main
-    from services.settings import get_settings
 
     monkeypatch.setenv("HVWATCH_PARTITIONS", "abc")
     monkeypatch.setenv("HVWATCH_ALPHA", "3")
-    get_settings.cache_clear()
-    try:
-        assert main(["worker"]) == 2
-    finally:
-        get_settings.cache_clear()
+    assert main(["worker"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("hvwatch worker: error: HVWATCH_PARTITIONS: ") and "'abc'" in err
     assert "HVWATCH_ALPHA: " in err and "Traceback" not in err
@@ -155,7 +151,7 @@ def test_a_copy_with_other_tokens_reads_its_own_tokens() -> None:
 
 
 def test_every_setting_is_described_and_shown_without_its_secrets(
-    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], fresh_settings
 ) -> None:
     """`hvwatch settings`: one reference for operators, made from the settings object itself, so it
     cannot drift from the code; a secret's value is never printed, only whether it is set."""
@@ -167,15 +163,11 @@ def test_every_setting_is_described_and_shown_without_its_secrets(
     monkeypatch.setenv("HVWATCH_REDIS_URL", "redis://:hunter2@127.0.0.1:6379/0")
     monkeypatch.setenv("HVWATCH_ALPHA", "0.01")
     monkeypatch.delenv("HVWATCH_SUBSCRIBER_TOKENS", raising=False)
-    get_settings.cache_clear()
-    try:
-        rows = {r["variable"]: r for r in describe(get_settings(), {"HVWATCH_ALPHA": "0.01"})}
-        assert main(["settings"]) == 0
-        text = capsys.readouterr().out
-        assert main(["settings", "--markdown"]) == 0
-        table = capsys.readouterr().out
-    finally:
-        get_settings.cache_clear()
+    rows = {r["variable"]: r for r in describe(get_settings(), {"HVWATCH_ALPHA": "0.01"})}
+    assert main(["settings"]) == 0
+    text = capsys.readouterr().out
+    assert main(["settings", "--markdown"]) == 0
+    table = capsys.readouterr().out
     assert set(rows) == {f"HVWATCH_{n.upper()}" for n in Settings.model_fields}
     assert rows["HVWATCH_ALPHA"]["value"] == "0.01" and rows["HVWATCH_ALPHA"]["source"] == "environment"
     assert rows["HVWATCH_CAV_TOKENS"]["value"] == "<set>"
