@@ -11,8 +11,10 @@ from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from api.deps import RedisDep, SettingsDep, SubscriberToken
+from api.routers.alarms import id_tuple
 from api.schemas import Health, Readiness, ServiceStatus
 from services import keys
+from services.settings import Settings
 
 router = APIRouter(tags=["ops"])
 
@@ -54,8 +56,8 @@ async def readyz(request: Request, client: RedisDep) -> JSONResponse:
     return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
 
 
-def _entry_ms(entry_id: bytes | str) -> int:
-    return int((entry_id.decode() if isinstance(entry_id, bytes) else entry_id).split("-", 1)[0])
+def _text(value: bytes | str) -> str:
+    return value.decode() if isinstance(value, bytes) else value
 
 
 async def _oldest_work_age_s(client: Any, delivered: dict[int, bytes | str]) -> dict[int, float]:
@@ -72,17 +74,16 @@ async def _oldest_work_age_s(client: Any, delivered: dict[int, bytes | str]) -> 
     for p, last in delivered.items():
         stream = keys.due_stream(p)
         pipe.xpending(stream, keys.GROUP)  # the oldest delivered, not acknowledged
-        last_id = last.decode() if isinstance(last, bytes) else last
-        pipe.xrange(stream, min=f"({last_id}", max="+", count=1)  # the oldest not delivered yet
+        pipe.xrange(stream, min=f"({_text(last)}", max="+", count=1)  # the oldest not delivered yet
     replies = await pipe.execute(raise_on_error=False)
     ages: dict[int, float] = {}
     for k, p in enumerate(delivered):
         pending, waiting = replies[2 * k], replies[2 * k + 1]
         oldest = []
         if not isinstance(pending, Exception) and pending.get("pending"):
-            oldest.append(_entry_ms(pending["min"]))
+            oldest.append(id_tuple(_text(pending["min"]))[0])  # an entry's id: its server ms
         if not isinstance(waiting, Exception) and waiting:
-            oldest.append(_entry_ms(waiting[0][0]))
+            oldest.append(id_tuple(_text(waiting[0][0]))[0])
         ages[p] = max(0.0, (now_ms - min(oldest)) / 1000.0) if oldest else 0.0
     return ages
 
@@ -103,8 +104,7 @@ async def redis_snapshot(client: Any, partitions: int, lease_ttl_ms: int) -> dic
         if isinstance(groups, Exception):
             continue  # no stream yet
         for g in groups:
-            name = g["name"].decode() if isinstance(g["name"], bytes) else g["name"]
-            if name == keys.GROUP:
+            if _text(g["name"]) == keys.GROUP:
                 streams[p] = (float(g.get("lag") or 0), float(g.get("pending") or 0))
                 delivered[p] = g["last-delivered-id"]
     alarm_len, alive, stats = replies[partitions], replies[partitions + 1], replies[partitions + 2]
@@ -117,7 +117,7 @@ async def redis_snapshot(client: Any, partitions: int, lease_ttl_ms: int) -> dic
     }
 
 
-async def _bounded_snapshot(client: Any, settings: Any) -> dict[str, Any] | None:
+async def _bounded_snapshot(client: Any, settings: Settings) -> dict[str, Any] | None:
     """The Redis-held figures, or None when Redis is down or does not answer within
     `METRICS_REDIS_TIMEOUT_S` (a frozen Redis held a request as long as it was frozen)."""
     try:
