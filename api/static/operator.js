@@ -187,14 +187,25 @@ export function targetUrl(base, targetId) {
  * Authorization header, never the URL.
  */
 export async function fetchTarget(base, token, targetId, fetchImpl = fetch) {
+  const answer = await getJson(targetUrl(base, targetId), token, fetchImpl);
+  if (answer.ok) return { ok: true, view: answer.body };
+  if (!answer.status) return { ...answer, reason: `the service did not answer (${answer.reason})` };
+  return answer;
+}
+
+/**
+ * GET `url` with the token in the Authorization header (never the URL): { ok: true, body } or
+ * { ok: false, status, reason } (status 0: no answer; else the server's `detail` when it gave one).
+ */
+async function getJson(url, token, fetchImpl) {
   let reply;
   try {
-    reply = await fetchImpl(targetUrl(base, targetId), { headers: { Authorization: `Bearer ${token}` } });
+    reply = await fetchImpl(url, { headers: { Authorization: `Bearer ${token}` } });
   } catch (error) {
-    return { ok: false, status: 0, reason: `the service did not answer (${error.message})` };
+    return { ok: false, status: 0, reason: error.message };
   }
   const body = await reply.json().catch(() => ({}));
-  if (reply.ok) return { ok: true, view: body };
+  if (reply.ok) return { ok: true, body };
   return { ok: false, status: reply.status, reason: typeof body.detail === "string" ? body.detail : reply.statusText };
 }
 
@@ -226,15 +237,8 @@ const SVG_NS = "http://www.w3.org/2000/svg";
  * { ok: false, status: code, reason }.
  */
 export async function fetchStatus(base, token, fetchImpl = fetch) {
-  let reply;
-  try {
-    reply = await fetchImpl(new URL("/v1/status", base).toString(), { headers: { Authorization: `Bearer ${token}` } });
-  } catch (error) {
-    return { ok: false, status: 0, reason: error.message };
-  }
-  const body = await reply.json().catch(() => ({}));
-  if (reply.ok) return { ok: true, status: body };
-  return { ok: false, status: reply.status, reason: typeof body.detail === "string" ? body.detail : reply.statusText };
+  const answer = await getJson(new URL("/v1/status", base).toString(), token, fetchImpl);
+  return answer.ok ? { ok: true, status: answer.body } : answer;
 }
 
 export const LAG_WARN_S = 2; // alarms this late are worth an operator's look
