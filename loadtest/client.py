@@ -35,8 +35,14 @@ Measures (`LiveReport`, JSON with `--json`):
   service's stream holds for this run, read back at the end with a fresh subscription from the run's
   start, that the live subscription never delivered; None when the read-back failed), and
   `trimmed_before_read` (hello frames saying alarms after `since` were trimmed before they were read).
-- detection: PROTOCOL §4 over this run's HVs: abnormal = switched during the run, normal = the rest
-  with at least `MIN_NORMAL_SAMPLES` rows (as `services.errors.detection_vehicle_sets`, no split).
+- detection: PROTOCOL §4 over this run's HVs: abnormal = switched during the steps sent, normal =
+  designated normal with at least `MIN_NORMAL_SAMPLES` rows (as
+  `services.errors.detection_vehicle_sets`, no split).
+
+Stopping early. From the CLI, the first Ctrl-C (SIGINT) or SIGTERM stops the sending; the steps sent
+are then drained, scored and reported as a shorter run would be (`interrupted` names the signal,
+`steps` of `steps_planned`), and the exit status is 130 (143 for SIGTERM). A second signal aborts
+without a report.
 """
 
 from __future__ import annotations
@@ -216,13 +222,18 @@ class ObservationClock:
         return self._by_step.get(i, {}).get(target)
 
 
-def scoring_population(row_counts: dict[str, int], switch_steps: dict[str, int]) -> dict[str, int | None]:
-    """Scored HVs: switched abnormal HVs -> switch step, normal HVs with enough rows -> None."""
+def scoring_population(row_counts: dict[str, int], switch_steps: dict[str, int],
+                       kinds: dict[str, int]) -> dict[str, int | None]:
+    """Scored HVs: switched abnormal HVs -> switch step, normal HVs with enough rows -> None.
+
+    As `services.errors.detection_vehicle_sets`: normal means designated normal (kind 0). An HV
+    designated abnormal that did not switch within the steps sent (a run cut short, or one ending
+    before its switch point) is neither, and not scored."""
     out: dict[str, int | None] = {}
     for vid, n_rows in row_counts.items():
         if vid in switch_steps:
             out[vid] = int(switch_steps[vid])
-        elif n_rows >= MIN_NORMAL_SAMPLES:
+        elif kinds.get(vid, 0) == 0 and n_rows >= MIN_NORMAL_SAMPLES:
             out[vid] = None
     return out
 
@@ -365,6 +376,9 @@ class LoadConfig:
     # called with each step's index i as it is due, and with n (the steps sent) once every request is
     # done: a benchmark brackets its CPU readings with it (`loadtest.bench_e2e`)
     on_step: Callable[[int], None] | None = None
+    # the CLI's runs: the first SIGINT or SIGTERM stops the sending, and the steps sent so far are
+    # drained, scored and reported (`interrupted`); a second one aborts at once
+    stop_on_signal: bool = False
 
 
 @dataclass
@@ -410,6 +424,7 @@ class RawRun:
     drained: bool = False
     drain_s: float = 0.0
     send_wall_s: float = 0.0
+    interrupted: str | None = None  # the signal that cut the sending short
 
 
 def _ws_url(http_url: str, token: str | None, since: str | None) -> str:
@@ -524,15 +539,51 @@ def prepare_steps(source: StepSource, builder: MessageBuilder, timeline: Timelin
                            builder.build(truth, share_t(timeline.start_t, i)))
 
 
+@dataclass
+class StopRequest:
+    """Set by the first SIGINT or SIGTERM of a run (`stop_sending_on_signals`)."""
+
+    requested: asyncio.Event = field(default_factory=asyncio.Event)
+    signal: str | None = None
+
+
+@contextlib.contextmanager
+def stop_sending_on_signals(enabled: bool) -> Iterator[StopRequest]:
+    """While open (and `enabled`): the first SIGINT or SIGTERM sets the request, so the sending stops
+    and the steps sent are drained, scored and reported; a second one aborts as the signal would."""
+    import signal
+
+    request = StopRequest()
+    loop = asyncio.get_running_loop()
+
+    def on_signal(sig: signal.Signals) -> None:
+        if request.requested.is_set():
+            raise KeyboardInterrupt if sig == signal.SIGINT else SystemExit(128 + sig)
+        request.signal = sig.name
+        request.requested.set()
+        print(f"loadtest: {sig.name}: the sending stops; draining and scoring the steps sent "
+              "(again to abort)", file=sys.stderr, flush=True)
+
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)} if enabled else {}
+    for sig in previous:
+        loop.add_signal_handler(sig, on_signal, sig)
+    try:
+        yield request
+    finally:
+        for sig, handler in previous.items():
+            loop.remove_signal_handler(sig)
+            signal.signal(sig, handler)  # the loop leaves the default, not the CLI's own handler
+
+
 async def _drive(cfg: LoadConfig, steps: Iterable[PreparedStep], n_steps: int, timeline: Timeline) -> RawRun:
     """`_send_and_collect` with this process's heap frozen meanwhile (`services.heap`): a full
     collection of the prepared steps would stall the sending and the alarm clock for tens of ms."""
-    with heap.frozen_heap():
-        return await _send_and_collect(cfg, steps, n_steps, timeline)
+    with heap.frozen_heap(), stop_sending_on_signals(cfg.stop_on_signal) as interrupt:
+        return await _send_and_collect(cfg, steps, n_steps, timeline, interrupt)
 
 
 async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_steps: int,
-                            timeline: Timeline) -> RawRun:
+                            timeline: Timeline, interrupt: StopRequest | None = None) -> RawRun:
     """Send the steps on the pacer's schedule while subscribed to alarms; drain; read the stream back.
 
     HTTP through aiohttp: its client costs about a tenth of httpx's CPU per request (0.09 against
@@ -542,6 +593,7 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
     import aiohttp
     from tqdm import tqdm
 
+    interrupt = interrupt or StopRequest()
     headers = {"content-type": "application/json"}
     if cfg.cav_token:
         headers["authorization"] = f"Bearer {cfg.cav_token}"
@@ -600,16 +652,20 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
                 # realtime: sample i is due when its t comes (or now, for steps built ahead of time)
                 pacer = Pacer(cfg.rate, max(timeline.start_t, time.time()))
                 t_send0 = time.time()
+            due = pacer.due_wall_s(i, previous_done)
+            delay = due - time.time()
+            if delay > 0 and not interrupt.requested.is_set():
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(interrupt.requested.wait(), timeout=delay)
+            if interrupt.requested.is_set():  # this step is not sent, nor counted
+                raw.interrupted = interrupt.signal
+                break
             raw.sim_steps.append(prepared.sim_step)
             for v, k in zip(prepared.hv_ids, prepared.hv_kinds, strict=True):
                 raw.row_counts[v] += 1
                 raw.kinds[v] = k
             requests = prepared.requests
-            due = pacer.due_wall_s(i, previous_done)
             raw.step_due.append(due)
-            delay = due - time.time()
-            if delay > 0:
-                await asyncio.sleep(delay)
             if cfg.on_step is not None:
                 cfg.on_step(i)
             step_tasks = [asyncio.create_task(post(http, r, i, due)) for r in requests]
@@ -716,7 +772,10 @@ def summarise(raw: RawRun, source: StepSource, cfg: LoadConfig) -> dict[str, Any
         server_latencies.append((a.emitted_ms - a.obs_ms) / 1e3)
     ours = {aid for aid, a in raw.replayed_alarms.items() if 0 <= a.grid_step - start_step < raw.n_steps_sent}
     lost = sorted(ours - set(raw.alarms.by_id))
-    population = scoring_population(dict(raw.row_counts), source.switch_steps())
+    # switches after the last step sent (a run cut short) cannot be detected in it: not scored
+    last_sim_step = raw.sim_steps[-1] if raw.sim_steps else -1
+    switches = {v: s for v, s in source.switch_steps().items() if s <= last_sim_step}
+    population = scoring_population(dict(raw.row_counts), switches, raw.kinds)
     settings = load_settings()
     threshold = alarms[0].threshold if alarms else float("nan")
     detection = score_detection(pairs, population, alpha=settings.alpha, threshold=threshold)
@@ -730,6 +789,9 @@ def summarise(raw: RawRun, source: StepSource, cfg: LoadConfig) -> dict[str, Any
         "noise_level": cfg.noise_level,
         "url": cfg.url,
         "steps": raw.n_steps_sent,
+        "steps_planned": source.n_steps,
+        # the signal that stopped the sending early (the figures are of the steps sent), or None
+        "interrupted": raw.interrupted,
         "simulated_s": round(raw.n_steps_sent * STEP_S, 1),
         "send_wall_s": round(raw.send_wall_s, 3),
         "speedup_vs_realtime": (round(raw.n_steps_sent * STEP_S / raw.send_wall_s, 2)
@@ -787,8 +849,10 @@ def format_summary(report: dict[str, Any]) -> str:
     def fmt(v: Any, spec: str = "") -> str:
         return "-" if v is None else format(v, spec)
 
+    cut = (f" (interrupted by {report['interrupted']}: {report['steps']} of {report['steps_planned']} steps)"
+           if report.get("interrupted") else "")
     rows = [
-        ("simulated", f"{report['simulated_s']:g} s in {report['send_wall_s']:.1f} s wall "
+        ("simulated", f"{report['simulated_s']:g} s{cut} in {report['send_wall_s']:.1f} s wall "
                       f"({fmt(report['speedup_vs_realtime'])}x realtime, "
                       f"{report['rate']}, {report['mode']})"),
         ("HVs seen / CAV requests", f"{report['hvs']} / {report['requests']} "
@@ -892,7 +956,7 @@ def run(args: Any) -> int:
     cfg = LoadConfig(url=args.url, cav_token=args.token,
                      sub_token=getattr(args, "sub_token", None) or args.token,
                      rate=args.rate, noise_level=args.noise, gateway=bool(getattr(args, "gateway", False)),
-                     connections=int(getattr(args, "connections", 32) or 32))
+                     connections=int(getattr(args, "connections", 32) or 32), stop_on_signal=True)
     try:
         report = run_load(source, cfg)
     except OSError as exc:
@@ -903,6 +967,8 @@ def run(args: Any) -> int:
     if getattr(args, "json", None):
         write_json(args.json, report, default=_json_default)
         print(f"report: {args.json}")
+    if report["interrupted"]:  # the report stands for the steps sent; the exit says the run was cut
+        return 130 if report["interrupted"] == "SIGINT" else 143
     return 0
 
 

@@ -131,8 +131,11 @@ def test_summary_measures_latency_from_the_due_time_and_counts_each_failure_once
 
 
 def test_scoring_population_follows_the_offline_rules() -> None:
-    pop = scoring_population({"n1": 62, "n2": 61, "a1": 40, "a2": 100}, {"a1": 30, "zz": 5})
-    assert pop == {"n1": None, "a1": 30, "a2": None}  # a2 never switched in the run: normal; n2 too short
+    rows = {"n1": 62, "n2": 61, "a1": 40, "a2": 100}
+    kinds = {"n1": 0, "n2": 0, "a1": 1, "a2": 1}
+    pop = scoring_population(rows, {"a1": 30, "zz": 5}, kinds)
+    # n2 too short; a2, designated abnormal, did not switch in the steps sent: neither kind, not scored
+    assert pop == {"n1": None, "a1": 30}
 
 
 def _street_columns() -> dict[str, np.ndarray]:
