@@ -7,8 +7,10 @@ each in its own session so that only `up` signals them, and each told by the ker
 socket, and answered the next `up`'s health check). With no `HVWATCH_CAV_TOKENS` /
 `HVWATCH_SUBSCRIBER_TOKENS` it makes random ones and prints them. Ctrl-C (SIGINT) or SIGTERM stops
 the API, then the workers (each finishes its batch), then Redis; if any child dies, its own
-redis-server included, `up` stops the others and exits non-zero. A port already in use is refused
-before anything starts.
+redis-server included, `up` stops the others and exits non-zero (a dead redis-server with the last
+lines of its own log, kept in the folder). A port already in use is refused before anything starts.
+The folder goes at the stop; a folder left by an `up` that was killed (SIGKILL) is removed by the
+next `up` of the same user. `api` exits 0 on SIGTERM, as the worker does.
 """
 
 from __future__ import annotations
@@ -68,17 +70,24 @@ def run_api(args: Any) -> int:
     _require_redis(settings)
     if not 0 < args.port < 65536:
         raise CliError(f"--port must be in 1..65535, got {args.port}")
-    uvicorn.run(
-        create_app(settings),
-        host=args.host,
-        port=args.port,
-        log_level="warning",
-        access_log=False,
-        loop="uvloop",
-        http="httptools",
-        ws="websockets-sansio",
-        lifespan="on",
-    )
+    try:
+        uvicorn.run(
+            create_app(settings),
+            host=args.host,
+            port=args.port,
+            log_level="warning",
+            access_log=False,
+            loop="uvloop",
+            http="httptools",
+            ws="websockets-sansio",
+            lifespan="on",
+        )
+    except SystemExit as exc:
+        # uvicorn re-raises the signal that stopped it once it has shut down, and the CLI's SIGTERM
+        # handler makes that exit 143, which systemd counts as a failure: a stop asked for is a
+        # clean stop, as the worker's (uvicorn's own failures exit 1 and pass through)
+        if exc.code != 143:
+            raise
     return 0
 
 
@@ -128,6 +137,42 @@ def _refuse_busy_port(host: str, port: int) -> None:
             raise CliError(f"--port {port}: cannot listen on {host}:{port} ({exc.strerror})") from None
 
 
+REDIS_LOG = "redis.log"  # redis-server's own log, in `up`'s folder: shown when it fails, gone at the stop
+UP_PID_FILE = "up.pid"  # in `up`'s folder: a later `up` removes the folders of `up`s that are dead
+
+
+def redis_log_tail(workdir: Path, lines: int = 5) -> str:
+    """The last lines of `up`'s redis-server log, as a suffix of an error message ('' if none)."""
+    try:
+        tail = (workdir / REDIS_LOG).read_text(errors="replace").strip().splitlines()[-lines:]
+    except OSError:
+        return ""
+    return "".join(f"\n  redis-server: {line}" for line in tail)
+
+
+def remove_stale_workdirs(parent: Path | None = None) -> list[Path]:
+    """Remove the folders of earlier `up`s of this user that were killed (SIGKILL, a power cut) before
+    they could remove them; a folder whose `up` lives, or that names no pid, is left. Those removed."""
+    removed = []
+    for folder in Path(parent or tempfile.gettempdir()).glob("hvwatch-up-*"):
+        try:
+            if folder.stat().st_uid != os.getuid():
+                continue
+            pid = int((folder / UP_PID_FILE).read_text())
+        except (OSError, ValueError):
+            continue
+        try:
+            os.kill(pid, 0)
+            continue  # alive (or another user's process that took its pid: left alone)
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        shutil.rmtree(folder, ignore_errors=True)
+        removed.append(folder)
+    return removed
+
+
 def start_redis(workdir: Path) -> tuple[subprocess.Popen[bytes], str]:
     """A private redis-server: no TCP port, a unix socket in `workdir` (mode 0700, as mkdtemp makes
     it) that only this user can open, and nothing written to disk. On 127.0.0.1 without a password,
@@ -153,6 +198,8 @@ def start_redis(workdir: Path) -> tuple[subprocess.Popen[bytes], str]:
             "no",
             "--dir",
             str(workdir),
+            "--logfile",
+            str(workdir / REDIS_LOG),
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -162,7 +209,7 @@ def start_redis(workdir: Path) -> tuple[subprocess.Popen[bytes], str]:
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise CliError(f"redis-server exited with status {proc.returncode}")
+            raise CliError(f"redis-server exited with status {proc.returncode}{redis_log_tail(workdir)}")
         try:
             with socket.socket(socket.AF_UNIX) as probe:
                 probe.settimeout(0.2)
@@ -211,7 +258,9 @@ def run_up(args: Any) -> int:
     _refuse_busy_port(args.host, args.port)
     env = dict(os.environ)
     redis_proc = None
+    remove_stale_workdirs()
     workdir = Path(tempfile.mkdtemp(prefix="hvwatch-up-"))
+    (workdir / UP_PID_FILE).write_text(str(os.getpid()))
     stopping = False
 
     def on_signal(signum: int, _frame: Any) -> None:
@@ -258,8 +307,10 @@ def run_up(args: Any) -> int:
         while not stopping:
             for name, proc in watched:
                 if proc.poll() is not None:
+                    why = redis_log_tail(workdir) if proc is redis_proc else ""
                     print(
-                        f"hvwatch up: {name} exited with status {proc.returncode}; stopping", file=sys.stderr
+                        f"hvwatch up: {name} exited with status {proc.returncode}; stopping{why}",
+                        file=sys.stderr,
                     )
                     return 1
             time.sleep(0.2)

@@ -119,6 +119,7 @@ def _start_up(tmp_path: Path, port: int, name: str) -> tuple[subprocess.Popen[by
     env = {k: v for k, v in os.environ.items() if not k.startswith("HVWATCH_")}
     env.update({"HVWATCH_CAV_TOKENS": "up-cav", "HVWATCH_SUBSCRIBER_TOKENS": "up-sub",
                 "HVWATCH_PREDICTOR": "cv"})
+    env["TMPDIR"] = str(_up_tmp(tmp_path))  # where `up` makes its folder
     log = tmp_path / f"{name}.log"
     up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--port", str(port)], cwd=REPO,
                           env=env, stdout=log.open("w"), stderr=subprocess.STDOUT)
@@ -127,6 +128,12 @@ def _start_up(tmp_path: Path, port: int, name: str) -> tuple[subprocess.Popen[by
         assert up.poll() is None and time.monotonic() < deadline, log.read_text()
         time.sleep(0.2)
     return up, log
+
+
+def _up_tmp(tmp_path: Path) -> Path:
+    folder = tmp_path / "tmp"
+    folder.mkdir(exist_ok=True)
+    return folder
 
 
 def _gone(pids: set[int], timeout_s: float = 15.0) -> bool:
@@ -148,13 +155,23 @@ def test_up_stops_when_its_redis_dies_and_its_children_die_with_it(tmp_path: Pat
         redis_pid = next(pid for pid in kids if b"redis-server" in Path(f"/proc/{pid}/cmdline").read_bytes())
         os.kill(redis_pid, signal.SIGKILL)
         assert up.wait(timeout=30) == 1
-        assert "redis-server exited with status" in log.read_text()
+        said = log.read_text()
+        assert "redis-server exited with status" in said
+        assert "redis-server: " in said and "ready to accept connections" in said  # its own log's tail
         assert _gone(kids), "children left running"
+        assert list(_up_tmp(tmp_path).iterdir()) == []
         up, log = _start_up(tmp_path, port, "second")
         kids = descendants(up.pid)
         up.kill()  # SIGKILL: `up` cleans nothing up itself
         up.wait()
         assert _gone(kids), "a SIGKILLed up left its children running"
+        (stale,) = _up_tmp(tmp_path).iterdir()  # its folder: the next `up` removes it
+        up, log = _start_up(tmp_path, port, "third")
+        kids = descendants(up.pid)
+        assert stale not in list(_up_tmp(tmp_path).iterdir()) and len(list(_up_tmp(tmp_path).iterdir())) == 1
+        up.send_signal(signal.SIGINT)
+        assert up.wait(timeout=30) == 0 and _gone(kids)
+        assert list(_up_tmp(tmp_path).iterdir()) == []
         with socket.socket() as holder:  # someone else on the port: refused before anything starts
             holder.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # the killed API's TIME_WAITs
             holder.bind(("127.0.0.1", port))
@@ -238,3 +255,30 @@ def test_compose_file_structure() -> None:
 
     known = {f"HVWATCH_{name.upper()}" for name in Settings.model_fields}
     assert set(services["api"]["environment"]) <= known  # every variable is a real setting
+
+
+@pytest.mark.slow
+def test_api_stops_with_status_0_on_sigterm(redis_url: str) -> None:
+    """A stop asked for is a clean stop: `hvwatch api` exited 143 on SIGTERM (uvicorn re-raises the
+    signal it caught), which systemd counts as a failure; the worker already exited 0."""
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("HVWATCH_")}
+    env.update({"HVWATCH_REDIS_URL": redis_url, "HVWATCH_CAV_TOKENS": "api-cav",
+                "HVWATCH_SUBSCRIBER_TOKENS": "api-sub", "HVWATCH_PREDICTOR": "cv"})
+    api = subprocess.Popen([sys.executable, "-m", "services.cli", "api", "--port", str(port)], cwd=REPO,
+                           env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            assert api.poll() is None and time.monotonic() < deadline, api.stdout.read() if api.stdout else ""
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1.0).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        api.send_signal(signal.SIGTERM)
+        assert api.wait(timeout=30) == 0
+    finally:
+        if api.poll() is None:
+            api.kill()
+            api.wait()
