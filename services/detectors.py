@@ -185,7 +185,7 @@ class Detector:
     def identity(self) -> str:
         """A digest of what the statistic means: the kind and the distributions, not the threshold (a
         new alpha keeps every W_n valid) nor the speed knobs. A stored state whose identity differs was
-        summed under other f and g: it must restart, not resume (`services.worker.RegionState`)."""
+        summed under other f and g: it must restart, not resume (`services.regions.RegionState`)."""
         return _identity(self)
 
     def state_to_bytes(self, state: State) -> bytes:

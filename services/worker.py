@@ -1,5 +1,8 @@
 """`hvwatch worker`: due region steps -> fused windows -> detector update and alarms -> ONNX predictions.
 
+This module is the I/O layer (the loop over Redis); the per-region state it reads and commits
+(frames, reports, blobs) and the pure rules on it (prediction error, hand-over) are `services.regions`.
+
 Work. The API appends one entry `{r: region, s: step, ms: first arrival}` per region step to the
 region's partition stream `hv:{p}:due` (`services.ingest`). Each worker owns a set of partitions
 through leases (`hv:{p}:lease`, renewed every lease_ttl/3; partitions are spread over the live
@@ -76,7 +79,6 @@ frame measures longitude differences modulo 360 (`services.geo`). Tiles narrower
 
 from __future__ import annotations
 
-import math
 import os
 import signal
 import socket
@@ -87,22 +89,33 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import orjson
 import redis
 
-from services import blobs, heap, keys, logs, redis_client, windows
-from services.detectors import Detector, State, state_concat, state_take
+from services import heap, keys, logs, redis_client, windows
+from services.detectors import Detector, state_concat, state_take
 from services.fusion import FusedStep, empty_step, fuse_step, tracks_of
-from services.geo import from_target_frame, local_m_to_lonlat, lonlat_to_local_m, to_target_frame, wrap_lon
+from services.geo import from_target_frame, wrap_lon
 from services.lua import SERVER_MS_LUA, LuaScript, ScriptCall, run_scripts
+from services.regions import (
+    HIST,
+    HORIZON_STEPS,
+    Interner,
+    PredBlob,
+    RegionFrame,
+    RegionState,
+    TileStep,
+    TrackState,
+    adopt_fresher_rows,
+    fresher_rows,
+    parse_chunks,
+    prediction_errors_m,
+    track_rows,
+)
 from services.settings import Settings
 from services.worker_stats import BATCH_BUCKETS, LATENCY_BUCKETS_S, Stats
 
-HIST = windows.HIST_SAMPLES  # 31 samples, n-30 ... n
-HORIZON_STEPS = 2  # the detector's prediction is for n + 2 (h = 1 model step)
 FRESH_STEPS = 10  # raw lists of the last 1 s are re-read for late reports
 REGIONS_REFRESH_S = 0.25
-WARM_STEPS = HIST - 1 + HORIZON_STEPS  # a target's first error comes 3.2 s after it is first seen
 POLL_NAP_S = 0.002  # while a region step waits for its grace deadline
 PREDICT_CHUNK_TARGETS = 128  # waiting predictions run in chunks of about this many targets
 CLUSTER_POLL_S = 0.005  # in cluster mode the due streams are polled (no blocking read across slots)
@@ -230,261 +243,6 @@ def trained_lane_width_m(settings: Settings) -> float | None:
         return None
     width = card.get("data", {}).get("lane_width_m")
     return None if width is None else float(width)
-
-
-# ---------------------------------------------------------------------------------------- geometry
-
-
-@dataclass(frozen=True)
-class RegionFrame:
-    """A region tile and its local metric frame (origin at the tile centre)."""
-
-    region: str
-    lat_index: int
-    lon_index: int
-    lon0: float
-    lat0: float
-    deg: float
-
-    @staticmethod
-    def of(region: str, deg: float) -> RegionFrame:
-        lat_index, lon_index = keys.region_indices(region)
-        lon0, lat0 = keys.region_centre(region, deg)
-        return RegionFrame(region, lat_index, lon_index, lon0, lat0, deg)
-
-    def to_m(self, lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
-        x, y = lonlat_to_local_m(lon, lat, self.lon0, self.lat0)
-        return np.stack([x, y], axis=-1)
-
-    def to_lonlat(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return local_m_to_lonlat(xy[..., 0], xy[..., 1], self.lon0, self.lat0)
-
-    def unwrap_lon(self, lon: np.ndarray) -> np.ndarray:
-        """lon within 180 degrees of the tile's centre (may pass +-180), so that means of reports
-        straddling the antimeridian stay there; the identity (same floats) everywhere else."""
-        far = np.abs(lon - self.lon0) > 180.0
-        return np.where(far, lon - 360.0 * np.sign(lon - self.lon0), lon) if far.any() else lon
-
-    def owns(self, lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
-        lon_index = keys.wrap_lon_index(np.floor(lon / self.deg).astype(np.int64), keys.lon_tiles(self.deg))
-        return (np.floor(lat / self.deg) == self.lat_index) & (lon_index == self.lon_index)
-
-    def near(self, lon: np.ndarray, lat: np.ndarray, margin_m: float) -> np.ndarray:
-        dlat = margin_m / keys.M_PER_DEG
-        dlon = margin_m / (keys.M_PER_DEG * max(math.cos(math.radians(self.lat0)), 1e-6))
-        lat_lo, lon_lo = self.lat_index * self.deg, self.lon_index * self.deg
-        east_of_lo = (lon - lon_lo + 180.0) % 360.0 - 180.0  # degrees east of the tile's west edge
-        return (
-            (lat >= lat_lo - dlat)
-            & (lat < lat_lo + self.deg + dlat)
-            & (east_of_lo >= -dlon)
-            & (east_of_lo < self.deg + dlon)
-        )
-
-
-# ------------------------------------------------------------------------------------ observations
-
-
-class Interner:
-    """Vehicle id strings <-> dense int codes, local to this process."""
-
-    def __init__(self) -> None:
-        self.codes: dict[str, int] = {}
-        self.names: list[str] = []
-
-    def code(self, name: str) -> int:
-        c = self.codes.get(name)
-        if c is None:
-            c = self.codes[name] = len(self.names)
-            self.names.append(name)
-        return c
-
-    def codes_of(self, names: list[str]) -> np.ndarray:
-        get = self.codes.get
-        out = np.empty(len(names), dtype=np.int64)
-        for i, name in enumerate(names):
-            c = get(name)
-            if c is None:
-                c = self.code(name)
-            out[i] = c
-        return out
-
-    def names_of(self, codes: np.ndarray) -> list[str]:
-        names = self.names
-        return [names[c] for c in codes.tolist()]
-
-
-@dataclass
-class TileStep:
-    """The raw reports of one tile at one step, in arrival order, as read so far."""
-
-    n_chunks: int = 0
-    vehicle: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    observer: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    lon: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    lat: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    own: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
-
-
-def parse_chunks(elements: list[bytes], interner: Interner) -> tuple[np.ndarray, ...]:
-    """Observation-list elements (each the chunks of one request, `services.ingest`) -> report arrays."""
-    vehicles: list[str] = []
-    observers: list[str] = []
-    lons: list[float] = []
-    lats: list[float] = []
-    owns: list[int] = []
-    for element in elements:
-        for cav_id, vids, lon, lat, own in orjson.loads(element):
-            vehicles.extend(vids)
-            observers.extend([cav_id] * len(vids))
-            lons.extend(lon)
-            lats.extend(lat)
-            owns.extend(own)
-    return (
-        interner.codes_of(vehicles),
-        interner.codes_of(observers),
-        np.asarray(lons, dtype=np.float64),
-        np.asarray(lats, dtype=np.float64),
-        np.asarray(owns, dtype=bool),
-    )
-
-
-# ------------------------------------------------------------------------------------------ states
-
-
-@dataclass
-class RegionState:
-    """What the detector keeps per target of a region (committed with `COMMIT_LUA`)."""
-
-    step: int  # last committed step, -1 before the first commit
-    ids: list[str]
-    det: State
-    last_step: np.ndarray  # int64: last step the target was processed at
-    first_step: np.ndarray  # int64: first step it was seen by this service (for 'warming')
-    last_alarm: np.ndarray  # int64, -1 none
-    z_lon: np.ndarray
-    z_lat: np.ndarray
-    index: dict[str, int] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        self.index = {name: i for i, name in enumerate(self.ids)}
-
-    @staticmethod
-    def empty(detector: Detector) -> RegionState:
-        z = np.zeros(0, np.int64)
-        return RegionState(-1, [], detector.init(0), z, z.copy(), z.copy(), np.zeros(0), np.zeros(0))
-
-    def to_blob(self, detector: Detector, region: str) -> bytes:
-        meta = {"ids": self.ids, "region": region, "detector": detector.kind, "threshold": detector.threshold,
-                "detector_id": detector.identity()}
-        det = np.frombuffer(detector.state_to_bytes(self.det), dtype=np.uint8)
-        return blobs.pack(
-            meta,
-            {
-                "det": det,
-                "last_step": self.last_step,
-                "first_step": self.first_step,
-                "last_alarm": self.last_alarm,
-                "z_lon": self.z_lon,
-                "z_lat": self.z_lat,
-            },
-        )
-
-    @staticmethod
-    def from_blob(step: int, blob: bytes, detector: Detector | None) -> tuple[RegionState, dict[str, Any]]:
-        """The committed state; with `detector`, statistics summed under another calibration (a
-        redeployed worker: other kind, f or g) restart at zero, and `meta["restarted"]` says so."""
-        meta, arr = blobs.unpack(blob)
-        meta["restarted"] = detector is not None and meta.get("detector_id") != detector.identity()
-        if meta["restarted"]:
-            det = detector.init(len(meta["ids"]))
-        elif detector is not None:
-            det = detector.state_from_bytes(arr["det"].tobytes())
-        else:
-            from services.detectors import state_from_bytes
-
-            det = state_from_bytes(arr["det"].tobytes())[1]
-        state = RegionState(
-            step,
-            list(meta["ids"]),
-            det,
-            arr["last_step"],
-            arr["first_step"],
-            arr["last_alarm"],
-            arr["z_lon"],
-            arr["z_lat"],
-        )
-        return state, meta
-
-
-@dataclass
-class TrackState:
-    """Per target of a region: the heading fallback chain and the latest prediction (for the API)."""
-
-    ids: list[str]
-    heading: np.ndarray  # last heading estimated from motion, NaN none
-    window_step: np.ndarray  # int64: last step a window (prediction) was made at
-    pred: np.ndarray  # float64 [K, 5]: lon, lat, sigma_x, sigma_y, rho of the latest first point
-    index: dict[str, int] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        self.index = {name: i for i, name in enumerate(self.ids)}
-
-    @staticmethod
-    def empty() -> TrackState:
-        return TrackState([], np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 5)))
-
-    def to_blob(self) -> bytes:
-        return blobs.pack(
-            {"ids": self.ids}, {"heading": self.heading, "window_step": self.window_step, "pred": self.pred}
-        )
-
-    @staticmethod
-    def from_blob(blob: bytes) -> TrackState:
-        meta, arr = blobs.unpack(blob)
-        return TrackState(list(meta["ids"]), arr["heading"], arr["window_step"], arr["pred"])
-
-
-@dataclass
-class PredBlob:
-    """First predicted point of every target predicted at one region step (for the error at +2)."""
-
-    ids: list[str]
-    origin_lon: np.ndarray
-    origin_lat: np.ndarray
-    heading: np.ndarray
-    pred: np.ndarray  # float32 [K, 5], target frame of the prediction's t0
-    index: dict[str, int] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        self.index = {name: i for i, name in enumerate(self.ids)}
-
-    def to_blob(self) -> bytes:
-        return blobs.pack(
-            {"ids": self.ids},
-            {
-                "origin_lon": self.origin_lon,
-                "origin_lat": self.origin_lat,
-                "heading": self.heading,
-                "pred": self.pred,
-            },
-        )
-
-    @staticmethod
-    def from_blob(blob: bytes) -> PredBlob:
-        meta, arr = blobs.unpack(blob)
-        return PredBlob(list(meta["ids"]), arr["origin_lon"], arr["origin_lat"], arr["heading"], arr["pred"])
-
-
-def prediction_errors_m(
-    pred_first: np.ndarray, origin_xy: np.ndarray, heading_rad: np.ndarray, z_xy: np.ndarray
-) -> np.ndarray:
-    """‖Z − μ‖ exactly as `services.errors` computes it offline: Z in the target frame of the
-    prediction's t0, cast to float32 like the offline future points, minus μ (float32)."""
-    lat, along = to_target_frame(z_xy[:, 0], z_xy[:, 1], origin_xy[:, 0], origin_xy[:, 1], heading_rad)
-    z_frame = np.stack([lat, along], axis=-1).astype(np.float32).astype(np.float64)
-    d = np.asarray(pred_first[:, :2], dtype=np.float32).astype(np.float64) - z_frame
-    return np.hypot(d[:, 0], d[:, 1])
 
 
 # ------------------------------------------------------------------------------------------ worker
@@ -1097,7 +855,7 @@ class Worker:
             st = states.get(other)
             if st is None or not st.ids:
                 continue
-            take = _fresher_rows(stale, own.index, own.last_step, st.index, st.last_step, step)
+            take = fresher_rows(stale, own.index, own.last_step, st.index, st.last_step, step)
             if take:
                 self._merge_rows(own, st, take)
 
@@ -1318,7 +1076,7 @@ class Worker:
                 names = self.interner.names_of(fused.vehicle[rows])
                 self._adopt_tracks(it.region, names, it.step, tracks)
                 tr = tracks[it.region]
-                idx = _track_rows(tr, names)
+                idx = track_rows(tr, names)
                 previous = tr.heading[idx]
                 fallback = np.where(np.isfinite(previous), previous, 0.0)
                 inputs = windows.build_region_inputs(xy, valid, rows, fallback_heading_rad=fallback,
@@ -1369,7 +1127,7 @@ class Worker:
                 )
                 p_lon, p_lat = frame.to_lonlat(np.stack([wx, wy], axis=-1))
                 tr = tracks[it.region]
-                idx = _track_rows(tr, blob.ids)
+                idx = track_rows(tr, blob.ids)
                 tr.pred[idx] = np.column_stack([p_lon, p_lat, first[:, 2], first[:, 3], first[:, 4]])
             self.preds[(it.region, it.step)] = blob
             pipe.set(keys.region_pred(it.partition, it.region, it.step), blob.to_blob(), px=ttl_ms)
@@ -1407,7 +1165,7 @@ class Worker:
         halo = [r for r in self.halo(region) if r != region]
         self._load_tracks(halo, tracks)
         for other in halo:
-            _adopt_fresher_rows(tr, tracks[other], stale, step)
+            adopt_fresher_rows(tr, tracks[other], stale, step)
 
     def _prune(self, items: list[Item]) -> None:
         newest = max(it.step for it in items)
@@ -1425,119 +1183,6 @@ class Worker:
             self.tiles.clear()
             self.fused.clear()
             self.final.clear()
-
-
-def _track_rows(tr: TrackState, names: list[str]) -> np.ndarray:
-    """Row of each name in a region's track state, appending (NaN heading, no window) the new ones."""
-    new = [n for n in dict.fromkeys(names) if n not in tr.index]
-    if new:
-        start = len(tr.ids)
-        tr.ids.extend(new)
-        for i, name in enumerate(new):
-            tr.index[name] = start + i
-        k = len(new)
-        tr.heading = np.concatenate([tr.heading, np.full(k, np.nan)])
-        tr.window_step = np.concatenate([tr.window_step, np.full(k, -1, np.int64)])
-        tr.pred = np.concatenate([tr.pred, np.full((k, 5), np.nan)])
-    index = tr.index
-    return np.fromiter((index[n] for n in names), np.int64, len(names))
-
-
-def _fresher_rows(names: list[str], dst_index: dict[str, int], dst_step: np.ndarray,
-                  src_index: dict[str, int], src_step: np.ndarray, before_step: int) -> list[tuple[str, int]]:
-    """The hand-over rule: (name, row in the source) of each of `names` that the source holds at a
-    later step than the destination, or that the destination lacks, and before `before_step` (the
-    step being processed: a source region ahead in time, owned by a worker further on, holds rows of
-    later steps, which must not be carried back into the past, where they would count twice)."""
-    take = []
-    for name in names:
-        j = src_index.get(name)
-        if j is None or src_step[j] >= before_step:
-            continue
-        i = dst_index.get(name)
-        if i is None or dst_step[i] < src_step[j]:
-            take.append((name, j))
-    return take
-
-
-def _adopt_fresher_rows(dst: TrackState, src: TrackState, names: list[str], before_step: int) -> None:
-    """Copy into `dst` the rows of `names` that `src` holds with a newer window step before
-    `before_step` (a tile hand-over)."""
-    for name, j in _fresher_rows(names, dst.index, dst.window_step, src.index, src.window_step, before_step):
-        _set_track_row(dst, name, src.heading[j], src.window_step[j], src.pred[j])
-
-
-def _set_track_row(
-    tr: TrackState, name: str, heading: float | None, window_step: int, pred: np.ndarray | None
-) -> None:
-    i = tr.index.get(name)
-    if i is None:
-        i = len(tr.ids)
-        tr.ids.append(name)
-        tr.index[name] = i
-        tr.heading = np.append(tr.heading, np.nan)
-        tr.window_step = np.append(tr.window_step, np.int64(-1))
-        tr.pred = np.vstack([tr.pred, np.full((1, 5), np.nan)])
-    if heading is not None:
-        tr.heading[i] = heading
-    tr.window_step[i] = max(int(tr.window_step[i]), int(window_step))
-    if pred is not None:
-        tr.pred[i] = pred
-
-
-# ------------------------------------------------------------------------------ reading for the API
-
-
-def target_view(
-    region: str, step: int, blob: bytes, track_blob: bytes | None, target_id: str, alarm_mode_steps: int = 30
-) -> dict[str, Any] | None:
-    """A target's view (`api.schemas.TargetView` fields) from its region's committed blobs, None if absent."""
-    state, meta = RegionState.from_blob(step, blob, None)
-    i = state.index.get(target_id)
-    if i is None:
-        return None
-    stat = float(state.det["stat"][i])
-    n_samples = int(state.det["n_updates"][i])
-    last_step = int(state.last_step[i])
-    last_alarm = int(state.last_alarm[i])
-    if last_step - int(state.first_step[i]) < WARM_STEPS and n_samples == 0:
-        mode = "warming"
-    elif last_alarm >= 0 and last_step - last_alarm <= alarm_mode_steps:
-        mode = "alarm"
-    else:
-        mode = "normal"
-    return {
-        "target_id": target_id,
-        "region": region,
-        "step": last_step,
-        "t": round(last_step / 10.0, 1),
-        "lat": float(state.z_lat[i]),
-        "lon": float(state.z_lon[i]),
-        "statistic": stat,
-        "threshold": float(meta["threshold"]),
-        "mode": mode,
-        "n_samples": n_samples,
-        "last_alarm_step": None if last_alarm < 0 else last_alarm,
-        "prediction": None if track_blob is None else target_prediction(track_blob, target_id),
-    }
-
-
-def target_prediction(track_blob: bytes, target_id: str) -> dict[str, Any] | None:
-    """The latest first predicted point of a target (`api.schemas.TargetView.prediction`) from its
-    region's track blob, None if it has none."""
-    tr = TrackState.from_blob(track_blob)
-    j = tr.index.get(target_id)
-    if j is None or not np.isfinite(tr.pred[j]).all():
-        return None
-    lon, lat, sx, sy, rho = (float(x) for x in tr.pred[j])
-    return {
-        "step": int(tr.window_step[j]) + HORIZON_STEPS,
-        "lat": lat,
-        "lon": lon,
-        "sigma_x_m": sx,
-        "sigma_y_m": sy,
-        "rho": rho,
-    }
 
 
 # ------------------------------------------------------------------------------------------ entry

@@ -17,8 +17,8 @@ from fastapi import APIRouter, HTTPException, Path
 from api.deps import RedisDep, SettingsDep, SubscriberToken
 from api.schemas import ID_MAX_LENGTH, ID_PATTERN, TargetView
 from services import keys
+from services.regions import target_prediction, target_view
 from services.settings import Settings
-from services.worker import target_prediction, target_view
 
 router = APIRouter(prefix="/v1", tags=["targets"])
 

@@ -165,7 +165,8 @@ def test_the_scale_bar_is_the_longest_round_length_that_fits(metres_per_px: floa
 
 def test_the_target_view_reads_get_targets_with_the_token_in_a_header(live_api: LiveApi) -> None:
     from services import keys
-    from services.worker import RegionState, load_models
+    from services.regions import RegionState
+    from services.worker import load_models
 
     settings = live_api.settings
     _, detector = load_models(settings)

@@ -149,7 +149,8 @@ def _commit_region(client, settings, region: str, step: int, ids: list[str], tra
     import numpy as np
 
     from services import keys
-    from services.worker import RegionState, TrackState, load_models
+    from services.regions import RegionState, TrackState
+    from services.worker import load_models
 
     _, detector = load_models(settings)
     st = RegionState.empty(detector)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from services import keys
-from services.worker import RegionFrame
+from services.regions import RegionFrame
 
 DEG = 0.05
 

@@ -15,10 +15,11 @@ from service_fleet import build_fleet, committed_regions, messages_at, offline_r
 
 from api.schemas import ShareMessage
 from services import keys, redis_client
-from services.detectors import GLRT, CuSum
+from services.detectors import CuSum
 from services.ingest import ShareStore
+from services.regions import WARM_STEPS, RegionState
 from services.settings import Settings
-from services.worker import WARM_STEPS, RegionState, TrackState, Worker, load_models, target_view
+from services.worker import Worker, load_models
 
 T0_S = 1_765_600_000.0
 STEP0 = round(T0_S * 10)
@@ -242,55 +243,6 @@ def test_a_worker_behind_never_carries_rows_back_from_a_region_ahead(redis_url: 
     assert copies > fleet.x_m.shape[1]  # the crossing targets have a copy in each tile
 
 
-def two_target_state(detector) -> RegionState:
-    """Targets a and b with CuSum sums 0.5 and 1.5 (b alarmed at step 11)."""
-    st = RegionState.empty(detector)
-    st.ids = ["a", "b"]
-    st.det = detector.init(2)
-    st.det["w"][:] = [0.5, 1.5]
-    st.last_step = np.array([10, 11])
-    st.first_step = np.array([1, 2])
-    st.last_alarm = np.array([-1, 11])
-    st.z_lon = np.array([1.0, 2.0])
-    st.z_lat = np.array([3.0, 4.0])
-    return st
-
-
-def test_region_state_blob_round_trip(artifacts: Path, redis_url: str) -> None:
-    settings = make_settings(redis_url, artifacts)
-    _, detector = load_models(settings)
-    st = two_target_state(detector)
-    back, meta = RegionState.from_blob(11, st.to_blob(detector, "r"), detector)
-    assert back.ids == ["a", "b"] and meta["threshold"] == detector.threshold
-    np.testing.assert_array_equal(back.det["w"], [0.5, 1.5])
-    np.testing.assert_array_equal(back.last_alarm, [-1, 11])
-    assert not meta["restarted"]
-
-
-def test_a_state_summed_under_another_calibration_restarts_at_zero(artifacts: Path, redis_url: str) -> None:
-    """A worker redeployed with a new calibration (other f and g, or another detector kind) must not
-    add its log-likelihood ratios to a sum made with the old ones, nor crash on a foreign state: the
-    statistics restart, the targets' other fields (ids, alarms, positions) are kept."""
-    settings = make_settings(redis_url, artifacts)
-    _, detector = load_models(settings)
-    st = two_target_state(detector)
-    blob = st.to_blob(detector, "r")
-    same_meaning = type(detector)(**{**detector.__dict__, "threshold": detector.threshold + 1.0})
-    kept, meta = RegionState.from_blob(11, blob, same_meaning)
-    assert not meta["restarted"]
-    np.testing.assert_array_equal(kept.det["w"], [0.5, 1.5])
-    recalibrated = CuSum(threshold=detector.threshold, mu0=0.1, sigma0=0.2, mu1=0.9, sigma1=0.5)
-    other_kind = GLRT(threshold=detector.threshold, mu0=0.1, sigma0=0.2, nu_m=0.3, delta_m=0.1, window=8)
-    for new in (recalibrated, other_kind):
-        back, meta = RegionState.from_blob(11, blob, new)
-        assert meta["restarted"] and back.ids == ["a", "b"]
-        for name, value in back.det.items():
-            np.testing.assert_array_equal(value, new.init(2)[name])
-        np.testing.assert_array_equal(back.last_alarm, [-1, 11])
-        np.testing.assert_array_equal(back.z_lat, [3.0, 4.0])
-        assert new.state_from_bytes(new.state_to_bytes(back.det))["stat"].shape == (2,)
-
-
 def test_the_worker_counts_and_restarts_a_state_of_another_calibration(
     artifacts: Path, redis_url: str
 ) -> None:
@@ -340,38 +292,6 @@ def test_a_held_step_is_counted_once_however_long_it_waits(redis_url: str, artif
     assert float(client.hget(keys.STATS, "held_steps")) == 1.0
     client.zadd(keys.region_index(p), {neighbour: step - 1})  # the neighbour caught up
     assert worker._hold_back(items) == items and not worker.held_counted
-
-
-def test_target_view_reads_mode_alarm_and_prediction_from_the_blobs(artifacts: Path, redis_url: str) -> None:
-    """GET /v1/targets/{id}'s fields from a region's committed blobs: the mode rule (warming until the
-    first error, 'alarm' for alarm_mode_steps after an alarm, else normal), the last alarm, the
-    prediction (its step is the window's + 2, the detector's horizon) and the fused position."""
-    settings = make_settings(redis_url, artifacts)
-    _, detector = load_models(settings)
-    st = RegionState.empty(detector)
-    st.ids = ["new", "alarmed", "quiet", "long-ago"]
-    st.det = detector.init(4)
-    st.det["stat"][:] = [0.0, 7.5, 0.2, 0.1]
-    st.det["n_updates"][:] = [0, 40, 40, 400]
-    st.last_step = np.array([105, 200, 200, 200])
-    st.first_step = np.array([100, 100, 100, 100])
-    st.last_alarm = np.array([-1, 190, -1, 100])
-    st.z_lon = np.array([-72.1, -72.2, -72.3, -72.4])
-    st.z_lat = np.array([41.1, 41.2, 41.3, 41.4])
-    blob = st.to_blob(detector, "r")
-    tr = TrackState(["alarmed"], np.array([0.5]), np.array([199]), np.array([[-72.19, 41.21, 0.3, 0.4, 0.1]]))
-    views = {name: target_view("r", 200, blob, tr.to_blob(), name, alarm_mode_steps=30) for name in st.ids}
-    assert {n: v["mode"] for n, v in views.items()} == {
-        "new": "warming", "alarmed": "alarm", "quiet": "normal", "long-ago": "normal"}
-    assert [views[n]["last_alarm_step"] for n in st.ids] == [None, 190, None, 100]
-    alarmed = views["alarmed"]
-    assert (alarmed["lon"], alarmed["lat"]) == (-72.2, 41.2)
-    assert (alarmed["statistic"], alarmed["n_samples"]) == (7.5, 40)
-    assert alarmed["threshold"] == detector.threshold and alarmed["step"] == 200 and alarmed["t"] == 20.0
-    assert alarmed["prediction"] == {"step": 201, "lat": 41.21, "lon": -72.19, "sigma_x_m": 0.3,
-                                     "sigma_y_m": 0.4, "rho": pytest.approx(0.1)}
-    assert views["quiet"]["prediction"] is None  # no track row
-    assert target_view("r", 200, blob, None, "nobody") is None
 
 
 class _ShiftedClock:

@@ -23,7 +23,8 @@ from test_worker import artifacts as artifacts  # noqa: F401  (fixture)
 from test_worker import committed_counts, drain, ingest, make_settings, service_alarms
 
 from services import keys
-from services.worker import RegionState, Worker, load_models
+from services.regions import RegionState
+from services.worker import Worker, load_models
 
 REPO = Path(__file__).resolve().parents[2]
 
