@@ -251,8 +251,8 @@ def run(args) -> int:
     run_ = resolve_run(args.scenario, args.data)
     try:
         docs = calibrate(run_, args.scenario, [args.predictor])
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+    except ValueError as exc:  # a run without the vehicles a calibration needs: the flag that named it
+        raise CliError(f"--data: {exc}" if args.data else str(exc)) from None
     doc = docs[args.predictor]
     print(f"wrote {detector_path(args.scenario, args.predictor)}")
     print(f"{'noise':>5} {'mu0':>6} {'sigma0':>6} {'n_f':>8} {'mu1':>6} {'sigma1':>6} {'n_g':>8}")

@@ -220,3 +220,27 @@ def test_a_redis_that_refuses_the_url_stops_api_and_worker(tmp_path: Path, monke
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def test_a_bad_ngsim_file_is_one_line_naming_the_flag(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "trajectories.txt"
+    bad.write_text("not an NGSIM file\n")
+    assert main(["eval-predict", "--scenario", "highway", "--ngsim", str(bad),
+                 "--json", str(tmp_path / "out.json")]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith(f"hvwatch eval-predict: error: --ngsim: {bad}: "), last
+
+
+@pytest.mark.slow
+def test_a_run_without_calibration_vehicles_is_named_by_its_flag(tmp_path: Path, capsys, monkeypatch) -> None:
+    import services.calibrate
+    from loadtest.scenarios import builtin_world
+    from loadtest.simulate import simulate
+
+    # should the refusal ever fail, the shipped calibration is not the one replaced
+    monkeypatch.setattr(services.calibrate, "detector_path", lambda s, p, *_: tmp_path / f"{s}-{p}.json")
+    run = tmp_path / "short"
+    simulate(builtin_world("highway"), 0.05, seed=3, out=run, progress=False)  # 3 s: no vehicle qualifies
+    assert main(["calibrate", "--scenario", "highway", "--predictor", "cv", "--data", str(run)]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith(f"hvwatch calibrate: error: --data: {run}: calibration needs"), last
