@@ -233,7 +233,9 @@ def weights_from_onnx(path: Path | str, model: nn.Module) -> dict[str, torch.Ten
     For re-exporting a shipped predictor when its training checkpoint is not at hand. A parameter
     used as it is stays an initialiser under its own name (`model.<name>`); a Linear's weight may be
     exported under a generated name: transposed, as the second input of the MatMul whose output
-    its bias is added to, or as the second input of a Gemm whose third is its bias. Every
+    its bias is added to, or as the second input of a Gemm whose third is its bias. An LSTM's
+    (CS-LSTM's) weights are the W, R and B inputs of its LSTM node, found by the node's input and
+    hidden sizes, with ONNX's gate order (i, o, f, c) put back in torch's (i, f, g, o). Every
     parameter must be found with its shape, or ValueError (as when the exporter merged parameters
     of equal values, say untrained layer norms, into one initialiser)."""
     import onnx
@@ -267,6 +269,7 @@ def weights_from_onnx(path: Path | str, model: nn.Module) -> dict[str, torch.Ten
                 weight = bias[len("model."):-len(".bias")] + ".weight"
                 if weight in wanted:
                     found.setdefault(weight, init[node.input[1]].T)
+    found.update(_lstm_weights(graph, init, model))
     missing = sorted(set(wanted) - set(found))
     if missing:
         raise ValueError(f"{Path(path).name}: no weights found for {', '.join(missing[:4])}"
@@ -279,6 +282,33 @@ def weights_from_onnx(path: Path | str, model: nn.Module) -> dict[str, torch.Ten
                              f"the model {tuple(param.shape)}")
         state[name] = value
     return state
+
+
+def _lstm_weights(graph, init: dict[str, np.ndarray], model: nn.Module) -> dict[str, np.ndarray]:
+    """The parameters of `model`'s one-layer, one-direction LSTMs from the graph's LSTM nodes, each
+    node matched to the one module of its input and hidden size (none matched: nothing found)."""
+    lstms = {name: m for name, m in model.named_modules() if isinstance(m, nn.LSTM)
+             and m.num_layers == 1 and not m.bidirectional and m.bias}
+    found: dict[str, np.ndarray] = {}
+    for node in graph.node:
+        if node.op_type != "LSTM" or len(node.input) < 4 or not all(x in init for x in node.input[1:4]):
+            continue
+        w, r, b = (init[x] for x in node.input[1:4])             # [1, 4H, I], [1, 4H, H], [1, 8H]
+        hidden = next((a.i for a in node.attribute if a.name == "hidden_size"), r.shape[-1])
+        match = [n for n, m in lstms.items() if (m.input_size, m.hidden_size) == (w.shape[-1], hidden)]
+        if len(match) != 1:
+            continue
+
+        def torch_gates(x: np.ndarray) -> np.ndarray:
+            i, o, f, c = np.split(x, 4, axis=0)                     # ONNX's gate blocks
+            return np.concatenate([i, f, c, o], axis=0)             # torch's: i, f, g (= c), o
+
+        prefix = match[0]
+        found[f"{prefix}.weight_ih_l0"] = torch_gates(w[0])
+        found[f"{prefix}.weight_hh_l0"] = torch_gates(r[0])
+        found[f"{prefix}.bias_ih_l0"] = torch_gates(b[0, : 4 * hidden])
+        found[f"{prefix}.bias_hh_l0"] = torch_gates(b[0, 4 * hidden:])
+    return found
 
 
 def reexport(scenario: str, name: str, directory: Path | str, source: str = "auto",

@@ -121,7 +121,7 @@ def test_meatp_graph_encodes_the_present_neighbours_only(tmp_path: Path) -> None
             assert parity(model, path, (t[rows], n[rows], m[rows]), horizon, (len(t[rows]),)) < 1e-4
 
 
-@pytest.mark.parametrize("name", ["meatp", "meatp-separate"])
+@pytest.mark.parametrize("name", ["meatp", "meatp-separate", "cslstm"])
 def test_weights_are_read_back_from_the_graph(tmp_path: Path, name: str) -> None:
     model = make(name)
     for p in model.parameters():  # every parameter distinct, none left at its initial value
@@ -132,8 +132,24 @@ def test_weights_are_read_back_from_the_graph(tmp_path: Path, name: str) -> None
     for n, p in model.named_parameters():
         assert torch.equal(state[n], p.detach()), n
     # the wrong model for the graph: the names it lacks are named
+    other = make("meatp" if name == "cslstm" else "cslstm")
     with pytest.raises(ValueError, match="no weights found"):
-        weights_from_onnx(export_onnx(make("cslstm"), 1, tmp_path / "c.onnx"), model)
+        weights_from_onnx(export_onnx(other, 1, tmp_path / "c.onnx"), model)
+
+
+def test_the_shipped_cslstm_weights_reproduce_its_graphs() -> None:
+    """`hvwatch export --source onnx` needs them: the shipped CS-LSTMs have no checkpoint here."""
+    import json
+
+    from models.runtime import ARTIFACTS_DIR
+
+    t, n, m = random_inputs(64, seed=5)
+    for scenario in ("highway", "urban"):
+        paths = artifact_paths(ARTIFACTS_DIR, scenario, "cslstm")
+        model = CSLSTM(CSLSTMConfig(**json.loads(paths["card"].read_text())["config"])).eval()
+        model.load_state_dict(weights_from_onnx(paths["onnx"], model))
+        assert parity(model, paths["onnx"], (t, n, m), 25, (64,)) < 1e-4
+        assert parity(model, paths["h1"], (t, n, m), 1, (64,)) < 1e-4
 
 
 @pytest.mark.slow
