@@ -209,11 +209,19 @@ async function getJson(url, token, fetchImpl) {
   return { ok: false, status: reply.status, reason: typeof body.detail === "string" ? body.detail : reply.statusText };
 }
 
+// what each mode means (`TargetView.mode`): "alarm" outlasts the statistic, which restarts at 0 at
+// each alarm, so the panel says so rather than show an alarm beside a statistic near 0 unexplained
+const MODE_TEXT = {
+  warming: "warming (under 3 s of history: no prediction error yet)",
+  normal: "normal",
+  alarm: "alarm (raised in the last seconds; the statistic restarts at 0 at each alarm)",
+};
+
 /** A target view as (label, text) rows for the details panel (text only, like the table). */
 export function targetRows(view) {
   const rows = [
     ["target", String(view.target_id)],
-    ["mode", String(view.mode)],
+    ["mode", MODE_TEXT[view.mode] ?? String(view.mode)],
     ["statistic / threshold", `${Number(view.statistic).toFixed(2)} / ${Number(view.threshold).toFixed(2)}`],
     ["errors seen", String(view.n_samples)],
     ["last seen (UTC)", utc(view.t)],

@@ -3,6 +3,7 @@
 //   {"layout": [alarms, width, height, pad, keep]} -> mapLayout's points (x, y, target_id),
 //                                            metresPerPx and view (pad and keep optional)
 //   {"scale": [metresPerPx, maxPx]}          -> scaleBar
+//   {"rows": view}                           -> targetRows of a GET /v1/targets/{id} body
 //   {"target": [base, token, targetId]}      -> fetchTarget against a live API, with targetRows
 //   {"status": [base, token]}                -> fetchStatus against a live API, with serviceLine
 //   {"line": [status, since]}                -> serviceLine of a GET /v1/status body (since optional)
@@ -19,6 +20,8 @@ if (request.layout) {
   out = { metresPerPx, view, points: points.map((p) => ({ x: p.x, y: p.y, target_id: p.alarm.target_id })) };
 } else if (request.scale) {
   out = page.scaleBar(...request.scale);
+} else if (request.rows) {
+  out = page.targetRows(request.rows);
 } else if (request.target) {
   const answer = await page.fetchTarget(...request.target);
   out = answer.ok ? { ...answer, rows: page.targetRows(answer.view) } : answer;

@@ -163,6 +163,16 @@ def test_the_scale_bar_is_the_longest_round_length_that_fits(metres_per_px: floa
     assert bar["metres"] == metres and bar["label"] == label and bar["px"] <= 120
 
 
+def test_the_target_panel_says_what_each_mode_means() -> None:
+    """An alarm outlasts the statistic (it restarts at 0 at each alarm): the panel says so."""
+    view = {"target_id": "t", "statistic": 0.1, "threshold": 6.9, "n_samples": 40, "t": 1765600000.0,
+            "lat": 41.8, "lon": -72.25, "last_alarm_step": 17656000000, "prediction": None}
+    modes = {mode: dict(_view({"rows": {**view, "mode": mode}}))["mode"]
+             for mode in ("warming", "normal", "alarm")}
+    assert modes["normal"] == "normal" and modes["warming"].startswith("warming (under 3 s")
+    assert modes["alarm"].startswith("alarm (") and "restarts at 0 at each alarm" in modes["alarm"]
+
+
 def test_the_target_view_reads_get_targets_with_the_token_in_a_header(live_api: LiveApi) -> None:
     from services import keys
     from services.regions import RegionState
