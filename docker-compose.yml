@@ -22,6 +22,9 @@ x-service-env: &service-env
   # overload: shed region steps older than this many seconds to stay at real time (0: never; README,
   # "Scaling out")
   HVWATCH_WORKER_MAX_LAG_S: ${HVWATCH_WORKER_MAX_LAG_S:-0}
+  # messages per second one cav_id may post to one API process (a CAV shares at 10 Hz; beyond: 429,
+  # nothing stored); 0: no limit. On here, where the port is published; `hvwatch up` leaves it off
+  HVWATCH_CAV_MAX_MESSAGES_PER_S: ${HVWATCH_CAV_MAX_MESSAGES_PER_S:-30}
 
 services:
   redis:

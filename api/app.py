@@ -31,6 +31,7 @@ from redis.exceptions import RedisClusterException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api.metrics import ApiMetrics
+from api.rate_limit import CavRateLimit
 from api.routers import alarms, operator, ops, shares, targets
 from api.schemas import ShareBatch, ShareMessage
 from services import heap, logs, redis_client
@@ -212,6 +213,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.metrics = ApiMetrics()
     app.state.redis_outage = RedisOutage()
+    app.state.cav_rate = (CavRateLimit(settings.cav_max_messages_per_s, settings.cav_burst_messages)
+                          if settings.cav_max_messages_per_s > 0 else None)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(ShareRequestCount, metrics=app.state.metrics)  # outermost: sees the 413s too
     app.add_exception_handler(RequestValidationError, validation_error)

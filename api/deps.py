@@ -14,6 +14,7 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from api.rate_limit import CavRateLimit
 from services.ingest import ShareStore
 from services.redis_client import AsyncClient
 from services.settings import CavIds, Settings
@@ -31,6 +32,10 @@ async def get_redis(request: Request) -> AsyncClient:
 
 async def get_store(request: Request) -> ShareStore:
     return request.app.state.store
+
+
+async def get_cav_rate(request: Request) -> CavRateLimit | None:
+    return request.app.state.cav_rate  # None: HVWATCH_CAV_MAX_MESSAGES_PER_S is 0, no limit
 
 
 def token_allowed(token: str | None, allowed: frozenset[str]) -> bool:
@@ -72,5 +77,6 @@ async def require_subscriber(
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 RedisDep = Annotated[AsyncClient, Depends(get_redis)]
 StoreDep = Annotated[ShareStore, Depends(get_store)]
+CavRateDep = Annotated[CavRateLimit | None, Depends(get_cav_rate)]
 CavAuth = Annotated[CavIds | None, Depends(require_cav)]  # the cav_ids it may post as
 SubscriberToken = Annotated[str, Depends(require_subscriber)]

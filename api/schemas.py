@@ -213,11 +213,12 @@ class ShareAck(BaseModel):
 
     cav_id: str
     seq: int
-    status: Literal["accepted", "duplicate", "conflict"] = Field(
+    status: Literal["accepted", "duplicate", "conflict", "rate_limited"] = Field(
         description="duplicate: this (cav_id, seq) was applied before with the same content and was "
         "not applied again; conflict: it was applied before with OTHER content, so this one was "
         "refused (a seq must not be reused; `observations` counts what was stored anyway, in a "
-        "region the first message did not touch)"
+        "region the first message did not touch); rate_limited (in a batch): its cav_id was over "
+        "HVWATCH_CAV_MAX_MESSAGES_PER_S, nothing of it was stored: send it again after Retry-After"
     )
     observations: int = Field(description="positions stored (own and sensed, all samples)")
 
@@ -226,6 +227,7 @@ class BatchAck(BaseModel):
     accepted: int
     duplicates: int
     conflicts: int
+    rate_limited: int = Field(0, description="messages refused by the per-CAV rate limit (not stored)")
     observations: int
     results: list[ShareAck]
 

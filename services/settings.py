@@ -150,6 +150,14 @@ class Settings(BaseSettings):
     max_objects: int = Field(64, ge=1, le=1024, description="sensed objects per sample")
     max_past_samples: int = Field(31, ge=0, le=64, description="past samples a message may carry")
     max_batch_messages: int = Field(5000, ge=1, le=100_000, description="messages per /v1/shares:batch")
+    cav_max_messages_per_s: float = Field(
+        0.0, ge=0.0, description="messages per second one cav_id may post to one API process, sustained "
+        "(beyond: 429, or status rate_limited in a batch; nothing of it stored); 0: no limit. A CAV "
+        "shares at 10 Hz: 30 leaves room for retries. Per process: `api.rate_limit`"
+    )
+    cav_burst_messages: int = Field(
+        20, ge=1, description="messages one cav_id may post at once before cav_max_messages_per_s applies"
+    )
     replay_ttl_s: float = Field(
         120.0, gt=0.0, description="how long a (cav_id, seq) is remembered, at least (its bucket of 64 "
         "seqs lives this long after its newest seq, so up to 64 send intervals longer: "

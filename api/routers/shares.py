@@ -5,7 +5,8 @@ Order of checks: body size (413, `api.app.BodyLimit`, before anything is parsed)
 `api.schemas`, strict types; for a batch also its `max_batch_messages`), the token's cav_ids (403
 when the token is bound, `token@cav-id|prefix*` in HVWATCH_CAV_TOKENS, and a message's cav_id is
 not among them: for a batch, one such message refuses the whole batch), settings limits (422,
-`services.ingest.check_limits`).
+`services.ingest.check_limits`), the per-CAV rate limit when one is set (`api.rate_limit`: 429 with
+Retry-After; in a batch only the messages over it are refused, with status `rate_limited`).
 Only then is anything written; see `services.ingest` for replay idempotency and what a partition
 write does.
 Both endpoints parse their own body (pydantic's JSON parser, no dict stage), so a body too deep or a
@@ -14,7 +15,9 @@ number too long for it is a 422 with the parser's reason, checked after the toke
 
 from __future__ import annotations
 
+import math
 import time
+from collections import Counter
 from typing import TypeVar
 
 import orjson
@@ -22,7 +25,7 @@ from fastapi import APIRouter, HTTPException, Request, Response, status
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ValidationError
 
-from api.deps import CavAuth, SettingsDep, StoreDep
+from api.deps import CavAuth, CavRateDep, SettingsDep, StoreDep
 from api.schemas import BatchAck, ShareAck, ShareBatch, ShareMessage
 from services.ingest import check_limits
 from services.settings import CavIds
@@ -37,6 +40,8 @@ _ERRORS = {
     413: {"description": "body over the size limit (checked before parsing)"},
     415: {"description": "the body is not declared `application/json`"},
     422: {"description": "invalid message: the reason names the field"},
+    429: {"description": "(/v1/shares) the message's cav_id is over HVWATCH_CAV_MAX_MESSAGES_PER_S: "
+                         "nothing was stored; send it again after `Retry-After` seconds"},
     503: {"description": "storage unavailable: retry the same request (`Retry-After`), it is applied once"},
 }
 
@@ -87,10 +92,14 @@ def _refuse_foreign_cav_ids(allowed: CavIds | None, messages: list[ShareMessage]
     raise HTTPException(status.HTTP_403_FORBIDDEN, detail=detail)
 
 
+def _retry_after(wait_s: float) -> str:
+    return str(max(1, math.ceil(wait_s)))  # whole seconds, as the header takes them
+
+
 def _count(request: Request, acks: list[dict]) -> None:
-    """The stored messages' outcomes and positions (requests are counted by status in `api.app`)."""
+    """The messages' outcomes and positions stored (requests are counted by status in `api.app`)."""
     metrics = request.app.state.metrics
-    for outcome in ("accepted", "duplicate", "conflict"):
+    for outcome in ("accepted", "duplicate", "conflict", "rate_limited"):
         metrics.messages.labels(outcome).inc(sum(a["status"] == outcome for a in acks))
     metrics.observations.inc(sum(a["observations"] for a in acks))
 
@@ -103,13 +112,22 @@ def _count(request: Request, acks: list[dict]) -> None:
     summary="share one CAV message",
     openapi_extra=_documented("ShareMessage"),
 )
-async def post_share(request: Request, allowed: CavAuth, settings: SettingsDep, store: StoreDep) -> ShareAck:
+async def post_share(request: Request, allowed: CavAuth, settings: SettingsDep, store: StoreDep,
+                     rate: CavRateDep) -> ShareAck:
     started = time.perf_counter()
     message = await _parse(request, ShareMessage)
     _refuse_foreign_cav_ids(allowed, [message], batch=False)
     errors = check_limits([message], settings, time.time())
     if errors:
         raise RequestValidationError(errors)
+    if rate is not None:
+        (admitted,), wait_s = rate.admit([message.cav_id], time.monotonic())
+        if not admitted:
+            _count(request, [{"status": "rate_limited", "observations": 0}])
+            raise HTTPException(
+                status.HTTP_429_TOO_MANY_REQUESTS, headers={"Retry-After": _retry_after(wait_s)},
+                detail=(f"cav_id {message.cav_id!r} is over {settings.cav_max_messages_per_s:g} messages "
+                        f"per second (burst {settings.cav_burst_messages}); nothing was stored"))
     acks = await store.apply([message])
     if acks[0]["status"] == "conflict":
         _count(request, acks)
@@ -133,7 +151,7 @@ async def post_share(request: Request, allowed: CavAuth, settings: SettingsDep, 
     openapi_extra=_documented("ShareBatch"),
 )
 async def post_share_batch(
-    request: Request, allowed: CavAuth, settings: SettingsDep, store: StoreDep
+    request: Request, allowed: CavAuth, settings: SettingsDep, store: StoreDep, rate: CavRateDep
 ) -> Response:
     started = time.perf_counter()
     batch = await _parse(request, ShareBatch)
@@ -154,18 +172,30 @@ async def post_share_batch(
     )
     if errors:
         raise RequestValidationError(errors)
-    acks = await store.apply(batch.messages)
+    wait_s = 0.0
+    if rate is None:
+        acks = await store.apply(batch.messages)
+    else:
+        admitted, wait_s = rate.admit([m.cav_id for m in batch.messages], time.monotonic())
+        kept = [m for m, ok in zip(batch.messages, admitted, strict=True) if ok]
+        stored = iter(await store.apply(kept) if kept else [])
+        # in the batch's order: a message over the rate limit stored nothing
+        acks = [next(stored) if ok else
+                {"cav_id": m.cav_id, "seq": m.seq, "status": "rate_limited", "observations": 0}
+                for m, ok in zip(batch.messages, admitted, strict=True)]
     _count(request, acks)
-    accepted = sum(a["status"] == "accepted" for a in acks)
-    conflicts = sum(a["status"] == "conflict" for a in acks)
+    counts = Counter(a["status"] for a in acks)
     reply = orjson.dumps(
         {
-            "accepted": accepted,
-            "duplicates": len(acks) - accepted - conflicts,
-            "conflicts": conflicts,
+            "accepted": counts["accepted"],
+            "duplicates": counts["duplicate"],
+            "conflicts": counts["conflict"],
+            "rate_limited": counts["rate_limited"],
             "observations": sum(a["observations"] for a in acks),
             "results": acks,
         }
     )
     request.app.state.metrics.ingest_seconds.observe(time.perf_counter() - started)
-    return Response(reply, status_code=status.HTTP_202_ACCEPTED, media_type="application/json")
+    headers = {"Retry-After": _retry_after(wait_s)} if counts["rate_limited"] else None
+    return Response(reply, status_code=status.HTTP_202_ACCEPTED, media_type="application/json",
+                    headers=headers)

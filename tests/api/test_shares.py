@@ -328,3 +328,57 @@ def test_a_bare_token_beside_bound_ones_still_posts_as_any_cav_id(bound_api: Liv
     with bound_api.client() as c:
         r = c.post("/v1/shares:batch", json={"messages": [message(cav_id=f"cav-{i}") for i in range(3)]})
     assert r.status_code == 202 and r.json()["accepted"] == 3, r.text
+
+
+@pytest.fixture()
+def limited_api(redis_url: str) -> Iterator[LiveApi]:
+    """An API letting each cav_id post 2 messages at once and 1 per second after."""
+    settings = service_settings(redis_url, cav_max_messages_per_s=1.0, cav_burst_messages=2)
+    server, thread, url = start_api(settings)
+    yield LiveApi(url, settings)
+    server.should_exit = True
+    thread.join(timeout=10)
+
+
+def test_a_cav_over_the_rate_limit_is_429_with_retry_after_and_stores_nothing(limited_api: LiveApi) -> None:
+    now = round(time.time(), 1)
+    client = redis.Redis.from_url(limited_api.settings.redis_url)
+
+    def stored() -> int:  # one element per request and region step
+        return sum(client.llen(k) for k in client.keys("hv:*:obs:*"))
+
+    with limited_api.client() as c:
+        first = [c.post("/v1/shares", json=message(seq=s, t=now)) for s in (1, 2)]
+        before = stored()
+        over = c.post("/v1/shares", json=message(seq=3, t=now))
+        after = stored()
+        other = c.post("/v1/shares", json=message(seq=1, t=now, cav_id="cav-18"))  # its own bucket
+        metrics = c.get("/metrics").text
+    assert [r.status_code for r in first] == [202, 202] and other.status_code == 202
+    assert over.status_code == 429, over.text
+    assert over.headers["retry-after"] == "1"
+    assert over.json()["detail"] == ("cav_id 'cav-17' is over 1 messages per second (burst 2); "
+                                     "nothing was stored")
+    assert after == before == 2 and stored() == 3
+    assert 'hvwatch_ingest_messages_total{status="rate_limited"} 1.0' in metrics
+    assert 'hvwatch_ingest_requests_total{code="429",endpoint="shares"} 1.0' in metrics
+
+
+def test_a_batch_refuses_only_the_messages_over_the_rate_limit(limited_api: LiveApi) -> None:
+    now = round(time.time(), 1)
+    batch = {"messages": [*(message(seq=s, t=now) for s in (1, 2, 3)), message(seq=1, t=now, cav_id="cav-9")]}
+    with limited_api.client() as c:
+        reply = c.post("/v1/shares:batch", json=batch)
+        again = c.post("/v1/shares:batch", json={"messages": [message(seq=3, t=now)]})
+    assert reply.status_code == 202, reply.text
+    body = reply.json()
+    assert [r["status"] for r in body["results"]] == ["accepted", "accepted", "rate_limited", "accepted"]
+    assert body["results"][2] == {"cav_id": "cav-17", "seq": 3, "status": "rate_limited", "observations": 0}
+    assert (body["accepted"], body["rate_limited"], body["duplicates"]) == (3, 1, 0)
+    assert reply.headers["retry-after"] == "1"
+    # the refused message was not stored, so sent again once a token is back it is accepted, not a duplicate
+    assert again.json()["results"][0]["status"] == "rate_limited"
+    time.sleep(1.05)
+    with limited_api.client() as c:
+        later = c.post("/v1/shares:batch", json={"messages": [message(seq=3, t=now)]})
+    assert later.json()["results"][0]["status"] == "accepted" and "retry-after" not in later.headers

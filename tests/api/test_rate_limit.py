@@ -1,0 +1,48 @@
+"""The per-CAV token buckets (`api.rate_limit`), with the time passed in: no server."""
+
+from __future__ import annotations
+
+import pytest
+
+from api.rate_limit import CavRateLimit
+
+
+def test_a_burst_then_the_sustained_rate() -> None:
+    limit = CavRateLimit(rate_per_s=10.0, burst=3)
+    admitted, wait_s = limit.admit(["a"] * 5, now_s=100.0)
+    assert admitted == [True, True, True, False, False]
+    assert wait_s == pytest.approx(0.1)  # one token comes back every 0.1 s
+    assert limit.admit(["a"], now_s=100.05) == ([False], pytest.approx(0.05))
+    assert limit.admit(["a", "a"], now_s=100.1) == ([True, False], pytest.approx(0.1))
+    # a refused message takes no token: the bucket refills from where the last admitted one left it
+    assert limit.admit(["a"] * 4, now_s=101.0)[0] == [True, True, True, False]  # refilled only to the burst
+
+
+def test_each_cav_has_its_own_bucket() -> None:
+    limit = CavRateLimit(rate_per_s=1.0, burst=1)
+    assert limit.admit(["a", "b", "a", "c", "b"], now_s=0.0) == ([True, True, False, True, False],
+                                                                  pytest.approx(1.0))
+    assert limit.admit(["c"], now_s=0.5) == ([False], pytest.approx(0.5))
+
+
+def test_a_clock_stepping_back_refills_nothing() -> None:
+    limit = CavRateLimit(rate_per_s=10.0, burst=1)
+    assert limit.admit(["a"], now_s=50.0)[0] == [True]
+    assert limit.admit(["a"], now_s=10.0)[0] == [False]
+    assert limit.admit(["a"], now_s=10.1)[0] == [True]
+
+
+def test_memory_is_bounded_by_forgetting_full_buckets_first() -> None:
+    limit = CavRateLimit(rate_per_s=1.0, burst=2, max_cavs=100)
+    limit.admit([f"old-{i}" for i in range(60)], now_s=0.0)
+    limit.admit([f"busy-{i}" for i in range(50)] * 2, now_s=1.5)  # empty buckets, over the cap
+    assert len(limit) == 50  # the refilled ones (the same as none) forgotten, the busy ones kept
+    assert limit.admit(["busy-0"], now_s=1.5)[0] == [False]
+    limit.admit([f"new-{i}" for i in range(200)], now_s=1.5)  # too many at once: down to half the cap
+    assert len(limit) <= 50
+
+
+@pytest.mark.parametrize(("rate", "burst"), [(0.0, 1), (-1.0, 1), (1.0, 0)])
+def test_a_meaningless_limit_is_refused(rate: float, burst: int) -> None:
+    with pytest.raises(ValueError, match="rate_per_s"):
+        CavRateLimit(rate, burst)
