@@ -25,6 +25,9 @@ x-service-env: &service-env
   # messages per second one cav_id may post to one API process (a CAV shares at 10 Hz; beyond: 429,
   # nothing stored); 0: no limit. On here, where the port is published; `hvwatch up` leaves it off
   HVWATCH_CAV_MAX_MESSAGES_PER_S: ${HVWATCH_CAV_MAX_MESSAGES_PER_S:-30}
+  # the subscriber token only in a header or the bearer.<token> subprotocol, never in a URL (access
+  # logs keep URLs); 1 accepts ?token= too
+  HVWATCH_WS_QUERY_TOKEN: ${HVWATCH_WS_QUERY_TOKEN:-0}
 
 services:
   redis:

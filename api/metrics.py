@@ -44,7 +44,8 @@ class ApiMetrics:
         )
         self.ws_refused = Counter(
             "hvwatch_ws_refused", "subscriptions refused or ended by the service, by reason (no_token, "
-            "bad_token, bad_filter, full: HVWATCH_WS_MAX_SUBSCRIBERS, unavailable: the alarm stream)",
+            "query_token: HVWATCH_WS_QUERY_TOKEN=0, bad_token, bad_filter, full: HVWATCH_WS_MAX_SUBSCRIBERS, "
+            "unavailable: the alarm stream)",
             ["reason"], registry=r)
         self.hub_read_errors = Counter(
             "hvwatch_ws_hub_read_errors", "failed reads of the alarm stream by the fan-out (retried)",

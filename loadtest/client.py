@@ -427,7 +427,7 @@ class RawRun:
     interrupted: str | None = None  # the signal that cut the sending short
 
 
-def _ws_url(http_url: str, token: str | None, since: str | None) -> str:
+def _ws_url(http_url: str, since: str | None) -> str:
     from urllib.parse import urlencode
 
     base = http_url.rstrip("/")
@@ -435,12 +435,13 @@ def _ws_url(http_url: str, token: str | None, since: str | None) -> str:
         base = "wss://" + base[len("https://"):]
     elif base.startswith("http://"):
         base = "ws://" + base[len("http://"):]
-    query = {}
-    if token:
-        query["token"] = token
-    if since:
-        query["since"] = since
-    return base + ALARMS_PATH + (("?" + urlencode(query)) if query else "")
+    return base + ALARMS_PATH + (("?" + urlencode({"since": since})) if since else "")
+
+
+def _ws_headers(token: str | None) -> dict[str, str]:
+    """The subscriber token in a header, not the URL (access logs keep URLs; a service may refuse it
+    there, `HVWATCH_WS_QUERY_TOKEN=0`)."""
+    return {"Authorization": f"Bearer {token}"} if token else {}
 
 
 async def _subscribe(cfg: LoadConfig, raw: RawRun, connected: asyncio.Event, stop: asyncio.Event,
@@ -451,7 +452,8 @@ async def _subscribe(cfg: LoadConfig, raw: RawRun, connected: asyncio.Event, sto
     while not stop.is_set():
         resume = raw.alarms.last_id or since
         try:
-            async with websockets.connect(_ws_url(cfg.url, cfg.sub_token, resume), max_queue=None,
+            async with websockets.connect(_ws_url(cfg.url, resume), max_queue=None,
+                                          additional_headers=_ws_headers(cfg.sub_token),
                                           open_timeout=10, ping_interval=20) as ws:
                 raw.ws_connects += 1
                 if not connected.is_set():
@@ -500,7 +502,8 @@ async def _read_back_alarms(cfg: LoadConfig, since: str, raw: RawRun, idle_s: fl
 
     out: dict[str, ReceivedAlarm] = {}
     deadline = time.monotonic() + timeout_s
-    async with websockets.connect(_ws_url(cfg.url, cfg.sub_token, since), max_queue=None) as ws:
+    async with websockets.connect(_ws_url(cfg.url, since), max_queue=None,
+                                  additional_headers=_ws_headers(cfg.sub_token)) as ws:
         while time.monotonic() < deadline:
             try:
                 text = await asyncio.wait_for(ws.recv(), timeout=idle_s)
@@ -607,7 +610,7 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
     except TimeoutError:
         stop.set()
         sub.cancel()
-        raise RuntimeError(f"could not subscribe to {_ws_url(cfg.url, None, None)}: "
+        raise RuntimeError(f"could not subscribe to {_ws_url(cfg.url, None)}: "
                            f"{raw.ws_closes[-1] if raw.ws_closes else 'timeout'}") from None
     if raw.fatal:
         raise RuntimeError(raw.fatal)

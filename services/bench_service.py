@@ -279,13 +279,14 @@ async def bench_latency(url: str, fleet: SyntheticFleet, seconds: float) -> dict
     bodies = [step_body(fleet, s, round(t0 + s * 0.1, 1), s) for s in range(n_steps)]
     sent_at: dict[int, float] = {}
     arrivals: list[tuple[int, float, str]] = []
-    ws_url = "ws://" + url[len("http://") :] + f"/v1/alarms?token={SUB_TOKEN}"
+    ws_url = "ws://" + url[len("http://") :] + "/v1/alarms"
     done = asyncio.Event()
     late: list[float] = []
     codes: dict[int, int] = {}
 
     async def subscriber(ready: asyncio.Event) -> None:
-        async with websockets.connect(ws_url, max_queue=None) as ws:
+        async with websockets.connect(ws_url, max_queue=None,
+                                      additional_headers={"Authorization": f"Bearer {SUB_TOKEN}"}) as ws:
             await ws.recv()  # hello
             ready.set()
             while not done.is_set():

@@ -264,6 +264,11 @@ class Settings(BaseSettings):
         "long, however few there are; a `since` resume reaches back at most this far"
     )
     ws_queue_max: int = Field(1000, ge=1, description="alarms buffered per subscriber before it is closed")
+    ws_query_token: bool = Field(
+        True, description="accept the subscriber token as ?token= on WS /v1/alarms; URLs end up in "
+        "access logs (uvicorn's, a proxy's), so a deployment can refuse it (close 4401) and take it only "
+        "as Authorization: Bearer or the subprotocol bearer.<token>"
+    )
     ws_max_subscribers: int = Field(
         1000, ge=1, description="WebSocket subscribers per API process; one more is closed with 1013 (the "
         "fan-out costs every alarm a filter check per subscriber)"

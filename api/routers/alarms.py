@@ -11,7 +11,8 @@ Frames (JSON text): first `{"type": "hello", "since": ..., "oldest_id": ..., "ga
 alarms after `since` were already trimmed from the capped stream), then one
 `{"type": "alarm", ...api.schemas.Alarm}` per alarm.
 
-Close codes: 4401 no token, 4403 not a subscriber token, 1008 a malformed filter (also an unknown or
+Close codes: 4401 no token (or one in the URL where `HVWATCH_WS_QUERY_TOKEN=0` refuses that), 4403
+not a subscriber token, 1008 a malformed filter (also an unknown or
 repeated query parameter: a typo must not silently subscribe to every alarm), 1011 the alarm stream
 is unavailable (Redis unreachable; reconnect), 1013 the process has `ws_max_subscribers` already, or
 the subscriber fell `ws_queue_max` alarms
@@ -272,6 +273,11 @@ async def alarms_ws(websocket: WebSocket) -> None:
     offered = _offered_protocols(websocket)
     # a client that offers subprotocols must get one of them back, or the browser drops the socket
     await websocket.accept(subprotocol=SUBPROTOCOL if SUBPROTOCOL in offered else None)
+    if not settings.ws_query_token and "token" in websocket.query_params:
+        metrics.ws_refused.labels("query_token").inc()  # refused even when valid: it is in a URL now
+        await websocket.close(CLOSE_NO_TOKEN, "no token in the URL here: send it as Authorization: "
+                              "Bearer or the subprotocol bearer.<token>")
+        return
     token = _token_of(websocket, offered)
     if not token:
         metrics.ws_refused.labels("no_token").inc()

@@ -213,6 +213,32 @@ def test_token_in_the_authorization_header(live_api: LiveApi) -> None:
     assert frames[0]["type"] == "hello" and [f["type"] for f in frames[1:]] == ["alarm", "alarm"]
 
 
+def test_a_deployment_can_refuse_the_token_in_the_url(redis_url: str) -> None:
+    """URLs end up in access logs: with HVWATCH_WS_QUERY_TOKEN=0 a token there is refused, even a
+    valid one, with a reason saying where to put it; the header and the subprotocol still serve."""
+    settings = service_settings(redis_url, ws_query_token=False)
+    server, thread, url = start_api(settings)
+    ws_url = "ws://" + url[len("http://"):] + "/v1/alarms"
+    try:
+        async def go(query: str = "", **options) -> int | str:
+            async with websockets.connect(ws_url + query, **options) as ws:
+                try:
+                    return json.loads(await asyncio.wait_for(ws.recv(), 10))["type"]
+                except websockets.ConnectionClosed as exc:
+                    return f"{exc.rcvd.code} {exc.rcvd.reason}"
+
+        refused = asyncio.run(go(f"?token={SUB_TOKEN}"))
+        assert refused == ("4401 no token in the URL here: send it as Authorization: Bearer or the "
+                           "subprotocol bearer.<token>")
+        assert asyncio.run(go(additional_headers={"Authorization": f"Bearer {SUB_TOKEN}"})) == "hello"
+        assert asyncio.run(go(subprotocols=["hvwatch.v1", f"bearer.{SUB_TOKEN}"])) == "hello"
+        metrics = httpx.get(f"{url}/metrics").text
+        assert 'hvwatch_ws_refused_total{reason="query_token"} 1.0' in metrics
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+
+
 def test_a_slow_subscriber_is_closed_and_ingestion_goes_on(redis_url: str) -> None:
     settings = service_settings(redis_url, ws_queue_max=20)
     server, thread, url = start_api(settings)

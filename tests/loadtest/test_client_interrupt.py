@@ -55,7 +55,8 @@ def test_an_interrupted_cli_run_writes_its_report_and_exits_130(tmp_path: Path) 
     run_dir = tmp_path / "run"
     simulate(builtin_world("highway"), 1.0, 3, run_dir, progress=False)
     env = {"HVWATCH_CAV_TOKENS": "cav-t", "HVWATCH_SUBSCRIBER_TOKENS": "sub-t",
-           "HVWATCH_PREDICTOR": "cv", "HVWATCH_MAX_CLOCK_SKEW_S": "0"}
+           "HVWATCH_PREDICTOR": "cv", "HVWATCH_MAX_CLOCK_SKEW_S": "0",
+           "HVWATCH_WS_QUERY_TOKEN": "0"}  # the client subscribes with the token in a header
     out = tmp_path / "report.json"
     with ServiceProcess(env=env, log_path=tmp_path / "service.log") as service:
         service.wait_ready()
