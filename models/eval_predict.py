@@ -151,6 +151,13 @@ def write_report(
     return md
 
 
+def _report_dir(args) -> Path:
+    """Where the markdown report of the standard run (or of NGSIM) goes: beside --json (the README's
+    command puts it in reports/, so the shipped report is updated), reports/ without one. An
+    evaluation written elsewhere leaves the shipped report alone."""
+    return Path(args.json).parent if args.json else REPORTS
+
+
 def run(args) -> int:
     names = PREDICTORS
     if args.ngsim and args.data:
@@ -172,7 +179,7 @@ def run(args) -> int:
         section = f"NGSIM {Path(args.ngsim).name} (models trained on SUMO {args.scenario})"
         note = ("Windows of every NGSIM vehicle, t0 every 1 s; NGSIM has no CAVs, so MEATP without sharing "
                 "gets the full windows too. RMSE/ADE/FDE in metres (PROTOCOL §3).")  # fmt: skip
-        md = write_report("ngsim", section, results, note)
+        md = write_report("ngsim", section, results, note, _report_dir(args))
     else:
         from services.calibrate import resolve_run
 
@@ -199,7 +206,7 @@ def run(args) -> int:
                 f"({len(test_normal)}), t0 every 1 s, observed inputs and futures (PROTOCOL §2-3). "
                 "Theirs: the paper's Table 1, on NGSIM. RMSE/ADE/FDE in metres.")  # fmt: skip
         if args.data is None:
-            md = write_report(args.scenario, section, results, note)
+            md = write_report(args.scenario, section, results, note, _report_dir(args))
         else:
             # another run's figures: beside --json, or only printed; the shipped report (the standard
             # run's, same section names) is not overwritten

@@ -44,8 +44,12 @@ def test_ngsim_cv_is_exact_and_learnt_are_skipped(tmp_path: Path, reports_dir: P
     assert max(result["cv"]["rmse_m"]) < 1e-3 and result["cv"]["fde_m"] < 1e-3  # constant-velocity traffic
     err = capsys.readouterr().err
     assert "skipping meatp" in err and "no artifact" in err
-    md = (reports_dir / "prediction-ngsim.md").read_text()
+    # the report goes beside --json: an evaluation written elsewhere leaves the shipped report alone
+    md = (tmp_path / "prediction-ngsim.md").read_text()
     assert "theirs NGSIM" in md and "0.51 | 0.76 | 0.85 | 1.05 | 1.36" in md and "ours NGSIM" in md
+    assert not reports_dir.exists()
+    assert main(["eval-predict", "--ngsim", str(path)]) == 0  # no --json: the report is reports/'s
+    assert (reports_dir / "prediction-ngsim.md").read_text() == md
 
 
 def test_bad_ngsim_file_is_a_cli_error(tmp_path: Path, reports_dir: Path, capsys) -> None:
