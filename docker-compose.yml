@@ -23,7 +23,8 @@ x-service-env: &service-env
   # "Scaling out")
   HVWATCH_WORKER_MAX_LAG_S: ${HVWATCH_WORKER_MAX_LAG_S:-0}
   # messages per second one cav_id may post to one API process (a CAV shares at 10 Hz; beyond: 429,
-  # nothing stored); 0: no limit. On here, where the port is published; `hvwatch up` leaves it off
+  # nothing stored); 0: no limit. On here, where the port is published; `hvwatch up` leaves it off.
+  # The load test below runs at realtime (10 Hz per CAV); a --rate max run needs it off
   HVWATCH_CAV_MAX_MESSAGES_PER_S: ${HVWATCH_CAV_MAX_MESSAGES_PER_S:-30}
   # the subscriber token only in a header or the bearer.<token> subprotocol, never in a URL (access
   # logs keep URLs); 1 accepts ?token= too
