@@ -382,6 +382,8 @@ def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict
         reasons.append(f"{lost} region steps not processed")
     if errors:
         reasons.append(f"{errors} failed requests")
+    if raw.rate_limited:  # refused inside 202 batches: the service's per-CAV limit is on
+        reasons.append(f"{raw.rate_limited} messages rate-limited (HVWATCH_CAV_MAX_MESSAGES_PER_S)")
     if lateness["p99_ms"] is not None and lateness["p99_ms"] > LATENESS_LIMIT_MS:
         reasons.append(f"client behind schedule (lateness p99 {lateness['p99_ms']} ms)")
     if not idle:

@@ -39,10 +39,15 @@ Measures (`LiveReport`, JSON with `--json`):
   designated normal with at least `MIN_NORMAL_SAMPLES` rows (as
   `services.errors.detection_vehicle_sets`, no split).
 
-Stopping early. From the CLI, the first Ctrl-C (SIGINT) or SIGTERM stops the sending; the steps sent
-are then drained, scored and reported as a shorter run would be (`interrupted` names the signal,
-`steps` of `steps_planned`), and the exit status is 130 (143 for SIGTERM). A second signal aborts
-without a report.
+Stopping early. From the CLI, the first Ctrl-C (SIGINT) or SIGTERM stops the sending (or, once it
+is over, cuts the drain short); the steps sent are then scored and reported as a shorter run would
+be (`interrupted` names the signal, `steps` of `steps_planned`), and the exit status is 130 (143
+for SIGTERM). One that comes while the report is being made is only noted (the run was whole). A
+second signal aborts without a report.
+
+Rate limits. Messages a 202 batch refused as `rate_limited` (the service's
+`HVWATCH_CAV_MAX_MESSAGES_PER_S`) are counted in `rate_limited_messages`; a refused single share is
+its HTTP 429.
 """
 
 from __future__ import annotations
@@ -424,7 +429,8 @@ class RawRun:
     drained: bool = False
     drain_s: float = 0.0
     send_wall_s: float = 0.0
-    interrupted: str | None = None  # the signal that cut the sending short
+    interrupted: str | None = None  # the signal that cut the run short
+    rate_limited: int = 0  # messages a 202 batch refused (`rate_limited`): sent, not stored
 
 
 def _ws_url(http_url: str, since: str | None) -> str:
@@ -548,6 +554,8 @@ class StopRequest:
 
     requested: asyncio.Event = field(default_factory=asyncio.Event)
     signal: str | None = None
+    draining: bool = False  # set once the sending is over: a signal then cuts the drain short
+    drain_cut: asyncio.Event = field(default_factory=asyncio.Event)
 
 
 @contextlib.contextmanager
@@ -564,10 +572,14 @@ def stop_sending_on_signals(enabled: bool) -> Iterator[StopRequest]:
             raise KeyboardInterrupt if sig == signal.SIGINT else SystemExit(128 + sig)
         request.signal = sig.name
         request.requested.set()
-        print(f"loadtest: {sig.name}: the sending stops; draining and scoring the steps sent "
+        if request.draining:
+            request.drain_cut.set()
+        print(f"loadtest: {sig.name}: stopping; the steps sent so far are drained, scored and reported "
               "(again to abort)", file=sys.stderr, flush=True)
 
-    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)} if enabled else {}
+    # a signal ignored by whoever started us (a background job of a script) stays ignored
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)
+                if enabled and signal.getsignal(sig) is not signal.SIG_IGN}
     for sig in previous:
         loop.add_signal_handler(sig, on_signal, sig)
     try:
@@ -629,6 +641,9 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
                     reply = await resp.read()  # read to the end: the connection goes back to the pool
                 if status != 202 and len(raw.error_samples) < 10:
                     raw.error_samples.append(f"{status}: {reply[:300].decode(errors='replace')}")
+                elif status == 202 and b'"rate_limited":' in reply and b'"rate_limited":0,' not in reply:
+                    # a batch stored all but these (the service's HVWATCH_CAV_MAX_MESSAGES_PER_S)
+                    raw.rate_limited += int(orjson.loads(reply).get("rate_limited", 0))
             except Exception as exc:  # noqa: BLE001 - any failure is a failed request, counted, never lost
                 status = 0
                 raw.transport_errors[type(exc).__name__] += 1
@@ -698,16 +713,20 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
             cfg.on_step(raw.n_steps_sent)
         raw.send_wall_s = time.time() - t_send0
         # drain: the service has processed the last step when targets of that step report it
+        interrupt.draining = True
         t_drain = time.time()
         if raw.n_steps_sent:
             last_step = grid_step(share_t(raw.start_t, raw.n_steps_sent - 1))
-            raw.drained = await _wait_processed(http, base_url, cfg, last_targets[:DRAIN_PROBES], last_step)
-        # then let alarms in flight arrive: quiet for `quiet_s`
+            raw.drained = await _wait_processed(http, base_url, cfg, last_targets[:DRAIN_PROBES], last_step,
+                                                stop=interrupt.drain_cut)
+        # then let alarms in flight arrive: quiet for `quiet_s` (a signal meanwhile cuts it short)
         seen = -1
-        while time.time() - t_drain < cfg.drain_timeout_s and seen != raw.alarms.deliveries:
+        while (time.time() - t_drain < cfg.drain_timeout_s and seen != raw.alarms.deliveries
+               and not interrupt.drain_cut.is_set()):
             seen = raw.alarms.deliveries
             await asyncio.sleep(cfg.quiet_s)
         raw.drain_s = time.time() - t_drain
+    raw.interrupted = interrupt.signal  # also a signal during the drain: the run was cut short
     stop.set()
     with contextlib.suppress(Exception):
         await asyncio.wait_for(sub, timeout=5)
@@ -720,14 +739,15 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
 
 
 async def _wait_processed(http: Any, base_url: str, cfg: LoadConfig, targets: tuple[str, ...],
-                          last_grid_step: int) -> bool:
-    """Poll GET /v1/targets/{id} until the given targets were processed at the last step (or timeout)."""
+                          last_grid_step: int, stop: asyncio.Event | None = None) -> bool:
+    """Poll GET /v1/targets/{id} until the given targets were processed at the last step (or timeout,
+    or `stop`)."""
     if not targets:
         return True
     headers = {"authorization": f"Bearer {cfg.sub_token}"} if cfg.sub_token else {}
     deadline = time.time() + cfg.drain_timeout_s
     remaining = set(targets)
-    while remaining and time.time() < deadline:
+    while remaining and time.time() < deadline and not (stop is not None and stop.is_set()):
         for target in list(remaining):
             try:
                 async with http.get(f"{base_url}/v1/targets/{target}", headers=headers) as resp:
@@ -805,6 +825,7 @@ def summarise(raw: RawRun, source: StepSource, cfg: LoadConfig) -> dict[str, Any
         "requests_per_s": round(status.size / window_s, 1) if window_s else None,
         "observations_per_s": round(float(np.sum(raw.req_obs)) / window_s, 1) if window_s else None,
         "http_errors": http_errors,
+        "rate_limited_messages": raw.rate_limited,
         "transport_errors": dict(raw.transport_errors),
         "error_samples": raw.error_samples,
         "lateness_ms": latency_summary_ms(lateness),
@@ -862,7 +883,9 @@ def format_summary(report: dict[str, Any]) -> str:
                                     f"({fmt(report['requests_per_s'])} req/s, "
                                     f"{fmt(report['observations_per_s'])} obs/s)"),
         ("HTTP errors (incl. transport)",
-         f"{sum(report['http_errors'].values()) + sum(report['transport_errors'].values())}"),
+         f"{sum(report['http_errors'].values()) + sum(report['transport_errors'].values())}"
+         + (f" (and {report['rate_limited_messages']} messages rate-limited in batches)"
+            if report.get("rate_limited_messages") else "")),
         ("alarms (unique / dup / lost)", f"{al['unique']} / {al['duplicate_ids'] + al['duplicate_steps']} / "
                                          f"{fmt(al['lost'])}"),
         ("abnormal HVs detected", f"{d['detected']} of {d['n_abnormal']} "
@@ -893,7 +916,37 @@ def run_load(source: StepSource, cfg: LoadConfig) -> dict[str, Any]:
                              group_of=source.group_of)
     timeline = Timeline()
     raw = event_loop_runner()(_drive(cfg, prepare_steps(source, builder, timeline), source.n_steps, timeline))
-    return summarise(raw, source, cfg)
+    with signals_deferred(cfg.stop_on_signal):  # the run is over: its report is finished first
+        return summarise(raw, source, cfg)
+
+
+@contextlib.contextmanager
+def signals_deferred(enabled: bool) -> Iterator[None]:
+    """While open (and `enabled`): a first SIGINT or SIGTERM is only noted, so the report being made
+    of a finished (or stopped) run is not lost; a second one aborts as the signal would."""
+    import signal
+    import threading
+
+    if not enabled or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    noted: list[int] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        if noted:
+            raise KeyboardInterrupt if signum == signal.SIGINT else SystemExit(128 + signum)
+        noted.append(signum)
+        print("loadtest: finishing the report first (again to abort)", file=sys.stderr, flush=True)
+
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)
+                if signal.getsignal(sig) is not signal.SIG_IGN}
+    for sig in previous:
+        signal.signal(sig, on_signal)
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -966,10 +1019,11 @@ def run(args: Any) -> int:
         raise CliError(f"--url: {args.url}: {exc}") from exc
     except RuntimeError as exc:
         raise CliError(str(exc)) from exc
-    print(format_summary(report))
-    if getattr(args, "json", None):
-        write_json(args.json, report, default=_json_default)
-        print(f"report: {args.json}")
+    with signals_deferred(True):
+        print(format_summary(report))
+        if getattr(args, "json", None):
+            write_json(args.json, report, default=_json_default)
+            print(f"report: {args.json}")
     if report["interrupted"]:  # the report stands for the steps sent; the exit says the run was cut
         return 130 if report["interrupted"] == "SIGINT" else 143
     return 0

@@ -48,12 +48,30 @@ def test_disabled_it_leaves_the_signals_alone() -> None:
     asyncio.run(body())
 
 
-def test_an_interrupted_cli_run_writes_its_report_and_exits_130(tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def recorded_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from loadtest.scenarios import builtin_world
-    from loadtest.simulate import load_run, simulate
+    from loadtest.simulate import simulate
 
-    run_dir = tmp_path / "run"
-    simulate(builtin_world("highway"), 1.0, 3, run_dir, progress=False)
+    out = tmp_path_factory.mktemp("interrupt") / "run"
+    simulate(builtin_world("highway"), 1.0, 3, out, progress=False)
+    return out
+
+
+def _batches_accepted(url: str) -> float:
+    import httpx
+
+    text = httpx.get(f"{url}/metrics", timeout=5).text
+    line = next((ln for ln in text.splitlines()
+                 if ln.startswith('hvwatch_ingest_requests_total{code="202",endpoint="shares:batch"}')), None)
+    return float(line.rsplit(" ", 1)[1]) if line else 0.0
+
+
+@pytest.mark.parametrize(("sig", "status"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_an_interrupted_cli_run_writes_its_report(tmp_path: Path, recorded_run: Path, sig: signal.Signals,
+                                                  status: int) -> None:
+    from loadtest.simulate import load_run
+
     env = {"HVWATCH_CAV_TOKENS": "cav-t", "HVWATCH_SUBSCRIBER_TOKENS": "sub-t",
            "HVWATCH_PREDICTOR": "cv", "HVWATCH_MAX_CLOCK_SKEW_S": "0",
            "HVWATCH_WS_QUERY_TOKEN": "0"}  # the client subscribes with the token in a header
@@ -61,23 +79,43 @@ def test_an_interrupted_cli_run_writes_its_report_and_exits_130(tmp_path: Path) 
     with ServiceProcess(env=env, log_path=tmp_path / "service.log") as service:
         service.wait_ready()
         client = subprocess.Popen(
-            [*hvwatch_command(), "loadtest", "--replay", str(run_dir), "--rate", "realtime", "--gateway",
+            [*hvwatch_command(), "loadtest", "--replay", str(recorded_run), "--rate", "realtime", "--gateway",
              "--url", service.url, "--token", "cav-t", "--sub-token", "sub-t", "--json", str(out)],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        time.sleep(12.0)  # start-up, then some seconds of the 60 s run at 10 steps/s
-        client.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + 60
+        while _batches_accepted(service.url) < 50:  # 5 s of the 60 s run (one batch per step)
+            assert client.poll() is None and time.monotonic() < deadline, client.communicate()[1][-2000:]
+            time.sleep(0.2)
+        client.send_signal(sig)
         stdout, stderr = client.communicate(timeout=90)
-    assert client.returncode == 130, stderr[-2000:]
-    assert "SIGINT: the sending stops" in stderr
-    assert "interrupted by SIGINT" in stdout and f"report: {out}" in stdout
+    assert client.returncode == status, stderr[-2000:]
+    assert f"{sig.name}: stopping" in stderr
+    assert f"interrupted by {sig.name}" in stdout and f"report: {out}" in stdout
     report = json.loads(out.read_text())
-    assert report["interrupted"] == "SIGINT"
-    assert 0 < report["steps"] < report["steps_planned"]
+    assert report["interrupted"] == sig.name
+    assert 50 <= report["steps"] < report["steps_planned"]
     assert report["requests"] > 0 and report["http_errors"] == {}
     assert report["drained"] and report["alarms"]["lost"] == 0
     # scored: the abnormal HVs that switched within the steps sent, not those the cut came before
-    run = load_run(run_dir)
+    run = load_run(recorded_run)
     last_step = int(np.unique(run.step)[report["steps"] - 1])
     switches = [a["switch_step"] for a in run.meta["abnormal"]]
     assert report["detection"]["n_abnormal"] == sum(s <= last_step for s in switches)
     assert report["detection"]["n_abnormal"] < len(switches)
+
+
+def test_messages_a_batch_refused_by_the_rate_limit_are_counted(tmp_path: Path, recorded_run: Path) -> None:
+    """Found by the review: a 202 batch with messages refused as rate_limited counted as fully sent."""
+    from loadtest.client import LoadConfig, format_summary, replay_source, run_load
+
+    env = {"HVWATCH_CAV_TOKENS": "cav-t", "HVWATCH_SUBSCRIBER_TOKENS": "sub-t", "HVWATCH_PREDICTOR": "cv",
+           "HVWATCH_MAX_CLOCK_SKEW_S": "0", "HVWATCH_CAV_MAX_MESSAGES_PER_S": "5",
+           "HVWATCH_CAV_BURST_MESSAGES": "5"}
+    with ServiceProcess(env=env, log_path=tmp_path / "service.log") as service:
+        service.wait_ready()
+        cfg = LoadConfig(url=service.url, cav_token="cav-t", sub_token="sub-t", rate="max", gateway=True,
+                         progress=False, drain_timeout_s=5.0)
+        report = run_load(replay_source(recorded_run, 1), cfg)
+    # at the max rate every CAV posts far faster than 5 per second: all but its first few refused
+    assert report["http_errors"] == {} and report["rate_limited_messages"] > 0
+    assert "messages rate-limited in batches" in format_summary(report)
