@@ -22,6 +22,7 @@ import secrets
 import shutil
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import tempfile
@@ -152,11 +153,14 @@ def redis_log_tail(workdir: Path, lines: int = 5) -> str:
 
 def remove_stale_workdirs(parent: Path | None = None) -> list[Path]:
     """Remove the folders of earlier `up`s of this user that were killed (SIGKILL, a power cut) before
-    they could remove them; a folder whose `up` lives, or that names no pid, is left. Those removed."""
+    they could remove them: a real folder (not a link), this user's, naming a pid that no process has,
+    whose redis socket (if any) answers no connection (an `up` in another pid namespace sharing /tmp
+    still has a live one). Any other is left, one naming no pid included. Those removed."""
     removed = []
     for folder in Path(parent or tempfile.gettempdir()).glob("hvwatch-up-*"):
         try:
-            if folder.stat().st_uid != os.getuid():
+            info = folder.lstat()
+            if not stat.S_ISDIR(info.st_mode) or info.st_uid != os.getuid():
                 continue
             pid = int((folder / UP_PID_FILE).read_text())
         except (OSError, ValueError):
@@ -168,15 +172,29 @@ def remove_stale_workdirs(parent: Path | None = None) -> list[Path]:
             pass
         except PermissionError:
             continue
+        if _answers(folder / "redis.sock"):
+            continue
         shutil.rmtree(folder, ignore_errors=True)
         removed.append(folder)
     return removed
 
 
+def _answers(sock: Path) -> bool:
+    """Whether a unix socket accepts a connection (a live redis-server behind it)."""
+    with socket.socket(socket.AF_UNIX) as probe:
+        probe.settimeout(0.2)
+        try:
+            probe.connect(str(sock))
+            return True
+        except OSError:
+            return False
+
+
 def start_redis(workdir: Path) -> tuple[subprocess.Popen[bytes], str]:
     """A private redis-server: no TCP port, a unix socket in `workdir` (mode 0700, as mkdtemp makes
-    it) that only this user can open, and nothing written to disk. On 127.0.0.1 without a password,
-    any local user could read the raw positions or forge alarms."""
+    it) that only this user can open, and nothing written to disk but its own log (no data) beside
+    it. On 127.0.0.1 without a password, any local user could read the raw positions or forge
+    alarms."""
     exe = shutil.which("redis-server")
     if exe is None:
         raise CliError(
@@ -258,16 +276,18 @@ def run_up(args: Any) -> int:
     _refuse_busy_port(args.host, args.port)
     env = dict(os.environ)
     redis_proc = None
-    remove_stale_workdirs()
-    workdir = Path(tempfile.mkdtemp(prefix="hvwatch-up-"))
-    (workdir / UP_PID_FILE).write_text(str(os.getpid()))
     stopping = False
 
     def on_signal(signum: int, _frame: Any) -> None:
         nonlocal stopping
         stopping = True
 
+    # first: a Ctrl-C from here on stops `up` through `finally`, so its folder never outlives it
+    # without its pid (a folder naming no pid is never taken for stale)
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    remove_stale_workdirs()
+    workdir = Path(tempfile.mkdtemp(prefix="hvwatch-up-"))
+    (workdir / UP_PID_FILE).write_text(str(os.getpid()))
     children: list[tuple[str, subprocess.Popen[bytes]]] = []
     try:
         if settings.redis_url:

@@ -282,3 +282,44 @@ def test_api_stops_with_status_0_on_sigterm(redis_url: str) -> None:
         if api.poll() is None:
             api.kill()
             api.wait()
+
+
+def test_only_the_folders_of_dead_ups_are_taken_for_stale(tmp_path: Path) -> None:
+    """`remove_stale_workdirs` removes a folder only when its `up` is surely gone (the review found a
+    version deleting every hvwatch-up-* folder would have passed the test above)."""
+    from services.run import UP_PID_FILE, remove_stale_workdirs
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True)
+    dead_pid = gone.stdout.strip()  # a process that has exited
+
+    def folder(name: str, pid: str | None) -> Path:
+        path = tmp_path / f"hvwatch-up-{name}"
+        path.mkdir()
+        (path / "keep.txt").write_text("x")
+        if pid is not None:
+            (path / UP_PID_FILE).write_text(pid)
+        return path
+
+    dead = folder("dead", dead_pid)
+    live = folder("live", str(os.getpid()))
+    no_pid = folder("nopid", None)
+    garbage = folder("garbage", "not a pid")
+    answering = folder("answering", dead_pid)  # its pid is gone here, its redis still answers
+    with socket.socket(socket.AF_UNIX) as server:
+        server.bind(str(answering / "redis.sock"))
+        server.listen()
+        elsewhere = tmp_path / "elsewhere"
+        elsewhere.mkdir()
+        (elsewhere / UP_PID_FILE).write_text(dead_pid)
+        link = tmp_path / "hvwatch-up-link"
+        link.symlink_to(elsewhere)  # a link is never followed
+        kept = [live, no_pid, garbage, answering, link, elsewhere / UP_PID_FILE]
+        if os.getuid() == 0:  # only root can give a folder to another user
+            other_user = folder("other", dead_pid)
+            os.chown(other_user, 12345, 12345)
+            kept.append(other_user)
+        removed = remove_stale_workdirs(tmp_path)
+    assert removed == [dead] and not dead.exists()
+    for path in kept:
+        assert path.exists(), path
