@@ -281,7 +281,9 @@ async def alarms_ws(websocket: WebSocket) -> None:
     token = _token_of(websocket, offered)
     if not token:
         metrics.ws_refused.labels("no_token").inc()
-        await websocket.close(CLOSE_NO_TOKEN, "a subscriber token is required (token=... or Authorization)")
+        where = "Authorization: Bearer, the subprotocol bearer.<token>"
+        where += ", or token=..." if settings.ws_query_token else ""
+        await websocket.close(CLOSE_NO_TOKEN, f"a subscriber token is required ({where})")
         return
     if not token_allowed(token, settings.subscriber_token_set):
         metrics.ws_refused.labels("bad_token").inc()

@@ -212,7 +212,7 @@ async function getJson(url, token, fetchImpl) {
 // what each mode means (`TargetView.mode`): "alarm" outlasts the statistic, which restarts at 0 at
 // each alarm, so the panel says so rather than show an alarm beside a statistic near 0 unexplained
 const MODE_TEXT = {
-  warming: "warming (under 3 s of history: no prediction error yet)",
+  warming: "warming (its first 3.2 s: no prediction error yet)",
   normal: "normal",
   alarm: "alarm (raised in the last seconds; the statistic restarts at 0 at each alarm)",
 };

@@ -169,7 +169,7 @@ def test_the_target_panel_says_what_each_mode_means() -> None:
             "lat": 41.8, "lon": -72.25, "last_alarm_step": 17656000000, "prediction": None}
     modes = {mode: dict(_view({"rows": {**view, "mode": mode}}))["mode"]
              for mode in ("warming", "normal", "alarm")}
-    assert modes["normal"] == "normal" and modes["warming"].startswith("warming (under 3 s")
+    assert modes["normal"] == "normal" and modes["warming"].startswith("warming (its first 3.2 s")
     assert modes["alarm"].startswith("alarm (") and "restarts at 0 at each alarm" in modes["alarm"]
 
 
