@@ -32,16 +32,22 @@ and nothing is lost, no request failed, and the client kept its schedule (send l
 level tried passed). A level overloaded by less than a few % can pass: its backlog grows by too
 little within `MEASURE_S` to show (lengthen `--measure-s` near the answer). The ramp stops after two
 failing levels in a row; the levels between the largest passing one and the failing one above it are then
-bisected, one replica apart at the end (`next_replicas`); all within the time budget.
+bisected, one replica apart at the end (`next_replicas`); all within the time budget. A first
+SIGINT or SIGTERM ends the ramp after the level being run, and the report of the levels run is
+written (`stopped_early`, as when the budget ends it; exit 130 or 143); a second aborts.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import re
+import signal
+import sys
 import time
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -441,6 +447,31 @@ def cpu_projection(levels: list[dict[str, Any]], cores: int) -> dict[str, float]
             "levels": len(points)}
 
 
+@contextlib.contextmanager
+def ramp_stop_on_signals() -> Iterator[list[str]]:
+    """While open: the first SIGINT or SIGTERM ends the ramp after the level being run (its figures
+    and the report of every level run are kept: minutes of measurement); a second aborts as the
+    signal would. Yields the list the signal's name is put in."""
+    seen: list[str] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        if seen:
+            raise KeyboardInterrupt if signum == signal.SIGINT else SystemExit(128 + signum)
+        seen.append(signal.Signals(signum).name)
+        print(f"bench-e2e: {seen[0]}: the ramp stops after this level; its report is written "
+              "(again to abort)", file=sys.stderr, flush=True)
+
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)
+                if signal.getsignal(sig) is not signal.SIG_IGN}
+    for sig in previous:
+        signal.signal(sig, on_signal)
+    try:
+        yield seen
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def sustained_answer(levels: list[dict[str, Any]]) -> dict[str, Any]:
     """`max_targets`: the most targets of a passing level below which every level passed (a lucky
     pass above a failure is no answer on a shared machine); also the largest passing level at all,
@@ -552,13 +583,19 @@ def run(args: Any) -> int:
     next_replica = 0
     ramp_replicas = sorted({max(1, int(math.ceil(target / per_replica))) for target in ramp})
     tried: dict[int, bool] = {}
-    with ServiceProcess(workers=workers, env=env, log_path=log) as service:
+    stopped_early: str | None = None  # "budget", or the signal that stopped the ramp
+    with ServiceProcess(workers=workers, env=env, log_path=log) as service, \
+            ramp_stop_on_signals() as stop_signal:
         service.wait_ready()
         while (replicas := next_replicas(ramp_replicas, tried)) is not None:
             elapsed = time.monotonic() - t_start
             estimate = (WARM_S + measure_s) + 10 + replicas * 0.4
+            if stop_signal:
+                stopped_early = stop_signal[0]
+                break
             if elapsed + estimate > budget_s:
                 print(f"bench-e2e: time budget reached ({elapsed:.0f} s), stopping the ramp")
+                stopped_early = "budget"
                 break
             level, timeline = build_level(columns, meta, replicas, next_replica, n_steps, region_deg)
             next_replica += replicas
@@ -570,6 +607,7 @@ def run(args: Any) -> int:
                   f"{result['p99_processed_ms']} ms, p99 alarm {result['obs_to_alarm_ms']['p99_ms']} ms "
                   f"(n={result['obs_to_alarm_ms']['n']}), lost {result['lost_updates']}, "
                   f"CPU {100 * result['cpu']['machine_busy_frac']:.0f} %: {verdict}")
+        stopped_early = stopped_early or (stop_signal[0] if stop_signal else None)
     if not levels:  # nothing measured: an empty report must not replace the last real one
         from services.cli import CliError
 
@@ -580,6 +618,8 @@ def run(args: Any) -> int:
     max_targets = answer["max_targets"]
     report = {
         **answer,
+        # the ramp cut short (its time budget, or a signal): the answer is of the levels run
+        "stopped_early": stopped_early,
         "goal_targets": 2000,
         "criteria": {"p99_latency_ms": LATENCY_LIMIT_MS, "lost_updates": 0,
                      "lateness_p99_ms": LATENESS_LIMIT_MS, "min_alarms_for_alarm_p99": MIN_ALARMS},
@@ -603,6 +643,9 @@ def run(args: Any) -> int:
     if projection:
         print(f"bench-e2e: the stack uses {projection['stack_cores_per_1000_targets']} cores per 1,000 "
               f"targets: all {os.cpu_count()} cores would carry at most {projection['targets_at_all_cores']}")
-    print(f"bench-e2e: max_targets {max_targets} (goal 2000) -> {json_path}, {png_path}")
+    print(f"bench-e2e: max_targets {max_targets} (goal 2000) -> {json_path}, {png_path}"
+          + (f" (the ramp stopped early: {stopped_early})" if stopped_early else ""))
+    if stopped_early in ("SIGINT", "SIGTERM"):
+        return 130 if stopped_early == "SIGINT" else 143
     return 0
 

@@ -420,7 +420,7 @@ def test_bench_e2e_one_level_end_to_end(tmp_path, monkeypatch) -> None:
                            budget_s=300, measure_s=6.0)
     assert bench.run(args) == 0
     report = json.loads((tmp_path / "e2e.json").read_text())
-    assert report["load"]["measure_s"] == 6.0
+    assert report["load"]["measure_s"] == 6.0 and report["stopped_early"] is None
     (level,) = report["levels"]
     assert level["replicas"] == 1 and level["targets"] > 20
     assert level["lost_updates"] == 0 and level["http_errors"] == 0
@@ -459,3 +459,18 @@ def test_bench_e2e_writes_its_curve_beside_its_json(tmp_path) -> None:
     assert output_paths(args) == (Path("reports/bench-e2e.json"), Path("reports/bench-e2e.png"))
     given = SimpleNamespace(json=tmp_path / "a.json", png=tmp_path / "curve.png")
     assert output_paths(given) == (tmp_path / "a.json", tmp_path / "curve.png")
+
+
+def test_a_signal_ends_the_bench_ramp_after_its_level_and_a_second_aborts() -> None:
+    import os
+    import signal
+
+    from loadtest.bench_e2e import ramp_stop_on_signals
+
+    previous = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(SystemExit) as aborted, ramp_stop_on_signals() as seen:
+        os.kill(os.getpid(), signal.SIGTERM)  # noted: the level being run goes on
+        assert seen == ["SIGTERM"]
+        os.kill(os.getpid(), signal.SIGTERM)
+    assert aborted.value.code == 128 + signal.SIGTERM
+    assert signal.getsignal(signal.SIGTERM) is previous
