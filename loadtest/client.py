@@ -56,6 +56,7 @@ import asyncio
 import contextlib
 import json
 import math
+import os
 import sys
 import time
 from collections import Counter, defaultdict
@@ -381,9 +382,6 @@ class LoadConfig:
     # called with each step's index i as it is due, and with n (the steps sent) once every request is
     # done: a benchmark brackets its CPU readings with it (`loadtest.bench_e2e`)
     on_step: Callable[[int], None] | None = None
-    # the CLI's runs: the first SIGINT or SIGTERM stops the sending, and the steps sent so far are
-    # drained, scored and reported (`interrupted`); a second one aborts at once
-    stop_on_signal: bool = False
 
 
 @dataclass
@@ -548,53 +546,93 @@ def prepare_steps(source: StepSource, builder: MessageBuilder, timeline: Timelin
                            builder.build(truth, share_t(timeline.start_t, i)))
 
 
+def _say(message: str) -> None:
+    """One line on stderr, written straight to the descriptor: a signal handler may run while the
+    main thread is inside a write to sys.stderr (the progress bar), where print would raise."""
+    with contextlib.suppress(OSError):
+        os.write(2, (message + "\n").encode())
+
+
 @dataclass
 class StopRequest:
-    """Set by the first SIGINT or SIGTERM of a run (`stop_sending_on_signals`)."""
+    """The SIGINT and SIGTERM of one CLI run, counted over all its phases: the first stops the
+    sending (phase "sending"), cuts the drain short ("draining") or, while the report is made
+    ("reporting"), is only noted; the second aborts as the signal would. `python_handlers` installs
+    it for the whole run, `loop_handlers` inside the event loop (asyncio's own signal handling)."""
 
-    requested: asyncio.Event = field(default_factory=asyncio.Event)
-    signal: str | None = None
-    draining: bool = False  # set once the sending is over: a signal then cuts the drain short
-    drain_cut: asyncio.Event = field(default_factory=asyncio.Event)
+    signal: str | None = None  # the first signal's name
+    count: int = 0
+    phase: str = "sending"
+    requested: asyncio.Event | None = None  # made in the event loop by `loop_handlers`
+    drain_cut: asyncio.Event | None = None
+
+    def on_signal(self, signum: int) -> None:
+        import signal
+
+        self.count += 1
+        if self.count > 1:
+            raise KeyboardInterrupt if signum == signal.SIGINT else SystemExit(128 + signum)
+        self.signal = signal.Signals(signum).name
+        if self.requested is not None:
+            self.requested.set()
+        if self.phase == "draining" and self.drain_cut is not None:
+            self.drain_cut.set()
+        what = {"sending": "stopping; the steps sent so far are drained, scored and reported",
+                "draining": "the drain is cut short; the steps sent are scored and reported",
+                "reporting": "finishing the report first"}[self.phase]
+        _say(f"loadtest: {self.signal}: {what} (again to abort)")
+
+    @staticmethod
+    def _caught() -> list[int]:
+        """SIGINT and SIGTERM, but one that whoever started us ignores (a script's background job)."""
+        import signal
+
+        return [sig for sig in (signal.SIGINT, signal.SIGTERM) if signal.getsignal(sig) is not signal.SIG_IGN]
+
+    @contextlib.contextmanager
+    def python_handlers(self) -> Iterator[StopRequest]:
+        """While open: the signals come here (outside an event loop; main thread only)."""
+        import signal
+        import threading
+
+        caught = self._caught() if threading.current_thread() is threading.main_thread() else []
+        previous = {sig: signal.signal(sig, lambda signum, _frame: self.on_signal(signum)) for sig in caught}
+        try:
+            yield self
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+    @contextlib.contextmanager
+    def loop_handlers(self) -> Iterator[StopRequest]:
+        """While open, in the running event loop: the signals come here as loop callbacks (the
+        loop's own handling would else replace ours). A signal that came before sets the request."""
+        import signal
+
+        loop = asyncio.get_running_loop()
+        self.requested, self.drain_cut = asyncio.Event(), asyncio.Event()
+        if self.signal is not None:
+            self.requested.set()
+        previous = {sig: signal.getsignal(sig) for sig in self._caught()}
+        for sig in previous:
+            loop.add_signal_handler(sig, self.on_signal, sig)
+        try:
+            yield self
+        finally:
+            for sig, handler in previous.items():
+                loop.remove_signal_handler(sig)
+                signal.signal(sig, handler)  # the loop leaves the default, not the handler before it
 
 
-@contextlib.contextmanager
-def stop_sending_on_signals(enabled: bool) -> Iterator[StopRequest]:
-    """While open (and `enabled`): the first SIGINT or SIGTERM sets the request, so the sending stops
-    and the steps sent are drained, scored and reported; a second one aborts as the signal would."""
-    import signal
-
-    request = StopRequest()
-    loop = asyncio.get_running_loop()
-
-    def on_signal(sig: signal.Signals) -> None:
-        if request.requested.is_set():
-            raise KeyboardInterrupt if sig == signal.SIGINT else SystemExit(128 + sig)
-        request.signal = sig.name
-        request.requested.set()
-        if request.draining:
-            request.drain_cut.set()
-        print(f"loadtest: {sig.name}: stopping; the steps sent so far are drained, scored and reported "
-              "(again to abort)", file=sys.stderr, flush=True)
-
-    # a signal ignored by whoever started us (a background job of a script) stays ignored
-    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)
-                if enabled and signal.getsignal(sig) is not signal.SIG_IGN}
-    for sig in previous:
-        loop.add_signal_handler(sig, on_signal, sig)
-    try:
-        yield request
-    finally:
-        for sig, handler in previous.items():
-            loop.remove_signal_handler(sig)
-            signal.signal(sig, handler)  # the loop leaves the default, not the CLI's own handler
-
-
-async def _drive(cfg: LoadConfig, steps: Iterable[PreparedStep], n_steps: int, timeline: Timeline) -> RawRun:
+async def _drive(cfg: LoadConfig, steps: Iterable[PreparedStep], n_steps: int, timeline: Timeline,
+                 signals: StopRequest | None = None) -> RawRun:
     """`_send_and_collect` with this process's heap frozen meanwhile (`services.heap`): a full
     collection of the prepared steps would stall the sending and the alarm clock for tens of ms."""
-    with heap.frozen_heap(), stop_sending_on_signals(cfg.stop_on_signal) as interrupt:
-        return await _send_and_collect(cfg, steps, n_steps, timeline, interrupt)
+    with heap.frozen_heap():
+        if signals is None:
+            return await _send_and_collect(cfg, steps, n_steps, timeline, None)
+        with signals.loop_handlers():
+            return await _send_and_collect(cfg, steps, n_steps, timeline, signals)
 
 
 async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_steps: int,
@@ -609,6 +647,8 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
     from tqdm import tqdm
 
     interrupt = interrupt or StopRequest()
+    if interrupt.requested is None:  # no signals caught (a library caller): nothing ever sets them
+        interrupt.requested, interrupt.drain_cut = asyncio.Event(), asyncio.Event()
     headers = {"content-type": "application/json"}
     if cfg.cav_token:
         headers["authorization"] = f"Bearer {cfg.cav_token}"
@@ -676,7 +716,6 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(interrupt.requested.wait(), timeout=delay)
             if interrupt.requested.is_set():  # this step is not sent, nor counted
-                raw.interrupted = interrupt.signal
                 break
             raw.sim_steps.append(prepared.sim_step)
             for v, k in zip(prepared.hv_ids, prepared.hv_kinds, strict=True):
@@ -713,7 +752,7 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
             cfg.on_step(raw.n_steps_sent)
         raw.send_wall_s = time.time() - t_send0
         # drain: the service has processed the last step when targets of that step report it
-        interrupt.draining = True
+        interrupt.phase = "draining"
         t_drain = time.time()
         if raw.n_steps_sent:
             last_step = grid_step(share_t(raw.start_t, raw.n_steps_sent - 1))
@@ -726,7 +765,6 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
             seen = raw.alarms.deliveries
             await asyncio.sleep(cfg.quiet_s)
         raw.drain_s = time.time() - t_drain
-    raw.interrupted = interrupt.signal  # also a signal during the drain: the run was cut short
     stop.set()
     with contextlib.suppress(Exception):
         await asyncio.wait_for(sub, timeout=5)
@@ -735,6 +773,7 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
     except Exception as exc:  # noqa: BLE001 - reported, the run's figures still stand
         raw.read_back_ok = False  # lost alarms unknown, not zero
         raw.ws_closes.append(f"read-back failed: {type(exc).__name__}: {exc}")
+    raw.interrupted = interrupt.signal  # in any phase up to here: the run was cut short
     return raw
 
 
@@ -910,43 +949,17 @@ def event_loop_runner() -> Callable[[Any], Any]:
         return asyncio.run
 
 
-def run_load(source: StepSource, cfg: LoadConfig) -> dict[str, Any]:
-    """Drive a source against the service and summarise (blocking)."""
+def run_load(source: StepSource, cfg: LoadConfig, signals: StopRequest | None = None) -> dict[str, Any]:
+    """Drive a source against the service and summarise (blocking). With `signals` (the CLI's, its
+    handlers installed by the caller), a signal stops the run as `StopRequest` says."""
     builder = MessageBuilder(cfg.noise_level, source.origin_lon, source.origin_lat, cfg.gateway,
                              group_of=source.group_of)
     timeline = Timeline()
-    raw = event_loop_runner()(_drive(cfg, prepare_steps(source, builder, timeline), source.n_steps, timeline))
-    with signals_deferred(cfg.stop_on_signal):  # the run is over: its report is finished first
-        return summarise(raw, source, cfg)
-
-
-@contextlib.contextmanager
-def signals_deferred(enabled: bool) -> Iterator[None]:
-    """While open (and `enabled`): a first SIGINT or SIGTERM is only noted, so the report being made
-    of a finished (or stopped) run is not lost; a second one aborts as the signal would."""
-    import signal
-    import threading
-
-    if not enabled or threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    noted: list[int] = []
-
-    def on_signal(signum: int, _frame: object) -> None:
-        if noted:
-            raise KeyboardInterrupt if signum == signal.SIGINT else SystemExit(128 + signum)
-        noted.append(signum)
-        print("loadtest: finishing the report first (again to abort)", file=sys.stderr, flush=True)
-
-    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)
-                if signal.getsignal(sig) is not signal.SIG_IGN}
-    for sig in previous:
-        signal.signal(sig, on_signal)
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    raw = event_loop_runner()(_drive(cfg, prepare_steps(source, builder, timeline), source.n_steps, timeline,
+                                     signals))
+    if signals is not None:
+        signals.phase = "reporting"  # the run is over: its report is finished first
+    return summarise(raw, source, cfg)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1012,14 +1025,15 @@ def run(args: Any) -> int:
     cfg = LoadConfig(url=args.url, cav_token=args.token,
                      sub_token=getattr(args, "sub_token", None) or args.token,
                      rate=args.rate, noise_level=args.noise, gateway=bool(getattr(args, "gateway", False)),
-                     connections=int(getattr(args, "connections", 32) or 32), stop_on_signal=True)
-    try:
-        report = run_load(source, cfg)
-    except OSError as exc:
-        raise CliError(f"--url: {args.url}: {exc}") from exc
-    except RuntimeError as exc:
-        raise CliError(str(exc)) from exc
-    with signals_deferred(True):
+                     connections=int(getattr(args, "connections", 32) or 32))
+    # one count of signals from here to the report's last byte (`StopRequest`)
+    with StopRequest().python_handlers() as signals:
+        try:
+            report = run_load(source, cfg, signals)
+        except OSError as exc:
+            raise CliError(f"--url: {args.url}: {exc}") from exc
+        except RuntimeError as exc:
+            raise CliError(str(exc)) from exc
         print(format_summary(report))
         if getattr(args, "json", None):
             write_json(args.json, report, default=_json_default)

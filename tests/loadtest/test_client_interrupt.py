@@ -13,39 +13,55 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from loadtest.client import stop_sending_on_signals
+from loadtest.client import StopRequest
 from loadtest.demo import ServiceProcess, hvwatch_command
 
 pytestmark = pytest.mark.slow
 
 
-def test_the_first_signal_requests_a_stop_and_the_second_aborts() -> None:
+def test_one_count_of_signals_over_every_phase_and_the_second_aborts() -> None:
     previous = signal.getsignal(signal.SIGTERM)
-    seen: list[str | None] = []
-
-    async def body() -> None:
-        with stop_sending_on_signals(True) as request:
-            os.kill(os.getpid(), signal.SIGTERM)
-            await asyncio.wait_for(request.requested.wait(), timeout=5)
-            seen.append(request.signal)
-            os.kill(os.getpid(), signal.SIGTERM)  # the second: aborts as the signal would
-            await asyncio.sleep(5)
-            seen.append("not aborted")
-
-    with pytest.raises(SystemExit) as aborted:
-        asyncio.run(body())
-    assert aborted.value.code == 128 + signal.SIGTERM and seen == ["SIGTERM"]
+    with pytest.raises(SystemExit) as aborted, StopRequest().python_handlers() as signals:
+        signals.phase = "reporting"
+        os.kill(os.getpid(), signal.SIGTERM)  # while the report is made: only noted
+        assert (signals.signal, signals.count) == ("SIGTERM", 1)
+        os.kill(os.getpid(), signal.SIGTERM)  # the second, whatever the phase: aborts
+    assert aborted.value.code == 128 + signal.SIGTERM
     assert signal.getsignal(signal.SIGTERM) is previous  # the handler before it, not the default
 
 
-def test_disabled_it_leaves_the_signals_alone() -> None:
-    previous = signal.getsignal(signal.SIGINT)
+def test_in_the_event_loop_a_signal_stops_the_sending_or_cuts_the_drain() -> None:
+    async def body(phase: str) -> tuple[bool, bool]:
+        with signals.loop_handlers():
+            signals.phase = phase
+            os.kill(os.getpid(), signal.SIGINT)
+            assert signals.requested is not None and signals.drain_cut is not None
+            await asyncio.wait_for(signals.requested.wait(), timeout=5)
+            return signals.requested.is_set(), signals.drain_cut.is_set()
 
-    async def body() -> None:
-        with stop_sending_on_signals(False):
-            assert signal.getsignal(signal.SIGINT) is previous
+    for phase, cut in (("sending", False), ("draining", True)):
+        with StopRequest().python_handlers() as signals:
+            assert asyncio.run(body(phase)) == (True, cut)
+            assert signals.signal == "SIGINT"
 
-    asyncio.run(body())
+
+def test_a_signal_before_the_event_loop_stops_the_sending_at_once() -> None:
+    async def body() -> bool:
+        with signals.loop_handlers():
+            return signals.requested is not None and signals.requested.is_set()
+
+    with StopRequest().python_handlers() as signals:
+        os.kill(os.getpid(), signal.SIGINT)  # e.g. while the subscription connects
+        assert asyncio.run(body())
+
+
+def test_a_signal_the_parent_ignores_stays_ignored() -> None:
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # as a script's background job
+    try:
+        with StopRequest().python_handlers():
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 @pytest.fixture(scope="module")
