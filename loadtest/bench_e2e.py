@@ -450,16 +450,20 @@ def cpu_projection(levels: list[dict[str, Any]], cores: int) -> dict[str, float]
 @contextlib.contextmanager
 def ramp_stop_on_signals() -> Iterator[list[str]]:
     """While open: the first SIGINT or SIGTERM ends the ramp after the level being run (its figures
-    and the report of every level run are kept: minutes of measurement); a second aborts as the
-    signal would. Yields the list the signal's name is put in."""
+    and the report of every level run are kept: minutes of measurement), or is only noted while the
+    stack stops and the report is written; a second aborts as the signal would. Yields the list the
+    signal's name is put in. (asyncio's runner of each level's loop replaces only the default SIGINT
+    handler, so this one stays.)"""
     seen: list[str] = []
 
     def on_signal(signum: int, _frame: object) -> None:
         if seen:
             raise KeyboardInterrupt if signum == signal.SIGINT else SystemExit(128 + signum)
         seen.append(signal.Signals(signum).name)
-        print(f"bench-e2e: {seen[0]}: the ramp stops after this level; its report is written "
-              "(again to abort)", file=sys.stderr, flush=True)
+        # straight to the descriptor: the handler may run inside a write to sys.stderr
+        with contextlib.suppress(OSError):
+            os.write(2, f"bench-e2e: {seen[0]}: the ramp stops after the level being run; the report of "
+                        "the levels run is written (again to abort)\n".encode())
 
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)
                 if signal.getsignal(sig) is not signal.SIG_IGN}
@@ -580,72 +584,78 @@ def run(args: Any) -> int:
     work_ms = reference_work_ms()
     print(f"bench-e2e: scheduling jitter of an idle process (5 ms sleeps): p99 {jitter['p99_ms']} ms, "
           f"max {jitter['max_ms']} ms; reference work {work_ms} ms (services.host: lower is a faster host)")
-    next_replica = 0
-    ramp_replicas = sorted({max(1, int(math.ceil(target / per_replica))) for target in ramp})
-    tried: dict[int, bool] = {}
-    stopped_early: str | None = None  # "budget", or the signal that stopped the ramp
-    with ServiceProcess(workers=workers, env=env, log_path=log) as service, \
-            ramp_stop_on_signals() as stop_signal:
-        service.wait_ready()
-        while (replicas := next_replicas(ramp_replicas, tried)) is not None:
-            elapsed = time.monotonic() - t_start
-            estimate = (WARM_S + measure_s) + 10 + replicas * 0.4
-            if stop_signal:
-                stopped_early = stop_signal[0]
-                break
-            if elapsed + estimate > budget_s:
-                print(f"bench-e2e: time budget reached ({elapsed:.0f} s), stopping the ramp")
-                stopped_early = "budget"
-                break
-            level, timeline = build_level(columns, meta, replicas, next_replica, n_steps, region_deg)
-            next_replica += replicas
-            result = run_level(service, level, timeline)
-            levels.append(result)
-            tried[replicas] = bool(result["pass"])
-            verdict = "pass" if result["pass"] else "FAIL: " + "; ".join(result["reasons"])
-            print(f"  {result['targets']:7.0f} targets ({replicas} replicas): p99 processed "
-                  f"{result['p99_processed_ms']} ms, p99 alarm {result['obs_to_alarm_ms']['p99_ms']} ms "
-                  f"(n={result['obs_to_alarm_ms']['n']}), lost {result['lost_updates']}, "
-                  f"CPU {100 * result['cpu']['machine_busy_frac']:.0f} %: {verdict}")
-        stopped_early = stopped_early or (stop_signal[0] if stop_signal else None)
-    if not levels:  # nothing measured: an empty report must not replace the last real one
-        from services.cli import CliError
+    # from here to the report's last byte: a first signal ends the ramp after the level being run
+    # (or is only noted while the stack stops and the report is written); a second aborts
+    with ramp_stop_on_signals() as stop_signal:
+        next_replica = 0
+        ramp_replicas = sorted({max(1, int(math.ceil(target / per_replica))) for target in ramp})
+        tried: dict[int, bool] = {}
+        stopped_early: str | None = None  # "budget", or the signal that stopped the ramp
+        with ServiceProcess(workers=workers, env=env, log_path=log) as service:
+            service.wait_ready()
+            while (replicas := next_replicas(ramp_replicas, tried)) is not None:
+                elapsed = time.monotonic() - t_start
+                estimate = (WARM_S + measure_s) + 10 + replicas * 0.4
+                if stop_signal:
+                    stopped_early = stop_signal[0]
+                    break
+                if elapsed + estimate > budget_s:
+                    print(f"bench-e2e: time budget reached ({elapsed:.0f} s), stopping the ramp")
+                    stopped_early = "budget"
+                    break
+                level, timeline = build_level(columns, meta, replicas, next_replica, n_steps, region_deg)
+                next_replica += replicas
+                result = run_level(service, level, timeline)
+                levels.append(result)
+                tried[replicas] = bool(result["pass"])
+                verdict = "pass" if result["pass"] else "FAIL: " + "; ".join(result["reasons"])
+                print(f"  {result['targets']:7.0f} targets ({replicas} replicas): p99 processed "
+                      f"{result['p99_processed_ms']} ms, p99 alarm {result['obs_to_alarm_ms']['p99_ms']} ms "
+                      f"(n={result['obs_to_alarm_ms']['n']}), lost {result['lost_updates']}, "
+                      f"CPU {100 * result['cpu']['machine_busy_frac']:.0f} %: {verdict}")
+        if not levels and stop_signal:  # stopped before any level: nothing to write
+            print(f"bench-e2e: {stop_signal[0]} before any level was measured; nothing written",
+                  file=sys.stderr)
+            return 130 if stop_signal[0] == "SIGINT" else 143
+        if not levels:  # nothing measured: an empty report must not replace the last real one
+            from services.cli import CliError
 
-        raise CliError(f"--budget-s: {budget_s:g} s is too short for one level (about "
-                       f"{WARM_S + measure_s + 10:.0f} s each after start-up); nothing written")
-    work_ms_at_end = reference_work_ms()
-    answer = sustained_answer(levels)
-    max_targets = answer["max_targets"]
-    report = {
-        **answer,
-        # the ramp cut short (its time budget, or a signal): the answer is of the levels run
-        "stopped_early": stopped_early,
-        "goal_targets": 2000,
-        "criteria": {"p99_latency_ms": LATENCY_LIMIT_MS, "lost_updates": 0,
-                     "lateness_p99_ms": LATENESS_LIMIT_MS, "min_alarms_for_alarm_p99": MIN_ALARMS},
-        "machine": {"cores": os.cpu_count(), "workers": workers, "scheduling_jitter": jitter,
-                    "reference_work_ms": {"start": work_ms, "end": work_ms_at_end},
-                    "load_average_at_start": [round(x, 2) for x in load_at_start]},
-        "service": {"predictor": env["HVWATCH_PREDICTOR"], "detector": "cusum"},
-        "load": {"run": repo_label(RUN_DIR),
-                 "first_step": FIRST_STEP, "warm_s": WARM_S,
-                 "measure_s": measure_s, "hvs_per_replica": round(per_replica, 1),
-                 "mode": "gateway batch per replica",
-                 "rate": "realtime 10 Hz, open loop", "noise_level": 0},
-        "levels": levels,
-        "cpu_projection": cpu_projection(levels, os.cpu_count() or 1),
-        "wall_s": round(time.monotonic() - t_start, 1),
-    }
-    json_path, png_path = output_paths(args)
-    write_json(json_path, report)
-    plot(levels, max_targets, png_path)
-    projection = report["cpu_projection"]
-    if projection:
-        print(f"bench-e2e: the stack uses {projection['stack_cores_per_1000_targets']} cores per 1,000 "
-              f"targets: all {os.cpu_count()} cores would carry at most {projection['targets_at_all_cores']}")
-    print(f"bench-e2e: max_targets {max_targets} (goal 2000) -> {json_path}, {png_path}"
-          + (f" (the ramp stopped early: {stopped_early})" if stopped_early else ""))
-    if stopped_early in ("SIGINT", "SIGTERM"):
-        return 130 if stopped_early == "SIGINT" else 143
-    return 0
+            raise CliError(f"--budget-s: {budget_s:g} s is too short for one level (about "
+                           f"{WARM_S + measure_s + 10:.0f} s each after start-up); nothing written")
+        work_ms_at_end = reference_work_ms()
+        answer = sustained_answer(levels)
+        max_targets = answer["max_targets"]
+        report = {
+            **answer,
+            # the ramp cut short (its time budget, or a signal): the answer is of the levels run
+            "stopped_early": stopped_early,
+            "goal_targets": 2000,
+            "criteria": {"p99_latency_ms": LATENCY_LIMIT_MS, "lost_updates": 0,
+                         "lateness_p99_ms": LATENESS_LIMIT_MS, "min_alarms_for_alarm_p99": MIN_ALARMS},
+            "machine": {"cores": os.cpu_count(), "workers": workers, "scheduling_jitter": jitter,
+                        "reference_work_ms": {"start": work_ms, "end": work_ms_at_end},
+                        "load_average_at_start": [round(x, 2) for x in load_at_start]},
+            "service": {"predictor": env["HVWATCH_PREDICTOR"], "detector": "cusum"},
+            "load": {"run": repo_label(RUN_DIR),
+                     "first_step": FIRST_STEP, "warm_s": WARM_S,
+                     "measure_s": measure_s, "hvs_per_replica": round(per_replica, 1),
+                     "mode": "gateway batch per replica",
+                     "rate": "realtime 10 Hz, open loop", "noise_level": 0},
+            "levels": levels,
+            "cpu_projection": cpu_projection(levels, os.cpu_count() or 1),
+            "wall_s": round(time.monotonic() - t_start, 1),
+        }
+        json_path, png_path = output_paths(args)
+        write_json(json_path, report)
+        plot(levels, max_targets, png_path)
+        projection = report["cpu_projection"]
+        if projection:
+            print(f"bench-e2e: the stack uses {projection['stack_cores_per_1000_targets']} cores per "
+                  f"1,000 targets: all {os.cpu_count()} cores would carry at most "
+                  f"{projection['targets_at_all_cores']}")
+        print(f"bench-e2e: max_targets {max_targets} (goal 2000) -> {json_path}, {png_path}"
+              + (f" (the ramp stopped early: {stopped_early})" if stopped_early else ""))
+        if stopped_early in ("SIGINT", "SIGTERM"):
+            return 130 if stopped_early == "SIGINT" else 143
+        return 0
 
