@@ -180,14 +180,17 @@ def remove_stale_workdirs(parent: Path | None = None) -> list[Path]:
 
 
 def _answers(sock: Path) -> bool:
-    """Whether a unix socket accepts a connection (a live redis-server behind it)."""
+    """Whether something may listen on a unix socket: only no such file or a refused connection
+    prove it dead (a live server with a full backlog fails at once with EAGAIN, a slow one times out)."""
     with socket.socket(socket.AF_UNIX) as probe:
         probe.settimeout(0.2)
         try:
             probe.connect(str(sock))
-            return True
-        except OSError:
+        except (FileNotFoundError, ConnectionRefusedError):
             return False
+        except OSError:
+            return True
+        return True
 
 
 def start_redis(workdir: Path) -> tuple[subprocess.Popen[bytes], str]:
@@ -285,11 +288,12 @@ def run_up(args: Any) -> int:
     # first: a Ctrl-C from here on stops `up` through `finally`, so its folder never outlives it
     # without its pid (a folder naming no pid is never taken for stale)
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    remove_stale_workdirs()
-    workdir = Path(tempfile.mkdtemp(prefix="hvwatch-up-"))
-    (workdir / UP_PID_FILE).write_text(str(os.getpid()))
     children: list[tuple[str, subprocess.Popen[bytes]]] = []
+    workdir: Path | None = None
     try:
+        remove_stale_workdirs()
+        workdir = Path(tempfile.mkdtemp(prefix="hvwatch-up-"))
+        (workdir / UP_PID_FILE).write_text(str(os.getpid()))
         if settings.redis_url:
             redis_url = settings.redis_url
         elif settings.redis_cluster:
@@ -340,6 +344,7 @@ def run_up(args: Any) -> int:
         _stop(children)
         if redis_proc is not None:
             _stop([("redis-server", redis_proc)])
-        shutil.rmtree(workdir, ignore_errors=True)
+        if workdir is not None:
+            shutil.rmtree(workdir, ignore_errors=True)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
