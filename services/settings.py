@@ -39,6 +39,7 @@ ARTIFACTS_DIR = Path(__file__).resolve().parent.parent / "models" / "artifacts"
 CommaList = Annotated[tuple[str, ...], NoDecode]
 
 CAV_TOKEN_SYNTAX = "token, or token@cav-id|cav-id|prefix* (e.g. tok@cav-1|fleet-a/*)"
+MIN_CAV_MESSAGES_PER_S = 1 / 60  # a per-CAV rate limit below one message a minute is refused
 _CAV_ID = re.compile(f"{ID_CHARS}{{1,{ID_MAX_LENGTH}}}\\Z")  # api.schemas.Id; `\Z`: no trailing newline
 
 
@@ -156,7 +157,8 @@ class Settings(BaseSettings):
         "shares at 10 Hz: 30 leaves room for retries. Per process: `api.rate_limit`"
     )
     cav_burst_messages: int = Field(
-        20, ge=1, description="messages one cav_id may post at once before cav_max_messages_per_s applies"
+        20, ge=1, le=100_000,
+        description="messages one cav_id may post at once before cav_max_messages_per_s applies"
     )
     replay_ttl_s: float = Field(
         120.0, gt=0.0, description="how long a (cav_id, seq) is remembered, at least (its bucket of 64 "
@@ -316,6 +318,16 @@ class Settings(BaseSettings):
         if value > 0 and obs_ttl_s is not None and value >= obs_ttl_s:
             raise ValueError(f"must be below obs_ttl_s ({obs_ttl_s:g} s): a step is seen empty once its "
                              "observations have expired, shedding it later would change nothing")
+        return value
+
+    @field_validator("cav_max_messages_per_s")
+    @classmethod
+    def _a_rate_a_cav_can_live_with(cls, value: float) -> float:
+        # below one message a minute a refused CAV's Retry-After runs to days (and at 5e-324, past
+        # what a header can say)
+        if 0 < value < MIN_CAV_MESSAGES_PER_S:
+            raise ValueError("must be 0 (no limit) or at least one message a minute "
+                             f"({MIN_CAV_MESSAGES_PER_S:.4f} per second)")
         return value
 
     @field_validator("region_deg")

@@ -189,3 +189,14 @@ def test_an_unparsable_redis_url_never_shows_its_password(url: str) -> None:
     text = str(info.value)
     assert text.startswith("HVWATCH_REDIS_URL: ") and "percent-encoded" in text
     assert not any(part in text for part in ("Zq9", "abc", "s3cr")), text
+
+
+@pytest.mark.parametrize("rate", ["5e-324", "0.001", "-1"])
+def test_a_rate_limit_no_cav_can_live_with_is_refused_naming_it(rate: str, monkeypatch) -> None:
+    """Found by the review: 5e-324 made a refused CAV's Retry-After infinite (a 500 from ceil)."""
+    from services.settings import Settings, SettingsError, load_settings
+
+    monkeypatch.setenv("HVWATCH_CAV_MAX_MESSAGES_PER_S", rate)
+    with pytest.raises(SettingsError, match="HVWATCH_CAV_MAX_MESSAGES_PER_S"):
+        load_settings()
+    assert Settings(cav_max_messages_per_s=0.02).cav_max_messages_per_s == 0.02
