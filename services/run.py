@@ -28,6 +28,7 @@ import sys
 import tempfile
 import time
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -242,15 +243,19 @@ def start_redis(workdir: Path) -> tuple[subprocess.Popen[bytes], str]:
     raise CliError("redis-server did not start within 10 s")
 
 
-def _wait_http(url: str, proc: subprocess.Popen[bytes], timeout_s: float) -> None:
+def _wait_http(url: str, proc: subprocess.Popen[bytes], timeout_s: float,
+               stopping: Callable[[], bool] = lambda: False) -> bool:
+    """Wait for `url` to answer 200: True; False as soon as `stopping()` (a Ctrl-C meanwhile)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
+        if stopping():
+            return False
         if proc.poll() is not None:
             raise CliError(f"the API exited with status {proc.returncode} while starting")
         try:
             with urllib.request.urlopen(url, timeout=0.5) as reply:
                 if reply.status == 200:
-                    return
+                    return True
         except OSError:
             time.sleep(0.1)
     raise CliError(f"the API did not answer {url} within {timeout_s:.0f} s")
@@ -321,7 +326,9 @@ def run_up(args: Any) -> int:
         )
         children.insert(0, ("api", api))
         host = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
-        _wait_http(f"http://{host}:{args.port}/healthz", api, timeout_s=60)
+        if not _wait_http(f"http://{host}:{args.port}/healthz", api, timeout_s=60, stopping=lambda: stopping):
+            print("hvwatch up: stopping (before the API was up)", flush=True)
+            return 0
         print(
             f"hvwatch up: API at http://{host}:{args.port} with {args.workers} worker(s); Ctrl-C stops all",
             flush=True,

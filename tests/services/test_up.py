@@ -323,3 +323,19 @@ def test_only_the_folders_of_dead_ups_are_taken_for_stale(tmp_path: Path) -> Non
     assert removed == [dead] and not dead.exists()
     for path in kept:
         assert path.exists(), path
+
+
+def test_a_ctrl_c_while_the_api_starts_is_not_held_for_the_start_timeout() -> None:
+    """`up` waited up to 60 s for the API's /healthz before it looked at a Ctrl-C (the review)."""
+    from services.run import _wait_http
+
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        asked = time.monotonic() + 0.3
+        started = time.monotonic()
+        nobody = f"http://127.0.0.1:{free_port()}/healthz"
+        assert _wait_http(nobody, sleeper, timeout_s=30, stopping=lambda: time.monotonic() > asked) is False
+        assert time.monotonic() - started < 5
+    finally:
+        sleeper.kill()
+        sleeper.wait()
