@@ -356,6 +356,11 @@ class Worker:
     def _drop_partition(self, partition: int) -> None:
         for key in [k for k in self.buffer if k[0] == partition]:
             del self.buffer[key]
+        # the held steps of its regions are the new owner's to wait for (and count) now
+        n = self.settings.partitions
+        for key in [k for k in self.held_since if keys.partition_of(k[0], n) == partition]:
+            del self.held_since[key]
+        self.held_counted = {k for k in self.held_counted if keys.partition_of(k[0], n) != partition}
 
     def _take_over(self, partition: int) -> None:
         stream = keys.due_stream(partition)

@@ -292,6 +292,11 @@ def test_a_held_step_is_counted_once_however_long_it_waits(redis_url: str, artif
     assert float(client.hget(keys.STATS, "held_steps")) == 1.0
     client.zadd(keys.region_index(p), {neighbour: step - 1})  # the neighbour caught up
     assert worker._hold_back(items) == items and not worker.held_counted
+    # a partition given up while one of its steps is held: its held entries go with it
+    client.zadd(keys.region_index(p), {neighbour: step - 5})
+    assert worker._hold_back(items) == [] and worker.held_since and worker.held_counted
+    worker._drop_partition(items[0].partition)
+    assert not worker.held_since and not worker.held_counted
 
 
 class _ShiftedClock:
