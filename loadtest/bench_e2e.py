@@ -39,15 +39,12 @@ written (`stopped_early`, as when the budget ends it; exit 130 or 143); a second
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import re
-import signal
 import sys
 import time
 from collections import Counter
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -60,9 +57,11 @@ from loadtest.client import (
     MessageBuilder,
     PreparedStep,
     RawRun,
+    StopRequest,
     Timeline,
     _drive,
     event_loop_runner,
+    exit_status,
     grid_start_t,
     grid_step,
     latency_summary_ms,
@@ -447,33 +446,13 @@ def cpu_projection(levels: list[dict[str, Any]], cores: int) -> dict[str, float]
             "levels": len(points)}
 
 
-@contextlib.contextmanager
-def ramp_stop_on_signals() -> Iterator[list[str]]:
-    """While open: the first SIGINT or SIGTERM ends the ramp after the level being run (its figures
-    and the report of every level run are kept: minutes of measurement), or is only noted while the
-    stack stops and the report is written; a second aborts as the signal would. Yields the list the
-    signal's name is put in. (asyncio's runner of each level's loop replaces only the default SIGINT
-    handler, so this one stays.)"""
-    seen: list[str] = []
-
-    def on_signal(signum: int, _frame: object) -> None:
-        if seen:
-            raise KeyboardInterrupt if signum == signal.SIGINT else SystemExit(128 + signum)
-        seen.append(signal.Signals(signum).name)
-        # straight to the descriptor: the handler may run inside a write to sys.stderr
-        with contextlib.suppress(OSError):
-            os.write(2, f"bench-e2e: {seen[0]}: the ramp stops after the level being run; the report of "
-                        "the levels run is written (again to abort)\n".encode())
-
-    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)
-                if signal.getsignal(sig) is not signal.SIG_IGN}
-    for sig in previous:
-        signal.signal(sig, on_signal)
-    try:
-        yield seen
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+def ramp_signals() -> StopRequest:
+    """The first SIGINT or SIGTERM ends the ramp after the level being run (its figures and the report
+    of every level run are kept: minutes of measurement), or is only noted while the stack stops and
+    the report is written; a second aborts as the signal would (`loadtest.client.StopRequest`; the
+    runner of each level's event loop replaces only the default SIGINT handler, so it stays)."""
+    return StopRequest(program="bench-e2e", notices={
+        "sending": "the ramp stops after the level being run; the report of the levels run is written"})
 
 
 def sustained_answer(levels: list[dict[str, Any]]) -> dict[str, Any]:
@@ -586,7 +565,7 @@ def run(args: Any) -> int:
           f"max {jitter['max_ms']} ms; reference work {work_ms} ms (services.host: lower is a faster host)")
     # from here to the report's last byte: a first signal ends the ramp after the level being run
     # (or is only noted while the stack stops and the report is written); a second aborts
-    with ramp_stop_on_signals() as stop_signal:
+    with ramp_signals().python_handlers() as signals:
         next_replica = 0
         ramp_replicas = sorted({max(1, int(math.ceil(target / per_replica))) for target in ramp})
         tried: dict[int, bool] = {}
@@ -596,8 +575,8 @@ def run(args: Any) -> int:
             while (replicas := next_replicas(ramp_replicas, tried)) is not None:
                 elapsed = time.monotonic() - t_start
                 estimate = (WARM_S + measure_s) + 10 + replicas * 0.4
-                if stop_signal:
-                    stopped_early = stop_signal[0]
+                if signals.signal:
+                    stopped_early = signals.signal
                     break
                 if elapsed + estimate > budget_s:
                     print(f"bench-e2e: time budget reached ({elapsed:.0f} s), stopping the ramp")
@@ -613,10 +592,10 @@ def run(args: Any) -> int:
                       f"{result['p99_processed_ms']} ms, p99 alarm {result['obs_to_alarm_ms']['p99_ms']} ms "
                       f"(n={result['obs_to_alarm_ms']['n']}), lost {result['lost_updates']}, "
                       f"CPU {100 * result['cpu']['machine_busy_frac']:.0f} %: {verdict}")
-        if not levels and stop_signal:  # stopped before any level: nothing to write
-            print(f"bench-e2e: {stop_signal[0]} before any level was measured; nothing written",
+        if not levels and signals.signal:  # stopped before any level: nothing to write
+            print(f"bench-e2e: {signals.signal} before any level was measured; nothing written",
                   file=sys.stderr)
-            return 130 if stop_signal[0] == "SIGINT" else 143
+            return exit_status(signals.signal)
         if not levels:  # nothing measured: an empty report must not replace the last real one
             from services.cli import CliError
 
@@ -656,6 +635,6 @@ def run(args: Any) -> int:
         print(f"bench-e2e: max_targets {max_targets} (goal 2000) -> {json_path}, {png_path}"
               + (f" (the ramp stopped early: {stopped_early})" if stopped_early else ""))
         if stopped_early in ("SIGINT", "SIGTERM"):
-            return 130 if stopped_early == "SIGINT" else 143
+            return exit_status(stopped_early)
         return 0
 

@@ -553,18 +553,37 @@ def _say(message: str) -> None:
         os.write(2, (message + "\n").encode())
 
 
+LOADTEST_NOTICES = {  # what the first signal does, by phase of a load test
+    "sending": "stopping; the steps sent so far are drained, scored and reported",
+    "draining": "the drain is cut short; the steps sent are scored and reported",
+    "reporting": "finishing the report first",
+}
+
+
+def exit_status(signal_name: str) -> int:
+    """The status of a run a signal cut short, as the shell reports one the signal killed (130, 143)."""
+    import signal
+
+    return 128 + signal.Signals[signal_name]
+
+
 @dataclass
 class StopRequest:
-    """The SIGINT and SIGTERM of one CLI run, counted over all its phases: the first stops the
-    sending (phase "sending"), cuts the drain short ("draining") or, while the report is made
-    ("reporting"), is only noted; the second aborts as the signal would. `python_handlers` installs
-    it for the whole run, `loop_handlers` inside the event loop (asyncio's own signal handling)."""
+    """The SIGINT and SIGTERM of one CLI run, counted over all its phases: the first sets `requested`
+    (and, in phase "draining", `drain_cut`) and says what it does (`notices[phase]`); the second
+    aborts as the signal would. A load test's first stops the sending, cuts the drain short or, while
+    the report is made, is only noted; bench-e2e's ends its ramp after the level being run.
+    `python_handlers` installs it for the whole run, `loop_handlers` inside an event loop (asyncio's
+    own signal handling would else replace it)."""
 
+    program: str = "loadtest"
+    notices: dict[str, str] = field(default_factory=lambda: dict(LOADTEST_NOTICES))
     signal: str | None = None  # the first signal's name
     count: int = 0
     phase: str = "sending"
-    requested: asyncio.Event | None = None  # made in the event loop by `loop_handlers`
-    drain_cut: asyncio.Event | None = None
+    # unbound to a loop until awaited: set outside one (a signal before it starts) holds
+    requested: asyncio.Event = field(default_factory=asyncio.Event)
+    drain_cut: asyncio.Event = field(default_factory=asyncio.Event)
 
     def on_signal(self, signum: int) -> None:
         import signal
@@ -573,14 +592,10 @@ class StopRequest:
         if self.count > 1:
             raise KeyboardInterrupt if signum == signal.SIGINT else SystemExit(128 + signum)
         self.signal = signal.Signals(signum).name
-        if self.requested is not None:
-            self.requested.set()
-        if self.phase == "draining" and self.drain_cut is not None:
+        self.requested.set()
+        if self.phase == "draining":
             self.drain_cut.set()
-        what = {"sending": "stopping; the steps sent so far are drained, scored and reported",
-                "draining": "the drain is cut short; the steps sent are scored and reported",
-                "reporting": "finishing the report first"}[self.phase]
-        _say(f"loadtest: {self.signal}: {what} (again to abort)")
+        _say(f"{self.program}: {self.signal}: {self.notices[self.phase]} (again to abort)")
 
     @staticmethod
     def _caught() -> list[int]:
@@ -606,13 +621,10 @@ class StopRequest:
     @contextlib.contextmanager
     def loop_handlers(self) -> Iterator[StopRequest]:
         """While open, in the running event loop: the signals come here as loop callbacks (the
-        loop's own handling would else replace ours). A signal that came before sets the request."""
+        loop's own handling would else replace ours)."""
         import signal
 
         loop = asyncio.get_running_loop()
-        self.requested, self.drain_cut = asyncio.Event(), asyncio.Event()
-        if self.signal is not None:
-            self.requested.set()
         previous = {sig: signal.getsignal(sig) for sig in self._caught()}
         for sig in previous:
             loop.add_signal_handler(sig, self.on_signal, sig)
@@ -628,15 +640,12 @@ async def _drive(cfg: LoadConfig, steps: Iterable[PreparedStep], n_steps: int, t
                  signals: StopRequest | None = None) -> RawRun:
     """`_send_and_collect` with this process's heap frozen meanwhile (`services.heap`): a full
     collection of the prepared steps would stall the sending and the alarm clock for tens of ms."""
-    with heap.frozen_heap():
-        if signals is None:
-            return await _send_and_collect(cfg, steps, n_steps, timeline, None)
-        with signals.loop_handlers():
-            return await _send_and_collect(cfg, steps, n_steps, timeline, signals)
+    with heap.frozen_heap(), signals.loop_handlers() if signals else contextlib.nullcontext():
+        return await _send_and_collect(cfg, steps, n_steps, timeline, signals or StopRequest())
 
 
 async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_steps: int,
-                            timeline: Timeline, interrupt: StopRequest | None = None) -> RawRun:
+                            timeline: Timeline, interrupt: StopRequest) -> RawRun:
     """Send the steps on the pacer's schedule while subscribed to alarms; drain; read the stream back.
 
     HTTP through aiohttp: its client costs about a tenth of httpx's CPU per request (0.09 against
@@ -646,9 +655,6 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
     import aiohttp
     from tqdm import tqdm
 
-    interrupt = interrupt or StopRequest()
-    if interrupt.requested is None:  # no signals caught (a library caller): nothing ever sets them
-        interrupt.requested, interrupt.drain_cut = asyncio.Event(), asyncio.Event()
     headers = {"content-type": "application/json"}
     if cfg.cav_token:
         headers["authorization"] = f"Bearer {cfg.cav_token}"
@@ -778,7 +784,7 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
 
 
 async def _wait_processed(http: Any, base_url: str, cfg: LoadConfig, targets: tuple[str, ...],
-                          last_grid_step: int, stop: asyncio.Event | None = None) -> bool:
+                          last_grid_step: int, stop: asyncio.Event) -> bool:
     """Poll GET /v1/targets/{id} until the given targets were processed at the last step (or timeout,
     or `stop`)."""
     if not targets:
@@ -786,7 +792,7 @@ async def _wait_processed(http: Any, base_url: str, cfg: LoadConfig, targets: tu
     headers = {"authorization": f"Bearer {cfg.sub_token}"} if cfg.sub_token else {}
     deadline = time.time() + cfg.drain_timeout_s
     remaining = set(targets)
-    while remaining and time.time() < deadline and not (stop is not None and stop.is_set()):
+    while remaining and time.time() < deadline and not stop.is_set():
         for target in list(remaining):
             try:
                 async with http.get(f"{base_url}/v1/targets/{target}", headers=headers) as resp:
@@ -1039,7 +1045,7 @@ def run(args: Any) -> int:
             write_json(args.json, report, default=_json_default)
             print(f"report: {args.json}")
     if report["interrupted"]:  # the report stands for the steps sent; the exit says the run was cut
-        return 130 if report["interrupted"] == "SIGINT" else 143
+        return exit_status(report["interrupted"])
     return 0
 
 

@@ -465,12 +465,12 @@ def test_a_signal_ends_the_bench_ramp_after_its_level_and_a_second_aborts() -> N
     import os
     import signal
 
-    from loadtest.bench_e2e import ramp_stop_on_signals
+    from loadtest.bench_e2e import ramp_signals
 
     previous = signal.getsignal(signal.SIGTERM)
-    with pytest.raises(SystemExit) as aborted, ramp_stop_on_signals() as seen:
+    with pytest.raises(SystemExit) as aborted, ramp_signals().python_handlers() as signals:
         os.kill(os.getpid(), signal.SIGTERM)  # noted: the level being run goes on
-        assert seen == ["SIGTERM"]
+        assert signals.signal == "SIGTERM"
         os.kill(os.getpid(), signal.SIGTERM)
     assert aborted.value.code == 128 + signal.SIGTERM
     assert signal.getsignal(signal.SIGTERM) is previous
