@@ -25,6 +25,10 @@ class _Bucket:
     tokens: float
     at_s: float
 
+    def tokens_at(self, now_s: float, rate_per_s: float, burst: float) -> float:
+        elapsed = max(0.0, now_s - self.at_s)  # a clock stepped back refills nothing
+        return min(burst, self.tokens + elapsed * rate_per_s)
+
 
 class CavRateLimit:
     """Token buckets per cav_id: `rate_per_s` messages per second, at most `burst` at once. At most
@@ -48,9 +52,7 @@ class CavRateLimit:
             if bucket is None:
                 bucket = _Bucket(self.burst, now_s)
             else:
-                elapsed = max(0.0, now_s - bucket.at_s)  # a clock stepped back refills nothing
-                bucket.tokens = min(self.burst, bucket.tokens + elapsed * self.rate_per_s)
-                bucket.at_s = now_s
+                bucket.tokens, bucket.at_s = bucket.tokens_at(now_s, self.rate_per_s, self.burst), now_s
             self._buckets[cav_id] = bucket  # to the end: the most recently used
             if bucket.tokens >= 1.0 - 1e-9:  # a token refilled over 0.1 s is 0.99999... in floats
                 bucket.tokens -= 1.0
@@ -68,7 +70,7 @@ class CavRateLimit:
 
     def _forget(self, now_s: float) -> None:
         rate, burst = self.rate_per_s, self.burst
-        for key in [k for k, b in self._buckets.items() if b.tokens + (now_s - b.at_s) * rate >= burst]:
+        for key in [k for k, b in self._buckets.items() if b.tokens_at(now_s, rate, burst) >= burst]:
             del self._buckets[key]
         if len(self._buckets) > self.max_cavs // 2:
             for key in list(self._buckets)[: len(self._buckets) - self.max_cavs // 2]:

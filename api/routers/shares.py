@@ -96,12 +96,15 @@ def _retry_after(wait_s: float) -> str:
     return str(max(1, math.ceil(wait_s)))  # whole seconds, as the header takes them
 
 
-def _count(request: Request, acks: list[dict]) -> None:
-    """The messages' outcomes and positions stored (requests are counted by status in `api.app`)."""
+def _count(request: Request, acks: list[dict]) -> Counter[str]:
+    """The messages' outcomes and positions stored (requests are counted by status in `api.app`);
+    the outcomes' counts."""
     metrics = request.app.state.metrics
+    counts = Counter(a["status"] for a in acks)
     for outcome in ("accepted", "duplicate", "conflict", "rate_limited"):
-        metrics.messages.labels(outcome).inc(sum(a["status"] == outcome for a in acks))
+        metrics.messages.labels(outcome).inc(counts[outcome])
     metrics.observations.inc(sum(a["observations"] for a in acks))
+    return counts
 
 
 @router.post(
@@ -183,8 +186,7 @@ async def post_share_batch(
         acks = [next(stored) if ok else
                 {"cav_id": m.cav_id, "seq": m.seq, "status": "rate_limited", "observations": 0}
                 for m, ok in zip(batch.messages, admitted, strict=True)]
-    _count(request, acks)
-    counts = Counter(a["status"] for a in acks)
+    counts = _count(request, acks)
     reply = orjson.dumps(
         {
             "accepted": counts["accepted"],
