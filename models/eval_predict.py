@@ -170,9 +170,8 @@ def run(args) -> int:
 
         try:
             w = ngsim_windows(args.ngsim, stride=EVAL_STRIDE, progress=True)
-        except NgsimFormatError as exc:
-            message = str(exc)
-            raise CliError(message if message.startswith("--ngsim") else f"--ngsim: {message}") from None
+        except NgsimFormatError as exc:  # its message names the file; the flag named it
+            raise CliError(f"--ngsim: {exc}") from None
         if len(w) == 0:
             raise CliError(f"--ngsim: {args.ngsim} has no track with 3 s of history and 5 s of future")
         results = evaluate(args.scenario, lambda _name: w, names)

@@ -107,7 +107,7 @@ def read_ngsim(path: str | Path) -> NgsimRows:
     """Read an NGSIM trajectory file (see the module docstring for the accepted layouts)."""
     path = Path(path)
     if not path.is_file():
-        raise NgsimFormatError(f"--ngsim: {path} is not a file")
+        raise NgsimFormatError(f"{path} is not a file")
     first = _first_line(path)
     columns: dict[str, np.ndarray]
     location: np.ndarray | None = None
