@@ -391,23 +391,19 @@ def get_settings() -> Settings:
 def describe(settings: Settings, environ: Mapping[str, str]) -> list[dict[str, str]]:
     """One row per setting: its variable, its value here (secrets only as set / unset), where the
     value comes from, its default and what it means (the field's description)."""
+    def shown(value: object) -> str:  # a comma list as the variable spells it
+        return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
+
     rows = []
     for name, field in Settings.model_fields.items():
         variable = f"HVWATCH_{name.upper()}"
         value = getattr(settings, name)
-        if variable in SECRET_VARIABLES:
-            shown = "<set>" if value else "<unset>"
-        elif isinstance(value, tuple):
-            shown = ",".join(map(str, value))
-        else:
-            shown = str(value)
-        default = field.default
+        secret = variable in SECRET_VARIABLES
         rows.append({
             "variable": variable,
-            "value": shown,
+            "value": ("<set>" if value else "<unset>") if secret else shown(value),
             "source": "environment" if variable in environ else "default",
-            "default": "" if variable in SECRET_VARIABLES else
-                       (",".join(map(str, default)) if isinstance(default, tuple) else str(default)),
+            "default": "" if secret else shown(field.default),
             "meaning": " ".join((field.description or "").split()),
         })
     return rows
