@@ -108,6 +108,8 @@ class RedisView:
             ("shed_steps", "due steps committed undetected, later than HVWATCH_WORKER_MAX_LAG_S"),
             ("expired_steps", "due steps detected after their raw observations expired (seen empty)"),
             ("states_restarted", "region states summed under another calibration, restarted at zero"),
+            ("states_unreadable", "region states that did not decode (corrupt, foreign), restarted at zero"),
+            ("blobs_unreadable", "track or prediction blobs that did not decode, read as absent"),
         ):
             yield CounterMetricFamily(f"hvwatch_worker_{name}", help_text, value=stats.get(name, 0.0))
         for name, help_text, buckets in (

@@ -9,8 +9,9 @@ and their readers for GET /v1/targets. Nothing here touches Redis, the settings 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import orjson
@@ -143,6 +144,26 @@ def parse_chunks(elements: list[bytes], interner: Interner) -> tuple[np.ndarray,
 
 # ------------------------------------------------------------------------------------------ states
 
+T = TypeVar("T")
+
+
+class UnreadableBlob(ValueError):
+    """A stored value that does not decode (corrupt, truncated, foreign, or of another version)."""
+
+
+def _decoded(what: str, decode: Callable[[], T]) -> T:
+    """decode(), with any way a malformed blob can fail it raised as one `UnreadableBlob`."""
+    try:
+        return decode()
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError) as exc:
+        raise UnreadableBlob(f"unreadable {what}: {type(exc).__name__}: {exc}") from exc
+
+
+def _rows_agree(what: str, n: int, arrays: dict[str, np.ndarray], names: tuple[str, ...]) -> None:
+    for name in names:
+        if len(arrays[name]) != n:
+            raise ValueError(f"{what} field {name!r} has {len(arrays[name])} rows for {n} ids")
+
 
 @dataclass
 class RegionState:
@@ -185,20 +206,30 @@ class RegionState:
     @staticmethod
     def from_blob(step: int, blob: bytes, detector: Detector | None) -> tuple[RegionState, dict[str, Any]]:
         """The committed state; with `detector`, statistics summed under another calibration (a
-        redeployed worker: other kind, f or g) restart at zero, and `meta["restarted"]` says so."""
+        redeployed worker: other kind, f or g) restart at zero, and `meta["restarted"]` says so.
+        Raises `UnreadableBlob` for bytes that are not such a state."""
+        return _decoded("region state", lambda: RegionState._from_blob(step, blob, detector))
+
+    @staticmethod
+    def _from_blob(step: int, blob: bytes, detector: Detector | None) -> tuple[RegionState, dict[str, Any]]:
         meta, arr = blobs.unpack(blob)
+        ids = list(meta["ids"])
+        rows = ("last_step", "first_step", "last_alarm", "z_lon", "z_lat")
+        _rows_agree("region state", len(ids), arr, rows)
         meta["restarted"] = detector is not None and meta.get("detector_id") != detector.identity()
         if meta["restarted"]:
-            det = detector.init(len(meta["ids"]))
+            det = detector.init(len(ids))
         elif detector is not None:
             det = detector.state_from_bytes(arr["det"].tobytes())
         else:
             from services.detectors import state_from_bytes
 
             det = state_from_bytes(arr["det"].tobytes())[1]
+        if any(len(v) != len(ids) for v in det.values()):
+            raise ValueError(f"region state's detector rows do not match its {len(ids)} ids")
         state = RegionState(
             step,
-            list(meta["ids"]),
+            ids,
             det,
             arr["last_step"],
             arr["first_step"],
@@ -233,8 +264,15 @@ class TrackState:
 
     @staticmethod
     def from_blob(blob: bytes) -> TrackState:
-        meta, arr = blobs.unpack(blob)
-        return TrackState(list(meta["ids"]), arr["heading"], arr["window_step"], arr["pred"])
+        """Raises `UnreadableBlob` for bytes that are not a track state."""
+
+        def decode() -> TrackState:
+            meta, arr = blobs.unpack(blob)
+            ids = list(meta["ids"])
+            _rows_agree("track state", len(ids), arr, ("heading", "window_step", "pred"))
+            return TrackState(ids, arr["heading"], arr["window_step"], arr["pred"].reshape(len(ids), 5))
+
+        return _decoded("track state", decode)
 
 
 @dataclass
@@ -264,8 +302,16 @@ class PredBlob:
 
     @staticmethod
     def from_blob(blob: bytes) -> PredBlob:
-        meta, arr = blobs.unpack(blob)
-        return PredBlob(list(meta["ids"]), arr["origin_lon"], arr["origin_lat"], arr["heading"], arr["pred"])
+        """Raises `UnreadableBlob` for bytes that are not a prediction blob."""
+
+        def decode() -> PredBlob:
+            meta, arr = blobs.unpack(blob)
+            ids = list(meta["ids"])
+            _rows_agree("prediction blob", len(ids), arr, ("origin_lon", "origin_lat", "heading", "pred"))
+            pred = arr["pred"].reshape(len(ids), 5)
+            return PredBlob(ids, arr["origin_lon"], arr["origin_lat"], arr["heading"], pred)
+
+        return _decoded("prediction blob", decode)
 
 
 def prediction_errors_m(

@@ -85,6 +85,7 @@ import socket
 import threading
 import time
 from collections import defaultdict, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -105,6 +106,7 @@ from services.regions import (
     RegionState,
     TileStep,
     TrackState,
+    UnreadableBlob,
     adopt_fresher_rows,
     fresher_rows,
     parse_chunks,
@@ -130,13 +132,14 @@ REDIS_AWAY = (
 
 # KEYS: the region's state, its partition's region index (one slot). ARGV: step read, new step,
 # state blob, TTL ms, region, oldest step the index keeps. Returns 1, or 0 when the stored state is
-# not at the step read. The index forgets regions committed last before the forget window (their
-# targets would all be dropped at their next commit): it would otherwise only grow while its
-# partition is busy, and every GET /v1/targets walks it (also a log of when a tile had traffic).
+# not at the step read or the new step is not after it (a commit never moves a region back). The
+# index forgets regions committed last before the forget window (their targets would all be dropped
+# at their next commit): it would otherwise only grow while its partition is busy, and every
+# GET /v1/targets walks it (also a log of when a tile had traffic).
 COMMIT_LUA = LuaScript("""
 local cur = redis.call('HGET', KEYS[1], 'step')
 if not cur then cur = '-1' end
-if cur ~= ARGV[1] then return 0 end
+if cur ~= ARGV[1] or tonumber(ARGV[2]) <= tonumber(cur) then return 0 end
 redis.call('HSET', KEYS[1], 'step', ARGV[2], 'blob', ARGV[3])
 redis.call('PEXPIRE', KEYS[1], ARGV[4])
 redis.call('ZADD', KEYS[2], 'GT', ARGV[2], ARGV[5])
@@ -559,6 +562,9 @@ class Worker:
             self.active |= {r.decode() for members in pipe.execute() for r in members}
             self._active_at = now
 
+    def _owns(self, region: str) -> bool:
+        return keys.partition_of(region, self.settings.partitions) in self.owned
+
     def halo(self, region: str) -> list[str]:
         around = self.neighbours.get(region)
         if around is None:
@@ -566,12 +572,16 @@ class Worker:
         return [r for r in around if r == region or r in self.active]
 
     def _hold_back(self, items: list[Item]) -> list[Item]:
-        """Keep back the region steps whose halo neighbour has data at n - 1 but has not committed it.
+        """Keep back the region steps whose halo neighbour has data at n - 1 but has not committed it,
+        or, owned by another worker, had data at n - 2 but has not stored its predictions for n - 2.
 
-        A target crossing from that neighbour must continue from its state after n - 1; with both
-        regions in this batch the waves keep the order, else the neighbour belongs to a worker that is
-        behind (or dead, until its lease expires). A step held longer than `handoff_wait_ms` goes ahead
-        (a dead neighbour nobody takes over must not stall its region forever).
+        A target crossing from that neighbour must continue from its state after n - 1, and its error
+        at n is against the neighbour's prediction made at n - 2; with both regions in this batch the
+        waves keep the order, and this worker's own waiting predictions are made before a wave that
+        reads them. Another worker commits a step before it predicts it (its predictions wait while
+        steps are due), so its commit of n - 1 does not mean its predictions of n - 2 are stored.
+        A step held longer than `handoff_wait_ms` goes ahead (a dead neighbour nobody takes over, or
+        a neighbour's step shed undetected and so never predicted, must not stall its region forever).
         """
         now = time.monotonic()
         wait_s = self.settings.handoff_wait_ms / 1000.0
@@ -587,16 +597,25 @@ class Worker:
             ]
             if not checks:
                 break
-            # per check, in one round trip: the neighbour's committed step and whether it has data at n - 1
+            # per check, in one round trip: the neighbour's committed step, whether it has data at n - 1,
+            # and, for another worker's neighbour, whether it had data at n - 2 and its predictions then
             pipe = self.client.pipeline(transaction=False)
             for it, h in checks:
                 p = keys.partition_of(h, self.settings.partitions)
                 pipe.zscore(keys.region_index(p), h)
                 pipe.exists(keys.step_mark(p, h, it.step - 1))
-            replies = pipe.execute()
+                if p not in self.owned:
+                    pipe.exists(keys.step_mark(p, h, it.step - HORIZON_STEPS))
+                    pipe.exists(keys.region_pred(p, h, it.step - HORIZON_STEPS))
+            replies = iter(pipe.execute())
             changed = False
-            for (it, _h), committed, has_data in zip(checks, replies[0::2], replies[1::2], strict=True):
-                if (committed is not None and int(committed) >= it.step - 1) or not has_data:
+            for it, h in checks:
+                committed, has_data = next(replies), next(replies)
+                predicted = True
+                if keys.partition_of(h, self.settings.partitions) not in self.owned:
+                    had_data, stored = next(replies), next(replies)
+                    predicted = bool(stored) or not had_data
+                if ((committed is not None and int(committed) >= it.step - 1) or not has_data) and predicted:
                     continue
                 since = self.held_since.setdefault((it.region, it.step), now)
                 if now - since >= wait_s:
@@ -618,7 +637,12 @@ class Worker:
     def process(self, items: list[Item]) -> None:
         started = time.perf_counter()
         self._refresh_active()
+        held = len(items)
         items = self._hold_back(items)
+        if len(items) < held and self.pending:
+            # a worker holding a step back for this one's predictions may be what holds this one's
+            # step back (each waits for the other's predictions of n - 2, `_hold_back`): make them
+            self._predict_pending()
         if not items:
             time.sleep(POLL_NAP_S)
             return
@@ -692,7 +716,20 @@ class Worker:
         return states
 
     def _state_from_blob(self, region: str, step: int, blob: bytes) -> RegionState:
-        state, meta = RegionState.from_blob(step, blob, self.detector)
+        try:
+            state, meta = RegionState.from_blob(step, blob, self.detector)
+        except UnreadableBlob as exc:
+            # restarted at zero at the stored step (the commit compares steps, so it goes on from
+            # there): raising would leave the entry pending, and every worker taking the partition
+            # over would stop on it in turn
+            self.stats.add("states_unreadable")
+            if region not in self.restarted_regions:
+                self.restarted_regions.add(region)
+                log(f"{self.name}: region {region}'s committed state is unreadable ({exc}): "
+                    "restarted at zero")
+            state = RegionState.empty(self.detector)
+            state.step = step
+            return state
         if meta["restarted"]:
             self.stats.add("states_restarted")
             if region not in self.restarted_regions:  # once per region: a rolling update flips them all
@@ -700,6 +737,15 @@ class Worker:
                 log(f"{self.name}: region {region}'s statistics were summed under another calibration "
                     f"({meta.get('detector')}, b = {meta.get('threshold')}): restarted at zero")
         return state
+
+    def _decoded(self, decode: Callable[[bytes], Any], blob: bytes, instead: Any) -> Any:
+        """decode(blob), or `instead` (counted) for an unreadable blob: a lost heading chain or one
+        step's predictions, where raising would stop every worker that takes the partition over."""
+        try:
+            return decode(blob)
+        except UnreadableBlob:
+            self.stats.add("blobs_unreadable")
+            return instead
 
     def _load_tracks(self, regions: list[str], tracks: dict[str, TrackState]) -> None:
         """The track states of `regions` not in `tracks` yet (`_predict_pending` writes them back)."""
@@ -710,7 +756,8 @@ class Worker:
         for r in missing:
             pipe.get(keys.region_track(keys.partition_of(r, self.settings.partitions), r))
         for r, blob in zip(missing, pipe.execute(), strict=True):
-            tracks[r] = TrackState.empty() if blob is None else TrackState.from_blob(blob)
+            empty = TrackState.empty()
+            tracks[r] = empty if blob is None else self._decoded(TrackState.from_blob, blob, empty)
 
     def _load_halo_states(self, region: str, states: dict[str, RegionState]) -> None:
         """Committed states of the active halo regions not loaded yet (for targets crossing tiles)."""
@@ -806,7 +853,7 @@ class Worker:
         if key not in self.preds:
             p = keys.partition_of(region, self.settings.partitions)
             blob = self.client.get(keys.region_pred(p, region, step))
-            self.preds[key] = None if blob is None else PredBlob.from_blob(blob)
+            self.preds[key] = None if blob is None else self._decoded(PredBlob.from_blob, blob, None)
         return self.preds[key]
 
     def _prefetch_preds(self, wave: list[Item]) -> None:
@@ -814,17 +861,24 @@ class Worker:
         for it in wave:
             for r in self.halo(it.region):
                 key = (r, it.step - HORIZON_STEPS)
-                if key not in self.preds:
-                    wanted.append(key)
+                if key not in self.preds or (self.preds[key] is None and not self._owns(r)):
+                    wanted.append(key)  # another worker's, absent before: it may have stored it since
         if not wanted:
             return
         pipe = self.client.pipeline(transaction=False)
         for r, s in wanted:
             pipe.get(keys.region_pred(keys.partition_of(r, self.settings.partitions), r, s))
         for key, blob in zip(wanted, pipe.execute(), strict=True):
-            self.preds[key] = None if blob is None else PredBlob.from_blob(blob)
+            self.preds[key] = None if blob is None else self._decoded(PredBlob.from_blob, blob, None)
 
     def _wave(self, wave: list[Item], states: dict[str, RegionState]) -> None:
+        for it in wave:
+            if it.detect and it.step <= states[it.region].step:
+                # decided elsewhere: an earlier commit of this batch for the region was refused and
+                # its state reloaded at a later step another worker committed (`_commit_wave`); detected
+                # again on that state, this step would count twice and move the region back
+                it.detect = False
+                self.stats.add("late_steps")
         if any(w.step <= wave[0].step - HORIZON_STEPS for w in self.pending):
             self._predict_pending()  # this wave's detector reads those predictions
         live = [it for it in wave if not it.shed]
@@ -868,7 +922,8 @@ class Worker:
     def _merge_rows(own: RegionState, src: RegionState, take: list[tuple[str, int]]) -> None:
         names = [n for n, _ in take]
         idx = np.asarray([j for _, j in take], dtype=np.int64)
-        keep = np.asarray([i for i, n in enumerate(own.ids) if n not in set(names)], dtype=np.int64)
+        taken = set(names)
+        keep = np.asarray([i for i, n in enumerate(own.ids) if n not in taken], dtype=np.int64)
         own.det = state_concat([state_take(own.det, keep), state_take(src.det, idx)])
         own.ids = [own.ids[i] for i in keep] + names
         own.last_step = np.concatenate([own.last_step[keep], src.last_step[idx]])
@@ -1024,17 +1079,20 @@ class Worker:
                 states[region].step = new_step
             else:
                 log(f"{self.name}: region {region} moved on under us; step {new_step} not committed again")
-                states[region] = self._state_from_blob(region, *self._reload(region))
+                states[region] = self._reload(region)
         for it in wave:
             if it.detect and not it.shed:  # a shed step's commit is no detection latency
                 self.stats.observe(
                     "obs_to_commit_seconds", (emitted_ms - it.first_ms) / 1000.0, LATENCY_BUCKETS_S
                 )
 
-    def _reload(self, region: str) -> tuple[int, bytes]:
+    def _reload(self, region: str) -> RegionState:
+        """The region's committed state as it is now (after a refused commit); empty if it is gone."""
         p = keys.partition_of(region, self.settings.partitions)
         step, blob = self.client.hmget(keys.region_state(p, region), ["step", "blob"])
-        return int(step), blob
+        if blob is None:
+            return RegionState.empty(self.detector)
+        return self._state_from_blob(region, int(step), blob)
 
     def _defer_predictions(
         self, wave: list[Item], snapshots: dict[tuple[str, int], tuple], states: dict[str, RegionState]

@@ -17,7 +17,7 @@ from fastapi import APIRouter, HTTPException, Path
 from api.deps import RedisDep, SettingsDep, SubscriberToken
 from api.schemas import ID_MAX_LENGTH, ID_PATTERN, TargetView
 from services import keys
-from services.regions import target_prediction, target_view
+from services.regions import UnreadableBlob, target_prediction, target_view
 from services.settings import Settings
 
 router = APIRouter(prefix="/v1", tags=["targets"])
@@ -55,14 +55,20 @@ async def get_target(
     for region, (step, blob) in zip(regions, states, strict=True):
         if blob is None or needle not in blob:
             continue
-        view = target_view(region, int(step), blob, None, target_id, alarm_mode_steps)
+        try:
+            view = target_view(region, int(step), blob, None, target_id, alarm_mode_steps)
+        except UnreadableBlob:
+            continue  # a corrupt or foreign state (the worker restarts it at its next step): not a 500
         if view is not None and (best is None or view["step"] > best["step"]):
             best = view
     if best is None:
         raise HTTPException(404, detail=f"target {target_id!r} is not tracked in any active region")
     track_blob = await client.get(keys.region_track(_partition(best["region"], settings), best["region"]))
     if track_blob is not None:
-        best["prediction"] = target_prediction(track_blob, target_id)
+        try:
+            best["prediction"] = target_prediction(track_blob, target_id)
+        except UnreadableBlob:
+            pass  # no prediction to show, the rest of the view stands
     return TargetView(**best)
 
 

@@ -196,6 +196,30 @@ def test_target_lookup_reads_the_freshest_region_that_holds_it(live_api: LiveApi
     assert missing.status_code == 404
 
 
+def test_an_unreadable_region_state_is_skipped_not_a_500(live_api: LiveApi) -> None:
+    """A region state (or track blob) that does not decode, though its bytes hold the id, is passed
+    over: the lookup answers from the other regions, or 404."""
+    import redis
+
+    from services import keys
+
+    settings = live_api.settings
+    client = redis.Redis.from_url(settings.redis_url)
+    _commit_region(client, settings, "1100_2000", 500, ["hv-a", "hv-b"], ["hv-a", "hv-b"])
+    _commit_region(client, settings, "1100_2001", 520, ["hv-a"], ["hv-a"])
+    for region in ("1100_2001", "1100_2000"):
+        p = keys.partition_of(region, settings.partitions)
+        blob = client.hget(keys.region_state(p, region), "blob")
+        if region == "1100_2001":
+            client.hset(keys.region_state(p, region), "blob", blob[:-3])  # truncated, its ids intact
+        else:
+            client.set(keys.region_track(p, region), b"\x05\x00\x00\x00{bad}")
+    with live_api.client(SUB_TOKEN) as c:
+        a, b = c.get("/v1/targets/hv-a"), c.get("/v1/targets/hv-b")
+    assert a.status_code == 200 and a.json()["region"] == "1100_2000", a.text
+    assert b.status_code == 200 and b.json()["prediction"] is None, b.text
+
+
 def test_metrics_answer_while_redis_is_frozen(tmp_path) -> None:
     """Found by an operability audit: with Redis stopped (SIGSTOP) a scrape waited as long as Redis
     did. Now the Redis-held part is given 2 s; the process's own series come back, and redis_up 0."""

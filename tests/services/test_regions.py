@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from services import blobs
 from services.detectors import GLRT, CuSum
-from services.regions import RegionState, TrackState, target_view
+from services.regions import PredBlob, RegionState, TrackState, UnreadableBlob, target_view
 
 # as the worker tests' calibration (constant velocity on exact positions)
 DETECTOR = CuSum(threshold=6.908, mu0=0.05, sigma0=0.05, mu1=1.0, sigma1=0.5)
@@ -88,3 +89,26 @@ def test_target_view_reads_mode_alarm_and_prediction_from_the_blobs() -> None:
                                      "sigma_y_m": 0.4, "rho": pytest.approx(0.1)}
     assert views["quiet"]["prediction"] is None  # no track row
     assert target_view("r", 200, blob, None, "nobody") is None
+
+
+def test_every_way_a_blob_can_be_malformed_is_one_unreadable_blob_error() -> None:
+    """Truncated, foreign, structurally wrong or inconsistent bytes all raise `UnreadableBlob` (the
+    worker restarts such a region, the API passes it over), never a KeyError or IndexError deep
+    inside, and never a state whose arrays disagree with its ids."""
+    good = two_target_state(DETECTOR).to_blob(DETECTOR, "r")
+    track = TrackState(["a"], np.zeros(1), np.zeros(1, np.int64), np.zeros((1, 5))).to_blob()
+    pred = PredBlob(["a"], np.zeros(1), np.zeros(1), np.zeros(1), np.zeros((1, 5), np.float32)).to_blob()
+    no_ids = blobs.pack({"region": "r"}, {"heading": np.zeros(1)})
+    rows = {"heading": np.zeros(1), "window_step": np.zeros(2, np.int64), "pred": np.zeros((2, 5))}
+    short_rows = blobs.pack({"ids": ["a", "b"]}, rows)
+    bad = [b"", b"\x07", good[:-3], good[:4] + b"{", b"\x02\x00\x00\x00[]", no_ids]
+    for blob in bad:
+        for decode in (lambda b: RegionState.from_blob(1, b, DETECTOR), TrackState.from_blob,
+                       PredBlob.from_blob):
+            with pytest.raises(UnreadableBlob):
+                decode(blob)
+    with pytest.raises(UnreadableBlob, match="rows"):
+        TrackState.from_blob(short_rows)
+    with pytest.raises(UnreadableBlob):
+        RegionState.from_blob(1, track, DETECTOR)  # another kind of blob
+    assert TrackState.from_blob(track).ids == ["a"] and PredBlob.from_blob(pred).ids == ["a"]

@@ -19,7 +19,7 @@ from services.detectors import CuSum
 from services.ingest import ShareStore
 from services.regions import WARM_STEPS, RegionState
 from services.settings import Settings
-from services.worker import Worker, load_models
+from services.worker import COMMIT_LUA, Item, Worker, load_models
 
 T0_S = 1_765_600_000.0
 STEP0 = round(T0_S * 10)
@@ -243,6 +243,45 @@ def test_a_worker_behind_never_carries_rows_back_from_a_region_ahead(redis_url: 
     assert copies > fleet.x_m.shape[1]  # the crossing targets have a copy in each tile
 
 
+@pytest.mark.parametrize("first", [0, 1], ids=["worker-0-first", "worker-1-first"])
+def test_two_workers_in_step_hand_over_with_the_predictions_of_the_other(
+    redis_url: str, artifacts: Path, first: int
+) -> None:
+    """Two workers, the fleet's two tiles one each, fed step by step; at each step one of them works
+    before the other has made its predictions (its waiting predictions of n - 2 are made only by
+    its wave n). The worker whose tile the fleet enters must hold its step n back until the other's
+    predictions of n - 2 are stored (before: the other's commit of n - 1 let it go ahead, the
+    prediction was absent and cached as such, and the crossing targets' errors there were lost), so
+    together they find exactly what one offline pass finds, in either order."""
+    settings = make_settings(redis_url, artifacts, partitions=5, worker_block_ms=5)  # a read with nothing new
+    fleet = build_fleet(steps=120, abnormal_at=70, origin=(-72.2540, 41.8077))
+    predictor, detector = load_models(settings)
+    expected_alarms, expected_counts = offline_reference(fleet, predictor, detector)
+    workers = [Worker(settings, f"w-{i}", models=(predictor, detector)) for i in range(2)]
+    for _ in range(2):
+        for w in workers:
+            w.rebalance()
+    assert workers[0].owned and workers[1].owned
+    order = [workers[first], workers[1 - first], workers[first]]
+    for s in range(fleet.x_m.shape[0]):
+        ingest(settings, fleet, range(s, s + 1))
+        for w in order:
+            w.run_once()
+    client = redis_client.sync_client(settings)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        for w in workers:
+            w.run_once()
+        if all(not w.buffer and not w.pending for w in workers) and due_backlog(client, range(5)) == 0:
+            break
+    used = committed_regions(client, settings.partitions)
+    owners = {i for r in used for i, w in enumerate(workers) if keys.partition_of(r, 5) in w.owned}
+    assert len(used) == 2 and owners == {0, 1}
+    assert service_alarms(settings) == expected_alarms
+    counts = committed_counts(settings, detector)
+    assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
+
+
 def test_the_worker_counts_and_restarts_a_state_of_another_calibration(
     artifacts: Path, redis_url: str
 ) -> None:
@@ -270,6 +309,115 @@ def test_the_worker_counts_and_restarts_a_state_of_another_calibration(
     assert worker.restarted_regions == {region}
     client.hset(keys.region_state(partition, region), "blob", st.to_blob(detector, region))
     assert worker._load_states([(partition, region)])[region].det["w"].tolist() == [3.0]  # same f, g: kept
+
+
+class _StaleWorker(Worker):
+    """A worker that read its regions' states before another worker committed past them (a slow one,
+    past its lease): `_load_states` answers with the states as they were at `snapshot`."""
+
+    def __init__(self, *args, snapshot: dict[str, tuple[bytes, bytes]], **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.snapshot = snapshot
+
+    def _load_states(self, regions: list[tuple[int, str]]) -> dict[str, RegionState]:
+        return {r: self._state_from_blob(r, int(self.snapshot[r][0]), self.snapshot[r][1])
+                for _p, r in regions}
+
+
+def test_a_refused_commit_stops_the_region_in_that_batch(redis_url: str, artifacts: Path) -> None:
+    """Worker A read a region at step 49 and processes 50-52 while worker B has committed up to 59:
+    A's commit of 50 is refused, and 51 and 52, decided by B, are neither detected nor committed
+    again (before: detected on the reloaded state at 59 and committed, counting two steps twice
+    and moving the region back to 52)."""
+    settings = make_settings(redis_url, artifacts, partitions=1)
+    fleet = build_fleet(steps=60, abnormal_at=None)
+    models = load_models(settings)
+    client = redis.Redis.from_url(redis_url)
+    ingest(settings, fleet, range(0, 50))
+    b = Worker(settings, "w-b", models=models)
+    drain(b, settings)
+    regions = [r.decode() for r in client.zrange(keys.region_index(0), 0, -1)]
+    snapshot = {r: tuple(client.hmget(keys.region_state(0, r), ["step", "blob"])) for r in regions}
+    ingest(settings, fleet, range(50, 60))
+    drain(b, settings)
+    counts = committed_counts(settings, models[1])
+    steps = {r: client.hget(keys.region_state(0, r), "step") for r in regions}
+    alarms = client.xlen(keys.ALARMS)
+    a = _StaleWorker(settings, "w-a", models=models, snapshot=snapshot)
+    a._refresh_active()
+    a.process([Item(0, r, STEP0 + s, 0) for r in regions for s in (50, 51, 52)])
+    assert {r: client.hget(keys.region_state(0, r), "step") for r in regions} == steps
+    assert committed_counts(settings, models[1]) == counts
+    assert client.xlen(keys.ALARMS) == alarms
+    a.stats.flush(client)
+    assert float(client.hget(keys.STATS, "late_steps")) == 2 * len(regions)  # 51 and 52 of each region
+
+
+def test_a_commit_never_moves_a_region_back(redis_url: str) -> None:
+    """COMMIT_LUA refuses a step that is not after the stored one, even from the step it holds."""
+    client = redis.Redis.from_url(redis_url)
+    script = client.register_script(COMMIT_LUA.source)
+    state, index = keys.region_state(0, "r"), keys.region_index(0)
+    assert script(keys=[state, index], args=["-1", "10", b"x", 60_000, "r", "0"]) == 1
+    assert script(keys=[state, index], args=["10", "10", b"y", 60_000, "r", "0"]) == 0
+    assert script(keys=[state, index], args=["10", "9", b"y", 60_000, "r", "0"]) == 0
+    assert client.hmget(state, ["step", "blob"]) == [b"10", b"x"]
+    assert script(keys=[state, index], args=["10", "11", b"z", 60_000, "r", "0"]) == 1
+
+
+def test_a_refused_commit_whose_state_is_gone_goes_on_from_empty(redis_url: str, artifacts: Path) -> None:
+    """The state expired (or was flushed) between the read and the commit: the reload finds nothing
+    and the region starts again from an empty state (before: int(None) stopped the worker)."""
+    settings = make_settings(redis_url, artifacts, partitions=1)
+    fleet = build_fleet(steps=60, abnormal_at=None)
+    models = load_models(settings)
+    client = redis.Redis.from_url(redis_url)
+    ingest(settings, fleet, range(0, 50))
+    drain(Worker(settings, "w-b", models=models), settings)
+    regions = [r.decode() for r in client.zrange(keys.region_index(0), 0, -1)]
+    snapshot = {r: tuple(client.hmget(keys.region_state(0, r), ["step", "blob"])) for r in regions}
+    for r in regions:
+        client.delete(keys.region_state(0, r))
+    a = _StaleWorker(settings, "w-a", models=models, snapshot=snapshot)
+    a._refresh_active()
+    a.process([Item(0, r, STEP0 + s, 0) for r in regions for s in (50, 51)])
+    assert {r: int(client.hget(keys.region_state(0, r), "step")) for r in regions} == {
+        r: STEP0 + 51 for r in regions
+    }
+
+
+def test_unreadable_blobs_restart_the_region_instead_of_stopping_the_worker(
+    redis_url: str, artifacts: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A committed state, track state or prediction blob that does not decode (corrupt, or written
+    by an incompatible version) is counted and logged; the region restarts at zero from the stored
+    step and goes on (before: the worker raised, the entry stayed pending, and every worker taking
+    the partition over stopped on it in turn)."""
+    settings = make_settings(redis_url, artifacts, partitions=1)
+    fleet = build_fleet(steps=80, abnormal_at=None)
+    models = load_models(settings)
+    client = redis.Redis.from_url(redis_url)
+    ingest(settings, fleet, range(0, 50))
+    worker = Worker(settings, "w-corrupt", models=models)
+    drain(worker, settings)
+    regions = [r.decode() for r in client.zrange(keys.region_index(0), 0, -1)]
+    before = committed_counts(settings, models[1])
+    for r in regions:
+        client.hset(keys.region_state(0, r), "blob", b"\x07not a state")
+        client.set(keys.region_track(0, r), b"\x00\x00\x00\x00")
+        client.set(keys.region_pred(0, r, STEP0 + 49), b"garbage")
+    worker = Worker(settings, "w-next", models=models)  # nothing cached: everything read from Redis
+    ingest(settings, fleet, range(50, 80))
+    drain(worker, settings)
+    assert {r: int(client.hget(keys.region_state(0, r), "step")) for r in regions} == {
+        r: STEP0 + 79 for r in regions
+    }
+    after = committed_counts(settings, models[1])
+    assert 0 < max(after.values()) <= 30 < max(before.values()) + 30  # restarted at step 50, not resumed
+    worker.stats.flush(client)
+    assert float(client.hget(keys.STATS, "states_unreadable")) == len(regions)
+    assert float(client.hget(keys.STATS, "blobs_unreadable")) >= 2 * len(regions)
+    assert "committed state is unreadable" in capsys.readouterr().err
 
 
 def test_a_held_step_is_counted_once_however_long_it_waits(redis_url: str, artifacts: Path) -> None:
