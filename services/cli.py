@@ -258,7 +258,7 @@ def _diagnose_detect(p: argparse.ArgumentParser) -> None:
     p.add_argument("--all", action="store_true", help="both scenarios into reports/detection-diagnosis.*")
 
 
-@command("bench-detect", "services.detectors", "detector target-updates per second", func="run_bench")
+@command("bench-detect", "services.bench_detect", "detector target-updates per second", func="run_bench")
 def _bench_detect(p: argparse.ArgumentParser) -> None:
     p.add_argument("--targets", type=_int_in("--targets", 1, 10_000_000), default=100_000)
     p.add_argument("--steps", type=_int_in("--steps", 1), default=50)

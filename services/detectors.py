@@ -54,7 +54,6 @@ import hashlib
 import json
 import math
 import struct
-import time
 from dataclasses import dataclass, field, fields
 from functools import lru_cache
 from typing import Any
@@ -468,77 +467,3 @@ def state_concat(states: list[State]) -> State:
     if not states:
         raise ValueError("state_concat needs at least one state")
     return {name: np.concatenate([s[name] for s in states], axis=0) for name in states[0]}
-
-
-# ---------------------------------------------------------------------------------------------
-# hvwatch bench-detect
-# ---------------------------------------------------------------------------------------------
-
-BENCH_PARAMS: dict[str, Any] = {
-    "cusum": {"mu0": 0.3, "sigma0": 0.2, "mu1": 1.0, "sigma1": 0.6},
-    "mcusum": {"mu0": 0.3, "sigma0": 0.2,
-               "candidates": [[0.8, 0.5], [1.2, 0.5], [0.8, 0.7], [1.2, 0.7]]},
-    "glrt": {"mu0": 0.3, "sigma0": 0.2, "nu_m": 0.35, "delta_m": 0.2, "window": GLRT_DEFAULT_WINDOW},
-}
-
-
-def bench(targets: int, steps: int, alpha: float = 1e-3, seed: int = 0) -> dict[str, Any]:
-    """Target-updates per second of each detector on this (single) thread."""
-    rng = np.random.default_rng(seed)
-    errors = np.abs(rng.normal(0.35, 0.3, size=(steps, targets)))
-    valid = np.ones(targets, dtype=bool)
-    figures: dict[str, Any] = {"targets": targets, "steps": steps, "alpha": alpha, "detectors": {}}
-    for kind in KINDS:
-        det = build_detector(kind, BENCH_PARAMS[kind], alpha)
-        state = det.init(targets)
-        state, _ = det.update(state, errors[0], valid)  # warm-up
-        n_alarms = 0
-        step_s = []
-        for n in range(steps):
-            t0 = time.perf_counter()
-            state, alarms = det.update(state, errors[n], valid)
-            step_s.append(time.perf_counter() - t0)
-            n_alarms += int(alarms.sum())
-        step_s = np.asarray(step_s)
-        elapsed = float(step_s.sum())
-        blob = det.state_to_bytes(state)
-        t1 = time.perf_counter()
-        det.state_from_bytes(blob)
-        load_s = time.perf_counter() - t1
-        figures["detectors"][kind] = {
-            "target_updates_per_s": targets * steps / elapsed,
-            # the machine is shared: the best step shows the detector's own speed, the mean includes
-            # whatever else ran at the time
-            "target_updates_per_s_best_step": targets / float(step_s.min()),
-            "target_updates_per_s_median_step": targets / float(np.median(step_s)),
-            "seconds": elapsed,
-            "alarms": n_alarms,
-            "state_bytes_per_target": len(blob) / targets,
-            "state_from_bytes_s": load_s,
-            **({"window": det.window} if isinstance(det, GLRT) else {}),
-        }
-    return figures
-
-
-def run_bench(args: Any) -> int:
-    """`hvwatch bench-detect`: prints target-updates/s per detector (goal >= 1,000,000 on one core)."""
-    import os
-
-    from services.cli import CliError
-
-    if args.targets < 1 or args.steps < 1:
-        raise CliError("--targets and --steps must be >= 1")
-    # One core: keep BLAS/OpenMP (not used here, but numpy may link one) from spreading out.
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    figures = bench(args.targets, args.steps)
-    print(f"detector updates on one core, {args.targets} targets x {args.steps} steps (goal >= 1,000,000/s):")
-    for kind, fig in figures["detectors"].items():
-        extra = f", window m={fig['window']}" if "window" in fig else ""
-        print(f"  {kind:7s} {fig['target_updates_per_s']:>14,.0f} target-updates/s mean, "
-              f"{fig['target_updates_per_s_best_step']:>14,.0f} best step "
-              f"({fig['state_bytes_per_target']:.0f} state bytes/target{extra})")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(figures, fh, indent=2)
-        print(f"wrote {args.json}")
-    return 0
