@@ -229,10 +229,11 @@ def _calibrate(p: argparse.ArgumentParser) -> None:
 
 @command("eval-detect", "services.eval_detect", "detection rate, false alarms and ADD (PROTOCOL §4)")
 def _eval_detect(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", choices=SCENARIOS, default="highway")
-    p.add_argument("--predictor", choices=PREDICTORS, default="meatp")
-    p.add_argument("--detector", choices=DETECTORS, default="cusum")
-    p.add_argument("--noise", type=int, choices=NOISE_LEVELS, default=0)
+    # None, not the defaults: services.eval_detect refuses them with --all (which covers them all)
+    p.add_argument("--scenario", choices=SCENARIOS, default=None, help="default highway; not with --all")
+    p.add_argument("--predictor", choices=PREDICTORS, default=None, help="default meatp; not with --all")
+    p.add_argument("--detector", choices=DETECTORS, default=None, help="default cusum; not with --all")
+    p.add_argument("--noise", type=int, choices=NOISE_LEVELS, default=None, help="default 0; not with --all")
     p.add_argument("--alpha", type=_alpha, default=1e-3)
     p.add_argument("--data", help="an `hvwatch simulate` output folder (default: the standard test run)")
     p.add_argument("--json", type=_out_file("--json"), help="write the result here")
@@ -249,7 +250,8 @@ def _eval_detect(p: argparse.ArgumentParser) -> None:
 @command("diagnose-detect", "services.diagnose_detect",
          "why the detectors false-alarm: causes and a kinematic reference")
 def _diagnose_detect(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", choices=SCENARIOS, default="highway")
+    # None, not highway: services.diagnose_detect refuses it with --all (which studies both)
+    p.add_argument("--scenario", choices=SCENARIOS, default=None, help="default highway; not with --all")
     p.add_argument("--predictor", choices=PREDICTORS, default="meatp")
     p.add_argument("--detector", choices=DETECTORS, default="cusum")
     p.add_argument("--alpha", type=_alpha, default=1e-3)

@@ -246,9 +246,13 @@ def run(args) -> int:
     from services.cli import SCENARIOS, CliError
     from services.errors import detection_vehicle_sets, predictor_available
 
-    scenarios = list(SCENARIOS) if args.all else [args.scenario]
     if args.all and args.data:
         raise CliError("--data: --all studies the scenarios' standard runs; drop --data or --all")
+    # the parser leaves --scenario None so that one given with --all, which would be ignored, is
+    # refused before the study starts; alone it defaults to highway
+    if args.all and args.scenario is not None:
+        raise CliError("--scenario: not with --all (it studies both scenarios)")
+    scenarios = list(SCENARIOS) if args.all else [args.scenario or "highway"]
     doc: dict[str, Any] = {"alpha": args.alpha, "scenarios": {}}
     for sc in scenarios:
         if not predictor_available(sc, args.predictor):

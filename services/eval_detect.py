@@ -182,6 +182,17 @@ def _say_if_short(sets, scenario: str) -> list[str]:
 # ------------------------------------------------------------------------------------ one cell (CLI)
 
 
+# One cell's coordinates. The parser leaves them None so that one given with --all, which would be
+# ignored (the grid covers them all), is seen and refused before hours of work; a cell fills them here.
+CELL_DEFAULTS: dict[str, Any] = {"scenario": "highway", "predictor": "meatp", "detector": "cusum", "noise": 0}
+ALL_IGNORES = {
+    "scenario": "it evaluates both scenarios; --update-scenario S recomputes one",
+    "predictor": "it evaluates every predictor; --update-scenario S --update-predictor P recomputes one",
+    "detector": "it evaluates every detector",
+    "noise": "it evaluates every noise level",
+}
+
+
 def run(args) -> int:
     from services.calibrate import DetectorFileError
     from services.cli import CliError
@@ -196,7 +207,13 @@ def run(args) -> int:
     if args.all:
         if args.data:
             raise CliError("--data: --all evaluates the scenarios' standard runs; drop --data or --all")
+        for name, why in ALL_IGNORES.items():
+            if getattr(args, name, None) is not None:
+                raise CliError(f"--{name}: not with --all ({why})")
         return run_all(args)
+    for name, value in CELL_DEFAULTS.items():
+        if getattr(args, name, None) is None:
+            setattr(args, name, value)
     if not predictor_available(args.scenario, args.predictor):
         raise CliError(f"--predictor: {args.predictor} has no shipped model for {args.scenario} "
                        f"({predictor_artifact(args.scenario, args.predictor)} is missing)")

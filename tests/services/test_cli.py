@@ -244,3 +244,30 @@ def test_a_run_without_calibration_vehicles_is_named_by_its_flag(tmp_path: Path,
     assert main(["calibrate", "--scenario", "highway", "--predictor", "cv", "--data", str(run)]) == 2
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert last.startswith(f"hvwatch calibrate: error: --data: {run}: calibration needs"), last
+
+
+@pytest.mark.parametrize(("argv", "flag"), [
+    (["eval-detect", "--all", "--scenario", "urban"], "--scenario"),
+    (["eval-detect", "--all", "--scenario", "highway"], "--scenario"),  # the default, given: still ignored
+    (["eval-detect", "--all", "--predictor", "cv"], "--predictor"),
+    (["eval-detect", "--all", "--detector", "glrt"], "--detector"),
+    (["eval-detect", "--all", "--noise", "4"], "--noise"),
+    (["eval-detect", "--all", "--update-scenario", "urban", "--predictor", "cv"], "--predictor"),
+    (["diagnose-detect", "--all", "--scenario", "urban"], "--scenario"),
+])
+def test_a_flag_all_would_ignore_is_refused_at_once(argv: list[str], flag: str, tmp_path: Path) -> None:
+    """Each of these was accepted and started the hours-long grid without the flag. A real process
+    under a timeout: should the refusal regress, the test fails in a minute instead of running for hours."""
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "report.json"  # had the grid started, nothing of it lands in reports/
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "services.cli", *argv, "--json", str(out)],
+                          capture_output=True, text=True, timeout=60, cwd=Path(__file__).parents[2])
+    assert proc.returncode == 2, proc.stderr
+    assert time.monotonic() - t0 < 30
+    assert proc.stderr.startswith(f"hvwatch {argv[0]}: error: {flag}: not with --all ("), proc.stderr
+    assert proc.stderr.count("\n") == 1  # one line, no traceback
+    assert list(tmp_path.iterdir()) == []
