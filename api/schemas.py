@@ -44,9 +44,13 @@ Lon = Annotated[float, Field(ge=-180.0, le=180.0, description="WGS84 longitude, 
 UnixTime = Annotated[float, Field(gt=0.0, lt=1e10, description="unix seconds (UTC)")]
 
 
+STEP_HZ = 10  # the service's one time grid: every CAV shares at 10 Hz, a step is 0.1 s
+STEP_MS = 1000 // STEP_HZ
+
+
 def step_of(t_s: float) -> int:
-    """The global 10 Hz grid: round(t * 10), half up."""
-    return math.floor(t_s * 10.0 + 0.5)
+    """The global 10 Hz grid: round(t * 10), half up (step n spans [n - 0.5, n + 0.5) tenths)."""
+    return math.floor(t_s * STEP_HZ + 0.5)
 
 
 class _Strict(BaseModel):

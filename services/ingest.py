@@ -146,11 +146,22 @@ def check_limits(
         loc = (*loc_prefix, i) if indexed else loc_prefix
         errors.extend(_beyond_coverage(msg, loc, max_lat))
         errors.extend(_beyond_sense_range(msg, loc, settings.max_sense_range_m))
-        if skew > 0 and abs(msg.t - now_s) > skew:
+        ahead = min(skew, settings.max_clock_ahead_s)
+        if skew > 0 and msg.t - now_s > ahead:
             errors.append(
                 _error(
                     (*loc, "t"),
-                    f"t is {msg.t - now_s:+.1f} s from the server clock (limit +-{skew:g} s)",
+                    f"t is {msg.t - now_s:+.1f} s ahead of the server clock (limit +{ahead:g} s, "
+                    "HVWATCH_MAX_CLOCK_AHEAD_S: is the CAV's clock running fast?)",
+                    msg.t,
+                )
+            )
+        elif skew > 0 and now_s - msg.t > skew:
+            errors.append(
+                _error(
+                    (*loc, "t"),
+                    f"t is {msg.t - now_s:+.1f} s from the server clock (limit -{skew:g} s, "
+                    "HVWATCH_MAX_CLOCK_SKEW_S)",
                     msg.t,
                 )
             )

@@ -146,7 +146,13 @@ class Settings(BaseSettings):
         4 * 1024 * 1024, ge=1024, description="413 above this, checked before parsing"
     )
     max_clock_skew_s: float = Field(
-        30.0, ge=0.0, description="422 when |t - server clock| exceeds this; 0 disables (replays at max rate)"
+        30.0, ge=0.0, description="422 when |t - server clock| exceeds this; 0 disables (replays at max "
+        "rate), and with it `max_clock_ahead_s` and the workers' wait for a step dated ahead"
+    )
+    max_clock_ahead_s: float = Field(
+        1.0, ge=0.0, description="422 when t is more than this ahead of the server clock (a CAV clock "
+        "running fast; GPS or NTP time is within milliseconds). A step dated ahead within it waits "
+        "in the worker for its time"
     )
     max_objects: int = Field(64, ge=1, le=1024, description="sensed objects per sample")
     max_past_samples: int = Field(31, ge=0, le=64, description="past samples a message may carry")

@@ -92,6 +92,7 @@ from typing import Any
 import numpy as np
 import redis
 
+from api.schemas import STEP_MS
 from services import heap, keys, logs, redis_client, windows
 from services.detectors import Detector, state_concat, state_take
 from services.fusion import FusedStep, empty_step, fuse_step, tracks_of
@@ -524,21 +525,35 @@ class Worker:
         """The next grace deadline after now of a buffered step (None: none ahead; a step past its
         deadline and still not due waits for something else: its predecessor, a neighbour)."""
         grace = self.settings.due_grace_ms
-        ahead = [e.first_ms + grace for slot in self.buffer.values() for e in slot.values()
-                 if e.first_ms + grace > now_ms]
+        ahead = [self._not_before_ms(step, e) + grace for slot in self.buffer.values()
+                 for step, e in slot.items() if self._not_before_ms(step, e) + grace > now_ms]
         return min(ahead) if ahead else None
+
+    def _not_before_ms(self, step: int, entry: DueEntry) -> int:
+        """When a step's grace starts: its first report's arrival, and on a live clock (the skew check
+        on: message times are the server's time) not before the step's own time. A message dated
+        ahead (a CAV's clock running fast, within the API's limit) then waits for its step to come,
+        with the other CAVs' reports of it, instead of being committed at once, which would make
+        every other CAV's reports of the steps before it late, so the region blind, for as long as
+        the clock runs ahead."""
+        if self.settings.max_clock_skew_s <= 0:
+            return entry.first_ms  # replays: simulated time runs ahead of the wall clock
+        return max(entry.first_ms, step * STEP_MS - STEP_MS // 2)  # the step's first instant
 
     def _due_items(self, now_ms: int) -> list[Item]:
         grace = self.settings.due_grace_ms
+        live_clock = self.settings.max_clock_skew_s > 0
         items: list[Item] = []
         for (partition, region), slot in self.buffer.items():
             if not slot:
                 continue
-            latest = max(slot)
+            # a later step's data means the earlier steps are complete, unless it is dated ahead
+            latest = max((s for s in slot if not live_clock or s * STEP_MS - STEP_MS // 2 <= now_ms),
+                         default=min(slot))
             expected = self.committed.get(region, -1) + 1
             for step in sorted(slot):
                 entry = slot[step]
-                if not (step < latest or now_ms >= entry.first_ms + grace):
+                if not (step < latest or now_ms >= self._not_before_ms(step, entry) + grace):
                     break  # steps stay in order within a region
                 if 0 < expected < step and now_ms < entry.first_ms + self.settings.reorder_wait_ms:
                     # the step before has not arrived: requests may be applied out of order under load,

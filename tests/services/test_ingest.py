@@ -58,6 +58,22 @@ def test_limits() -> None:
     assert check_limits([ok], Settings(max_clock_skew_s=0), NOW + 1e6) == []  # 0 disables the skew check
 
 
+def test_a_message_dated_ahead_of_the_server_clock_has_its_own_tighter_limit() -> None:
+    """Late by up to the skew is accepted (queues, retries), ahead by more than `max_clock_ahead_s`
+    is not: a fast clock dates reports into steps that have not happened. Skew 0 turns both off."""
+    s = Settings(max_clock_skew_s=30, max_clock_ahead_s=1.0)
+    assert check_limits([msg(t=NOW + 0.9)], s, NOW) == []
+    assert check_limits([msg(t=NOW - 29.0)], s, NOW) == []
+    (ahead,) = check_limits([msg(t=NOW + 1.5)], s, NOW)
+    assert ahead["loc"] == ("body", "t") and "+1.5 s ahead" in ahead["msg"]
+    assert "HVWATCH_MAX_CLOCK_AHEAD_S" in ahead["msg"]
+    (late,) = check_limits([msg(t=NOW - 31.0)], s, NOW)
+    assert "-31.0 s" in late["msg"] and "HVWATCH_MAX_CLOCK_SKEW_S" in late["msg"]
+    tight_skew = Settings(max_clock_skew_s=1.5, max_clock_ahead_s=5.0)
+    assert check_limits([msg(t=NOW + 2.0)], tight_skew, NOW)  # the lower of the two limits
+    assert check_limits([msg(t=NOW + 100.0)], Settings(max_clock_skew_s=0, max_clock_ahead_s=1.0), NOW) == []
+
+
 def test_sensed_objects_beyond_the_sense_range_are_refused() -> None:
     """An object far from the CAV (one region tile step each, for ~45 bytes of body) is a 422; the
     range is measured across the antimeridian and in past samples too."""

@@ -282,6 +282,59 @@ def test_two_workers_in_step_hand_over_with_the_predictions_of_the_other(
     assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
 
 
+def _live_run(redis_url: str, artifacts: Path, rogue: bool) -> tuple[dict[str, int], float, int]:
+    """A fleet's steps 0-54 dated on the real clock (step 50 is now), fed in two parts 0.6 s apart
+    (longer than `reorder_wait_ms`, so a step ahead is not waited for as out of order), with (rogue)
+    one message of a CAV whose clock runs 3 s fast among the first part. Returns the committed
+    counts, the late steps, and the region's last committed step."""
+    client = redis.Redis.from_url(redis_url)
+    client.flushdb()
+    settings = make_settings(redis_url, artifacts, partitions=1, max_clock_skew_s=30.0)  # a live clock
+    fleet = build_fleet(steps=55, abnormal_at=None)
+    models = load_models(settings)
+    t0_s = round(time.time() - 5.0, 1)
+
+    def feed(steps: range, extra: list[dict]) -> None:
+        async def go() -> None:
+            redis_async = redis_client.async_client(settings)
+            store = ShareStore(redis_async, settings)
+            for s in steps:
+                await store.apply([ShareMessage(**m) for m in messages_at(fleet, s, t0_s)])
+            if extra:
+                await store.apply([ShareMessage(**m) for m in extra])
+            await redis_async.aclose()
+
+        asyncio.run(go())
+
+    fast = messages_at(fleet, 54, t0_s)[0] | {"cav_id": "fast-clock", "seq": 1, "sensed": []}
+    fast["t"] = round(t0_s + 8.0, 1)  # step 80: 3 s ahead of the server clock
+    feed(range(0, 45), [fast] if rogue else [])
+    worker = Worker(settings, "w-live-clock", models=models)
+    until = time.monotonic() + 0.6
+    while time.monotonic() < until:
+        worker.run_once()  # everything due is worked off; the rogue step, ahead, waits for its time
+    feed(range(45, 55), [])
+    drain(worker, settings)
+    worker.stats.flush(client)
+    region = client.zrange(keys.region_index(0), 0, -1)[0].decode()
+    last = int(client.hget(keys.region_state(0, region), "step")) - round(t0_s * 10)
+    return committed_counts(settings, models[1]), float(client.hget(keys.STATS, "late_steps") or 0), last
+
+
+def test_a_message_dated_ahead_waits_for_its_step_instead_of_blinding_the_region(
+    redis_url: str, artifacts: Path
+) -> None:
+    """On a live clock (the skew check on) a message dated 3 s ahead (a fast CAV clock; the API
+    refuses more than `max_clock_ahead_s`, the worker must not depend on it) is not committed before
+    its step comes: the other CAVs' reports of the steps before it are detected as without it
+    (before: its step was committed once the reorder wait ran out, and steps 45-54 of every other
+    CAV came late, undetected)."""
+    control, control_late, control_last = _live_run(redis_url, artifacts, rogue=False)
+    counts, late, last = _live_run(redis_url, artifacts, rogue=True)
+    assert (late, last) == (0.0, 80) and (control_late, control_last) == (0.0, 54)
+    assert counts == control and max(counts.values()) > 0
+
+
 def test_the_worker_counts_and_restarts_a_state_of_another_calibration(
     artifacts: Path, redis_url: str
 ) -> None:
