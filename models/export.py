@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import json
 import tempfile
 import warnings
 from pathlib import Path
@@ -385,14 +386,32 @@ def reexport(scenario: str, name: str, directory: Path | str, source: str = "aut
     return card
 
 
+def _check_run_scenario(data: Path, scenario: str) -> None:
+    """CliError naming --data when `data` is a run of the other built-in scenario: the parity would be
+    measured on windows the predictor was not made for, and the card would record them as its own.
+    A user's own network (scenario "custom") is allowed, as calibrate allows it. Checked from
+    meta.json alone, before any graph is read."""
+    from services.cli import SCENARIOS, CliError
+
+    try:
+        meta = json.loads((data / "meta.json").read_text())
+    except (OSError, ValueError) as exc:  # ValueError: bad JSON or not UTF-8
+        raise CliError(f"--data: {data}: meta.json is not readable JSON ({exc})") from None
+    run_scenario = meta.get("scenario") if isinstance(meta, dict) else None
+    if run_scenario in SCENARIOS and run_scenario != scenario:
+        raise CliError(f"--data: {data} is a {run_scenario} run, not --scenario {scenario}")
+
+
 def run(args) -> int:
     import sys
 
     from services.cli import CliError
 
     data = Path(args.data) if args.data else None
-    if data is not None and not (data / "meta.json").is_file():
-        raise CliError(f"--data: {data} is not an `hvwatch simulate` folder (no meta.json)")
+    if data is not None:
+        if not (data / "meta.json").is_file():
+            raise CliError(f"--data: {data} is not an `hvwatch simulate` folder (no meta.json)")
+        _check_run_scenario(data, args.scenario)
     for name in args.model:
         card = artifact_paths(args.out, args.scenario, name)["card"]
         if not card.is_file():  # checked before any work, and named as the folder it is

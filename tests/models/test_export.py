@@ -243,3 +243,24 @@ def test_shipped_artifacts_stay_under_5_mb() -> None:
 
     total = sum(p.stat().st_size for p in ARTIFACTS_DIR.iterdir() if p.is_file())
     assert total < 5_000_000, f"models/artifacts holds {total / 1e6:.2f} MB"
+
+
+@pytest.mark.parametrize("meta", ['{"scenario": "highway"}', '{"scenario": '])
+def test_export_refuses_a_run_of_the_other_scenario(tmp_path: Path, meta: str, capsys) -> None:
+    """`--scenario urban --data <a highway run>` measured the urban predictor's parity on highway windows
+    and recorded them in its card. Refused from meta.json alone, before any graph is read; a damaged
+    meta.json is one line too."""
+    from services.cli import main
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "meta.json").write_text(meta)
+    out = tmp_path / "artifacts"
+    out.mkdir()
+    assert main(["export", "--scenario", "urban", "--model", "meatp", "--out", str(out),
+                 "--data", str(run)]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    expected = ("is a highway run, not --scenario urban" if "highway" in meta
+                else "meta.json is not readable JSON")
+    assert last.startswith(f"hvwatch export: error: --data: {run}") and expected in last, last
+    assert list(out.iterdir()) == []
