@@ -52,11 +52,15 @@ def _clean_input(value: Any) -> Any:
     return None
 
 
+MAX_REASONS = 50  # a 422 lists at most this many reasons, then says how many more there were
+
+
 async def validation_error(_request: Request, exc: Exception) -> JSONResponse:
-    """422 with one reason per problem: where (`loc`), what (`msg`), and the bad scalar if short."""
+    """422 with one reason per problem: where (`loc`), what (`msg`), and the bad scalar if short; at
+    most `MAX_REASONS` of them (a body with 300,000 unknown keys is 300,000 reasons)."""
     errors = exc.errors() if isinstance(exc, RequestValidationError) else []
     detail = []
-    for err in errors:
+    for err in errors[:MAX_REASONS]:
         item: dict[str, Any] = {
             "type": err.get("type", "value_error"),
             "loc": list(err.get("loc", ())),
@@ -66,6 +70,9 @@ async def validation_error(_request: Request, exc: Exception) -> JSONResponse:
         if echo is not None:
             item["input"] = echo
         detail.append(item)
+    if len(errors) > MAX_REASONS:
+        detail.append({"type": "too_many_errors", "loc": [],
+                       "msg": f"and {len(errors) - MAX_REASONS} more problems not listed"})
     return JSONResponse({"detail": detail}, status_code=422)
 
 

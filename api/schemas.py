@@ -114,7 +114,7 @@ class PastSample(_Strict):
 
     t: UnixTime
     own: OwnState
-    sensed: list[SensedObject] = Field(default_factory=list, max_length=MAX_SENSED_WIRE)
+    sensed: list[SensedObject] = Field(default_factory=list, max_length=MAX_SENSED_WIRE, fail_fast=True)
     # its objects' rule (each once, never the CAV itself) is checked by ShareMessage, which knows the CAV
 
 
@@ -141,10 +141,11 @@ class ShareMessage(_Strict):
     )
     t: UnixTime
     own: OwnState
-    sensed: list[SensedObject] = Field(default_factory=list, max_length=MAX_SENSED_WIRE)
+    sensed: list[SensedObject] = Field(default_factory=list, max_length=MAX_SENSED_WIRE, fail_fast=True)
     past: list[PastSample] = Field(
         default_factory=list,
         max_length=MAX_PAST_WIRE,
+        fail_fast=True,
         description="earlier samples, each strictly before t and on its own 10 Hz step",
     )
 
@@ -195,7 +196,9 @@ class ShareBatch(_Strict):
         }
     )
 
-    messages: list[ShareMessage] = Field(min_length=1, max_length=MAX_BATCH_WIRE)
+    # fail_fast on every list: validation stops at the first bad element, so a body of 100,000
+    # empty objects is one reason, not 400,000 built and sent back while the event loop waits
+    messages: list[ShareMessage] = Field(min_length=1, max_length=MAX_BATCH_WIRE, fail_fast=True)
 
     @model_validator(mode="after")
     def _each_message_once(self) -> ShareBatch:

@@ -144,8 +144,6 @@ def check_limits(
     max_lat = keys.covered_lat_deg(settings.region_deg)
     for i, msg in enumerate(messages):
         loc = (*loc_prefix, i) if indexed else loc_prefix
-        errors.extend(_beyond_coverage(msg, loc, max_lat))
-        errors.extend(_beyond_sense_range(msg, loc, settings.max_sense_range_m))
         ahead = min(skew, settings.max_clock_ahead_s)
         if skew > 0 and msg.t - now_s > ahead:
             errors.append(
@@ -190,6 +188,10 @@ def check_limits(
                         len(past.sensed),
                     )
                 )
+        # the per-object reasons last: a reply lists the first reasons only (`api.app.MAX_REASONS`),
+        # and "65 objects, at most 64" says more than 65 lines of one per object
+        errors.extend(_beyond_coverage(msg, loc, max_lat))
+        errors.extend(_beyond_sense_range(msg, loc, settings.max_sense_range_m))
     return errors
 
 
@@ -310,6 +312,16 @@ def _digest(slot_names: list[bytes], chunks: list[tuple[int, bytes]]) -> bytes:
     return h.digest()
 
 
+class RegionStepLimit(ValueError):
+    """A request whose positions fall on more (region, step) pairs than `max_region_steps_per_request`
+    (nothing of it is written)."""
+
+    def __init__(self, n_region_steps: int, limit: int) -> None:
+        super().__init__(f"the positions fall on {n_region_steps} (region tile, 10 Hz step) pairs, at "
+                         f"most {limit} per request (HVWATCH_MAX_REGION_STEPS_PER_REQUEST): split it")
+        self.n_region_steps = n_region_steps
+
+
 class ShareStore:
     """Applies validated messages to Redis (see the module docstring)."""
 
@@ -350,9 +362,15 @@ class ShareStore:
         return key_list, argv
 
     async def apply(self, messages: list[ShareMessage], now_ms: int | None = None) -> list[dict[str, Any]]:
-        """Write the messages; per message `api.schemas.ShareAck` fields as a plain dict (the hot path)."""
+        """Write the messages; per message `api.schemas.ShareAck` fields as a plain dict (the hot path).
+        Raises `RegionStepLimit`, before writing anything, for a request spread over too many region
+        steps (200 messages in 200 tiles with 31 past samples each were 6,400 region steps, 8 s of a
+        worker's time, for 386 kB)."""
         now_ms = int(time.time() * 1000) if now_ms is None else now_ms
         plans = plan_messages(messages, self.settings)
+        n_region_steps = sum(len(plan.slots) for plan in plans.values())
+        if n_region_steps > self.settings.max_region_steps_per_request:
+            raise RegionStepLimit(n_region_steps, self.settings.max_region_steps_per_request)
         applied = [False] * len(messages)
         rows = [0] * len(messages)
         order: list[PartitionPlan] = []

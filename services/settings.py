@@ -157,6 +157,11 @@ class Settings(BaseSettings):
     max_objects: int = Field(64, ge=1, le=1024, description="sensed objects per sample")
     max_past_samples: int = Field(31, ge=0, le=64, description="past samples a message may carry")
     max_batch_messages: int = Field(5000, ge=1, le=100_000, description="messages per /v1/shares:batch")
+    max_region_steps_per_request: int = Field(
+        256, ge=1, le=1_000_000, description="422 when one request's positions fall on more (region tile, "
+        "10 Hz step) pairs than this: each is a unit of the workers' work. One fleet step of a gateway "
+        "touches a few, a CAV's first report with 31 past samples 32 (more at a tile border)"
+    )
     cav_max_messages_per_s: float = Field(
         0.0, ge=0.0, description="messages per second one cav_id may post to one API process, sustained "
         "(beyond: 429, or status rate_limited in a batch; nothing of it stored); 0: no limit. A CAV "

@@ -27,7 +27,7 @@ from pydantic import BaseModel, ValidationError
 
 from api.deps import CavAuth, CavRateDep, SettingsDep, StoreDep
 from api.schemas import BatchAck, ShareAck, ShareBatch, ShareMessage
-from services.ingest import check_limits
+from services.ingest import RegionStepLimit, ShareStore, check_limits
 from services.settings import CavIds
 
 router = APIRouter(prefix="/v1", tags=["shares"])
@@ -92,6 +92,15 @@ def _refuse_foreign_cav_ids(allowed: CavIds | None, messages: list[ShareMessage]
     raise HTTPException(status.HTTP_403_FORBIDDEN, detail=detail)
 
 
+async def _apply(store: ShareStore, messages: list[ShareMessage]) -> list[dict]:
+    """store.apply, with a request spread over too many region steps a 422 (nothing written)."""
+    try:
+        return await store.apply(messages)
+    except RegionStepLimit as exc:
+        raise RequestValidationError([{"type": "value_error", "loc": ("body",), "msg": str(exc),
+                                       "input": exc.n_region_steps}]) from None
+
+
 def _retry_after(wait_s: float) -> str:
     return str(max(1, math.ceil(wait_s)))  # whole seconds, as the header takes them
 
@@ -131,7 +140,7 @@ async def post_share(request: Request, allowed: CavAuth, settings: SettingsDep, 
                 status.HTTP_429_TOO_MANY_REQUESTS, headers={"Retry-After": _retry_after(wait_s)},
                 detail=(f"cav_id {message.cav_id!r} is over {settings.cav_max_messages_per_s:g} messages "
                         f"per second (burst {settings.cav_burst_messages}); nothing was stored"))
-    acks = await store.apply([message])
+    acks = await _apply(store, [message])
     if acks[0]["status"] == "conflict":
         _count(request, acks)
         stored = acks[0]["observations"]
@@ -177,11 +186,11 @@ async def post_share_batch(
         raise RequestValidationError(errors)
     wait_s = 0.0
     if rate is None:
-        acks = await store.apply(batch.messages)
+        acks = await _apply(store, batch.messages)
     else:
         admitted, wait_s = rate.admit([m.cav_id for m in batch.messages], time.monotonic())
         kept = [m for m, ok in zip(batch.messages, admitted, strict=True) if ok]
-        stored = iter(await store.apply(kept) if kept else [])
+        stored = iter(await _apply(store, kept) if kept else [])
         # in the batch's order: a message over the rate limit stored nothing
         acks = [next(stored) if ok else
                 {"cav_id": m.cav_id, "seq": m.seq, "status": "rate_limited", "observations": 0}

@@ -219,6 +219,54 @@ def test_a_bad_message_rejects_the_whole_batch(live_api: LiveApi) -> None:
     assert dbsize(live_api) == 0
 
 
+def test_a_body_of_many_bad_objects_gets_a_short_422(live_api: LiveApi) -> None:
+    """Validation stops at the first bad list element (90 KB of 30 messages of 1,024 empty objects
+    was 92,160 reasons, an 8.4 MB reply built while the event loop waited), and a reply lists at
+    most MAX_REASONS reasons and says how many more there were (300 unknown keys of one object)."""
+    from api.app import MAX_REASONS
+
+    item = message(seq=1) | {"sensed": [{}] * 1024}
+    with live_api.client() as c:
+        many_objects = c.post("/v1/shares:batch", json={"messages": [item] * 30})
+        many_keys = c.post("/v1/shares", json=message(seq=2) | {f"k{i}": 1 for i in range(300)})
+    assert many_objects.status_code == 422
+    assert len(many_objects.json()["detail"]) <= 4  # the first object's reasons
+    assert many_objects.json()["detail"][0]["loc"][:4] == ["body", "messages", 0, "sensed"]
+    detail = many_keys.json()["detail"]
+    assert many_keys.status_code == 422 and len(detail) == MAX_REASONS + 1
+    assert detail[-1]["type"] == "too_many_errors" and f"{300 - MAX_REASONS} more" in detail[-1]["msg"]
+    assert dbsize(live_api) == 0
+
+
+def test_a_request_over_too_many_region_steps_is_422_and_stores_nothing(redis_url: str) -> None:
+    """Each message's own fix in a tile of its own, with 9 past samples: 8 messages are 80 (region,
+    step) pairs of worker work, over a limit of 50 (a 386 kB batch was 6,400 region steps, 8 s of a
+    worker's time); 4 of them (40) pass."""
+    settings = service_settings(redis_url, max_region_steps_per_request=50)
+    server, thread, url = start_api(settings)
+    now = time.time()
+
+    def spread(i: int) -> dict:
+        own = {"lat": 41.8077 + 0.1 * i, "lon": -72.2540}  # 0.1 degrees apart: two tiles apart
+        past = [{"t": now - 0.1 * k, "own": own} for k in range(1, 10)]
+        return message(seq=i, t=now, own=own, sensed=[], past=past) | {"cav_id": f"cav-{i}"}
+
+    try:
+        headers = {"Authorization": f"Bearer {CAV_TOKEN}"}
+        over = httpx.post(f"{url}/v1/shares:batch", json={"messages": [spread(i) for i in range(8)]},
+                          headers=headers)
+        assert over.status_code == 422, over.text
+        (reason,) = over.json()["detail"]
+        assert reason["input"] == 80 and "HVWATCH_MAX_REGION_STEPS_PER_REQUEST" in reason["msg"]
+        assert redis.Redis.from_url(redis_url).dbsize() == 0
+        within = httpx.post(f"{url}/v1/shares:batch", json={"messages": [spread(i) for i in range(4)]},
+                            headers=headers)
+        assert within.status_code == 202 and within.json()["accepted"] == 4
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+
+
 def test_batch_over_the_message_limit_is_422(redis_url: str) -> None:
     settings = service_settings(redis_url, max_batch_messages=3)
     server, thread, url = start_api(settings)
