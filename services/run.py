@@ -8,7 +8,9 @@ socket, and answered the next `up`'s health check). With no `HVWATCH_CAV_TOKENS`
 `HVWATCH_SUBSCRIBER_TOKENS` it makes random ones and prints them. Ctrl-C (SIGINT) or SIGTERM stops
 the API, then the workers (each finishes its batch), then Redis; if any child dies, its own
 redis-server included, `up` stops the others and exits non-zero (a dead redis-server with the last
-lines of its own log, kept in the folder). A port already in use is refused before anything starts.
+lines of its own log, kept in the folder). Before anything starts, `up` refuses an address it cannot
+listen on (naming --host or --port, whichever is at fault, as `api` does) and loads the worker's
+models once, so a bad HVWATCH_ARTIFACTS_DIR is one line, not a worker dying after redis and the API.
 The folder goes at the stop; a folder left by an `up` that was killed (SIGKILL) is removed by the
 next `up` of the same user. `api` exits 0 on SIGTERM, as the worker does.
 """
@@ -16,6 +18,7 @@ next `up` of the same user. `api` exits 0 on SIGTERM, as the worker does.
 from __future__ import annotations
 
 import ctypes
+import errno
 import functools
 import os
 import secrets
@@ -72,6 +75,8 @@ def run_api(args: Any) -> int:
     _require_redis(settings)
     if not 0 < args.port < 65536:
         raise CliError(f"--port must be in 1..65535, got {args.port}")
+    # before create_app: uvicorn would log "serving", then fail to bind with its own exit status 3
+    refuse_unbindable(args.host, args.port)
     try:
         uvicorn.run(
             create_app(settings),
@@ -93,19 +98,26 @@ def run_api(args: Any) -> int:
     return 0
 
 
+def load_worker_models(settings: Settings) -> tuple[Any, Any]:
+    """The worker's predictor and detector (`services.worker.load_models`), or the one-line CliError
+    naming what is wrong: `worker` runs on them, `up` loads them once to refuse before it starts."""
+    from models.runtime import ModelFileError
+    from services import worker
+
+    try:
+        return worker.load_models(settings)
+    except (FileNotFoundError, ModelFileError) as exc:  # a missing or damaged artifact: one line
+        raise CliError(f"HVWATCH_ARTIFACTS_DIR ({settings.artifacts_dir}): {exc}") from None
+    except ValueError as exc:  # e.g. a calibration without HVWATCH_NOISE_LEVEL's section: its own words
+        raise CliError(str(exc)) from None
+
+
 def run_worker(args: Any) -> int:
     from services import worker
 
     settings = get_settings()
     _require_redis(settings)
-    from models.runtime import ModelFileError
-
-    try:
-        models = worker.load_models(settings)
-    except (FileNotFoundError, ModelFileError) as exc:  # a missing or damaged artifact: one line
-        raise CliError(f"HVWATCH_ARTIFACTS_DIR ({settings.artifacts_dir}): {exc}") from None
-    except ValueError as exc:  # e.g. a calibration without HVWATCH_NOISE_LEVEL's section: its own words
-        raise CliError(str(exc)) from None
+    models = load_worker_models(settings)
     return worker.run(settings, args.name, models)
 
 
@@ -128,15 +140,29 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
-def _refuse_busy_port(host: str, port: int) -> None:
-    """`up` waits for its API's /healthz: another process on the port (a stale `up`'s API) answered it."""
+def refuse_unbindable(host: str, port: int) -> None:
+    """CliError naming --host or --port, whichever is at fault, unless a listening socket can be bound
+    there as uvicorn binds it (IPv6 when the host has a colon). `up` waits for its API's /healthz:
+    another process on the port (a stale `up`'s API) answered it; `api` logged "serving", then failed
+    inside uvicorn with its own exit status."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     with socket.socket(family) as probe:
         probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn: TIME_WAIT is no user
         try:
             probe.bind((host, port))
-        except OSError as exc:  # in use, most often; or --host is no address of this machine
-            raise CliError(f"--port {port}: cannot listen on {host}:{port} ({exc.strerror})") from None
+        except socket.gaierror as exc:  # bind resolves a name: this one resolves to nothing
+            raise CliError(f"--host {host!r}: cannot resolve it ({exc.strerror})") from None
+        except OverflowError:  # the CLI's type refuses these; a caller's own namespace may not
+            raise CliError(f"--port must be in 1..65535, got {port}") from None
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                raise CliError(f"--port {port}: cannot listen on {host}:{port} ({exc.strerror})") from None
+            if exc.errno == errno.EACCES:
+                raise CliError(f"--port {port}: cannot listen on {host}:{port} ({exc.strerror}: a port "
+                               "below 1024 needs root or CAP_NET_BIND_SERVICE)") from None
+            if exc.errno == errno.EADDRNOTAVAIL:
+                raise CliError(f"--host {host!r}: not an address of this machine ({exc.strerror})") from None
+            raise CliError(f"--host {host!r}: cannot listen on {host}:{port} ({exc.strerror})") from None
 
 
 REDIS_LOG = "redis.log"  # redis-server's own log, in `up`'s folder: shown when it fails, gone at the stop
@@ -281,7 +307,10 @@ def run_up(args: Any) -> int:
         raise CliError(f"--workers must be at least 1, got {args.workers}")
     if not 0 < args.port < 65536:
         raise CliError(f"--port must be in 1..65535, got {args.port}")
-    _refuse_busy_port(args.host, args.port)
+    refuse_unbindable(args.host, args.port)
+    # the worker's models, loaded here once: a bad HVWATCH_ARTIFACTS_DIR (or calibration) is refused
+    # before redis and the API start, not found by a worker that dies once they run
+    load_worker_models(settings)
     env = dict(os.environ)
     redis_proc = None
     stopping = False

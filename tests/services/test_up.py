@@ -339,3 +339,49 @@ def test_a_ctrl_c_while_the_api_starts_is_not_held_for_the_start_timeout() -> No
     finally:
         sleeper.kill()
         sleeper.wait()
+
+
+def _cli(argv: list[str], env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    """`hvwatch ARGV` as a real process: should a refusal regress, the timeout ends what it started."""
+    return subprocess.run([sys.executable, "-m", "services.cli", *argv], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=60)
+
+
+def test_api_and_up_refuse_an_address_they_cannot_listen_on_naming_the_flag(tmp_path: Path) -> None:
+    """`api` logged "serving" and then exited 3 inside uvicorn; `up` blamed --port for a bad --host."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("HVWATCH_")}
+    env.update({"HVWATCH_REDIS_URL": "redis://127.0.0.1:1/0",  # nobody there: the API would wait
+                "TMPDIR": str(_up_tmp(tmp_path))})
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        busy = holder.getsockname()[1]
+        cases = [
+            (["api", "--port", str(busy)], f"--port {busy}: cannot listen on 127.0.0.1:{busy} "
+             "(Address already in use)"),
+            (["up", "--port", str(busy)], f"--port {busy}: cannot listen on 127.0.0.1:{busy} "
+             "(Address already in use)"),
+            (["api", "--host", "not a host!!", "--port", "8000"], "--host 'not a host!!': cannot resolve"),
+            (["up", "--host", "not a host!!", "--port", "8000"], "--host 'not a host!!': cannot resolve"),
+            # TEST-NET-1 (RFC 5737): an address, but none of this machine's
+            (["api", "--host", "192.0.2.1", "--port", "8000"], "--host '192.0.2.1': not an address"),
+        ]
+        for argv, reason in cases:
+            out = _cli(argv, env)
+            assert out.returncode == 2, out.stderr
+            assert out.stderr.startswith(f"hvwatch {argv[0]}: error: {reason}"), out.stderr
+            assert out.stderr.count("\n") == 1 and "serving" not in out.stderr, out.stderr
+    assert list(_up_tmp(tmp_path).glob("hvwatch-up-*")) == []  # `up` made no folder: nothing started
+
+
+def test_up_refuses_missing_models_before_starting_anything(tmp_path: Path) -> None:
+    """The worker found HVWATCH_ARTIFACTS_DIR empty only after `up` had started redis and the API,
+    and `up` exited 1. Now one line naming the variable, exit 2, and no redis folder made."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("HVWATCH_")}
+    env.update({"HVWATCH_ARTIFACTS_DIR": str(tmp_path / "nonexistent"), "TMPDIR": str(_up_tmp(tmp_path))})
+    out = _cli(["up", "--port", str(free_port())], env)
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.startswith(f"hvwatch up: error: HVWATCH_ARTIFACTS_DIR ({tmp_path / 'nonexistent'}): ")
+    assert out.stderr.count("\n") == 1 and out.stdout == "", (out.stdout, out.stderr)
+    # (the folder: something the worker's imports load leaves a file of its own in TMPDIR)
+    assert list(_up_tmp(tmp_path).glob("hvwatch-up-*")) == []
