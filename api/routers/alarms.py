@@ -144,8 +144,18 @@ class AlarmHub:
         self._ready = asyncio.Event()
         self.last_id = "0-0"
 
-    async def subscribe(self, sub: Subscriber) -> None:
-        """Join the fan-out; ConnectionError when the hub cannot start (Redis unreachable)."""
+    def join(self, sub: Subscriber, limit: int) -> bool:
+        """Add `sub` to the fan-out unless `limit` subscribers are there already. No await between
+        the count and the add: connections accepted at the same moment cannot all pass the count
+        (12 concurrent ones all got in under a limit of 3 when the count came before an await)."""
+        if len(self.subscribers) >= limit:
+            return False
+        self.subscribers.add(sub)
+        self.metrics.subscribers.set(len(self.subscribers))
+        return True
+
+    async def start(self) -> None:
+        """The XREAD loop running; ConnectionError when it cannot start (Redis unreachable)."""
         if self._task is None or self._task.done():
             self._ready.clear()
             self._task = asyncio.create_task(self._run())
@@ -157,8 +167,6 @@ class AlarmHub:
             failure = self._task.exception() if self._task.done() else None  # retrieved: no warning
             why = type(failure).__name__ if failure else f"no reply in {HUB_START_TIMEOUT_S:g} s"
             raise ConnectionError(f"alarm stream unavailable ({why})")
-        self.subscribers.add(sub)
-        self.metrics.subscribers.set(len(self.subscribers))
 
     def unsubscribe(self, sub: Subscriber) -> None:
         self.subscribers.discard(sub)
@@ -297,15 +305,16 @@ async def alarms_ws(websocket: WebSocket) -> None:
         return
     client: AsyncClient = app.state.redis
     hub: AlarmHub = app.state.hub
-    if len(hub.subscribers) >= settings.ws_max_subscribers:
+    sub = Subscriber(targets, bbox, settings.ws_queue_max)
+    if not hub.join(sub, settings.ws_max_subscribers):
         metrics.ws_refused.labels("full").inc()
         await websocket.close(CLOSE_TRY_LATER, f"{settings.ws_max_subscribers} subscribers already "
                               "(HVWATCH_WS_MAX_SUBSCRIBERS); try again later")
         return
-    sub = Subscriber(targets, bbox, settings.ws_queue_max)
     try:
-        await hub.subscribe(sub)
+        await hub.start()
     except ConnectionError as exc:
+        hub.unsubscribe(sub)
         metrics.ws_refused.labels("unavailable").inc()
         await websocket.close(1011, f"{exc}; reconnect"[:120])
         return

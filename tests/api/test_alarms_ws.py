@@ -27,7 +27,7 @@ async def collect(url: str, want: int, timeout_s: float = 20.0) -> tuple[dict, l
 
 def test_an_abnormal_track_raises_an_alarm_over_the_socket(live_api: LiveApi, worker_thread) -> None:
     fleet = build_fleet(steps=110, abnormal_at=60)
-    t0 = round(time.time(), 1)
+    t0 = round(time.time() - 12.0, 1)  # 11 s of steps posted within a second: all in the past, none ahead
     got: list[dict] = []
     subscribed = threading.Event()
 
@@ -323,6 +323,32 @@ def test_subscribers_beyond_the_cap_are_told_to_try_later(redis_url: str) -> Non
         import httpx
 
         assert 'hvwatch_ws_refused_total{reason="full"} 1.0' in httpx.get(f"{url}/metrics", timeout=10).text
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+
+
+def test_subscribers_connecting_at_the_same_moment_do_not_pass_the_cap_together(redis_url: str) -> None:
+    """12 connections opened at once against a cap of 3: exactly 3 get their hello, 9 are closed
+    with 1013 (before: the count came before an await, and all 12 passed it)."""
+    server, thread, url = start_api(service_settings(redis_url, ws_max_subscribers=3))
+    ws_url = "ws://" + url[len("http://"):] + f"/v1/alarms?token={SUB_TOKEN}"
+    try:
+        async def first_frame(ws) -> str:
+            try:
+                return json.loads(await asyncio.wait_for(ws.recv(), 10))["type"]
+            except websockets.ConnectionClosed as exc:
+                return str(exc.rcvd.code)
+
+        async def go() -> list[str]:
+            sockets = await asyncio.gather(*(websockets.connect(ws_url) for _ in range(12)))
+            try:
+                return await asyncio.gather(*(first_frame(ws) for ws in sockets))
+            finally:
+                await asyncio.gather(*(ws.close() for ws in sockets))
+
+        outcomes = asyncio.run(go())
+        assert sorted(outcomes) == ["1013"] * 9 + ["hello"] * 3, outcomes
     finally:
         server.should_exit = True
         thread.join(timeout=10)

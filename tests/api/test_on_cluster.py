@@ -47,7 +47,7 @@ def test_the_service_runs_on_a_cluster(request: pytest.FixtureRequest, fixture: 
         listener.start()
         assert subscribed.wait(10)
         fleet = build_fleet(steps=110, abnormal_at=60)
-        t0 = round(time.time(), 1)
+        t0 = round(time.time() - 12.0, 1)  # 11 s of steps posted within a second: none ahead of the clock
         with api.client() as c:
             for s in range(fleet.x_m.shape[0]):
                 r = c.post("/v1/shares:batch", json={"messages": messages_at(fleet, s, t0)})
