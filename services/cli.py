@@ -13,6 +13,7 @@ import os
 import re
 import signal
 import sys
+import tempfile
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -60,43 +61,70 @@ def _int_in(name: str, low: int, high: int | None = None) -> Callable[[str], int
     return parse
 
 
-def _creatable(name: str, path: Path) -> None:
-    """argparse's error naming `name` unless `path` can be made: its first existing ancestor is a
-    folder this process may write in (checked before the work, not after an hour of it)."""
-    ancestor = path.parent
+def _writable_folder(target: Path, folder: Path) -> None:
+    """argparse's error unless `folder` can be made (with its missing ancestors) and a file created in
+    it, for writing `target`. Proved by doing it, not by os.access: root passes every access check,
+    and /proc or a read-only mount refuse what the mode bits allow; so the work is not started to
+    fail at its end. The probe file and the folders made for the check are removed again."""
+
+    def refused(at: Path, why: str) -> argparse.ArgumentTypeError:
+        # the path given first, when the trouble is one of its ancestors
+        given = "" if at == target else f"{str(target)!r}: "
+        return argparse.ArgumentTypeError(f"{given}{str(at)!r} {why}")
+
+    missing = []
+    ancestor = folder
     while not ancestor.exists() and ancestor != ancestor.parent:
+        missing.append(ancestor)
         ancestor = ancestor.parent
-    why = ("is not a folder" if not ancestor.is_dir() else
-           "is not writable" if not os.access(ancestor, os.W_OK | os.X_OK) else "")
-    if why:
-        raise argparse.ArgumentTypeError(f"{name}: cannot create {str(path)!r}: {str(ancestor)!r} {why}")
+    if not ancestor.is_dir():
+        raise refused(ancestor, "is not a folder")
+    made: list[Path] = []
+    try:
+        for at in reversed(missing):
+            try:
+                at.mkdir()
+            except OSError as exc:
+                raise refused(at, f"cannot be made as a folder ({exc.strerror or exc})") from None
+            made.append(at)
+        try:
+            fd, probe = tempfile.mkstemp(prefix=".hvwatch-probe-", dir=folder)
+        except OSError as exc:
+            raise refused(folder, f"takes no new file ({exc.strerror or exc})") from None
+        os.close(fd)
+        os.unlink(probe)
+    finally:
+        for made_folder in reversed(made):
+            try:
+                made_folder.rmdir()
+            except OSError:  # something else put a file in it meanwhile: it is not ours alone
+                pass
 
 
+# `name` is the flag the value is for; the messages do not repeat it: argparse prefixes
+# "argument --flag: " itself (they read "argument --out: --out: ..." when they did)
 def _out_file(name: str) -> Callable[[str], str]:
-    """A file path to write (a report, a figure): not a folder, and its folder can be made."""
+    """A file path to write (a report, a figure): not a folder, and a file can be created beside it."""
     def parse(text: str) -> str:
         path = Path(text)
         if path.is_dir():
-            raise argparse.ArgumentTypeError(f"{name}: {text!r} is a folder; give a file path")
-        if path.exists() and not os.access(path, os.W_OK):
-            raise argparse.ArgumentTypeError(f"{name}: {text!r} is not writable")
-        _creatable(name, path)
+            raise argparse.ArgumentTypeError(f"{text!r} is a folder; give a file path")
+        if path.exists() and not os.access(path, os.W_OK):  # protected by its owner: not replaced
+            raise argparse.ArgumentTypeError(f"{text!r} is not writable")
+        # services.files writes a temporary sibling and renames it: the folder must take a new file
+        _writable_folder(path, path.parent)
         return text
 
     return parse
 
 
 def _out_dir(name: str) -> Callable[[str], str]:
-    """A folder to write into: a folder if it exists, else one that can be made."""
+    """A folder to write into: a folder if it exists, else one that can be made, and files created in."""
     def parse(text: str) -> str:
         path = Path(text)
-        if path.exists():
-            if not path.is_dir():
-                raise argparse.ArgumentTypeError(f"{name}: {text!r} exists and is not a folder")
-            if not os.access(path, os.W_OK | os.X_OK):
-                raise argparse.ArgumentTypeError(f"{name}: {text!r} is not writable")
-            return text
-        _creatable(name, path)
+        if path.exists() and not path.is_dir():
+            raise argparse.ArgumentTypeError(f"{text!r} exists and is not a folder")
+        _writable_folder(path, path)
         return text
 
     return parse
@@ -340,15 +368,32 @@ def _bench_service(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", type=_out_file("--json"), default="reports/bench-service.json")
 
 
+class _Parser(argparse.ArgumentParser):
+    """The top-level parser. Its sub-commands hand the arguments they do not know back up to it, so
+    argparse reported them as `hvwatch: error: unrecognized arguments` with the top-level usage: the
+    sub-command's parser reports them instead, its name and usage saying which command they were for."""
+
+    commands: dict[str, argparse.ArgumentParser]
+
+    def parse_args(self, args=None, namespace=None):  # type: ignore[override]  # argparse's overloads
+        parsed, extra = self.parse_known_args(args, namespace)
+        if extra:
+            where = self.commands.get(getattr(parsed, "command", None) or "", self)
+            where.error(f"unrecognized arguments: {' '.join(extra)}")
+        return parsed
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="hvwatch",
         description="Spot human drivers who turn dangerous from what connected autonomous vehicles share.",
     )
+    parser.commands = {}
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (_module, _func, help_text, build) in _COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         build(p)
+        parser.commands[name] = p
     return parser
 
 

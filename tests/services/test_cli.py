@@ -41,6 +41,10 @@ TRAIN = ["train", "--model", "meatp", "--scenario", "highway", "--data", "d", "-
         (["eval-detect", "--json", "/"], "--json"),  # a folder, not a file
         (["bench-e2e", "--png", "/"], "--png"),
         ([*TRAIN[:-1], "/dev/null/o"], "--out"),  # not after an hour of training
+        # os.access is always true for root: these passed the check and failed after the work
+        (["bench-detect", "--targets", "1", "--steps", "1", "--json", "/proc/nope/x.json"], "--json"),
+        (["bench-detect", "--targets", "1", "--steps", "1", "--json", "/proc/x.json"], "--json"),
+        ([*TRAIN[:-1], "/proc/hvwatch-o"], "--out"),
     ],
 )
 def test_bad_values_are_refused_naming_the_flag(argv: list[str], flag: str, capsys, tmp_path,
@@ -52,6 +56,38 @@ def test_bad_values_are_refused_naming_the_flag(argv: list[str], flag: str, caps
     err = capsys.readouterr().err
     assert f"argument {flag}" in err and flag in err.splitlines()[-1]
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_output_checks_leave_nothing_behind(tmp_path: Path) -> None:
+    """The writability check makes the missing folders and a probe file to prove it, then removes them:
+    parsing the arguments writes nothing."""
+    from services.cli import build_parser
+
+    deep = tmp_path / "a" / "b" / "report.json"
+    (tmp_path / "out").mkdir()
+    args = build_parser().parse_args(["bench-detect", "--json", str(deep)])
+    assert args.json == str(deep)
+    build_parser().parse_args(["simulate", "--scenario", "highway", "--out", str(tmp_path / "run" / "x")])
+    build_parser().parse_args(["simulate", "--scenario", "highway", "--out", str(tmp_path / "out")])
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["out"]
+
+
+@pytest.mark.parametrize(("argv", "line"), [
+    (["simulate", "--scenario", "highway", "--out", "{file}"],
+     "hvwatch simulate: error: argument --out: '{file}' exists and is not a folder"),  # was --out: --out:
+    (["bench-detect", "--json", "{file}/x.json"],
+     "hvwatch bench-detect: error: argument --json: '{file}/x.json': '{file}' is not a folder"),
+    (["worker", "--bogus"], "hvwatch worker: error: unrecognized arguments: --bogus"),  # was `hvwatch:`
+    (["--bogus", "worker"], "hvwatch worker: error: unrecognized arguments: --bogus"),
+])
+def test_argument_errors_name_the_command_and_the_flag_once(argv: list[str], line: str, tmp_path: Path,
+                                                            capsys) -> None:
+    file = tmp_path / "file"
+    file.write_text("")
+    with pytest.raises(SystemExit) as info:
+        main([a.format(file=file) for a in argv])
+    assert info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == line.format(file=file)
 
 
 def _fake_run(folder: Path, scenario: str) -> Path:
