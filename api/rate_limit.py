@@ -7,7 +7,9 @@ flushing what it buffered through a short outage); a message beyond is refused b
 stored (POST /v1/shares: 429; a batch: that message's status `rate_limited`, the others stored),
 with Retry-After the time until the refused messages of that cav_id could all be admitted (as
 many as a burst: beyond that, the rest get a Retry-After of their own when sent again). A message
-the limit refuses takes no token (one admitted and then refused by the store, a 503, has taken its).
+the limit refuses takes no token (one admitted and then refused by the store, a 503, has taken its),
+and a message applied before (a retry, answered `duplicate`) costs none: `api.routers.shares` finds
+those among a cav_id's messages when some are refused, and gives their tokens back.
 The buckets are this process's: behind a balancer over N API processes a CAV gets up to N times
 the rate. It bounds a cav_id, not a token: a flood under one token spread over many cav_ids is for
 bound tokens (`token@cav-id`) or a limit per client in front of the API to stop.
@@ -67,6 +69,17 @@ class CavRateLimit:
         if len(self._buckets) > self.max_cavs:
             self._forget(now_s)
         return admitted, wait_s
+
+    def refund(self, cav_ids: Sequence[str], now_s: float) -> None:
+        """Give back a token per message that was admitted and then stored nothing because it had
+        been applied before (a retry): resending a batch must not spend the tokens its refused
+        messages need (before: the retried messages took them, and the refused ones were refused
+        again, every time)."""
+        for cav_id in cav_ids:
+            bucket = self._buckets.get(cav_id)
+            if bucket is not None:
+                bucket.tokens = min(self.burst, bucket.tokens_at(now_s, self.rate_per_s, self.burst) + 1.0)
+                bucket.at_s = now_s
 
     def _forget(self, now_s: float) -> None:
         rate, burst = self.rate_per_s, self.burst

@@ -302,6 +302,11 @@ def decode_element(element: bytes) -> list[list[Any]]:
     return orjson.loads(element)
 
 
+def _slot_names(plan: PartitionPlan) -> list[bytes]:
+    """What names each of a plan's slots in its messages' digests."""
+    return [f"{region}:{step}:".encode() for region, step in plan.slots]
+
+
 def _digest(slot_names: list[bytes], chunks: list[tuple[int, bytes]]) -> bytes:
     """What a message writes in one partition, hashed (its replay guard's value): the same content
     gives the same chunks (orjson of the same floats), whatever request carries it."""
@@ -347,7 +352,7 @@ class ShareStore:
             key_list.append(keys.obs_list(partition, region, step))
             key_list.append(keys.step_mark(partition, region, step))
             argv.extend((region, step, int(plan.past[slot])))
-        slot_names = [f"{region}:{step}:".encode() for region, step in plan.slots]
+        slot_names = _slot_names(plan)
         for index, chunks in zip(plan.messages, plan.chunks, strict=True):
             msg = messages[index]
             guard_key, guard_field = keys.replay_guard(partition, msg.cav_id, msg.seq)
@@ -360,6 +365,22 @@ class ShareStore:
                 argv.append(chunk)
         key_list.append(keys.region_index(partition))
         return key_list, argv
+
+    async def already_applied(self, messages: list[ShareMessage]) -> list[bool]:
+        """Whether each message was applied before with this content (its replay guard holds its
+        digest in every partition it writes): a retry, which stores nothing (read only)."""
+        pipe = self.client.pipeline(transaction=False)
+        asked: list[tuple[int, bytes]] = []
+        for partition, plan in plan_messages(messages, self.settings).items():
+            slot_names = _slot_names(plan)
+            for index, chunks in zip(plan.messages, plan.chunks, strict=True):
+                pipe.hget(*keys.replay_guard(partition, messages[index].cav_id, messages[index].seq))
+                asked.append((index, _digest(slot_names, chunks)))
+        applied = [True] * len(messages)  # every message writes somewhere: its own fix
+        for (index, digest), stored in zip(asked, await pipe.execute() if asked else [], strict=True):
+            if stored != digest:
+                applied[index] = False
+        return applied
 
     async def apply(self, messages: list[ShareMessage], now_ms: int | None = None) -> list[dict[str, Any]]:
         """Write the messages; per message `api.schemas.ShareAck` fields as a plain dict (the hot path).

@@ -26,6 +26,7 @@ from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ValidationError
 
 from api.deps import CavAuth, CavRateDep, SettingsDep, StoreDep
+from api.rate_limit import CavRateLimit
 from api.schemas import BatchAck, ShareAck, ShareBatch, ShareMessage
 from services.ingest import RegionStepLimit, ShareStore, check_limits
 from services.settings import CavIds
@@ -101,6 +102,31 @@ async def _apply(store: ShareStore, messages: list[ShareMessage]) -> list[dict]:
                                        "input": exc.n_region_steps}]) from None
 
 
+async def _admit(
+    rate: CavRateLimit, store: ShareStore, messages: list[ShareMessage]
+) -> tuple[list[bool], float]:
+    """The rate limit over a batch (which messages go to the store, and the Retry-After), where a
+    message applied before costs no token: when some are refused, the messages of those cav_ids
+    that were applied before (a resent batch) give their tokens back or pass untaxed, and the
+    refused ones are admitted again with what that frees."""
+    now_s = time.monotonic()
+    admitted, wait_s = rate.admit([m.cav_id for m in messages], now_s)
+    if all(admitted):
+        return admitted, wait_s
+    over = {m.cav_id for m, ok in zip(messages, admitted, strict=True) if not ok}
+    ask = [i for i, m in enumerate(messages) if m.cav_id in over]
+    before = {i for i, done in zip(ask, await store.already_applied([messages[i] for i in ask]), strict=True)
+              if done}
+    rate.refund([messages[i].cav_id for i in before if admitted[i]], now_s)
+    again = [i for i in ask if not admitted[i] and i not in before]
+    readmitted, wait_s = rate.admit([messages[i].cav_id for i in again], now_s)
+    for i in before:
+        admitted[i] = True  # to the store, which answers `duplicate` and stores nothing
+    for i, ok in zip(again, readmitted, strict=True):
+        admitted[i] = ok
+    return admitted, wait_s
+
+
 def _retry_after(wait_s: float) -> str:
     return str(max(1, math.ceil(wait_s)))  # whole seconds, as the header takes them
 
@@ -134,7 +160,7 @@ async def post_share(request: Request, allowed: CavAuth, settings: SettingsDep, 
         raise RequestValidationError(errors)
     if rate is not None:
         (admitted,), wait_s = rate.admit([message.cav_id], time.monotonic())
-        if not admitted:
+        if not admitted and not (await store.already_applied([message]))[0]:  # a retry is a duplicate
             _count(request, [{"status": "rate_limited", "observations": 0}])
             raise HTTPException(
                 status.HTTP_429_TOO_MANY_REQUESTS, headers={"Retry-After": _retry_after(wait_s)},
@@ -188,7 +214,7 @@ async def post_share_batch(
     if rate is None:
         acks = await _apply(store, batch.messages)
     else:
-        admitted, wait_s = rate.admit([m.cav_id for m in batch.messages], time.monotonic())
+        admitted, wait_s = await _admit(rate, store, batch.messages)
         kept = [m for m, ok in zip(batch.messages, admitted, strict=True) if ok]
         stored = iter(await _apply(store, kept) if kept else [])
         # in the batch's order: a message over the rate limit stored nothing

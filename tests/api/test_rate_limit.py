@@ -62,3 +62,14 @@ def test_memory_is_bounded_forgetting_refilled_then_least_recently_used_buckets(
 def test_a_meaningless_limit_is_refused(rate: float, burst: int) -> None:
     with pytest.raises(ValueError, match="rate_per_s"):
         CavRateLimit(rate, burst)
+
+
+def test_a_refund_gives_back_what_a_retry_took_up_to_the_burst() -> None:
+    limit = CavRateLimit(rate_per_s=1.0, burst=2)
+    assert limit.admit(["a", "a", "a"], now_s=0.0)[0] == [True, True, False]
+    limit.refund(["a", "a"], now_s=0.0)  # both were applied before: they stored nothing
+    assert limit.admit(["a", "a", "a"], now_s=0.0)[0] == [True, True, False]
+    limit.refund(["a"] * 5, now_s=0.5)  # never above the burst, and refills are counted first
+    assert limit.admit(["a"] * 3, now_s=0.5)[0] == [True, True, False]
+    limit.refund(["unknown"], now_s=0.5)  # a cav_id without a bucket has nothing to give back
+    assert len(limit) == 1

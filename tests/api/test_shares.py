@@ -430,3 +430,23 @@ def test_a_batch_refuses_only_the_messages_over_the_rate_limit(limited_api: Live
     with limited_api.client() as c:
         later = c.post("/v1/shares:batch", json={"messages": [message(seq=3, t=now)]})
     assert later.json()["results"][0]["status"] == "accepted" and "retry-after" not in later.headers
+
+
+def test_a_resent_batch_gets_its_refused_messages_stored(limited_api: LiveApi) -> None:
+    """A batch over the limit, sent again whole as ShareBatch says (once a token is back): the
+    messages applied the first time are duplicates that take no token, so the refused one is
+    accepted (before: the duplicates took the tokens, and it was refused again, every time). A
+    retry of an accepted single message is a duplicate, not a 429, however empty the bucket."""
+    now = round(time.time(), 1)
+    batch = {"messages": [message(seq=s, t=now) for s in (1, 2, 3)]}
+    with limited_api.client() as c:
+        first = c.post("/v1/shares:batch", json=batch)
+        single = c.post("/v1/shares", json=message(seq=1, t=now))  # the bucket is empty now
+    assert [r["status"] for r in first.json()["results"]] == ["accepted", "accepted", "rate_limited"]
+    assert single.status_code == 202 and single.json()["status"] == "duplicate", single.text
+    time.sleep(float(first.headers["retry-after"]) + 0.05)
+    with limited_api.client() as c:
+        again = c.post("/v1/shares:batch", json=batch)
+    statuses = [r["status"] for r in again.json()["results"]]
+    assert statuses == ["duplicate", "duplicate", "accepted"], again.text
+
