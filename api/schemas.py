@@ -27,7 +27,10 @@ MAX_BATCH_WIRE = 100_000
 PAST_MAX_AGE_S = 10.0  # a past sample older than this before `t` is no history anyone needs
 
 # an id's syntax, also of the WebSocket's targets filter and of GET /v1/targets/{id}
-ID_CHARS = "[!-~]"  # printable ASCII, no spaces
+# printable ASCII but the space and the comma: the comma separates the ids of the WebSocket's
+# `targets=` filter (and of HVWATCH_CAV_TOKENS's bound ids), so an id holding one could be stored and
+# read but never subscribed to
+ID_CHARS = "[!-+\\--~]"
 ID_PATTERN = f"^{ID_CHARS}+$"
 ID_MAX_LENGTH = 64
 Id = Annotated[
@@ -36,7 +39,7 @@ Id = Annotated[
         min_length=1,
         max_length=ID_MAX_LENGTH,
         pattern=ID_PATTERN,
-        description="printable ASCII, no spaces, at most 64 characters",
+        description="printable ASCII without spaces or commas, at most 64 characters",
     ),
 ]
 Lat = Annotated[float, Field(ge=-90.0, le=90.0, description="WGS84 latitude, degrees")]

@@ -79,8 +79,8 @@ def parse_cav_tokens(entries: tuple[str, ...]) -> dict[str, CavIds | None]:
                 if "*" in stem:
                     raise ValueError(f"{what} has a '*' before its end (a '*' may only end a prefix)")
                 if stem and not _CAV_ID.match(stem):
-                    raise ValueError(f"{what} is no cav_id: printable ASCII without spaces, at most "
-                                     f"{ID_MAX_LENGTH} characters")
+                    raise ValueError(f"{what} is no cav_id: printable ASCII without spaces or commas, "
+                                     f"at most {ID_MAX_LENGTH} characters")
                 (prefixes if pattern.endswith("*") else exact).add(stem)
             ids = CavIds(frozenset(exact), tuple(sorted(prefixes)))
         if token in tokens and tokens[token] != ids:

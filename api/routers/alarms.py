@@ -246,7 +246,8 @@ def parse_filters(
             raise ValueError(f"targets: at most {MAX_FILTER_TARGETS} ids")
         bad = next((n for n in names if not _TARGET.match(n)), None)
         if bad is not None:
-            raise ValueError(f"targets: {bad[:40]!r} is no target id (1-64 printable ASCII, comma-separated)")
+            raise ValueError(f"targets: {bad[:40]!r} is no target id (1-64 printable ASCII, no spaces; "
+                             "comma-separated)")
         targets = frozenset(names)
     bbox = None
     if "bbox" in params:
@@ -256,15 +257,16 @@ def parse_filters(
         parts = [float(x) for x in texts]
         min_lon, min_lat, max_lon, max_lat = parts
         if not (-180 <= min_lon <= 180 and -180 <= max_lon <= 180 and -90 <= min_lat <= max_lat <= 90):
-            raise ValueError(
-                "bbox must satisfy -180 <= min_lon, max_lon <= 180 and -90 <= min_lat <= max_lat <= 90 "
-                "(min_lon > max_lon: a box across the antimeridian)"
+            raise ValueError(  # a close reason holds 123 bytes: this one is whole
+                "bbox: need lons in [-180, 180], -90 <= min_lat <= max_lat <= 90 "
+                "(min_lon > max_lon: across the antimeridian)"
             )
         bbox = (min_lon, min_lat, max_lon, max_lat)
     since = params.get("since")
     if since is not None:
-        if not _ID.match(since) or max(id_tuple(since)) > U64_MAX:
-            raise ValueError("since must be an alarm id like 1765600000412-0 (two 64-bit numbers)")
+        if not _ID.match(since) or max(id_tuple(since)) > U64_MAX or id_tuple(since) == (U64_MAX, U64_MAX):
+            raise ValueError("since must be an alarm id like 1765600000412-0 (two 64-bit numbers, "
+                             "not both the largest: nothing can follow it)")
         since = since if "-" in since else f"{since}-0"
     return targets, bbox, since
 

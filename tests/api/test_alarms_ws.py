@@ -184,6 +184,8 @@ def test_filters_by_target_and_bbox(live_api: LiveApi) -> None:
         (f"?token={SUB_TOKEN}&targets=o%205", 1008),  # not an id
         (f"?token={SUB_TOKEN}&bbox=1_0,2,3,4", 1008),  # Python's float() reads 10
         (f"?token={SUB_TOKEN}&target=o5", 1008),  # a typo would subscribe to every alarm
+        # the largest id: Redis refuses an interval after it (1011 "unavailable", a reconnect loop)
+        (f"?token={SUB_TOKEN}&since=18446744073709551615-18446744073709551615", 1008),
     ],
 )
 def test_refusals_have_clear_close_codes(live_api: LiveApi, query: str, code: int) -> None:
@@ -352,3 +354,16 @@ def test_subscribers_connecting_at_the_same_moment_do_not_pass_the_cap_together(
     finally:
         server.should_exit = True
         thread.join(timeout=10)
+
+
+def test_the_bbox_refusal_reason_fits_a_close_frame(live_api: LiveApi) -> None:
+    """A close reason holds 123 bytes: the bbox rule's whole sentence arrives (it was cut mid-word)."""
+    async def go() -> str:
+        url = f"{live_api.ws_url}/v1/alarms?token={SUB_TOKEN}&bbox=-73,42,-72,41"  # min_lat > max_lat
+        async with websockets.connect(url) as ws:
+            with pytest.raises(websockets.ConnectionClosed) as info:
+                await asyncio.wait_for(ws.recv(), 10)
+            return info.value.rcvd.reason
+
+    assert asyncio.run(go()).endswith("(min_lon > max_lon: across the antimeridian)")
+

@@ -161,6 +161,9 @@ def test_past_samples_are_stored_on_their_steps(live_api: LiveApi) -> None:
         (message(seq=True), ["body", "seq"]),
         (message(seq=-1), ["body", "seq"]),
         (message(cav_id="has space"), ["body", "cav_id"]),
+        # a comma: the separator of the alarm filter's ids (such a target could never be subscribed to)
+        (message(sensed=[{"object_id": "a,b", "lat": 41.8079, "lon": -72.2538}]),
+         ["body", "sensed", 0, "object_id"]),
         (
             message(sensed=[{"object_id": "o1", "lat": 41.8, "lon": -72.2, "sd_m": -1}]),
             ["body", "sensed", 0, "sd_m"],
