@@ -33,8 +33,9 @@ level tried passed). A level overloaded by less than a few % can pass: its backl
 little within `MEASURE_S` to show (lengthen `--measure-s` near the answer). The ramp stops after two
 failing levels in a row; the levels between the largest passing one and the failing one above it are then
 bisected, one replica apart at the end (`next_replicas`); all within the time budget. A first
-SIGINT or SIGTERM ends the ramp after the level being run, and the report of the levels run is
-written (`stopped_early`, as when the budget ends it; exit 130 or 143); a second aborts.
+SIGINT, SIGTERM or SIGHUP (the terminal closed) ends the ramp after the level being run, and the
+report of the levels run is written (`stopped_early`, as when the budget ends it; exit 130, 143 or
+129); a second aborts (a SIGHUP never does: `loadtest.client.StopRequest`).
 """
 
 from __future__ import annotations
@@ -447,10 +448,11 @@ def cpu_projection(levels: list[dict[str, Any]], cores: int) -> dict[str, float]
 
 
 def ramp_signals() -> StopRequest:
-    """The first SIGINT or SIGTERM ends the ramp after the level being run (its figures and the report
-    of every level run are kept: minutes of measurement), or is only noted while the stack stops and
-    the report is written; a second aborts as the signal would (`loadtest.client.StopRequest`; the
-    runner of each level's event loop replaces only the default SIGINT handler, so it stays)."""
+    """The first SIGINT, SIGTERM or SIGHUP ends the ramp after the level being run (its figures and the
+    report of every level run are kept: minutes of measurement), or is only noted while the stack stops
+    and the report is written; a second aborts as the signal would, a SIGHUP excepted
+    (`loadtest.client.StopRequest`; the runner of each level's event loop replaces only the default
+    SIGINT handler, so it stays)."""
     return StopRequest(program="bench-e2e", notices={
         "sending": "the ramp stops after the level being run; the report of the levels run is written"})
 
@@ -634,7 +636,7 @@ def run(args: Any) -> int:
                   f"{projection['targets_at_all_cores']}")
         print(f"bench-e2e: max_targets {max_targets} (goal 2000) -> {json_path}, {png_path}"
               + (f" (the ramp stopped early: {stopped_early})" if stopped_early else ""))
-        if stopped_early in ("SIGINT", "SIGTERM"):
+        if stopped_early not in (None, "budget"):  # a signal's name: SIGINT, SIGTERM or SIGHUP
             return exit_status(stopped_early)
         return 0
 

@@ -39,11 +39,13 @@ Measures (`LiveReport`, JSON with `--json`):
   designated normal with at least `MIN_NORMAL_SAMPLES` rows (as
   `services.errors.detection_vehicle_sets`, no split).
 
-Stopping early. From the CLI, the first Ctrl-C (SIGINT) or SIGTERM stops the sending (or, once it
-is over, cuts the drain short); the steps sent are then scored and reported as a shorter run would
-be (`interrupted` names the signal, `steps` of `steps_planned`), and the exit status is 130 (143
-for SIGTERM). One that comes while the report is being made is only noted (the run was whole). A
-second signal aborts without a report.
+Stopping early. From the CLI, the first Ctrl-C (SIGINT), SIGTERM or SIGHUP (the terminal closed)
+stops the sending (or, once it is over, cuts the drain short); the steps sent are then scored and
+reported as a shorter run would be (`interrupted` names the signal, `steps` of `steps_planned`), and
+the exit status is 130 (143 for SIGTERM, 129 for SIGHUP). One that comes while the report is being
+made is only noted (the run was whole). A second signal aborts without a report, but a SIGHUP never
+does (a closed terminal sends more than one); after a SIGHUP, stdout and stderr that were the
+terminal that hung up write to /dev/null (`detach_hung_up_terminal`).
 
 Rate limits. Messages a 202 batch refused as `rate_limited` (the service's
 `HVWATCH_CAV_MAX_MESSAGES_PER_S`) are counted in `rate_limited_messages`; a refused single share is
@@ -561,18 +563,46 @@ LOADTEST_NOTICES = {  # what the first signal does, by phase of a load test
 
 
 def exit_status(signal_name: str) -> int:
-    """The status of a run a signal cut short, as the shell reports one the signal killed (130, 143)."""
+    """The status of a run a signal cut short, as the shell reports one the signal killed (130, 143, 129)."""
     import signal
 
     return 128 + signal.Signals[signal_name]
 
 
+def detach_hung_up_terminal() -> None:
+    """Point stdout and stderr at /dev/null where they are a terminal that hung up (the SIGHUP of a
+    closed terminal window or a dropped ssh session): every write there fails with EIO, so the summary
+    printed beside the report, a progress line or the exit's flush would end the run with a traceback
+    instead of its report. A terminal still there (a `kill -HUP`), a file or a pipe is kept."""
+    import errno
+    import termios
+
+    for fd in (1, 2):
+        try:
+            termios.tcgetattr(fd)
+        except termios.error as exc:
+            # a hung-up terminal answers EIO; a file or a pipe ENOTTY, a closed descriptor EBADF
+            if exc.args[0] != errno.EIO:
+                continue
+        else:
+            continue  # the terminal is still there
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(devnull, fd)
+        finally:
+            os.close(devnull)
+
+
 @dataclass
 class StopRequest:
-    """The SIGINT and SIGTERM of one CLI run, counted over all its phases: the first sets `requested`
-    (and, in phase "draining", `drain_cut`) and says what it does (`notices[phase]`); the second
-    aborts as the signal would. A load test's first stops the sending, cuts the drain short or, while
-    the report is made, is only noted; bench-e2e's ends its ramp after the level being run.
+    """The SIGINT, SIGTERM and SIGHUP of one CLI run, counted over all its phases: the first sets
+    `requested` (and, in phase "draining", `drain_cut`) and says what it does (`notices[phase]`); the
+    second aborts as the signal would. A load test's first stops the sending, cuts the drain short or,
+    while the report is made, is only noted; bench-e2e's ends its ramp after the level being run.
+    SIGHUP (the terminal closed) acts as SIGTERM but never aborts: a closed terminal sends it twice
+    (the shell passes its own on to its jobs, and the kernel sends the foreground job another when
+    the shell exits), and nobody is left at the terminal to ask for an abort; it also points the
+    hung-up terminal's stdout and stderr at /dev/null (`detach_hung_up_terminal`).
     `python_handlers` installs it for the whole run, `loop_handlers` inside an event loop (asyncio's
     own signal handling would else replace it)."""
 
@@ -588,6 +618,10 @@ class StopRequest:
     def on_signal(self, signum: int) -> None:
         import signal
 
+        if signum == signal.SIGHUP:
+            detach_hung_up_terminal()
+            if self.count:  # the same closed terminal again, or one closed after a Ctrl-C: no abort
+                return
         self.count += 1
         if self.count > 1:
             raise KeyboardInterrupt if signum == signal.SIGINT else SystemExit(128 + signum)
@@ -599,10 +633,12 @@ class StopRequest:
 
     @staticmethod
     def _caught() -> list[int]:
-        """SIGINT and SIGTERM, but one that whoever started us ignores (a script's background job)."""
+        """SIGINT, SIGTERM and SIGHUP, but one that whoever started us ignores (a script's background
+        job, `nohup`)."""
         import signal
 
-        return [sig for sig in (signal.SIGINT, signal.SIGTERM) if signal.getsignal(sig) is not signal.SIG_IGN]
+        return [sig for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+                if signal.getsignal(sig) is not signal.SIG_IGN]
 
     @contextlib.contextmanager
     def python_handlers(self) -> Iterator[StopRequest]:
@@ -1040,9 +1076,11 @@ def run(args: Any) -> int:
             raise CliError(f"--url: {args.url}: {exc}") from exc
         except RuntimeError as exc:
             raise CliError(str(exc)) from exc
-        print(format_summary(report))
+        # the file first: a stdout that fails (a closed pipe) must not cost the report
         if getattr(args, "json", None):
             write_json(args.json, report, default=_json_default)
+        print(format_summary(report))
+        if getattr(args, "json", None):
             print(f"report: {args.json}")
     if report["interrupted"]:  # the report stands for the steps sent; the exit says the run was cut
         return exit_status(report["interrupted"])

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import subprocess
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from pty_terminal import Terminal
 
 
 @pytest.fixture()
@@ -21,3 +23,11 @@ def geo_net_file(tmp_path: Path) -> Path:
     subprocess.run([_netconvert(), "-n", str(tmp_path / "g.nod.xml"), "-e", str(tmp_path / "g.edg.xml"),
                     "--proj.utm", "true", "-o", str(out)], check=True, capture_output=True)
     return out
+
+
+@pytest.fixture()
+def terminal() -> Iterator[Terminal]:
+    """A pseudo-terminal to run one child in (`pty_terminal.Terminal`), closed at the end."""
+    term = Terminal()
+    yield term
+    term.hang_up()

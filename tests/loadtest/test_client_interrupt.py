@@ -1,4 +1,4 @@
-"""A load test cut short by SIGINT or SIGTERM still drains, scores and reports the steps it sent."""
+"""A load test cut short by SIGINT, SIGTERM or SIGHUP still drains, scores and reports the steps it sent."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pty_terminal import Terminal
 
 from loadtest.client import StopRequest
 from loadtest.demo import ServiceProcess, hvwatch_command
@@ -28,6 +29,20 @@ def test_one_count_of_signals_over_every_phase_and_the_second_aborts() -> None:
         os.kill(os.getpid(), signal.SIGTERM)  # the second, whatever the phase: aborts
     assert aborted.value.code == 128 + signal.SIGTERM
     assert signal.getsignal(signal.SIGTERM) is previous  # the handler before it, not the default
+
+
+def test_sighup_stops_as_sigterm_does_but_never_aborts() -> None:
+    """A closed terminal sends SIGHUP twice (the shell passes its own on, then the kernel sends the
+    foreground job another when the shell exits): the second must not cost the report."""
+    previous = signal.getsignal(signal.SIGHUP)
+    with pytest.raises(SystemExit) as aborted, StopRequest().python_handlers() as signals:
+        os.kill(os.getpid(), signal.SIGHUP)
+        assert (signals.signal, signals.count, signals.requested.is_set()) == ("SIGHUP", 1, True)
+        os.kill(os.getpid(), signal.SIGHUP)  # the same closed terminal again: no abort
+        assert (signals.signal, signals.count) == ("SIGHUP", 1)
+        os.kill(os.getpid(), signal.SIGTERM)  # someone asks again: aborts as SIGTERM would
+    assert aborted.value.code == 128 + signal.SIGTERM
+    assert signal.getsignal(signal.SIGHUP) is previous
 
 
 def test_in_the_event_loop_a_signal_stops_the_sending_or_cuts_the_drain() -> None:
@@ -135,3 +150,34 @@ def test_messages_a_batch_refused_by_the_rate_limit_are_counted(tmp_path: Path, 
     # at the max rate every CAV posts far faster than 5 per second: all but its first few refused
     assert report["http_errors"] == {} and report["rate_limited_messages"] > 0
     assert "messages rate-limited in batches" in format_summary(report)
+
+
+def test_a_load_test_whose_terminal_closed_still_writes_its_report(tmp_path: Path, recorded_run: Path,
+                                                                   terminal: Terminal) -> None:
+    """Found by a review: SIGHUP (the terminal window closed, an ssh session dropped) killed the load
+    test without its report; and after the hang-up every print to the terminal fails (EIO)."""
+    env = {"HVWATCH_CAV_TOKENS": "cav-t", "HVWATCH_SUBSCRIBER_TOKENS": "sub-t",
+           "HVWATCH_PREDICTOR": "cv", "HVWATCH_MAX_CLOCK_SKEW_S": "0",
+           "HVWATCH_WS_QUERY_TOKEN": "0"}  # the client subscribes with the token in a header
+    out = tmp_path / "report.json"
+    with ServiceProcess(env=env, log_path=tmp_path / "service.log") as service:
+        service.wait_ready()
+        client = terminal.popen(
+            [*hvwatch_command(), "loadtest", "--replay", str(recorded_run), "--rate", "realtime", "--gateway",
+             "--url", service.url, "--token", "cav-t", "--sub-token", "sub-t", "--json", str(out)])
+        try:
+            deadline = time.monotonic() + 60
+            while _batches_accepted(service.url) < 50:  # 5 s of the 60 s run (one batch per step)
+                assert client.poll() is None and time.monotonic() < deadline, terminal.drain()[-2000:]
+                terminal.drain()  # as a terminal shows it: the progress bar must not block
+                time.sleep(0.2)
+            terminal.hang_up()
+            assert client.wait(timeout=90) == 128 + signal.SIGHUP
+        finally:
+            if client.poll() is None:
+                client.kill()
+                client.wait()
+    report = json.loads(out.read_text())
+    assert report["interrupted"] == "SIGHUP"
+    assert 50 <= report["steps"] < report["steps_planned"]
+    assert report["drained"] and report["http_errors"] == {}
