@@ -8,6 +8,11 @@
    report to `reports/demo.json`;
 4. stops everything (SIGINT to `hvwatch up`, which stops its children; SIGKILL only as a last resort).
 
+Ctrl-C (SIGINT), SIGTERM or SIGHUP (the terminal closed) stops the demo at once: the service is
+stopped and nothing is written (exit 130, 143, 129). `hvwatch up` is also told by the kernel to stop
+(SIGTERM) when the demo dies however it dies, SIGKILL included (`PR_SET_PDEATHSIG`, as `up` does
+for its own children): before, a killed demo left `up`, its redis-server, API and worker running.
+
 Settings the demo chooses and why:
 - `HVWATCH_MAX_CLOCK_SKEW_S=0`: at max rate simulated time runs ahead of the wall clock.
 - `HVWATCH_DUE_GRACE_MS=500`: at max rate a step's requests all land before the next step is sent, so
@@ -17,6 +22,7 @@ Settings the demo chooses and why:
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import shutil
 import signal
@@ -28,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from services.files import write_json
+from services.run import _die_with_parent  # `up`'s own guard for its children, reused for `up`
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEMO_CAV_TOKEN = "demo-cav-token"
@@ -51,7 +58,11 @@ def hvwatch_command() -> list[str]:
 
 
 class ServiceProcess:
-    """`hvwatch up` as a child process: start, wait until ready, stop cleanly. A context manager."""
+    """`hvwatch up` as a child process: start, wait until ready, stop cleanly. A context manager.
+
+    `up` gets SIGTERM from the kernel when the thread that started it ends (`PR_SET_PDEATHSIG` is
+    per thread): start it from the thread that lives as long as the service is wanted (the main
+    thread in the demo, bench-e2e and the tests)."""
 
     def __init__(self, port: int | None = None, workers: int = 1, env: dict[str, str] | None = None,
                  log_path: Path | None = None) -> None:
@@ -72,9 +83,12 @@ class ServiceProcess:
             self.log_path.parent.mkdir(parents=True, exist_ok=True)
             self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()
         out = self._log if self._log is not None else subprocess.DEVNULL
-        # its own session: a Ctrl-C at the terminal reaches the demo, which then stops the service itself
+        # its own session: a Ctrl-C at the terminal reaches the demo, which then stops the service
+        # itself; and SIGTERM from the kernel if we die without stopping it (SIGKILL, a crash), which
+        # `up` handles as a Ctrl-C, its own children dying with it the same way
         self.proc = subprocess.Popen(cmd, env=self.env, cwd=REPO_ROOT, stdout=out, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
+                                     start_new_session=True,
+                                     preexec_fn=functools.partial(_die_with_parent, os.getpid()))
         return self
 
     def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> dict[str, Any]:
@@ -155,6 +169,34 @@ def demo_env() -> dict[str, str]:
     }
 
 
+def _stop_on_terminal_signals() -> None:
+    """SIGTERM and SIGHUP unwind the demo as Ctrl-C does (its `finally` stops the service), exiting
+    143 or 129; a second aborts the stop as a second Ctrl-C does (`up`, told to stop already, also
+    gets the kernel's SIGTERM when the demo exits), but a SIGHUP never does: a closed terminal sends
+    it twice (the shell's, then the kernel's when the shell exits). After a SIGHUP the hung-up
+    terminal's stdout and stderr write to /dev/null, where a print would else raise while the
+    service stops. A signal that whoever started the demo ignores (`nohup`) stays ignored."""
+    from loadtest.client import _say, detach_hung_up_terminal
+
+    stopping = False
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        nonlocal stopping
+        if signum == signal.SIGHUP:
+            detach_hung_up_terminal()
+            if stopping:
+                return
+        elif stopping:
+            raise SystemExit(128 + signum)
+        stopping = True
+        _say(f"demo: {signal.Signals(signum).name}: stopping the service")
+        raise SystemExit(128 + signum)  # BaseException: the event loop passes it on, as a Ctrl-C
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        if signal.getsignal(sig) is not signal.SIG_IGN:
+            signal.signal(sig, on_signal)
+
+
 def main(argv: list[str] | None = None) -> int:
     from services.cli import SUMO_MAX_SEED, _int_in, _out_file, _positive_float  # the CLI's own checks
 
@@ -173,6 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     from loadtest.scenarios import builtin_world, repo_label
     from services.host import reference_work_ms
 
+    _stop_on_terminal_signals()
     env = demo_env()
     os.environ.update(env)  # the client reads the same settings (alpha for the report)
     t0 = time.monotonic()
