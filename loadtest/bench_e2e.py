@@ -35,11 +35,14 @@ failing levels in a row; the levels between the largest passing one and the fail
 bisected, one replica apart at the end (`next_replicas`); all within the time budget. A first
 SIGINT, SIGTERM or SIGHUP (the terminal closed) ends the ramp after the level being run, and the
 report of the levels run is written (`stopped_early`, as when the budget ends it; exit 130, 143 or
-129); a second aborts (a SIGHUP never does: `loadtest.client.StopRequest`).
+129); a second aborts (a SIGHUP never does: `loadtest.client.StopRequest`). The JSON and the PNG are
+each written whole or not at all (`services.files.write_atomic`), and `hvwatch up` stops when
+bench-e2e dies however it dies (`loadtest.demo.ServiceProcess`).
 """
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import re
@@ -72,7 +75,7 @@ from loadtest.client import (
 from loadtest.demo import ServiceProcess, shipped_predictor
 from loadtest.replay import ReplicatedRun
 from loadtest.scenarios import repo_label
-from services.files import write_json
+from services.files import write_atomic, write_json
 from services.host import reference_work_ms, scheduling_jitter_ms
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -534,9 +537,12 @@ def plot(levels: list[dict[str, Any]], max_targets: int | None, png: Path) -> No
     labels = ax.get_legend_handles_labels()[1] + ax2.get_legend_handles_labels()[1]
     ax.legend(lines, labels, loc="upper left", fontsize=8)
     fig.tight_layout()
-    png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=120)
+    # rendered in memory, then renamed into place whole: an interrupted run (a second signal, a full
+    # disk) leaves the previous curve, never a truncated PNG beside its new JSON
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120)
     plt.close(fig)
+    write_atomic(png, buf.getvalue())
 
 
 def run(args: Any) -> int:

@@ -461,6 +461,29 @@ def test_bench_e2e_writes_its_curve_beside_its_json(tmp_path) -> None:
     assert output_paths(given) == (tmp_path / "a.json", tmp_path / "curve.png")
 
 
+def test_bench_e2e_replaces_its_curve_whole_or_not_at_all(tmp_path) -> None:
+    """Found by a review: the PNG was saved straight over the last one, so a run cut while it was
+    written left a truncated curve beside a whole JSON. Now a new file is renamed over it: the old
+    one is never opened for writing (a hard link to it keeps the old curve, byte for byte)."""
+    import os
+
+    from loadtest.bench_e2e import plot
+
+    level = {"targets": 100.0, "p99_processed_ms": 20.0, "obs_to_alarm_ms": {"p99_ms": 30.0},
+             "cpu": {"machine_busy_frac": 0.4}}
+    png = tmp_path / "curve.png"
+    plot([level], 100, png)
+    first = png.read_bytes()
+    assert first.startswith(b"\x89PNG") and list(tmp_path.iterdir()) == [png]
+    old = tmp_path / "old.png"
+    os.link(png, old)  # the same file as the curve, until the curve is replaced
+    plot([level, {**level, "targets": 200.0}], 200, png)
+    assert old.read_bytes() == first  # not rewritten in place
+    assert png.read_bytes() != first and png.read_bytes().startswith(b"\x89PNG")
+    assert png.stat().st_mode & 0o777 == 0o644  # an ordinary file, as savefig made it
+    assert sorted(tmp_path.iterdir()) == [png, old]  # no temporary left beside it
+
+
 def test_a_signal_ends_the_bench_ramp_after_its_level_and_a_second_aborts() -> None:
     import os
     import signal
