@@ -702,7 +702,7 @@ def load_windows(
     if vehicles is not None:
         wanted = np.sort(np.asarray(vehicles).astype(str))
         targets = targets[np.isin(np.asarray(run.vehicle_ids)[targets].astype(str), wanted)]
-    lane_width_m = float(run.meta.get("lane_width_m", LANE_WIDTH_M))
+    lane_width_m = float(run.meta["lane_width_m"])  # required and checked by read_run
     params = {
         "noise_level": int(noise_level),
         "share": bool(share),

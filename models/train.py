@@ -198,7 +198,7 @@ def load_splits(data_dir: Path, model: str, settings: TrainSettings, progress: b
     info = {
         "run": str(Path(data_dir)),
         "scenario": meta.get("scenario"), "seed": meta.get("seed"), "minutes": meta.get("minutes"),
-        "lane_width_m": float(meta.get("lane_width_m", 3.2)),
+        "lane_width_m": float(meta["lane_width_m"]),  # required and checked by read_run
         "share": share, "noise_level": settings.noise_level, "stride": settings.stride,
         "windows_normal": int(len(normal)), "windows_full_future": int(full_future.sum()),
         "windows_train": len(parts["train"]), "windows_val": len(parts["val"]),

@@ -335,7 +335,7 @@ def error_series(
     kind = vehicle_kinds(run)
     sw = switch_steps(run)
     targets = np.flatnonzero(np.isin(ids, np.asarray(vehicles, dtype=str)))
-    lane_width_m = float(run.meta.get("lane_width_m", 3.2))
+    lane_width_m = float(run.meta["lane_width_m"])  # required and checked by read_run
     # The fleet's fused view (with sharing) gives Z for every predictor, and the inputs of the
     # sharing ones; the no-sharing inputs come from each target's ego CAV (models.dataset).
     tracks = tracks_of_run(run, noise_level, True, PERCEPTION_SEED)
