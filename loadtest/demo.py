@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from services.files import write_json
-from services.run import _die_with_parent  # `up`'s own guard for its children, reused for `up`
+from services.run import die_with_parent  # `up`'s own guard for its children, reused for `up`
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEMO_CAV_TOKEN = "demo-cav-token"
@@ -88,7 +88,7 @@ class ServiceProcess:
         # `up` handles as a Ctrl-C, its own children dying with it the same way
         self.proc = subprocess.Popen(cmd, env=self.env, cwd=REPO_ROOT, stdout=out, stderr=subprocess.STDOUT,
                                      start_new_session=True,
-                                     preexec_fn=functools.partial(_die_with_parent, os.getpid()))
+                                     preexec_fn=functools.partial(die_with_parent, os.getpid()))
         return self
 
     def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> dict[str, Any]:

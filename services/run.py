@@ -130,7 +130,7 @@ def free_port(host: str = "127.0.0.1") -> int:
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
-def _die_with_parent(parent_pid: int) -> None:
+def die_with_parent(parent_pid: int) -> None:
     """Run in each child of `up` before it execs: SIGTERM when `up` dies, however it dies."""
     try:
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
@@ -252,7 +252,7 @@ def start_redis(workdir: Path) -> tuple[subprocess.Popen[bytes], str]:
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         start_new_session=True,
-        preexec_fn=functools.partial(_die_with_parent, os.getpid()),
+        preexec_fn=functools.partial(die_with_parent, os.getpid()),
     )
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline:
@@ -321,7 +321,12 @@ def run_up(args: Any) -> int:
 
     # first: a Ctrl-C from here on stops `up` through `finally`, so its folder never outlives it
     # without its pid (a folder naming no pid is never taken for stale)
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    # SIGHUP too (the terminal closed), unless the caller ignores it (nohup): like SIGTERM, `up`
+    # then stops its children and removes its folder instead of dying with the folder left behind
+    stop_signals = [signal.SIGINT, signal.SIGTERM]
+    if signal.getsignal(signal.SIGHUP) is not signal.SIG_IGN:
+        stop_signals.append(signal.SIGHUP)
+    previous = {sig: signal.signal(sig, on_signal) for sig in stop_signals}
     children: list[tuple[str, subprocess.Popen[bytes]]] = []
     workdir: Path | None = None
     try:
@@ -346,12 +351,12 @@ def run_up(args: Any) -> int:
         for i in range(args.workers):
             proc = subprocess.Popen(
                 [*cli, "worker", "--name", f"up-{os.getpid()}-w{i}"], env=env, start_new_session=True,
-                preexec_fn=functools.partial(_die_with_parent, os.getpid()),
+                preexec_fn=functools.partial(die_with_parent, os.getpid()),
             )
             children.append((f"worker {i}", proc))
         api = subprocess.Popen(
             [*cli, "api", "--host", args.host, "--port", str(args.port)], env=env, start_new_session=True,
-            preexec_fn=functools.partial(_die_with_parent, os.getpid()),
+            preexec_fn=functools.partial(die_with_parent, os.getpid()),
         )
         children.insert(0, ("api", api))
         host = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
