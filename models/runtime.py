@@ -6,8 +6,9 @@ No torch here: the service runs without it (tested).
 `predict(target_hist, nbr_hist, nbr_mask) -> pred float32 [B, horizon_points, 5]`.
 For a learnt predictor the graph is `<scenario>-<name>.h1.onnx` when horizon_points == 1 (the
 detector's decode length), else `<scenario>-<name>.onnx` (25 points; fewer are its first points,
-the decoding being autoregressive). Artifacts are read from `models/artifacts/`, or from the
-`models_dir` argument, or from `$HVWATCH_MODELS_DIR`.
+the decoding being autoregressive). Artifacts are read from the `models_dir` argument, else from
+the settings' `artifacts_dir` (`HVWATCH_ARTIFACTS_DIR`, by default `models/artifacts/`): one
+variable for the service and the offline commands.
 
 Large batches are run in chunks of `chunk_targets`: the intermediate tensors of a chunk stay in
 the CPU caches, which is faster than one pass over a huge batch (bench-infer). `threads` = T opens
@@ -28,7 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-ARTIFACTS_DIR = Path(__file__).resolve().parent / "artifacts"
+from services.settings import load_settings
+
 LEARNT = ("meatp", "meatp-noshare", "cslstm")
 FULL_HORIZON = 25
 DEFAULT_CHUNK_TARGETS = 128
@@ -42,8 +44,7 @@ HIST_LEN, N_NBR = 16, 8
 def models_dir(override: Path | str | None = None) -> Path:
     if override is not None:
         return Path(override)
-    env = os.environ.get("HVWATCH_MODELS_DIR")
-    return Path(env) if env else ARTIFACTS_DIR
+    return Path(load_settings().artifacts_dir)
 
 
 class ModelFileError(ValueError):

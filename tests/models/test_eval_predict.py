@@ -107,7 +107,7 @@ def test_a_damaged_graph_is_one_line_naming_it(tmp_path: Path, reports_dir: Path
     for name in ("cslstm", "meatp-noshare", "meatp"):
         (models / f"highway-{name}.onnx").write_bytes(b"not an onnx graph")
     monkeypatch.setattr(ep, "ARTIFACTS", models)
-    monkeypatch.setenv("HVWATCH_MODELS_DIR", str(models))
+    monkeypatch.setenv("HVWATCH_ARTIFACTS_DIR", str(models))
     out = tmp_path / "pred.json"
     out.write_text('{"kept": true}\n')
     path = write_ngsim(tmp_path / "trajectories.txt")

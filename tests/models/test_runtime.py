@@ -84,7 +84,7 @@ def test_parallel_sessions_give_the_same_numbers(models_dir) -> None:
 
 def test_environment_overrides_the_artifacts_dir(models_dir, monkeypatch) -> None:
     out, _ = models_dir
-    monkeypatch.setenv("HVWATCH_MODELS_DIR", str(out))
+    monkeypatch.setenv("HVWATCH_ARTIFACTS_DIR", str(out))
     assert load_predictor("highway", "meatp", 1).path.parent == out
     with pytest.raises(FileNotFoundError):
         load_predictor("urban", "meatp", 1)
@@ -133,7 +133,7 @@ def test_runtime_never_imports_torch(models_dir) -> None:
         "assert 'torch' not in sys.modules, 'models.runtime imported torch'\n"
         "print('ok')\n"
     )
-    env = {**os.environ, "HVWATCH_MODELS_DIR": str(out)}
+    env = {**os.environ, "HVWATCH_ARTIFACTS_DIR": str(out)}
     result = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True,
                             timeout=120)
     assert result.returncode == 0, result.stderr
@@ -147,7 +147,7 @@ def test_bench_infer_reports_every_figure(models_dir, tmp_path: Path, monkeypatc
     from services.cli import main
 
     out, _ = models_dir
-    monkeypatch.setenv("HVWATCH_MODELS_DIR", str(out))
+    monkeypatch.setenv("HVWATCH_ARTIFACTS_DIR", str(out))
     monkeypatch.setattr(bi, "BATCHES", (1, 64))
     monkeypatch.setattr(bi, "CHUNKS", (64,))
     monkeypatch.setattr(bi, "bench_inputs", lambda scenario, n: (random_inputs(n), "random"))
