@@ -574,7 +574,9 @@ class Worker:
             pipe = self.client.pipeline(transaction=False)
             for index in keys.region_indexes(self.settings.partitions):
                 pipe.zrange(index, 0, -1)
-            self.active |= {r.decode() for members in pipe.execute() for r in members}
+            # replaced, not added to: a region the index forgot (quiet past the forget window) leaves
+            # the halos, else every halo read and the prune threshold kept growing with the fleet's past
+            self.active = {r.decode() for members in pipe.execute() for r in members}
             self._active_at = now
 
     def _owns(self, region: str) -> bool:
@@ -1256,6 +1258,11 @@ class Worker:
                 del self.fused[key]
         for key in [k for k in self.preds if k[1] < newest - 2 * HORIZON_STEPS - 2]:
             del self.preds[key]
+        if len(self.committed) > 2 * len(self.active) + 64:  # per-region maps of regions gone quiet
+            keep = self.active | {region for _p, region in self.buffer}
+            for table in (self.committed, self.frames, self.neighbours):
+                for region in [r for r in table if r not in keep]:
+                    del table[region]
         if len(self.interner.names) > 2_000_000:
             self.interner = Interner()
             self.tiles.clear()

@@ -6,9 +6,11 @@ import asyncio
 import time
 from typing import Any
 
+import redis
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from redis.exceptions import RedisClusterException
 
 from api.deps import RedisDep, SettingsDep, SubscriberToken
 from api.routers.alarms import id_tuple
@@ -123,8 +125,8 @@ async def _bounded_snapshot(client: Any, settings: Settings) -> dict[str, Any] |
     try:
         return await asyncio.wait_for(
             redis_snapshot(client, settings.partitions, settings.lease_ttl_ms), METRICS_REDIS_TIMEOUT_S)
-    except Exception:
-        return None
+    except (redis.RedisError, RedisClusterException, OSError, TimeoutError):
+        return None  # not anything else: a bug here must not read as "Redis down" for ever
 
 
 @router.get(

@@ -143,6 +143,21 @@ def test_an_idle_regions_targets_expire_with_the_forget_window(redis_url: str, a
     assert client.xlen(keys.ALARMS) > 0 and 0 < client.pttl(keys.ALARMS) <= 900_000
 
 
+def test_a_region_the_index_forgot_leaves_the_halos(redis_url: str, artifacts: Path) -> None:
+    """The active regions are what the index holds now (they were only ever added to, so halo reads
+    and the prune threshold grew with every tile the fleet had ever crossed)."""
+    settings = make_settings(redis_url, artifacts, partitions=1)
+    client = redis.Redis.from_url(redis_url)
+    client.zadd(keys.region_index(0), {"836_-1446": 5, "836_-1445": 5})
+    worker = Worker(settings, "w-active", models=load_models(settings))
+    worker._refresh_active()
+    assert worker.halo("836_-1446") == ["836_-1446", "836_-1445"]
+    client.zrem(keys.region_index(0), "836_-1445")  # quiet past the forget window: the commit forgot it
+    worker._active_at = 0.0  # the next refresh is due
+    worker._refresh_active()
+    assert worker.active == {"836_-1446"} and worker.halo("836_-1446") == ["836_-1446"]
+
+
 def test_the_commit_forgets_regions_idle_past_the_forget_window(redis_url: str) -> None:
     """The partition's region index drops regions whose last commit is older than the new step minus
     the forget window (GET /v1/targets walks the index); data-only regions (-1) stay."""
