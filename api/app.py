@@ -91,7 +91,9 @@ class BodyLimit:
             return
         declared = dict(scope["headers"]).get(b"content-length", b"")
         if declared.isdigit() and int(declared) > self.max_bytes:
-            await JSONResponse({"detail": self.detail}, status_code=413)(scope, receive, send)
+            # and close: the client would otherwise send the whole body for the server to discard
+            response = JSONResponse({"detail": self.detail}, status_code=413, headers={"connection": "close"})
+            await response(scope, receive, send)
             return
         received = 0
 

@@ -299,6 +299,7 @@ def test_body_over_the_limit_is_413_before_parsing(live_api: LiveApi) -> None:
         streamed = c.post("/v1/shares:batch", content=chunks(), headers={"content-type": "application/json"})
     for r in (declared, streamed):  # JSON like every other error, with the limit
         assert r.status_code == 413 and f"limit of {limit} bytes" in r.json()["detail"], r.text
+    assert declared.headers["connection"] == "close"  # the declared body is not read: not sent either
     assert dbsize(live_api) == 0
 
 
