@@ -77,9 +77,9 @@ from loadtest.replay import ReplicatedRun
 from loadtest.scenarios import repo_label
 from services.files import write_atomic, write_json
 from services.host import reference_work_ms, scheduling_jitter_ms
+from services.paths import CACHE_DIR, REPORTS_DIR
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-RUN_DIR = REPO_ROOT / ".cache" / "loadtest" / "bench-highway-seed0"
+RUN_DIR = CACHE_DIR / "loadtest" / "bench-highway-seed0"
 RUN_MINUTES = 2.0
 FIRST_STEP = 600  # the road fills during the first ~40 s: replay from 60 s on
 WARM_S = 3.5  # 3 s of history before the detector runs, plus the horizon
@@ -503,7 +503,7 @@ def next_replicas(ramp: list[int], tried: dict[int, bool]) -> int | None:
 def output_paths(args: Any) -> tuple[Path, Path]:
     """(JSON, PNG) of a run: the PNG goes beside the JSON unless given (a run written elsewhere
     never overwrites the shipped curve)."""
-    json_path = Path(getattr(args, "json", None) or REPO_ROOT / "reports" / "bench-e2e.json")
+    json_path = Path(getattr(args, "json", None) or REPORTS_DIR / "bench-e2e.json")
     png = getattr(args, "png", None)
     return json_path, Path(png) if png else json_path.with_suffix(".png")
 
@@ -564,7 +564,7 @@ def run(args: Any) -> int:
            "HVWATCH_DUE_GRACE_MS": str(DUE_GRACE_MS)}
     region_deg = load_settings().region_deg
     levels: list[dict[str, Any]] = []
-    log = REPO_ROOT / ".cache" / "bench-e2e" / "service.log"
+    log = CACHE_DIR / "bench-e2e" / "service.log"
     print(f"bench-e2e: {per_replica:.0f} HVs per replica of {RUN_DIR.name}; starting `hvwatch up` "
           f"({workers} worker(s)); log in {log}")
     jitter = scheduling_jitter_ms()

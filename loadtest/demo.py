@@ -34,9 +34,9 @@ from pathlib import Path
 from typing import Any
 
 from services.files import write_json
+from services.paths import ARTIFACTS_DIR, CACHE_DIR, REPO_ROOT, REPORTS_DIR
 from services.run import die_with_parent  # `up`'s own guard for its children, reused for `up`
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
 DEMO_CAV_TOKEN = "demo-cav-token"
 DEMO_SUB_TOKEN = "demo-subscriber-token"
 DEFAULT_MINUTES = 3.0
@@ -146,8 +146,6 @@ class ServiceProcess:
 
 def shipped_predictor(scenario: str = "highway") -> str:
     """The best predictor shipped for the scenario: MEATP when its ONNX and calibration are there, else CV."""
-    from services.settings import ARTIFACTS_DIR
-
     for name in ("meatp", "cv"):
         model_ok = name == "cv" or any((ARTIFACTS_DIR / f"{scenario}-{name}{ext}").is_file()
                                        for ext in (".h1.onnx", ".onnx"))
@@ -204,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--minutes", type=_positive_float("--minutes"), default=DEFAULT_MINUTES,
                         help="simulated minutes")
     parser.add_argument("--seed", type=_int_in("--seed", 0, SUMO_MAX_SEED), default=0)
-    parser.add_argument("--json", type=_out_file("--json"), default=str(REPO_ROOT / "reports" / "demo.json"))
+    parser.add_argument("--json", type=_out_file("--json"), default=str(REPORTS_DIR / "demo.json"))
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     if shutil.which("redis-server") is None:
@@ -220,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.update(env)  # the client reads the same settings (alpha for the report)
     t0 = time.monotonic()
     host_speed_ms = {"start": reference_work_ms()}  # the host's speed beside the figures (services.host)
-    log_path = REPO_ROOT / ".cache" / "demo" / "service.log"
+    log_path = CACHE_DIR / "demo" / "service.log"
     print(f"demo: starting `hvwatch up` (embedded redis, API, 1 worker; "
           f"predictor {env['HVWATCH_PREDICTOR']}, "
           f"detector cusum); log in {log_path}")

@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from services.cli import SCENARIOS, CliError
+from services.paths import CACHE_DIR, REPO_ROOT
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-NET_CACHE = REPO_ROOT / ".cache" / "nets"
+NET_CACHE = CACHE_DIR / "nets"
 NET_VERSION = "v1"  # bump when a builder changes: cached networks are rebuilt
 
 STEP_S = 0.1
@@ -145,7 +145,7 @@ def _netconvert() -> str:
     candidate = Path(sumo.SUMO_HOME) / "bin" / "netconvert"
     if candidate.exists():
         return str(candidate)
-    venv_bin = Path(__file__).resolve().parents[1] / ".venv" / "bin" / "netconvert"
+    venv_bin = REPO_ROOT / ".venv" / "bin" / "netconvert"
     if venv_bin.exists():
         return str(venv_bin)
     raise CliError("netconvert not found: install the 'sim' extra (eclipse-sumo)")

@@ -32,7 +32,6 @@ import numpy as np
 from loadtest.scenarios import (
     ABNORMAL_PER_HOUR,
     LC_PARAMS,
-    REPO_ROOT,
     STEP_S,
     SWITCH_FRACTION_RANGE,
     VTYPE_ABNORMAL_FAST,
@@ -49,8 +48,9 @@ from loadtest.scenarios import (
 from services.cli import CliError
 from services.files import write_json
 from services.geo import local_m_to_lonlat
+from services.paths import CACHE_DIR
 
-RUN_CACHE = REPO_ROOT / ".cache" / "runs"
+RUN_CACHE = CACHE_DIR / "runs"
 STANDARD_MINUTES = 60.0
 STANDARD_SEED = 0
 DEFAULT_CAV_SHARE = 0.3

@@ -83,9 +83,10 @@ def torch_model(scenario: str, predictor: str, directory: Path):
 
 def bench_inputs(scenario: str, n: int) -> tuple[tuple, str]:
     """Model inputs of n windows: the standard run's (random sample, seed 0) or random ones."""
+    from loadtest.simulate import RUN_CACHE, STANDARD_SEED
     from models.export import random_inputs
 
-    run_dir = Path(__file__).resolve().parents[1] / ".cache" / "runs" / f"{scenario}-seed0"
+    run_dir = RUN_CACHE / f"{scenario}-seed{STANDARD_SEED}"
     if (run_dir / "meta.json").is_file():
         from models.dataset import sample_inputs
 

@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.paths import CACHE_DIR
 from services.windows import (
     FUTURE_SAMPLES,
     HIST_SAMPLES,
@@ -54,8 +55,7 @@ from services.windows import (
     select_neighbours,
 )
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-DATASET_CACHE = REPO_ROOT / ".cache" / "datasets"
+DATASET_CACHE = CACHE_DIR / "datasets"
 DATASET_VERSION = 1
 TRAIN_STRIDE = 10
 CHUNK_WINDOWS = 20_000

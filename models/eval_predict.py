@@ -25,15 +25,14 @@ from pathlib import Path
 import numpy as np
 
 from models.cv import ConstantVelocity
-from models.dataset import REPO_ROOT, Windows, load_windows, run_split
+from models.dataset import Windows, load_windows, run_split
 from services.cli import LEARNT_PREDICTORS, PREDICTORS, CliError
 from services.files import write_atomic, write_json
 from services.metrics import prediction_metrics
+from services.paths import ARTIFACTS_DIR, REPORTS_DIR
 
 EVAL_STRIDE = 10
 BATCH = 2048
-ARTIFACTS = REPO_ROOT / "models" / "artifacts"
-REPORTS = REPO_ROOT / "reports"
 # PROTOCOL §5: the paper's Table 1, RMSE (m) at 1..5 s on NGSIM
 PAPER_TABLE1_NGSIM = {
     "meatp": [0.51, 0.76, 0.85, 1.05, 1.36],
@@ -55,7 +54,7 @@ def predict_batched(predict: Callable, w: Windows, batch: int = BATCH) -> np.nda
 
 def load_learnt(scenario: str, name: str) -> tuple[object | None, str]:
     """(predictor, '') or (None, why it is skipped)."""
-    onnx = ARTIFACTS / f"{scenario}-{name}.onnx"
+    onnx = ARTIFACTS_DIR / f"{scenario}-{name}.onnx"
     if not onnx.is_file():
         from loadtest.scenarios import repo_label
 
@@ -139,7 +138,7 @@ def write_report(
 
     (Not prediction-<key>.json: that is where the README's command writes `--json`, one section's
     object keyed by predictor, which a merge would then mistake for sections.)"""
-    reports = REPORTS if reports is None else reports
+    reports = REPORTS_DIR if reports is None else reports
     reports.mkdir(parents=True, exist_ok=True)
     store = reports / f"prediction-{key}.sections.json"
     sections = json.loads(store.read_text()) if store.is_file() else {}
@@ -155,7 +154,7 @@ def _report_dir(args) -> Path:
     """Where the markdown report of the standard run (or of NGSIM) goes: beside --json (the README's
     command puts it in reports/, so the shipped report is updated), reports/ without one. An
     evaluation written elsewhere leaves the shipped report alone."""
-    return Path(args.json).parent if args.json else REPORTS
+    return Path(args.json).parent if args.json else REPORTS_DIR
 
 
 def run(args) -> int:

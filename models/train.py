@@ -56,9 +56,9 @@ from models.cslstm import CSLSTM, CSLSTMConfig
 from models.export import artifact_paths, export_predictor
 from models.meatp import MEATP, MEATPConfig, trajectory_loss
 from services.files import write_json
+from services.paths import CACHE_DIR
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_CKPT_DIR = REPO_ROOT / ".cache" / "train"
+DEFAULT_CKPT_DIR = CACHE_DIR / "train"
 MODELS = ("meatp", "meatp-noshare", "cslstm")
 
 

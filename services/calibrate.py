@@ -55,9 +55,8 @@ import numpy as np
 
 from services.detectors import GLRT_DEFAULT_WINDOW, Detector, build_detector
 from services.files import write_json
+from services.paths import ARTIFACTS_DIR
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-ARTIFACTS = REPO_ROOT / "models" / "artifacts"
 SCHEMA = "hvwatch.detector/1"
 NOISE_LEVELS = (0, 1, 2, 3, 4)
 MCUSUM_SEED = 0
@@ -69,7 +68,7 @@ NU_M_FLOOR_M = 0.01
 SIGMA_FLOOR_M = 1e-3  # a fitted SD is never below 1 mm (all-equal errors would give 0)
 
 
-def detector_path(scenario: str, predictor: str, artifacts: Path = ARTIFACTS) -> Path:
+def detector_path(scenario: str, predictor: str, artifacts: Path = ARTIFACTS_DIR) -> Path:
     return Path(artifacts) / f"{scenario}-{predictor}.detector.json"
 
 
@@ -77,7 +76,7 @@ class DetectorFileError(ValueError):
     """A detector calibration file that is unreadable or malformed; the message names the file."""
 
 
-def load_detector_doc(scenario: str, predictor: str, artifacts: Path = ARTIFACTS) -> dict[str, Any]:
+def load_detector_doc(scenario: str, predictor: str, artifacts: Path = ARTIFACTS_DIR) -> dict[str, Any]:
     path = detector_path(scenario, predictor, artifacts)
     if not path.is_file():
         raise FileNotFoundError(f"no detector calibration {path}; run `hvwatch calibrate "
@@ -96,7 +95,7 @@ def load_detector_doc(scenario: str, predictor: str, artifacts: Path = ARTIFACTS
 
 
 def load_detector(scenario: str, predictor: str, kind: str, noise_level: int, alpha: float,
-                  artifacts: Path = ARTIFACTS) -> Detector:
+                  artifacts: Path = ARTIFACTS_DIR) -> Detector:
     """The shipped detector of (scenario, predictor) for one noise level and alpha."""
     doc = load_detector_doc(scenario, predictor, artifacts)
     section = doc["noise_levels"].get(str(int(noise_level)))
@@ -199,7 +198,7 @@ def calibration_doc(run, scenario: str, predictor: str, series_by_level: dict[in
 
 
 def calibrate(run, scenario: str, predictors: list[str], noise_levels=NOISE_LEVELS, *, progress: bool = True,
-              artifacts: Path = ARTIFACTS, cache_dir: Path | None = None, horizon_points: int = 1,
+              artifacts: Path = ARTIFACTS_DIR, cache_dir: Path | None = None, horizon_points: int = 1,
               write: bool = True) -> dict[str, dict[str, Any]]:
     """Calibrate several predictors of one scenario on one run; returns (and with `write`, ships) the docs.
 

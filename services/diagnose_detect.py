@@ -20,17 +20,15 @@ Pure cores (`acceleration_class`, `polynomial_errors_m`, `ground_truth_series`) 
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from services.errors import ErrorSeries
 from services.files import write_atomic, write_json
+from services.paths import REPORTS_DIR
 from services.windows import HIST_POINTS, STEP_STRIDE
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-REPORTS = REPO_ROOT / "reports"
 CAUSE_WINDOW_S = 1.5
 HARD_BRAKE_MPS2 = -3.0
 BRAKE_MPS2 = -1.0
@@ -274,7 +272,7 @@ def run(args) -> int:
     if args.json:
         write_json(args.json, doc)
     if args.all:
-        write_atomic(REPORTS / "detection-diagnosis.md", text)
-        write_json(REPORTS / "detection-diagnosis.json", doc)
-        print(f"wrote {REPORTS / 'detection-diagnosis.md'}", file=sys.stderr)
+        write_atomic(REPORTS_DIR / "detection-diagnosis.md", text)
+        write_json(REPORTS_DIR / "detection-diagnosis.json", doc)
+        print(f"wrote {REPORTS_DIR / 'detection-diagnosis.md'}", file=sys.stderr)
     return 0

@@ -39,9 +39,9 @@ from pathlib import Path
 
 import numpy as np
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-ERRORS_CACHE = REPO_ROOT / ".cache" / "errors"
-ARTIFACTS = REPO_ROOT / "models" / "artifacts"
+from services.paths import ARTIFACTS_DIR, CACHE_DIR, REPO_ROOT
+
+ERRORS_CACHE = CACHE_DIR / "errors"
 ERRORS_VERSION = 1
 HORIZON_STEPS = 2  # 10 Hz samples per model step: the error at n uses the prediction made at n - 2 h
 N_TEST_EACH = 300
@@ -238,7 +238,7 @@ def predictor_artifact(scenario: str, predictor: str) -> Path | None:
     """The graph `models.runtime` loads for the detector (h = 1): `<scenario>-<predictor>.h1.onnx`."""
     if predictor == "cv":
         return None
-    return ARTIFACTS / f"{scenario}-{predictor}.h1.onnx"
+    return ARTIFACTS_DIR / f"{scenario}-{predictor}.h1.onnx"
 
 
 def predictor_available(scenario: str, predictor: str) -> bool:
@@ -251,7 +251,7 @@ def predictor_fingerprint(scenario: str, predictor: str) -> str:
     if predictor == "cv":
         paths = [REPO_ROOT / "models" / "cv.py"]
     else:
-        paths = [ARTIFACTS / f"{scenario}-{predictor}{ext}" for ext in (".h1.onnx", ".onnx")]
+        paths = [ARTIFACTS_DIR / f"{scenario}-{predictor}{ext}" for ext in (".h1.onnx", ".onnx")]
         paths = [p for p in paths if p.is_file()]
     digest = hashlib.sha256()
     for path in paths:

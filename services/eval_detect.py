@@ -30,13 +30,12 @@ from typing import Any
 
 import numpy as np
 
-from services.calibrate import ARTIFACTS, NOISE_LEVELS, detector_path, load_detector, resolve_run
+from services.calibrate import NOISE_LEVELS, detector_path, load_detector, resolve_run
 from services.detectors import KINDS, Detector
 from services.files import write_atomic, write_json
 from services.metrics import DETECTION_KEYS, score_detection
+from services.paths import ARTIFACTS_DIR, REPORTS_DIR
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-REPORTS = REPO_ROOT / "reports"
 SCENARIOS = ("highway", "urban")
 PREDICTORS = ("cv", "cslstm", "meatp-noshare", "meatp")
 PREDICTOR_LABELS = {"cv": "CV", "cslstm": "CS-LSTM", "meatp-noshare": "MEATP w/o shared information",
@@ -253,7 +252,7 @@ def run(args) -> int:
 
 
 def grid(scenarios=SCENARIOS, predictors=PREDICTORS, noise_levels=NOISE_LEVELS, alpha: float = 1e-3, *,
-         artifacts: Path = ARTIFACTS, progress: bool = True, cache_dir: Path | None = None,
+         artifacts: Path = ARTIFACTS_DIR, progress: bool = True, cache_dir: Path | None = None,
          runs: dict[str, Any] | None = None) -> dict[str, Any]:
     """Every cell of the grid, plus what the plots need. `runs` overrides the standard runs."""
     from services.errors import detection_vehicle_sets, error_series, predictor_available
@@ -437,7 +436,7 @@ WHY = [
 ]
 
 
-def goals_section(doc: dict[str, Any], artifacts: Path = ARTIFACTS) -> list[str]:
+def goals_section(doc: dict[str, Any], artifacts: Path = ARTIFACTS_DIR) -> list[str]:
     """The issue's goals (highway, MEATP with sharing, CuSum) against our cells, and what f and g say."""
     cells = {(r["scenario"], r["predictor"], r["detector"], r["noise_level"]): r for r in doc["results"]}
     hw0, hw4 = cells.get(("highway", "meatp", "cusum", 0)), cells.get(("highway", "meatp", "cusum", 4))
@@ -658,7 +657,7 @@ def merge_scenario(old: dict[str, Any], new: dict[str, Any], scenario: str,
 
 def run_all(args) -> int:
     only = getattr(args, "update_scenario", None)
-    out_json = Path(args.json) if args.json else REPORTS / "detection.json"
+    out_json = Path(args.json) if args.json else REPORTS_DIR / "detection.json"
     previous = None
     if only:  # checked before the (long) grid, not after it
         from services.cli import CliError
@@ -693,7 +692,7 @@ def run_all(args) -> int:
     doc["horizon_study"] = study
     # with --json elsewhere, the markdown and the plots go beside it: the shipped reports/ stay
     # as they are (they would no longer match reports/detection.json)
-    out_dir = REPORTS if args.json is None else out_json.parent
+    out_dir = REPORTS_DIR if args.json is None else out_json.parent
     out_md = out_dir / "detection.md" if args.json is None else out_json.with_suffix(".md")
     out_dir.mkdir(parents=True, exist_ok=True)
     if previous is not None:

@@ -33,8 +33,7 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from api.schemas import ID_CHARS, ID_MAX_LENGTH
 from services import keys
-
-ARTIFACTS_DIR = Path(__file__).resolve().parent.parent / "models" / "artifacts"
+from services.paths import ARTIFACTS_DIR
 
 CommaList = Annotated[tuple[str, ...], NoDecode]
 

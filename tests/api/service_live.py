@@ -13,7 +13,8 @@ from redis_servers import free_port
 
 from api.app import create_app
 from services import keys
-from services.settings import ARTIFACTS_DIR, Settings
+from services.paths import ARTIFACTS_DIR
+from services.settings import Settings
 
 CAV_TOKEN = "test-cav-token"
 SUB_TOKEN = "test-sub-token"

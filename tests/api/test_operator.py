@@ -16,7 +16,9 @@ import pytest
 import redis
 from service_live import SUB_TOKEN, LiveApi, publish
 
-MODULE = Path(__file__).resolve().parents[2] / "api" / "static" / "operator.js"
+from services.paths import REPO_ROOT
+
+MODULE = REPO_ROOT / "api" / "static" / "operator.js"
 DRIVER = Path(__file__).resolve().parent / "operator_feed.mjs"
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+from services.paths import REPO_ROOT
 
 pytestmark = pytest.mark.slow
 

@@ -17,8 +17,7 @@ import pytest
 from pty_terminal import Terminal
 
 from loadtest.bench_e2e import process_tree
-
-REPO_ROOT = Path(__file__).resolve().parents[2]
+from services.paths import REPO_ROOT
 
 pytestmark = pytest.mark.slow
 

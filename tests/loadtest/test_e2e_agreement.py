@@ -31,7 +31,7 @@ import pytest
 
 from loadtest.client import LoadConfig, replay_source, run_load
 from loadtest.demo import ServiceProcess
-from services.calibrate import ARTIFACTS
+from services.paths import ARTIFACTS_DIR
 
 pytestmark = pytest.mark.slow
 
@@ -41,8 +41,8 @@ MINUTES = 1.0
 
 def _predictor(scenario: str) -> str:
     for name in ("meatp", "cv"):
-        onnx_ok = name == "cv" or (ARTIFACTS / f"{scenario}-{name}.h1.onnx").is_file()
-        if onnx_ok and (ARTIFACTS / f"{scenario}-{name}.detector.json").is_file():
+        onnx_ok = name == "cv" or (ARTIFACTS_DIR / f"{scenario}-{name}.h1.onnx").is_file()
+        if onnx_ok and (ARTIFACTS_DIR / f"{scenario}-{name}.detector.json").is_file():
             return name
     pytest.fail(f"no {scenario} detector calibration in models/artifacts (hvwatch calibrate makes one)")
 

@@ -248,7 +248,7 @@ def test_live_snapshots_feed_perception() -> None:
 def test_a_run_is_labelled_relative_to_the_repository(highway_run: Path) -> None:
     from dataclasses import replace
 
-    from loadtest.scenarios import REPO_ROOT
+    from services.paths import REPO_ROOT
 
     run = load_run(highway_run)
     assert run.label == str(highway_run)  # outside the repository: as given

@@ -29,8 +29,8 @@ def write_ngsim(path: Path) -> Path:
 @pytest.fixture()
 def reports_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     out = tmp_path / "reports"
-    monkeypatch.setattr(ep, "REPORTS", out)
-    monkeypatch.setattr(ep, "ARTIFACTS", tmp_path / "no-artifacts")  # learnt models: skipped, never faked
+    monkeypatch.setattr(ep, "REPORTS_DIR", out)
+    monkeypatch.setattr(ep, "ARTIFACTS_DIR", tmp_path / "no-artifacts")  # learnt models: skipped, never faked
     return out
 
 
@@ -106,7 +106,7 @@ def test_a_damaged_graph_is_one_line_naming_it(tmp_path: Path, reports_dir: Path
     models.mkdir()
     for name in ("cslstm", "meatp-noshare", "meatp"):
         (models / f"highway-{name}.onnx").write_bytes(b"not an onnx graph")
-    monkeypatch.setattr(ep, "ARTIFACTS", models)
+    monkeypatch.setattr(ep, "ARTIFACTS_DIR", models)
     monkeypatch.setenv("HVWATCH_ARTIFACTS_DIR", str(models))
     out = tmp_path / "pred.json"
     out.write_text('{"kept": true}\n')

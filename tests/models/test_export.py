@@ -141,7 +141,7 @@ def test_the_shipped_cslstm_weights_reproduce_its_graphs() -> None:
     """`hvwatch export --source onnx` needs them: the shipped CS-LSTMs have no checkpoint here."""
     import json
 
-    from services.settings import ARTIFACTS_DIR
+    from services.paths import ARTIFACTS_DIR
 
     t, n, m = random_inputs(64, seed=5)
     for scenario in ("highway", "urban"):
@@ -222,7 +222,7 @@ def test_meatp_full_graph_is_float64_and_matches_torch_to_the_output_rounding(tm
     and matches torch in float64 to the final float32 rounding. The first-point graph stays float32
     (one step: no drift)."""
     from models.export import DecodeGraph, onnx_compute_dtype
-    from services.settings import ARTIFACTS_DIR
+    from services.paths import ARTIFACTS_DIR
 
     model = make("meatp")
     model.load_state_dict(weights_from_onnx(ARTIFACTS_DIR / "highway-meatp.onnx", model), strict=False)
@@ -239,7 +239,7 @@ def test_meatp_full_graph_is_float64_and_matches_torch_to_the_output_rounding(tm
 
 
 def test_shipped_artifacts_stay_under_5_mb() -> None:
-    from services.settings import ARTIFACTS_DIR
+    from services.paths import ARTIFACTS_DIR
 
     total = sum(p.stat().st_size for p in ARTIFACTS_DIR.iterdir() if p.is_file())
     assert total < 5_000_000, f"models/artifacts holds {total / 1e6:.2f} MB"

@@ -16,9 +16,7 @@ from models.cv import ConstantVelocity
 from models.export import export_predictor, random_inputs
 from models.meatp import MEATP, MEATPConfig
 from models.runtime import load_predictor
-
-REPO = Path(__file__).resolve().parents[2]
-
+from services.paths import REPO_ROOT
 
 pytestmark = pytest.mark.slow  # the module fixture exports a graph (seconds)
 
@@ -134,8 +132,8 @@ def test_runtime_never_imports_torch(models_dir) -> None:
         "print('ok')\n"
     )
     env = {**os.environ, "HVWATCH_ARTIFACTS_DIR": str(out)}
-    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True,
-                            timeout=120)
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, env=env, capture_output=True,
+                            text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "ok"
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from services.cli import main
+from services.paths import REPO_ROOT
 
 TRAIN = ["train", "--model", "meatp", "--scenario", "highway", "--data", "d", "--out", "o"]
 
@@ -301,7 +302,7 @@ def test_a_flag_all_would_ignore_is_refused_at_once(argv: list[str], flag: str, 
     out = tmp_path / "report.json"  # had the grid started, nothing of it lands in reports/
     t0 = time.monotonic()
     proc = subprocess.run([sys.executable, "-m", "services.cli", *argv, "--json", str(out)],
-                          capture_output=True, text=True, timeout=60, cwd=Path(__file__).parents[2])
+                          capture_output=True, text=True, timeout=60, cwd=REPO_ROOT)
     assert proc.returncode == 2, proc.stderr
     assert time.monotonic() - t0 < 30
     assert proc.stderr.startswith(f"hvwatch {argv[0]}: error: {flag}: not with --all ("), proc.stderr

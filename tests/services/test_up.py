@@ -15,7 +15,7 @@ import pytest
 import yaml
 from redis_servers import free_port
 
-REPO = Path(__file__).resolve().parents[2]
+from services.paths import REPO_ROOT
 
 
 def descendants(pid: int) -> set[int]:
@@ -57,7 +57,7 @@ def test_up_runs_everything_and_ctrl_c_stops_it_all(tmp_path: Path) -> None:
     log = (tmp_path / "up.log").open("w")
     up = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "up", "--port", str(port), "--workers", "2"],
-        cwd=REPO,
+        cwd=REPO_ROOT,
         env=env,
         stdout=log,
         stderr=subprocess.STDOUT,
@@ -121,7 +121,7 @@ def _start_up(tmp_path: Path, port: int, name: str) -> tuple[subprocess.Popen[by
                 "HVWATCH_PREDICTOR": "cv"})
     env["TMPDIR"] = str(_up_tmp(tmp_path))  # where `up` makes its folder
     log = tmp_path / f"{name}.log"
-    up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--port", str(port)], cwd=REPO,
+    up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--port", str(port)], cwd=REPO_ROOT,
                           env=env, stdout=log.open("w"), stderr=subprocess.STDOUT)
     deadline = time.monotonic() + 90
     while "Ctrl-C stops all" not in log.read_text():
@@ -176,8 +176,8 @@ def test_up_stops_when_its_redis_dies_and_its_children_die_with_it(tmp_path: Pat
             holder.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # the killed API's TIME_WAITs
             holder.bind(("127.0.0.1", port))
             holder.listen()
-            busy = subprocess.run([sys.executable, "-m", "services.cli", "up", "--port", str(port)], cwd=REPO,
-                                  capture_output=True, text=True, timeout=60)
+            busy = subprocess.run([sys.executable, "-m", "services.cli", "up", "--port", str(port)],
+                                  cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
         refused = f"--port {port}: cannot listen on 127.0.0.1:{port} (Address already in use)"
         assert busy.returncode == 2 and refused in busy.stderr, busy.stderr
     finally:
@@ -212,7 +212,7 @@ def test_a_closed_terminal_stops_up_as_sigterm_does(tmp_path: Path) -> None:
 def test_up_rejects_bad_arguments() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "services.cli", "up", "--workers", "0"],
-        cwd=REPO,
+        cwd=REPO_ROOT,
         capture_output=True,
         text=True,
         timeout=60,
@@ -221,7 +221,7 @@ def test_up_rejects_bad_arguments() -> None:
     env = {k: v for k, v in os.environ.items() if not k.startswith("HVWATCH_")}
     out = subprocess.run(
         [sys.executable, "-m", "services.cli", "worker"],
-        cwd=REPO,
+        cwd=REPO_ROOT,
         env=env,
         capture_output=True,
         text=True,
@@ -230,7 +230,7 @@ def test_up_rejects_bad_arguments() -> None:
     assert out.returncode == 2 and "HVWATCH_REDIS_URL" in out.stderr
     out = subprocess.run(
         [sys.executable, "-m", "services.cli", "up"],
-        cwd=REPO,
+        cwd=REPO_ROOT,
         env=env | {"HVWATCH_REDIS_CLUSTER": "1"},
         capture_output=True,
         text=True,
@@ -241,7 +241,7 @@ def test_up_rejects_bad_arguments() -> None:
 
 
 def test_compose_file_structure() -> None:
-    doc = yaml.safe_load((REPO / "docker-compose.yml").read_text())
+    doc = yaml.safe_load((REPO_ROOT / "docker-compose.yml").read_text())
     services = doc["services"]
     assert set(services) >= {"redis", "api", "worker", "loadtest"}
     redis_cmd = " ".join(services["redis"]["command"])
@@ -269,7 +269,7 @@ def test_compose_file_structure() -> None:
     report_dir = command[command.index("--json") + 1].rsplit("/", 1)[0]
     assert services["loadtest"]["volumes"] == [f"loadtest-reports:{report_dir}"]  # the report outlives it
     assert set(doc["volumes"]) == {"loadtest-reports"}
-    dockerfile = (REPO / "Dockerfile").read_text()
+    dockerfile = (REPO_ROOT / "Dockerfile").read_text()
     assert "FROM python:3.11" in dockerfile and "pip install" in dockerfile
     from services.settings import Settings
 
@@ -285,7 +285,7 @@ def test_api_stops_with_status_0_on_sigterm(redis_url: str) -> None:
     env = {k: v for k, v in os.environ.items() if not k.startswith("HVWATCH_")}
     env.update({"HVWATCH_REDIS_URL": redis_url, "HVWATCH_CAV_TOKENS": "api-cav",
                 "HVWATCH_SUBSCRIBER_TOKENS": "api-sub", "HVWATCH_PREDICTOR": "cv"})
-    api = subprocess.Popen([sys.executable, "-m", "services.cli", "api", "--port", str(port)], cwd=REPO,
+    api = subprocess.Popen([sys.executable, "-m", "services.cli", "api", "--port", str(port)], cwd=REPO_ROOT,
                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 60
@@ -362,7 +362,7 @@ def test_a_ctrl_c_while_the_api_starts_is_not_held_for_the_start_timeout() -> No
 
 def _cli(argv: list[str], env: dict[str, str]) -> subprocess.CompletedProcess[str]:
     """`hvwatch ARGV` as a real process: should a refusal regress, the timeout ends what it started."""
-    return subprocess.run([sys.executable, "-m", "services.cli", *argv], cwd=REPO, env=env,
+    return subprocess.run([sys.executable, "-m", "services.cli", *argv], cwd=REPO_ROOT, env=env,
                           capture_output=True, text=True, timeout=60)
 
 

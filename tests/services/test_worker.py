@@ -622,7 +622,7 @@ def test_a_step_arriving_after_its_successor_is_waited_for(redis_url: str, artif
 @pytest.mark.parametrize("noise", [(0.0, 0.0), (0.3, 0.2)])
 def test_worker_with_the_shipped_meatp_matches_offline(redis_url: str, noise: tuple[float, float]) -> None:
     """The shipped ONNX MEATP and its shipped detector calibration, live against the offline reference."""
-    from services.settings import ARTIFACTS_DIR
+    from services.paths import ARTIFACTS_DIR
 
     settings = make_settings(
         redis_url, ARTIFACTS_DIR, predictor="meatp", noise_level=0 if noise == (0.0, 0.0) else 1

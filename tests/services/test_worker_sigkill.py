@@ -23,10 +23,9 @@ from test_worker import artifacts as artifacts  # noqa: F401  (fixture)
 from test_worker import committed_counts, drain, ingest, make_settings, service_alarms
 
 from services import keys
+from services.paths import REPO_ROOT
 from services.regions import RegionState
 from services.worker import Worker, load_models
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 def worker_process(settings, name: str, log: Path, **env_extra: str) -> subprocess.Popen:
@@ -45,7 +44,7 @@ def worker_process(settings, name: str, log: Path, **env_extra: str) -> subproce
     env.update(env_extra)
     return subprocess.Popen(
         [sys.executable, "-m", "services.cli", "worker", "--name", name],
-        cwd=REPO,
+        cwd=REPO_ROOT,
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=log.open("w"),

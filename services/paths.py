@@ -1,0 +1,22 @@
+"""The repository's folders, defined once: every module that names one imports it from here.
+
+Standard library only, so that anything (the settings, the CLI, the tests) can import it.
+
+- `REPO_ROOT`: the checkout (this file is `services/paths.py`).
+- `ARTIFACTS_DIR`: the shipped models, model cards and detector calibrations. The service reads it
+  through the settings' `artifacts_dir` (`HVWATCH_ARTIFACTS_DIR`), whose default this is; the
+  offline commands that write or fingerprint the shipped files (calibrate, eval-detect, the error
+  cache, eval-predict's artifact check) name this folder itself.
+- `REPORTS_DIR`: the shipped reports the evaluation commands write by default.
+- `CACHE_DIR`: regenerable data (runs, networks, datasets, error series, checkpoints, logs), one
+  sub-folder per kind, each named by the module that owns it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+ARTIFACTS_DIR = REPO_ROOT / "models" / "artifacts"
+REPORTS_DIR = REPO_ROOT / "reports"
+CACHE_DIR = REPO_ROOT / ".cache"
