@@ -49,6 +49,7 @@ UnixTime = Annotated[float, Field(gt=0.0, lt=1e10, description="unix seconds (UT
 
 STEP_HZ = 10  # the service's one time grid: every CAV shares at 10 Hz, a step is 0.1 s
 STEP_MS = 1000 // STEP_HZ
+STEP_S = 1 / STEP_HZ  # 0.1, the same float as the literal
 
 
 def step_of(t_s: float) -> int:

@@ -56,6 +56,7 @@ from typing import Any
 import numpy as np
 import orjson
 
+from api.schemas import STEP_S
 from loadtest.client import (
     LoadConfig,
     MessageBuilder,
@@ -274,7 +275,7 @@ def build_level(columns: dict[str, np.ndarray], meta: dict, replicas: int, first
                 region_steps.add((region_of(msg["own"]["lat"], msg["own"]["lon"], region_deg), s))
                 for o in msg["sensed"]:
                     region_steps.add((region_of(o["lat"], o["lon"], region_deg), s))
-    warm = int(round(WARM_S / 0.1))
+    warm = int(round(WARM_S / STEP_S))
     level = Level(replicas=replicas, first_replica=first_replica, steps=steps,
                   targets_per_step=float(np.mean(targets[warm:])) if len(targets) > warm else 0.0,
                   region_steps=len(region_steps), observations=n_obs, build_s=time.perf_counter() - t0)
@@ -325,7 +326,7 @@ def cpu_delta(before: tuple, after: tuple) -> dict[str, float]:
 def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict[str, Any]:
     assert service.proc is not None
     pids = process_tree(service.proc.pid)
-    warm = int(round(WARM_S / 0.1))
+    warm = int(round(WARM_S / STEP_S))
     cpu: dict[str, Any] = {}
 
     def bracket_cpu(i: int) -> None:
@@ -400,7 +401,7 @@ def run_level(service: ServiceProcess, level: Level, timeline: Timeline) -> dict
     return {
         "replicas": level.replicas,
         "targets": round(level.targets_per_step, 1),
-        "observations_per_s": round(level.observations / (len(level.steps) * 0.1), 1),
+        "observations_per_s": round(level.observations / (len(level.steps) * STEP_S), 1),
         "requests": int(status.size),
         "region_steps_posted": level.region_steps,
         "region_steps_processed": int(round(processed)),
@@ -555,7 +556,7 @@ def run(args: Any) -> int:
     ramp = tuple(getattr(args, "targets", None) or TARGET_RAMP)
     columns, meta = run_columns(recorded_run())
     measure_s = float(getattr(args, "measure_s", None) or MEASURE_S)  # the recorded run holds 60 s
-    n_steps = int(round((WARM_S + measure_s) / 0.1))
+    n_steps = int(round((WARM_S + measure_s) / STEP_S))
     per_replica = hvs_per_replica(columns, FIRST_STEP, n_steps)
     env = {"HVWATCH_CAV_TOKENS": BENCH_CAV_TOKEN, "HVWATCH_SUBSCRIBER_TOKENS": BENCH_SUB_TOKEN,
            "HVWATCH_MAX_CLOCK_SKEW_S": "0", "HVWATCH_SCENARIO": "highway", "HVWATCH_NOISE_LEVEL": "0",

@@ -70,12 +70,11 @@ from typing import Any
 import numpy as np
 import orjson
 
-from api.schemas import OwnState, SensedObject, ShareBatch, ShareMessage, step_of
+from api.schemas import STEP_HZ, STEP_S, OwnState, SensedObject, ShareBatch, ShareMessage, step_of
 from loadtest.replay import StepTruth
 from services import heap
 from services.files import write_json
 
-STEP_S = 0.1
 ALARMS_PATH = "/v1/alarms"
 LIVE_MINUTES = 5.0  # simulated minutes of a live run unless --minutes says otherwise
 SHARES_PATH = "/v1/shares"
@@ -90,7 +89,7 @@ MIN_NORMAL_SAMPLES = 62  # services.errors.MIN_NORMAL_SAMPLES (a normal HV needs
 
 def grid_start_t(now_s: float, lead_s: float = 0.5) -> float:
     """The first instant of the 10 Hz grid at least `lead_s` after `now_s` (unix seconds)."""
-    return math.ceil((now_s + lead_s) * 10.0) / 10.0
+    return math.ceil((now_s + lead_s) * STEP_HZ) / STEP_HZ
 
 
 def share_t(start_t: float, i: int) -> float:

@@ -31,7 +31,6 @@ from services.paths import CACHE_DIR, REPO_ROOT
 NET_CACHE = CACHE_DIR / "nets"
 NET_VERSION = "v1"  # bump when a builder changes: cached networks are rebuilt
 
-STEP_S = 0.1
 LANE_WIDTH_M = 3.5
 # Near UConn (Connecticut, where the paper was written): the built-in scenarios' geo-origin. It is the
 # centre of the service's default 0.05-degree region tile there (services.keys.region_centre), so the

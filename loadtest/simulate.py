@@ -29,10 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
+from api.schemas import STEP_S
 from loadtest.scenarios import (
     ABNORMAL_PER_HOUR,
     LC_PARAMS,
-    STEP_S,
     SWITCH_FRACTION_RANGE,
     VTYPE_ABNORMAL_FAST,
     VTYPE_ABNORMAL_SLOW,

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 import orjson
 
+from api.schemas import STEP_HZ, STEP_S
 from services.files import write_json
 from services.geo import local_m_to_lonlat
 
@@ -75,7 +76,7 @@ def synthetic_fleet(n_hv: int, steps: int, abnormal_share: float = 0.05, seed: i
     x0 = road * (20 * GAP_M + SEGMENT_GAP_M) + (k // 3) * GAP_M + rng.uniform(-1.0, 1.0, n)
     y0 = lane * LANE_WIDTH_M
     v = 25.0 + rng.uniform(-1.0, 1.0, n)
-    t = np.arange(steps) * 0.1
+    t = np.arange(steps) * STEP_S
     x = x0[None, :] + v[None, :] * t[:, None]
     y = np.repeat(y0[None, :], steps, axis=0)
     hv = np.flatnonzero(~is_cav)
@@ -83,7 +84,7 @@ def synthetic_fleet(n_hv: int, steps: int, abnormal_share: float = 0.05, seed: i
     ab = rng.choice(hv, size=n_ab, replace=False) if n_ab else np.zeros(0, dtype=np.int64)
     starts = rng.integers(40, max(41, steps - 20), size=len(ab))
     for i, s0 in zip(ab, starts, strict=True):
-        ks = np.maximum(np.arange(steps) - s0, 0) * 0.1
+        ks = np.maximum(np.arange(steps) - s0, 0) * STEP_S
         after = np.arange(steps) >= s0
         x[:, i] += np.where(after, -0.5 * 7.0 * np.minimum(ks, 1.5) ** 2 - 10.5 * np.maximum(ks - 1.5, 0), 0)
         y[:, i] += np.where(after, LANE_WIDTH_M * np.sin(np.minimum(ks, 1.0) * np.pi / 2), 0)
@@ -274,9 +275,9 @@ async def bench_latency(url: str, fleet: SyntheticFleet, seconds: float) -> dict
     import websockets
 
     steps = fleet.lon.shape[0]
-    n_steps = min(steps, int(seconds * 10))
+    n_steps = min(steps, int(seconds * STEP_HZ))
     t0 = round(time.time() + 1.0, 1)
-    bodies = [step_body(fleet, s, round(t0 + s * 0.1, 1), s) for s in range(n_steps)]
+    bodies = [step_body(fleet, s, round(t0 + s * STEP_S, 1), s) for s in range(n_steps)]
     sent_at: dict[int, float] = {}
     arrivals: list[tuple[int, float, str]] = []
     ws_url = "ws://" + url[len("http://") :] + "/v1/alarms"
@@ -299,7 +300,7 @@ async def bench_latency(url: str, fleet: SyntheticFleet, seconds: float) -> dict
                     arrivals.append((int(alarm["step"]), time.time(), alarm["target_id"]))
 
     async def post(client: aiohttp.ClientSession, s: int) -> None:
-        sent_at[round(t0 * 10) + s] = time.time()
+        sent_at[round(t0 * STEP_HZ) + s] = time.time()
         async with client.post(
             url + "/v1/shares:batch",
             data=bodies[s],
@@ -316,7 +317,7 @@ async def bench_latency(url: str, fleet: SyntheticFleet, seconds: float) -> dict
         tasks = []
         start = time.monotonic()
         for s in range(n_steps):
-            due = start + s * 0.1
+            due = start + s * STEP_S
             delay = due - time.monotonic()
             if delay > 0:
                 await asyncio.sleep(delay)
@@ -368,7 +369,7 @@ def run(args: Any) -> int:
     settings = load_settings(predictor=predictor)  # SettingsError names a bad HVWATCH_* variable
     report: dict[str, Any] = {"targets": args.targets, "predictor": predictor, "machine_cpus": os.cpu_count()}
     print(f"bench-service: building a synthetic fleet of {args.targets} HVs ...", flush=True)
-    fleet = synthetic_fleet(args.targets, steps=max(60, int(args.seconds * 10) + 10))
+    fleet = synthetic_fleet(args.targets, steps=max(60, int(args.seconds * STEP_HZ) + 10))
     n_obs = sum(len(x) for x in fleet.sensed[0]) + int(fleet.is_cav.sum())
     print(f"  {int(fleet.is_cav.sum())} CAVs, {n_obs} positions per step, {len(fleet.abnormal)} abnormal HVs")
     report["inference"] = bench_inference(settings)
@@ -377,7 +378,7 @@ def run(args: Any) -> int:
         # region step with the latency run's
         t_now = time.time() - 3600.0
         bodies = [
-            step_body(fleet, s % fleet.lon.shape[0], round(t_now + 0.1 * s, 1), 10_000 + s)
+            step_body(fleet, s % fleet.lon.shape[0], round(t_now + STEP_S * s, 1), 10_000 + s)
             for s in range(args.ingest_requests)
         ]
         single = [

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from api.schemas import STEP_S
 from services.errors import ErrorSeries
 from services.files import write_atomic, write_json
 from services.paths import REPORTS_DIR
@@ -36,7 +37,6 @@ ACCEL_MPS2 = 1.0
 CLASSES = ("hard braking", "braking", "accelerating", "none")
 # name -> (polynomial degree, history points fitted); the extrapolation is one 5 Hz point ahead
 KINEMATIC = {"constant velocity (5 points)": (1, 5), "constant acceleration (4 points)": (2, 4)}
-STEP_S = 0.1
 
 
 # ------------------------------------------------------------------------------------ pure cores

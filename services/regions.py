@@ -16,6 +16,7 @@ from typing import Any, TypeVar
 import numpy as np
 import orjson
 
+from api.schemas import STEP_HZ
 from services import blobs, keys, windows
 from services.detectors import Detector, State
 from services.geo import local_m_to_lonlat, lonlat_to_local_m, to_target_frame
@@ -411,7 +412,7 @@ def target_view(
         "target_id": target_id,
         "region": region,
         "step": last_step,
-        "t": round(last_step / 10.0, 1),
+        "t": round(last_step / STEP_HZ, 1),
         "lat": float(state.z_lat[i]),
         "lon": float(state.z_lon[i]),
         "statistic": stat,

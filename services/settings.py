@@ -31,7 +31,7 @@ from typing import Annotated, Any, Literal
 from pydantic import Field, ValidationError, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from api.schemas import ID_CHARS, ID_MAX_LENGTH
+from api.schemas import ID_CHARS, ID_MAX_LENGTH, STEP_HZ
 from services import keys
 from services.paths import ARTIFACTS_DIR
 
@@ -354,7 +354,7 @@ class Settings(BaseSettings):
         outlives the region's last commit: `state_ttl_s`, but never past the forget window, after
         which the next commit would drop every one of its targets anyway (privacy: an idle region's
         last positions must not outlive the forget rule)."""
-        return min(self.state_ttl_s, self.target_forget_steps / 10.0)
+        return min(self.state_ttl_s, self.target_forget_steps / STEP_HZ)
 
     @property
     def cav_token_ids(self) -> dict[str, CavIds | None]:

@@ -92,7 +92,7 @@ from typing import Any
 import numpy as np
 import redis
 
-from api.schemas import STEP_MS
+from api.schemas import STEP_HZ, STEP_MS
 from services import heap, keys, logs, redis_client, windows
 from services.detectors import Detector, state_concat, state_take
 from services.fusion import FusedStep, empty_step, fuse_step, tracks_of
@@ -1015,7 +1015,7 @@ class Worker:
                 {
                     "target_id": names[i],
                     "step": it.step,
-                    "t": round(it.step / 10.0, 1),
+                    "t": round(it.step / STEP_HZ, 1),
                     "lat": float(lonlat[rows[i], 1]),
                     "lon": float(lonlat[rows[i], 0]),
                     "statistic": float(stat[i]),

@@ -15,7 +15,7 @@ import orjson
 from fastapi import APIRouter, HTTPException, Path
 
 from api.deps import RedisDep, SettingsDep, SubscriberToken
-from api.schemas import ID_MAX_LENGTH, ID_PATTERN, TargetView
+from api.schemas import ID_MAX_LENGTH, ID_PATTERN, STEP_HZ, TargetView
 from services import keys
 from services.regions import UnreadableBlob, target_prediction, target_view
 from services.settings import Settings
@@ -49,7 +49,7 @@ async def get_target(
     for region in regions:
         pipe.hmget(keys.region_state(_partition(region, settings), region), ["step", "blob"])
     states = await pipe.execute() if regions else []
-    alarm_mode_steps = round(settings.alarm_mode_s * 10)
+    alarm_mode_steps = round(settings.alarm_mode_s * STEP_HZ)
     needle = orjson.dumps(target_id)  # exactly as the blob's header spells the id (escapes included)
     best = None
     for region, (step, blob) in zip(regions, states, strict=True):
