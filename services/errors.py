@@ -40,10 +40,10 @@ from pathlib import Path
 import numpy as np
 
 from services.paths import ARTIFACTS_DIR, CACHE_DIR, REPO_ROOT
+from services.windows import STEP_STRIDE
 
 ERRORS_CACHE = CACHE_DIR / "errors"
 ERRORS_VERSION = 1
-HORIZON_STEPS = 2  # 10 Hz samples per model step: the error at n uses the prediction made at n - 2 h
 N_TEST_EACH = 300
 N_CALIB_ABNORMAL: int | None = None  # every abnormal training vehicle
 MIN_NORMAL_SAMPLES = 62
@@ -136,7 +136,8 @@ def series_from_windows(
     valid error, NaN where a step had no window or no observation.
     """
     vehicle = np.asarray(vehicle, dtype=np.int64)
-    step = np.asarray(t0_step, dtype=np.int64) + HORIZON_STEPS * int(horizon_points)
+    # point h of the prediction made at t0 is for t0 + h model steps of STEP_STRIDE samples each
+    step = np.asarray(t0_step, dtype=np.int64) + STEP_STRIDE * int(horizon_points)
     ok = np.asarray(valid, dtype=bool) & np.isfinite(errors_m)
     vehicle, step, err = vehicle[ok], step[ok], np.asarray(errors_m, dtype=np.float64)[ok]
     codes = np.unique(vehicle)

@@ -22,8 +22,7 @@ from services.detectors import Detector, State
 from services.geo import local_m_to_lonlat, lonlat_to_local_m, to_target_frame
 
 HIST = windows.HIST_SAMPLES  # 31 samples, n-30 ... n
-HORIZON_STEPS = 2  # the detector's prediction is for n + 2 (h = 1 model step)
-WARM_STEPS = HIST - 1 + HORIZON_STEPS  # a target's first error comes 3.2 s after it is first seen
+WARM_STEPS = HIST - 1 + windows.HORIZON_STEPS  # a target's first error comes 3.2 s after it is first seen
 
 
 # ---------------------------------------------------------------------------------------- geometry
@@ -433,7 +432,7 @@ def target_prediction(track_blob: bytes, target_id: str) -> dict[str, Any] | Non
         return None
     lon, lat, sx, sy, rho = (float(x) for x in tr.pred[j])
     return {
-        "step": int(tr.window_step[j]) + HORIZON_STEPS,
+        "step": int(tr.window_step[j]) + windows.HORIZON_STEPS,
         "lat": lat,
         "lon": lon,
         "sigma_x_m": sx,

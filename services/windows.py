@@ -43,6 +43,8 @@ HIST_POINTS = 16  # 3 s at 5 Hz, t0 included
 FUTURE_POINTS = 25  # 5 s at 5 Hz
 HIST_SAMPLES = (HIST_POINTS - 1) * STEP_STRIDE + 1  # 31 samples at 10 Hz, n-30 ... n
 FUTURE_SAMPLES = FUTURE_POINTS * STEP_STRIDE  # 50 samples at 10 Hz, n+1 ... n+50
+# the detector's prediction is its first point (h = 1 model step, 0.2 s): made at t0 = n - 2 for n
+HORIZON_STEPS = STEP_STRIDE
 N_MAX = 8
 NEIGHBOUR_ALONG_M = 30.0
 LANE_WIDTH_M = 3.2

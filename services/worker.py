@@ -100,7 +100,6 @@ from services.geo import from_target_frame, wrap_lon
 from services.lua import SERVER_MS_LUA, LuaScript, ScriptCall, run_scripts
 from services.regions import (
     HIST,
-    HORIZON_STEPS,
     Interner,
     PredBlob,
     RegionFrame,
@@ -115,6 +114,7 @@ from services.regions import (
     track_rows,
 )
 from services.settings import Settings
+from services.windows import HORIZON_STEPS
 from services.worker_stats import BATCH_BUCKETS, LATENCY_BUCKETS_S, Stats
 
 FRESH_STEPS = 10  # raw lists of the last 1 s are re-read for late reports
