@@ -32,6 +32,7 @@ from pathlib import Path
 
 from services.files import write_atomic
 from services.host import reference_work_ms
+from services.windows import FUTURE_POINTS
 
 PAPER_MS_PER_TARGET_STEP = 4.8
 BATCHES = (1, 64, 512, 2048)
@@ -120,7 +121,7 @@ def bench(scenario: str, predictor: str = "meatp", min_seconds: float = 1.0, dir
     }
     log(f"bench-infer: {scenario}-{predictor}, {cores} cores; paper: {PAPER_MS_PER_TARGET_STEP} ms per "
         f"target-step = {result['paper_target_steps_per_s']} target-steps/s")
-    for label, horizon in (("h1", 1), ("full", 25)):
+    for label, horizon in (("h1", 1), ("full", FUTURE_POINTS)):
         pred = load_predictor(scenario, predictor, horizon, directory=directory, threads=cores)
         session = onnx_session(pred.path, threads=cores)
         result["onnxruntime"][label], result["onnxruntime_one_pass"][label] = {}, {}
@@ -158,7 +159,7 @@ def bench(scenario: str, predictor: str = "meatp", min_seconds: float = 1.0, dir
         for one_target in singles:
             model.decode(*one_target, horizon)
 
-    for label, horizon in (("h1", 1), ("full", 25)):
+    for label, horizon in (("h1", 1), ("full", FUTURE_POINTS)):
         with torch.no_grad():
             rate = _rate(lambda horizon=horizon: eager_one_by_one(horizon), len(singles), min_seconds)
         result["torch_eager_per_target"][label] = round(rate, 1)
@@ -169,7 +170,7 @@ def bench(scenario: str, predictor: str = "meatp", min_seconds: float = 1.0, dir
     eager = result["torch_eager_per_target"]
     result["ratio_best_over_eager"] = {k: round(best[k] / eager[k], 1) for k in best}
     result["ratio_rounds"] = {}
-    for label, horizon in (("h1", 1), ("full", 25)):
+    for label, horizon in (("h1", 1), ("full", FUTURE_POINTS)):
         pred = load_predictor(scenario, predictor, horizon, directory=directory, threads=cores)
         rounds = []
         for _ in range(RATIO_ROUNDS):

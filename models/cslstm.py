@@ -35,13 +35,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.meatp import cv_step_m, gaussian_head, sanitize_neighbours, static_dims
+from services.windows import FUTURE_POINTS, HIST_POINTS, N_MAX
 
 
 @dataclass(frozen=True)
 class CSLSTMConfig:
-    hist_len: int = 16
-    fut_len: int = 25
-    n_nbr: int = 8
+    hist_len: int = HIST_POINTS
+    fut_len: int = FUTURE_POINTS
+    n_nbr: int = N_MAX
     input_embedding: int = 32
     encoder_size: int = 64
     dyn_embedding: int = 32

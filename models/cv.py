@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from services.windows import FUTURE_POINTS
+
 MODEL_STEP_S = 0.2
 VELOCITY_POINTS = 5
 DEFAULT_SIGMA0_M = (0.1, 0.1)
@@ -39,7 +41,7 @@ class ConstantVelocity:
 
     name = "cv"
 
-    def __init__(self, horizon_points: int = 25, sigma_xy_m: np.ndarray | None = None) -> None:
+    def __init__(self, horizon_points: int = FUTURE_POINTS, sigma_xy_m: np.ndarray | None = None) -> None:
         if horizon_points < 1:
             raise ValueError(f"horizon_points must be at least 1, got {horizon_points}")
         self.horizon_points = horizon_points

@@ -44,6 +44,7 @@ import numpy as np
 from services.paths import CACHE_DIR
 from services.windows import (
     FUTURE_SAMPLES,
+    HIST_POINTS,
     HIST_SAMPLES,
     LANE_WIDTH_M,
     N_MAX,
@@ -613,7 +614,7 @@ def build_windows(
 def _empty_arrays() -> dict[str, np.ndarray]:
     return {
         "target_hist": np.zeros((0, 16, 2), np.float32),
-        "nbr_hist": np.zeros((0, N_MAX, 16, 2), np.float32),
+        "nbr_hist": np.zeros((0, N_MAX, HIST_POINTS, 2), np.float32),
         "nbr_mask": np.zeros((0, N_MAX), np.float32),
         "future": np.zeros((0, 25, 2), np.float32),
         "future_valid": np.zeros((0, 25), bool),

@@ -30,6 +30,7 @@ from services.cli import LEARNT_PREDICTORS, PREDICTORS, CliError
 from services.files import write_atomic, write_json
 from services.metrics import prediction_metrics
 from services.paths import ARTIFACTS_DIR, REPORTS_DIR
+from services.windows import FUTURE_POINTS
 
 EVAL_STRIDE = 10
 BATCH = 2048
@@ -49,7 +50,7 @@ def predict_batched(predict: Callable, w: Windows, batch: int = BATCH) -> np.nda
     for lo in range(0, len(w), batch):
         sl = slice(lo, lo + batch)
         out.append(np.asarray(predict(w.target_hist[sl], w.nbr_hist[sl], w.nbr_mask[sl]), dtype=np.float32))
-    return np.concatenate(out) if out else np.zeros((0, 25, 5), np.float32)
+    return np.concatenate(out) if out else np.zeros((0, FUTURE_POINTS, 5), np.float32)
 
 
 def load_learnt(scenario: str, name: str) -> tuple[object | None, str]:
@@ -64,7 +65,7 @@ def load_learnt(scenario: str, name: str) -> tuple[object | None, str]:
     except ImportError as exc:
         return None, f"models.runtime is not available ({exc})"
     try:
-        return load_predictor(scenario, name, horizon_points=25), ""
+        return load_predictor(scenario, name, horizon_points=FUTURE_POINTS), ""
     except (FileNotFoundError, OSError) as exc:
         return None, f"could not load {name}: {exc}"
 
@@ -79,7 +80,7 @@ def evaluate(
     results: dict[str, dict] = {}
     for name in names:
         if name == "cv":
-            predictor, why = ConstantVelocity(horizon_points=25), ""
+            predictor, why = ConstantVelocity(horizon_points=FUTURE_POINTS), ""
         else:
             predictor, why = load_learnt(scenario, name)
         if predictor is None:

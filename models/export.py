@@ -31,12 +31,13 @@ import numpy as np
 import torch
 from torch import nn
 
+from services.windows import FUTURE_POINTS, HIST_POINTS, N_MAX
+
 INPUT_NAMES = ("target_hist", "nbr_hist", "nbr_mask")
 OUTPUT_NAME = "pred"
 OPSET = 17
 PARITY_BATCHES = (1, 7, 64)
 PARITY_TOLERANCE = 1e-4
-FULL_HORIZON = 25
 WEIGHTS_CHECK_POINTS = 5  # the first second of a shipped 25-point graph identifies its weights (`reexport`)
 
 
@@ -84,7 +85,8 @@ def sha256_file(path: Path | str) -> str:
     return digest.hexdigest()
 
 
-def random_inputs(batch: int, seed: int = 0, hist_len: int = 16, n_nbr: int = 8) -> tuple[np.ndarray, ...]:
+def random_inputs(batch: int, seed: int = 0, hist_len: int = HIST_POINTS,
+                  n_nbr: int = N_MAX) -> tuple[np.ndarray, ...]:
     """Plausible random inputs in the target frame (metres), some neighbour slots empty."""
     rng = np.random.default_rng(seed)
     speed = rng.uniform(0.0, 30.0, size=(batch, 1, 1))
@@ -206,7 +208,7 @@ def export_predictor(model: nn.Module, out_dir: Path | str, scenario: str, name:
     report: dict = {"files": {}, "parity_max_abs": {}}
     staged = {}
     # both graphs are written beside the artifacts and only moved into place once both pass parity
-    for key, horizon in (("onnx", FULL_HORIZON), ("h1", 1)):
+    for key, horizon in (("onnx", FUTURE_POINTS), ("h1", 1)):
         staged[key] = export_onnx(model, horizon, paths[key].with_name(paths[key].name + ".new"))
         checks = {"random": parity(model, staged[key], random_inputs(max(PARITY_BATCHES), seed=1), horizon)}
         if real_inputs is not None and len(real_inputs[0]) >= max(PARITY_BATCHES):
@@ -361,7 +363,7 @@ def reexport(scenario: str, name: str, directory: Path | str, source: str = "aut
         else:
             model.load_state_dict(weights_from_onnx(paths["onnx"], model), strict=False)
             origin = f"{paths['onnx'].name} sha256 {sha256_file(paths['onnx'])}"
-        shipped = max(parity(model, paths["onnx"], inputs, FULL_HORIZON, (len(inputs[0]),),
+        shipped = max(parity(model, paths["onnx"], inputs, FUTURE_POINTS, (len(inputs[0]),),
                              points=WEIGHTS_CHECK_POINTS),
                       parity(model, paths["h1"], inputs, 1, (len(inputs[0]),)))
         log(f"export: {scenario}-{name}: weights from {origin} reproduce the shipped graphs "

@@ -65,14 +65,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from services.windows import FUTURE_POINTS, HIST_POINTS, N_MAX
+
 LOG_2PI = math.log(2.0 * math.pi)
 
 
 @dataclass(frozen=True)
 class MEATPConfig:
-    hist_len: int = 16          # history points (5 Hz, including t0)
-    fut_len: int = 25           # future points predicted (5 Hz)
-    n_nbr: int = 8              # neighbour slots (N_max)
+    hist_len: int = HIST_POINTS  # history points (5 Hz, including t0)
+    fut_len: int = FUTURE_POINTS  # future points predicted (5 Hz)
+    n_nbr: int = N_MAX          # neighbour slots (N_max)
     d_model: int = 16
     n_heads: int = 8
     d_ff: int = 32

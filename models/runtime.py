@@ -30,15 +30,14 @@ from pathlib import Path
 import numpy as np
 
 from services.settings import load_settings
+from services.windows import FUTURE_POINTS, HIST_POINTS, N_MAX
 
 LEARNT = ("meatp", "meatp-noshare", "cslstm")
-FULL_HORIZON = 25
 DEFAULT_CHUNK_TARGETS = 128
 # onnxruntime's basic graph optimisations (constant folding, redundant nodes). Its extended fusions
 # round differently enough that a 25-step autoregressive decoding can drift 2e-4 m from torch on
 # some inputs (float32 itself is no better there), past the 1e-4 parity bound, and they gain ~3 % here.
 GRAPH_OPTIMIZATION = "ORT_ENABLE_BASIC"
-HIST_LEN, N_NBR = 16, 8
 
 
 def models_dir(override: Path | str | None = None) -> Path:
@@ -78,13 +77,13 @@ def check_inputs(target_hist: np.ndarray, nbr_hist: np.ndarray, nbr_mask: np.nda
     t = np.ascontiguousarray(target_hist, dtype=np.float32)
     n = np.ascontiguousarray(nbr_hist, dtype=np.float32)
     m = np.ascontiguousarray(nbr_mask, dtype=np.float32)
-    if t.ndim != 3 or t.shape[1:] != (HIST_LEN, 2):
-        raise ValueError(f"target_hist must have shape [B, {HIST_LEN}, 2], got {t.shape}")
+    if t.ndim != 3 or t.shape[1:] != (HIST_POINTS, 2):
+        raise ValueError(f"target_hist must have shape [B, {HIST_POINTS}, 2], got {t.shape}")
     b = t.shape[0]
-    if n.shape != (b, N_NBR, HIST_LEN, 2):
-        raise ValueError(f"nbr_hist must have shape [{b}, {N_NBR}, {HIST_LEN}, 2], got {n.shape}")
-    if m.shape != (b, N_NBR):
-        raise ValueError(f"nbr_mask must have shape [{b}, {N_NBR}], got {m.shape}")
+    if n.shape != (b, N_MAX, HIST_POINTS, 2):
+        raise ValueError(f"nbr_hist must have shape [{b}, {N_MAX}, {HIST_POINTS}, 2], got {n.shape}")
+    if m.shape != (b, N_MAX):
+        raise ValueError(f"nbr_mask must have shape [{b}, {N_MAX}], got {m.shape}")
     return t, n, m
 
 
@@ -155,12 +154,12 @@ def load_card(scenario: str, name: str, directory: Path | str | None = None) -> 
     return json.loads(path.read_text())
 
 
-def load_predictor(scenario: str, name: str, horizon_points: int = FULL_HORIZON, *,
+def load_predictor(scenario: str, name: str, horizon_points: int = FUTURE_POINTS, *,
                    directory: Path | str | None = None, threads: int | None = None,
                    chunk_targets: int = DEFAULT_CHUNK_TARGETS, verify_sha256: bool = False):
     """The predictor `name` ('cv' or a learnt one) of `scenario`, decoding `horizon_points` points."""
-    if not 1 <= horizon_points <= FULL_HORIZON:
-        raise ValueError(f"horizon_points must be in 1..{FULL_HORIZON}, got {horizon_points}")
+    if not 1 <= horizon_points <= FUTURE_POINTS:
+        raise ValueError(f"horizon_points must be in 1..{FUTURE_POINTS}, got {horizon_points}")
     if name == "cv":
         return CvPredictor(horizon_points)
     if name not in LEARNT:

@@ -57,6 +57,7 @@ from models.export import artifact_paths, export_predictor
 from models.meatp import MEATP, MEATPConfig, trajectory_loss
 from services.files import write_json
 from services.paths import CACHE_DIR
+from services.windows import FUTURE_POINTS
 
 DEFAULT_CKPT_DIR = CACHE_DIR / "train"
 MODELS = ("meatp", "meatp-noshare", "cslstm")
@@ -212,7 +213,7 @@ def load_splits(data_dir: Path, model: str, settings: TrainSettings, progress: b
 
 
 @torch.no_grad()
-def predict(model: nn.Module, data: Tensors, batch: int, horizon_points: int = 25) -> np.ndarray:
+def predict(model: nn.Module, data: Tensors, batch: int, horizon_points: int = FUTURE_POINTS) -> np.ndarray:
     model.eval()
     out = [model.decode(*data.take(slice(lo, lo + batch)).inputs(), horizon_points).numpy()
            for lo in range(0, len(data), batch)]

@@ -248,14 +248,14 @@ async def bench_ingest(
 
 
 def bench_inference(settings: Any, repeats: int = 7) -> dict[str, Any]:
-    from services.windows import N_MAX
+    from services.windows import HIST_POINTS, N_MAX
     from services.worker import load_models
 
     predictor, _detector = load_models(settings)
     rng = np.random.default_rng(0)
     out = {}
     for batch in (64, 512, 2048):
-        hist = np.cumsum(rng.normal(0, 0.3, (batch, 16, 2)), axis=1).astype(np.float32)
+        hist = np.cumsum(rng.normal(0, 0.3, (batch, HIST_POINTS, 2)), axis=1).astype(np.float32)
         hist -= hist[:, -1:, :]
         nbr = (hist[:, None] + rng.normal(0, 5, (batch, N_MAX, 1, 2))).astype(np.float32)
         mask = (rng.random((batch, N_MAX)) < 0.6).astype(np.float32)

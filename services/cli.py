@@ -138,12 +138,15 @@ def _http_url(text: str) -> str:
 
 def _horizons(text: str) -> tuple[int, ...]:
     """Comma-separated model steps of the horizon study, each in 1..25 (the decoded points)."""
+    from services.windows import FUTURE_POINTS  # here, not at the top: `hvwatch --help` stays instant
+
     try:
         values = tuple(int(h) for h in text.split(",") if h.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"--horizons must be whole numbers like 1,5, got {text!r}") from None
-    if not values or not all(1 <= h <= 25 for h in values):
-        raise argparse.ArgumentTypeError(f"--horizons must be model steps in 1..25, got {text!r}")
+    if not values or not all(1 <= h <= FUTURE_POINTS for h in values):
+        raise argparse.ArgumentTypeError(
+            f"--horizons must be model steps in 1..{FUTURE_POINTS}, got {text!r}")
     return values
 
 

@@ -7,11 +7,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from services.windows import FUTURE_POINTS
+
 # ---------------------------------------------------------------------------------------------
 # Prediction metrics (PROTOCOL §3): RMSE at 1..5 s, ADE, FDE, in metres, on a future-valid mask
 # ---------------------------------------------------------------------------------------------
 
-FUTURE_POINTS = 25  # 5 s at 5 Hz
 RMSE_POINTS = (5, 10, 15, 20, 25)  # 1-based future points at 1, 2, 3, 4, 5 s
 
 
