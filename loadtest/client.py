@@ -73,14 +73,13 @@ import orjson
 from api.schemas import STEP_HZ, STEP_S, OwnState, SensedObject, ShareBatch, ShareMessage, step_of
 from loadtest.replay import StepTruth
 from services import heap
+from services.errors import MIN_NORMAL_SAMPLES, PERCEPTION_SEED  # the offline protocol's, draw for draw
 from services.files import write_json
 
 ALARMS_PATH = "/v1/alarms"
 LIVE_MINUTES = 5.0  # simulated minutes of a live run unless --minutes says otherwise
 SHARES_PATH = "/v1/shares"
 BATCH_PATH = "/v1/shares:batch"
-PERCEPTION_SEED = 0  # as services.errors: the live noise is the offline noise, draw for draw
-MIN_NORMAL_SAMPLES = 62  # services.errors.MIN_NORMAL_SAMPLES (a normal HV needs 6.2 s to count)
 
 
 # ---------------------------------------------------------------------------------------------
