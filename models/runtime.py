@@ -29,10 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
+from services.cli import LEARNT_PREDICTORS
 from services.settings import load_settings
 from services.windows import FUTURE_POINTS, HIST_POINTS, N_MAX
 
-LEARNT = ("meatp", "meatp-noshare", "cslstm")
 DEFAULT_CHUNK_TARGETS = 128
 # onnxruntime's basic graph optimisations (constant folding, redundant nodes). Its extended fusions
 # round differently enough that a 25-step autoregressive decoding can drift 2e-4 m from torch on
@@ -162,8 +162,8 @@ def load_predictor(scenario: str, name: str, horizon_points: int = FUTURE_POINTS
         raise ValueError(f"horizon_points must be in 1..{FUTURE_POINTS}, got {horizon_points}")
     if name == "cv":
         return CvPredictor(horizon_points)
-    if name not in LEARNT:
-        raise ValueError(f"predictor must be one of cv, {', '.join(LEARNT)}; got {name!r}")
+    if name not in LEARNT_PREDICTORS:
+        raise ValueError(f"predictor must be one of cv, {', '.join(LEARNT_PREDICTORS)}; got {name!r}")
     base = models_dir(directory)
     path = base / (f"{scenario}-{name}.h1.onnx" if horizon_points == 1 else f"{scenario}-{name}.onnx")
     expected = None

@@ -55,12 +55,12 @@ from torch import nn
 from models.cslstm import CSLSTM, CSLSTMConfig
 from models.export import artifact_paths, export_predictor
 from models.meatp import MEATP, MEATPConfig, trajectory_loss
+from services.cli import LEARNT_PREDICTORS
 from services.files import write_json
 from services.paths import CACHE_DIR
 from services.windows import FUTURE_POINTS
 
 DEFAULT_CKPT_DIR = CACHE_DIR / "train"
-MODELS = ("meatp", "meatp-noshare", "cslstm")
 
 
 @dataclass(frozen=True)
@@ -125,7 +125,7 @@ def build_model(name: str, config: dict | None = None, lane_width_m: float | Non
             return CSLSTM(CSLSTMConfig(**config))
         cfg = CSLSTMConfig() if lane_width_m is None else CSLSTMConfig(lane_width_m=lane_width_m)
         return CSLSTM(cfg)
-    raise ValueError(f"model must be one of {', '.join(MODELS)}, got {name!r}")
+    raise ValueError(f"model must be one of {', '.join(LEARNT_PREDICTORS)}, got {name!r}")
 
 
 def lr_at(step: int, total_steps: int, base_lr: float, s: TrainSettings) -> float:

@@ -53,12 +53,12 @@ from typing import Any
 
 import numpy as np
 
+from services.cli import NOISE_LEVELS
 from services.detectors import GLRT_DEFAULT_WINDOW, Detector, build_detector
 from services.files import write_json
 from services.paths import ARTIFACTS_DIR
 
 SCHEMA = "hvwatch.detector/1"
-NOISE_LEVELS = (0, 1, 2, 3, 4)
 MCUSUM_SEED = 0
 MCUSUM_NOISE_SD = 0.15
 MCUSUM_NOISE_MAX = 0.3

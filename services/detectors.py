@@ -60,9 +60,10 @@ from typing import Any
 
 import numpy as np
 
+from services.cli import DETECTORS as KINDS  # the detector kinds, as `--detector` offers them
+
 State = dict[str, np.ndarray]
 
-KINDS = ("cusum", "mcusum", "glrt")
 GLRT_DEFAULT_WINDOW = 50
 STATE_MAGIC = b"HVDT"
 STATE_VERSION = 1

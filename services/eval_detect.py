@@ -30,14 +30,13 @@ from typing import Any
 
 import numpy as np
 
-from services.calibrate import NOISE_LEVELS, detector_path, load_detector, resolve_run
+from services.calibrate import detector_path, load_detector, resolve_run
+from services.cli import NOISE_LEVELS, PREDICTORS, SCENARIOS
 from services.detectors import KINDS, Detector
 from services.files import write_atomic, write_json
 from services.metrics import DETECTION_KEYS, score_detection
 from services.paths import ARTIFACTS_DIR, REPORTS_DIR
 
-SCENARIOS = ("highway", "urban")
-PREDICTORS = ("cv", "cslstm", "meatp-noshare", "meatp")
 PREDICTOR_LABELS = {"cv": "CV", "cslstm": "CS-LSTM", "meatp-noshare": "MEATP w/o shared information",
                     "meatp": "MEATP w shared information"}
 DETECTOR_LABELS = {"cusum": "CuSum", "mcusum": "MCuSum", "glrt": "GLRT"}
