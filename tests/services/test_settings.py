@@ -200,3 +200,11 @@ def test_a_rate_limit_no_cav_can_live_with_is_refused_naming_it(rate: str, monke
     with pytest.raises(SettingsError, match="HVWATCH_CAV_MAX_MESSAGES_PER_S"):
         load_settings()
     assert Settings(cav_max_messages_per_s=0.02).cav_max_messages_per_s == 0.02
+
+
+def test_the_default_lane_width_is_the_built_in_scenarios() -> None:
+    """A pydantic default spells its value: it must stay `loadtest.scenarios.LANE_WIDTH_M`, the width
+    the shipped predictors were trained on."""
+    from loadtest.scenarios import LANE_WIDTH_M
+
+    assert Settings.model_fields["lane_width_m"].default == LANE_WIDTH_M
