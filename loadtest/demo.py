@@ -34,8 +34,9 @@ from pathlib import Path
 from typing import Any
 
 from services.files import write_json
-from services.paths import ARTIFACTS_DIR, CACHE_DIR, REPO_ROOT, REPORTS_DIR
+from services.paths import CACHE_DIR, REPO_ROOT, REPORTS_DIR
 from services.run import die_with_parent  # `up`'s own guard for its children, reused for `up`
+from services.settings import artifacts_dir
 
 DEMO_CAV_TOKEN = "demo-cav-token"
 DEMO_SUB_TOKEN = "demo-subscriber-token"
@@ -147,9 +148,10 @@ class ServiceProcess:
 def shipped_predictor(scenario: str = "highway") -> str:
     """The best predictor shipped for the scenario: MEATP when its ONNX and calibration are there, else CV."""
     for name in ("meatp", "cv"):
-        model_ok = name == "cv" or any((ARTIFACTS_DIR / f"{scenario}-{name}{ext}").is_file()
+        folder = artifacts_dir()  # the service the demo starts reads the same variable
+        model_ok = name == "cv" or any((folder / f"{scenario}-{name}{ext}").is_file()
                                        for ext in (".h1.onnx", ".onnx"))
-        if model_ok and (ARTIFACTS_DIR / f"{scenario}-{name}.detector.json").is_file():
+        if model_ok and (folder / f"{scenario}-{name}.detector.json").is_file():
             return name
     return "meatp"  # nothing shipped: the service's /readyz says what is missing
 

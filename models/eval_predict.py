@@ -29,7 +29,8 @@ from models.dataset import Windows, load_windows, run_split
 from services.cli import LEARNT_PREDICTORS, PREDICTORS, CliError
 from services.files import write_atomic, write_json
 from services.metrics import prediction_metrics
-from services.paths import ARTIFACTS_DIR, REPORTS_DIR
+from services.paths import REPORTS_DIR
+from services.settings import artifacts_dir
 from services.windows import FUTURE_POINTS
 
 EVAL_STRIDE = 10
@@ -55,7 +56,7 @@ def predict_batched(predict: Callable, w: Windows, batch: int = BATCH) -> np.nda
 
 def load_learnt(scenario: str, name: str) -> tuple[object | None, str]:
     """(predictor, '') or (None, why it is skipped)."""
-    onnx = ARTIFACTS_DIR / f"{scenario}-{name}.onnx"
+    onnx = artifacts_dir() / f"{scenario}-{name}.onnx"
     if not onnx.is_file():
         from loadtest.scenarios import repo_label
 

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from services.cli import LEARNT_PREDICTORS
-from services.settings import load_settings
+from services.settings import artifacts_dir
 from services.windows import FUTURE_POINTS, HIST_POINTS, N_MAX
 
 DEFAULT_CHUNK_TARGETS = 128
@@ -43,7 +43,7 @@ GRAPH_OPTIMIZATION = "ORT_ENABLE_BASIC"
 def models_dir(override: Path | str | None = None) -> Path:
     if override is not None:
         return Path(override)
-    return Path(load_settings().artifacts_dir)
+    return artifacts_dir()
 
 
 class ModelFileError(ValueError):

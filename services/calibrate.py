@@ -56,7 +56,7 @@ import numpy as np
 from services.cli import NOISE_LEVELS
 from services.detectors import GLRT_DEFAULT_WINDOW, Detector, build_detector
 from services.files import write_json
-from services.paths import ARTIFACTS_DIR
+from services.settings import artifacts_dir
 
 SCHEMA = "hvwatch.detector/1"
 MCUSUM_SEED = 0
@@ -68,15 +68,17 @@ NU_M_FLOOR_M = 0.01
 SIGMA_FLOOR_M = 1e-3  # a fitted SD is never below 1 mm (all-equal errors would give 0)
 
 
-def detector_path(scenario: str, predictor: str, artifacts: Path = ARTIFACTS_DIR) -> Path:
-    return Path(artifacts) / f"{scenario}-{predictor}.detector.json"
+def detector_path(scenario: str, predictor: str, artifacts: Path | None = None) -> Path:
+    """The calibration file, in `artifacts` or else the settings' folder (HVWATCH_ARTIFACTS_DIR)."""
+    folder = artifacts_dir() if artifacts is None else Path(artifacts)
+    return folder / f"{scenario}-{predictor}.detector.json"
 
 
 class DetectorFileError(ValueError):
     """A detector calibration file that is unreadable or malformed; the message names the file."""
 
 
-def load_detector_doc(scenario: str, predictor: str, artifacts: Path = ARTIFACTS_DIR) -> dict[str, Any]:
+def load_detector_doc(scenario: str, predictor: str, artifacts: Path | None = None) -> dict[str, Any]:
     path = detector_path(scenario, predictor, artifacts)
     if not path.is_file():
         raise FileNotFoundError(f"no detector calibration {path}; run `hvwatch calibrate "
@@ -95,7 +97,7 @@ def load_detector_doc(scenario: str, predictor: str, artifacts: Path = ARTIFACTS
 
 
 def load_detector(scenario: str, predictor: str, kind: str, noise_level: int, alpha: float,
-                  artifacts: Path = ARTIFACTS_DIR) -> Detector:
+                  artifacts: Path | None = None) -> Detector:
     """The shipped detector of (scenario, predictor) for one noise level and alpha."""
     doc = load_detector_doc(scenario, predictor, artifacts)
     section = doc["noise_levels"].get(str(int(noise_level)))
@@ -198,7 +200,7 @@ def calibration_doc(run, scenario: str, predictor: str, series_by_level: dict[in
 
 
 def calibrate(run, scenario: str, predictors: list[str], noise_levels=NOISE_LEVELS, *, progress: bool = True,
-              artifacts: Path = ARTIFACTS_DIR, cache_dir: Path | None = None, horizon_points: int = 1,
+              artifacts: Path | None = None, cache_dir: Path | None = None, horizon_points: int = 1,
               write: bool = True) -> dict[str, dict[str, Any]]:
     """Calibrate several predictors of one scenario on one run; returns (and with `write`, ships) the docs.
 

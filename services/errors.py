@@ -39,7 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.paths import ARTIFACTS_DIR, CACHE_DIR, REPO_ROOT
+from services.paths import CACHE_DIR, REPO_ROOT
+from services.settings import artifacts_dir
 from services.windows import STEP_STRIDE
 
 ERRORS_CACHE = CACHE_DIR / "errors"
@@ -239,7 +240,7 @@ def predictor_artifact(scenario: str, predictor: str) -> Path | None:
     """The graph `models.runtime` loads for the detector (h = 1): `<scenario>-<predictor>.h1.onnx`."""
     if predictor == "cv":
         return None
-    return ARTIFACTS_DIR / f"{scenario}-{predictor}.h1.onnx"
+    return artifacts_dir() / f"{scenario}-{predictor}.h1.onnx"
 
 
 def predictor_available(scenario: str, predictor: str) -> bool:
@@ -252,7 +253,8 @@ def predictor_fingerprint(scenario: str, predictor: str) -> str:
     if predictor == "cv":
         paths = [REPO_ROOT / "models" / "cv.py"]
     else:
-        paths = [ARTIFACTS_DIR / f"{scenario}-{predictor}{ext}" for ext in (".h1.onnx", ".onnx")]
+        folder = artifacts_dir()  # the folder the predictor is loaded from (`models.runtime`)
+        paths = [folder / f"{scenario}-{predictor}{ext}" for ext in (".h1.onnx", ".onnx")]
         paths = [p for p in paths if p.is_file()]
     digest = hashlib.sha256()
     for path in paths:

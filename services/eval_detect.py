@@ -35,7 +35,7 @@ from services.cli import NOISE_LEVELS, PREDICTORS, SCENARIOS
 from services.detectors import KINDS, Detector
 from services.files import write_atomic, write_json
 from services.metrics import DETECTION_KEYS, score_detection
-from services.paths import ARTIFACTS_DIR, REPORTS_DIR
+from services.paths import REPORTS_DIR
 
 PREDICTOR_LABELS = {"cv": "CV", "cslstm": "CS-LSTM", "meatp-noshare": "MEATP w/o shared information",
                     "meatp": "MEATP w shared information"}
@@ -251,7 +251,7 @@ def run(args) -> int:
 
 
 def grid(scenarios=SCENARIOS, predictors=PREDICTORS, noise_levels=NOISE_LEVELS, alpha: float = 1e-3, *,
-         artifacts: Path = ARTIFACTS_DIR, progress: bool = True, cache_dir: Path | None = None,
+         artifacts: Path | None = None, progress: bool = True, cache_dir: Path | None = None,
          runs: dict[str, Any] | None = None) -> dict[str, Any]:
     """Every cell of the grid, plus what the plots need. `runs` overrides the standard runs."""
     from services.errors import detection_vehicle_sets, error_series, predictor_available
@@ -358,7 +358,7 @@ def _best(usable: list[str]) -> str:
     return usable[0]
 
 
-def alpha_sweep(scored, truth, scenario: str, predictor: str, artifacts: Path,
+def alpha_sweep(scored, truth, scenario: str, predictor: str, artifacts: Path | None,
                 paths: dict[str, np.ndarray]) -> dict[str, Any]:
     out: dict[str, Any] = {"alpha": list(ALPHA_SWEEP)}
     for kind in KINDS:
@@ -435,7 +435,7 @@ WHY = [
 ]
 
 
-def goals_section(doc: dict[str, Any], artifacts: Path = ARTIFACTS_DIR) -> list[str]:
+def goals_section(doc: dict[str, Any], artifacts: Path | None = None) -> list[str]:
     """The issue's goals (highway, MEATP with sharing, CuSum) against our cells, and what f and g say."""
     cells = {(r["scenario"], r["predictor"], r["detector"], r["noise_level"]): r for r in doc["results"]}
     hw0, hw4 = cells.get(("highway", "meatp", "cusum", 0)), cells.get(("highway", "meatp", "cusum", 4))

@@ -3,10 +3,10 @@
 Standard library only, so that anything (the settings, the CLI, the tests) can import it.
 
 - `REPO_ROOT`: the checkout (this file is `services/paths.py`).
-- `ARTIFACTS_DIR`: the shipped models, model cards and detector calibrations. The service reads it
-  through the settings' `artifacts_dir` (`HVWATCH_ARTIFACTS_DIR`), whose default this is; the
-  offline commands that write or fingerprint the shipped files (calibrate, eval-detect, the error
-  cache, eval-predict's artifact check) name this folder itself.
+- `ARTIFACTS_DIR`: the shipped models, model cards and detector calibrations: the default of the
+  settings' `artifacts_dir` (`HVWATCH_ARTIFACTS_DIR`), which the service and every offline command
+  read through `services.settings.artifacts_dir()` (one folder for what is loaded, fingerprinted,
+  calibrated and checked).
 - `REPORTS_DIR`: the shipped reports the evaluation commands write by default.
 - `CACHE_DIR`: regenerable data (runs, networks, datasets, error series, checkpoints, logs), one
   sub-folder per kind, each named by the module that owns it.

@@ -392,6 +392,13 @@ def load_settings(**overrides: object) -> Settings:
         raise SettingsError("; ".join(reasons)) from None
 
 
+def artifacts_dir() -> Path:
+    """The artifacts folder (graphs, cards, calibrations) this process reads and writes:
+    HVWATCH_ARTIFACTS_DIR, by default the repository's models/artifacts. The service and every
+    offline command read it from here, now (a test or a wrapper that sets the variable is followed)."""
+    return Path(load_settings().artifacts_dir)
+
+
 @lru_cache(maxsize=1)
 def get_settings() -> Settings:
     """The process's settings, read once from the environment."""

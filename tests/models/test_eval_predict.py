@@ -30,7 +30,8 @@ def write_ngsim(path: Path) -> Path:
 def reports_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     out = tmp_path / "reports"
     monkeypatch.setattr(ep, "REPORTS_DIR", out)
-    monkeypatch.setattr(ep, "ARTIFACTS_DIR", tmp_path / "no-artifacts")  # learnt models: skipped, never faked
+    # learnt models: skipped, never faked
+    monkeypatch.setenv("HVWATCH_ARTIFACTS_DIR", str(tmp_path / "no-artifacts"))
     return out
 
 
@@ -106,7 +107,6 @@ def test_a_damaged_graph_is_one_line_naming_it(tmp_path: Path, reports_dir: Path
     models.mkdir()
     for name in ("cslstm", "meatp-noshare", "meatp"):
         (models / f"highway-{name}.onnx").write_bytes(b"not an onnx graph")
-    monkeypatch.setattr(ep, "ARTIFACTS_DIR", models)
     monkeypatch.setenv("HVWATCH_ARTIFACTS_DIR", str(models))
     out = tmp_path / "pred.json"
     out.write_text('{"kept": true}\n')

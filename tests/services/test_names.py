@@ -36,3 +36,20 @@ def test_every_list_agrees_with_the_definitions_it_names() -> None:
     assert NOISE_LEVELS == tuple(sorted(NOISE_LEVELS_M))  # the levels perception defines
     assert set(SHARING) == set(PREDICTORS)  # the error series knows every predictor's inputs
     assert set(LEARNT_PREDICTORS) == set(PREDICTORS) - {"cv"}
+
+
+def test_every_reader_of_the_artifacts_follows_one_variable(tmp_path, monkeypatch) -> None:
+    """What is loaded, fingerprinted, calibrated and checked is one folder: HVWATCH_ARTIFACTS_DIR
+    (models.runtime followed it while the error cache's fingerprint, eval-predict's check, the
+    calibration files and the demo read the repository's folder)."""
+    from loadtest.demo import shipped_predictor
+    from models.runtime import models_dir
+    from services.calibrate import detector_path
+    from services.errors import predictor_artifact
+
+    monkeypatch.setenv("HVWATCH_ARTIFACTS_DIR", str(tmp_path))
+    assert models_dir() == tmp_path
+    assert predictor_artifact("highway", "meatp").parent == tmp_path
+    assert detector_path("highway", "meatp").parent == tmp_path
+    (tmp_path / "urban-cv.detector.json").write_text("{}")
+    assert shipped_predictor("urban") == "cv"  # found there: no MEATP graph in that folder
