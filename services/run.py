@@ -35,8 +35,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from services import logs
 from services.cli import CliError
-from services.settings import Settings, get_settings
+from services.settings import Settings, get_settings, unknown_variables
 
 
 def _require_redis(settings: Settings) -> None:
@@ -66,12 +67,20 @@ def _require_redis(settings: Settings) -> None:
         client.close()
 
 
+def _settings(component: str) -> Settings:
+    """The process's settings, after a line for each HVWATCH_* variable that names no setting."""
+    settings = get_settings()
+    for variable in unknown_variables(os.environ):
+        logs.log(component, f"{variable} is not a setting (a typo?): ignored; `hvwatch settings` lists them")
+    return settings
+
+
 def run_api(args: Any) -> int:
     import uvicorn
 
     from api.app import create_app
 
-    settings = get_settings()
+    settings = _settings("api")
     _require_redis(settings)
     if not 0 < args.port < 65536:
         raise CliError(f"--port must be in 1..65535, got {args.port}")
@@ -115,7 +124,7 @@ def load_worker_models(settings: Settings) -> tuple[Any, Any]:
 def run_worker(args: Any) -> int:
     from services import worker
 
-    settings = get_settings()
+    settings = _settings("worker")
     _require_redis(settings)
     models = load_worker_models(settings)
     return worker.run(settings, args.name, models)
@@ -302,7 +311,7 @@ def _stop(procs: list[tuple[str, subprocess.Popen[bytes]]], timeout_s: float = 1
 
 
 def run_up(args: Any) -> int:
-    settings = get_settings()
+    settings = _settings("up")
     if args.workers < 1:
         raise CliError(f"--workers must be at least 1, got {args.workers}")
     if not 0 < args.port < 65536:

@@ -21,6 +21,7 @@ Time on the wire is unix seconds; the service works on the global 10 Hz grid `st
 
 from __future__ import annotations
 
+import os
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -275,7 +276,9 @@ class Settings(BaseSettings):
         3600.0, gt=0.0, description="alarms (a target id and its position) leave the stream after this "
         "long, however few there are; a `since` resume reaches back at most this far"
     )
-    ws_queue_max: int = Field(1000, ge=1, description="alarms buffered per subscriber before it is closed")
+    ws_queue_max: int = Field(1000, ge=1, description="alarms buffered per subscriber before it is closed "
+                              "(a hub read is up to 1000 alarms: below that, one burst can close even "
+                              "a fast subscriber)")
     ws_query_token: bool = Field(
         True, description="accept the subscriber token as ?token= on WS /v1/alarms; URLs end up in "
         "access logs (uvicorn's, a proxy's), so a deployment can refuse it (close 4401) and take it only "
@@ -294,6 +297,24 @@ class Settings(BaseSettings):
     def _split_commas(cls, value: object) -> object:
         if isinstance(value, str):
             return tuple(token.strip() for token in value.split(",") if token.strip())
+        return value
+
+    @field_validator("cav_tokens", "subscriber_tokens")
+    @classmethod
+    def _tokens_a_client_can_send(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        for n, token in enumerate(value, start=1):
+            if any(c.isspace() for c in token):  # by position only: the text is a secret
+                raise ValueError(f"non-empty entry {n} of the comma-separated list holds white space "
+                                 "(no client can send it in an Authorization header)")
+        return value
+
+    @field_validator("replay_ttl_s")
+    @classmethod
+    def _guards_outlive_the_skew(cls, value: float, info: ValidationInfo) -> float:
+        skew_s = info.data.get("max_clock_skew_s")
+        if skew_s and value < skew_s:
+            raise ValueError(f"must be at least max_clock_skew_s ({skew_s:g} s): a retry sent later than "
+                             "its guard lives but within the skew would be applied twice")
         return value
 
     @field_validator("cav_tokens")
@@ -405,6 +426,13 @@ def get_settings() -> Settings:
     return load_settings()
 
 
+def unknown_variables(environ: Mapping[str, str]) -> list[str]:
+    """The HVWATCH_* variables set that name no setting (HVWATCH_CAV_TOKEN for HVWATCH_CAV_TOKENS is
+    silently ignored otherwise: the service then runs without the tokens meant for it)."""
+    known = {f"HVWATCH_{name.upper()}" for name in Settings.model_fields}
+    return sorted(v for v in environ if v.startswith("HVWATCH_") and v not in known)
+
+
 def describe(settings: Settings, environ: Mapping[str, str]) -> list[dict[str, str]]:
     """One row per setting: its variable, its value here (secrets only as set / unset), where the
     value comes from, its default and what it means (the field's description)."""
@@ -444,7 +472,8 @@ def _print_settings(rows: list[dict[str, str]], markdown: bool) -> None:
     if markdown:
         print("| variable | default | meaning |\n|---|---|---|")
         for r in rows:
-            print(f"| `{r['variable']}` | `{r['default']}` | {r['meaning'].replace('|', '/')} |")
+            default = f"`{r['default']}`" if r["default"] else "-"  # `` is no markdown
+            print(f"| `{r['variable']}` | {default} | {r['meaning'].replace('|', '/')} |")
         return
     width = max(len(r["variable"]) for r in rows)
     for r in rows:
@@ -453,3 +482,5 @@ def _print_settings(rows: list[dict[str, str]], markdown: bool) -> None:
         if r["meaning"]:
             print(f"{'':<{width}}     {r['meaning']} (default {r['default'] or '-'})")
     print("\n* set in the environment; the others are defaults")
+    for variable in unknown_variables(os.environ):
+        print(f"{variable}: not a setting (a typo?); ignored")

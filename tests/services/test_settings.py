@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from pydantic import ValidationError
 
-from services.settings import Settings
+from services.settings import Settings, SettingsError, load_settings
 
 
 def test_reads_prefixed_environment(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -208,3 +208,31 @@ def test_the_default_lane_width_is_the_built_in_scenarios() -> None:
     from loadtest.scenarios import LANE_WIDTH_M
 
     assert Settings.model_fields["lane_width_m"].default == LANE_WIDTH_M
+
+
+def test_a_token_with_white_space_inside_is_refused_by_position() -> None:
+    """'a b' passed (the list is split on commas and stripped), a token no client can send."""
+    lists = (("HVWATCH_SUBSCRIBER_TOKENS", "subscriber_tokens"), ("HVWATCH_CAV_TOKENS", "cav_tokens"))
+    for variable, field in lists:
+        with pytest.raises(SettingsError, match=f"{variable}: .*entry 2 .*white space") as info:
+            load_settings(**{field: "good,bad token"})
+        assert "bad token" not in str(info.value)
+
+
+def test_the_replay_guards_must_outlive_the_clock_skew() -> None:
+    with pytest.raises(SettingsError, match="HVWATCH_REPLAY_TTL_S: .*max_clock_skew_s"):
+        load_settings(max_clock_skew_s=60.0, replay_ttl_s=30.0)
+    assert load_settings(max_clock_skew_s=0.0, replay_ttl_s=30.0).replay_ttl_s == 30.0  # skew off: no bound
+
+
+def test_unknown_hvwatch_variables_are_named(capsys: pytest.CaptureFixture[str], monkeypatch) -> None:
+    """A typo (HVWATCH_CAV_TOKEN for HVWATCH_CAV_TOKENS) was ignored without a word."""
+    from services.settings import _print_settings, describe, unknown_variables
+
+    environ = {"HVWATCH_CAV_TOKEN": "x", "HVWATCH_ALPHA": "0.01", "PATH": "/bin"}
+    assert unknown_variables(environ) == ["HVWATCH_CAV_TOKEN"]
+    monkeypatch.setenv("HVWATCH_CAV_TOKEN", "x")
+    _print_settings(describe(load_settings(), environ), markdown=False)
+    assert "HVWATCH_CAV_TOKEN: not a setting (a typo?); ignored" in capsys.readouterr().out
+    _print_settings(describe(load_settings(), {}), markdown=True)
+    assert "| `HVWATCH_REDIS_URL` | - |" in capsys.readouterr().out  # an empty default: no `` cell
