@@ -300,8 +300,10 @@ def _bench_detect(p: argparse.ArgumentParser) -> None:
 
 @command("api", "services.run", "serve the HTTP/WebSocket API (uvicorn)", func="run_api")
 def _api(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=_int_in("--port", 1, 65535), default=8000)
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default: %(default)s; "
+                   "0.0.0.0 for every interface)")
+    p.add_argument("--port", type=_int_in("--port", 1, 65535), default=8000,
+                   help="TCP port (default: %(default)s)")
 
 
 @command("worker", "services.run", "run one inference worker", func="run_worker")
@@ -316,9 +318,12 @@ def _up(p: argparse.ArgumentParser) -> None:
                 "a CAV token may be bound to its cav_ids: token@cav-id|prefix*), "
                 "HVWATCH_REDIS_URL (unset: a private redis-server on a unix socket only this user can "
                 "open, nothing on disk).")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=_int_in("--port", 1, 65535), default=8000)
-    p.add_argument("--workers", type=_int_in("--workers", 1), default=1)
+    p.add_argument("--host", default="127.0.0.1", help="the API's address (default: %(default)s; "
+                   "0.0.0.0 for every interface)")
+    p.add_argument("--port", type=_int_in("--port", 1, 65535), default=8000,
+                   help="the API's TCP port (default: %(default)s)")
+    p.add_argument("--workers", type=_int_in("--workers", 1), default=1,
+                   help="inference workers, each one process (default: %(default)s)")
 
 
 @command("settings", "services.settings", "every HVWATCH_* variable: its value here, default, meaning",
