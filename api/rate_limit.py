@@ -79,7 +79,8 @@ class CavRateLimit:
             bucket = self._buckets.get(cav_id)
             if bucket is not None:
                 bucket.tokens = min(self.burst, bucket.tokens_at(now_s, self.rate_per_s, self.burst) + 1.0)
-                bucket.at_s = now_s
+                # never back: a request admitted meanwhile moved it on, and its refill is counted
+                bucket.at_s = max(bucket.at_s, now_s)
 
     def _forget(self, now_s: float) -> None:
         rate, burst = self.rate_per_s, self.burst

@@ -159,10 +159,14 @@ def _decoded(what: str, decode: Callable[[], T]) -> T:
         raise UnreadableBlob(f"unreadable {what}: {type(exc).__name__}: {exc}") from exc
 
 
-def _rows_agree(what: str, n: int, arrays: dict[str, np.ndarray], names: tuple[str, ...]) -> None:
-    for name in names:
-        if len(arrays[name]) != n:
-            raise ValueError(f"{what} field {name!r} has {len(arrays[name])} rows for {n} ids")
+def _rows_agree(what: str, n: int, arrays: dict[str, np.ndarray], kinds: dict[str, str]) -> None:
+    """Each array in `kinds` has one row per id and the kind of number it holds ('i' integers, 'f'
+    floats): a blob with steps as floats or positions as booleans decodes, and fails later, inside."""
+    for name, kind in kinds.items():
+        if arrays[name].ndim == 0 or len(arrays[name]) != n:
+            raise ValueError(f"{what} field {name!r} has {np.shape(arrays[name])} rows for {n} ids")
+        if arrays[name].dtype.kind != kind:
+            raise ValueError(f"{what} field {name!r} holds {arrays[name].dtype}, not {kind} numbers")
 
 
 @dataclass
@@ -214,7 +218,7 @@ class RegionState:
     def _from_blob(step: int, blob: bytes, detector: Detector | None) -> tuple[RegionState, dict[str, Any]]:
         meta, arr = blobs.unpack(blob)
         ids = list(meta["ids"])
-        rows = ("last_step", "first_step", "last_alarm", "z_lon", "z_lat")
+        rows = {"last_step": "i", "first_step": "i", "last_alarm": "i", "z_lon": "f", "z_lat": "f"}
         _rows_agree("region state", len(ids), arr, rows)
         meta["restarted"] = detector is not None and meta.get("detector_id") != detector.identity()
         if meta["restarted"]:
@@ -269,7 +273,7 @@ class TrackState:
         def decode() -> TrackState:
             meta, arr = blobs.unpack(blob)
             ids = list(meta["ids"])
-            _rows_agree("track state", len(ids), arr, ("heading", "window_step", "pred"))
+            _rows_agree("track state", len(ids), arr, {"heading": "f", "window_step": "i", "pred": "f"})
             return TrackState(ids, arr["heading"], arr["window_step"], arr["pred"].reshape(len(ids), 5))
 
         return _decoded("track state", decode)
@@ -289,6 +293,11 @@ class PredBlob:
     def __post_init__(self) -> None:
         self.index = {name: i for i, name in enumerate(self.ids)}
 
+    @staticmethod
+    def empty() -> PredBlob:
+        """No target predicted at the step (none had 3 s of history, or the step was shed)."""
+        return PredBlob([], np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, 5), np.float32))
+
     def to_blob(self) -> bytes:
         return blobs.pack(
             {"ids": self.ids},
@@ -307,7 +316,8 @@ class PredBlob:
         def decode() -> PredBlob:
             meta, arr = blobs.unpack(blob)
             ids = list(meta["ids"])
-            _rows_agree("prediction blob", len(ids), arr, ("origin_lon", "origin_lat", "heading", "pred"))
+            _rows_agree("prediction blob", len(ids), arr,
+                        {"origin_lon": "f", "origin_lat": "f", "heading": "f", "pred": "f"})
             pred = arr["pred"].reshape(len(ids), 5)
             return PredBlob(ids, arr["origin_lon"], arr["origin_lat"], arr["heading"], pred)
 

@@ -299,22 +299,16 @@ class Settings(BaseSettings):
             return tuple(token.strip() for token in value.split(",") if token.strip())
         return value
 
-    @field_validator("cav_tokens", "subscriber_tokens")
-    @classmethod
-    def _tokens_a_client_can_send(cls, value: tuple[str, ...]) -> tuple[str, ...]:
-        for n, token in enumerate(value, start=1):
-            if any(c.isspace() for c in token):  # by position only: the text is a secret
-                raise ValueError(f"non-empty entry {n} of the comma-separated list holds white space "
-                                 "(no client can send it in an Authorization header)")
-        return value
-
     @field_validator("replay_ttl_s")
     @classmethod
     def _guards_outlive_the_skew(cls, value: float, info: ValidationInfo) -> float:
-        skew_s = info.data.get("max_clock_skew_s")
-        if skew_s and value < skew_s:
-            raise ValueError(f"must be at least max_clock_skew_s ({skew_s:g} s): a retry sent later than "
-                             "its guard lives but within the skew would be applied twice")
+        # a message dated up to max_clock_ahead_s ahead is accepted now, and a retry of it until its t
+        # is max_clock_skew_s old: its guard must live that long
+        skew_s, ahead_s = info.data.get("max_clock_skew_s"), info.data.get("max_clock_ahead_s") or 0.0
+        if skew_s and value < skew_s + min(ahead_s, skew_s):
+            raise ValueError(f"must be at least max_clock_skew_s + max_clock_ahead_s "
+                             f"({skew_s + min(ahead_s, skew_s):g} s): a retry sent after its guard "
+                             "expired but still within the clock limits would be applied twice")
         return value
 
     @field_validator("cav_tokens")
@@ -426,10 +420,14 @@ def get_settings() -> Settings:
     return load_settings()
 
 
+# HVWATCH_* variables that are not settings of the service: docker-compose's load test reads them
+OTHER_VARIABLES = ("HVWATCH_LOADTEST_CAV_TOKEN", "HVWATCH_LOADTEST_SUB_TOKEN")
+
+
 def unknown_variables(environ: Mapping[str, str]) -> list[str]:
     """The HVWATCH_* variables set that name no setting (HVWATCH_CAV_TOKEN for HVWATCH_CAV_TOKENS is
     silently ignored otherwise: the service then runs without the tokens meant for it)."""
-    known = {f"HVWATCH_{name.upper()}" for name in Settings.model_fields}
+    known = {f"HVWATCH_{name.upper()}" for name in Settings.model_fields} | set(OTHER_VARIABLES)
     return sorted(v for v in environ if v.startswith("HVWATCH_") and v not in known)
 
 

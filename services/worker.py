@@ -310,6 +310,7 @@ class Worker:
         self.committed: dict[str, int] = {}
         self.held_since: dict[tuple[str, int], float] = {}
         self.held_counted: set[tuple[str, int]] = set()  # region steps held and counted in held_steps
+        self.held_for_another_worker = False  # the last hold-back waited for another worker's region
         self.active: set[str] = set()
         self._active_at = 0.0
         self._rebalance_at = 0.0
@@ -530,15 +531,16 @@ class Worker:
         return min(ahead) if ahead else None
 
     def _not_before_ms(self, step: int, entry: DueEntry) -> int:
-        """When a step's grace starts: its first report's arrival, and on a live clock (the skew check
-        on: message times are the server's time) not before the step's own time. A message dated
-        ahead (a CAV's clock running fast, within the API's limit) then waits for its step to come,
-        with the other CAVs' reports of it, instead of being committed at once, which would make
-        every other CAV's reports of the steps before it late, so the region blind, for as long as
-        the clock runs ahead."""
-        if self.settings.max_clock_skew_s <= 0:
-            return entry.first_ms  # replays: simulated time runs ahead of the wall clock
-        return max(entry.first_ms, step * STEP_MS - STEP_MS // 2)  # the step's first instant
+        """When a step's grace starts: its first report's arrival; on a live clock (the skew check
+        on: message times are the server's time), when that report came before the step's grid time
+        (a CAV's clock running fast, within the API's limit), the step's end instead, when every
+        on-time report of it has been sampled. Committed at the fast report's arrival (+ grace), the
+        step would make every other CAV's reports of it, and of the steps before it, late: a region
+        blind for as long as one clock runs fast (a lone early message, or one on every step)."""
+        step_ms = step * STEP_MS
+        if self.settings.max_clock_skew_s <= 0 or entry.first_ms >= step_ms:
+            return entry.first_ms  # on time (replays: simulated time runs ahead of the wall clock)
+        return step_ms + STEP_MS // 2
 
     def _due_items(self, now_ms: int) -> list[Item]:
         grace = self.settings.due_grace_ms
@@ -548,8 +550,7 @@ class Worker:
             if not slot:
                 continue
             # a later step's data means the earlier steps are complete, unless it is dated ahead
-            latest = max((s for s in slot if not live_clock or s * STEP_MS - STEP_MS // 2 <= now_ms),
-                         default=min(slot))
+            latest = max((s for s in slot if not live_clock or s * STEP_MS <= now_ms), default=min(slot))
             expected = self.committed.get(region, -1) + 1
             for step in sorted(slot):
                 entry = slot[step]
@@ -559,7 +560,9 @@ class Worker:
                     # the step before has not arrived: requests may be applied out of order under load,
                     # so give it a moment rather than lose it (a region with a real gap waits once)
                     break
-                items.append(Item(partition, region, step, entry.first_ms))
+                # from when the step could be complete: its lag (shedding) and latency figures do not
+                # count the wait of a step dated ahead for its own time
+                items.append(Item(partition, region, step, self._not_before_ms(step, entry)))
                 expected = step + 1
         # oldest steps first across regions (a lagging region is never starved by one ahead of it);
         # truncating this order keeps a prefix of every region's steps
@@ -603,6 +606,7 @@ class Worker:
         now = time.monotonic()
         wait_s = self.settings.handoff_wait_ms / 1000.0
         blocked: dict[str, int] = {}
+        self.held_for_another_worker = False
         while True:
             kept = [it for it in items if it.step < blocked.get(it.region, 1 << 62)]
             in_batch = {(it.region, it.step) for it in kept}
@@ -629,7 +633,8 @@ class Worker:
             for it, h in checks:
                 committed, has_data = next(replies), next(replies)
                 predicted = True
-                if keys.partition_of(h, self.settings.partitions) not in self.owned:
+                foreign = keys.partition_of(h, self.settings.partitions) not in self.owned
+                if foreign:
                     had_data, stored = next(replies), next(replies)
                     predicted = bool(stored) or not had_data
                 if ((committed is not None and int(committed) >= it.step - 1) or not has_data) and predicted:
@@ -637,6 +642,7 @@ class Worker:
                 since = self.held_since.setdefault((it.region, it.step), now)
                 if now - since >= wait_s:
                     continue
+                self.held_for_another_worker |= foreign
                 if it.step < blocked.get(it.region, 1 << 62):
                     blocked[it.region] = it.step
                     changed = True
@@ -654,11 +660,11 @@ class Worker:
     def process(self, items: list[Item]) -> None:
         started = time.perf_counter()
         self._refresh_active()
-        held = len(items)
         items = self._hold_back(items)
-        if len(items) < held and self.pending:
-            # a worker holding a step back for this one's predictions may be what holds this one's
-            # step back (each waits for the other's predictions of n - 2, `_hold_back`): make them
+        if self.held_for_another_worker and self.pending:
+            # the other worker may be holding a step back for this one's predictions, as this one
+            # waits for its (each for the other's predictions of n - 2, `_hold_back`): make them;
+            # a step held for this worker's own regions leaves the deferral alone
             self._predict_pending()
         if not items:
             time.sleep(POLL_NAP_S)
@@ -1126,6 +1132,17 @@ class Worker:
                 pipe.exists(keys.region_pred(it.partition, it.region, it.step))
             predicted = {(it.region, it.step) for it, n in zip(redelivered, pipe.execute(), strict=True) if n}
         todo = [it for it in wave if not it.shed and (it.region, it.step) not in predicted]
+        shed = [it for it in wave if it.shed and (it.region, it.step) not in predicted]
+        if shed:
+            # an empty prediction blob for each shed step: another worker's neighbour holds its steps
+            # back until this region's predictions of them exist (`_hold_back`), so without one it
+            # waited handoff_wait_ms per step, shed those in turn, and the border never recovered
+            pipe = self.client.pipeline(transaction=False)
+            empty = PredBlob.empty().to_blob()
+            for it in shed:
+                pipe.set(keys.region_pred(it.partition, it.region, it.step), empty, nx=True,
+                         px=int(self.settings.obs_ttl_s * 1000))
+            pipe.execute()
         if todo:
             self.pending.append(PendingWave(wave[0].step, todo, snapshots, self._batch))
         if not self.settings.worker_defer_predictions:
@@ -1183,7 +1200,7 @@ class Worker:
         newest: dict[str, int] = {}  # region -> its newest step predicted here
         for it, fused, rows, inputs in parts:
             if inputs is None:
-                blob = PredBlob([], np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, 5), np.float32))
+                blob = PredBlob.empty()
             else:
                 k = len(rows)
                 first = pred[offset : offset + k, 0, :].astype(np.float32)

@@ -320,6 +320,9 @@ async def alarms_ws(websocket: WebSocket) -> None:
         metrics.ws_refused.labels("unavailable").inc()
         await websocket.close(1011, f"{exc}; reconnect"[:120])
         return
+    except BaseException:  # cancelled while the hub started (a shutdown): the slot goes too
+        hub.unsubscribe(sub)
+        raise
     closed = asyncio.Event()
 
     async def watch_client() -> None:

@@ -117,6 +117,7 @@ async def _admit(
     ask = [i for i, m in enumerate(messages) if m.cav_id in over]
     before = {i for i, done in zip(ask, await store.already_applied([messages[i] for i in ask]), strict=True)
               if done}
+    now_s = time.monotonic()  # after the round trip: a bucket's clock never runs back (`refund`)
     rate.refund([messages[i].cav_id for i in before if admitted[i]], now_s)
     again = [i for i in ask if not admitted[i] and i not in before]
     readmitted, wait_s = rate.admit([messages[i].cav_id for i in again], now_s)

@@ -109,6 +109,9 @@ def test_every_way_a_blob_can_be_malformed_is_one_unreadable_blob_error() -> Non
                 decode(blob)
     with pytest.raises(UnreadableBlob, match="rows"):
         TrackState.from_blob(short_rows)
+    floats = {"heading": np.zeros(2), "window_step": np.zeros(2), "pred": np.zeros((2, 5))}
+    with pytest.raises(UnreadableBlob, match="window_step.*not i"):  # steps as floats
+        TrackState.from_blob(blobs.pack({"ids": ["a", "b"]}, floats))
     with pytest.raises(UnreadableBlob):
         RegionState.from_blob(1, track, DETECTOR)  # another kind of blob
     assert TrackState.from_blob(track).ids == ["a"] and PredBlob.from_blob(pred).ids == ["a"]

@@ -210,18 +210,11 @@ def test_the_default_lane_width_is_the_built_in_scenarios() -> None:
     assert Settings.model_fields["lane_width_m"].default == LANE_WIDTH_M
 
 
-def test_a_token_with_white_space_inside_is_refused_by_position() -> None:
-    """'a b' passed (the list is split on commas and stripped), a token no client can send."""
-    lists = (("HVWATCH_SUBSCRIBER_TOKENS", "subscriber_tokens"), ("HVWATCH_CAV_TOKENS", "cav_tokens"))
-    for variable, field in lists:
-        with pytest.raises(SettingsError, match=f"{variable}: .*entry 2 .*white space") as info:
-            load_settings(**{field: "good,bad token"})
-        assert "bad token" not in str(info.value)
-
-
 def test_the_replay_guards_must_outlive_the_clock_skew() -> None:
     with pytest.raises(SettingsError, match="HVWATCH_REPLAY_TTL_S: .*max_clock_skew_s"):
         load_settings(max_clock_skew_s=60.0, replay_ttl_s=30.0)
+    with pytest.raises(SettingsError, match=r"HVWATCH_REPLAY_TTL_S: .*\(61 s\)"):  # ahead counts too
+        load_settings(max_clock_skew_s=60.0, max_clock_ahead_s=1.0, replay_ttl_s=60.5)
     assert load_settings(max_clock_skew_s=0.0, replay_ttl_s=30.0).replay_ttl_s == 30.0  # skew off: no bound
 
 
@@ -229,7 +222,8 @@ def test_unknown_hvwatch_variables_are_named(capsys: pytest.CaptureFixture[str],
     """A typo (HVWATCH_CAV_TOKEN for HVWATCH_CAV_TOKENS) was ignored without a word."""
     from services.settings import _print_settings, describe, unknown_variables
 
-    environ = {"HVWATCH_CAV_TOKEN": "x", "HVWATCH_ALPHA": "0.01", "PATH": "/bin"}
+    environ = {"HVWATCH_CAV_TOKEN": "x", "HVWATCH_ALPHA": "0.01", "PATH": "/bin",
+               "HVWATCH_LOADTEST_CAV_TOKEN": "t"}  # docker-compose's load test reads that one
     assert unknown_variables(environ) == ["HVWATCH_CAV_TOKEN"]
     monkeypatch.setenv("HVWATCH_CAV_TOKEN", "x")
     _print_settings(describe(load_settings(), environ), markdown=False)

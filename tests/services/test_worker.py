@@ -17,7 +17,7 @@ from api.schemas import ShareMessage
 from services import keys, redis_client
 from services.detectors import CuSum
 from services.ingest import ShareStore
-from services.regions import WARM_STEPS, RegionState
+from services.regions import WARM_STEPS, PredBlob, RegionState
 from services.settings import Settings
 from services.worker import COMMIT_LUA, Item, Worker, load_models
 
@@ -350,6 +350,84 @@ def test_a_message_dated_ahead_waits_for_its_step_instead_of_blinding_the_region
     assert counts == control and max(counts.values()) > 0
 
 
+def test_a_step_is_held_for_another_workers_predictions_until_they_exist(
+    redis_url: str, artifacts: Path
+) -> None:
+    """The neighbour region, another worker's, committed n - 1 and had data at n - 2: the step waits
+    for its predictions of n - 2, and goes as soon as a prediction blob is there, an empty one too
+    (what a shed step leaves: without it every border step waited handoff_wait_ms, and with
+    shedding on was shed in turn, for good)."""
+    settings = make_settings(redis_url, artifacts, partitions=4, handoff_wait_ms=60_000)
+    region, neighbour = "1000_2000", "1000_2001"
+    mine, theirs = keys.partition_of(region, 4), keys.partition_of(neighbour, 4)
+    assert mine != theirs
+    client = redis.Redis.from_url(redis_url)
+    worker = Worker(settings, "w-hold", models=load_models(settings))
+    worker.owned = {mine}
+    worker.active, worker._active_at = {region, neighbour}, time.monotonic() + 3600
+    n = STEP0 + 100
+    client.zadd(keys.region_index(theirs), {neighbour: n - 1})
+    for step in (n - 2, n - 1):
+        client.set(keys.step_mark(theirs, neighbour, step), 1)
+    item = Item(mine, region, n, 0)
+    assert worker._hold_back([item]) == [] and worker.held_for_another_worker
+    client.set(keys.region_pred(theirs, neighbour, n - 2), PredBlob.empty().to_blob())
+    assert worker._hold_back([item]) == [item]
+
+
+def test_a_cav_whose_clock_runs_fast_on_every_step_blinds_nothing(redis_url: str, artifacts: Path) -> None:
+    """A fleet fed at 10 Hz on the real clock, with one CAV reporting every step 0.9 s ahead (within
+    the API's 1 s): its early report opens each step's due entry, so the step was committed (grace
+    from that arrival) before any on-time report of it existed, and nothing was detected; and with
+    a lag cap of 0.5 s the wait for the step's own time counted as lag, so every step was shed. Now
+    the same errors are counted as without it."""
+    import threading
+
+    def run(rogue: bool) -> tuple[float, float]:
+        client = redis.Redis.from_url(redis_url)
+        client.flushdb()
+        settings = make_settings(redis_url, artifacts, partitions=1, max_clock_skew_s=30.0,
+                                 due_grace_ms=10, worker_max_lag_s=0.5)
+        fleet = build_fleet(steps=40, abnormal_at=None)
+        worker = Worker(settings, "w-fast-clock", models=load_models(settings))
+        stop = threading.Event()
+
+        def work() -> None:
+            while not stop.is_set():
+                worker.run_once()
+
+        thread = threading.Thread(target=work)
+        thread.start()
+        t0 = round(time.time() + 0.5, 1)
+
+        async def feed() -> None:
+            redis_async = redis_client.async_client(settings)
+            store = ShareStore(redis_async, settings)
+            for i in range(40):
+                await asyncio.sleep(max(0.0, t0 + i * 0.1 - time.time()))  # each step at its time
+                messages = messages_at(fleet, i, t0)
+                if rogue and i + 9 < 40:  # the fast CAV reports step i + 9 now
+                    fast = messages[0] | {"cav_id": "fast-clock", "seq": i + 1, "sensed": []}
+                    messages.insert(0, fast | {"t": round(t0 + (i + 9) * 0.1, 1)})
+                await store.apply([ShareMessage(**m) for m in messages])
+            await redis_async.aclose()
+
+        try:
+            asyncio.run(feed())
+            deadline = time.monotonic() + 10
+            while due_backlog(client, [0]) and time.monotonic() < deadline:
+                time.sleep(0.05)
+        finally:
+            stop.set()
+            thread.join(10)
+        worker.stats.flush(client)
+        return tuple(float(client.hget(keys.STATS, k) or 0) for k in ("errors_counted", "shed_steps"))
+
+    control, fast = run(False), run(True)
+    assert control[0] > 0 and control[1] == 0
+    assert fast == control
+
+
 def test_the_worker_counts_and_restarts_a_state_of_another_calibration(
     artifacts: Path, redis_url: str
 ) -> None:
@@ -550,7 +628,10 @@ def test_an_overloaded_worker_sheds_late_steps_and_resumes(redis_url: str, artif
     assert shed >= 60 and float(client.hget(keys.STATS, "region_steps")) == shed
     assert set(regions.values()) == {STEP0 + 59} and not client.xlen(keys.ALARMS)
     assert all(n == 0 for n in committed_counts(settings, detector).values())  # nothing detected
-    assert not [k for k in client.scan_iter(match="*pred*")]  # nor predicted
+    # nor predicted: each shed step has an empty prediction blob (another worker's neighbour holds its
+    # border steps back until the blob is there: without one it waited, shed those too, and so on)
+    preds = [client.get(k) for k in client.scan_iter(match="*pred*")]
+    assert len(preds) == shed and all(PredBlob.from_blob(b).ids == [] for b in preds)
     # delivered again (as after a crash before XACK), still too late: not fused or predicted either
     # (found by a review: the redelivery did the full work of the shed steps)
     for p in range(settings.partitions):
@@ -561,7 +642,7 @@ def test_an_overloaded_worker_sheds_late_steps_and_resumes(redis_url: str, artif
         drain(worker, settings)
     worker.stats.flush(client)
     assert float(client.hget(keys.STATS, "late_steps")) == shed  # each one seen again, as late
-    assert not [k for k in client.scan_iter(match="*pred*")]
+    assert all(PredBlob.from_blob(client.get(k)).ids == [] for k in client.scan_iter(match="*pred*"))
     assert set(committed_regions(client, settings.partitions).values()) == {STEP0 + 59}
     ingest(settings, fleet, range(60, 100))
     drain(worker, settings)
