@@ -2,11 +2,29 @@
 
 from __future__ import annotations
 
+import signal
 import time
 from collections.abc import Iterator
 
 import pytest
 from redis_servers import flush, serve_all_slots, start_redis_server
+
+
+def _default_stop_signals() -> None:
+    """Start from the default dispositions of the stop signals, whatever the runner inherited.
+
+    The commands keep a signal their caller ignores ignored (nohup ignores SIGHUP, a background job
+    of a non-interactive shell SIGINT), as they should; the tests that send those signals to them,
+    or to themselves, would then test nothing but that. An ignored disposition is inherited by
+    every child, so it is reset here, once, in the test process."""
+    defaults = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL,
+                signal.SIGHUP: signal.SIG_DFL}
+    for sig, handler in defaults.items():
+        if signal.getsignal(sig) is signal.SIG_IGN:
+            signal.signal(sig, handler)
+
+
+_default_stop_signals()
 
 
 @pytest.fixture(scope="session")
