@@ -633,7 +633,7 @@ class Worker:
             for it, h in checks:
                 committed, has_data = next(replies), next(replies)
                 predicted = True
-                foreign = keys.partition_of(h, self.settings.partitions) not in self.owned
+                foreign = not self._owns(h)
                 if foreign:
                     had_data, stored = next(replies), next(replies)
                     predicted = bool(stored) or not had_data
