@@ -98,21 +98,27 @@ def _batches_accepted(url: str) -> float:
     return float(line.rsplit(" ", 1)[1]) if line else 0.0
 
 
+# the service a realtime load test runs against (the client subscribes with the token in a header)
+REALTIME_ENV = {"HVWATCH_CAV_TOKENS": "cav-t", "HVWATCH_SUBSCRIBER_TOKENS": "sub-t",
+                "HVWATCH_PREDICTOR": "cv", "HVWATCH_MAX_CLOCK_SKEW_S": "0", "HVWATCH_WS_QUERY_TOKEN": "0"}
+
+
+def realtime_loadtest(recorded_run: Path, url: str, out: Path) -> list[str]:
+    """`hvwatch loadtest` replaying the recorded run at 10 Hz through a gateway, its report to `out`."""
+    return [*hvwatch_command(), "loadtest", "--replay", str(recorded_run), "--rate", "realtime", "--gateway",
+            "--url", url, "--token", "cav-t", "--sub-token", "sub-t", "--json", str(out)]
+
+
 @pytest.mark.parametrize(("sig", "status"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_an_interrupted_cli_run_writes_its_report(tmp_path: Path, recorded_run: Path, sig: signal.Signals,
                                                   status: int) -> None:
     from loadtest.simulate import load_run
 
-    env = {"HVWATCH_CAV_TOKENS": "cav-t", "HVWATCH_SUBSCRIBER_TOKENS": "sub-t",
-           "HVWATCH_PREDICTOR": "cv", "HVWATCH_MAX_CLOCK_SKEW_S": "0",
-           "HVWATCH_WS_QUERY_TOKEN": "0"}  # the client subscribes with the token in a header
     out = tmp_path / "report.json"
-    with ServiceProcess(env=env, log_path=tmp_path / "service.log") as service:
+    with ServiceProcess(env=REALTIME_ENV, log_path=tmp_path / "service.log") as service:
         service.wait_ready()
-        client = subprocess.Popen(
-            [*hvwatch_command(), "loadtest", "--replay", str(recorded_run), "--rate", "realtime", "--gateway",
-             "--url", service.url, "--token", "cav-t", "--sub-token", "sub-t", "--json", str(out)],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        client = subprocess.Popen(realtime_loadtest(recorded_run, service.url, out),
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 60
         while _batches_accepted(service.url) < 50:  # 5 s of the 60 s run (one batch per step)
             assert client.poll() is None and time.monotonic() < deadline, client.communicate()[1][-2000:]
@@ -156,15 +162,10 @@ def test_a_load_test_whose_terminal_closed_still_writes_its_report(tmp_path: Pat
                                                                    terminal: Terminal) -> None:
     """Found by a review: SIGHUP (the terminal window closed, an ssh session dropped) killed the load
     test without its report; and after the hang-up every print to the terminal fails (EIO)."""
-    env = {"HVWATCH_CAV_TOKENS": "cav-t", "HVWATCH_SUBSCRIBER_TOKENS": "sub-t",
-           "HVWATCH_PREDICTOR": "cv", "HVWATCH_MAX_CLOCK_SKEW_S": "0",
-           "HVWATCH_WS_QUERY_TOKEN": "0"}  # the client subscribes with the token in a header
     out = tmp_path / "report.json"
-    with ServiceProcess(env=env, log_path=tmp_path / "service.log") as service:
+    with ServiceProcess(env=REALTIME_ENV, log_path=tmp_path / "service.log") as service:
         service.wait_ready()
-        client = terminal.popen(
-            [*hvwatch_command(), "loadtest", "--replay", str(recorded_run), "--rate", "realtime", "--gateway",
-             "--url", service.url, "--token", "cav-t", "--sub-token", "sub-t", "--json", str(out)])
+        client = terminal.popen(realtime_loadtest(recorded_run, service.url, out))
         try:
             deadline = time.monotonic() + 60
             while _batches_accepted(service.url) < 50:  # 5 s of the 60 s run (one batch per step)

@@ -16,7 +16,17 @@ import pytest
 import redis
 from redis_servers import serve_all_slots, start_redis_server
 from service_fleet import build_fleet, committed_regions, offline_reference
-from test_worker import artifacts, committed_counts, drain, due_backlog, ingest, make_settings, service_alarms  # noqa: F401 (fixture)
+from test_worker import (  # noqa: F401 (artifacts: a fixture)
+    artifacts,
+    assert_handed_over_exactly,
+    committed_counts,
+    drain,
+    drain_together,
+    due_backlog,
+    ingest,
+    make_settings,
+    service_alarms,
+)
 
 from services import keys, redis_client
 from services import worker as worker_module
@@ -158,19 +168,8 @@ def test_two_workers_on_three_nodes_match_the_offline_reference(
             w.rebalance()
     assert workers[0].owned and workers[1].owned and not workers[0].owned & workers[1].owned
     ingest(settings, fleet)
-    client = redis_client.sync_client(settings)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        for w in workers:
-            w.run_once()
-        if all(not w.buffer and not w.pending for w in workers) and due_backlog(client, range(5)) == 0:
-            break
-    used = committed_regions(client, settings.partitions)
-    owners = {i for r in used for i, w in enumerate(workers) if keys.partition_of(r, 5) in w.owned}
-    assert len(used) == 2 and owners == {0, 1}  # the crossing is handed over between the two workers
-    assert service_alarms(settings) == expected_alarms
-    counts = committed_counts(settings, detector)
-    assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
+    drain_together(workers, settings)
+    assert_handed_over_exactly(workers, settings, detector, expected_alarms, expected_counts)
 
 
 def test_the_worker_rides_out_a_cluster_without_its_slots(tmp_path: Path, artifacts: Path,  # noqa: F811

@@ -13,38 +13,16 @@ from pathlib import Path
 import httpx
 import pytest
 import yaml
+from processes import alive, wait_gone
 from redis_servers import free_port
 
+from loadtest.bench_e2e import process_tree
 from services.paths import REPO_ROOT
 
 
 def descendants(pid: int) -> set[int]:
     """Every live process below `pid` (from /proc)."""
-    children: dict[int, list[int]] = {}
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            stat = Path(f"/proc/{entry}/stat").read_text()
-        except OSError:
-            continue
-        ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        children.setdefault(ppid, []).append(int(entry))
-    out: set[int] = set()
-    todo = [pid]
-    while todo:
-        for child in children.get(todo.pop(), []):
-            out.add(child)
-            todo.append(child)
-    return out
-
-
-def alive(pid: int) -> bool:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+    return set(process_tree(pid)) - {pid}
 
 
 @pytest.mark.slow
@@ -137,10 +115,7 @@ def _up_tmp(tmp_path: Path) -> Path:
 
 
 def _gone(pids: set[int], timeout_s: float = 15.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while any(alive(pid) for pid in pids) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    return not any(alive(pid) for pid in pids)
+    return not wait_gone(pids, timeout_s)
 
 
 @pytest.mark.slow

@@ -70,6 +70,33 @@ def drain(worker: Worker, settings: Settings, timeout_s: float = 30.0) -> None:
     raise AssertionError("the worker did not drain the due streams in time")
 
 
+def drain_together(workers: list[Worker], settings: Settings, timeout_s: float = 60.0) -> None:
+    """Run the workers in turn until every due entry is acknowledged and none has work waiting."""
+    client = redis_client.sync_client(settings)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for w in workers:
+            w.run_once()
+        if all(not w.buffer and not w.pending for w in workers) and not due_backlog(
+            client, range(settings.partitions)
+        ):
+            return
+    raise AssertionError("the workers did not drain the due streams in time")
+
+
+def assert_handed_over_exactly(workers: list[Worker], settings: Settings, detector, expected_alarms: set,
+                               expected_counts: dict[str, int]) -> None:
+    """Two workers, a tile each, found together exactly what one offline pass finds."""
+    client = redis_client.sync_client(settings)
+    used = committed_regions(client, settings.partitions)
+    owners = {i for r in used for i, w in enumerate(workers)
+              if keys.partition_of(r, settings.partitions) in w.owned}
+    assert len(used) == 2 and owners == {0, 1}  # the crossing is handed over between the two workers
+    assert service_alarms(settings) == expected_alarms
+    counts = committed_counts(settings, detector)
+    assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
+
+
 def due_backlog(client, partitions: Iterable[int]) -> int:
     """Due entries not yet acknowledged (pending or not delivered yet) over these partitions."""
     busy = 0
@@ -282,19 +309,8 @@ def test_two_workers_in_step_hand_over_with_the_predictions_of_the_other(
         ingest(settings, fleet, range(s, s + 1))
         for w in order:
             w.run_once()
-    client = redis_client.sync_client(settings)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        for w in workers:
-            w.run_once()
-        if all(not w.buffer and not w.pending for w in workers) and due_backlog(client, range(5)) == 0:
-            break
-    used = committed_regions(client, settings.partitions)
-    owners = {i for r in used for i, w in enumerate(workers) if keys.partition_of(r, 5) in w.owned}
-    assert len(used) == 2 and owners == {0, 1}
-    assert service_alarms(settings) == expected_alarms
-    counts = committed_counts(settings, detector)
-    assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
+    drain_together(workers, settings)
+    assert_handed_over_exactly(workers, settings, detector, expected_alarms, expected_counts)
 
 
 def _live_run(redis_url: str, artifacts: Path, rogue: bool) -> tuple[dict[str, int], float, int]:
