@@ -454,7 +454,6 @@ def describe(settings: Settings, environ: Mapping[str, str]) -> list[dict[str, s
 
 def run_show(args: Any) -> int:
     """`hvwatch settings`: every HVWATCH_* variable with its value here, its default and its meaning."""
-    import os
     import sys
 
     rows = describe(get_settings(), os.environ)
