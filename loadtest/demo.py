@@ -201,10 +201,10 @@ def main(argv: list[str] | None = None) -> int:
     from services.cli import SUMO_MAX_SEED, _int_in, _out_file, _positive_float  # the CLI's own checks
 
     parser = argparse.ArgumentParser(prog="python -m loadtest.demo", description=__doc__.splitlines()[0])
-    parser.add_argument("--minutes", type=_positive_float("--minutes"), default=DEFAULT_MINUTES,
+    parser.add_argument("--minutes", type=_positive_float(), default=DEFAULT_MINUTES,
                         help="simulated minutes")
-    parser.add_argument("--seed", type=_int_in("--seed", 0, SUMO_MAX_SEED), default=0)
-    parser.add_argument("--json", type=_out_file("--json"), default=str(REPORTS_DIR / "demo.json"))
+    parser.add_argument("--seed", type=_int_in(0, SUMO_MAX_SEED), default=0)
+    parser.add_argument("--json", type=_out_file, default=str(REPORTS_DIR / "demo.json"))
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     if shutil.which("redis-server") is None:

@@ -30,32 +30,32 @@ class CliError(Exception):
     """A user mistake: printed as one line naming the bad field, exit status 2."""
 
 
-def _positive_float(name: str, at_most: float | None = None) -> Callable[[str], float]:
-    """A number > 0 (and <= `at_most` when given), or argparse's error naming `name`."""
+def _positive_float(at_most: float | None = None) -> Callable[[str], float]:
+    """A number > 0 (and <= `at_most` when given), or argparse's error (which names the flag)."""
     bound = "positive and finite" if at_most is None else f"in (0, {at_most:g}]"
 
     def parse(text: str) -> float:
         try:
             value = float(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
         if not (math.isfinite(value) and value > 0 and (at_most is None or value <= at_most)):
-            raise argparse.ArgumentTypeError(f"{name} must be {bound}, got {text!r}")
+            raise argparse.ArgumentTypeError(f"must be {bound}, got {text!r}")
         return value
 
     return parse
 
 
-def _int_in(name: str, low: int, high: int | None = None) -> Callable[[str], int]:
-    """A whole number >= `low` (and <= `high` when given), or argparse's error naming `name`."""
+def _int_in(low: int, high: int | None = None) -> Callable[[str], int]:
+    """A whole number >= `low` (and <= `high` when given), or argparse's error (which names the flag)."""
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a whole number, got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
         if value < low or (high is not None and value > high):
             bound = f"in {low}..{high}" if high is not None else f"at least {low}"
-            raise argparse.ArgumentTypeError(f"{name} must be {bound}, got {text!r}")
+            raise argparse.ArgumentTypeError(f"must be {bound}, got {text!r}")
         return value
 
     return parse
@@ -101,38 +101,31 @@ def _writable_folder(target: Path, folder: Path) -> None:
                 pass
 
 
-# `name` is the flag the value is for; the messages do not repeat it: argparse prefixes
-# "argument --flag: " itself (they read "argument --out: --out: ..." when they did)
-def _out_file(name: str) -> Callable[[str], str]:
+# The messages do not name the flag: argparse prefixes "argument --flag: " itself.
+def _out_file(text: str) -> str:
     """A file path to write (a report, a figure): not a folder, and a file can be created beside it."""
-    def parse(text: str) -> str:
-        path = Path(text)
-        if path.is_dir():
-            raise argparse.ArgumentTypeError(f"{text!r} is a folder; give a file path")
-        if path.exists() and not os.access(path, os.W_OK):  # protected by its owner: not replaced
-            raise argparse.ArgumentTypeError(f"{text!r} is not writable")
-        # services.files writes a temporary sibling and renames it: the folder must take a new file
-        _writable_folder(path, path.parent)
-        return text
-
-    return parse
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a folder; give a file path")
+    if path.exists() and not os.access(path, os.W_OK):  # protected by its owner: not replaced
+        raise argparse.ArgumentTypeError(f"{text!r} is not writable")
+    # services.files writes a temporary sibling and renames it: the folder must take a new file
+    _writable_folder(path, path.parent)
+    return text
 
 
-def _out_dir(name: str) -> Callable[[str], str]:
+def _out_dir(text: str) -> str:
     """A folder to write into: a folder if it exists, else one that can be made, and files created in."""
-    def parse(text: str) -> str:
-        path = Path(text)
-        if path.exists() and not path.is_dir():
-            raise argparse.ArgumentTypeError(f"{text!r} exists and is not a folder")
-        _writable_folder(path, path)
-        return text
-
-    return parse
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} exists and is not a folder")
+    _writable_folder(path, path)
+    return text
 
 
 def _http_url(text: str) -> str:
     if not re.match(r"^https?://[^/\s]+", text):
-        raise argparse.ArgumentTypeError(f"--url must be an http:// or https:// URL, got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be an http:// or https:// URL, got {text!r}")
     return text.rstrip("/")
 
 
@@ -143,10 +136,10 @@ def _horizons(text: str) -> tuple[int, ...]:
     try:
         values = tuple(int(h) for h in text.split(",") if h.strip())
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--horizons must be whole numbers like 1,5, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"must be whole numbers like 1,5, got {text!r}") from None
     if not values or not all(1 <= h <= FUTURE_POINTS for h in values):
         raise argparse.ArgumentTypeError(
-            f"--horizons must be model steps in 1..{FUTURE_POINTS}, got {text!r}")
+            f"must be model steps in 1..{FUTURE_POINTS}, got {text!r}")
     return values
 
 
@@ -154,9 +147,9 @@ def _alpha(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--alpha must be a number in (0, 1), got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"must be a number in (0, 1), got {text!r}") from None
     if not 0 < value < 1:
-        raise argparse.ArgumentTypeError(f"--alpha must be in (0, 1), got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {text!r}")
     return value
 
 
@@ -164,9 +157,9 @@ def _add_world(p: argparse.ArgumentParser, *, minutes_default: float | None = 60
     p.add_argument("--scenario", choices=SCENARIOS, help="built-in scenario (PROTOCOL §1)")
     p.add_argument("--net", help="your own SUMO network (.net.xml); needs --routes")
     p.add_argument("--routes", help="your own SUMO routes (.rou.xml); needs --net")
-    p.add_argument("--minutes", type=_positive_float("--minutes"), default=minutes_default,
+    p.add_argument("--minutes", type=_positive_float(), default=minutes_default,
                    help="simulated minutes")
-    p.add_argument("--seed", type=_int_in("--seed", 0, SUMO_MAX_SEED), default=0,
+    p.add_argument("--seed", type=_int_in(0, SUMO_MAX_SEED), default=0,
                    help="random seed (the run is reproducible from it)")
 
 
@@ -185,16 +178,16 @@ def command(name: str, module: str, help_text: str, func: str = "run"):
 @command("simulate", "loadtest.simulate", "run a SUMO scenario and write its 10 Hz ground truth")
 def _simulate(p: argparse.ArgumentParser) -> None:
     _add_world(p)
-    p.add_argument("--out", type=_out_dir("--out"), required=True,
+    p.add_argument("--out", type=_out_dir, required=True,
                    help="output folder (trajectories + meta.json)")
-    p.add_argument("--cav-share", type=_positive_float("--cav-share", at_most=1.0),
+    p.add_argument("--cav-share", type=_positive_float(at_most=1.0),
                    default=0.3, help="share of vehicles that are CAVs")
 
 
 @command("bench-sim", "loadtest.simulate", "time one simulated hour of a scenario", func="run_bench")
 def _bench_sim(p: argparse.ArgumentParser) -> None:
     _add_world(p)
-    p.add_argument("--json", type=_out_file("--json"), help="write the figures here as JSON")
+    p.add_argument("--json", type=_out_file, help="write the figures here as JSON")
 
 
 @command("train", "models.train", "train a learnt predictor on simulated windows")
@@ -202,23 +195,23 @@ def _train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", choices=LEARNT_PREDICTORS, required=True)
     p.add_argument("--scenario", choices=SCENARIOS, required=True)
     p.add_argument("--data", required=True, help="an `hvwatch simulate` output folder")
-    p.add_argument("--out", type=_out_dir("--out"), required=True,
+    p.add_argument("--out", type=_out_dir, required=True,
                    help="artifact folder (ONNX graphs and model card)")
-    p.add_argument("--epochs", type=_int_in("--epochs", 1), default=None)
-    p.add_argument("--seed", type=_int_in("--seed", 0), default=0)
+    p.add_argument("--epochs", type=_int_in(1), default=None)
+    p.add_argument("--seed", type=_int_in(0), default=0)
     p.add_argument("--resume", action="store_true", help="resume from the checkpoint in --ckpt-dir")
     p.add_argument("--ckpt-dir", default=None, help="checkpoint folder (default .cache/train)")
-    p.add_argument("--samples-per-epoch", type=_int_in("--samples-per-epoch", 1), default=None,
+    p.add_argument("--samples-per-epoch", type=_int_in(1), default=None,
                    help="training windows drawn per epoch (default 80000)")
-    p.add_argument("--batch-size", type=_int_in("--batch-size", 1), default=None)
-    p.add_argument("--lr", type=_positive_float("--lr"),
+    p.add_argument("--batch-size", type=_int_in(1), default=None)
+    p.add_argument("--lr", type=_positive_float(),
                    default=None, help="peak learning rate (default: the model's)")
-    p.add_argument("--max-minutes", type=_positive_float("--max-minutes"), default=None,
+    p.add_argument("--max-minutes", type=_positive_float(), default=None,
                    help="wall-time budget of the whole command, in minutes (default 60): no epoch starts "
                    "that would not leave time for the final evaluation and export")
-    p.add_argument("--threads", type=_int_in("--threads", 1),
+    p.add_argument("--threads", type=_int_in(1),
                    default=None, help="torch threads (default: all cores)")
-    p.add_argument("--stride", type=_int_in("--stride", 1),
+    p.add_argument("--stride", type=_int_in(1),
                    default=None, help="t0 every N 10 Hz samples (default 10)")
 
 
@@ -240,15 +233,15 @@ def _eval_predict(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", help="an `hvwatch simulate` output folder")
     p.add_argument("--ngsim", help="an NGSIM trajectory file (feet, 10 Hz) instead of --data")
     p.add_argument("--noise", type=int, choices=NOISE_LEVELS, default=0)
-    p.add_argument("--json", type=_out_file("--json"), help="write the result here")
+    p.add_argument("--json", type=_out_file, help="write the result here")
 
 
 @command("bench-infer", "models.bench_infer", "predictor inference throughput")
 def _bench_infer(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", choices=SCENARIOS, default="highway")
-    p.add_argument("--json", type=_out_file("--json"), help="write the figures here")
+    p.add_argument("--json", type=_out_file, help="write the figures here")
     p.add_argument("--predictor", choices=LEARNT_PREDICTORS, default="meatp")
-    p.add_argument("--seconds", type=_positive_float("--seconds"), default=1.0, help="time per figure")
+    p.add_argument("--seconds", type=_positive_float(), default=1.0, help="time per figure")
 
 
 @command("calibrate", "services.calibrate", "fit f, g and the detector parameters from prediction errors")
@@ -267,7 +260,7 @@ def _eval_detect(p: argparse.ArgumentParser) -> None:
     p.add_argument("--noise", type=int, choices=NOISE_LEVELS, default=None, help="default 0; not with --all")
     p.add_argument("--alpha", type=_alpha, default=1e-3)
     p.add_argument("--data", help="an `hvwatch simulate` output folder (default: the standard test run)")
-    p.add_argument("--json", type=_out_file("--json"), help="write the result here")
+    p.add_argument("--json", type=_out_file, help="write the result here")
     p.add_argument("--all", action="store_true", help="the full grid into reports/")
     p.add_argument("--horizons", type=_horizons, default=None,
                    help="with --all: horizons h (model steps) of the sensitivity study, default 1,5; "
@@ -287,22 +280,22 @@ def _diagnose_detect(p: argparse.ArgumentParser) -> None:
     p.add_argument("--detector", choices=DETECTORS, default="cusum")
     p.add_argument("--alpha", type=_alpha, default=1e-3)
     p.add_argument("--data", help="an `hvwatch simulate` output folder (default: the standard run)")
-    p.add_argument("--json", type=_out_file("--json"), help="write the result here")
+    p.add_argument("--json", type=_out_file, help="write the result here")
     p.add_argument("--all", action="store_true", help="both scenarios into reports/detection-diagnosis.*")
 
 
 @command("bench-detect", "services.bench_detect", "detector target-updates per second", func="run_bench")
 def _bench_detect(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--targets", type=_int_in("--targets", 1, 10_000_000), default=100_000)
-    p.add_argument("--steps", type=_int_in("--steps", 1), default=50)
-    p.add_argument("--json", type=_out_file("--json"), help="write the figures here")
+    p.add_argument("--targets", type=_int_in(1, 10_000_000), default=100_000)
+    p.add_argument("--steps", type=_int_in(1), default=50)
+    p.add_argument("--json", type=_out_file, help="write the figures here")
 
 
 @command("api", "services.run", "serve the HTTP/WebSocket API (uvicorn)", func="run_api")
 def _api(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default: %(default)s; "
                    "0.0.0.0 for every interface)")
-    p.add_argument("--port", type=_int_in("--port", 1, 65535), default=8000,
+    p.add_argument("--port", type=_int_in(1, 65535), default=8000,
                    help="TCP port (default: %(default)s)")
 
 
@@ -320,9 +313,9 @@ def _up(p: argparse.ArgumentParser) -> None:
                 "open, nothing on disk).")
     p.add_argument("--host", default="127.0.0.1", help="the API's address (default: %(default)s; "
                    "0.0.0.0 for every interface)")
-    p.add_argument("--port", type=_int_in("--port", 1, 65535), default=8000,
+    p.add_argument("--port", type=_int_in(1, 65535), default=8000,
                    help="the API's TCP port (default: %(default)s)")
-    p.add_argument("--workers", type=_int_in("--workers", 1), default=1,
+    p.add_argument("--workers", type=_int_in(1), default=1,
                    help="inference workers, each one process (default: %(default)s)")
 
 
@@ -341,39 +334,39 @@ def _loadtest(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", choices=("realtime", "max"), default="max")
     p.add_argument("--noise", type=int, choices=NOISE_LEVELS, default=0)
     p.add_argument("--replay", help="replay a recorded `hvwatch simulate` folder instead of running SUMO")
-    p.add_argument("--replicas", type=_int_in("--replicas", 1), default=1)
+    p.add_argument("--replicas", type=_int_in(1), default=1)
     p.add_argument("--gateway", action="store_true",
                    help="one POST /v1/shares:batch per replica and step instead of one request per CAV")
-    p.add_argument("--connections", type=_int_in("--connections", 1),
+    p.add_argument("--connections", type=_int_in(1),
                    default=32, help="HTTP connection pool size")
-    p.add_argument("--json", type=_out_file("--json"), help="write the report here")
+    p.add_argument("--json", type=_out_file, help="write the report here")
 
 
 @command("bench-e2e", "loadtest.bench_e2e", "largest number of targets one machine sustains at 10 Hz")
 def _bench_e2e(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--json", type=_out_file("--json"), default="reports/bench-e2e.json")
-    p.add_argument("--png", type=_out_file("--png"), default=None,
+    p.add_argument("--json", type=_out_file, default="reports/bench-e2e.json")
+    p.add_argument("--png", type=_out_file, default=None,
                    help="the curve (default: beside the JSON, with .png)")
-    p.add_argument("--workers", type=_int_in("--workers", 1), default=1,
+    p.add_argument("--workers", type=_int_in(1), default=1,
                    help="inference workers `hvwatch up` starts")
-    p.add_argument("--targets", type=_int_in("--targets", 1), nargs="+", default=None,
+    p.add_argument("--targets", type=_int_in(1), nargs="+", default=None,
                    help="target counts of the ramp")
-    p.add_argument("--budget-s", type=_positive_float("--budget-s"),
+    p.add_argument("--budget-s", type=_positive_float(),
                    default=None, help="stop ramping after this many seconds")
-    p.add_argument("--measure-s", type=_positive_float("--measure-s", at_most=55.0), default=None,
+    p.add_argument("--measure-s", type=_positive_float(at_most=55.0), default=None,
                    help="measured seconds per level (default 15; longer narrows the p99's noise)")
 
 
 @command("bench-service", "services.bench_service", "service figures: ingest, inference, obs-to-alarm")
 def _bench_service(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--targets", type=_int_in("--targets", 1),
+    p.add_argument("--targets", type=_int_in(1),
                    default=2000, help="HVs of the synthetic fleet")
-    p.add_argument("--seconds", type=_positive_float("--seconds"), default=20.0, help="10 Hz run length")
+    p.add_argument("--seconds", type=_positive_float(), default=20.0, help="10 Hz run length")
     p.add_argument("--predictor", choices=PREDICTORS, default="meatp")
-    p.add_argument("--ingest-requests", type=_int_in("--ingest-requests", 1),
+    p.add_argument("--ingest-requests", type=_int_in(1),
                    default=200, help="batch requests of the ingest figure")
-    p.add_argument("--connections", type=_int_in("--connections", 1), default=8)
-    p.add_argument("--json", type=_out_file("--json"), default="reports/bench-service.json")
+    p.add_argument("--connections", type=_int_in(1), default=8)
+    p.add_argument("--json", type=_out_file, default="reports/bench-service.json")
 
 
 class _Parser(argparse.ArgumentParser):

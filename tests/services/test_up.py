@@ -192,7 +192,7 @@ def test_up_rejects_bad_arguments() -> None:
         text=True,
         timeout=60,
     )
-    assert out.returncode == 2 and "--workers must be at least 1" in out.stderr
+    assert out.returncode == 2 and "argument --workers: must be at least 1, got" in out.stderr
     env = {k: v for k, v in os.environ.items() if not k.startswith("HVWATCH_")}
     out = subprocess.run(
         [sys.executable, "-m", "services.cli", "worker"],
