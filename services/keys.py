@@ -28,6 +28,7 @@ one-node one, which refuses a cross-slot request (CROSSSLOT) as any cluster does
 | `hv:{p<k>}:pred:<region>:<step>` | string | first predicted point of targets at `step` | `obs_ttl_s` |
 | `hv:{p<k>}:lease` | string | the consumer that owns the partition | `lease_ttl_ms` |
 | `hv:{p<k>}:regions` | zset | its regions -> last committed step (-1: no commit yet) | `region_data_ttl_s` |
+| `hv:{p<k>}:where:<target>` | string | its region that last saw the target | `region_data_ttl_s` + 10 s |
 | `hv:{g}:alarms` | stream | alarms | ~`alarms_maxlen`; `alarms_ttl_s` |
 | `hv:{g}:published` | hash | region -> newest step whose alarms are in the stream | `state_ttl_s` |
 | `hv:workers` | zset | consumer name -> last heartbeat (ms) | pruned |
@@ -175,6 +176,11 @@ def lease(partition: int) -> str:
 
 def region_index(partition: int) -> str:
     return f"{PREFIX}:{tag(partition)}:regions"
+
+
+def target_region(partition: int, target_id: str) -> str:
+    """The region of `partition` whose commit last saw the target (`services.regions.TargetIndex`)."""
+    return f"{PREFIX}:{tag(partition)}:where:{target_id}"
 
 
 def region_indexes(partitions: int) -> list[str]:

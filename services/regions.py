@@ -396,6 +396,62 @@ def _set_track_row(
         tr.pred[i] = pred
 
 
+# ------------------------------------------------------------------------------ the target index
+
+
+TARGET_INDEX_REFRESH_MS = 10_000  # a target's index entry is written again at most this often
+
+
+class TargetIndex:
+    """Which index entries (`keys.target_region`: target -> the region that last saw it, one per
+    partition) a worker's commit must write, so GET /v1/targets reads one region per partition at
+    most instead of every region's state.
+
+    An entry is written when a target is seen in a region other than the one its partition's entry
+    names, or when the entry is `refresh_ms` old; it lives `ttl_ms(data_ttl_ms)`, so it outlives by
+    at most `refresh_ms` the region row it points to (that row goes with the forget window / region
+    data TTL after the target's last sighting). One worker owns a partition, so its memory of what it
+    wrote is the partition's truth; a worker taking a partition over starts empty and writes each
+    target once more."""
+
+    def __init__(self, refresh_ms: int = TARGET_INDEX_REFRESH_MS) -> None:
+        self.refresh_ms = refresh_ms
+        self._written: dict[int, dict[str, tuple[str, int]]] = {}
+        self._swept_ms: dict[int, int] = {}  # when each partition's map was last cleared of expired entries
+
+    def ttl_ms(self, data_ttl_ms: int) -> int:
+        return data_ttl_ms + self.refresh_ms
+
+    def due(self, partition: int, region: str, seen_ids: list[str], now_ms: int) -> list[str]:
+        """Of the targets seen in `region` at its step being committed, those whose entry to write."""
+        written = self._written.get(partition, {})
+        out = []
+        for target in seen_ids:
+            last = written.get(target)
+            if last is None or last[0] != region or now_ms - last[1] >= self.refresh_ms:
+                out.append(target)
+        return out
+
+    def wrote(self, partition: int, region: str, target_ids: list[str], now_ms: int,
+              data_ttl_ms: int) -> None:
+        """Record entries the commit wrote; once per entry lifetime, forget those expired (a
+        partition's map holds the targets it saw within about two lifetimes)."""
+        written = self._written.setdefault(partition, {})
+        for target in target_ids:
+            written[target] = (region, now_ms)
+        ttl_ms = self.ttl_ms(data_ttl_ms)
+        swept_ms = self._swept_ms.setdefault(partition, now_ms)
+        if now_ms - swept_ms >= ttl_ms:
+            self._swept_ms[partition] = now_ms
+            for target in [t for t, (_r, ms) in written.items() if ms < now_ms - ttl_ms]:
+                del written[target]
+
+    def drop(self, partition: int) -> None:
+        """A partition given up: its next owner writes its own entries."""
+        self._written.pop(partition, None)
+        self._swept_ms.pop(partition, None)
+
+
 # ------------------------------------------------------------------------------ reading for the API
 
 

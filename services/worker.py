@@ -104,6 +104,7 @@ from services.regions import (
     PredBlob,
     RegionFrame,
     RegionState,
+    TargetIndex,
     TileStep,
     TrackState,
     UnreadableBlob,
@@ -131,12 +132,13 @@ REDIS_AWAY = (
     redis.exceptions.RedisClusterException,
 )
 
-# KEYS: the region's state, its partition's region index (one slot). ARGV: step read, new step,
-# state blob, TTL ms, region, oldest step the index keeps. Returns 1, or 0 when the stored state is
-# not at the step read or the new step is not after it (a commit never moves a region back). The
+# KEYS: the region's state, its partition's region index, then the target index entries to write
+# (`services.regions.TargetIndex`; one slot). ARGV: step read, new step, state blob, TTL ms, region,
+# oldest step the index keeps, the entries' TTL ms. Returns 1, or 0 when the stored state is not at
+# the step read or the new step is not after it (a commit never moves a region back). The region
 # index forgets regions committed last before the forget window (their targets would all be dropped
-# at their next commit): it would otherwise only grow while its partition is busy, and every
-# GET /v1/targets walks it (also a log of when a tile had traffic).
+# at their next commit): it would otherwise only grow while its partition is busy (every worker reads
+# it for the active regions of its halos; it is also a log of when a tile had traffic).
 COMMIT_LUA = LuaScript("""
 local cur = redis.call('HGET', KEYS[1], 'step')
 if not cur then cur = '-1' end
@@ -146,6 +148,7 @@ redis.call('PEXPIRE', KEYS[1], ARGV[4])
 redis.call('ZADD', KEYS[2], 'GT', ARGV[2], ARGV[5])
 redis.call('ZREMRANGEBYSCORE', KEYS[2], 0, '(' .. ARGV[6])
 redis.call('PEXPIRE', KEYS[2], ARGV[4])
+for i = 3, #KEYS do redis.call('SET', KEYS[i], ARGV[5], 'PX', ARGV[7]) end
 return 1
 """)
 
@@ -299,6 +302,7 @@ class Worker:
         self._release = self.client.register_script(RELEASE_LUA)
         self.interner = Interner()
         self.restarted_regions: set[str] = set()  # logged once each (`_state_from_blob`)
+        self.target_index = TargetIndex()  # the entries of GET /v1/targets' index this worker wrote
         self.tiles: dict[tuple[str, int], TileStep] = {}
         self.final: set[tuple[str, int]] = set()
         self.fused: dict[tuple[str, int], tuple[tuple[Any, ...], FusedStep, np.ndarray]] = {}
@@ -359,6 +363,7 @@ class Worker:
                 self._drop_partition(p)
 
     def _drop_partition(self, partition: int) -> None:
+        self.target_index.drop(partition)
         for key in [k for k in self.buffer if k[0] == partition]:
             del self.buffer[key]
         # the held steps of its regions are the new owner's to wait for (and count) now
@@ -1066,10 +1071,13 @@ class Worker:
                 )
                 states[region] = st = pruned
             argv: list[Any] = [str(st.step), str(new_step), st.to_blob(self.detector, region), data_ttl_ms,
-                               region, str(new_step - forget)]
-            commit_keys = [keys.region_state(it.partition, region), keys.region_index(it.partition)]
+                               region, str(new_step - forget), self.target_index.ttl_ms(data_ttl_ms)]
+            seen = [st.ids[i] for i in np.flatnonzero(st.last_step == new_step)]
+            indexed = self.target_index.due(it.partition, region, seen, emitted_ms)
+            commit_keys = [keys.region_state(it.partition, region), keys.region_index(it.partition),
+                           *(keys.target_region(it.partition, t) for t in indexed)]
             calls.append(ScriptCall(COMMIT_LUA, commit_keys, argv))
-            order.append((region, new_step))
+            order.append((region, new_step, it.partition, indexed))
         # every committed region step, with its alarms or none: the mark then also keeps a zombie
         # worker (its commit refused) from publishing alarms of a step already decided
         published = [(r, it.step, alarms.get(r, [])) for r, it in regions.items()]
@@ -1097,9 +1105,10 @@ class Worker:
                     "obs_to_alarm_seconds", (emitted_ms - alarm["obs_ms"]) / 1000.0, LATENCY_BUCKETS_S
                 )
         replies = replies[1:]
-        for (region, new_step), reply in zip(order, replies, strict=True):
+        for (region, new_step, partition, indexed), reply in zip(order, replies, strict=True):
             if int(reply) == 1:
                 states[region].step = new_step
+                self.target_index.wrote(partition, region, indexed, emitted_ms, data_ttl_ms)
             else:
                 log(f"{self.name}: region {region} moved on under us; step {new_step} not committed again")
                 states[region] = self._reload(region)

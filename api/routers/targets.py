@@ -1,10 +1,12 @@
 """GET /v1/targets/{id}: a target's latest fused position, last prediction, detector statistic and mode.
 
-The target may be in any active region (the last it was seen in, and those it left before the
-forget window): every region's state is read, but only a state whose bytes hold the id (as its JSON
-string: the ids list of the blob's header, `RegionState.to_blob`) is decoded, and only the freshest
-one's track blob is read. Decoding every region's state and track on the event loop cost the API
-milliseconds per request at a city's hundreds of regions, during which no share was ingested.
+The target may be in more than one region's state (the last it was seen in, and those it left before
+the forget window). The worker's commits keep an index, one entry per partition naming the region of
+that partition that last saw the target (`keys.target_region`, `services.regions.TargetIndex`): the
+lookup reads those entries (one GET per partition, pipelined), then only the states they name, and of
+those only a state whose bytes hold the id (as its JSON string: the ids list of the blob's header,
+`RegionState.to_blob`) is decoded; the freshest one answers, with its region's track blob. Before the
+index every region's state was read: megabytes per request at a city's hundreds of regions.
 """
 
 from __future__ import annotations
@@ -18,7 +20,6 @@ from api.deps import RedisDep, SettingsDep, SubscriberToken
 from api.schemas import ID_MAX_LENGTH, ID_PATTERN, STEP_HZ, TargetView
 from services import keys
 from services.regions import UnreadableBlob, target_prediction, target_view
-from services.settings import Settings
 
 router = APIRouter(prefix="/v1", tags=["targets"])
 
@@ -42,17 +43,17 @@ async def get_target(
     settings: SettingsDep,
 ) -> TargetView:
     pipe = client.pipeline(transaction=False)
-    for index in keys.region_indexes(settings.partitions):
-        pipe.zrange(index, 0, -1)
-    regions = [r.decode() for members in await pipe.execute() for r in members]
+    for partition in range(settings.partitions):
+        pipe.get(keys.target_region(partition, target_id))
+    regions = [(p, r.decode()) for p, r in enumerate(await pipe.execute()) if r is not None]
     pipe = client.pipeline(transaction=False)
-    for region in regions:
-        pipe.hmget(keys.region_state(_partition(region, settings), region), ["step", "blob"])
+    for partition, region in regions:
+        pipe.hmget(keys.region_state(partition, region), ["step", "blob"])
     states = await pipe.execute() if regions else []
     alarm_mode_steps = round(settings.alarm_mode_s * STEP_HZ)
     needle = orjson.dumps(target_id)  # exactly as the blob's header spells the id (escapes included)
-    best = None
-    for region, (step, blob) in zip(regions, states, strict=True):
+    best, best_partition = None, 0
+    for (partition, region), (step, blob) in zip(regions, states, strict=True):
         if blob is None or needle not in blob:
             continue
         try:
@@ -60,10 +61,10 @@ async def get_target(
         except UnreadableBlob:
             continue  # a corrupt or foreign state (the worker restarts it at its next step): not a 500
         if view is not None and (best is None or view["step"] > best["step"]):
-            best = view
+            best, best_partition = view, partition
     if best is None:
         raise HTTPException(404, detail=f"target {target_id!r} is not tracked in any active region")
-    track_blob = await client.get(keys.region_track(_partition(best["region"], settings), best["region"]))
+    track_blob = await client.get(keys.region_track(best_partition, best["region"]))
     if track_blob is not None:
         try:
             best["prediction"] = target_prediction(track_blob, target_id)
@@ -71,6 +72,3 @@ async def get_target(
             pass  # no prediction to show, the rest of the view stands
     return TargetView(**best)
 
-
-def _partition(region: str, settings: Settings) -> int:
-    return keys.partition_of(region, settings.partitions)

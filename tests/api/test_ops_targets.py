@@ -162,6 +162,8 @@ def _commit_region(client, settings, region: str, step: int, ids: list[str], tra
     p = keys.partition_of(region, settings.partitions)
     client.hset(keys.region_state(p, region), mapping={"step": step, "blob": st.to_blob(detector, region)})
     client.zadd(keys.region_index(p), {region: step})
+    for target in ids:  # the lookup's index entries, as the commit writes them for targets it saw
+        client.set(keys.target_region(p, target), region)
     k = len(track_ids)
     pred = np.column_stack([np.full(k, -72.0), np.full(k, step / 10), np.ones(k), np.ones(k), np.zeros(k)])
     tr = TrackState(list(track_ids), np.zeros(k), np.full(k, step - 1), pred)
@@ -194,6 +196,54 @@ def test_target_lookup_reads_the_freshest_region_that_holds_it(live_api: LiveApi
         body = views[t].json()
         assert (body["target_id"], body["region"], body["prediction"]["step"]) == (t, "1000_2000", 501)
     assert missing.status_code == 404
+
+
+def test_target_lookup_reads_only_the_regions_its_index_names(live_api: LiveApi) -> None:
+    """The worker's commits write each seen target's index entry (its region, with a TTL), and a
+    lookup reads those entries and the states they name, not every region's state: here one state
+    of the 41 regions in Redis (Redis's own command counts say so, once the worker has stopped)."""
+    import threading
+
+    import redis
+    from service_fleet import build_fleet, messages_at
+
+    from services import keys
+    from services.regions import TARGET_INDEX_REFRESH_MS
+    from services.worker import Worker
+
+    settings = live_api.settings
+    client = redis.Redis.from_url(settings.redis_url)
+    for k in range(40):  # other regions, far away, with other targets
+        _commit_region(client, settings, f"1200_{2000 + k}", 500, [f"far-{k}"], [])
+    fleet = build_fleet(steps=40, abnormal_at=None)
+    t0 = round(time.time() - 5.0, 1)
+    with live_api.client(CAV_TOKEN) as c:
+        for s in range(fleet.x_m.shape[0]):
+            assert c.post("/v1/shares:batch", json={"messages": messages_at(fleet, s, t0)}).status_code == 202
+    hvs = [t for t, cav in zip(fleet.ids, fleet.is_cav, strict=True) if not cav]
+    region = keys.region_of(float(fleet.lat[-1, 0]), float(fleet.lon[-1, 0]), settings.region_deg)
+    entry = keys.target_region(keys.partition_of(region, settings.partitions), hvs[0])
+    worker = Worker(settings, "index-worker")
+    thread = threading.Thread(target=worker.run, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 60
+        while client.get(entry) is None:
+            assert time.monotonic() < deadline, "the worker wrote no index entry"
+            time.sleep(0.1)
+    finally:
+        worker.stop_event.set()
+        thread.join(timeout=30)
+    assert not thread.is_alive() and client.get(entry) == region.encode()
+    ttl_ms = settings.region_data_ttl_s * 1000 + TARGET_INDEX_REFRESH_MS
+    assert 0 < client.pttl(entry) <= ttl_ms
+    with live_api.client(SUB_TOKEN) as c:
+        client.config_resetstat()
+        view = c.get(f"/v1/targets/{hvs[0]}")
+        stats = client.info("commandstats")
+    assert view.status_code == 200 and view.json()["region"] == region, view.text
+    assert stats["cmdstat_hmget"]["calls"] == 1 and "cmdstat_zrange" not in stats, stats
+    assert stats["cmdstat_get"]["calls"] == settings.partitions + 1  # the entries, then its track
 
 
 def test_an_unreadable_region_state_is_skipped_not_a_500(live_api: LiveApi) -> None:

@@ -115,3 +115,25 @@ def test_every_way_a_blob_can_be_malformed_is_one_unreadable_blob_error() -> Non
     with pytest.raises(UnreadableBlob):
         RegionState.from_blob(1, track, DETECTOR)  # another kind of blob
     assert TrackState.from_blob(track).ids == ["a"] and PredBlob.from_blob(pred).ids == ["a"]
+
+
+def test_target_index_writes_an_entry_when_its_region_changes_or_it_is_old() -> None:
+    """GET /v1/targets' index (`TargetIndex`): a target seen in its partition's region is written
+    once, again when it is seen in another region of the partition (at once) or once the entry is
+    `refresh_ms` old; forgotten when the partition is given up; old entries swept once per lifetime."""
+    from services.regions import TargetIndex
+
+    index = TargetIndex(refresh_ms=1000)
+    assert index.ttl_ms(5000) == 6000
+    assert index.due(3, "r1", ["a", "b"], 0) == ["a", "b"]
+    index.wrote(3, "r1", ["a", "b"], 0, 5000)
+    assert index.due(3, "r1", ["a", "b"], 999) == []
+    assert index.due(3, "r2", ["a"], 999) == ["a"]  # moved to another region of the partition
+    assert index.due(4, "r9", ["a"], 999) == ["a"]  # another partition has its own entry
+    assert index.due(3, "r1", ["a", "b"], 1000) == ["a", "b"]
+    index.wrote(3, "r2", ["a"], 500, 5000)
+    assert index.due(3, "r1", ["a", "b"], 600) == ["a"]  # a's entry names r2 now
+    index.wrote(3, "r1", ["c"], 7000, 5000)  # a lifetime after the first write: a and b expired
+    assert index._written[3] == {"c": ("r1", 7000)}
+    index.drop(3)
+    assert index.due(3, "r1", ["c"], 7001) == ["c"]
