@@ -301,23 +301,66 @@ def build_region_inputs(
     n-30 ... n (what the worker keeps per vehicle). Every vehicle seen at t0 is a candidate
     neighbour. The targets must be seen at t0 (ValueError otherwise).
     """
-    tracks_xy = np.asarray(tracks_xy, dtype=np.float64)
-    tracks_valid = np.asarray(tracks_valid, dtype=bool)
-    if tracks_xy.ndim != 3 or tracks_xy.shape[1:] != (HIST_SAMPLES, 2):
-        raise ValueError(f"tracks_xy must have shape [M, {HIST_SAMPLES}, 2], got {tracks_xy.shape}")
-    if tracks_valid.shape != tracks_xy.shape[:2]:
-        raise ValueError(f"tracks_valid must have shape {tracks_xy.shape[:2]}, got {tracks_valid.shape}")
     rows = np.asarray(target_rows, dtype=np.int64)
-    if not tracks_valid[rows, -1].all():
-        raise ValueError("target_rows: every target must be observed at t0 (last sample)")
+    if fallback_heading_rad is not None:
+        fallback_heading_rad = np.broadcast_to(np.asarray(fallback_heading_rad, dtype=np.float64), rows.shape)
+    return build_inputs_of_regions(
+        [RegionTracks(tracks_xy, tracks_valid, rows, fallback_heading_rad)], lane_width_m=lane_width_m,
+        n_max=n_max,
+    )[0]
+
+
+@dataclass(frozen=True)
+class RegionTracks:
+    """One region's vehicles at one t0, for `build_inputs_of_regions` (`build_region_inputs`' arguments)."""
+
+    tracks_xy: np.ndarray  # [M, 31, 2]
+    tracks_valid: np.ndarray  # [M, 31]
+    target_rows: np.ndarray  # [K]
+    fallback_heading_rad: np.ndarray | None = None  # [K]
+
+
+def build_inputs_of_regions(
+    regions: list[RegionTracks], *, lane_width_m: float = LANE_WIDTH_M, n_max: int = N_MAX
+) -> list[ModelInputs]:
+    """`build_region_inputs` of many regions (a worker's wave) in one pass: the same numbers, each
+    region's vehicles its own candidates only (their frames differ), a fixed cost paid once (numpy's
+    per-call overhead was about 0.5 ms per region step, whatever its size)."""
+    if not regions:
+        return []
+    xys, valids, rowss, fallbacks, groups = [], [], [], [], []
+    offset = 0
+    for g, region in enumerate(regions):
+        xy = np.asarray(region.tracks_xy, dtype=np.float64)
+        valid = np.asarray(region.tracks_valid, dtype=bool)
+        if xy.ndim != 3 or xy.shape[1:] != (HIST_SAMPLES, 2):
+            raise ValueError(f"tracks_xy must have shape [M, {HIST_SAMPLES}, 2], got {xy.shape}")
+        if valid.shape != xy.shape[:2]:
+            raise ValueError(f"tracks_valid must have shape {xy.shape[:2]}, got {valid.shape}")
+        rows = np.asarray(region.target_rows, dtype=np.int64)
+        if not valid[rows, -1].all():
+            raise ValueError("target_rows: every target must be observed at t0 (last sample)")
+        xys.append(xy)
+        valids.append(valid)
+        rowss.append(rows + offset)
+        groups.append(np.full(len(xy), g, dtype=np.int64))
+        if region.fallback_heading_rad is not None:
+            fallbacks.append(np.asarray(region.fallback_heading_rad, dtype=np.float64))
+        offset += len(xy)
+    if fallbacks and len(fallbacks) != len(regions):
+        raise ValueError("fallback_heading_rad: give it for every region or for none")
+    tracks_xy, tracks_valid = np.concatenate(xys), np.concatenate(valids)
+    rows, group = np.concatenate(rowss), np.concatenate(groups)
+    fallback = np.concatenate(fallbacks) if fallbacks else None
     t0_xy, t0_ok = tracks_xy[:, -1], tracks_valid[:, -1]
     origin = t0_xy[rows]
     # every vehicle's track gap-filled once: targets and neighbours are the same vehicles, and a
     # filled track is fully "observed" below (each track is filled on its own: same numbers)
     filled = fill_gaps(tracks_xy, tracks_valid)
     seen = np.ones(tracks_valid.shape, dtype=bool)
-    heading, from_history = estimate_heading(filled[rows], seen[rows], fallback_heading_rad)
-    cand = neighbour_candidates(origin, t0_xy, t0_ok, exclude=rows, radius_m=neighbour_radius_m(lane_width_m))
+    heading, from_history = estimate_heading(filled[rows], seen[rows], fallback)
+    cand = neighbour_candidates(origin, t0_xy, t0_ok, target_group=group[rows], all_group=group,
+                                exclude=rows, radius_m=neighbour_radius_m(lane_width_m))
     if cand.shape[1] == 0:  # keep one (empty) column so the gathers below have something to index
         cand = np.full((len(rows), 1), -1, dtype=np.int64)
     cand_ok = cand >= 0
@@ -330,7 +373,14 @@ def build_region_inputs(
         filled[rows], seen[rows], filled[gather], seen[gather] & slot_mask[..., None], slot_mask,
         origin, heading,
     )
-    return ModelInputs(
-        target_hist=target_hist, nbr_hist=nbr_hist, nbr_mask=nbr_mask, origin_xy=origin,
-        heading_rad=heading, heading_from_history=from_history, nbr_index=nbr_index.astype(np.int64),
-    )
+    out, start, vehicles = [], 0, 0
+    for region, xy in zip(regions, xys, strict=True):
+        k = len(region.target_rows)
+        own = slice(start, start + k)
+        out.append(ModelInputs(
+            target_hist=target_hist[own], nbr_hist=nbr_hist[own], nbr_mask=nbr_mask[own],
+            origin_xy=origin[own], heading_rad=heading[own], heading_from_history=from_history[own],
+            nbr_index=np.where(nbr_index[own] >= 0, nbr_index[own] - vehicles, -1).astype(np.int64),
+        ))
+        start, vehicles = start + k, vehicles + len(xy)
+    return out

@@ -1173,6 +1173,11 @@ class Worker:
         self._load_tracks([it.region for w in waves for it in w.items], tracks)
         parts = []
         for w in waves:
+            # a wave's regions in one pass (`windows.build_inputs_of_regions`): a wave holds each
+            # region once, and a hand-over never takes rows of the step being processed
+            # (`fresher_rows`), so a wave's regions do not depend on each other; its waves do (the
+            # heading chain), so they go one after another
+            regions, chains = [], []
             for it in w.items:
                 fused, lonlat, xy, valid, rows = w.snapshots[(it.region, it.step)]
                 rows = rows[valid[rows, 0]]  # 3 s of history: seen at n - 30 (and at n)
@@ -1185,8 +1190,10 @@ class Worker:
                 idx = track_rows(tr, names)
                 previous = tr.heading[idx]
                 fallback = np.where(np.isfinite(previous), previous, 0.0)
-                inputs = windows.build_region_inputs(xy, valid, rows, fallback_heading_rad=fallback,
-                                                     lane_width_m=self.settings.lane_width_m)
+                regions.append(windows.RegionTracks(xy, valid, rows, fallback))
+                chains.append((it, fused, rows, tr, idx, previous))
+            built = windows.build_inputs_of_regions(regions, lane_width_m=self.settings.lane_width_m)
+            for (it, fused, rows, tr, idx, previous), inputs in zip(chains, built, strict=True):
                 parts.append((it, fused, rows, inputs))
                 # the chain of headings from motion, as models.dataset's fallback
                 tr.heading[idx] = np.where(inputs.heading_from_history, inputs.heading_rad, previous)

@@ -241,3 +241,37 @@ def test_a_target_whose_group_has_no_vehicles_gets_no_candidates() -> None:
     # with only empty groups asked for, there is nothing at all
     cand = neighbour_candidates(target_xy[:2], all_xy, target_group=np.array([1, 5]), all_group=all_group)
     assert cand.shape == (2, 0)
+
+
+def test_inputs_of_many_regions_in_one_pass_are_those_of_one_region_at_a_time() -> None:
+    """`build_inputs_of_regions` (a worker's wave in one pass) gives each region exactly what
+    `build_region_inputs` gives it alone: the regions' vehicles overlap in space (their frames are
+    different tiles'), yet none becomes another region's neighbour; a region may have no targets."""
+    from services.windows import HIST_SAMPLES, RegionTracks, build_inputs_of_regions
+
+    rng = np.random.default_rng(7)
+    regions = []
+    for m, k in [(40, 15), (12, 0), (1, 1), (60, 30), (25, 9)]:
+        x0, lane = rng.uniform(0.0, 300.0, m), rng.integers(0, 4, m)
+        t_s = (np.arange(HIST_SAMPLES) - (HIST_SAMPLES - 1)) * 0.1
+        speed = rng.uniform(0.0, 30.0, m)  # some standing: their heading falls back
+        speed[: m // 5] = 0.0
+        east = x0[:, None] + speed[:, None] * t_s
+        xy = np.stack([east, np.repeat(lane[:, None] * 3.5, HIST_SAMPLES, 1)], -1)
+        xy = xy + rng.normal(0.0, 0.05, xy.shape)
+        valid = rng.random((m, HIST_SAMPLES)) > 0.2
+        valid[:, -1] = True
+        rows = rng.choice(m, size=k, replace=False)
+        regions.append(RegionTracks(xy, valid, rows, rng.uniform(-np.pi, np.pi, k)))
+    together = build_inputs_of_regions(regions, lane_width_m=3.5)
+    assert len(together) == len(regions)
+    for region, joint in zip(regions, together, strict=True):
+        alone = build(region.tracks_xy, region.tracks_valid, region.target_rows,
+                      fallback_heading_rad=region.fallback_heading_rad, lane_width_m=3.5)
+        for name in ("target_hist", "nbr_hist", "nbr_mask", "origin_xy", "heading_rad",
+                     "heading_from_history", "nbr_index"):
+            np.testing.assert_array_equal(getattr(joint, name), getattr(alone, name), err_msg=name)
+    assert together[3].nbr_mask.sum() > 0 and together[1].target_hist.shape == (0, 16, 2)
+    with pytest.raises(ValueError, match="every region or for none"):
+        build_inputs_of_regions([regions[0], RegionTracks(regions[3].tracks_xy, regions[3].tracks_valid,
+                                                          regions[3].target_rows)])
