@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.paths import CACHE_DIR, REPO_ROOT
+from services.paths import CACHE_DIR
 from services.settings import artifacts_dir
 from services.windows import STEP_STRIDE
 
@@ -249,17 +249,36 @@ def predictor_available(scenario: str, predictor: str) -> bool:
 
 
 def predictor_fingerprint(scenario: str, predictor: str) -> str:
-    """sha256 (16 hex) over the predictor's files: both ONNX files that exist, or `models/cv.py`."""
-    if predictor == "cv":
-        paths = [REPO_ROOT / "models" / "cv.py"]
-    else:
-        folder = artifacts_dir()  # the folder the predictor is loaded from (`models.runtime`)
-        paths = [folder / f"{scenario}-{predictor}{ext}" for ext in (".h1.onnx", ".onnx")]
-        paths = [p for p in paths if p.is_file()]
+    """sha256 (16 hex) of what a predictor computes with: both ONNX files that exist, or, for the
+    constant-velocity baseline (code, no weights), its predictions on fixed inputs. The source of
+    `models/cv.py` was hashed before: an edit that computed the same (an import) made the shipped
+    calibrations look stale and their cached errors be recomputed."""
     digest = hashlib.sha256()
-    for path in paths:
-        digest.update(path.read_bytes())
+    if predictor == "cv":
+        digest.update(_cv_predictions().tobytes())
+        return digest.hexdigest()[:16]
+    folder = artifacts_dir()  # the folder the predictor is loaded from (`models.runtime`)
+    for ext in (".h1.onnx", ".onnx"):
+        path = folder / f"{scenario}-{predictor}{ext}"
+        if path.is_file():
+            digest.update(path.read_bytes())
     return digest.hexdigest()[:16]
+
+
+def _cv_predictions() -> np.ndarray:
+    """The constant-velocity predictor's 25 points for 64 fixed random tracks (accelerating, noisy,
+    standing ones too), rounded to 1e-9 m so that the last bits of another CPU's arithmetic do not
+    change the fingerprint."""
+    from models.cv import ConstantVelocity
+    from services.windows import HIST_POINTS, N_MAX
+
+    rng = np.random.default_rng(20261225)
+    steps = rng.normal(0.0, 1.0, (64, HIST_POINTS, 2)) * [0.2, 2.0] + [0.0, 3.0] * rng.random((64, 1, 1))
+    target_hist = np.cumsum(steps, axis=1)
+    target_hist -= target_hist[:, -1:, :]  # the target frame: (0, 0) at t0
+    pred = ConstantVelocity().predict(target_hist.astype(np.float32), np.zeros((64, N_MAX, HIST_POINTS, 2),
+                                      np.float32), np.zeros((64, N_MAX), np.float32))
+    return np.round(np.asarray(pred, dtype=np.float64), 9)
 
 
 def load_h_predictor(scenario: str, predictor: str, horizon_points: int = 1):

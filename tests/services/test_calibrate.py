@@ -119,3 +119,21 @@ def test_a_damaged_detector_file_is_named(tmp_path: Path, text: str) -> None:
     with pytest.raises(DetectorFileError) as info:
         load_detector("highway", "cv", "cusum", 0, 1e-3, tmp_path)
     assert str(info.value).startswith(f"{path}: ")
+
+
+def test_every_shipped_calibration_names_the_predictor_it_was_made_with() -> None:
+    """A shipped detector file's `predictor_sha256` is the fingerprint of the predictor shipped beside
+    it, else `eval-detect` says "recalibrate" and recomputes its errors. The constant-velocity
+    baseline's fingerprint is of its predictions, not its source: an edit of models/cv.py that
+    computes the same (session 16's import) made the shipped cv calibrations look stale."""
+    import json
+
+    from services.errors import predictor_fingerprint
+    from services.paths import ARTIFACTS_DIR
+
+    shipped = sorted(ARTIFACTS_DIR.glob("*.detector.json"))
+    assert len(shipped) == 8
+    for path in shipped:
+        doc = json.loads(path.read_text())
+        scenario, predictor = path.name.removesuffix(".detector.json").split("-", 1)
+        assert doc["data"]["predictor_sha256"] == predictor_fingerprint(scenario, predictor), path.name
