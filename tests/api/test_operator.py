@@ -193,6 +193,7 @@ def test_the_target_view_reads_get_targets_with_the_token_in_a_header(live_api: 
     client.hset(keys.region_state(partition, region), mapping={"step": 17656000003,
                                                                "blob": state.to_blob(detector, region)})
     client.zadd(keys.region_index(partition), {region: 17656000003})
+    client.set(keys.target_region(partition, "lane/7"), region)  # its index entry, as a commit writes it
     base = f"{live_api.url}/operator"
     found = _view({"target": [base, SUB_TOKEN, "lane/7"]})
     assert found["ok"] and found["view"]["target_id"] == "lane/7" and found["view"]["region"] == region
