@@ -114,8 +114,12 @@ end
 if due_added then
   -- acknowledged entries stay in a stream: without this cut the due stream would be a log of where
   -- CAVs posted, kept up to maxlen entries (days at low traffic). Entries older than due_keep point at
-  -- data long expired. '~' trims whole nodes only: cheap.
-  redis.call('XTRIM', KEYS[1], 'MINID', '~', string.format('%.0f', server_ms() - tonumber(due_keep)))
+  -- data long expired. Exact (no '~', which kept up to a 100-entry node past due_keep): the cost is
+  -- the entries trimmed, about one per entry added. And the stream itself expires due_keep after
+  -- its last entry, else a partition gone quiet kept its last entries (no next XADD to trim them);
+  -- the workers re-create its consumer group (NOGROUP) when it comes back.
+  redis.call('XTRIM', KEYS[1], 'MINID', string.format('%.0f', server_ms() - tonumber(due_keep)))
+  redis.call('PEXPIRE', KEYS[1], due_keep)
 end
 return out
 """)

@@ -19,7 +19,7 @@ one-node one, which refuses a cross-slot request (CROSSSLOT) as any cluster does
 
 | key | type | holds | lifetime |
 |---|---|---|---|
-| `hv:{p<k>}:due` | stream | an entry per (region, step) at its first report | capped; `state_ttl_s` |
+| `hv:{p<k>}:due` | stream | an entry per (region, step) at its first report | `state_ttl_s` (stream too) |
 | `hv:{p<k>}:obs:<region>:<step>` | list | raw observation chunks of a 10 Hz step | `obs_ttl_s` (1st chunk) |
 | `hv:{p<k>}:mark:<region>:<step>` | string | first-arrival time (ms) of a region step | `obs_ttl_s` |
 | `hv:{p<k>}:guards:<cav>:<seq // 64>` | hash | replay guards: seq -> digest of its writes | `replay_ttl_s` |

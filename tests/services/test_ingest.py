@@ -191,7 +191,9 @@ def test_a_later_write_does_not_keep_a_steps_raw_positions_alive(redis_url: str)
 
 def test_the_due_stream_forgets_entries_older_than_the_state_ttl(redis_url: str) -> None:
     """Acknowledged due entries stay in a stream: the ingest script trims those older than
-    state_ttl_s (by the server's clock), so the stream is no long-lived log of where CAVs posted."""
+    state_ttl_s (by the server's clock), every one of them, so the stream is no long-lived log of
+    where CAVs posted; and the stream expires state_ttl_s after its last entry, so a partition gone
+    quiet does not keep its last entries (an SRE review found 37-minute-old ones at a 10-minute TTL)."""
     s = Settings(redis_url=redis_url, partitions=1, state_ttl_s=600)
     r = redis.Redis.from_url(redis_url)
     stream = keys.due_stream(0)
@@ -206,9 +208,8 @@ def test_the_due_stream_forgets_entries_older_than_the_state_ttl(redis_url: str)
 
     asyncio.run(apply())
     entries = r.xrange(stream)
-    old = [e for e in entries if e[1][b"r"] == b"x"]
-    assert len(old) < 100  # '~' cuts whole nodes: at most the youngest node's worth is left
-    assert len(entries) - len(old) == 1  # the new entry is there
+    assert len(entries) == 1 and entries[0][1][b"r"] != b"x"  # only the new entry is left
+    assert 0 < r.pttl(stream) <= 600_000
 
 
 def test_replay_guards_share_a_small_hash_per_64_seqs(redis_url: str) -> None:
