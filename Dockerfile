@@ -1,6 +1,7 @@
 # hvwatch service image (API and worker): onnxruntime, never torch. Build the load-test image with
 # `--build-arg EXTRAS=sim` (adds SUMO). docker-compose.yml builds both.
-FROM python:3.11-slim
+# the Debian release pinned with Python 3.11 (a production build pins the digest too: python:3.11-slim-bookworm@sha256:...)
+FROM python:3.11-slim-bookworm
 
 ARG EXTRAS=""
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1

@@ -36,7 +36,12 @@ services:
     # nothing on disk (privacy by design, README): an AOF or RDB file would keep raw positions after
     # their TTL, until the next rewrite. A restart loses the windows (15 s of data) and the detector
     # states (targets start their statistic again); turn AOF on only with that trade-off in mind.
-    command: ["redis-server", "--appendonly", "no", "--save", "", "--hz", "100"]
+    # A memory cap below the host's, and noeviction, the only policy the service can run on: an
+    # evicted replay guard, state or due entry breaks exactly-once silently, where a full Redis
+    # refuses writes (the API answers 503, the workers wait) until the TTLs free memory (README,
+    # "Scaling out"). Size it: README, "Privacy by design" lists what is kept and for how long.
+    command: ["redis-server", "--appendonly", "no", "--save", "", "--hz", "100",
+              "--maxmemory", "${HVWATCH_REDIS_MAXMEMORY:-2gb}", "--maxmemory-policy", "noeviction"]
     healthcheck:
       test: ["CMD", "redis-cli", "ping"]
       interval: 5s
@@ -69,18 +74,17 @@ services:
     image: hvwatch:latest
     command: ["hvwatch", "worker"]
     environment: *service-env
-    depends_on:
+    depends_on:  # Redis only: a worker needs nothing from the API
       redis:
         condition: service_healthy
-      api:
-        condition: service_started
     healthcheck:
-      # healthy while this container's worker keeps its heartbeat in hv:workers fresh
+      # healthy while this container's worker keeps its heartbeat in hv:workers fresh (a Python start
+      # with the settings costs ~0.6 s of CPU: every 30 s, not 10, about 2 % of a core)
       test: ["CMD", "python", "-c",
              "import os, sys, time; from services import keys, redis_client; from services.settings import Settings; r = redis_client.sync_client(Settings()); host = os.uname().nodename; now = time.time() * 1000; sys.exit(0 if any(n.decode().startswith(host + '-') and now - s < 10000 for n, s in r.zrange(keys.WORKERS, 0, -1, withscores=True)) else 1)"]
-      interval: 10s
+      interval: 30s
       timeout: 5s
-      retries: 6
+      retries: 3
       start_period: 30s
     stop_grace_period: 30s
     restart: unless-stopped

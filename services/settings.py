@@ -420,8 +420,9 @@ def get_settings() -> Settings:
     return load_settings()
 
 
-# HVWATCH_* variables that are not settings of the service: docker-compose's load test reads them
-OTHER_VARIABLES = ("HVWATCH_LOADTEST_CAV_TOKEN", "HVWATCH_LOADTEST_SUB_TOKEN")
+# HVWATCH_* variables that are not settings of the service: docker-compose reads them (its load
+# test's tokens, its Redis's memory cap)
+OTHER_VARIABLES = ("HVWATCH_LOADTEST_CAV_TOKEN", "HVWATCH_LOADTEST_SUB_TOKEN", "HVWATCH_REDIS_MAXMEMORY")
 
 
 def unknown_variables(environ: Mapping[str, str]) -> list[str]:

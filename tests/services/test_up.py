@@ -221,8 +221,11 @@ def test_compose_file_structure() -> None:
     assert set(services) >= {"redis", "api", "worker", "loadtest"}
     redis_cmd = " ".join(services["redis"]["command"])
     # nothing on disk: an AOF or RDB file keeps positions past their TTL (privacy by design)
-    assert "--appendonly no" in redis_cmd and services["redis"]["command"][-4:-2] == ["--save", ""]
+    command = services["redis"]["command"]
+    assert "--appendonly no" in redis_cmd and command[command.index("--save") + 1] == ""
     assert "volumes" not in services["redis"]
+    # a cap, and the one policy the service can run on (an evicted guard or state breaks exactly-once)
+    assert command[command.index("--maxmemory-policy") + 1] == "noeviction" and "--maxmemory" in command
     for name in ("redis", "api", "worker"):
         assert services[name]["healthcheck"]["test"][0] == "CMD", name
     assert "readyz" in " ".join(services["api"]["healthcheck"]["test"])
@@ -230,6 +233,7 @@ def test_compose_file_structure() -> None:
     assert "container_name" not in worker and "ports" not in worker  # so --scale worker=N works
     assert worker["command"][:2] == ["hvwatch", "worker"]
     assert services["api"]["depends_on"]["redis"]["condition"] == "service_healthy"
+    assert set(worker["depends_on"]) == {"redis"}  # nothing from the API
     for name in ("api", "worker"):
         env = services[name]["environment"]
         # the bundled Redis unless the environment names another (a cluster node)
