@@ -49,7 +49,15 @@ terminal that hung up write to /dev/null (`detach_hung_up_terminal`).
 
 Rate limits. Messages a 202 batch refused as `rate_limited` (the service's
 `HVWATCH_CAV_MAX_MESSAGES_PER_S`) are counted in `rate_limited_messages`; a refused single share is
-its HTTP 429.
+its HTTP 429. Messages a 202 batch did not store as `conflicts` (a (cav_id, seq) applied before with
+other content) or `duplicates` are counted in `conflict_messages` and `duplicate_messages`.
+
+Sequence numbers. Each CAV's seq starts at the client's start time in microseconds, so a second
+run against the same service (its replay guards live `HVWATCH_REPLAY_TTL_S`, 120 s) never reuses a
+(cav_id, seq) of the first: when every run started at 0, a run soon after another had its batches'
+messages refused as conflicts, silently (2,464 then 1,970 alarms instead of 3,016, helper-39). The
+detector states of reused vehicle ids still carry over for the forget window (60 s): runs of the
+same recording meant to compare want that long between them, or a fresh Redis.
 """
 
 from __future__ import annotations
@@ -287,7 +295,8 @@ class MessageBuilder:
         self.gateway = gateway
         self.group_of = group_of or (lambda vid: "all")
         self.max_batch_messages = max_batch_messages
-        self.seq: dict[str, int] = defaultdict(int)
+        first_seq = time.time_ns() // 1000  # module docstring, "Sequence numbers"
+        self.seq: dict[str, int] = defaultdict(lambda: first_seq)
 
     def build(self, truth: StepTruth, t: float) -> list[OutgoingRequest]:
         from loadtest.perception import perceive
@@ -429,6 +438,8 @@ class RawRun:
     send_wall_s: float = 0.0
     interrupted: str | None = None  # the signal that cut the run short
     rate_limited: int = 0  # messages a 202 batch refused (`rate_limited`): sent, not stored
+    conflicts: int = 0  # messages a 202 batch did not store: (cav_id, seq) used before, other content
+    duplicates: int = 0  # messages a 202 batch had stored before (a retry)
 
 
 def _ws_url(http_url: str, since: str | None) -> str:
@@ -721,9 +732,13 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
                     reply = await resp.read()  # read to the end: the connection goes back to the pool
                 if status != 202 and len(raw.error_samples) < 10:
                     raw.error_samples.append(f"{status}: {reply[:300].decode(errors='replace')}")
-                elif status == 202 and b'"rate_limited":' in reply and b'"rate_limited":0,' not in reply:
-                    # a batch stored all but these (the service's HVWATCH_CAV_MAX_MESSAGES_PER_S)
-                    raw.rate_limited += int(orjson.loads(reply).get("rate_limited", 0))
+                elif status == 202 and b'"duplicates":0,"conflicts":0,"rate_limited":0,' not in reply:
+                    # a batch stored all but these (api.schemas.BatchAck; the bytes test spares the
+                    # parse of every clean reply)
+                    ack = orjson.loads(reply)
+                    raw.rate_limited += int(ack.get("rate_limited", 0))
+                    raw.conflicts += int(ack.get("conflicts", 0))
+                    raw.duplicates += int(ack.get("duplicates", 0))
             except Exception as exc:  # noqa: BLE001 - any failure is a failed request, counted, never lost
                 status = 0
                 raw.transport_errors[type(exc).__name__] += 1
@@ -905,6 +920,8 @@ def summarise(raw: RawRun, source: StepSource, cfg: LoadConfig) -> dict[str, Any
         "observations_per_s": round(float(np.sum(raw.req_obs)) / window_s, 1) if window_s else None,
         "http_errors": http_errors,
         "rate_limited_messages": raw.rate_limited,
+        "conflict_messages": raw.conflicts,
+        "duplicate_messages": raw.duplicates,
         "transport_errors": dict(raw.transport_errors),
         "error_samples": raw.error_samples,
         "lateness_ms": latency_summary_ms(lateness),
@@ -963,8 +980,11 @@ def format_summary(report: dict[str, Any]) -> str:
                                     f"{fmt(report['observations_per_s'])} obs/s)"),
         ("HTTP errors (incl. transport)",
          f"{sum(report['http_errors'].values()) + sum(report['transport_errors'].values())}"
-         + (f" (and {report['rate_limited_messages']} messages rate-limited in batches)"
-            if report.get("rate_limited_messages") else "")),
+         + "".join(f" (and {report[key]} messages {what} in batches)"
+                   for key, what in (("rate_limited_messages", "rate-limited"),
+                                     ("conflict_messages", "refused as conflicts"),
+                                     ("duplicate_messages", "duplicates"))
+                   if report.get(key))),
         ("alarms (unique / dup / lost)", f"{al['unique']} / {al['duplicate_ids'] + al['duplicate_steps']} / "
                                          f"{fmt(al['lost'])}"),
         ("abnormal HVs detected", f"{d['detected']} of {d['n_abnormal']} "

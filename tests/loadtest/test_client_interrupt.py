@@ -182,3 +182,23 @@ def test_a_load_test_whose_terminal_closed_still_writes_its_report(tmp_path: Pat
     assert report["interrupted"] == "SIGHUP"
     assert 50 <= report["steps"] < report["steps_planned"]
     assert report["drained"] and report["http_errors"] == {}
+
+
+def test_a_second_run_soon_after_the_first_has_none_of_its_messages_refused(tmp_path: Path,
+                                                                            recorded_run: Path) -> None:
+    """Found by an SRE review: every run numbered each CAV's messages from 0, so a run within the
+    replay guards' lifetime (120 s) of another had its batches' messages refused as conflicts, with
+    202s and no error counted: fewer alarms, and nothing in the report said why. A run's seqs start
+    at its start time (us) now, and messages a batch refused as conflicts or duplicates are counted."""
+    from loadtest.client import LoadConfig, replay_source, run_load
+
+    env = {"HVWATCH_CAV_TOKENS": "cav-t", "HVWATCH_SUBSCRIBER_TOKENS": "sub-t", "HVWATCH_PREDICTOR": "cv",
+           "HVWATCH_MAX_CLOCK_SKEW_S": "0"}
+    with ServiceProcess(env=env, log_path=tmp_path / "service.log") as service:
+        service.wait_ready()
+        cfg = LoadConfig(url=service.url, cav_token="cav-t", sub_token="sub-t", rate="max", gateway=True,
+                         progress=False, drain_timeout_s=5.0)
+        reports = [run_load(replay_source(recorded_run, 1), cfg) for _ in range(2)]
+    for report in reports:
+        assert report["http_errors"] == {} and report["conflict_messages"] == 0, report["error_samples"]
+        assert report["duplicate_messages"] == 0 and report["alarms"]["unique"] > 0
