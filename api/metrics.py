@@ -68,7 +68,8 @@ class RedisView:
         if not snap:
             return
         lag = GaugeMetricFamily(
-            "hvwatch_stream_lag", "due entries not yet delivered to a worker", labels=["partition"]
+            "hvwatch_stream_lag", "due entries not yet delivered to a worker (all of a stream no worker has "
+            "read yet: no consumer group)", labels=["partition"]
         )
         pending = GaugeMetricFamily(
             "hvwatch_stream_pending", "due entries delivered, not yet acknowledged", labels=["partition"]

@@ -62,9 +62,11 @@ def _text(value: bytes | str) -> str:
     return value.decode() if isinstance(value, bytes) else value
 
 
-async def _oldest_work_age_s(client: Any, delivered: dict[int, bytes | str]) -> dict[int, float]:
+async def _oldest_work_age_s(client: Any, delivered: dict[int, bytes | str | None]) -> dict[int, float]:
     """Per partition, how long ago the oldest due entry not yet acknowledged was added (0: none): the
-    worker's lag in time, which the entry counts do not give (the ids are the server's ms clock)."""
+    worker's lag in time, which the entry counts do not give (the ids are the server's ms clock).
+    `delivered` maps a partition to its group's last-delivered id, or None where the stream has no
+    consumer group yet: no worker read it, so its oldest entry is the oldest waiting."""
     if not delivered:
         return {}
     now = await client.time()  # not in the pipeline: a cluster pipeline refuses keyless commands
@@ -75,14 +77,18 @@ async def _oldest_work_age_s(client: Any, delivered: dict[int, bytes | str]) -> 
     pipe = client.pipeline(transaction=False)
     for p, last in delivered.items():
         stream = keys.due_stream(p)
-        pipe.xpending(stream, keys.GROUP)  # the oldest delivered, not acknowledged
-        pipe.xrange(stream, min=f"({_text(last)}", max="+", count=1)  # the oldest not delivered yet
-    replies = await pipe.execute(raise_on_error=False)
+        if last is None:  # no group: every entry waits, the first the longest
+            pipe.xrange(stream, min="-", max="+", count=1)
+        else:
+            pipe.xpending(stream, keys.GROUP)  # the oldest delivered, not acknowledged
+            pipe.xrange(stream, min=f"({_text(last)}", max="+", count=1)  # the oldest not delivered yet
+    replies = iter(await pipe.execute(raise_on_error=False))
     ages: dict[int, float] = {}
-    for k, p in enumerate(delivered):
-        pending, waiting = replies[2 * k], replies[2 * k + 1]
+    for p, last in delivered.items():
+        pending = None if last is None else next(replies)
+        waiting = next(replies)
         oldest = []
-        if not isinstance(pending, Exception) and pending.get("pending"):
+        if pending is not None and not isinstance(pending, Exception) and pending.get("pending"):
             oldest.append(id_tuple(_text(pending["min"]))[0])  # an entry's id: its server ms
         if not isinstance(waiting, Exception) and waiting:
             oldest.append(id_tuple(_text(waiting[0][0]))[0])
@@ -91,25 +97,33 @@ async def _oldest_work_age_s(client: Any, delivered: dict[int, bytes | str]) -> 
 
 
 async def redis_snapshot(client: Any, partitions: int, lease_ttl_ms: int) -> dict[str, Any]:
+    """The Redis-held figures. `streams` maps a partition to (entries not delivered, delivered and
+    not acknowledged); a due stream without the consumer group (no worker read it yet: a first
+    deploy, a flushed or restarted Redis while no worker runs) counts all its entries as not
+    delivered, since the workers create the group at id 0 and read every entry it holds."""
     pipe = client.pipeline(transaction=False)
     for p in range(partitions):
         pipe.xinfo_groups(keys.due_stream(p))
+        pipe.xlen(keys.due_stream(p))
     pipe.xlen(keys.ALARMS)
     now_ms = int(time.time() * 1000)
     pipe.zcount(keys.WORKERS, now_ms - lease_ttl_ms, "+inf")
     pipe.hgetall(keys.STATS)
     replies = await pipe.execute(raise_on_error=False)
     streams: dict[int, tuple[float, float]] = {}
-    delivered: dict[int, bytes | str] = {}
+    delivered: dict[int, bytes | str | None] = {}
     for p in range(partitions):
-        groups = replies[p]
+        groups, length = replies[2 * p], replies[2 * p + 1]
         if isinstance(groups, Exception):
             continue  # no stream yet
-        for g in groups:
-            if _text(g["name"]) == keys.GROUP:
-                streams[p] = (float(g.get("lag") or 0), float(g.get("pending") or 0))
-                delivered[p] = g["last-delivered-id"]
-    alarm_len, alive, stats = replies[partitions], replies[partitions + 1], replies[partitions + 2]
+        group = next((g for g in groups if _text(g["name"]) == keys.GROUP), None)
+        if group is not None:
+            streams[p] = (float(group.get("lag") or 0), float(group.get("pending") or 0))
+            delivered[p] = group["last-delivered-id"]
+        elif not isinstance(length, Exception):
+            streams[p] = (float(length), 0.0)
+            delivered[p] = None
+    alarm_len, alive, stats = replies[2 * partitions:]
     return {
         "streams": streams,
         "oldest_age_s": await _oldest_work_age_s(client, delivered),

@@ -417,3 +417,46 @@ def test_a_flapping_redis_is_one_outage_not_a_line_per_request(monkeypatch, caps
     err = capsys.readouterr().err
     assert err.count("redis unavailable") == 1 and err.count("reachable again") == 1, err
     assert "50 requests answered 503" in err
+
+
+def test_status_and_metrics_count_due_work_no_worker_has_read(live_api: LiveApi) -> None:
+    """Found by an SRE review: before any worker made the consumer group of a due stream (a first
+    deploy, a flushed or restarted Redis while the workers crash-loop), /v1/status said backlog 0 and
+    lag 0 and /metrics had no stream series while 20 steps waited. Every entry of such a stream
+    waits: its length is the backlog, its oldest entry the lag."""
+    import re
+
+    import redis
+
+    from services import keys
+
+    sync = redis.Redis.from_url(live_api.settings.redis_url)
+    t0 = time.time() - 5.0
+    with live_api.client(CAV_TOKEN) as c:
+        for i in range(20):  # one CAV, 20 successive 10 Hz steps of one region: 20 due entries
+            body = {"cav_id": "cav-1", "seq": i + 1, "t": round(t0 + i / 10, 1),
+                    "own": {"lat": 41.81, "lon": -72.26}}
+            assert c.post("/v1/shares", json=body).status_code == 202
+    partitions = range(live_api.settings.partitions)
+    lengths = {p: sync.xlen(keys.due_stream(p)) for p in partitions}
+    busy = next(p for p, n in lengths.items() if n)
+    assert lengths[busy] == 20 and not sync.exists(*[keys.due_stream(p) for p in partitions if p != busy])
+    # a quiet partition whose one entry (5 s old by the server's clock) no worker read
+    quiet = (busy + 1) % live_api.settings.partitions
+    seconds, micros = sync.time()
+    sync.xadd(keys.due_stream(quiet), {"r": "a", "s": 1}, id=f"{seconds * 1000 + micros // 1000 - 5000}-0")
+    assert not sync.xinfo_groups(keys.due_stream(busy)) and not sync.xinfo_groups(keys.due_stream(quiet))
+
+    with live_api.client(SUB_TOKEN) as c:
+        status = c.get("/v1/status").json()
+        text = c.get("/metrics").text
+    assert status["backlog"] == 21 and status["lag_s"] >= 5.0, status
+
+    def series(name: str) -> dict[int, float]:
+        found = re.findall(rf'^{name}\{{partition="(\d+)"\}} (\S+)$', text, re.MULTILINE)
+        return {int(p): float(v) for p, v in found}
+
+    assert series("hvwatch_stream_lag") == {busy: 20.0, quiet: 1.0}
+    assert series("hvwatch_stream_pending") == {busy: 0.0, quiet: 0.0}
+    ages = series("hvwatch_stream_oldest_age_seconds")
+    assert set(ages) == {busy, quiet} and ages[quiet] >= 5.0
