@@ -123,6 +123,9 @@ REGIONS_REFRESH_S = 0.25
 POLL_NAP_S = 0.002  # while a region step waits for its grace deadline
 PREDICT_CHUNK_TARGETS = 128  # waiting predictions run in chunks of about this many targets
 CLUSTER_POLL_S = 0.005  # in cluster mode the due streams are polled (no blocking read across slots)
+# The vehicle-id interner (~225 B per id) is reset past this many ids: ~45 MB at most, instead of
+# keeping every id ever seen (targets are forgotten after 60 s). Module level: a test lowers it.
+INTERNER_MAX_IDS = 200_000
 REDIS_RETRY_MIN_S, REDIS_RETRY_MAX_S = 0.5, 5.0  # Redis away: retries back off from 0.5 s to 5 s
 # Redis unreachable, or a cluster without a node for some slot: wait and take the partitions over again
 REDIS_AWAY = (
@@ -301,6 +304,7 @@ class Worker:
         self._lease = self.client.register_script(LEASE_LUA)
         self._release = self.client.register_script(RELEASE_LUA)
         self.interner = Interner()
+        self.interner_resets = 0
         self.restarted_regions: set[str] = set()  # logged once each (`_state_from_blob`)
         self.target_index = TargetIndex()  # the entries of GET /v1/targets' index this worker wrote
         self.tiles: dict[tuple[str, int], TileStep] = {}
@@ -1296,11 +1300,19 @@ class Worker:
             for table in (self.committed, self.frames, self.neighbours):
                 for region in [r for r in table if r not in keep]:
                     del table[region]
-        if len(self.interner.names) > 2_000_000:
-            self.interner = Interner()
-            self.tiles.clear()
-            self.fused.clear()
-            self.final.clear()
+        if len(self.interner.names) > INTERNER_MAX_IDS:
+            self._reset_interner()
+
+    def _reset_interner(self) -> None:
+        """A fresh vehicle-id interner, once no code of the old one is in use: the waiting predictions'
+        snapshots hold codes (they are made first), and the raw tiles and fused steps cached (dropped:
+        read again from Redis when a wave needs them)."""
+        self._predict_pending()
+        self.interner = Interner()
+        self.tiles.clear()
+        self.fused.clear()
+        self.final.clear()
+        self.interner_resets += 1
 
 
 # ------------------------------------------------------------------------------------------ entry

@@ -802,3 +802,25 @@ def test_due_steps_are_detected_before_waiting_predictions(redis_url: str, artif
     assert predicted(last) and predicted(last + 1)
     counts = committed_counts(settings, detector)
     assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
+
+
+def test_the_vehicle_interner_reset_mid_run_changes_nothing(redis_url: str, artifacts: Path,
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """The worker's vehicle-id interner is replaced past `INTERNER_MAX_IDS` ids (its memory bound),
+    here after every batch: the waiting predictions' snapshots held codes of the old one (found by a
+    review: IndexError at the first reset, and every replacement worker the same), so they are made
+    first and the caches holding codes dropped. The result is still exactly the offline one."""
+    import services.worker as worker_module
+
+    monkeypatch.setattr(worker_module, "INTERNER_MAX_IDS", 5)
+    settings = make_settings(redis_url, artifacts, worker_batch_max=7)
+    fleet = build_fleet(steps=100, abnormal_at=60, seed=9)
+    predictor, detector = load_models(settings)
+    expected_alarms, expected_counts = offline_reference(fleet, predictor, detector)
+    ingest(settings, fleet)
+    worker = Worker(settings, "w-interner", models=(predictor, detector))
+    drain(worker, settings)
+    assert worker.interner_resets > 20
+    assert service_alarms(settings) == expected_alarms and expected_alarms
+    counts = committed_counts(settings, detector)
+    assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
