@@ -89,6 +89,9 @@ class RedisView:
         yield pending
         yield oldest
         yield GaugeMetricFamily(
+            "hvwatch_redis_full", "1 when Redis (a node of a cluster) is over its maxmemory and refuses "
+            "writes", value=float(snap.get("redis_full", False)))
+        yield GaugeMetricFamily(
             "hvwatch_alarm_stream_length",
             "alarms retained in the capped stream",
             value=snap.get("alarm_stream_length", 0),

@@ -356,6 +356,8 @@ class ServiceStatus(BaseModel):
     """`GET /v1/status`: whether alarms are timely (the operator page's status line)."""
 
     redis: bool = Field(description="the workers' figures could be read from Redis (within 2 s)")
+    redis_full: bool = Field(description="Redis is over its maxmemory and refuses writes (shares get 503, "
+                             "the workers wait) until the TTLs free memory; false when Redis is unreachable")
     workers_alive: int = Field(description="workers with a fresh heartbeat")
     lag_s: float = Field(description="age of the oldest due work not yet acknowledged, over all partitions")
     backlog: int = Field(description="due region steps not yet acknowledged (delivered or not)")

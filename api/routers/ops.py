@@ -1,4 +1,5 @@
-"""Operations: GET /healthz (the process is up), /readyz (Redis reachable, models loaded), /metrics."""
+"""Operations: GET /healthz (the process is up), /readyz (Redis reachable and not over maxmemory, models
+loaded), /metrics."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import redis
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from redis.asyncio.cluster import RedisCluster as AsyncRedisCluster
 from redis.exceptions import RedisClusterException
 
 from api.deps import RedisDep, SettingsDep, SubscriberToken
@@ -38,11 +40,38 @@ def redis_version(info: dict) -> tuple[int, ...]:
     return tuple(int(part) for part in str(info["redis_version"]).split(".")[:2])
 
 
+def memory_full(info: dict) -> str | None:
+    """Why Redis refuses writes now, from an `INFO memory` reply (a cluster client's may be keyed by
+    node: any node over), or None. Redis refuses a write (OutOfMemoryError) once `used_memory` less
+    `mem_not_counted_for_evict` (replica and AOF buffers) exceeds `maxmemory` and eviction freed
+    nothing: the service requires maxmemory-policy noeviction, under which that is the rule exactly.
+    Read, not probed with a write: no key to name, nothing written per check, every node of a cluster
+    seen in one call (a probe key lands on one slot's node)."""
+    if "used_memory" not in info:
+        return next(filter(None, (memory_full(node) for node in info.values() if isinstance(node, dict))),
+                    None)
+    maxmemory = int(info.get("maxmemory") or 0)
+    used = int(info["used_memory"]) - int(info.get("mem_not_counted_for_evict") or 0)
+    if not maxmemory or used <= maxmemory:
+        return None
+    policy = info.get("maxmemory_policy", "?")
+    return (f"redis full: {used / 2**20:.1f} MiB used over maxmemory {maxmemory / 2**20:.1f} MiB "
+            f"(policy {policy}), writes refused")
+
+
+async def memory_info(client: Any) -> dict:
+    """`INFO memory` of the server, or of every primary of a cluster (each holds slots to write)."""
+    if isinstance(client, AsyncRedisCluster):
+        return await client.info("memory", target_nodes=AsyncRedisCluster.PRIMARIES)
+    return await client.info("memory")
+
+
 @router.get(
     "/readyz",
     response_model=Readiness,
     responses={503: {"model": Readiness}},
-    summary="ready to serve: Redis reachable and the configured models load",
+    summary="ready to serve: Redis reachable and accepting writes (not over maxmemory), the configured "
+    "models load",
 )
 async def readyz(request: Request, client: RedisDep) -> JSONResponse:
     try:
@@ -50,6 +79,9 @@ async def readyz(request: Request, client: RedisDep) -> JSONResponse:
         redis_ok = version >= MIN_REDIS_VERSION
         redis_detail = f"redis {'.'.join(map(str, version))}" + (
             "" if redis_ok else f": {'.'.join(map(str, MIN_REDIS_VERSION))} or newer needed")
+        full = memory_full(await memory_info(client))
+        if full:  # reachable, but every share would be answered 503 (OutOfMemoryError)
+            redis_ok, redis_detail = False, f"{redis_detail}; {full}"
     except Exception as exc:  # unreachable, auth, timeout: all mean "not ready"
         redis_ok, redis_detail = False, f"redis unreachable: {type(exc).__name__}"
     models_ok, models_detail = request.app.state.models
@@ -124,7 +156,9 @@ async def redis_snapshot(client: Any, partitions: int, lease_ttl_ms: int) -> dic
             streams[p] = (float(length), 0.0)
             delivered[p] = None
     alarm_len, alive, stats = replies[2 * partitions:]
+    full = memory_full(await memory_info(client))  # not in the pipeline: a keyless command
     return {
+        "redis_full": full is not None,
         "streams": streams,
         "oldest_age_s": await _oldest_work_age_s(client, delivered),
         "alarm_stream_length": 0 if isinstance(alarm_len, Exception) else int(alarm_len),
@@ -147,16 +181,18 @@ async def _bounded_snapshot(client: Any, settings: Settings) -> dict[str, Any] |
     "/v1/status",
     response_model=ServiceStatus,
     responses={401: {"description": "no bearer token"}, 403: {"description": "not a subscriber token"}},
-    summary="whether alarms are timely: Redis, live workers, the workers' lag and backlog",
+    summary="whether alarms are timely: Redis (and whether it is full), live workers, the workers' lag and "
+    "backlog",
 )
 async def service_status(_token: SubscriberToken, client: RedisDep, settings: SettingsDep) -> ServiceStatus:
     snap = await _bounded_snapshot(client, settings)
     if snap is None:
-        return ServiceStatus(redis=False, workers_alive=0, lag_s=0.0, backlog=0, shed_steps=0,
-                             expired_steps=0, alarms_retained=0)
+        return ServiceStatus(redis=False, redis_full=False, workers_alive=0, lag_s=0.0, backlog=0,
+                             shed_steps=0, expired_steps=0, alarms_retained=0)
     stats = snap["stats"]
     return ServiceStatus(
         redis=True,
+        redis_full=snap["redis_full"],
         workers_alive=snap["workers_alive"],
         lag_s=round(max(snap["oldest_age_s"].values(), default=0.0), 3),
         backlog=int(sum(lag + pending for lag, pending in snap["streams"].values())),

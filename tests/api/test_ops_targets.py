@@ -116,8 +116,9 @@ def test_status_says_whether_alarms_are_timely(live_api: LiveApi, worker_thread,
             assert time.monotonic() < deadline, body
             time.sleep(0.2)
     assert body["redis"] is True and body["backlog"] == 0 and body["lag_s"] == 0.0
-    assert set(body) == {"redis", "workers_alive", "lag_s", "backlog", "shed_steps", "expired_steps",
-                         "alarms_retained"}
+    assert set(body) == {"redis", "redis_full", "workers_alive", "lag_s", "backlog", "shed_steps",
+                         "expired_steps", "alarms_retained"}
+    assert body["redis_full"] is False
     server, thread, url = start_api(service_settings("redis://127.0.0.1:1/0"))  # nothing listens there
     try:
         import httpx
@@ -460,3 +461,44 @@ def test_status_and_metrics_count_due_work_no_worker_has_read(live_api: LiveApi)
     assert series("hvwatch_stream_pending") == {busy: 0.0, quiet: 0.0}
     ages = series("hvwatch_stream_oldest_age_seconds")
     assert set(ages) == {busy, quiet} and ages[quiet] >= 5.0
+
+
+def test_a_full_redis_is_not_ready(tmp_path) -> None:
+    """Found by an SRE review: with Redis at maxmemory (noeviction) every share was answered 503
+    (OutOfMemoryError) while /readyz said ready and nothing in /v1/status or /metrics told it. Its
+    own redis-server, filled to 4 MiB over a maxmemory set below what it holds."""
+    import httpx
+    import redis
+    from redis_servers import start_redis_server
+
+    proc, port = start_redis_server(tmp_path, "--maxmemory-policy", "noeviction")
+    server, thread, url = start_api(service_settings(f"redis://127.0.0.1:{port}/0"))
+    sync = redis.Redis(port=port)
+    subscriber = {"Authorization": f"Bearer {SUB_TOKEN}"}
+    share = {"cav_id": "cav-1", "seq": 1, "t": time.time(), "own": {"lat": 41.81, "lon": -72.26}}
+    try:
+        for i in range(8):
+            sync.set(f"filler:{i}", b"x" * 2**20)
+        sync.config_set("maxmemory", int(sync.info("memory")["used_memory"]) - 4 * 2**20)
+        refused = httpx.post(f"{url}/v1/shares", json=share, timeout=30,
+                             headers={"Authorization": f"Bearer {CAV_TOKEN}"})
+        assert refused.status_code == 503 and "OutOfMemoryError" in refused.text, refused.text
+        ready = httpx.get(f"{url}/readyz", timeout=10)
+        assert ready.status_code == 503, ready.text
+        body = ready.json()
+        assert body["ready"] is False and body["redis"] is False and body["models"] is True
+        assert "maxmemory" in body["detail"] and "noeviction" in body["detail"], body
+        status = httpx.get(f"{url}/v1/status", headers=subscriber, timeout=10).json()
+        assert status["redis"] is True and status["redis_full"] is True, status
+        assert "hvwatch_redis_full 1.0" in httpx.get(f"{url}/metrics", timeout=10).text
+
+        sync.delete(*[f"filler:{i}" for i in range(8)])  # memory freed (the TTLs' work): ready again
+        assert httpx.get(f"{url}/readyz", timeout=10).status_code == 200
+        assert httpx.get(f"{url}/v1/status", headers=subscriber, timeout=10).json()["redis_full"] is False
+        assert "hvwatch_redis_full 0.0" in httpx.get(f"{url}/metrics", timeout=10).text
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+        sync.close()
+        proc.terminate()
+        proc.wait(10)
