@@ -8,7 +8,8 @@ access logs): a subscriber token;
 duplicate (the alarms live in the capped stream `hv:{g}:alarms`, `services.keys`).
 
 Frames (JSON text): first `{"type": "hello", "since": ..., "oldest_id": ..., "gap": bool}` (`gap`:
-alarms after `since` were already trimmed from the capped stream), then one
+alarms after `since` may have been trimmed from the capped stream, or lost with a restarted Redis:
+`alarms_lost_after`), then one
 `{"type": "alarm", ...api.schemas.Alarm}` per alarm.
 
 Close codes: 4401 no token (or one in the URL where `HVWATCH_WS_QUERY_TOKEN=0` refuses that), 4403
@@ -33,6 +34,8 @@ from typing import Any
 
 import orjson
 from fastapi import APIRouter, WebSocket
+from redis.asyncio.cluster import RedisCluster as AsyncRedisCluster
+from redis.exceptions import ResponseError
 
 from api.deps import token_allowed
 from api.schemas import ID_CHARS, ID_MAX_LENGTH
@@ -67,28 +70,43 @@ def id_tuple(entry_id: str) -> tuple[int, int]:
     return int(ms), int(seq or 0)
 
 
-def alarms_lost_after(since: str, oldest_id: str, info: dict) -> bool:
-    """Whether alarms after `since` may be gone from the stream (`XINFO STREAM` reply `info`).
+def alarms_lost_after(since: str, oldest_id: str | None, info: dict | None, started_ms: int) -> bool:
+    """Whether alarms after `since` may be gone from the stream (`XINFO STREAM` reply `info`, None
+    when there is no stream; `oldest_id` its first entry, None when it holds none), on Redis 7.0.
 
-    Trimming (by length or age) does not move Redis's `max-deleted-entry-id`, only XDEL does; what
-    trimming leaves is a stream whose oldest entry is after `since` (conservative: the trimmed ones
-    may all have been at or before it). A `since` (other than 0-0, "everything kept") older than the
-    oldest entry of a stream that never trimmed, or newer than any id it made, was read from another
-    stream: this one was made anew (a restarted Redis without persistence, as the service runs it),
-    and what the old one held after `since` is gone (found in a browser: a page resumed across a
-    restart said no gap)."""
+    What Redis records: XDEL moves `max-deleted-entry-id`; trimming (by length or age) does not
+    (checked on 7.0.15), it leaves a stream that added more entries than it holds (`entries-added` >
+    `length`), every trimmed one older than the first kept. So: an alarm after `since` was deleted,
+    or some were trimmed and `since` is older than the oldest kept (conservative: Redis keeps no id
+    of the trimmed ones, they may all have been at or before `since`). A stream never trimmed holds
+    every alarm it was given, however old `since` (a subscriber's "from this moment", as the load
+    test's). Unless that stream was made anew after `since`: a restarted Redis without persistence,
+    as the service runs it, lost what the old one held after it (found in a browser: a page resumed
+    across a restart said no gap). That is a `since` older than the server's start (`started_ms`),
+    or newer than any id the stream made. `since` 0-0 ("everything kept") asks for nothing older."""
     def text(value: object) -> str:
         return value.decode() if isinstance(value, bytes) else str(value or "0-0")
 
-    if id_tuple(text(info.get("max-deleted-entry-id"))) > id_tuple(since):
-        return True
-    if id_tuple(since) > id_tuple(text(info.get("last-generated-id"))):
-        return True
-    if id_tuple(since) >= id_tuple(oldest_id):
-        return False
-    if id_tuple(since) == (0, 0):  # "everything kept": something is missing only if it trimmed
-        return int(info.get("entries-added") or 0) > int(info.get("length") or 0)
-    return True
+    after = id_tuple(since)
+    if info is not None:
+        if id_tuple(text(info.get("max-deleted-entry-id"))) > after:
+            return True
+        if after > id_tuple(text(info.get("last-generated-id"))):
+            return True
+        if oldest_id is not None and after >= id_tuple(oldest_id):
+            return False
+        if int(info.get("entries-added") or 0) > int(info.get("length") or 0):
+            return True  # trimmed (or emptied) and `since` is older than every entry kept
+    return after != (0, 0) and after[0] < started_ms
+
+
+async def server_started_ms(client: AsyncClient, key: str) -> int:
+    """When the Redis server holding `key` started, on its clock (ms), rounded up to the second:
+    INFO's `uptime_in_seconds` counts whole seconds, and a `since` in doubt is better said a gap."""
+    options = {"target_nodes": client.get_node_from_key(key)} if isinstance(client, AsyncRedisCluster) else {}
+    info = await client.info("server", **options)
+    now_s = int(info["server_time_usec"]) // 1_000_000
+    return (now_s - int(info["uptime_in_seconds"]) + 1) * 1000
 
 
 def decode_alarm(entry_id: bytes | str, fields: dict[bytes, bytes]) -> dict[str, Any]:
@@ -339,9 +357,12 @@ async def alarms_ws(websocket: WebSocket) -> None:
         oldest = await client.xrange(keys.ALARMS, count=1)
         oldest_id = oldest[0][0].decode() if oldest else None
         gap = False
-        if since is not None and oldest_id is not None:
-            info = await client.xinfo_stream(keys.ALARMS)
-            gap = alarms_lost_after(since, oldest_id, info)
+        if since is not None:
+            try:
+                info = await client.xinfo_stream(keys.ALARMS)
+            except ResponseError:  # no stream (yet, or again: a restarted Redis before its first alarm)
+                info = None
+            gap = alarms_lost_after(since, oldest_id, info, await server_started_ms(client, keys.ALARMS))
         await _send(websocket, {"type": "hello", "since": since, "oldest_id": oldest_id, "gap": gap})
         last_sent = (0, 0)
         if since is not None:

@@ -108,23 +108,100 @@ def test_since_reports_a_gap_when_alarms_after_it_were_trimmed(live_api: LiveApi
     assert kept["gap"] is False  # everything after ids[250] is still there
 
 
-def test_since_reports_a_gap_when_the_stream_was_made_anew(live_api: LiveApi) -> None:
+def test_since_reports_a_gap_when_the_stream_was_made_anew(tmp_path) -> None:
     """A page that resumes across a restarted Redis (no persistence: the alarm stream starts anew)
-    holds an id of the old stream; what that stream held after it is gone, so `gap` (it said no gap)."""
+    holds an id of the old stream; what that stream held after it is gone, so `gap` (it said no gap),
+    before the new stream's first alarm as after it. A real restart: a `since` older than the
+    server's start is what tells it from a `since` older than a stream's first alarm."""
+    import redis
+    from redis_servers import start_redis_server
+
+    proc, port = start_redis_server(tmp_path)
+    redis_url = f"redis://127.0.0.1:{port}/0"
+    server, thread, url = start_api(service_settings(redis_url))
+    ws_url = url.replace("http://", "ws://")
+
+    async def hello_for(since: str) -> dict:
+        async with websockets.connect(f"{ws_url}/v1/alarms?token={SUB_TOKEN}&since={since}") as ws:
+            return json.loads(await ws.recv())
+
+    try:
+        old = publish(redis_url, 5)
+        assert asyncio.run(hello_for(old[2]))["gap"] is False  # the same stream: all kept
+        proc.terminate()
+        proc.wait(10)
+        proc, _ = start_redis_server(tmp_path, port=port)
+        deadline = time.monotonic() + 20
+        while httpx.get(f"{url}/readyz", timeout=10).status_code != 200:  # the pool reconnects
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        assert asyncio.run(hello_for(old[2]))["gap"] is True  # no alarm in the new stream yet
+        new = publish(redis_url, 3)
+        assert asyncio.run(hello_for(old[2]))["gap"] is True  # older than the new stream's first
+        assert asyncio.run(hello_for("99999999999999-0"))["gap"] is True  # newer than any id it made
+        assert asyncio.run(hello_for(new[0]))["gap"] is False
+        assert asyncio.run(hello_for("0-0"))["gap"] is False  # everything the new stream holds
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+        proc.terminate()
+        proc.wait(10)
+        redis.Redis(port=port).close()
+
+
+def test_since_before_the_first_alarm_of_a_stream_never_trimmed_is_no_gap(live_api: LiveApi) -> None:
+    """Found by an SRE review: the load test subscribes with `since` = the moment before its run, so
+    older than the stream's first alarm, and every clean run was told `gap` (trimmed_before_read: 1)
+    though nothing was lost. The alarms are dated 10 s ahead of the server's clock, `since` just
+    before them: a `since` well after the server started, older than a stream that never trimmed."""
     import redis
 
     client = redis.Redis.from_url(live_api.settings.redis_url)
-    old = publish(live_api.settings.redis_url, 5)
-    client.delete(keys.ALARMS)  # what a restart without persistence leaves
-    new = publish(live_api.settings.redis_url, 3)
+    seconds, _micros = client.time()
+    ahead_ms = (seconds + 10) * 1000
+    ids = [client.xadd(keys.ALARMS, {"target_id": "t1", "step": i}, id=f"{ahead_ms + i}-0").decode()
+           for i in range(1, 4)]
+    since = f"{ahead_ms}-0"
 
-    async def hello_for(since: str) -> dict:
+    async def go() -> tuple[dict, list[dict]]:
         async with websockets.connect(f"{live_api.ws_url}/v1/alarms?token={SUB_TOKEN}&since={since}") as ws:
-            return json.loads(await ws.recv())
+            hello = json.loads(await ws.recv())
+            return hello, [json.loads(await asyncio.wait_for(ws.recv(), 10)) for _ in ids]
 
-    assert asyncio.run(hello_for(old[2]))["gap"] is True  # older than the new stream's first
-    assert asyncio.run(hello_for("99999999999999-0"))["gap"] is True  # newer than any id it made
-    assert asyncio.run(hello_for(new[0]))["gap"] is False
+    hello, frames = asyncio.run(go())
+    assert hello == {"type": "hello", "since": since, "oldest_id": ids[0], "gap": False}
+    assert [f["id"] for f in frames] == ids
+
+
+def test_the_gap_rule_on_what_redis_7_records(redis_url: str) -> None:
+    """`alarms_lost_after` on real XINFO STREAM replies: Redis 7.0 moves max-deleted-entry-id on XDEL
+    only; a trim leaves entries-added over length (and no id of what it trimmed)."""
+    import redis
+
+    from api.routers.alarms import alarms_lost_after
+
+    client = redis.Redis.from_url(redis_url)
+    ids = [client.xadd(keys.ALARMS, {"n": i}, id=f"{1000 + i}-0").decode() for i in range(10)]
+    started_ms = 500  # the server started before every id here
+
+    def gap(since: str) -> bool:
+        oldest = client.xrange(keys.ALARMS, count=1)
+        info = client.xinfo_stream(keys.ALARMS) if client.exists(keys.ALARMS) else None
+        return alarms_lost_after(since, oldest[0][0].decode() if oldest else None, info, started_ms)
+
+    assert not gap("900-0") and not gap("0-0") and not gap(ids[4])  # never trimmed: nothing lost
+    assert gap("400-0")  # older than the server's start: the stream may have been made anew since
+    assert gap("2000-0")  # newer than any id the stream made: from another stream
+    client.xdel(keys.ALARMS, ids[6])
+    assert client.xinfo_stream(keys.ALARMS)["max-deleted-entry-id"] == ids[6].encode()
+    assert gap(ids[5]) and not gap(ids[6]) and not gap(ids[8])  # deleted after since, or not
+    client.xtrim(keys.ALARMS, minid=ids[3])  # ids[0..2] trimmed: max-deleted-entry-id stays ids[6]
+    assert client.xinfo_stream(keys.ALARMS)["max-deleted-entry-id"] == ids[6].encode()
+    assert gap(ids[1]) and gap("900-0") and gap("0-0")  # trimmed past since
+    assert gap(ids[2])  # nothing after it was trimmed, but Redis keeps no id of what was: said a gap
+    assert gap(ids[3]) and not gap(ids[6]) and not gap(ids[7])  # ids[6] deleted after ids[3] only
+    client.delete(keys.ALARMS)  # no stream: lost only if since predates the server
+    assert gap("400-0") and not gap("900-0") and not gap("0-0")
 
 
 def test_since_while_alarms_keep_coming(live_api: LiveApi) -> None:
