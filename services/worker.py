@@ -56,10 +56,11 @@ counted (an overloaded worker returns to real time instead of alarming later and
    fleet's burst (many regions falling due within a few ms) the last region's alarms no longer wait
    for the first regions' inference.
 
-Then the batch's entries are XACKed, once its predictions are stored (in the same round trip as the
-last of them). A crash anywhere before XACK leaves them pending: the next owner reclaims them, skips
-the detector for committed steps and recomputes missing predictions (deterministic), so
-at-least-once delivery never loses or double-counts a step.
+Then the batch's entries are XACKed, once its predictions are stored (in the round trip after the
+last of them: Redis out of memory refuses a SET but not an XACK). A crash anywhere before XACK, or
+Redis away (unreachable, or out of memory: `Worker.run_round`), leaves them pending: the next owner
+reclaims them, skips the detector for committed steps and recomputes missing predictions
+(deterministic), so at-least-once delivery never loses or double-counts a step.
 
 Hand-over between regions: a target crossing into another tile continues with the freshest state
 (largest last step) found among its new region and the halo, in memory when the same worker holds
@@ -128,6 +129,7 @@ CLUSTER_POLL_S = 0.005  # in cluster mode the due streams are polled (no blockin
 INTERNER_MAX_IDS = 200_000
 REDIS_RETRY_MIN_S, REDIS_RETRY_MAX_S = 0.5, 5.0  # Redis away: retries back off from 0.5 s to 5 s
 # Redis unreachable, or a cluster without a node for some slot: wait and take the partitions over again
+# (Redis out of memory too, `out_of_memory`)
 REDIS_AWAY = (
     redis.ConnectionError,
     redis.TimeoutError,
@@ -211,6 +213,15 @@ return 0
 
 def log(message: str) -> None:
     logs.log("worker", message)
+
+
+def out_of_memory(exc: BaseException) -> bool:
+    """Redis refused a write at its maxmemory (noeviction): redis-py's OutOfMemoryError, raised as it
+    is from a pipeline or a script's EVALSHA, or the same reply wrapped in a plain ResponseError (a
+    script's error on older servers), recognised by its text."""
+    return isinstance(exc, redis.exceptions.OutOfMemoryError) or (
+        isinstance(exc, redis.ResponseError) and "used memory > 'maxmemory'" in str(exc)
+    )
 
 
 # ----------------------------------------------------------------------------------------- models
@@ -329,6 +340,10 @@ class Worker:
         self._batch = 0
         self._chunk_ms = 0.0  # how long the last chunk of waiting predictions took
         self.cluster_mode: bool | None = None  # Redis in cluster mode (asked at the first read)
+        # Redis away (`run_round`): since when, why ("unreachable" or "out of memory"), next wait
+        self.away_since: float | None = None
+        self.away_kind: str | None = None
+        self.retry_wait_s = REDIS_RETRY_MIN_S
 
     # ----------------------------------------------------------------------------- partitions
 
@@ -423,25 +438,48 @@ class Worker:
             f"{self.name}: predictor {self.settings.scenario}-{self.settings.predictor}, detector "
             f"{self.detector.kind} (b = {self.detector.threshold:.3f}), {self.settings.partitions} partitions"
         )
-        away_since: float | None = None  # an outage is logged when it begins and when it ends
-        wait_s = REDIS_RETRY_MIN_S
         try:
             while not self.stop_event.is_set():
-                try:
-                    self.run_once()
-                    if away_since is not None:
-                        log(f"{self.name}: redis reachable again after {time.monotonic() - away_since:.1f} s")
-                        away_since, wait_s = None, REDIS_RETRY_MIN_S
-                except REDIS_AWAY as exc:
-                    if away_since is None:
-                        away_since = time.monotonic()
-                        log(f"{self.name}: redis unavailable ({type(exc).__name__}: {exc}); retrying, "
-                            f"every {REDIS_RETRY_MIN_S:g} to {REDIS_RETRY_MAX_S:g} s")
-                    self.forget_in_flight()
+                wait_s = self.run_round()
+                if wait_s > 0:
                     self.stop_event.wait(wait_s)
-                    wait_s = min(REDIS_RETRY_MAX_S, wait_s * 2)
         finally:
             self.shutdown()
+
+    def run_round(self) -> float:
+        """`run_once`, riding out Redis away: unreachable (or a cluster without a node for a slot), or
+        out of memory (it refuses writes at maxmemory, every worker would otherwise die on it in
+        turn). Returns how long to wait before the next round (0: none). An outage is logged when
+        it begins, when its kind changes, and when it ends, not at every retry; nothing is lost
+        (`forget_in_flight`)."""
+        try:
+            self.run_once()
+        except REDIS_AWAY as exc:
+            return self._away("unreachable", f"redis unavailable ({type(exc).__name__}: {exc})")
+        except redis.ResponseError as exc:
+            if not out_of_memory(exc):
+                raise
+            return self._away("out of memory", (
+                f"redis out of memory, it refuses writes ({exc}): raise its maxmemory, or find what "
+                "fills it (the service's keys all expire; it needs maxmemory-policy noeviction)"))
+        if self.away_since is not None:
+            again = "accepts writes again" if self.away_kind == "out of memory" else "reachable again"
+            log(f"{self.name}: redis {again} after {time.monotonic() - self.away_since:.1f} s")
+            self.away_since, self.away_kind, self.retry_wait_s = None, None, REDIS_RETRY_MIN_S
+        return 0.0
+
+    def _away(self, kind: str, message: str) -> float:
+        """A round that met Redis away: log a new outage (or kind of it), forget what is in flight,
+        and return the wait before the next round (backing off)."""
+        if self.away_since is None:
+            self.away_since = time.monotonic()
+        if kind != self.away_kind:
+            self.away_kind = kind
+            log(f"{self.name}: {message}; retrying, every {REDIS_RETRY_MIN_S:g} to {REDIS_RETRY_MAX_S:g} s")
+        self.forget_in_flight()
+        wait_s = self.retry_wait_s
+        self.retry_wait_s = min(REDIS_RETRY_MAX_S, wait_s * 2)
+        return wait_s
 
     def forget_in_flight(self) -> None:
         """After a lost connection: drop what was read and not acknowledged, and take the partitions
@@ -1097,9 +1135,16 @@ class Worker:
                 argv.append(len(fields))
                 argv.extend(fields)
         # publish before the commits: a crash between the two leaves the step to redo, its alarms marked
-        calls.insert(0, ScriptCall(PUBLISH_LUA, [keys.ALARMS, keys.PUBLISHED], argv))
-        # one pipeline of EVALSHAs (`services.lua`: no SCRIPT EXISTS round trip per commit)
-        replies = run_scripts(self.client, calls)
+        publish = ScriptCall(PUBLISH_LUA, [keys.ALARMS, keys.PUBLISHED], argv)
+        if any(region_alarms for _r, _s, region_alarms in published):
+            # in a round trip of its own: a Redis at its maxmemory could refuse the publication and,
+            # memory freed meanwhile (keys expire), accept a commit in the same pipeline, whose
+            # alarms would never be published (a committed step is not detected again). Without
+            # alarms that costs only the marks, until the region's next publication.
+            replies = run_scripts(self.client, [publish]) + run_scripts(self.client, calls)
+        else:
+            # one pipeline of EVALSHAs (`services.lua`: no SCRIPT EXISTS round trip per commit)
+            replies = run_scripts(self.client, [publish, *calls])
         for (_region, _step, region_alarms), ids in zip(published, replies[0], strict=True):
             if ids == 0 or not region_alarms:
                 continue  # published before (a redone step): not again
@@ -1262,14 +1307,16 @@ class Worker:
                 keys.region_track(partition_of[region], region), tr.to_blob(),
                 px=int(self.settings.region_data_ttl_s * 1000),
             )
+        # raises if Redis refused any of them: then nothing is acknowledged (the entries stay pending
+        # and are redone). Not one pipeline with the XACKs: out of memory Redis refuses a SET but
+        # not an XACK, which would acknowledge entries whose predictions were never stored.
+        pipe.execute()
         acks: dict[int, list[bytes]] = defaultdict(list)
         for w in waves:
             for partition, ids in w.acks.items():
                 acks[partition].extend(ids)
         if acks:
-            self._acknowledge(pipe, acks)
-        else:
-            pipe.execute()
+            self._acknowledge(self.client.pipeline(transaction=False), acks)
 
     def _adopt_tracks(self, region: str, names: list[str], step: int, tracks: dict[str, TrackState]) -> None:
         """Bring the freshest track rows (heading chain) of targets not predicted in `region` at the

@@ -129,7 +129,7 @@ def test_a_crash_between_publish_and_commit_publishes_each_alarm_once(
 
     def publish_then_drop(client, calls):
         if not crashed and calls and calls[0].script is PUBLISH_LUA and "target_id" in calls[0].args:
-            crashed.append(len(calls) - 1)
+            crashed.append(int(calls[0].args[3]))  # its region steps, each with a commit to follow
             real_run_scripts(client, calls[:1])  # the alarms are out, the commits never run
             raise redis.ConnectionError("connection lost (test)")
         return real_run_scripts(client, calls)

@@ -824,3 +824,83 @@ def test_the_vehicle_interner_reset_mid_run_changes_nothing(redis_url: str, arti
     assert service_alarms(settings) == expected_alarms and expected_alarms
     counts = committed_counts(settings, detector)
     assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
+
+
+def test_a_redis_out_of_memory_is_ridden_out_like_an_outage(redis_url: str, artifacts: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """Redis at its maxmemory (noeviction) refuses writes: the worker waits for it like for an outage
+    (found by a review: OutOfMemoryError from the first EVALSHA or pipeline killed it, and every
+    replacement in turn), logs once that it began, naming maxmemory, and once that it ended, and
+    nothing is lost: its predictions refused, their entries were not acknowledged either (an XACK
+    is allowed out of memory), so the next owner redoes them and finds exactly the offline result."""
+    from services.worker import out_of_memory
+
+    settings = make_settings(redis_url, artifacts)
+    fleet = build_fleet(steps=100, abnormal_at=70, seed=10)
+    predictor, detector = load_models(settings)
+    expected_alarms, expected_counts = offline_reference(fleet, predictor, detector)
+    client = redis.Redis.from_url(redis_url)
+    ingest(settings, fleet, range(0, 60))
+    first = Worker(settings, "w-oom", models=(predictor, detector))
+    while first.buffer or not first.pending:  # every step detected, the last ones' predictions waiting
+        first.run_once()
+    assert first.pending[-1].acks
+    capsys.readouterr()
+    client.config_set("maxmemory-policy", "noeviction")
+    client.config_set("maxmemory", 1)  # every write refused from here on
+    try:
+        for _ in range(6):  # its waiting predictions, then its heartbeat (a pipeline's ZADD), refused
+            assert first.run_round() > 0
+    finally:
+        client.config_set("maxmemory", 0)
+    assert first.run_round() == 0
+    err = capsys.readouterr().err
+    assert err.count("redis out of memory") == 1 and "maxmemory" in err, err
+    assert err.count("redis accepts writes again after") == 1, err
+    first.shutdown()
+    ingest(settings, fleet, range(60, 100))
+    drain(Worker(settings, "w-next", models=(predictor, detector)), settings)
+    assert service_alarms(settings) == expected_alarms
+    counts = committed_counts(settings, detector)
+    assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
+    # the same reply wrapped by an older server's script error is recognised by its text
+    assert out_of_memory(redis.ResponseError(
+        "Error running script (call to f_0): @user_script:5: -OOM command not allowed when used memory "
+        "> 'maxmemory'."))
+    assert not out_of_memory(redis.ResponseError("WRONGTYPE Operation against a key"))
+
+
+def test_alarms_refused_out_of_memory_are_not_lost_to_a_commit_accepted_after_them(
+    redis_url: str, artifacts: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Redis at its maxmemory, with keys expiring, accepts some writes and refuses others: the
+    publication of a wave's alarms refused, a commit of the same pipeline accepted after it would
+    leave a step decided whose alarms never went out (a committed step is not detected again). So a
+    wave with alarms commits only once its publication is in. Simulated around the real scripts:
+    the first pipeline that publishes alarms has its publication refused and the rest applied."""
+    import services.worker as worker_module
+    from services.worker import PUBLISH_LUA
+
+    settings = make_settings(redis_url, artifacts)
+    fleet = build_fleet(steps=100, abnormal_at=70, seed=10)
+    predictor, detector = load_models(settings)
+    expected_alarms, _ = offline_reference(fleet, predictor, detector)
+    ingest(settings, fleet)
+    real_run_scripts = worker_module.run_scripts
+    refused = []
+
+    def publication_refused(client, calls):
+        if not refused and calls[0].script is PUBLISH_LUA and "target_id" in calls[0].args:
+            refused.append(len(calls) - 1)
+            real_run_scripts(client, calls[1:])
+            raise redis.exceptions.OutOfMemoryError("command not allowed when used memory > 'maxmemory'.")
+        return real_run_scripts(client, calls)
+
+    monkeypatch.setattr(worker_module, "run_scripts", publication_refused)
+    worker = Worker(settings, "w-flap", models=(predictor, detector))
+    deadline = time.monotonic() + 30
+    while due_backlog(redis.Redis.from_url(redis_url), range(settings.partitions)) or worker.buffer:
+        worker.run_round()
+        assert time.monotonic() < deadline
+    assert service_alarms(settings) == expected_alarms
+    assert refused == [0]  # the alarms' publication went alone
