@@ -9,7 +9,9 @@ through leases (`hv:{p}:lease`, renewed every lease_ttl/3; partitions are spread
 workers by rank in `hv:workers`) and reads their streams through the consumer group `workers`, so a
 region is handled by one worker at a time, in step order. When it takes a partition over it first
 XAUTOCLAIMs every pending entry of the group (min idle 0: it holds the lease, so they are orphans
-of a crashed or departed owner) and processes them before new ones.
+of a crashed or departed owner) and processes them before new ones; then it deletes the group's
+consumers of workers gone (`DEAD_CONSUMERS_LUA`: each start names a new one). Every take-over,
+give-up and lost lease is logged, once.
 
 Due rule. A region step is due `due_grace_ms` after its first observation arrived, or at once when
 an entry for a later step of the same region has arrived (data arrive in step order from a fleet,
@@ -128,6 +130,10 @@ CLUSTER_POLL_S = 0.005  # in cluster mode the due streams are polled (no blockin
 # keeping every id ever seen (targets are forgotten after 60 s). Module level: a test lowers it.
 INTERNER_MAX_IDS = 200_000
 REDIS_RETRY_MIN_S, REDIS_RETRY_MAX_S = 0.5, 5.0  # Redis away: retries back off from 0.5 s to 5 s
+# A due stream's consumer idle this many lease TTLs with nothing pending is a worker gone (each start
+# names a new one): removed at a take-over. A live owner reads every round; a live non-owner's
+# consumer has nothing pending and is recreated by its next read. Module level: a test lowers it.
+DEAD_CONSUMER_IDLE_LEASES = 10.0
 # Redis unreachable, or a cluster without a node for some slot: wait and take the partitions over again
 # (Redis out of memory too, `out_of_memory`)
 REDIS_AWAY = (
@@ -196,6 +202,22 @@ if added then
   redis.call('PEXPIRE', KEYS[1], ARGV[3])
 end
 return out
+""")
+
+# KEYS: a due stream. ARGV: the group, this worker's consumer, the idle bound ms. Deletes the group's
+# other consumers with nothing pending and idle longer than the bound (checked and deleted at once: a
+# consumer that reads meanwhile is never deleted with its entries); returns how many.
+DEAD_CONSUMERS_LUA = LuaScript("""
+local n = 0
+for _, c in ipairs(redis.call('XINFO', 'CONSUMERS', KEYS[1], ARGV[1])) do
+  local f = {}
+  for i = 1, #c, 2 do f[c[i]] = c[i + 1] end
+  if f['name'] ~= ARGV[2] and f['pending'] == 0 and f['idle'] > tonumber(ARGV[3]) then
+    redis.call('XGROUP', 'DELCONSUMER', KEYS[1], ARGV[1], f['name'])
+    n = n + 1
+  end
+end
+return n
 """)
 
 LEASE_LUA = """
@@ -325,6 +347,7 @@ class Worker:
         self.frames: dict[str, RegionFrame] = {}
         self.neighbours: dict[str, list[str]] = {}  # region -> its 3 x 3 block (fixed geometry)
         self.owned: set[int] = set()
+        self.held: set[int] = set()  # the partitions last logged as this worker's (`_log_ownership`)
         self.buffer: dict[tuple[int, str], dict[int, DueEntry]] = defaultdict(dict)
         self.committed: dict[str, int] = {}
         self.held_since: dict[tuple[str, int], float] = {}
@@ -380,6 +403,21 @@ class Worker:
                 self._predict_pending()  # (its lease lapsed: another worker may already redo them)
                 self.owned.discard(p)
                 self._drop_partition(p)
+        self._log_ownership(desired, len(alive))
+
+    def _log_ownership(self, desired: set[int], n_alive: int) -> None:
+        """One line per partition this worker no longer holds (given up by rank, or its lease lost: it
+        was paused or cut off past the lease TTL and another worker took it); the take-overs log in
+        `_take_over`. A partition taken again after an outage, its lease kept, is no transition."""
+        for p in sorted(self.held - self.owned):
+            if p in desired:
+                holder = self.client.get(keys.lease(p))
+                who = holder.decode() if holder else "no one"
+                log(f"{self.name}: lost partition {p}: its lease lapsed (this worker paused or cut off "
+                    f"longer than {self.settings.lease_ttl_ms} ms), held by {who} now")
+            else:
+                log(f"{self.name}: gave partition {p} up (another's by rank among {n_alive} live workers)")
+        self.held &= self.owned
 
     def _drop_partition(self, partition: int) -> None:
         self.target_index.drop(partition)
@@ -411,9 +449,21 @@ class Worker:
             start = next_start.decode() if isinstance(next_start, bytes) else next_start
             if start == "0-0":
                 break
+        bound_ms = DEAD_CONSUMER_IDLE_LEASES * self.settings.lease_ttl_ms
+        removed = run_scripts(self.client, [ScriptCall(DEAD_CONSUMERS_LUA, [stream],
+                                                       [keys.GROUP, self.name, bound_ms])])[0]
+        done = []
         if reclaimed:
             self.stats.add("reclaimed", reclaimed)
-            log(f"{self.name}: partition {partition}: reclaimed {reclaimed} pending entries (XAUTOCLAIM)")
+            done.append(f"reclaimed {reclaimed} pending entries (XAUTOCLAIM)")
+        if removed:
+            done.append(f"removed {removed} consumers of workers gone (idle over {bound_ms / 1000:g} s, "
+                        "nothing pending)")
+        if partition not in self.held:
+            self.held.add(partition)
+            log(f"{self.name}: took partition {partition} over" + (f": {'; '.join(done)}" if done else ""))
+        elif done:
+            log(f"{self.name}: partition {partition}: {'; '.join(done)}")
 
     def _buffer_entries(self, partition: int, entries: list[tuple[bytes, dict[bytes, bytes]]]) -> None:
         for entry_id, fields in entries:
@@ -501,7 +551,10 @@ class Worker:
                 self._release(keys=[keys.lease(p)], args=[self.name])
             except redis.RedisError:
                 pass
+        if self.held:
+            log(f"{self.name}: gave partitions {', '.join(map(str, sorted(self.held)))} up (stopping)")
         self.owned.clear()
+        self.held.clear()
         try:
             self.client.zrem(keys.WORKERS, self.name)
             self.stats.flush(self.client)

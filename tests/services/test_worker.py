@@ -904,3 +904,78 @@ def test_alarms_refused_out_of_memory_are_not_lost_to_a_commit_accepted_after_th
         assert time.monotonic() < deadline
     assert service_alarms(settings) == expected_alarms
     assert refused == [0]  # the alarms' publication went alone
+
+
+def test_partition_ownership_changes_are_logged_once_each(redis_url: str, artifacts: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """One line per transition: a partition taken over, given up to another worker by rank, or lost
+    by a worker paused past its lease (found by a review: a take-over said only "reclaimed N" and
+    only with something pending, a resumed worker that had lost its leases said nothing); none per
+    renewal, nor for partitions taken again, leases kept, after an outage."""
+    settings = make_settings(redis_url, artifacts, partitions=4)
+    models = load_models(settings)
+    client = redis.Redis.from_url(redis_url)
+    a, b = Worker(settings, "w-a", models=models), Worker(settings, "w-b", models=models)
+
+    def lines() -> list[str]:
+        return [line.split("] ", 1)[1] for line in capsys.readouterr().err.splitlines()]
+
+    a.rebalance()
+    assert lines() == [f"w-a: took partition {p} over" for p in range(4)]
+    for _ in range(3):  # renewals
+        a.rebalance()
+    a.forget_in_flight()  # as after an outage: everything taken again, the leases kept
+    a.rebalance()
+    assert a.owned == {0, 1, 2, 3} and lines() == []
+    b.rebalance()  # no lease free yet
+    a.rebalance()  # it sees b alive: half of the partitions are b's by rank
+    b.rebalance()
+    assert lines() == ["w-a: gave partition 1 up (another's by rank among 2 live workers)",
+                       "w-a: gave partition 3 up (another's by rank among 2 live workers)",
+                       "w-b: took partition 1 over", "w-b: took partition 3 over"]
+    # a pauses past its lease TTL (its heartbeat and leases expire): b takes everything over
+    client.zrem(keys.WORKERS, "w-a")
+    client.delete(keys.lease(0), keys.lease(2))
+    b._rebalance_at = 0
+    b.rebalance()
+    assert lines() == ["w-b: took partition 0 over", "w-b: took partition 2 over"]
+    a.rebalance()  # resumed: its leases are b's now
+    assert a.owned == set()
+    assert lines() == [
+        f"w-a: lost partition {p}: its lease lapsed (this worker paused or cut off longer than 3000 ms), "
+        "held by w-b now" for p in (0, 2)]
+    a.rebalance()
+    b.shutdown()
+    assert lines() == ["w-b: gave partitions 0, 1, 2, 3 up (stopping)"]
+
+
+def test_a_take_over_removes_the_consumers_of_workers_gone(redis_url: str, artifacts: Path,
+                                                           monkeypatch: pytest.MonkeyPatch,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """Every worker start names a new consumer of the due streams' group: a take-over deletes the
+    others idle past DEAD_CONSUMER_IDLE_LEASES lease TTLs with nothing pending (found by a review:
+    never deleted, one more per partition at every restart), never this worker's nor a live one."""
+    import services.worker as worker_module
+
+    monkeypatch.setattr(worker_module, "DEAD_CONSUMER_IDLE_LEASES", 1.0)  # 0.5 s: lease_ttl_ms 500
+    settings = make_settings(redis_url, artifacts, partitions=1, lease_ttl_ms=500)
+    worker = Worker(settings, "w-new", models=load_models(settings))
+    fleet = build_fleet(steps=10, abnormal_at=None)
+    ingest(settings, fleet)
+    client = redis.Redis.from_url(redis_url)
+    stream = keys.due_stream(0)
+    client.xgroup_create(stream, keys.GROUP, id="0")
+    for name in ("w-gone-1", "w-gone-2", "w-gone-pending"):  # earlier workers, each reading entries
+        for entry_id, _fields in client.xreadgroup(keys.GROUP, name, {stream: ">"}, count=2)[0][1]:
+            if name != "w-gone-pending":  # its entries are left pending: reclaimed by the take-over
+                client.xack(stream, keys.GROUP, entry_id)
+    time.sleep(0.6)  # idle past the bound
+    (entry_id, _fields), = client.xreadgroup(keys.GROUP, "w-live", {stream: ">"}, count=1)[0][1]
+    client.xack(stream, keys.GROUP, entry_id)  # another worker, reading just now
+    capsys.readouterr()
+    worker.rebalance()
+    consumers = {c["name"].decode() for c in client.xinfo_consumers(stream, keys.GROUP)}
+    assert consumers == {"w-live", "w-new"}
+    assert ("took partition 0 over: reclaimed 2 pending entries (XAUTOCLAIM); removed 3 consumers of "
+            "workers gone (idle over 0.5 s, nothing pending)") in capsys.readouterr().err
+    drain(worker, settings)  # and the work goes on
