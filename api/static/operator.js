@@ -260,6 +260,9 @@ const plural = (n, word) => `${n} ${word}${n === 1 ? "" : "s"}`;
  */
 export function serviceLine(status, since = null) {
   if (!status.redis) return { text: "service: Redis unreachable: no alarms can be raised", kind: "err" };
+  if (status.redis_full) {
+    return { text: "service: Redis full (over its maxmemory): shares are refused, no alarms can be raised", kind: "err" };
+  }
   const lag = status.lag_s < 1 ? `${Math.round(status.lag_s * 1000)} ms` : `${status.lag_s.toFixed(1)} s`;
   const queue = `behind by ${lag} · ${plural(status.backlog, "step")} queued`;
   // a stalled worker drops out of the alive count within its lease: the lag says how long

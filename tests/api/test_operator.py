@@ -234,6 +234,8 @@ def test_the_page_shows_whether_alarms_are_timely(live_api: LiveApi, worker_thre
     assert stalled == {"kind": "err", "text": "service: no worker alive: no alarms are being raised "
                                               "(behind by 15.0 s · 150 steps queued)"}
     assert _view({"line": [{**ok, "redis": False}]})["text"].startswith("service: Redis unreachable")
+    full = _view({"line": [{**ok, "redis_full": True}]})  # /v1/status says so since e48c0de
+    assert full["kind"] == "err" and full["text"].startswith("service: Redis full (over its maxmemory)")
     one_expired = _view({"line": [{**ok, "expired_steps": 6}, {**ok, "expired_steps": 5}]})["text"]
     assert one_expired.endswith("· 1 step seen after its data expired since you connected")
     down = _view({"down": {"ok": False, "status": 0, "reason": "Failed to fetch"}})
