@@ -94,6 +94,7 @@ from typing import Any
 
 import numpy as np
 import redis
+from redis.cluster import RedisCluster
 
 from api.schemas import STEP_HZ, STEP_MS
 from services import heap, keys, logs, redis_client, windows
@@ -367,6 +368,7 @@ class Worker:
         self.away_since: float | None = None
         self.away_kind: str | None = None
         self.retry_wait_s = REDIS_RETRY_MIN_S
+        self.redis_run_ids: frozenset[str] | None = None  # the server's (every node's) at the last check
 
     # ----------------------------------------------------------------------------- partitions
 
@@ -503,6 +505,8 @@ class Worker:
         it begins, when its kind changes, and when it ends, not at every retry; nothing is lost
         (`forget_in_flight`)."""
         try:
+            if self.away_since is not None or self.redis_run_ids is None:
+                self._redis_restarted()  # at the first round, and at each reconnect only (an INFO)
             self.run_once()
         except REDIS_AWAY as exc:
             return self._away("unreachable", f"redis unavailable ({type(exc).__name__}: {exc})")
@@ -530,6 +534,41 @@ class Worker:
         wait_s = self.retry_wait_s
         self.retry_wait_s = min(REDIS_RETRY_MAX_S, wait_s * 2)
         return wait_s
+
+    def _redis_restarted(self) -> bool:
+        """Whether Redis restarted without its data since the last check (at a reconnect, or a
+        consumer group found missing): its run_id changed, and the due streams' consumer group is
+        gone. Said once, with what it means; the caches of what Redis held are dropped with it."""
+        if isinstance(self.client, RedisCluster):
+            reply = self.client.info("server", target_nodes=RedisCluster.ALL_NODES)
+        else:
+            reply = self.client.info("server")
+        infos = [reply] if "run_id" in reply else [v for v in reply.values() if isinstance(v, dict)]
+        run_ids = frozenset(str(info["run_id"]) for info in infos)
+        before, self.redis_run_ids = self.redis_run_ids, run_ids
+        if before is None or run_ids == before:
+            return False
+        # the partitions this worker held (every one, if none): their groups exist unless data was lost
+        partitions = sorted(self.held) or range(self.settings.partitions)
+        pipe = self.client.pipeline(transaction=False)
+        for p in partitions:
+            pipe.xinfo_groups(keys.due_stream(p))
+        groups = [g for reply in pipe.execute(raise_on_error=False) if not isinstance(reply, Exception)
+                  for g in reply]
+        if any(g["name"] in (keys.GROUP, keys.GROUP.encode()) for g in groups):
+            log(f"{self.name}: redis restarted (new run_id) with its data")
+            return False
+        log(f"{self.name}: redis restarted and lost its data (new run_id, no consumer group on the due "
+            "streams): the detector states it held restart at zero, and the due work, predictions and "
+            "alarms it held are gone (the service's Redis keeps nothing on disk)")
+        self.forget_in_flight()
+        self.tiles.clear()
+        self.final.clear()
+        self.fused.clear()
+        self.preds.clear()
+        self.committed.clear()
+        self.target_index = TargetIndex()
+        return True
 
     def forget_in_flight(self) -> None:
         """After a lost connection: drop what was read and not acknowledged, and take the partitions
@@ -577,7 +616,10 @@ class Worker:
             except redis.ResponseError as exc:
                 if "NOGROUP" not in str(exc):
                     raise
-                # the stream or its group vanished (a flush, a trimmed-away stream): take over afresh
+                # the stream or its group vanished (a restart without the data, unnoticed; a flush; a
+                # trimmed-away stream): take over afresh
+                if self._redis_restarted():
+                    return 0  # (everything in flight forgotten: the partitions are taken over again)
                 log(f"{self.name}: consumer group missing ({exc}); re-creating")
                 for p in sorted(self.owned):
                     self._take_over(p)

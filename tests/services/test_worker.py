@@ -979,3 +979,49 @@ def test_a_take_over_removes_the_consumers_of_workers_gone(redis_url: str, artif
     assert ("took partition 0 over: reclaimed 2 pending entries (XAUTOCLAIM); removed 3 consumers of "
             "workers gone (idle over 0.5 s, nothing pending)") in capsys.readouterr().err
     drain(worker, settings)  # and the work goes on
+
+
+@pytest.mark.parametrize("noticed", [True, False], ids=["outage-noticed", "restart-unnoticed"])
+def test_a_redis_restart_that_lost_the_data_is_said(tmp_path: Path, artifacts: Path, noticed: bool,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """A Redis restarted without its data (the service's keeps nothing on disk) restarts every
+    detector state at zero: the worker says so once, at the reconnect (its run_id changed and the
+    due streams' consumer group is gone), or when it finds the group missing if it never saw the
+    outage (found by a review: only "reachable again after 0.5 s"); then it goes on as on a new
+    Redis. A Redis that answers as before (same run_id) is no restart."""
+    from redis_servers import start_redis_server
+
+    proc, port = start_redis_server(tmp_path)
+    try:
+        settings = make_settings(f"redis://127.0.0.1:{port}/0", artifacts, partitions=2)
+        fleet = build_fleet(steps=80, abnormal_at=None, seed=11)
+        predictor, detector = load_models(settings)
+        worker = Worker(settings, "w-restart", models=(predictor, detector))
+        ingest(settings, fleet, range(0, 40))
+        while due_backlog(redis.Redis(port=port), range(2)) or worker.buffer or worker.pending:
+            worker.run_round()
+        worker.forget_in_flight()  # an outage of the same server: not a restart
+        worker.away_since = time.monotonic()
+        assert worker.run_round() == 0
+        proc.terminate()
+        proc.wait(10)
+        if noticed:
+            assert worker.run_round() > 0  # unreachable
+        proc, _ = start_redis_server(tmp_path, port=port)
+        if not noticed:  # its connections made again before it used them (a client that retries)
+            worker.client.connection_pool.disconnect()
+        ingest(settings, fleet, range(40, 80))
+        drain_rounds = 0
+        while due_backlog(redis.Redis(port=port), range(2)) or worker.buffer or worker.pending:
+            worker.run_round()
+            drain_rounds += 1
+            assert drain_rounds < 10_000
+        err = capsys.readouterr().err
+        assert err.count("redis restarted and lost its data") == 1, err
+        assert err.count("redis unavailable") == noticed and err.count("consumer group missing") == 0, err
+        assert "redis restarted (new run_id) with its data" not in err
+        counts = committed_counts(settings, detector)
+        assert 0 < max(counts.values()) <= 40 - 2  # restarted at step 40 (errors from step 42 on)
+    finally:
+        proc.terminate()
+        proc.wait(10)
