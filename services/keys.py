@@ -31,6 +31,7 @@ one-node one, which refuses a cross-slot request (CROSSSLOT) as any cluster does
 | `hv:{p<k>}:where:<target>` | string | its region that last saw the target | `region_data_ttl_s` + 10 s |
 | `hv:{g}:alarms` | stream | alarms | ~`alarms_maxlen`; `alarms_ttl_s` |
 | `hv:{g}:published` | hash | region -> newest step whose alarms are in the stream | `state_ttl_s` |
+| `hv:{g}:published:<region>` | string | its newest step whose alarms are in the stream | `state_ttl_s` |
 | `hv:workers` | zset | consumer name -> last heartbeat (ms) | pruned |
 | `hv:stats` | hash | counters the workers add to (batches, inference time, histograms) | forever |
 
@@ -181,6 +182,11 @@ def region_index(partition: int) -> str:
 def target_region(partition: int, target_id: str) -> str:
     """The region of `partition` whose commit last saw the target (`services.regions.TargetIndex`)."""
     return f"{PREFIX}:{tag(partition)}:where:{target_id}"
+
+
+def published_mark(region: str) -> str:
+    """The region's publication mark (the worker's alarm publication): in the alarm stream's slot."""
+    return f"{PREFIX}:{GLOBAL_TAG}:published:{region}"
 
 
 def region_indexes(partitions: int) -> list[str]:

@@ -34,7 +34,7 @@ counted (an overloaded worker returns to real time instead of alarming later and
    target (`services.detectors`, shipped calibration) is updated; alarms are built.
 3. Publish, then commit, in one pipeline. The wave's alarms go first to the capped alarm stream
    `hv:{g}:alarms` through `PUBLISH_LUA`, at most once per region step: a region's alarms of step n
-   are XADDed only if its publication mark (`hv:{g}:published`, field region) is below n, and the
+   are XADDed only if its publication mark (`hv:{g}:published:<region>`) is below n, and the
    mark moves to n (with alarms or none: a zombie worker whose commit is refused finds the step
    decided and publishes nothing). Then one `COMMIT_LUA` per region: only if the stored state is still
    at the step this worker read (`hv:{p}:state:<region>` field `step`), write the new state with
@@ -164,19 +164,22 @@ for i = 3, #KEYS do redis.call('SET', KEYS[i], ARGV[5], 'PX', ARGV[7]) end
 return 1
 """)
 
-# KEYS: the alarm stream, the publication marks (one slot). ARGV: stream cap, marks' TTL ms, alarms'
-# lifetime ms, number of region steps, then per region step: region, step, number of alarms, and per
-# alarm its number of fields and the fields. Returns per region step the alarms' stream ids, or 0 when
-# already published. Alarms older than their lifetime are trimmed by id (the ids are the server's
-# clock in ms, so the cut is the server's TIME too), and the stream expires that long after its last.
+# KEYS: the alarm stream, then the publication mark of each region step's region
+# (`keys.published_mark`; one slot). ARGV: stream cap, marks' TTL ms, alarms' lifetime ms, number of
+# region steps, then per region step: step, number of alarms, and per alarm its number of fields and
+# the fields. Returns per region step the alarms' stream ids, or 0 when already published. A mark
+# is a key of its own, so it expires its TTL after the region's last publication (fields of one
+# hash would live as long as any region publishes). Alarms older than their lifetime are trimmed by
+# id (the ids are the server's clock in ms, so the cut is the server's TIME too), and the stream
+# expires that long after its last.
 PUBLISH_LUA = LuaScript(SERVER_MS_LUA + """
 local out = {}
 local added = false
 local a = 5
 for r = 1, tonumber(ARGV[4]) do
-  local region, step, n_alarms = ARGV[a], tonumber(ARGV[a + 1]), tonumber(ARGV[a + 2])
-  a = a + 3
-  local mark = tonumber(redis.call('HGET', KEYS[2], region) or '-1')
+  local step, n_alarms = tonumber(ARGV[a]), tonumber(ARGV[a + 1])
+  a = a + 2
+  local mark = tonumber(redis.call('GET', KEYS[r + 1]) or '-1')
   local ids = {}
   for i = 1, n_alarms do
     local n = tonumber(ARGV[a]); a = a + 1
@@ -189,13 +192,12 @@ for r = 1, tonumber(ARGV[4]) do
     a = a + n
   end
   if step > mark then
-    redis.call('HSET', KEYS[2], region, step)
+    redis.call('SET', KEYS[r + 1], step, 'PX', ARGV[2])
     out[r] = ids
   else
     out[r] = 0
   end
 end
-redis.call('PEXPIRE', KEYS[2], ARGV[2])
 if added then
   -- exact (no '~'): a node of 100 entries would otherwise keep alarms past their lifetime; the cost
   -- is the entries trimmed, about one per alarm added
@@ -1220,8 +1222,8 @@ class Worker:
         published = [(r, it.step, alarms.get(r, [])) for r, it in regions.items()]
         alarms_ttl_ms = int(self.settings.alarms_ttl_s * 1000)
         argv = [self.settings.alarms_maxlen, marks_ttl_ms, alarms_ttl_ms, len(published)]
-        for region, step, region_alarms in published:
-            argv.extend((region, step, len(region_alarms)))
+        for _region, step, region_alarms in published:
+            argv.extend((step, len(region_alarms)))
             for alarm in region_alarms:
                 alarm["emitted_ms"] = emitted_ms
                 fields: list[Any] = []
@@ -1230,7 +1232,8 @@ class Worker:
                 argv.append(len(fields))
                 argv.extend(fields)
         # publish before the commits: a crash between the two leaves the step to redo, its alarms marked
-        publish = ScriptCall(PUBLISH_LUA, [keys.ALARMS, keys.PUBLISHED], argv)
+        marks = [keys.published_mark(region) for region, _step, _alarms in published]
+        publish = ScriptCall(PUBLISH_LUA, [keys.ALARMS, *marks], argv)
         if any(region_alarms for _r, _s, region_alarms in published):
             # in a round trip of its own: a Redis at its maxmemory could refuse the publication and,
             # memory freed meanwhile (keys expire), accept a commit in the same pipeline, whose

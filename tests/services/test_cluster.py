@@ -83,10 +83,11 @@ def test_publish_script_publishes_a_region_step_once(redis_url: str) -> None:
     client = redis.Redis.from_url(redis_url)
 
     def publish(region: str, step: int, n: int) -> list:
-        argv: list = [1000, 60_000, 3_600_000, 1, region, step, n]
+        argv: list = [1000, 60_000, 3_600_000, 1, step, n]
         for i in range(n):
             argv.extend((4, "target_id", f"t{i}", "step", step))
-        return run_scripts(client, [ScriptCall(PUBLISH_LUA, [keys.ALARMS, keys.PUBLISHED], argv)])[0]
+        marks = [keys.ALARMS, keys.published_mark(region)]
+        return run_scripts(client, [ScriptCall(PUBLISH_LUA, marks, argv)])[0]
 
     first = publish("r1", 100, 2)
     assert len(first) == 1 and len(first[0]) == 2
@@ -95,7 +96,7 @@ def test_publish_script_publishes_a_region_step_once(redis_url: str) -> None:
     assert len(publish("r2", 100, 1)[0]) == 1  # another region's marks are its own
     assert len(publish("r1", 101, 1)[0]) == 1
     assert client.xlen(keys.ALARMS) == 4
-    assert 0 < client.pttl(keys.PUBLISHED) <= 60_000
+    assert 0 < client.pttl(keys.published_mark("r1")) <= 60_000
     assert 0 < client.pttl(keys.ALARMS) <= 3_600_000  # the stream expires an hour after its last alarm
 
 
@@ -103,12 +104,12 @@ def test_publish_script_trims_alarms_older_than_their_lifetime(redis_url: str) -
     """Privacy: an alarm (a target id and its position) leaves the stream after `alarms_ttl_s`,
     however few alarms there are (the length cap alone kept them for days)."""
     client = redis.Redis.from_url(redis_url)
-    client.delete(keys.ALARMS, keys.PUBLISHED)
+    client.delete(keys.ALARMS, keys.published_mark("r1"))
     now_ms = int(client.time()[0]) * 1000
     for age_s in (7200, 5000, 3000, 10):  # alarms written that long ago (explicit ids = their times)
         client.xadd(keys.ALARMS, {"target_id": f"old-{age_s}"}, id=f"{now_ms - age_s * 1000}-0")
-    argv: list = [100_000, 60_000, 3_600_000, 1, "r1", 5, 1, 2, "target_id", "new"]
-    run_scripts(client, [ScriptCall(PUBLISH_LUA, [keys.ALARMS, keys.PUBLISHED], argv)])
+    argv: list = [100_000, 60_000, 3_600_000, 1, 5, 1, 2, "target_id", "new"]
+    run_scripts(client, [ScriptCall(PUBLISH_LUA, [keys.ALARMS, keys.published_mark("r1")], argv)])
     kept = [f[b"target_id"].decode() for _id, f in client.xrange(keys.ALARMS)]
     assert kept == ["old-3000", "old-10", "new"]
     assert 0 < client.pttl(keys.ALARMS) <= 3_600_000

@@ -166,7 +166,9 @@ def test_an_idle_regions_targets_expire_with_the_forget_window(redis_url: str, a
         p = keys.partition_of(region, settings.partitions)
         for key in (keys.region_state(p, region), keys.region_track(p, region), keys.region_index(p)):
             assert 0 < client.pttl(key) <= 30_000, key
-    assert 30_000 < client.pttl(keys.PUBLISHED) <= 600_000
+    for region, step in regions.items():  # each region's publication mark: its committed step
+        assert int(client.get(keys.published_mark(region))) == step
+        assert 30_000 < client.pttl(keys.published_mark(region)) <= 600_000
     assert client.xlen(keys.ALARMS) > 0 and 0 < client.pttl(keys.ALARMS) <= 900_000
 
 
@@ -1025,3 +1027,29 @@ def test_a_redis_restart_that_lost_the_data_is_said(tmp_path: Path, artifacts: P
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def test_each_regions_publication_mark_expires_on_its_own(redis_url: str) -> None:
+    """A region's mark of its newest published step lives its TTL (`state_ttl_s`) after the region's
+    last publication, however long other regions go on publishing (found by a review: one hash
+    field per region ever active, the whole hash's TTL renewed by any region's publication); a
+    step at or below a live mark is never published again."""
+    from services.lua import ScriptCall, run_scripts
+    from services.worker import PUBLISH_LUA
+
+    client = redis.Redis.from_url(redis_url)
+
+    def publish(region: str, step: int, marks_ttl_ms: int) -> list:
+        argv: list = [1000, marks_ttl_ms, 3_600_000, 1, step, 1, 2, "target_id", f"{region}-{step}"]
+        marks = [keys.ALARMS, keys.published_mark(region)]
+        return run_scripts(client, [ScriptCall(PUBLISH_LUA, marks, argv)])[0]
+
+    assert publish("r-quiet", 100, 1000) != [0]
+    for step in range(100, 105):  # another region goes on publishing
+        assert publish("r-busy", step, 60_000) != [0]
+    assert publish("r-quiet", 100, 1000) == [0] and publish("r-busy", 104, 60_000) == [0]
+    assert 0 < client.pttl(keys.published_mark("r-quiet")) <= 1000  # not renewed by r-busy
+    time.sleep(1.1)  # past r-quiet's TTL
+    assert not client.exists(keys.published_mark("r-quiet"))
+    assert int(client.get(keys.published_mark("r-busy"))) == 104
+    assert not client.exists(keys.PUBLISHED)
