@@ -32,7 +32,8 @@ counted (an overloaded worker returns to real time instead of alarming later and
    first point of the prediction made at n-2 (stored in `hv:{p}:pred:<region>:<n-2>`), computed as
    `services.errors` does offline (target frame of n-2, float32); the detector state of each
    target (`services.detectors`, shipped calibration) is updated; alarms are built.
-3. Publish, then commit, in one pipeline. The wave's alarms go first to the capped alarm stream
+3. Publish, then commit, in one pipeline (a wave with alarms: two round trips, the commits once the
+   publication is in, `_commit_wave`). The wave's alarms go first to the capped alarm stream
    `hv:{g}:alarms` through `PUBLISH_LUA`, at most once per region step: a region's alarms of step n
    are XADDed only if its publication mark (`hv:{g}:published:<region>`) is below n, and the
    mark moves to n (with alarms or none: a zombie worker whose commit is refused finds the step
@@ -1307,8 +1308,8 @@ class Worker:
     def _predict_pending(self, max_targets: int | None = None) -> None:
         """Predict the waiting waves, oldest first (all, or about `max_targets` targets' worth): model
         inputs, ONE predictor call, then in one round trip the first points (`hv:{p}:pred:...`, read
-        by the detector two steps later), the regions' track states, and the acknowledgement of every
-        batch that has nothing left waiting."""
+        by the detector two steps later) and the regions' track states, and once they are stored the
+        acknowledgement of every batch that has nothing left waiting."""
         waves: list[PendingWave] = []
         n_targets = 0
         while self.pending and (max_targets is None or not waves or n_targets < max_targets):
