@@ -30,7 +30,6 @@ one-node one, which refuses a cross-slot request (CROSSSLOT) as any cluster does
 | `hv:{p<k>}:regions` | zset | its regions -> last committed step (-1: no commit yet) | `region_data_ttl_s` |
 | `hv:{p<k>}:where:<target>` | string | its region that last saw the target | `region_data_ttl_s` + 10 s |
 | `hv:{g}:alarms` | stream | alarms | ~`alarms_maxlen`; `alarms_ttl_s` |
-| `hv:{g}:published` | hash | region -> newest step whose alarms are in the stream | `state_ttl_s` |
 | `hv:{g}:published:<region>` | string | its newest step whose alarms are in the stream | `state_ttl_s` |
 | `hv:workers` | zset | consumer name -> last heartbeat (ms) | pruned |
 | `hv:stats` | hash | counters the workers add to (batches, inference time, histograms) | forever |
@@ -62,7 +61,6 @@ M_PER_DEG = 111_320.0
 
 GLOBAL_TAG = "{g}"  # the one slot of the alarm stream and its publication marks
 ALARMS = f"{PREFIX}:{GLOBAL_TAG}:alarms"
-PUBLISHED = f"{PREFIX}:{GLOBAL_TAG}:published"
 WORKERS = f"{PREFIX}:workers"
 STATS = f"{PREFIX}:stats"
 

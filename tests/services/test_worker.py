@@ -1052,4 +1052,4 @@ def test_each_regions_publication_mark_expires_on_its_own(redis_url: str) -> Non
     time.sleep(1.1)  # past r-quiet's TTL
     assert not client.exists(keys.published_mark("r-quiet"))
     assert int(client.get(keys.published_mark("r-busy"))) == 104
-    assert not client.exists(keys.PUBLISHED)
+    assert not client.exists("hv:{g}:published")  # the former one hash of every region's mark
