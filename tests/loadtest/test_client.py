@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -157,13 +158,18 @@ def _street_columns() -> dict[str, np.ndarray]:
 
 def test_per_cav_bodies_are_valid_share_messages_with_the_perceived_hvs() -> None:
     rep = ReplicatedRun(_street_columns(), LON0, LAT0, replicas=1)
+    started_us = time.time_ns() // 1000
     builder = MessageBuilder(0, LON0, LAT0, gateway=False)
     t0 = 1765600000.0
+    first_seq = None
     for i, truth in enumerate(rep):
         reqs = builder.build(truth, share_t(t0, i))
         assert [r.path for r in reqs] == ["/v1/shares"] * 2  # one per CAV, every step
         msgs = [ShareMessage.model_validate_json(r.body) for r in reqs]
-        assert [m.cav_id for m in msgs] == ["r0-c1", "r0-c2"] and all(m.seq == i for m in msgs)
+        # a CAV's seqs: one per step from the client's start time in us (a later run never reuses one)
+        first_seq = msgs[0].seq if first_seq is None else first_seq
+        assert first_seq >= started_us
+        assert [m.cav_id for m in msgs] == ["r0-c1", "r0-c2"] and all(m.seq == first_seq + i for m in msgs)
         assert all(grid_step(m.t) == grid_step(t0) + i for m in msgs)
         by_cav = {m.cav_id: m for m in msgs}
         # c1 sees h1 (20 m, own lane leader) and h2 (other lane); h3 is 200 m away: out of range
