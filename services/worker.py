@@ -342,6 +342,7 @@ class Worker:
         self._release = self.client.register_script(RELEASE_LUA)
         self.interner = Interner()
         self.interner_resets = 0
+        self._worked_at = time.monotonic()  # the last round that processed or predicted something
         self.restarted_regions: set[str] = set()  # logged once each (`_state_from_blob`)
         self.target_index = TargetIndex()  # the entries of GET /v1/targets' index this worker wrote
         self.tiles: dict[tuple[str, int], TileStep] = {}
@@ -635,6 +636,10 @@ class Worker:
             time.sleep(self.settings.worker_block_ms / 1000.0)
         now_ms = int(time.time() * 1000)
         items = self._due_items(now_ms)
+        if items or self.pending:
+            self._worked_at = time.monotonic()
+        elif not self.buffer and time.monotonic() - self._worked_at > self.settings.obs_ttl_s:
+            self._forget_raw()
         if not items:
             deadline = self._next_deadline_ms(now_ms)
             if self.pending and (deadline is None or deadline - now_ms >= self._chunk_ms):
@@ -1447,6 +1452,14 @@ class Worker:
                 for region in [r for r in table if r not in keep]:
                     del table[region]
         if len(self.interner.names) > INTERNER_MAX_IDS:
+            self._reset_interner()
+
+    def _forget_raw(self) -> None:
+        """Idle past obs_ttl_s: drop the raw reports, fused steps, predictions and vehicle ids cached
+        from Redis, whose copies there have expired by now (privacy by design: no position kept in a
+        worker's memory longer than in Redis; `_prune` only runs while there is work)."""
+        if self.tiles or self.fused or self.preds or self.interner.names:
+            self.preds.clear()
             self._reset_interner()
 
     def _reset_interner(self) -> None:

@@ -828,6 +828,28 @@ def test_the_vehicle_interner_reset_mid_run_changes_nothing(redis_url: str, arti
     assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
 
 
+def test_an_idle_worker_forgets_the_positions_it_cached(redis_url: str, artifacts: Path) -> None:
+    """Found by an SRE review: the raw reports, fused steps and vehicle ids a worker caches were only
+    pruned while it had work, so after the traffic stopped they stayed in its memory for good. Idle
+    past obs_ttl_s (their copies in Redis expired), it drops them; work that comes later is read
+    from Redis again and the result is still exactly the offline one."""
+    settings = make_settings(redis_url, artifacts)
+    fleet = build_fleet(steps=100, abnormal_at=60, seed=3)
+    predictor, detector = load_models(settings)
+    expected_alarms, _counts = offline_reference(fleet, predictor, detector)
+    worker = Worker(settings, "w-idle", models=(predictor, detector))
+    ingest(settings, fleet, range(0, 50))
+    drain(worker, settings)
+    worker.run_once()
+    assert worker.tiles and worker.fused and worker.interner.names  # not idle long enough yet
+    worker._worked_at -= settings.obs_ttl_s + 1  # as if obs_ttl_s had passed without work
+    worker.run_once()
+    assert not (worker.tiles or worker.fused or worker.preds or worker.interner.names)
+    ingest(settings, fleet, range(50, 100))  # (in Redis the first 50 steps are still there here)
+    drain(worker, settings)
+    assert service_alarms(settings) == expected_alarms and ("hv-0", 61) in expected_alarms
+
+
 def test_a_redis_out_of_memory_is_ridden_out_like_an_outage(redis_url: str, artifacts: Path,
                                                            capsys: pytest.CaptureFixture[str]) -> None:
     """Redis at its maxmemory (noeviction) refuses writes: the worker waits for it like for an outage
