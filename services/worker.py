@@ -250,6 +250,15 @@ def out_of_memory(exc: BaseException) -> bool:
     )
 
 
+def read_only(exc: BaseException) -> bool:
+    """Redis refused a write for its role or its disk: a replica (READONLY: the URL names a node a
+    failover demoted) or a failed RDB save with stop-writes-on-bgsave-error (MISCONF). Like out of
+    memory, every worker would otherwise die on it in turn."""
+    return isinstance(exc, redis.exceptions.ReadOnlyError) or (
+        isinstance(exc, redis.ResponseError) and str(exc).lstrip("-").startswith(("READONLY", "MISCONF"))
+    )
+
+
 # ----------------------------------------------------------------------------------------- models
 
 
@@ -515,13 +524,17 @@ class Worker:
         except REDIS_AWAY as exc:
             return self._away("unreachable", f"redis unavailable ({type(exc).__name__}: {exc})")
         except redis.ResponseError as exc:
-            if not out_of_memory(exc):
-                raise
-            return self._away("out of memory", (
-                f"redis out of memory, it refuses writes ({exc}): raise its maxmemory, or find what "
-                "fills it (the service's keys all expire; it needs maxmemory-policy noeviction)"))
+            if out_of_memory(exc):
+                return self._away("out of memory", (
+                    f"redis out of memory, it refuses writes ({exc}): raise its maxmemory, or find what "
+                    "fills it (the service's keys all expire; it needs maxmemory-policy noeviction)"))
+            if read_only(exc):
+                return self._away("read-only", (
+                    f"redis refuses writes ({exc}): it is a replica (after a failover: point "
+                    "HVWATCH_REDIS_URL at the primary) or its persistence failed (MISCONF)"))
+            raise
         if self.away_since is not None:
-            again = "accepts writes again" if self.away_kind == "out of memory" else "reachable again"
+            again = "reachable again" if self.away_kind == "unreachable" else "accepts writes again"
             log(f"{self.name}: redis {again} after {time.monotonic() - self.away_since:.1f} s")
             self.away_since, self.away_kind, self.retry_wait_s = None, None, REDIS_RETRY_MIN_S
         return 0.0

@@ -894,6 +894,42 @@ def test_a_redis_out_of_memory_is_ridden_out_like_an_outage(redis_url: str, arti
     assert not out_of_memory(redis.ResponseError("WRONGTYPE Operation against a key"))
 
 
+def test_a_redis_that_turned_replica_is_ridden_out_like_an_outage(redis_url: str, artifacts: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """A worker whose Redis URL names a node a failover made a replica gets READONLY on every write
+    (MISCONF alike, for a failed RDB save): it waited for nothing and died, and every replacement in
+    turn (helper-40's review). It waits now, says so once, naming HVWATCH_REDIS_URL, and loses
+    nothing once the node takes writes again."""
+    from services.worker import read_only
+
+    settings = make_settings(redis_url, artifacts)
+    fleet = build_fleet(steps=100, abnormal_at=70, seed=11)
+    predictor, detector = load_models(settings)
+    expected_alarms, _counts = offline_reference(fleet, predictor, detector)
+    client = redis.Redis.from_url(redis_url)
+    ingest(settings, fleet, range(0, 60))
+    first = Worker(settings, "w-replica", models=(predictor, detector))
+    while first.buffer or not first.pending:
+        first.run_once()
+    capsys.readouterr()
+    client.replicaof("127.0.0.1", 1)  # a replica of a primary that is not there: it refuses writes
+    try:
+        for _ in range(4):
+            assert first.run_round() > 0
+    finally:
+        client.replicaof("NO", "ONE")
+    assert first.run_round() == 0
+    err = capsys.readouterr().err
+    assert err.count("redis refuses writes") == 1 and "HVWATCH_REDIS_URL" in err, err
+    assert err.count("redis accepts writes again after") == 1, err
+    first.shutdown()
+    ingest(settings, fleet, range(60, 100))
+    drain(Worker(settings, "w-primary", models=(predictor, detector)), settings)
+    assert service_alarms(settings) == expected_alarms and expected_alarms
+    assert read_only(redis.ResponseError("MISCONF Redis is configured to save RDB snapshots, but ..."))
+    assert not read_only(redis.ResponseError("WRONGTYPE Operation against a key"))
+
+
 def test_alarms_refused_out_of_memory_are_not_lost_to_a_commit_accepted_after_them(
     redis_url: str, artifacts: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
