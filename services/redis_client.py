@@ -47,3 +47,12 @@ def cluster_enabled(client: SyncClient) -> bool:
     if isinstance(client, RedisCluster):
         return True
     return bool(int(client.info("cluster").get("cluster_enabled", 0)))
+
+
+def info_per_server(reply: dict[str, Any], field: str) -> list[dict[str, Any]]:
+    """The per-server sections of an INFO reply: the reply itself from one server (it holds `field`,
+    one of the section's own fields), or each node's from a cluster client asked for several nodes
+    (keyed by node)."""
+    if field in reply:
+        return [reply]
+    return [node for node in reply.values() if isinstance(node, dict)]

@@ -560,8 +560,7 @@ class Worker:
             reply = self.client.info("server", target_nodes=RedisCluster.ALL_NODES)
         else:
             reply = self.client.info("server")
-        infos = [reply] if "run_id" in reply else [v for v in reply.values() if isinstance(v, dict)]
-        run_ids = frozenset(str(info["run_id"]) for info in infos)
+        run_ids = frozenset(str(info["run_id"]) for info in redis_client.info_per_server(reply, "run_id"))
         before, self.redis_run_ids = self.redis_run_ids, run_ids
         if before is None or run_ids == before:
             return False

@@ -18,6 +18,7 @@ from api.deps import RedisDep, SettingsDep, SubscriberToken
 from api.routers.alarms import id_tuple
 from api.schemas import Health, Readiness, ServiceStatus
 from services import keys
+from services.redis_client import info_per_server
 from services.settings import Settings
 
 router = APIRouter(tags=["ops"])
@@ -35,9 +36,8 @@ METRICS_REDIS_TIMEOUT_S = 2.0  # the Redis-held part of a scrape, at most (Prome
 
 def redis_version(info: dict) -> tuple[int, ...]:
     """(major, minor) from an `INFO server` reply (a cluster client's may be keyed by node: the oldest)."""
-    if "redis_version" not in info:
-        return min(redis_version(node) for node in info.values() if isinstance(node, dict))
-    return tuple(int(part) for part in str(info["redis_version"]).split(".")[:2])
+    return min(tuple(int(part) for part in str(node["redis_version"]).split(".")[:2])
+               for node in info_per_server(info, "redis_version"))
 
 
 def memory_full(info: dict) -> str | None:
@@ -47,16 +47,14 @@ def memory_full(info: dict) -> str | None:
     nothing: the service requires maxmemory-policy noeviction, under which that is the rule exactly.
     Read, not probed with a write: no key to name, nothing written per check, every node of a cluster
     seen in one call (a probe key lands on one slot's node)."""
-    if "used_memory" not in info:
-        return next(filter(None, (memory_full(node) for node in info.values() if isinstance(node, dict))),
-                    None)
-    maxmemory = int(info.get("maxmemory") or 0)
-    used = int(info["used_memory"]) - int(info.get("mem_not_counted_for_evict") or 0)
-    if not maxmemory or used <= maxmemory:
-        return None
-    policy = info.get("maxmemory_policy", "?")
-    return (f"redis full: {used / 2**20:.1f} MiB used over maxmemory {maxmemory / 2**20:.1f} MiB "
-            f"(policy {policy}), writes refused")
+    for node in info_per_server(info, "used_memory"):
+        maxmemory = int(node.get("maxmemory") or 0)
+        used = int(node["used_memory"]) - int(node.get("mem_not_counted_for_evict") or 0)
+        if maxmemory and used > maxmemory:
+            policy = node.get("maxmemory_policy", "?")
+            return (f"redis full: {used / 2**20:.1f} MiB used over maxmemory {maxmemory / 2**20:.1f} MiB "
+                    f"(policy {policy}), writes refused")
+    return None
 
 
 async def memory_info(client: Any) -> dict:
