@@ -577,11 +577,8 @@ class Worker:
         log(f"{self.name}: redis restarted and lost its data (new run_id, no consumer group on the due "
             "streams): the detector states it held restart at zero, and the due work, predictions and "
             "alarms it held are gone (the service's Redis keeps nothing on disk)")
-        self.forget_in_flight()
-        self.tiles.clear()
-        self.final.clear()
-        self.fused.clear()
-        self.preds.clear()
+        self.forget_in_flight()  # (the waiting predictions with it: `_forget_raw` has none to make)
+        self._forget_raw()
         self.committed.clear()
         self.target_index = TargetIndex()
         return True
@@ -1467,9 +1464,10 @@ class Worker:
             self._reset_interner()
 
     def _forget_raw(self) -> None:
-        """Idle past obs_ttl_s: drop the raw reports, fused steps, predictions and vehicle ids cached
-        from Redis, whose copies there have expired by now (privacy by design: no position kept in a
-        worker's memory longer than in Redis; `_prune` only runs while there is work)."""
+        """Drop the raw reports, fused steps, predictions and vehicle ids cached from Redis: idle past
+        obs_ttl_s, their copies there have expired by now (privacy by design: no position kept in a
+        worker's memory longer than in Redis; `_prune` only runs while there is work); after a Redis
+        restart that lost its data, they are of a past that is gone."""
         if self.tiles or self.fused or self.preds or self.interner.names:
             self.preds.clear()
             self._reset_interner()
