@@ -5,8 +5,9 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -850,43 +851,59 @@ def test_an_idle_worker_forgets_the_positions_it_cached(redis_url: str, artifact
     assert service_alarms(settings) == expected_alarms and ("hv-0", 61) in expected_alarms
 
 
+def _ride_out_refused_writes(
+    redis_url: str, artifacts: Path, capsys: pytest.CaptureFixture[str], seed: int,
+    refuse: Callable[[redis.Redis], Any], accept: Callable[[redis.Redis], Any],
+) -> str:
+    """A worker with the last steps' predictions waiting when Redis starts refusing every write
+    (`refuse`), until it accepts them again (`accept`): the worker must not raise, and nothing may be
+    lost: its predictions refused, their entries were not acknowledged either (an XACK may pass where
+    a SET does not), so the next owner redoes them and finds exactly the offline result. Returns what
+    the first worker logged meanwhile."""
+    settings = make_settings(redis_url, artifacts)
+    fleet = build_fleet(steps=100, abnormal_at=70, seed=seed)
+    predictor, detector = load_models(settings)
+    expected_alarms, expected_counts = offline_reference(fleet, predictor, detector)
+    client = redis.Redis.from_url(redis_url)
+    ingest(settings, fleet, range(0, 60))
+    first = Worker(settings, "w-refused", models=(predictor, detector))
+    while first.buffer or not first.pending:  # every step detected, the last ones' predictions waiting
+        first.run_once()
+    assert first.pending[-1].acks
+    capsys.readouterr()
+    refuse(client)
+    try:
+        for _ in range(6):  # its waiting predictions, then its heartbeat (a pipeline's ZADD), refused
+            assert first.run_round() > 0
+    finally:
+        accept(client)
+    assert first.run_round() == 0
+    err = capsys.readouterr().err
+    first.shutdown()
+    ingest(settings, fleet, range(60, 100))
+    drain(Worker(settings, "w-next", models=(predictor, detector)), settings)
+    assert service_alarms(settings) == expected_alarms and expected_alarms
+    counts = committed_counts(settings, detector)
+    assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
+    return err
+
+
 def test_a_redis_out_of_memory_is_ridden_out_like_an_outage(redis_url: str, artifacts: Path,
                                                            capsys: pytest.CaptureFixture[str]) -> None:
     """Redis at its maxmemory (noeviction) refuses writes: the worker waits for it like for an outage
     (found by a review: OutOfMemoryError from the first EVALSHA or pipeline killed it, and every
     replacement in turn), logs once that it began, naming maxmemory, and once that it ended, and
-    nothing is lost: its predictions refused, their entries were not acknowledged either (an XACK
-    is allowed out of memory), so the next owner redoes them and finds exactly the offline result."""
+    nothing is lost (`_ride_out_refused_writes`)."""
     from services.worker import out_of_memory
 
-    settings = make_settings(redis_url, artifacts)
-    fleet = build_fleet(steps=100, abnormal_at=70, seed=10)
-    predictor, detector = load_models(settings)
-    expected_alarms, expected_counts = offline_reference(fleet, predictor, detector)
-    client = redis.Redis.from_url(redis_url)
-    ingest(settings, fleet, range(0, 60))
-    first = Worker(settings, "w-oom", models=(predictor, detector))
-    while first.buffer or not first.pending:  # every step detected, the last ones' predictions waiting
-        first.run_once()
-    assert first.pending[-1].acks
-    capsys.readouterr()
-    client.config_set("maxmemory-policy", "noeviction")
-    client.config_set("maxmemory", 1)  # every write refused from here on
-    try:
-        for _ in range(6):  # its waiting predictions, then its heartbeat (a pipeline's ZADD), refused
-            assert first.run_round() > 0
-    finally:
-        client.config_set("maxmemory", 0)
-    assert first.run_round() == 0
-    err = capsys.readouterr().err
+    def refuse(client: redis.Redis) -> None:
+        client.config_set("maxmemory-policy", "noeviction")
+        client.config_set("maxmemory", 1)  # every write refused from here on
+
+    err = _ride_out_refused_writes(redis_url, artifacts, capsys, 10, refuse,
+                                   lambda client: client.config_set("maxmemory", 0))
     assert err.count("redis out of memory") == 1 and "maxmemory" in err, err
     assert err.count("redis accepts writes again after") == 1, err
-    first.shutdown()
-    ingest(settings, fleet, range(60, 100))
-    drain(Worker(settings, "w-next", models=(predictor, detector)), settings)
-    assert service_alarms(settings) == expected_alarms
-    counts = committed_counts(settings, detector)
-    assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
     # the same reply wrapped by an older server's script error is recognised by its text
     assert out_of_memory(redis.ResponseError(
         "Error running script (call to f_0): @user_script:5: -OOM command not allowed when used memory "
@@ -899,33 +916,15 @@ def test_a_redis_that_turned_replica_is_ridden_out_like_an_outage(redis_url: str
     """A worker whose Redis URL names a node a failover made a replica gets READONLY on every write
     (MISCONF alike, for a failed RDB save): it waited for nothing and died, and every replacement in
     turn (helper-40's review). It waits now, says so once, naming HVWATCH_REDIS_URL, and loses
-    nothing once the node takes writes again."""
+    nothing once the node takes writes again (`_ride_out_refused_writes`)."""
     from services.worker import read_only
 
-    settings = make_settings(redis_url, artifacts)
-    fleet = build_fleet(steps=100, abnormal_at=70, seed=11)
-    predictor, detector = load_models(settings)
-    expected_alarms, _counts = offline_reference(fleet, predictor, detector)
-    client = redis.Redis.from_url(redis_url)
-    ingest(settings, fleet, range(0, 60))
-    first = Worker(settings, "w-replica", models=(predictor, detector))
-    while first.buffer or not first.pending:
-        first.run_once()
-    capsys.readouterr()
-    client.replicaof("127.0.0.1", 1)  # a replica of a primary that is not there: it refuses writes
-    try:
-        for _ in range(4):
-            assert first.run_round() > 0
-    finally:
-        client.replicaof("NO", "ONE")
-    assert first.run_round() == 0
-    err = capsys.readouterr().err
+    # a replica of a primary that is not there refuses writes; NO ONE makes it a primary again
+    err = _ride_out_refused_writes(redis_url, artifacts, capsys, 11,
+                                   lambda client: client.replicaof("127.0.0.1", 1),
+                                   lambda client: client.replicaof("NO", "ONE"))
     assert err.count("redis refuses writes") == 1 and "HVWATCH_REDIS_URL" in err, err
     assert err.count("redis accepts writes again after") == 1, err
-    first.shutdown()
-    ingest(settings, fleet, range(60, 100))
-    drain(Worker(settings, "w-primary", models=(predictor, detector)), settings)
-    assert service_alarms(settings) == expected_alarms and expected_alarms
     assert read_only(redis.ResponseError("MISCONF Redis is configured to save RDB snapshots, but ..."))
     assert not read_only(redis.ResponseError("WRONGTYPE Operation against a key"))
 
