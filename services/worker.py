@@ -627,10 +627,11 @@ class Worker:
             try:
                 reply = self._read_due(block)
             except redis.ResponseError as exc:
-                if "NOGROUP" not in str(exc):
+                if not str(exc).startswith(("NOGROUP", "UNBLOCKED")):
                     raise
                 # the stream or its group vanished (a restart without the data, unnoticed; a flush; a
-                # trimmed-away stream): take over afresh
+                # quiet partition's stream expired, state_ttl_s after its last entry): NOGROUP when it
+                # was gone before the read, UNBLOCKED when it went during a blocking one; take over afresh
                 if self._redis_restarted():
                     return 0  # (everything in flight forgotten: the partitions are taken over again)
                 log(f"{self.name}: consumer group missing ({exc}); re-creating")

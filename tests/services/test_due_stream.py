@@ -47,12 +47,12 @@ def _drain(worker: Worker, client: redis.Redis, settings: Settings) -> None:
     raise AssertionError("the worker did not drain the due streams in time")
 
 
-def test_the_worker_goes_on_when_a_due_stream_expired(redis_url: str, tmp_path: Path) -> None:
+def _expiring_setup(redis_url: str, tmp_path: Path, **overrides):
     doc = {"schema": "hvwatch.detector/1",
            "noise_levels": {"0": {"cusum": {"mu0": 0.05, "sigma0": 0.05, "mu1": 1.0, "sigma1": 0.5}}}}
     (tmp_path / "highway-cv.detector.json").write_text(json.dumps(doc))
     settings = Settings(redis_url=redis_url, predictor="cv", artifacts_dir=tmp_path, max_clock_skew_s=0,
-                        due_grace_ms=0, partitions=4)
+                        due_grace_ms=0, partitions=4, **overrides)
     fleet = build_fleet(steps=120, abnormal_at=70)
     predictor, detector = load_models(settings)
     expected_alarms, _counts = offline_reference(fleet, predictor, detector)
@@ -63,9 +63,37 @@ def test_the_worker_goes_on_when_a_due_stream_expired(redis_url: str, tmp_path: 
     # those with entries expire (the worker makes the others, empty, for its consumer group)
     streams = [keys.due_stream(p) for p in range(settings.partitions) if client.xlen(keys.due_stream(p))]
     assert streams and all(0 < client.pttl(s) <= settings.state_ttl_s * 1000 for s in streams)
-    for stream in streams:  # as if state_ttl_s had passed in silence (the data keys live on here)
-        client.delete(stream)
+    return settings, fleet, expected_alarms, client, worker, streams
+
+
+def _second_half_alarms(settings: Settings, fleet, client: redis.Redis,
+                        worker: Worker) -> set[tuple[str, int]]:
     _ingest(settings, fleet, range(60, 120))
     _drain(worker, client, settings)
-    alarms = {(f[b"target_id"].decode(), int(f[b"step"]) - STEP0) for _i, f in client.xrange(keys.ALARMS)}
+    return {(f[b"target_id"].decode(), int(f[b"step"]) - STEP0) for _i, f in client.xrange(keys.ALARMS)}
+
+
+def test_the_worker_goes_on_when_a_due_stream_expired(redis_url: str, tmp_path: Path) -> None:
+    settings, fleet, expected_alarms, client, worker, streams = _expiring_setup(redis_url, tmp_path)
+    for stream in streams:  # as if state_ttl_s had passed in silence (the data keys live on here)
+        client.delete(stream)
+    alarms = _second_half_alarms(settings, fleet, client, worker)
+    assert alarms == expected_alarms and ("hv-0", 71) in alarms
+
+
+def test_the_worker_goes_on_when_a_due_stream_expires_during_its_blocking_read(
+        redis_url: str, tmp_path: Path) -> None:
+    """An idle worker blocks in XREADGROUP; a stream expiring then answers UNBLOCKED (not NOGROUP), which
+    had stopped the worker and with it `hvwatch up`, after any ten quiet minutes."""
+    settings, fleet, expected_alarms, client, worker, streams = _expiring_setup(
+        redis_url, tmp_path, worker_block_ms=3000)
+    assert not worker.buffer and not worker.pending  # so the next read blocks
+    for stream in streams:
+        client.pexpire(stream, 200)
+    started = time.monotonic()
+    assert worker.run_once() == 0
+    assert time.monotonic() - started < 2.5  # woken by the expiry, not by the block's end
+    for stream in streams:  # made again with the consumer group
+        assert [g["name"] for g in client.xinfo_groups(stream)] == [keys.GROUP.encode()]
+    alarms = _second_half_alarms(settings, fleet, client, worker)
     assert alarms == expected_alarms and ("hv-0", 71) in alarms
