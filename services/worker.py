@@ -124,6 +124,7 @@ from services.windows import HORIZON_STEPS
 from services.worker_stats import BATCH_BUCKETS, LATENCY_BUCKETS_S, Stats
 
 FRESH_STEPS = 10  # raw lists of the last 1 s are re-read for late reports
+PRUNE_EVERY_STEPS = 10  # the caches of raw reports and fused steps are cut back once per 1 s of steps
 REGIONS_REFRESH_S = 0.25
 POLL_NAP_S = 0.002  # while a region step waits for its grace deadline
 PREDICT_CHUNK_TARGETS = 128  # waiting predictions run in chunks of about this many targets
@@ -352,6 +353,7 @@ class Worker:
         self.interner = Interner()
         self.interner_resets = 0
         self._worked_at = time.monotonic()  # the last round that processed or predicted something
+        self._pruned_step = 0  # the newest step when `_prune` last cut the caches of raw reports back
         self.restarted_regions: set[str] = set()  # logged once each (`_state_from_blob`)
         self.target_index = TargetIndex()  # the entries of GET /v1/targets' index this worker wrote
         self.tiles: dict[tuple[str, int], TileStep] = {}
@@ -1446,9 +1448,15 @@ class Worker:
             adopt_fresher_rows(tr, tracks[other], stale, step)
 
     def _prune(self, items: list[Item]) -> None:
+        """Cut the caches back to what the next waves read. The raw reports and fused steps go once per
+        `PRUNE_EVERY_STEPS` (a scan of their keys per wave would cost more than the rest of it), so none
+        is kept in memory more than `raw_cache_steps()` behind the newest step processed (privacy by
+        design: far less than their obs_ttl_s in Redis; a cut by the caches' size had let a busy worker
+        keep them for ~110 s)."""
         newest = max(it.step for it in items)
         horizon = newest - HIST - FRESH_STEPS - 5
-        if len(self.tiles) > 4 * HIST * max(1, len(self.active)) * 9:
+        if newest - self._pruned_step >= PRUNE_EVERY_STEPS:
+            self._pruned_step = newest
             for key in [k for k in self.tiles if k[1] < horizon]:
                 del self.tiles[key]
                 self.final.discard(key)
@@ -1463,6 +1471,11 @@ class Worker:
                     del table[region]
         if len(self.interner.names) > INTERNER_MAX_IDS:
             self._reset_interner()
+
+    @staticmethod
+    def raw_cache_steps() -> int:
+        """How far behind the newest step processed a cached raw report or fused step can be (steps)."""
+        return HIST + FRESH_STEPS + 5 + PRUNE_EVERY_STEPS
 
     def _forget_raw(self) -> None:
         """Drop the raw reports, fused steps, predictions and vehicle ids cached from Redis: idle past
