@@ -56,3 +56,37 @@ def info_per_server(reply: dict[str, Any], field: str) -> list[dict[str, Any]]:
     if field in reply:
         return [reply]
     return [node for node in reply.values() if isinstance(node, dict)]
+
+
+
+FIX_PERSISTENCE = "run it with --save '' --appendonly no (README: Privacy by design)"
+
+
+def disk_persistence(client: SyncClient) -> str | None:
+    """What is wrong with the server's persistence for this service, as the rest of a log line after
+    "redis ", or None: it (or any node of a cluster) writes its data to disk, by RDB snapshots
+    (`save`) or an append-only file, where raw positions outlive their TTLs until the file is
+    rewritten. The service's own Redis runs without either (privacy by design); an operator's is
+    checked, not changed. A server that refuses CONFIG (a managed Redis may rename it) cannot be
+    checked, which is said too."""
+    try:
+        if isinstance(client, RedisCluster):
+            replies = [client.config_get(name, target_nodes=RedisCluster.ALL_NODES)
+                       for name in ("save", "appendonly")]
+        else:
+            replies = [client.config_get(name) for name in ("save", "appendonly")]
+    except redis.ResponseError as exc:
+        return f"persistence could not be checked (CONFIG GET refused: {exc}): {FIX_PERSISTENCE}"
+    found: set[str] = set()
+    for name, reply in zip(("save", "appendonly"), replies, strict=True):
+        per_node = [reply] if name in reply or not reply else list(reply.values())  # a cluster's by node
+        for node in per_node:
+            value = str(node.get(name) or "")
+            if name == "save" and value.strip():
+                found.add(f"RDB snapshots (save {value!r})")
+            if name == "appendonly" and value == "yes":
+                found.add("an append-only file (appendonly yes)")
+    if not found:
+        return None
+    return (f"writes its data to disk, {' and '.join(sorted(found))}: the raw positions then outlive "
+            f"their TTLs in its files until they are rewritten; {FIX_PERSISTENCE}")

@@ -564,6 +564,10 @@ class Worker:
             reply = self.client.info("server")
         run_ids = frozenset(str(info["run_id"]) for info in redis_client.info_per_server(reply, "run_id"))
         before, self.redis_run_ids = self.redis_run_ids, run_ids
+        if run_ids != before:  # a server started anew (or first met) may have another configuration
+            persistence = redis_client.disk_persistence(self.client)
+            if persistence:
+                log(f"{self.name}: redis {persistence}")
         if before is None or run_ids == before:
             return False
         # the partitions this worker held (every one, if none): their groups exist unless data was lost

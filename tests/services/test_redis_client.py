@@ -1,10 +1,14 @@
-"""Opening Redis: the API's pool waits for a free connection instead of failing a burst."""
+"""Opening Redis: the API's pool waits for a free connection instead of failing a burst; a Redis that
+writes its data to disk is found, on one server and on any node of a cluster."""
 
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import redis
+from redis.cluster import RedisCluster
 
 from services import redis_client
 from services.settings import Settings
@@ -28,3 +32,49 @@ def test_a_burst_beyond_the_pool_waits_for_connections(redis_url: str) -> None:
 
     replies, opened = asyncio.run(go())
     assert replies == [None] * 20 and opened <= 2
+
+
+@contextmanager
+def saving(client: redis.Redis, save: str = "3600 1", appendonly: str = "no") -> Iterator[None]:
+    """The server configured to write its data to disk (in its --dir, a test folder), then back."""
+    client.config_set("save", save)
+    client.config_set("appendonly", appendonly)
+    try:
+        yield
+    finally:
+        client.config_set("appendonly", "no")
+        client.config_set("save", "")
+
+
+def test_a_redis_that_writes_to_disk_is_found(redis_url: str) -> None:
+    """Found by a privacy review: an operator's Redis with the stock `save` wrote the raw positions
+    into dump.rdb, and nothing said so (the service's own Redis runs with --save '' --appendonly no)."""
+    client = redis.Redis.from_url(redis_url)
+    assert redis_client.disk_persistence(client) is None
+    with saving(client):
+        found = redis_client.disk_persistence(client)
+    assert found is not None and "RDB snapshots (save '3600 1')" in found and "--save ''" in found
+    with saving(client, save="", appendonly="yes"):
+        found = redis_client.disk_persistence(client)
+    assert found is not None and "append-only file" in found and "RDB" not in found
+    assert redis_client.disk_persistence(client) is None
+
+
+def test_a_cluster_node_that_writes_to_disk_is_found(redis_cluster3_url: str) -> None:
+    cluster = RedisCluster.from_url(redis_cluster3_url)
+    assert redis_client.disk_persistence(cluster) is None
+    last = cluster.get_nodes()[-1]  # one node of three, not the one the URL names
+    with saving(redis.Redis(host=last.host, port=last.port)):
+        found = redis_client.disk_persistence(cluster)
+    assert found is not None and "RDB snapshots" in found
+
+
+def test_a_redis_that_refuses_config_cannot_be_checked(redis_url: str) -> None:
+    client = redis.Redis.from_url(redis_url)
+    client.acl_setuser("no-config", enabled=True, nopass=True, commands=["+@all", "-config"], keys=["*"])
+    try:
+        limited = redis.Redis.from_url(redis_url, username="no-config")
+        found = redis_client.disk_persistence(limited)
+    finally:
+        client.acl_deluser("no-config")
+    assert found is not None and found.startswith("persistence could not be checked")

@@ -872,6 +872,28 @@ def test_a_busy_worker_keeps_no_raw_report_far_behind_its_newest_step(redis_url:
     assert service_alarms(settings) == expected_alarms and ("hv-0", 301) in expected_alarms
 
 
+def test_the_worker_says_when_redis_writes_its_data_to_disk(redis_url: str, artifacts: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """Once per server met (its first round, and a Redis restarted with another run_id): the raw
+    positions would outlive their TTLs in an RDB or AOF file (`redis_client.disk_persistence`)."""
+    settings = make_settings(redis_url, artifacts)
+    client = redis.Redis.from_url(redis_url)
+    worker = Worker(settings, "w-disk", models=load_models(settings))
+    worker.run_round()
+    assert "writes its data" not in capsys.readouterr().err
+    client.config_set("save", "3600 1")
+    try:
+        worker.run_round()
+        assert "writes its data" not in capsys.readouterr().err  # the same server: checked once
+        worker.redis_run_ids = frozenset({"another run"})  # as at a reconnect to a restarted Redis
+        worker.away_since, worker.away_kind = time.monotonic(), "unreachable"
+        worker.run_round()
+        said = capsys.readouterr().err
+    finally:
+        client.config_set("save", "")
+    assert "w-disk: redis writes its data to disk, RDB snapshots (save '3600 1')" in said
+
+
 def _ride_out_refused_writes(
     redis_url: str, artifacts: Path, capsys: pytest.CaptureFixture[str], seed: int,
     refuse: Callable[[redis.Redis], Any], accept: Callable[[redis.Redis], Any],
