@@ -19,17 +19,17 @@ one-node one, which refuses a cross-slot request (CROSSSLOT) as any cluster does
 
 | key | type | holds | lifetime |
 |---|---|---|---|
-| `hv:{p<k>}:due` | stream | an entry per (region, step) at its first report | `state_ttl_s` (stream too) |
+| `hv:{p<k>}:due` | stream | an entry per (region, step) at its first report | `state_ttl_s` (stream too) * |
 | `hv:{p<k>}:obs:<region>:<step>` | list | raw observation chunks of a 10 Hz step | `obs_ttl_s` (1st chunk) |
 | `hv:{p<k>}:mark:<region>:<step>` | string | first-arrival time (ms) of a region step | `obs_ttl_s` |
 | `hv:{p<k>}:guards:<cav>:<seq // 64>` | hash | replay guards: seq -> digest of its writes | `replay_ttl_s` |
 | `hv:{p<k>}:state:<region>` | hash | `step` (last committed), `blob` (detector state) | `region_data_ttl_s` |
 | `hv:{p<k>}:track:<region>` | string | heading chain and latest prediction per target | `region_data_ttl_s` |
-| `hv:{p<k>}:pred:<region>:<step>` | string | first predicted point of targets at `step` | `obs_ttl_s` |
+| `hv:{p<k>}:pred:<region>:<step>` | string | targets' next point, position, heading at `step` | `obs_ttl_s` |
 | `hv:{p<k>}:lease` | string | the consumer that owns the partition | `lease_ttl_ms` |
 | `hv:{p<k>}:regions` | zset | its regions -> last committed step (-1: no commit yet) | `region_data_ttl_s` |
 | `hv:{p<k>}:where:<target>` | string | its region that last saw the target | `region_data_ttl_s` + 10 s |
-| `hv:{g}:alarms` | stream | alarms | ~`alarms_maxlen`; `alarms_ttl_s` |
+| `hv:{g}:alarms` | stream | alarms | ~`alarms_maxlen`; `alarms_ttl_s` * |
 | `hv:{g}:published:<region>` | string | its newest step whose alarms are in the stream | `state_ttl_s` |
 | `hv:workers` | zset | consumer name -> last heartbeat (ms) | pruned |
 | `hv:stats` | hash | counters the workers add to (batches, inference time, histograms) | forever |
@@ -38,6 +38,9 @@ one-node one, which refuses a cross-slot request (CROSSSLOT) as any cluster does
 (`target_forget_steps`): an idle region's targets (ids, statistics, last positions) go when the next
 commit would have dropped them anyway. Lifetimes count from a key's last write, except the raw
 chunks' (from the step's first chunk: a late sample does not keep the others alive).
+* The streams' entries are trimmed by age at each entry added, and by the workers every 10 s (the
+alarm stream by each worker, a due stream by its owner), so that a stream gone quiet keeps none
+longer (`Worker._trim_by_age`).
 """
 
 from __future__ import annotations

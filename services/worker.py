@@ -124,6 +124,7 @@ from services.windows import HORIZON_STEPS
 from services.worker_stats import BATCH_BUCKETS, LATENCY_BUCKETS_S, Stats
 
 FRESH_STEPS = 10  # raw lists of the last 1 s are re-read for late reports
+TRIM_EVERY_S = 10.0  # the alarm stream and the owned due streams are trimmed by age this often
 PRUNE_EVERY_STEPS = 10  # the caches of raw reports and fused steps are cut back once per 1 s of steps
 REGIONS_REFRESH_S = 0.25
 POLL_NAP_S = 0.002  # while a region step waits for its grace deadline
@@ -207,6 +208,12 @@ if added then
   redis.call('PEXPIRE', KEYS[1], ARGV[3])
 end
 return out
+""")
+
+# KEYS: a stream. ARGV: the lifetime of its entries, ms. Drops the entries older than that (exact MINID
+# by the server's clock); a stream that does not exist stays so.
+TRIM_BY_AGE_LUA = LuaScript(SERVER_MS_LUA + """
+return redis.call('XTRIM', KEYS[1], 'MINID', string.format('%.0f', server_ms() - tonumber(ARGV[1])))
 """)
 
 # KEYS: a due stream. ARGV: the group, this worker's consumer, the idle bound ms. Deletes the group's
@@ -372,6 +379,7 @@ class Worker:
         self.active: set[str] = set()
         self._active_at = 0.0
         self._rebalance_at = 0.0
+        self._trim_at = 0.0  # when `_trim_by_age` runs next (monotonic s)
         self.stats = Stats()
         self.stop_event = threading.Event()
         # detected waves waiting for their predictions, oldest first
@@ -421,6 +429,17 @@ class Worker:
                 self.owned.discard(p)
                 self._drop_partition(p)
         self._log_ownership(desired, len(alive))
+
+    def _trim_by_age(self) -> None:
+        """Drop the alarms older than alarms_ttl_s, and the entries of this worker's due streams older
+        than state_ttl_s. Each stream is trimmed so whenever one is added to it, but a stream that
+        went quiet kept its oldest entries until the key expired, its lifetime after its LAST entry:
+        up to twice the documented lifetime (found by a privacy review); this bounds it to
+        `TRIM_EVERY_S` more while a worker runs."""
+        calls = [ScriptCall(TRIM_BY_AGE_LUA, [keys.ALARMS], [int(self.settings.alarms_ttl_s * 1000)])]
+        calls += [ScriptCall(TRIM_BY_AGE_LUA, [keys.due_stream(p)], [int(self.settings.state_ttl_s * 1000)])
+                  for p in sorted(self.owned)]
+        run_scripts(self.client, calls)
 
     def _log_ownership(self, desired: set[int], n_alive: int) -> None:
         """One line per partition this worker no longer holds (given up by rank, or its lease lost: it
@@ -625,6 +644,9 @@ class Worker:
         if now >= self._rebalance_at:
             self.rebalance()
             self._rebalance_at = now + self.settings.lease_ttl_ms / 3000.0
+        if now >= self._trim_at:
+            self._trim_by_age()
+            self._trim_at = now + TRIM_EVERY_S
         if self.owned:
             # Read every round (held-back steps must not stop newer entries from arriving). Block only
             # when nothing waits: Redis times blocked reads out at its `hz` resolution (100 ms by

@@ -894,6 +894,29 @@ def test_the_worker_says_when_redis_writes_its_data_to_disk(redis_url: str, arti
     assert "w-disk: redis writes its data to disk, RDB snapshots (save '3600 1')" in said
 
 
+def test_quiet_streams_lose_their_old_entries_on_time(redis_url: str, artifacts: Path) -> None:
+    """Found by a privacy review: the alarm stream and the due streams were trimmed by age only when an
+    entry was added, so once they went quiet their oldest entries lived until the key expired,
+    alarms_ttl_s (state_ttl_s) after the LAST entry: up to twice the documented lifetime. A worker
+    trims them by age every TRIM_EVERY_S."""
+    settings = make_settings(redis_url, artifacts, alarms_ttl_s=60, state_ttl_s=120)
+    client = redis.Redis.from_url(redis_url)
+    worker = Worker(settings, "w-trim", models=load_models(settings))
+    worker.run_once()  # takes the partitions over (and trims: nothing yet)
+    now_ms = int(client.time()[0]) * 1000
+    streams = {keys.ALARMS: 60_000, keys.due_stream(0): 120_000}
+    for stream, lifetime_ms in streams.items():
+        client.xadd(stream, {"f": "old"}, id=f"{now_ms - lifetime_ms - 2_000}-0")
+        client.xadd(stream, {"f": "young"}, id=f"{now_ms - lifetime_ms + 30_000}-0")
+    client.xgroup_setid(keys.due_stream(0), keys.GROUP, "$")  # read already: only their age matters
+    worker.run_once()
+    assert len(client.xrange(keys.ALARMS)) == 2  # not before TRIM_EVERY_S
+    worker._trim_at = 0.0
+    worker.run_once()
+    for stream in streams:
+        assert [f[b"f"] for _id, f in client.xrange(stream)] == [b"young"], stream
+
+
 def _ride_out_refused_writes(
     redis_url: str, artifacts: Path, capsys: pytest.CaptureFixture[str], seed: int,
     refuse: Callable[[redis.Redis], Any], accept: Callable[[redis.Redis], Any],
