@@ -291,6 +291,11 @@ class Settings(BaseSettings):
     alarm_mode_s: float = Field(
         3.0, ge=0.0, description="a target reads mode 'alarm' this long after an alarm"
     )
+    targets_lookup: Literal["all", "alarmed"] = Field(
+        "all", description="which targets GET /v1/targets/{id} shows a subscriber: 'all' tracked (the "
+        "latest position of any HV seen within the forget window), or only those 'alarmed' since "
+        "they were first seen (data minimisation: any other id is 404, as an unknown one)"
+    )
 
     @field_validator("cav_tokens", "subscriber_tokens", mode="before")
     @classmethod

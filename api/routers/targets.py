@@ -7,6 +7,8 @@ lookup reads those entries (one GET per partition, pipelined), then only the sta
 those only a state whose bytes hold the id (as its JSON string: the ids list of the blob's header,
 `RegionState.to_blob`) is decoded; the freshest one answers, with its region's track blob. Before the
 index every region's state was read: megabytes per request at a city's hundreds of regions.
+With `HVWATCH_TARGETS_LOOKUP=alarmed` only a target with an alarm since it was first seen is shown;
+any other is the same 404 as an unknown id, so a subscriber cannot tell a tracked HV from none.
 """
 
 from __future__ import annotations
@@ -32,7 +34,8 @@ router = APIRouter(prefix="/v1", tags=["targets"])
     responses={
         401: {"description": "no bearer token"},
         403: {"description": "not a subscriber token"},
-        404: {"description": "no such target in any active region"},
+        404: {"description": "no such target in any active region (with HVWATCH_TARGETS_LOOKUP=alarmed: "
+                             "or none with an alarm)"},
     },
     summary="what the service currently knows about one target",
 )
@@ -62,8 +65,11 @@ async def get_target(
             continue  # a corrupt or foreign state (the worker restarts it at its next step): not a 500
         if view is not None and (best is None or view["step"] > best["step"]):
             best, best_partition = view, partition
+    if best is not None and settings.targets_lookup == "alarmed" and best["last_alarm_step"] is None:
+        best = None
     if best is None:
-        raise HTTPException(404, detail=f"target {target_id!r} is not tracked in any active region")
+        which = "" if settings.targets_lookup == "all" else " with an alarm"
+        raise HTTPException(404, detail=f"target {target_id!r} is not tracked{which} in any active region")
     track_blob = await client.get(keys.region_track(best_partition, best["region"]))
     if track_blob is not None:
         try:

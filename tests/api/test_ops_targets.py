@@ -145,8 +145,10 @@ def test_unknown_target_is_404_and_tokens_are_checked(live_api: LiveApi) -> None
         assert reply.status_code == 404 and "'lane/7'" in reply.json()["detail"], reply.text
 
 
-def _commit_region(client, settings, region: str, step: int, ids: list[str], track_ids: list[str]) -> None:
-    """A region's committed state and track blobs, as a worker writes them (no worker needed)."""
+def _commit_region(client, settings, region: str, step: int, ids: list[str], track_ids: list[str],
+                   alarmed: tuple[str, ...] = ()) -> None:
+    """A region's committed state and track blobs, as a worker writes them (no worker needed); the
+    targets `alarmed` had an alarm 10 steps before."""
     import numpy as np
 
     from services import keys
@@ -158,7 +160,8 @@ def _commit_region(client, settings, region: str, step: int, ids: list[str], tra
     n = len(ids)
     st.ids, st.det = list(ids), detector.init(n)
     st.det["stat"][:] = np.arange(n) + step / 1000
-    st.last_step, st.first_step, st.last_alarm = np.full(n, step), np.full(n, step - 100), np.full(n, -1)
+    st.last_step, st.first_step = np.full(n, step), np.full(n, step - 100)
+    st.last_alarm = np.array([step - 10 if t in alarmed else -1 for t in ids], dtype=np.int64)
     st.z_lon, st.z_lat = np.full(n, -72.26), np.full(n, 41.81)
     p = keys.partition_of(region, settings.partitions)
     client.hset(keys.region_state(p, region), mapping={"step": step, "blob": st.to_blob(detector, region)})
@@ -197,6 +200,27 @@ def test_target_lookup_reads_the_freshest_region_that_holds_it(live_api: LiveApi
         body = views[t].json()
         assert (body["target_id"], body["region"], body["prediction"]["step"]) == (t, "1000_2000", 501)
     assert missing.status_code == 404
+
+
+def test_target_lookup_can_be_kept_to_alarmed_targets(api_settings) -> None:
+    """Data minimisation (a privacy review: any subscriber could follow any tracked HV's position):
+    with targets_lookup 'alarmed' a target without an alarm is the same 404 as an unknown id."""
+    import redis
+
+    settings = api_settings.model_copy(update={"targets_lookup": "alarmed"})
+    client = redis.Redis.from_url(settings.redis_url)
+    _commit_region(client, settings, "1000_2000", 500, ["hv-1", "hv-2"], ["hv-1", "hv-2"], alarmed=("hv-2",))
+    server, thread, url = start_api(settings)
+    try:
+        with LiveApi(url, settings).client(SUB_TOKEN) as c:
+            quiet, alarmed, unknown = (c.get(f"/v1/targets/{t}") for t in ("hv-1", "hv-2", "hv-3"))
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+    assert alarmed.status_code == 200 and alarmed.json()["last_alarm_step"] == 490, alarmed.text
+    assert quiet.status_code == unknown.status_code == 404
+    assert quiet.json()["detail"] == unknown.json()["detail"].replace("hv-3", "hv-1")
+    assert "with an alarm" in quiet.json()["detail"]
 
 
 def test_target_lookup_reads_only_the_regions_its_index_names(live_api: LiveApi) -> None:
