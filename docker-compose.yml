@@ -29,6 +29,9 @@ x-service-env: &service-env
   # the subscriber token only in a header or the bearer.<token> subprotocol, never in a URL (access
   # logs keep URLs); 1 accepts ?token= too
   HVWATCH_WS_QUERY_TOKEN: ${HVWATCH_WS_QUERY_TOKEN:-0}
+  # GET /v1/targets/{id}: any tracked HV's latest position ('all'), or only targets with an alarm
+  # ('alarmed': data minimisation; the load test's catch-up poll then waits out its drain timeout)
+  HVWATCH_TARGETS_LOOKUP: ${HVWATCH_TARGETS_LOOKUP:-all}
 
 services:
   redis:
