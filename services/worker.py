@@ -361,6 +361,7 @@ class Worker:
         self.interner_resets = 0
         self._worked_at = time.monotonic()  # the last round that processed or predicted something
         self._pruned_step = 0  # the newest step when `_prune` last cut the caches of raw reports back
+        self._interner_from_step: int | None = None  # the newest step when the interner was made
         self.restarted_regions: set[str] = set()  # logged once each (`_state_from_blob`)
         self.target_index = TargetIndex()  # the entries of GET /v1/targets' index this worker wrote
         self.tiles: dict[tuple[str, int], TileStep] = {}
@@ -1495,8 +1496,14 @@ class Worker:
             for table in (self.committed, self.frames, self.neighbours):
                 for region in [r for r in table if r not in keep]:
                     del table[region]
-        if len(self.interner.names) > INTERNER_MAX_IDS:
+        if self._interner_from_step is None:
+            self._interner_from_step = newest
+        # the ids of vehicles gone stay no longer than the forget window (privacy by design: the
+        # region states forget them then), and the table's size stays bounded on a busy worker
+        if (newest - self._interner_from_step > self.settings.target_forget_steps
+                or len(self.interner.names) > INTERNER_MAX_IDS):
             self._reset_interner()
+            self._interner_from_step = newest
 
     @staticmethod
     def raw_cache_steps() -> int:
@@ -1518,6 +1525,7 @@ class Worker:
         read again from Redis when a wave needs them)."""
         self._predict_pending()
         self.interner = Interner()
+        self._interner_from_step = None  # (the newest step at the next `_prune`)
         self.tiles.clear()
         self.fused.clear()
         self.final.clear()

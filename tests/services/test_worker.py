@@ -856,8 +856,9 @@ def test_a_busy_worker_keeps_no_raw_report_far_behind_its_newest_step(redis_url:
     """Found by a privacy review: the raw reports and fused steps a worker caches were cut back only
     once the caches held 4 x 31 x 9 entries per active region, so a busy worker kept positions for
     ~110 s, Redis only for obs_ttl_s (15 s). They are cut back by age now, within `raw_cache_steps()`
-    of the newest step processed (4.6-5.6 s), and the result is still exactly the offline one."""
-    settings = make_settings(redis_url, artifacts)
+    of the newest step processed (4.6-5.6 s); the vehicle ids it interned are dropped once per forget
+    window (they had stayed until 200,000 were interned); the result is still exactly the offline one."""
+    settings = make_settings(redis_url, artifacts, target_forget_steps=100)
     fleet = build_fleet(steps=400, abnormal_at=300, seed=4)
     predictor, detector = load_models(settings)
     expected_alarms, _counts = offline_reference(fleet, predictor, detector)
@@ -866,9 +867,11 @@ def test_a_busy_worker_keeps_no_raw_report_far_behind_its_newest_step(redis_url:
     for start in range(0, 400, 50):
         ingest(settings, fleet, range(start, start + 50))
         drain(worker, settings)
-        newest = max(step for _tile, step in worker.tiles)
-        oldest_behind.append(newest - min(step for _key, step in [*worker.tiles, *worker.fused]))
+        cached = [step for _key, step in [*worker.tiles, *worker.fused]]
+        if cached:  # (none just after the interner's reset)
+            oldest_behind.append(max(cached) - min(cached))
     assert max(oldest_behind) <= Worker.raw_cache_steps() < 60
+    assert len(oldest_behind) >= 5 and worker.interner_resets >= 2, worker.interner_resets  # 400 > 3 x 100
     assert service_alarms(settings) == expected_alarms and ("hv-0", 301) in expected_alarms
 
 
