@@ -8,7 +8,11 @@ import redis
 
 from services import keys
 
-LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.25, 0.5, 1.0, 2.5)
+# 5 ms apart from 25 to 50 ms, where a step's commit and its alarms land (the 30 ms due grace, then the
+# work): with one 25-50 ms bucket the p50 and the p99 both read 50 ms and a drift inside it never showed
+# (found by a soak test); finer up to 250 ms too, where bench-e2e reads its p99 estimate
+LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.02, 0.025, 0.03, 0.035, 0.04, 0.045, 0.05, 0.06, 0.075,
+                     0.1, 0.15, 0.2, 0.25, 0.5, 1.0, 2.5)
 BATCH_BUCKETS = (1, 8, 32, 128, 512, 1024, 2048, 4096, 8192)
 
 
