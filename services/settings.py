@@ -271,7 +271,10 @@ class Settings(BaseSettings):
     )
 
     # --- alarms ----------------------------------------------------------------------------------
-    alarms_maxlen: int = Field(100_000, ge=100, description="the capped alarm stream keeps about this many")
+    alarms_maxlen: int = Field(
+        100_000, ge=100, description="the capped alarm stream keeps about this many (~200 bytes each in "
+        "Redis); whichever of this and alarms_ttl_s comes first bounds how far a `since` resume reaches"
+    )
     alarms_ttl_s: float = Field(
         3600.0, gt=0.0, description="alarms (a target id and its position) leave the stream after this "
         "long, however few there are; a `since` resume reaches back at most this far"
