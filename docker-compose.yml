@@ -32,6 +32,9 @@ x-service-env: &service-env
   # GET /v1/targets/{id}: any tracked HV's latest position ('all'), or only targets with an alarm
   # ('alarmed': data minimisation; the load test's catch-up poll then waits out its drain timeout)
   HVWATCH_TARGETS_LOOKUP: ${HVWATCH_TARGETS_LOOKUP:-all}
+  # one alarm per episode: a target's alarm less than this many seconds after its previous one is
+  # counted, not published (0: every alarm, a target alarming at every step over the threshold)
+  HVWATCH_ALARM_EPISODE_GAP_S: ${HVWATCH_ALARM_EPISODE_GAP_S:-0}
 
 services:
   redis:

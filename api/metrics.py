@@ -106,6 +106,8 @@ class RedisView:
             ("targets_predicted", "target predictions made"),
             ("errors_counted", "prediction errors fed to the detector"),
             ("alarms", "alarms published"),
+            ("alarms_in_episode", "alarms counted but not published: within HVWATCH_ALARM_EPISODE_GAP_S of "
+             "the target's previous one"),
             ("reclaimed", "pending entries taken over with XAUTOCLAIM"),
             ("late_steps", "due steps skipped because already committed"),
             ("held_steps", "due steps held back for a halo neighbour behind them (a crossing target)"),

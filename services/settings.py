@@ -294,6 +294,13 @@ class Settings(BaseSettings):
     alarm_mode_s: float = Field(
         3.0, ge=0.0, description="a target reads mode 'alarm' this long after an alarm"
     )
+    alarm_episode_gap_s: float = Field(
+        0.0, ge=0.0, le=3600.0, description="publish one alarm per episode: a target's alarm less than "
+        "this long after its previous alarm is counted (statistic reset, last_alarm_step, mode) but not "
+        "published; 0 publishes every alarm (a target alarms at every step its statistic stays over "
+        "the threshold). A vehicle's first alarm is always published, so detections and false alarms "
+        "counted per vehicle do not change"
+    )
     targets_lookup: Literal["all", "alarmed"] = Field(
         "all", description="which targets GET /v1/targets/{id} shows a subscriber: 'all' tracked (the "
         "latest position of any HV seen within the forget window), or only those 'alarmed' since "

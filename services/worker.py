@@ -1201,11 +1201,18 @@ class Worker:
         st.last_step[idx] = it.step
         st.z_lon[idx] = lonlat[rows, 0]
         st.z_lat[idx] = lonlat[rows, 1]
+        # one alarm per episode when asked: an alarm within alarm_episode_gap_s of the target's
+        # previous one is counted (its statistic reset, last_alarm_step) but not published
+        gap_steps = round(self.settings.alarm_episode_gap_s * STEP_HZ)
+        previous = st.last_alarm[idx]
+        publish = alarm & ((previous < 0) | (it.step - previous > gap_steps)) if gap_steps > 0 else alarm
         st.last_alarm[idx[alarm]] = it.step
         self.stats.add("errors_counted", int(valid.sum()))
+        if gap_steps > 0:
+            self.stats.add("alarms_in_episode", int(alarm.sum() - publish.sum()))
         out = []
         stat = new_sub["stat"]
-        for i in np.flatnonzero(alarm):
+        for i in np.flatnonzero(publish):
             out.append(
                 {
                     "target_id": names[i],

@@ -920,6 +920,29 @@ def test_quiet_streams_lose_their_old_entries_on_time(redis_url: str, artifacts:
         assert [f[b"f"] for _id, f in client.xrange(stream)] == [b"young"], stream
 
 
+def test_one_alarm_per_episode_when_asked(redis_url: str, artifacts: Path) -> None:
+    """With alarm_episode_gap_s a target's alarm less than that long after its previous one is counted
+    but not published (the soak test: 14 alarms per alarmed target filled the 100,000-alarm cap in 40
+    minutes, under the 1 h a `since` resume is promised): exactly the offline alarms that start an
+    episode, every target's first among them."""
+    settings = make_settings(redis_url, artifacts, alarm_episode_gap_s=1.0)
+    fleet = build_fleet(steps=160, abnormal_at=60, seed=5)
+    predictor, detector = load_models(settings)
+    every_alarm, _counts = offline_reference(fleet, predictor, detector)
+    previous: dict[str, int] = {}
+    episodes = set()
+    for target, step in sorted(every_alarm, key=lambda a: a[1]):
+        if target not in previous or step - previous[target] > 10:
+            episodes.add((target, step))
+        previous[target] = step
+    assert len(episodes) < len(every_alarm)  # (the fleet's abnormal vehicle alarms step after step)
+    ingest(settings, fleet)
+    worker = Worker(settings, "w-episodes", models=(predictor, detector))
+    drain(worker, settings)
+    assert service_alarms(settings) == episodes
+    assert {t for t, _s in episodes} == {t for t, _s in every_alarm}
+
+
 def _ride_out_refused_writes(
     redis_url: str, artifacts: Path, capsys: pytest.CaptureFixture[str], seed: int,
     refuse: Callable[[redis.Redis], Any], accept: Callable[[redis.Redis], Any],
