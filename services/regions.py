@@ -106,6 +106,17 @@ class Interner:
         names = self.names
         return [names[c] for c in codes.tolist()]
 
+    def compacted(self, in_use: np.ndarray) -> tuple[Interner, np.ndarray]:
+        """A new interner of only the codes `in_use`, numbered in their old order (arrays sorted by
+        code stay sorted), and the table old code -> new code (-1: dropped) to remap arrays with."""
+        keep = np.unique(in_use)
+        table = np.full(len(self.names), -1, np.int64)
+        table[keep] = np.arange(keep.size)
+        fresh = Interner()
+        fresh.names = [self.names[c] for c in keep.tolist()]
+        fresh.codes = {name: i for i, name in enumerate(fresh.names)}
+        return fresh, table
+
 
 @dataclass
 class TileStep:

@@ -90,7 +90,7 @@ import threading
 import time
 from collections import defaultdict, deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -130,8 +130,8 @@ REGIONS_REFRESH_S = 0.25
 POLL_NAP_S = 0.002  # while a region step waits for its grace deadline
 PREDICT_CHUNK_TARGETS = 128  # waiting predictions run in chunks of about this many targets
 CLUSTER_POLL_S = 0.005  # in cluster mode the due streams are polled (no blocking read across slots)
-# The vehicle-id interner (~225 B per id) is reset past this many ids: ~45 MB at most, instead of
-# keeping every id ever seen (targets are forgotten after 60 s). Module level: a test lowers it.
+# The vehicle-id interner (~225 B per id) keeps only the ids its caches use once per forget window,
+# and is reset if that is still more than this many: ~45 MB at most. Module level: a test lowers it.
 INTERNER_MAX_IDS = 200_000
 REDIS_RETRY_MIN_S, REDIS_RETRY_MAX_S = 0.5, 5.0  # Redis away: retries back off from 0.5 s to 5 s
 # A due stream's consumer idle this many lease TTLs with nothing pending is a worker gone (each start
@@ -1509,7 +1509,9 @@ class Worker:
         # region states forget them then), and the table's size stays bounded on a busy worker
         if (newest - self._interner_from_step > self.settings.target_forget_steps
                 or len(self.interner.names) > INTERNER_MAX_IDS):
-            self._reset_interner()
+            self._compact_interner()
+            if len(self.interner.names) > INTERNER_MAX_IDS:
+                self._reset_interner()
             self._interner_from_step = newest
 
     @staticmethod
@@ -1525,6 +1527,21 @@ class Worker:
         if self.tiles or self.fused or self.preds or self.interner.names:
             self.preds.clear()
             self._reset_interner()
+
+    def _compact_interner(self) -> None:
+        """Keep in the interner only the ids the caches use, their codes remapped where they are held
+        (the raw tiles, the fused steps; the waiting predictions' snapshots are made first): the ids
+        of vehicles gone leave the worker's memory, and nothing has to be read from Redis again."""
+        self._predict_pending()
+        held = [a for ts in self.tiles.values() for a in (ts.vehicle, ts.observer)]
+        held += [fused.vehicle for _version, fused, _lonlat in self.fused.values()]
+        in_use = np.concatenate(held) if held else np.zeros(0, np.int64)
+        self.interner, table = self.interner.compacted(in_use)
+        for key, ts in self.tiles.items():
+            self.tiles[key] = replace(ts, vehicle=table[ts.vehicle], observer=table[ts.observer])
+        for key, (version, fused, lonlat) in self.fused.items():
+            self.fused[key] = (version, replace(fused, vehicle=table[fused.vehicle]), lonlat)
+        self.interner_resets += 1
 
     def _reset_interner(self) -> None:
         """A fresh vehicle-id interner, once no code of the old one is in use: the waiting predictions'

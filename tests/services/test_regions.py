@@ -137,3 +137,19 @@ def test_target_index_writes_an_entry_when_its_region_changes_or_it_is_old() -> 
     assert index._written[3] == {"c": ("r1", 7000)}
     index.drop(3)
     assert index.due(3, "r1", ["c"], 7001) == ["c"]
+
+
+def test_a_compacted_interner_keeps_the_codes_in_use_in_their_order() -> None:
+    """`Interner.compacted`: the ids in use, renumbered in their old order (so a FusedStep's codes,
+    sorted, stay sorted after the remap), the others gone; new ids are numbered after them."""
+    import numpy as np
+
+    from services.regions import Interner
+
+    interner = Interner()
+    codes = interner.codes_of([f"v{i}" for i in range(10)])
+    fresh, table = interner.compacted(np.array([7, 2, 7, 5]))
+    assert fresh.names == ["v2", "v5", "v7"] and table.tolist() == [-1, -1, 0, -1, -1, 1, -1, 2, -1, -1]
+    assert fresh.names_of(table[codes[[2, 5, 7]]]) == ["v2", "v5", "v7"]
+    assert fresh.codes_of(["v5", "new"]).tolist() == [1, 3]
+    assert interner.compacted(np.zeros(0, np.int64))[0].names == []
