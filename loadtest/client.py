@@ -1041,7 +1041,12 @@ def live_source(world: Any, minutes: float, seed: int) -> StepSource:
                       description={"source": "sumo", "world": world.name, "minutes": minutes, "seed": seed})
 
 
-def replay_source(path: str | Path, replicas: int, shift_m: tuple[float, float] = (0.0, 0.0)) -> StepSource:
+def replay_source(path: str | Path, replicas: int, shift_m: tuple[float, float] = (0.0, 0.0),
+                  minutes: float | None = None) -> StepSource:
+    """A recorded run, `replicas` times; with `minutes`, only its first minutes (a switch after the
+    last step sent is not scored, as in a run cut short)."""
+    from itertools import islice
+
     from loadtest.replay import ReplicatedRun, replicated_abnormal
     from loadtest.simulate import load_run
 
@@ -1052,10 +1057,11 @@ def replay_source(path: str | Path, replicas: int, shift_m: tuple[float, float] 
     rep = ReplicatedRun(columns, float(run.meta["origin_lon"]), float(run.meta["origin_lat"]), replicas,
                         shift_m=shift_m)
     switch = {a["id"]: a["switch_step"] for a in replicated_abnormal(run.meta.get("abnormal", []), replicas)}
-    return StepSource(steps=iter(rep), n_steps=len(rep), origin_lon=rep.origin_lon, origin_lat=rep.origin_lat,
-                      switch_steps=lambda: switch, group_of=replica_group,
+    n_steps = len(rep) if minutes is None else min(len(rep), round(minutes * 60 / STEP_S))
+    return StepSource(steps=islice(iter(rep), n_steps), n_steps=n_steps, origin_lon=rep.origin_lon,
+                      origin_lat=rep.origin_lat, switch_steps=lambda: switch, group_of=replica_group,
                       description={"source": "replay", "path": str(path), "replicas": replicas,
-                                   "shift_m": list(shift_m),
+                                   "shift_m": list(shift_m), "minutes": minutes,
                                    "scenario": run.meta.get("scenario"), "seed": run.meta.get("seed")})
 
 
@@ -1070,11 +1076,10 @@ def run(args: Any) -> int:
             raise CliError(f"--replay: {args.replay} is not an `hvwatch simulate` folder (no meta.json)")
         given = [flag for flag, value in (("--scenario", getattr(args, "scenario", None)),
                                           ("--net", getattr(args, "net", None)),
-                                          ("--routes", getattr(args, "routes", None)),
-                                          ("--minutes", getattr(args, "minutes", None))) if value]
+                                          ("--routes", getattr(args, "routes", None))) if value]
         if given:  # silently ignored before: the recorded run decides all of them
-            raise CliError(f"{given[0]}: not with --replay (the recorded run decides its world and length)")
-        source = replay_source(args.replay, replicas)
+            raise CliError(f"{given[0]}: not with --replay (the recorded run decides its world)")
+        source = replay_source(args.replay, replicas, minutes=getattr(args, "minutes", None))
     else:
         if replicas != 1:
             raise CliError("--replicas: only with --replay")

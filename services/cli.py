@@ -153,12 +153,12 @@ def _alpha(text: str) -> float:
     return value
 
 
-def _add_world(p: argparse.ArgumentParser, *, minutes_default: float | None = 60.0) -> None:
+def _add_world(p: argparse.ArgumentParser, *, minutes_default: float | None = 60.0,
+               minutes_help: str = "simulated minutes") -> None:
     p.add_argument("--scenario", choices=SCENARIOS, help="built-in scenario (PROTOCOL §1)")
     p.add_argument("--net", help="your own SUMO network (.net.xml); needs --routes")
     p.add_argument("--routes", help="your own SUMO routes (.rou.xml); needs --net")
-    p.add_argument("--minutes", type=_positive_float(), default=minutes_default,
-                   help="simulated minutes")
+    p.add_argument("--minutes", type=_positive_float(), default=minutes_default, help=minutes_help)
     p.add_argument("--seed", type=_int_in(0, SUMO_MAX_SEED), default=0,
                    help="random seed (the run is reproducible from it)")
 
@@ -327,7 +327,9 @@ def _settings(p: argparse.ArgumentParser) -> None:
 
 @command("loadtest", "loadtest.client", "play the CAVs from SUMO against a running service")
 def _loadtest(p: argparse.ArgumentParser) -> None:
-    _add_world(p, minutes_default=None)  # live: 5 minutes unless given (`loadtest.client.LIVE_MINUTES`)
+    # live: 5 minutes unless given (`loadtest.client.LIVE_MINUTES`); a replay: all of it unless given
+    _add_world(p, minutes_default=None, minutes_help="simulated minutes (live: 5; with --replay: the "
+               "recording's first minutes, all of it when not given)")
     p.add_argument("--url", type=_http_url, default="http://127.0.0.1:8000")
     p.add_argument("--token", default=None, help="CAV bearer token (also subscribes unless --sub-token)")
     p.add_argument("--sub-token", default=None, help="subscriber bearer token")

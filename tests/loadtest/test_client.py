@@ -215,6 +215,21 @@ def test_format_summary_shows_the_headline_figures() -> None:
     assert "7 of 8" in text and "0.875" in text and "30.0 / 50.0 / 70.0 ms" in text and "HTTP errors" in text
 
 
+def test_a_replay_can_be_cut_to_its_first_minutes(tmp_path) -> None:
+    """`hvwatch loadtest --replay DIR --minutes M` sends the recording's first M minutes (refused
+    before, so a soak test had to stop each replay of an hour-long run with a signal)."""
+    from loadtest.client import replay_source
+    from loadtest.scenarios import builtin_world
+    from loadtest.simulate import simulate
+
+    simulate(builtin_world("highway"), 0.2, 5, tmp_path / "run", progress=False)
+    whole = replay_source(tmp_path / "run", 2)
+    cut = replay_source(tmp_path / "run", 2, minutes=0.05)
+    assert whole.n_steps > 100 and len(list(whole.steps)) == whole.n_steps  # (the road fills first)
+    assert cut.n_steps == 30 and len(list(cut.steps)) == 30
+    assert replay_source(tmp_path / "run", 1, minutes=5.0).n_steps == whole.n_steps  # at most all of it
+
+
 @pytest.mark.slow
 def test_posted_observations_are_the_offline_fused_view(tmp_path) -> None:
     """What the client posts for a replayed run, fused as the service fuses (mean of every report), is

@@ -101,7 +101,6 @@ def _fake_run(folder: Path, scenario: str) -> Path:
     ("argv", "flag"),
     [
         (["eval-detect", "--horizons", "3"], "--horizons"),  # was ignored without --all
-        (["loadtest", "--replay", "{run}", "--minutes", "3"], "--minutes"),  # ignored: the run decides
         (["loadtest", "--replay", "{run}", "--scenario", "urban"], "--scenario"),
         # trained from scratch, silently, when the checkpoint was not there
         (["train", "--model", "cslstm", "--scenario", "highway", "--data", "{run}", "--out", "o", "--resume",
