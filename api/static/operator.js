@@ -52,9 +52,12 @@ export function alarmCells(alarm) {
  * WebSocket.
  */
 export class AlarmFeed {
-  constructor({ base, token, targets = "", bbox = "", makeSocket, onAlarm, onStatus = () => {} }) {
-    Object.assign(this, { base, token, targets, bbox, makeSocket, onAlarm, onStatus });
-    this.lastId = null;
+  constructor({ base, token, targets = "", bbox = "", since = null, makeSocket, onAlarm, onStatus = () => {},
+                later = (fn, ms) => setTimeout(fn, ms) }) {
+    Object.assign(this, { base, token, targets, bbox, makeSocket, onAlarm, onStatus, later });
+    // `since`: where an earlier feed of the page stopped (a Disconnect, then Connect): the server
+    // replays what came meanwhile, or says gap in its hello
+    this.lastId = since;
     this.seen = new Set(); // ids delivered, a guard should a replay overlap (bounded below)
     this.attempt = 0;
     this.stopped = false;
@@ -100,7 +103,7 @@ export class AlarmFeed {
     const delay = RETRY_MS[Math.min(this.attempt, RETRY_MS.length - 1)];
     this.attempt += 1;
     this.onStatus("reconnecting", { code, reason, delayMs: delay });
-    this.timer = setTimeout(() => this.start(), delay);
+    this.timer = this.later(() => this.start(), delay);
   }
 
   stop() {
@@ -283,46 +286,170 @@ export function serviceDownLine(answer) {
   return { text: `service status refused: ${answer.status} ${answer.reason}`, kind: "warn" };
 }
 
+
+/** Filters as the server reads them (whitespace dropped): two equal ones select the same alarms. */
+export function cleanFilters({ targets = "", bbox = "" } = {}) {
+  const clean = (text) => String(text).replace(/\s+/g, "");
+  return { targets: clean(targets), bbox: clean(bbox) };
+}
+
+const sameFilters = (a, b) => a !== null && b !== null && a.targets === b.targets && a.bbox === b.bbox;
+
+/**
+ * Where a new Connect starts. `shown`: the filters of the alarms on the page (null: none yet);
+ * `lastId`: the newest of them. With the same filters it resumes after `lastId`, so the alarms
+ * raised while disconnected are replayed (a fresh feed had lost 237 of them in a 10 s disconnect
+ * while the page said none is missed); with other filters the page is cleared first (rows of other
+ * targets stayed under the new filter). Returns { filters, since, clear }.
+ */
+export function connectPlan(shown, filters, lastId) {
+  const next = cleanFilters(filters);
+  const same = sameFilters(shown, next);
+  return { filters: next, since: same ? lastId : null, clear: shown !== null && !same };
+}
+
+/** The active filter, shown beside the status (what the table and the map are restricted to). */
+export function filterLabel({ targets, bbox }) {
+  const parts = [];
+  if (targets) parts.push(`targets ${targets.split(",").join(", ")}`);
+  if (bbox) parts.push(`bbox ${bbox.split(",").join(", ")}`);
+  return parts.length ? `filter: ${parts.join(" · ")}` : "filter: none (every alarm)";
+}
+
+/** "HH:MM:SS" UTC of an alarm id (`<ms>-<seq>`, a stream id), null for an id that is not one. */
+export function idClock(id) {
+  const ms = Number(String(id).split("-")[0]);
+  return Number.isFinite(ms) && ms > 0 ? new Date(ms).toISOString().slice(11, 19) : null;
+}
+
+/** When a gap began: "since HH:MM:SS UTC" (the last alarm received before it), or "after <id>". */
+const gapWhen = (sinceId) => (idClock(sinceId) ? `since ${idClock(sinceId)} UTC` : `after ${sinceId}`);
+
+/** The status after a hello with `gap: true`: live again, with a hole the table marks (a separator). */
+export function gapLine(sinceId) {
+  return `live - some alarms may be missing (${gapWhen(sinceId)})`;
+}
+
+export const FRAME_MS = 250; // the table and the map are updated at most this often
+export const MAP_HOLD_MAX_MS = 1000; // the longest a pointer on a dot defers the map's redraw
+export const TARGET_EVERY_MS = 2000; // how often the details panel reads its target again
+
+/**
+ * `work` asked for often (at every alarm, 12-25/s) and done at most once per `everyMs`: redrawing
+ * the whole map at every alarm took ~17 ms each, up to 40 % of a core. `hold(true)` defers it
+ * (for at most `holdMaxMs` at a time: a held map must not freeze), `hold(false)` does what waited
+ * at once; `flush()` does it now whatever holds it. `later(fn, ms)` / `cancel(timer)` are
+ * setTimeout / clearTimeout and `now()` ms, injected by the tests.
+ */
+export class Coalesced {
+  constructor(work, { later, cancel, now, everyMs = FRAME_MS, holdMaxMs = Infinity }) {
+    Object.assign(this, { work, later, cancel, now, everyMs, holdMaxMs });
+    this.dirty = false;
+    this.timer = null;
+    this.heldSince = null; // ms, while held
+  }
+
+  schedule(ms) {
+    if (this.timer !== null) this.cancel(this.timer);
+    this.timer = this.later(() => this.run(), ms);
+  }
+
+  request() {
+    this.dirty = true;
+    if (this.timer === null) this.schedule(this.everyMs);
+  }
+
+  run() {
+    this.timer = null;
+    if (!this.dirty) return;
+    if (this.heldSince !== null) {
+      const left = this.heldSince + this.holdMaxMs - this.now();
+      if (left > 0) {
+        if (Number.isFinite(left)) this.schedule(left);
+        return; // an unbounded hold does what waited on hold(false)
+      }
+      this.heldSince = this.now(); // still held: the next one waits at most holdMaxMs again
+    }
+    this.flush();
+  }
+
+  flush() {
+    this.dirty = false;
+    if (this.timer !== null) this.cancel(this.timer);
+    this.timer = null;
+    this.work();
+  }
+
+  hold(on) {
+    if (on) {
+      if (this.heldSince === null) this.heldSince = this.now(); // from dot to dot: the first one counts
+      return;
+    }
+    if (this.heldSince === null) return;
+    this.heldSince = null;
+    if (this.dirty) this.schedule(0);
+  }
+}
+
 function svg(doc, name, attributes) {
   const element = doc.createElementNS(SVG_NS, name);
   for (const [key, value] of Object.entries(attributes)) element.setAttribute(key, String(value));
   return element;
 }
 
-function wirePage(doc, win) {
+const TOKEN_KEY = "hvwatch-token";
+
+/**
+ * The page's wiring. Exported for the tests, which run it on a small fake DOM
+ * (tests/api/operator_dom.mjs) with fake sockets, timers and clock; `now()` is ms.
+ */
+export function wirePage(doc, win, { now = () => Date.now() } = {}) {
   const $ = (id) => doc.getElementById(id);
+  const later = (fn, ms) => win.setTimeout(fn, ms);
+  const cancel = (timer) => win.clearTimeout(timer);
+  const fetchImpl = (url, init) => win.fetch(url, init); // a bare window.fetch refuses another `this`
   const rows = $("alarms");
   const status = $("status");
   const map = $("map");
   const details = $("details");
+  const held = $("held");
   let feed = null;
   let count = 0;
+  let unseen = 0; // alarms received while the tab was hidden (in its title)
   let token = "";
+  let shown = null; // the filters of the alarms on the page (null: none yet), see connectPlan
+  let lastId = null; // the newest alarm received: a Connect with the same filters resumes after it
   const mapAlarms = []; // newest first
   let mapView = null; // kept from draw to draw while the alarms fit (`mapLayout`)
-  // A redraw replaces every dot: under the pointer it would swallow the click (pressed on one
-  // element, released on another) and reset the tooltip. What changes meanwhile is drawn on leave.
-  let pointerOnMap = false;
-  let redrawWhenLeft = false;
-  const redraw = () => {
-    if (pointerOnMap) redrawWhenLeft = true;
-    else drawMap();
-  };
+  let pending = []; // received, not yet in the table, oldest first: alarms and { gap } markers
+  const baseTitle = doc.title;
 
-  let asked = 0; // the newest click wins: a slow earlier reply must not overwrite a later one
+  const mapRedraw = new Coalesced(() => drawMap(), { later, cancel, now, holdMaxMs: MAP_HOLD_MAX_MS });
+  const rowsUpdate = new Coalesced(() => flushRows(), { later, cancel, now });
+
+  const showTitle = () => { doc.title = unseen ? `(${unseen}) ${baseTitle}` : baseTitle; };
+  doc.addEventListener("visibilitychange", () => {
+    if (doc.hidden) return;
+    unseen = 0;
+    showTitle();
+  });
+
+  let asked = 0; // the newest reading wins: a slow earlier reply must not overwrite a later one
   let selected = null; // the target the panel shows: its rows and dots are marked
-  const showTarget = async (targetId) => {
+  let targetTimer = null;
+  // read again every TARGET_EVERY_MS while selected, stamped with its time: a one-time snapshot
+  // went stale with nothing to say so
+  const readTarget = async () => {
     const mine = ++asked;
-    selected = String(targetId);
-    for (const tr of rows.children) tr.classList.toggle("selected", tr.dataset.target === selected);
-    redraw();
-    details.replaceChildren(doc.createTextNode(`asking the service about ${targetId}…`));
-    const answer = await fetchTarget(win.location.href, token, targetId);
+    cancel(targetTimer);
+    const targetId = selected;
+    const answer = await fetchTarget(win.location.href, token, targetId, fetchImpl);
     if (mine !== asked) return;
     const list = doc.createElement("dl");
     const pairs = answer.ok
       ? targetRows(answer.view)
-      : [["target", String(targetId)], ["not available", `${answer.status || ""} ${answer.reason}`.trim()]];
+      : [["target", targetId], ["not available", `${answer.status || ""} ${answer.reason}`.trim()]];
+    pairs.push(["read at (UTC)", `${new Date(now()).toISOString().slice(11, 19)} (every ${TARGET_EVERY_MS / 1000} s)`]);
     for (const [label, text] of pairs) {
       const dt = doc.createElement("dt");
       dt.textContent = label;
@@ -331,6 +458,14 @@ function wirePage(doc, win) {
       list.append(dt, dd);
     }
     details.replaceChildren(list);
+    targetTimer = later(readTarget, TARGET_EVERY_MS);
+  };
+  const showTarget = (targetId) => {
+    selected = String(targetId);
+    for (const tr of rows.children) tr.classList.toggle("selected", tr.dataset.target === selected);
+    mapRedraw.flush(); // the selection shows at once
+    details.replaceChildren(doc.createTextNode(`asking the service about ${selected}…`));
+    readTarget();
   };
 
   const drawMap = () => {
@@ -343,7 +478,7 @@ function wirePage(doc, win) {
     for (let i = points.length - 1; i >= 0; i -= 1) {
       const { x, y, alarm } = points[i];
       const dot = svg(doc, "circle", {
-        cx: x.toFixed(1), cy: y.toFixed(1), r: i === 0 ? 6 : 4,
+        cx: x.toFixed(1), cy: y.toFixed(1), r: i === 0 ? 6 : 4, "data-target": alarm.target_id,
         fill: i === 0 ? "#d0021b" : "#6b6b73", "fill-opacity": i === 0 ? 1 : Math.max(0.25, 1 - i / points.length),
       });
       if (String(alarm.target_id) === selected) {
@@ -354,7 +489,6 @@ function wirePage(doc, win) {
       title.textContent = `${alarm.target_id} · ${alarmCells(alarm)[0]} UTC (click: what the service knows now)`;
       dot.appendChild(title);
       dot.style.cursor = "pointer";
-      dot.addEventListener("click", () => showTarget(alarm.target_id));
       shapes.push(dot);
     }
     if (metresPerPx) {
@@ -370,18 +504,92 @@ function wirePage(doc, win) {
       shapes.push(label, legend);
     }
     map.replaceChildren(...shapes);
-    redrawWhenLeft = false;
   };
-  map.addEventListener("pointerenter", () => { pointerOnMap = true; });
-  map.addEventListener("pointerleave", () => {
-    pointerOnMap = false;
-    if (redrawWhenLeft) drawMap();
+  // One listener for all the dots (200 per redraw had their own). A redraw replaces every dot:
+  // under the pointer it would swallow the click (pressed on one element, released on another)
+  // and reset the tooltip, so it waits while the pointer is on a dot, at most MAP_HOLD_MAX_MS (a
+  // map that waited while the pointer was anywhere on it froze with 210 alarms untold).
+  const dotOf = (event) => (event.target?.closest ? event.target.closest("circle") : null);
+  map.addEventListener("click", (event) => {
+    const dot = dotOf(event);
+    if (dot) showTarget(dot.getAttribute("data-target"));
   });
+  map.addEventListener("pointerover", (event) => mapRedraw.hold(dotOf(event) !== null));
+  map.addEventListener("pointerleave", () => mapRedraw.hold(false));
 
-  $("token").value = win.sessionStorage.getItem("hvwatch-token") || "";
+  // New rows wait while the pointer or keyboard focus is in the table: inserted on top (~16/s) they
+  // moved rows under a click (it opened another row) and pushed a focused row out past MAX_ROWS.
+  let pointerInRows = false;
+  let focusInRows = false;
+  const heldCount = () => pending.filter((item) => !item.gap).length;
+  const showHeld = () => {
+    const n = rowsUpdate.heldSince === null ? 0 : heldCount();
+    held.hidden = n === 0;
+    held.textContent = `${plural(n, "new alarm")} held while you are on the table - show`;
+  };
+  const holdRows = () => {
+    rowsUpdate.hold(pointerInRows || focusInRows);
+    showHeld();
+  };
+  rows.addEventListener("pointerenter", () => { pointerInRows = true; holdRows(); });
+  rows.addEventListener("pointerleave", () => { pointerInRows = false; holdRows(); });
+  rows.addEventListener("focusin", () => { focusInRows = true; holdRows(); });
+  rows.addEventListener("focusout", (event) => { focusInRows = rows.contains(event.relatedTarget ?? null); holdRows(); });
+  held.addEventListener("click", () => rowsUpdate.flush());
+
+  const rowOf = (item) => {
+    const tr = doc.createElement("tr");
+    if (item.gap) {
+      tr.className = "gap";
+      const td = doc.createElement("td");
+      td.colSpan = 5;
+      td.textContent = `some alarms may be missing here (${gapWhen(item.gap)}): the alarm stream was trimmed `
+        + "or restarted while the page was disconnected";
+      tr.appendChild(td);
+      return tr;
+    }
+    for (const text of alarmCells(item)) {
+      const td = doc.createElement("td");
+      td.textContent = text;
+      tr.appendChild(td);
+    }
+    tr.title = `alarm ${item.id}, step ${item.step}, region ${item.region} (click: what the service knows now)`;
+    tr.style.cursor = "pointer";
+    tr.dataset.target = String(item.target_id);
+    tr.classList.toggle("selected", tr.dataset.target === selected);
+    tr.tabIndex = 0; // reachable with Tab; Enter or Space opens it like a click
+    return tr;
+  };
+  const flushRows = () => {
+    const fresh = pending.map(rowOf).reverse(); // newest first
+    pending = [];
+    rows.prepend(...fresh);
+    while (rows.children.length > MAX_ROWS) rows.removeChild(rows.lastChild);
+    showHeld();
+  };
+  const rowTarget = (event) => (event.target?.closest ? event.target.closest("tr")?.dataset.target : undefined);
+  rows.addEventListener("click", (event) => {
+    const targetId = rowTarget(event);
+    if (targetId !== undefined) showTarget(targetId);
+  });
+  rows.addEventListener("keydown", (event) => {
+    const targetId = rowTarget(event);
+    if (targetId === undefined || (event.key !== "Enter" && event.key !== " ")) return;
+    event.preventDefault();
+    showTarget(targetId);
+  });
+  const queue = (item) => {
+    pending.push(item);
+    // more than a table's worth waiting: the older ones would be trimmed on insert anyway
+    if (pending.length > MAX_ROWS) pending.splice(0, pending.length - MAX_ROWS);
+    rowsUpdate.request();
+  };
+
+  $("token").value = win.sessionStorage.getItem(TOKEN_KEY) || "";
   const say = (text, kind = "") => {
     status.textContent = text;
     status.className = kind;
+    status.setAttribute("role", kind === "err" ? "alert" : "status"); // errors are announced at once
   };
 
   // the service's line, every STATUS_EVERY_MS while connected (a stalled worker or Redis shows here
@@ -392,7 +600,7 @@ function wirePage(doc, win) {
   let baseline = null; // the first status of this watch (shed and expired steps count from it)
   const pollStatus = async () => {
     const mine = watching;
-    const answer = await fetchStatus(win.location.href, token);
+    const answer = await fetchStatus(win.location.href, token, fetchImpl);
     if (mine !== watching || !statusTimer) return; // stopped (or restarted) while it was in flight
     if (answer.ok && !baseline) baseline = answer.status;
     const line = answer.ok ? serviceLine(answer.status, baseline) : serviceDownLine(answer);
@@ -412,76 +620,105 @@ function wirePage(doc, win) {
   };
 
   const addAlarm = (alarm) => {
-    const tr = doc.createElement("tr");
-    for (const text of alarmCells(alarm)) {
-      const td = doc.createElement("td");
-      td.textContent = text;
-      tr.appendChild(td);
-    }
-    tr.title = `alarm ${alarm.id}, step ${alarm.step}, region ${alarm.region} (click: what the service knows now)`;
-    tr.style.cursor = "pointer";
-    tr.dataset.target = String(alarm.target_id);
-    tr.classList.toggle("selected", tr.dataset.target === selected);
-    tr.tabIndex = 0; // reachable with Tab; Enter or Space opens it like a click
-    tr.addEventListener("click", () => showTarget(alarm.target_id));
-    tr.addEventListener("keydown", (event) => {
-      if (event.key === "Enter" || event.key === " ") {
-        event.preventDefault();
-        showTarget(alarm.target_id);
-      }
-    });
-    rows.insertBefore(tr, rows.firstChild);
-    while (rows.children.length > MAX_ROWS) rows.removeChild(rows.lastChild);
+    lastId = alarm.id;
     count += 1;
     $("count").textContent = String(count);
+    if (doc.hidden) {
+      unseen += 1;
+      showTitle();
+    }
+    queue(alarm);
+    showHeld();
     mapAlarms.unshift(alarm);
     if (mapAlarms.length > MAP_ALARMS) mapAlarms.length = MAP_ALARMS;
-    redraw();
+    mapRedraw.request();
+  };
+  const clearAlarms = () => {
+    pending = [];
+    rows.replaceChildren();
+    mapAlarms.length = 0;
+    mapView = null;
+    mapRedraw.flush();
+    count = 0;
+    unseen = 0;
+    lastId = null;
+    $("count").textContent = "0";
+    showTitle();
+    showHeld();
   };
 
+  const connected = (on) => {
+    $("connect").textContent = on ? "Apply filters" : "Connect";
+    $("disconnect").disabled = !on;
+  };
   const onStatus = (state, info) => {
     if (state === "connected") {
+      win.sessionStorage.setItem(TOKEN_KEY, token); // the server took it: a refused one is not kept
       say(info.resumedAfter ? `live (resumed after ${info.resumedAfter})` : "live", "ok");
       if (statusTimer) pollStatus(); // a line from while it was down must not wait for the next poll
     }
-    else if (state === "gap") say("some alarms may be missing: the alarm stream was trimmed or restarted while disconnected", "warn");
+    else if (state === "gap") {
+      queue({ gap: info.since }); // a separator where the hole is
+      say(gapLine(info.since), "ok");
+    }
     else if (state === "reconnecting") {
       say(`connection lost (${info.code}); retrying in ${info.delayMs} ms`, "warn");
       if (statusTimer) pollStatus(); // say now whether the service itself is down, not in up to 5 s
     }
-    else if (state === "refused") say(`refused by the server (${info.code}: ${info.reason || "see the API docs"})`, "err");
+    else if (state === "refused") {
+      if (info.code === 4401 || info.code === 4403) win.sessionStorage.removeItem(TOKEN_KEY);
+      say(`refused by the server (${info.code}: ${info.reason || "see the API docs"})`, "err");
+    }
     else say("disconnected");
-    $("connect").textContent = state === "refused" || state === "stopped" ? "Connect" : "Disconnect";
-    if (state === "refused" || state === "stopped") watchService(false);
+    if (state === "refused" || state === "stopped") {
+      connected(false);
+      watchService(false);
+    }
   };
 
   drawMap();
   let feedGeneration = 0;
-  $("form").addEventListener("submit", (event) => {
-    event.preventDefault();
-    if (feed && !feed.stopped) {
-      feed.stop();
-      feed = null;
-      feedGeneration += 1; // its close event may come after a new Connect: ignored then
-      watchService(false);
-      say("disconnected");
-      $("connect").textContent = "Connect";
-      return;
-    }
-    token = $("token").value.trim();
-    if (!token) return say("a subscriber token is required", "err");
-    win.sessionStorage.setItem("hvwatch-token", token);
+  const stopFeed = () => {
+    feed.stop();
+    feed = null;
+    feedGeneration += 1; // its close event may come after a new Connect: ignored then
+    watchService(false);
+  };
+  const startFeed = () => {
+    const plan = connectPlan(shown, { targets: $("targets").value, bbox: $("bbox").value }, lastId);
+    if (plan.clear) clearAlarms();
+    shown = plan.filters;
+    $("filter").textContent = filterLabel(plan.filters);
     const mine = ++feedGeneration; // only the current feed may write the page
     feed = new AlarmFeed({
-      base: win.location.href, token, targets: $("targets").value, bbox: $("bbox").value,
+      base: win.location.href, token, ...plan.filters, since: plan.since, later,
       makeSocket: (url, protocols) => new win.WebSocket(url, protocols),
       onAlarm: (alarm) => { if (mine === feedGeneration) addAlarm(alarm); },
       onStatus: (state, info) => { if (mine === feedGeneration) onStatus(state, info); },
     });
-    say("connecting…");
-    $("connect").textContent = "Disconnect";
+    say(plan.since ? `connecting (resuming after ${plan.since})…` : "connecting…");
+    connected(true);
     feed.start();
     watchService(true);
+  };
+  // Connect, or while connected apply the filters (Enter in a filter field submits: it used to
+  // disconnect, the one button toggling); Disconnect is its own button
+  $("form").addEventListener("submit", (event) => {
+    event.preventDefault();
+    const typed = $("token").value.trim();
+    if (!typed) return say("a subscriber token is required", "err");
+    if (feed && !feed.stopped) {
+      const filters = cleanFilters({ targets: $("targets").value, bbox: $("bbox").value });
+      if (typed === token && sameFilters(shown, filters)) return; // nothing to apply
+      stopFeed();
+    }
+    token = typed;
+    startFeed();
+  });
+  $("disconnect").addEventListener("click", () => {
+    if (feed) stopFeed();
+    say("disconnected");
+    connected(false);
   });
 }
 

@@ -248,3 +248,107 @@ def test_a_feed_stopped_while_waiting_to_reconnect_says_so() -> None:
     (no socket to close, so no "stopped" came)."""
     out = _view({"stopWhileWaiting": True})
     assert out == {"statuses": ["reconnecting", "stopped"], "stopped": True}
+
+
+PAGE = Path(__file__).resolve().parent / "operator_page.mjs"
+HTML = REPO_ROOT / "api" / "static" / "operator.html"
+
+
+def ID(offset_ms: int) -> str:  # noqa: N802 (read as a constant): the driver's alarm n is ID(n * 100)
+    return f"{1_765_600_000_000 + offset_ms}-0"
+
+
+def _page(scenario: str) -> dict:
+    """The page itself (operator.html wired by operator.js) played on operator_dom.mjs' fake browser."""
+    out = subprocess.run([*_node(), str(PAGE), MODULE.as_uri(), str(HTML), scenario],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+def test_connect_after_a_disconnect_resumes_and_other_filters_start_afresh() -> None:
+    """Found in a browser: Disconnect then Connect lost the 237 alarms raised meanwhile (a fresh
+    feed, no `since`) while the page said none is missed; a changed filter left 353 of 356 rows of
+    other targets; Enter in a filter field while connected disconnected."""
+    out = _page("resume")
+    assert out["disconnected"]["closed"] == 1000 and out["disconnected"]["connect"] == "Connect"
+    assert out["reconnecting"]["url"].endswith(f"/v1/alarms?since={ID(300)}")  # the last id received
+    assert out["resumed"]["table"] == [ID(500), ID(400), ID(300), ID(200), ID(100)]
+    assert out["resumed"]["count"] == "5" and out["resumed"]["status"] == f"live (resumed after {ID(300)})"
+    unchanged = out["unchanged"]  # Enter with the same filters: still connected, no new socket
+    assert unchanged["sockets"] == 2 and unchanged["closed"] is None
+    assert unchanged["status"].startswith("live")
+    applied = out["applied"]  # other filters: the old feed closed, the page cleared, the filter shown
+    assert applied["closed"] == 1000 and applied["url"].endswith("/v1/alarms?targets=b%2Cc")  # no since
+    assert applied["table"] == [] and applied["count"] == "0" and applied["filter"] == "filter: targets b, c"
+    assert applied["connect"] == "Apply filters" and applied["disconnectDisabled"] is False
+    filtered = out["filtered"]  # the old feed's late frame is not shown
+    assert filtered["table"] == [ID(600)] and filtered["count"] == "1" and filtered["dots"] == ["b"]
+    assert out["live"]["filter"] == "filter: none (every alarm)"
+
+
+def test_a_token_is_kept_only_once_the_server_took_it_and_disconnect_needs_none() -> None:
+    out = _page("token")
+    assert out["form"] == {"novalidate": True, "required": False}  # `required` blocked Disconnect
+    assert out["beforeRefusal"] is None and out["refused"]["stored"] is None
+    assert out["refused"]["kind"] == "err" and out["refused"]["role"] == "alert"
+    assert out["refused"]["connect"] == "Connect" and out["refused"]["disconnectDisabled"] is True
+    assert out["beforeHello"] is None and out["accepted"]["stored"] == "good"  # on the first hello
+    assert out["accepted"]["role"] == "status"
+    assert out["disconnected"]["closed"] == 1000 and out["disconnected"]["status"] == "disconnected"
+
+
+def test_the_map_and_table_are_updated_at_most_every_frame() -> None:
+    """Found in a browser: the whole map was redrawn at every alarm (~17 ms each, up to 40 % of a
+    core at 12-25 alarms/s, long tasks up to 102 ms)."""
+    out = _page("coalesce")
+    assert out["burst"] == {"mapDraws": 0, "rows": 0, "count": "100"}  # counted at once, drawn later
+    assert out["afterFrame"] == {"mapDraws": 1, "rows": 100, "newest": ID(10000)}
+    # 50 alarms over 2 s: one redraw per 250 ms frame, not 50
+    assert out["steady"]["mapDraws"] <= 9 and out["steady"]["rows"] == 150 and out["steady"]["dots"] == 150
+
+
+def test_the_map_waits_only_while_the_pointer_is_on_a_dot_and_at_most_a_second() -> None:
+    """Found in a browser: the map froze while the pointer rested anywhere on it (210 alarms)."""
+    # dots after: the first alarm, 0.3 s and 1.1 s on a dot, 0.3 s and 1.1 s after the next
+    # alarm, on the background, after leaving the map
+    assert _page("mapHold")["draws"] == [1, 1, 2, 2, 3, 4, 5]
+
+
+def test_rows_wait_while_the_pointer_or_focus_is_on_the_table() -> None:
+    """Found in a browser: rows inserted on top (~16/s) moved under a click, which opened another
+    row, and pushed a focused row out past 500."""
+    out = _page("rowsHold")
+    assert out["pointerIn"]["table"] == [ID(200), ID(100)] and out["pointerIn"]["count"] == "7"
+    assert out["pointerIn"]["held"] == "5 new alarms held while you are on the table - show"
+    assert out["pointerOut"] == {"table": [ID(n * 100) for n in range(7, 0, -1)], "held": None}
+    focus = out["focusIn"]
+    assert focus["focusedStays"] and focus["rows"] == 500 and focus["top"] == ID(60000)
+    assert focus["held"].startswith("10 new alarms")
+    assert out["focusMoved"]["top"] == ID(60000)  # Tab to another row: still held
+    assert out["shown"] == {"top": ID(61000), "rows": 500, "held": None}
+
+
+def test_a_gap_is_said_and_marked_in_the_table() -> None:
+    """Found in a browser: after a hello with gap the status stayed amber for good and nothing
+    marked the hole in the table."""
+    gap = _page("gap")["gap"]
+    assert gap["status"] == "live - some alarms may be missing (since 04:26:40 UTC)"  # ID(200)'s time
+    assert gap["table"] == [ID(1000), "gap", ID(200), ID(100)]
+    assert gap["separator"].startswith("some alarms may be missing here (since 04:26:40 UTC)")
+
+
+def test_the_target_panel_is_read_again_every_two_seconds_with_its_time() -> None:
+    """Found in a browser: the panel was a one-time snapshot, with no time, never refreshed."""
+    out = _page("target")
+    assert out["first"]["reads"] == 1 and "read at (UTC)04:26:40 (every 2 s)" in out["first"]["panel"]
+    assert out["second"]["reads"] == 2 and "read at (UTC)04:26:42" in out["second"]["panel"]
+    assert out["third"]["reads"] == 3
+    assert out["dot"] == {"reads": 4, "selected": True}
+
+
+def test_a_hidden_tab_counts_new_alarms_in_its_title_and_the_status_is_announced() -> None:
+    out = _page("title")
+    assert out["titles"] == ["hvwatch · live alarms", "(3) hvwatch · live alarms", "hvwatch · live alarms"]
+    assert out["roles"] == {"status": "status", "live": "polite", "service": "status"}
+    assert out["countLine"] == "alarms received: 4 (table: newest 500)"
