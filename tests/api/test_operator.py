@@ -352,3 +352,27 @@ def test_a_hidden_tab_counts_new_alarms_in_its_title_and_the_status_is_announced
     assert out["titles"] == ["hvwatch · live alarms", "(3) hvwatch · live alarms", "hvwatch · live alarms"]
     assert out["roles"] == {"status": "status", "live": "polite", "service": "status"}
     assert out["countLine"] == "alarms received: 4 (table: newest 500)"
+
+
+def test_a_feed_started_after_the_last_id_received_gets_what_came_meanwhile(live_api: LiveApi) -> None:
+    """The page's Connect after a Disconnect (same filters) starts its feed with `since`: the
+    alarms raised while it was disconnected are replayed by the live server, then live ones."""
+    url = live_api.settings.redis_url
+    before = publish(url, 1, target="seen")  # the last alarm the page received
+    missed = publish(url, 3, target="missed")  # while disconnected
+    proc = subprocess.Popen([*_node(), str(DRIVER), MODULE.as_uri(), f"{live_api.url}/operator", SUB_TOKEN,
+                             "since", "5", before[0]], stdout=subprocess.PIPE, text=True)
+    live: list[str] = []
+    try:
+        for event in _events(proc):
+            if "url" in event:
+                assert event["url"].endswith(f"since={before[0]}")
+            if event.get("status") == "connected":
+                assert event["resumedAfter"] == before[0]
+                live += publish(url, 2, target="live")
+            if "done" in event:
+                received = event["done"]
+                break
+    finally:
+        proc.kill()
+    assert received == missed + live
