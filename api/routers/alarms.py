@@ -7,9 +7,10 @@ access logs): a subscriber token;
 `since=<alarm id>`: first every retained alarm after that id, then live, with no gap and no
 duplicate (the alarms live in the capped stream `hv:{g}:alarms`, `services.keys`).
 
-Frames (JSON text): first `{"type": "hello", "since": ..., "oldest_id": ..., "gap": bool}` (`gap`:
-alarms after `since` may have been trimmed from the capped stream, or lost with a restarted Redis:
-`alarms_lost_after`), then one
+Frames (JSON text): first `{"type": "hello", "since": ..., "oldest_id": ..., "resume_id": ..., "gap":
+bool}` (`gap`: alarms after `since` may have been trimmed from the capped stream, or lost with a
+restarted Redis: `alarms_lost_after`; `resume_id`: a `since` for the next connection while no alarm
+has arrived on this one, so that one raised while disconnected is not missed), then one
 `{"type": "alarm", ...api.schemas.Alarm}` per alarm.
 
 Close codes: 4401 no token (or one in the URL where `HVWATCH_WS_QUERY_TOKEN=0` refuses that), 4403
@@ -68,6 +69,19 @@ _FLOAT_FIELDS = ("t", "lat", "lon", "statistic", "threshold")
 def id_tuple(entry_id: str) -> tuple[int, int]:
     ms, _, seq = entry_id.partition("-")
     return int(ms), int(seq or 0)
+
+
+async def resume_id(client: AsyncClient, key: str, info: dict | None) -> str:
+    """An id every alarm published after this subscription began is greater than (the subscriber is
+    registered before this is read, so an alarm in between is sent live): the stream's last generated
+    id, or with no stream yet, 1 ms under the clock of the server holding `key`, which the first
+    XADD's id (that clock, in ms) cannot be under."""
+    if info is not None:
+        last = info["last-generated-id"]
+        return last.decode() if isinstance(last, bytes) else str(last)
+    options = {"target_nodes": client.get_node_from_key(key)} if isinstance(client, AsyncRedisCluster) else {}
+    seconds, micros = await client.time(**options)
+    return f"{int(seconds) * 1000 + int(micros) // 1000 - 1}-0"
 
 
 def alarms_lost_after(since: str, oldest_id: str | None, info: dict | None, started_ms: int) -> bool:
@@ -356,14 +370,16 @@ async def alarms_ws(websocket: WebSocket) -> None:
     async def pump() -> None:
         oldest = await client.xrange(keys.ALARMS, count=1)
         oldest_id = oldest[0][0].decode() if oldest else None
+        try:
+            info = await client.xinfo_stream(keys.ALARMS)
+        except ResponseError:  # no stream (yet, or again: a restarted Redis before its first alarm)
+            info = None
         gap = False
         if since is not None:
-            try:
-                info = await client.xinfo_stream(keys.ALARMS)
-            except ResponseError:  # no stream (yet, or again: a restarted Redis before its first alarm)
-                info = None
             gap = alarms_lost_after(since, oldest_id, info, await server_started_ms(client, keys.ALARMS))
-        await _send(websocket, {"type": "hello", "since": since, "oldest_id": oldest_id, "gap": gap})
+        hello = {"type": "hello", "since": since, "oldest_id": oldest_id,
+                 "resume_id": await resume_id(client, keys.ALARMS, info), "gap": gap}
+        await _send(websocket, hello)
         last_sent = (0, 0)
         if since is not None:
             cursor = since

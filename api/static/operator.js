@@ -82,8 +82,11 @@ export class AlarmFeed {
   receive(frame) {
     if (frame.type === "hello") {
       this.attempt = 0;
-      this.onStatus("connected", { resumedAfter: this.lastId });
+      this.onStatus("connected", { resumedAfter: this.lastId, resumeId: frame.resume_id ?? null });
       if (frame.gap) this.onStatus("gap", { since: frame.since, oldestId: frame.oldest_id });
+      // no alarm received yet: resume from the server's mark, or an alarm raised while the
+      // connection is down would be missed (there is no id of ours to resume after)
+      if (this.lastId == null && frame.resume_id) this.lastId = frame.resume_id;
       return;
     }
     if (frame.type !== "alarm" || this.seen.has(frame.id)) return;
@@ -654,6 +657,7 @@ export function wirePage(doc, win, { now = () => Date.now() } = {}) {
   const onStatus = (state, info) => {
     if (state === "connected") {
       win.sessionStorage.setItem(TOKEN_KEY, token); // the server took it: a refused one is not kept
+      if (lastId == null && info.resumeId) lastId = info.resumeId; // Connect again resumes from there
       say(info.resumedAfter ? `live (resumed after ${info.resumedAfter})` : "live", "ok");
       if (statusTimer) pollStatus(); // a line from while it was down must not wait for the next poll
     }

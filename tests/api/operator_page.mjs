@@ -62,6 +62,18 @@ if (scenario === "resume") {
   second.server(alarm(7)); // the old feed's late frame
   p.advance(300);
   out.filtered = { ...shows(), dots: dots().map((d) => d.getAttribute("data-target")) };
+} else if (scenario === "resumeQuiet") {
+  // no alarm before a Disconnect: the next Connect resumes from the hello's resume_id
+  submit({ token: "tok" });
+  const [first] = p.sockets;
+  hello(first, { resume_id: alarmId(7) });
+  first.close(1006); // a drop before any alarm: the feed's own reconnect
+  p.advance(600);
+  out.reconnectUrl = p.sockets[1].url;
+  hello(p.sockets[1], { since: alarmId(7), resume_id: alarmId(7) });
+  $("disconnect").dispatch("click");
+  submit();
+  out.connectUrl = p.sockets[2].url;
 } else if (scenario === "token") {
   out.form = { novalidate: $("form").hasAttribute("novalidate"), required: $("token").hasAttribute("required") };
   submit({ token: "wrong" });

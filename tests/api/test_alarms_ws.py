@@ -87,8 +87,31 @@ def test_since_resumes_with_no_gap_and_no_duplicate(live_api: LiveApi) -> None:
 
     hello, frames = asyncio.run(go())
     later = frames.pop()["later"]
-    assert hello == {"type": "hello", "since": since, "oldest_id": ids[0], "gap": False}
+    assert hello == {"type": "hello", "since": since, "oldest_id": ids[0], "resume_id": ids[-1], "gap": False}
     assert [f["id"] for f in frames] == ids[20:] + later
+
+
+@pytest.mark.parametrize("stream_before", [False, True])
+def test_a_subscriber_that_got_no_alarm_resumes_from_the_hellos_resume_id(live_api: LiveApi,
+                                                                          stream_before: bool) -> None:
+    """Found in a real browser: a page that received no alarm had no id to resume from, so alarms
+    raised while it was disconnected were missed. The hello's `resume_id` is one: with or without a
+    stream yet, a connection with since=resume_id gets every alarm published after the first, and
+    no gap."""
+    before = publish(live_api.settings.redis_url, 3) if stream_before else []
+
+    async def hello_of(since: str | None) -> tuple[dict, list[dict]]:
+        query = f"&since={since}" if since else ""
+        async with websockets.connect(f"{live_api.ws_url}/v1/alarms?token={SUB_TOKEN}{query}") as ws:
+            hello = json.loads(await ws.recv())
+            frames = [json.loads(await asyncio.wait_for(ws.recv(), 10)) for _ in range(4)] if since else []
+            return hello, frames
+
+    first, _ = asyncio.run(hello_of(None))
+    assert first["resume_id"] == (before[-1] if before else first["resume_id"])
+    meanwhile = publish(live_api.settings.redis_url, 4)  # while no one is connected
+    second, frames = asyncio.run(hello_of(first["resume_id"]))
+    assert [f["id"] for f in frames] == meanwhile and second["gap"] is False
 
 
 def test_since_reports_a_gap_when_alarms_after_it_were_trimmed(live_api: LiveApi) -> None:
@@ -169,7 +192,7 @@ def test_since_before_the_first_alarm_of_a_stream_never_trimmed_is_no_gap(live_a
             return hello, [json.loads(await asyncio.wait_for(ws.recv(), 10)) for _ in ids]
 
     hello, frames = asyncio.run(go())
-    assert hello == {"type": "hello", "since": since, "oldest_id": ids[0], "gap": False}
+    assert hello == {"type": "hello", "since": since, "oldest_id": ids[0], "resume_id": ids[-1], "gap": False}
     assert [f["id"] for f in frames] == ids
 
 

@@ -287,6 +287,14 @@ def test_connect_after_a_disconnect_resumes_and_other_filters_start_afresh() -> 
     assert out["live"]["filter"] == "filter: none (every alarm)"
 
 
+def test_a_page_that_got_no_alarm_yet_resumes_from_the_hellos_resume_id() -> None:
+    """With no alarm received there was no id to resume after, so those raised while the page was
+    disconnected (dropped, or Disconnect then Connect) were missed: the hello's `resume_id` is one."""
+    out = _page("resumeQuiet")
+    assert out["reconnectUrl"].endswith(f"/v1/alarms?since={ID(700)}")
+    assert out["connectUrl"].endswith(f"/v1/alarms?since={ID(700)}")
+
+
 def test_a_token_is_kept_only_once_the_server_took_it_and_disconnect_needs_none() -> None:
     out = _page("token")
     assert out["form"] == {"novalidate": True, "required": False}  # `required` blocked Disconnect
