@@ -452,7 +452,8 @@ export function wirePage(doc, win, { now = () => Date.now() } = {}) {
     const pairs = answer.ok
       ? targetRows(answer.view)
       : [["target", targetId], ["not available", `${answer.status || ""} ${answer.reason}`.trim()]];
-    pairs.push(["read at (UTC)", `${new Date(now()).toISOString().slice(11, 19)} (every ${TARGET_EVERY_MS / 1000} s)`]);
+    const every = feed ? `every ${TARGET_EVERY_MS / 1000} s` : "not read again while disconnected";
+    pairs.push(["read at (UTC)", `${new Date(now()).toISOString().slice(11, 19)} (${every})`]);
     for (const [label, text] of pairs) {
       const dt = doc.createElement("dt");
       dt.textContent = label;
@@ -461,7 +462,12 @@ export function wirePage(doc, win, { now = () => Date.now() } = {}) {
       list.append(dt, dd);
     }
     details.replaceChildren(list);
-    targetTimer = later(readTarget, TARGET_EVERY_MS);
+    if (feed) targetTimer = later(readTarget, TARGET_EVERY_MS); // Disconnect stops every request
+  };
+  const stopTargetReads = () => {
+    cancel(targetTimer);
+    targetTimer = null;
+    if (selected !== null) readTarget(); // once more, saying it is the last
   };
   const showTarget = (targetId) => {
     selected = String(targetId);
@@ -704,6 +710,7 @@ export function wirePage(doc, win, { now = () => Date.now() } = {}) {
     connected(true);
     feed.start();
     watchService(true);
+    if (selected !== null && targetTimer === null) readTarget(); // its reads resume with the feed
   };
   // Connect, or while connected apply the filters (Enter in a filter field submits: it used to
   // disconnect, the one button toggling); Disconnect is its own button
@@ -723,6 +730,7 @@ export function wirePage(doc, win, { now = () => Date.now() } = {}) {
     if (feed) stopFeed();
     say("disconnected");
     connected(false);
+    stopTargetReads();
   });
 }
 

@@ -186,6 +186,17 @@ if (scenario === "resume") {
   dots()[0].dispatch("click"); // a dot opens it too
   await p.settle();
   out.dot = { reads: reads(), selected: $("alarms").children[0].classList.contains("selected") };
+  $("disconnect").dispatch("click"); // read once more, saying so, then no request at all
+  await p.settle();
+  const afterDisconnect = reads();
+  p.advance(6000);
+  await p.settle();
+  out.disconnected = { reads: reads() - afterDisconnect, panel: panel() };
+  submit(); // Connect again: the reads resume with the feed
+  await p.settle();
+  p.advance(2000);
+  await p.settle();
+  out.reconnected = { reads: reads() - afterDisconnect, panel: panel() };
 } else if (scenario === "title") {
   submit({ token: "tok" });
   hello(p.sockets[0]);

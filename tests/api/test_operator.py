@@ -353,6 +353,10 @@ def test_the_target_panel_is_read_again_every_two_seconds_with_its_time() -> Non
     assert out["second"]["reads"] == 2 and "read at (UTC)04:26:42" in out["second"]["panel"]
     assert out["third"]["reads"] == 3
     assert out["dot"] == {"reads": 4, "selected": True}
+    # Disconnect stops the reads (they had gone on every 2 s for good); Connect resumes them
+    disconnected = out["disconnected"]
+    assert disconnected["reads"] == 0 and "not read again while disconnected" in disconnected["panel"]
+    assert out["reconnected"]["reads"] == 2 and "(every 2 s)" in out["reconnected"]["panel"]
 
 
 def test_a_hidden_tab_counts_new_alarms_in_its_title_and_the_status_is_announced() -> None:
