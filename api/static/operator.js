@@ -53,8 +53,8 @@ export function alarmCells(alarm) {
  */
 export class AlarmFeed {
   constructor({ base, token, targets = "", bbox = "", since = null, makeSocket, onAlarm, onStatus = () => {},
-                later = (fn, ms) => setTimeout(fn, ms) }) {
-    Object.assign(this, { base, token, targets, bbox, makeSocket, onAlarm, onStatus, later });
+                later = (fn, ms) => setTimeout(fn, ms), cancel = (timer) => clearTimeout(timer) }) {
+    Object.assign(this, { base, token, targets, bbox, makeSocket, onAlarm, onStatus, later, cancel });
     // `since`: where an earlier feed of the page stopped (a Disconnect, then Connect): the server
     // replays what came meanwhile, or says gap in its hello
     this.lastId = since;
@@ -111,7 +111,7 @@ export class AlarmFeed {
 
   stop() {
     this.stopped = true;
-    clearTimeout(this.timer);
+    this.cancel(this.timer);
     if (this.socket) this.socket.close(1000, "operator closed the page's feed");
     else this.onStatus("stopped", {}); // stopped while waiting to reconnect: no close event will say so
   }
@@ -701,7 +701,7 @@ export function wirePage(doc, win, { now = () => Date.now() } = {}) {
     $("filter").textContent = filterLabel(plan.filters);
     const mine = ++feedGeneration; // only the current feed may write the page
     feed = new AlarmFeed({
-      base: win.location.href, token, ...plan.filters, since: plan.since, later,
+      base: win.location.href, token, ...plan.filters, since: plan.since, later, cancel,
       makeSocket: (url, protocols) => new win.WebSocket(url, protocols),
       onAlarm: (alarm) => { if (mine === feedGeneration) addAlarm(alarm); },
       onStatus: (state, info) => { if (mine === feedGeneration) onStatus(state, info); },
