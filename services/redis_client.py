@@ -50,13 +50,12 @@ def cluster_enabled(client: SyncClient) -> bool:
 
 
 def info_per_server(reply: dict[str, Any], field: str) -> list[dict[str, Any]]:
-    """The per-server sections of an INFO reply: the reply itself from one server (it holds `field`,
-    one of the section's own fields), or each node's from a cluster client asked for several nodes
-    (keyed by node)."""
+    """The per-server parts of an INFO (or CONFIG GET) reply: the reply itself from one server (it
+    holds `field`, one of the section's own fields or the parameter asked for), or each node's from a
+    cluster client asked for several nodes (keyed by node)."""
     if field in reply:
         return [reply]
     return [node for node in reply.values() if isinstance(node, dict)]
-
 
 
 FIX_PERSISTENCE = "run it with --save '' --appendonly no (README: Privacy by design)"
@@ -79,8 +78,7 @@ def disk_persistence(client: SyncClient) -> str | None:
         return f"persistence could not be checked (CONFIG GET refused: {exc}): {FIX_PERSISTENCE}"
     found: set[str] = set()
     for name, reply in zip(("save", "appendonly"), replies, strict=True):
-        per_node = [reply] if name in reply or not reply else list(reply.values())  # a cluster's by node
-        for node in per_node:
+        for node in info_per_server(reply, name):
             value = str(node.get(name) or "")
             if name == "save" and value.strip():
                 found.add(f"RDB snapshots (save {value!r})")
