@@ -71,6 +71,11 @@ def id_tuple(entry_id: str) -> tuple[int, int]:
     return int(ms), int(seq or 0)
 
 
+def _on_node_of(client: AsyncClient, key: str) -> dict[str, Any]:
+    """The options sending a keyless command (TIME, INFO) to the node holding `key` on a cluster."""
+    return {"target_nodes": client.get_node_from_key(key)} if isinstance(client, AsyncRedisCluster) else {}
+
+
 async def resume_id(client: AsyncClient, key: str, info: dict | None) -> str:
     """An id every alarm published after this subscription began is greater than (the subscriber is
     registered before this is read, so an alarm in between is sent live): the stream's last generated
@@ -79,8 +84,7 @@ async def resume_id(client: AsyncClient, key: str, info: dict | None) -> str:
     if info is not None:
         last = info["last-generated-id"]
         return last.decode() if isinstance(last, bytes) else str(last)
-    options = {"target_nodes": client.get_node_from_key(key)} if isinstance(client, AsyncRedisCluster) else {}
-    seconds, micros = await client.time(**options)
+    seconds, micros = await client.time(**_on_node_of(client, key))
     return f"{int(seconds) * 1000 + int(micros) // 1000 - 1}-0"
 
 
@@ -117,8 +121,7 @@ def alarms_lost_after(since: str, oldest_id: str | None, info: dict | None, star
 async def server_started_ms(client: AsyncClient, key: str) -> int:
     """When the Redis server holding `key` started, on its clock (ms), rounded up to the second:
     INFO's `uptime_in_seconds` counts whole seconds, and a `since` in doubt is better said a gap."""
-    options = {"target_nodes": client.get_node_from_key(key)} if isinstance(client, AsyncRedisCluster) else {}
-    info = await client.info("server", **options)
+    info = await client.info("server", **_on_node_of(client, key))
     now_s = int(info["server_time_usec"]) // 1_000_000
     return (now_s - int(info["uptime_in_seconds"]) + 1) * 1000
 
