@@ -46,7 +46,6 @@ from services.windows import (
     FUTURE_SAMPLES,
     HIST_POINTS,
     HIST_SAMPLES,
-    LANE_WIDTH_M,
     N_MAX,
     estimate_heading,
     future_points,
@@ -290,7 +289,7 @@ def iter_windows(
     vehicle: np.ndarray,
     t0: np.ndarray,
     *,
-    lane_width_m: float = LANE_WIDTH_M,
+    lane_width_m: float,
     chunk: int = CHUNK_WINDOWS,
     progress: bool = False,
 ) -> Iterator[tuple[np.ndarray, dict[str, np.ndarray]]]:
@@ -440,7 +439,7 @@ def iter_ego_windows(
     *,
     noise_level: int,
     seed: int,
-    lane_width_m: float = LANE_WIDTH_M,
+    lane_width_m: float,
     chunk: int = CHUNK_WINDOWS,
     progress: bool = False,
 ) -> Iterator[tuple[np.ndarray, dict[str, np.ndarray]]]:
@@ -531,7 +530,7 @@ def iter_run_windows(
     share: bool,
     noise_level: int,
     perception_seed: int = 0,
-    lane_width_m: float = LANE_WIDTH_M,
+    lane_width_m: float,
     chunk: int = CHUNK_WINDOWS,
     progress: bool = False,
 ) -> Iterator[tuple[np.ndarray, dict[str, np.ndarray]]]:
@@ -565,7 +564,7 @@ def build_windows(
     *,
     stride: int,
     need_future: bool,
-    lane_width_m: float = LANE_WIDTH_M,
+    lane_width_m: float,
     progress: bool = False,
     ego_run=None,
     ego_noise_level: int = 0,

@@ -47,13 +47,12 @@ FUTURE_SAMPLES = FUTURE_POINTS * STEP_STRIDE  # 50 samples at 10 Hz, n+1 ... n+5
 HORIZON_STEPS = STEP_STRIDE
 N_MAX = 8
 NEIGHBOUR_ALONG_M = 30.0
-LANE_WIDTH_M = 3.2
 NEIGHBOUR_LATERAL_LANES = 1.5
 HEADING_MIN_DISPLACEMENT_M = 1.0
 HEADING_AVG_SAMPLES = 5
 
 
-def neighbour_radius_m(lane_width_m: float = LANE_WIDTH_M) -> float:
+def neighbour_radius_m(lane_width_m: float) -> float:
     """Distance within which every possible neighbour lies, whatever the target's heading."""
     return float(np.hypot(NEIGHBOUR_ALONG_M, NEIGHBOUR_LATERAL_LANES * lane_width_m))
 
@@ -127,7 +126,7 @@ def neighbour_candidates(
     target_group: np.ndarray | None = None,
     all_group: np.ndarray | None = None,
     exclude: np.ndarray | None = None,
-    radius_m: float | None = None,
+    radius_m: float,
 ) -> np.ndarray:
     """Indices into `all_xy` [M, 2] of the vehicles within `radius_m` of each target [K, 2].
 
@@ -139,7 +138,7 @@ def neighbour_candidates(
     target_xy = np.asarray(target_xy, dtype=np.float64).reshape(-1, 2)
     all_xy = np.asarray(all_xy, dtype=np.float64).reshape(-1, 2)
     k, m = len(target_xy), len(all_xy)
-    radius = neighbour_radius_m() if radius_m is None else float(radius_m)
+    radius = float(radius_m)
     ok = np.ones(m, dtype=bool) if all_valid is None else np.asarray(all_valid, dtype=bool)
     tg = np.zeros(k, dtype=np.int64) if target_group is None else np.asarray(target_group, dtype=np.int64)
     ag = np.zeros(m, dtype=np.int64) if all_group is None else np.asarray(all_group, dtype=np.int64)
@@ -181,7 +180,7 @@ def select_neighbours(
     cand_xy: np.ndarray,
     cand_valid: np.ndarray,
     *,
-    lane_width_m: float = LANE_WIDTH_M,
+    lane_width_m: float,
     n_max: int = N_MAX,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Neighbour slots of each target among its candidates' t0 positions `cand_xy` [K, C, 2].
@@ -292,7 +291,7 @@ def build_region_inputs(
     target_rows: np.ndarray,
     *,
     fallback_heading_rad: np.ndarray | float | None = None,
-    lane_width_m: float = LANE_WIDTH_M,
+    lane_width_m: float,
     n_max: int = N_MAX,
 ) -> ModelInputs:
     """Model inputs for the targets `target_rows` [K] among M vehicles of one region at one t0.
@@ -321,7 +320,7 @@ class RegionTracks:
 
 
 def build_inputs_of_regions(
-    regions: list[RegionTracks], *, lane_width_m: float = LANE_WIDTH_M, n_max: int = N_MAX
+    regions: list[RegionTracks], *, lane_width_m: float, n_max: int = N_MAX
 ) -> list[ModelInputs]:
     """`build_region_inputs` of many regions (a worker's wave) in one pass: the same numbers, each
     region's vehicles its own candidates only (their frames differ), a fixed cost paid once (numpy's

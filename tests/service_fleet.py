@@ -115,8 +115,12 @@ def messages_at(fleet: Fleet, s: int, t0_s: float, seq_base: int = 0) -> list[di
     return out
 
 
-def offline_reference(fleet: Fleet, predictor, detector) -> tuple[set[tuple[str, int]], dict[str, int]]:
+def offline_reference(fleet: Fleet, predictor, detector, *, lane_width_m: float | None = None
+                      ) -> tuple[set[tuple[str, int]], dict[str, int]]:
     """What the service must find, computed the offline way in one pass over the whole fleet.
+
+    `lane_width_m`: the neighbour rule's, as the service under test has it (default: the settings'
+    default, `HVWATCH_LANE_WIDTH_M` unset), not the fleet's road (`LANE_WIDTH_M`).
 
     Fused position = the mean of the reports (`messages_at`'s, noise included; CAVs their own fix);
     model inputs from `services.windows.build_region_inputs` over every seen vehicle at each t0, for
@@ -125,7 +129,11 @@ def offline_reference(fleet: Fleet, predictor, detector) -> tuple[set[tuple[str,
     target's steps. Returns ({(target id, step index) of every alarm}, {target id: n_updates}).
     """
     from services import errors as offline_errors
+    from services.settings import Settings
     from services.windows import HIST_SAMPLES, build_region_inputs, future_points
+
+    if lane_width_m is None:
+        lane_width_m = Settings.model_fields["lane_width_m"].default
 
     steps, n = fleet.x_m.shape
     hv = np.flatnonzero(~fleet.is_cav)
@@ -165,7 +173,8 @@ def offline_reference(fleet: Fleet, predictor, detector) -> tuple[set[tuple[str,
             continue
         tracks = np.transpose(xy[s - HIST_SAMPLES + 1 : s + 1, present], (1, 0, 2))
         valid = seen[s - HIST_SAMPLES + 1 : s + 1, present].T
-        inputs = build_region_inputs(tracks, valid, targets, fallback_heading_rad=fallback[present[targets]])
+        inputs = build_region_inputs(tracks, valid, targets, fallback_heading_rad=fallback[present[targets]],
+                                     lane_width_m=lane_width_m)
         rows = present[targets]
         fallback[rows] = np.where(inputs.heading_from_history, inputs.heading_rad, fallback[rows])
         pred = predictor.predict(inputs.target_hist, inputs.nbr_hist, inputs.nbr_mask)

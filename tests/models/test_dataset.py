@@ -187,7 +187,7 @@ def test_no_window_is_empty_not_an_index_error() -> None:
     step, veh, xy, seen = rows_of([{"first": 0, "last": 9, "x0": 0.0, "speed": 20.0, "y": 0.0}])
     tracks = Tracks.from_rows(step, veh, xy, seen, 1)
     w = build_windows(tracks, np.array(["A"]), np.zeros(1), np.full(1, -1), np.arange(1), stride=1,
-                      need_future=False)
+                      need_future=False, lane_width_m=3.2)
     assert len(w) == 0 and w.target_hist.shape == (0, 16, 2)
 
 

@@ -9,6 +9,7 @@ from services.windows import (
     FUTURE_SAMPLES,
     HIST_SAMPLES,
     N_MAX,
+    build_region_inputs,
     estimate_heading,
     fill_gaps,
     future_points,
@@ -16,7 +17,13 @@ from services.windows import (
     neighbour_radius_m,
     select_neighbours,
 )
-from services.windows import build_region_inputs as build
+
+LANE_WIDTH_M = 3.2  # these tests' roads (SUMO's default lane width); the service passes its setting
+
+
+def build(*args, lane_width_m: float = LANE_WIDTH_M, **kwargs):
+    return build_region_inputs(*args, lane_width_m=lane_width_m, **kwargs)
+
 
 T_HIST_S = (np.arange(HIST_SAMPLES) - (HIST_SAMPLES - 1)) * 0.1  # -3.0 ... 0.0 s
 
@@ -193,7 +200,7 @@ def test_candidates_match_brute_force_with_groups_and_exclusion() -> None:
     group = rng.integers(0, 5, size=m)
     valid = rng.random(m) > 0.1
     rows = rng.choice(m, size=60, replace=False)
-    radius = neighbour_radius_m()
+    radius = neighbour_radius_m(LANE_WIDTH_M)
     cand = neighbour_candidates(all_xy[rows], all_xy, valid, target_group=group[rows], all_group=group,
                                 exclude=rows, radius_m=radius)
     for i, r in enumerate(rows):
@@ -205,7 +212,8 @@ def test_candidates_match_brute_force_with_groups_and_exclusion() -> None:
 
 
 def test_select_neighbours_handles_no_candidates() -> None:
-    slot, mask = select_neighbours(np.zeros((3, 2)), np.zeros(3), np.zeros((3, 0, 2)), np.zeros((3, 0), bool))
+    slot, mask = select_neighbours(np.zeros((3, 2)), np.zeros(3), np.zeros((3, 0, 2)), np.zeros((3, 0), bool),
+                                   lane_width_m=LANE_WIDTH_M)
     assert slot.shape == (3, N_MAX) and (slot == -1).all() and not mask.any()
     tracks = straight_tracks([(0.0, 0.0)], [20.0])
     inp = build(tracks, np.ones((1, HIST_SAMPLES), dtype=bool), np.array([0]))
@@ -214,7 +222,7 @@ def test_select_neighbours_handles_no_candidates() -> None:
 
 def test_lateral_window_follows_the_lane_width_parameter() -> None:
     """|x| <= 1.5 lane widths with the caller's lane width: 5 m to the side is inside at 3.5 m lanes
-    (5.25 m) and outside at the default 3.2 m lanes (4.8 m)."""
+    (5.25 m) and outside at 3.2 m lanes (4.8 m)."""
     origin, heading = np.zeros((1, 2)), np.zeros(1)  # heading east: 5 m north is 5 m to the left
     cand = np.array([[[4.0, 5.0], [0.0, -5.0]]])
     ok = np.ones((1, 2), dtype=bool)
@@ -235,11 +243,13 @@ def test_a_target_whose_group_has_no_vehicles_gets_no_candidates() -> None:
     all_xy = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [2.0, 2.0]])
     all_group = np.array([0, 0, 2, 2])
     target_xy = np.zeros((4, 2))
-    cand = neighbour_candidates(target_xy, all_xy, target_group=np.array([0, -1, 1, 3]), all_group=all_group)
+    cand = neighbour_candidates(target_xy, all_xy, target_group=np.array([0, -1, 1, 3]), all_group=all_group,
+                                radius_m=neighbour_radius_m(LANE_WIDTH_M))
     assert sorted(cand[0][cand[0] >= 0].tolist()) == [0, 1]
     assert (cand[1:] == -1).all()
     # with only empty groups asked for, there is nothing at all
-    cand = neighbour_candidates(target_xy[:2], all_xy, target_group=np.array([1, 5]), all_group=all_group)
+    cand = neighbour_candidates(target_xy[:2], all_xy, target_group=np.array([1, 5]), all_group=all_group,
+                                radius_m=neighbour_radius_m(LANE_WIDTH_M))
     assert cand.shape == (2, 0)
 
 
@@ -274,4 +284,4 @@ def test_inputs_of_many_regions_in_one_pass_are_those_of_one_region_at_a_time() 
     assert together[3].nbr_mask.sum() > 0 and together[1].target_hist.shape == (0, 16, 2)
     with pytest.raises(ValueError, match="every region or for none"):
         build_inputs_of_regions([regions[0], RegionTracks(regions[3].tracks_xy, regions[3].tracks_valid,
-                                                          regions[3].target_rows)])
+                                                          regions[3].target_rows)], lane_width_m=3.5)
