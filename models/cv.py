@@ -17,9 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.windows import FUTURE_POINTS
+from services.windows import FUTURE_POINTS, MODEL_STEP_S
 
-MODEL_STEP_S = 0.2
 VELOCITY_POINTS = 5
 DEFAULT_SIGMA0_M = (0.1, 0.1)
 DEFAULT_SIGMA_RATE_MPS = (0.1, 0.4)

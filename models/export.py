@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from services.windows import FUTURE_POINTS, HIST_POINTS, N_MAX
+from services.windows import FUTURE_POINTS, HIST_POINTS, MODEL_STEP_S, N_MAX
 
 INPUT_NAMES = ("target_hist", "nbr_hist", "nbr_mask")
 OUTPUT_NAME = "pred"
@@ -91,7 +91,7 @@ def random_inputs(batch: int, seed: int = 0, hist_len: int = HIST_POINTS,
     rng = np.random.default_rng(seed)
     speed = rng.uniform(0.0, 30.0, size=(batch, 1, 1))
     lateral_speed = rng.normal(0.0, 0.3, size=(batch, 1, 1))
-    t_s = (np.arange(hist_len) - (hist_len - 1)) * 0.2
+    t_s = (np.arange(hist_len) - (hist_len - 1)) * MODEL_STEP_S
     # smooth tracks (a driven vehicle does not zigzag) with centimetre observation noise
     target = np.concatenate([lateral_speed * t_s[None, :, None], speed * t_s[None, :, None]], axis=-1)
     target = target + rng.normal(0.0, 0.02, target.shape) * (t_s[None, :, None] < 0)

@@ -36,6 +36,7 @@ from services.detectors import KINDS, Detector
 from services.files import write_atomic, write_json
 from services.metrics import DETECTION_KEYS, score_detection
 from services.paths import REPORTS_DIR
+from services.windows import MODEL_STEP_S
 
 PREDICTOR_LABELS = {"cv": "CV", "cslstm": "CS-LSTM", "meatp-noshare": "MEATP w/o shared information",
                     "meatp": "MEATP w shared information"}
@@ -541,7 +542,7 @@ def markdown(doc: dict[str, Any]) -> str:
                   "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in study:
             h = r["horizon_points"]
-            lines.append(f"| {r['scenario']} | {r['predictor']} | {h} ({0.2 * h:.1f} s) "
+            lines.append(f"| {r['scenario']} | {r['predictor']} | {h} ({MODEL_STEP_S * h:.1f} s) "
                          f"| {r['noise_level']} | {r['f'][0]:.3f}, {r['f'][1]:.3f} "
                          f"| {r['g'][0]:.3f}, {r['g'][1]:.3f} "
                          f"| {DETECTOR_LABELS[r['detector']]} | {r['detected']}/{r['n_abnormal']} "

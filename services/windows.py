@@ -36,9 +36,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from api.schemas import STEP_HZ
 from services.geo import to_target_frame
 
 STEP_STRIDE = 2  # 10 Hz samples per 5 Hz model point
+MODEL_STEP_S = STEP_STRIDE / STEP_HZ  # 0.2 s between model points
 HIST_POINTS = 16  # 3 s at 5 Hz, t0 included
 FUTURE_POINTS = 25  # 5 s at 5 Hz
 HIST_SAMPLES = (HIST_POINTS - 1) * STEP_STRIDE + 1  # 31 samples at 10 Hz, n-30 ... n
