@@ -8,6 +8,12 @@ rule is "every report".) A CAV's own fix counts as its report of itself, exact a
 
 Idempotent under replays: a CAV that reports the same vehicle twice at one step (a retried message,
 or a past sample repeated in a later message) counts once, with its latest report.
+
+The same reports give the same mean, bit for bit, whatever their order: each worker numbers the
+CAVs itself, so two workers sum a vehicle's reports in different orders, and a float sum of three
+or more terms can differ in its last bit; on a tile border that bit decides which region owns the
+target (both, or neither). The sum is taken on a grid of `SUM_GRID` (in the positions' unit: the
+worker fuses degrees, 2^-32 degree = 26 µm), where float64 adds exactly.
 """
 
 from __future__ import annotations
@@ -15,6 +21,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+SUM_GRID = 2.0**-32  # |position| / SUM_GRID * reports must stay under 2^53 (degrees: 5,800 reports)
 
 
 @dataclass(frozen=True)
@@ -47,11 +55,15 @@ def fuse_step(
     v = vehicle[keep]
     codes, inverse = np.unique(v, return_inverse=True)
     count = np.bincount(inverse, minlength=codes.size)
-    sx = np.bincount(inverse, weights=np.asarray(x_m, dtype=np.float64)[keep], minlength=codes.size)
-    sy = np.bincount(inverse, weights=np.asarray(y_m, dtype=np.float64)[keep], minlength=codes.size)
+    # sums of whole multiples of SUM_GRID, exact in float64: independent of the reports' order
+    gx = np.rint(np.asarray(x_m, dtype=np.float64)[keep] / SUM_GRID)
+    gy = np.rint(np.asarray(y_m, dtype=np.float64)[keep] / SUM_GRID)
+    sx = np.bincount(inverse, weights=gx, minlength=codes.size)
+    sy = np.bincount(inverse, weights=gy, minlength=codes.size)
     cav = np.bincount(inverse, weights=np.asarray(own, dtype=np.float64)[keep], minlength=codes.size) > 0
     return FusedStep(
-        vehicle=codes, x_m=sx / count, y_m=sy / count, is_cav=cav, n_reports=count.astype(np.int64)
+        vehicle=codes, x_m=sx / count * SUM_GRID, y_m=sy / count * SUM_GRID, is_cav=cav,
+        n_reports=count.astype(np.int64),
     )
 
 

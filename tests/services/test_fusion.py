@@ -87,3 +87,21 @@ def test_tracks_of_equals_a_search_per_step() -> None:
             assert tuple(xy[i, j]) == want
     assert tracks_of(vehicles[:0], steps)[0].shape == (0, 31, 2)
     assert not tracks_of(vehicles, [empty_step()] * 3)[1].any()
+
+
+def test_the_mean_does_not_depend_on_how_a_worker_numbers_the_cavs() -> None:
+    """Two workers number the CAVs each in its own order; a vehicle's fused position must be the
+    same bits in both, or one on a tile border is owned by both regions or by neither."""
+    rng = np.random.default_rng(7)
+    n_vehicles, n_reports = 500, 4
+    vehicle = np.repeat(np.arange(n_vehicles), n_reports)
+    observer = np.tile(np.arange(n_reports), n_vehicles)
+    lat = 45.0 + rng.uniform(-2e-6, 2e-6, vehicle.size)  # straddling a 0.05-degree border
+    lon = -72.25 + rng.uniform(-2e-6, 2e-6, vehicle.size)
+    own = np.zeros(vehicle.size, bool)
+    first = fuse_step(vehicle, observer, lon, lat, own)
+    renumbered = np.tile(rng.permutation(n_reports), n_vehicles)  # the other worker's codes
+    second = fuse_step(vehicle, renumbered, lon, lat, own)
+    np.testing.assert_array_equal(first.y_m, second.y_m)
+    np.testing.assert_array_equal(first.x_m, second.x_m)
+    np.testing.assert_allclose(first.y_m, lat.reshape(-1, n_reports).mean(axis=1), rtol=0, atol=1e-9)
