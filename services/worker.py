@@ -1169,13 +1169,12 @@ class Worker:
             st.z_lat = np.concatenate([st.z_lat, np.zeros(k)])
             st.index = {n: i for i, n in enumerate(st.ids)}
         idx = np.asarray([st.index[n] for n in names], dtype=np.int64)
-        # the prediction made at n - 2 (by this region, or by the halo region that owned the target then)
+        # the prediction made at n - 2 (by this region, or by the halo region that owned the target
+        # then), scored in the frame it was made in: its heading and its metres are that region's,
+        # whose east scale differs from this one's across a latitude border (0.2 m at 87 deg, 60 m/s)
         k = len(names)
-        origin = np.zeros((k, 2))
-        heading = np.zeros(k)
-        mu = np.zeros((k, 5), dtype=np.float32)
+        errors = np.full(k, np.nan)
         valid = np.zeros(k, dtype=bool)
-        frame = self.frame(it.region)
         for r in self.halo(it.region):
             blob = self.preds.get((r, it.step - HORIZON_STEPS))
             if blob is None:
@@ -1186,14 +1185,16 @@ class Worker:
             if hit.size == 0:
                 continue
             jj = j[hit]
-            origin[hit] = frame.to_m(blob.origin_lon[jj], blob.origin_lat[jj])
-            heading[hit] = blob.heading[jj]
-            mu[hit] = blob.pred[jj]
+            frame = self.frame(r)
+            origin = frame.to_m(blob.origin_lon[jj], blob.origin_lat[jj])
+            if r == it.region:
+                z_xy = np.stack([fused.x_m[rows[hit]], fused.y_m[rows[hit]]], axis=-1)
+            else:
+                z_xy = frame.to_m(lonlat[rows[hit], 0], lonlat[rows[hit], 1])
+            errors[hit] = prediction_errors_m(blob.pred[jj], origin, blob.heading[jj], z_xy)
             valid[hit] = True
             if valid.all():
                 break
-        z_xy = np.stack([fused.x_m[rows], fused.y_m[rows]], axis=-1)
-        errors = np.where(valid, prediction_errors_m(mu, origin, heading, z_xy), np.nan)
         sub = state_take(st.det, idx)
         new_sub, alarm = self.detector.update(sub, errors, valid)
         for name_, arr in new_sub.items():

@@ -43,8 +43,10 @@ def build_fleet(
     noise_mean_m: float = 0.0,
     noise_sd_m: float = 0.0,
     origin: tuple[float, float] = (ORIGIN_LON, ORIGIN_LAT),
+    heading_deg: float = 0.0,
 ) -> Fleet:
-    """HVs and CAVs (every 4th vehicle) over 3 lanes heading east; hv-0 turns abnormal at `abnormal_at`.
+    """HVs and CAVs (every 4th vehicle) over 3 lanes heading east, or `heading_deg` north of east;
+    hv-0 turns abnormal at `abnormal_at`.
 
     The abnormal driver brakes hard and swerves across a lane and back (the kind of sudden change
     the detector is for); everyone else drives at constant speed with a little speed jitter.
@@ -68,6 +70,9 @@ def build_fleet(
         )
         x[:, 0] += brake
         y[:, 0] += np.where(after, LANE_WIDTH_M * np.sin(np.minimum(ks, 1.0) * np.pi / 2.0), 0.0)
+    if heading_deg:
+        c, s_ = np.cos(np.radians(heading_deg)), np.sin(np.radians(heading_deg))
+        x, y = c * x - s_ * y, s_ * x + c * y
     lon, lat = local_m_to_lonlat(x, y, *origin)
     is_cav = np.zeros(n, dtype=bool)
     is_cav[np.linspace(1, n - 1, n_cav).round().astype(int)] = True

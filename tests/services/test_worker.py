@@ -150,6 +150,29 @@ def test_worker_matches_offline_reference(redis_url: str, artifacts: Path, origi
     assert len(committed_regions(redis.Redis.from_url(redis_url), settings.partitions)) >= 2
 
 
+def test_a_target_crossing_a_latitude_border_is_scored_in_the_frame_of_its_prediction(
+    redis_url: str, artifacts: Path
+) -> None:
+    # North of 80 degrees two tiles' east scales differ by 0.5 %: a prediction made south of the
+    # border (in that tile's metres) scored in the northern tile's frame is 3.5 cm off at 50 m/s,
+    # which this tight calibration (normal errors ~1e-6 m on a straight road) alarms on.
+    doc = {"schema": "hvwatch.detector/1", "noise_levels": {"0": {"cusum": {
+        "mu0": 0.001, "sigma0": 0.001, "mu1": 0.03, "sigma1": 0.01}}}}
+    (artifacts / "highway-cv.detector.json").write_text(json.dumps(doc))
+    settings = make_settings(redis_url, artifacts)
+    fleet = build_fleet(steps=120, speed_mps=50.0, abnormal_at=None, origin=(15.6, 79.997), heading_deg=45.0)
+    assert fleet.lat[40].max() < 80.0 < fleet.lat[-1].min()  # every vehicle crosses after its warm-up
+    predictor, detector = load_models(settings)
+    expected_alarms, expected_counts = offline_reference(fleet, predictor, detector)
+    assert not expected_alarms
+    ingest(settings, fleet)
+    worker = Worker(settings, "w-test", models=(predictor, detector))
+    drain(worker, settings)
+    assert service_alarms(settings) == set()
+    counts = committed_counts(settings, detector)
+    assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
+
+
 def test_an_idle_regions_targets_expire_with_the_forget_window(redis_url: str, artifacts: Path) -> None:
     """Privacy: a region that stops getting data keeps its targets' ids, statistics and last positions
     no longer than the forget window (the next commit would drop them all), not the whole state TTL;
