@@ -1,8 +1,11 @@
 """Coordinate transforms: WGS84 lon/lat <-> a local metric frame, and world <-> a target's frame.
 
-Pure numpy, vectorised. The local frame is an east-north tangent plane around an origin chosen per
-region (not one global origin), so positions anywhere on Earth are valid; within a few km of the
-origin the error is well under a centimetre.
+Pure numpy, vectorised. The local frame is equirectangular around an origin chosen per region (not
+one global origin), so positions anywhere on Earth are valid: east = dlon scaled by the east radius
+at lat0, north = dlat by the meridian radius at lat0. It is affine in lon/lat (straight tracks stay
+straight, means commute with it), but not a tangent plane: lengths drift with distance from lat0.
+Over 30 m at a 0.05-degree tile's edge the drift is 1.4 cm at 45 degrees, 8 cm at 80, 30 cm at
+87.3 (headings 0.01 to 0.3 degrees); over 1 km from the origin, 9 cm at 45, 50 cm at 80.
 """
 
 from __future__ import annotations

@@ -214,7 +214,7 @@ def _beyond_coverage(msg: ShareMessage, loc: tuple[Any, ...], max_lat: float) ->
         positions += [((*where, "sensed", k, "lat"), obj.lat) for k, obj in enumerate(sample.sensed)]
         for field_loc, lat in positions:
             if abs(lat) > max_lat:
-                reason = f"latitude {lat:g} is beyond the covered +-{max_lat:.1f} degrees (tiles too narrow)"
+                reason = f"latitude {lat:g} is beyond the covered +-{max_lat:.4f} degrees (tiles too narrow)"
                 errors.append(_error(field_loc, reason, lat))
     return errors
 
