@@ -105,6 +105,8 @@ class RedisView:
             ("region_steps", "region steps processed"),
             ("targets_predicted", "target predictions made"),
             ("errors_counted", "prediction errors fed to the detector"),
+            ("errors_implausible", "prediction errors not scored: the target moved faster than any vehicle "
+             "(a glitch, e.g. a GPS jump)"),
             ("alarms", "alarms published"),
             ("alarms_in_episode", "alarms counted but not published: within HVWATCH_ALARM_EPISODE_GAP_S of "
              "the target's previous one"),

@@ -24,6 +24,11 @@ Conventions (PROTOCOL §2-3, ARCHITECTURE "Model inputs"):
   two observed ones is linearly interpolated; one before the first (after the last) observed
   sample holds the first (last) observed position. Targets and neighbours must be observed at t0
   (the worker only knows where a vehicle is if it was seen now).
+- Glitches (`plausible_samples`, the service's guard; the protocol's data never trips it): a
+  sample reached from the one before faster than `MAX_PLAUSIBLE_SPEED_MPS` is a glitch (a GPS
+  jump of the observing CAV, a mis-associated id). One left as fast as it was reached is a spike
+  and dropped (the gap is filled); a jump that stays restarts the track there (the samples before
+  it are dropped), so no window spans a discontinuity.
 - Neighbour slots (`select_neighbours`): every other vehicle observed at t0 with |y| <= 30 m and
   |x| <= 1.5 lane widths (own or adjacent lanes) in the target frame. Slot order is fixed: nearest
   first by Euclidean distance at t0; ties broken by y (ahead first), then by candidate index. The
@@ -52,6 +57,7 @@ NEIGHBOUR_ALONG_M = 30.0
 NEIGHBOUR_LATERAL_LANES = 1.5
 HEADING_MIN_DISPLACEMENT_M = 1.0
 HEADING_AVG_SAMPLES = 5
+MAX_PLAUSIBLE_SPEED_MPS = 80.0  # 288 km/h: faster implied motion is no vehicle's, it is a glitch
 
 
 def neighbour_radius_m(lane_width_m: float) -> float:
@@ -94,6 +100,66 @@ def _fill_partial(xy: np.ndarray, valid: np.ndarray) -> np.ndarray:
     span = (hi - lo).astype(np.float64)
     weight = np.divide(idx - lo, span, out=np.zeros_like(span), where=span > 0)
     return x_lo + weight[..., None] * (x_hi - x_lo)
+
+
+def plausible_samples(
+    xy: np.ndarray, valid: np.ndarray, max_speed_mps: float = MAX_PLAUSIBLE_SPEED_MPS
+) -> np.ndarray:
+    """`valid` [M, L] of 10 Hz tracks `xy` [M, L, 2] less their glitches: a spike (a sample reached
+    from the previous observed one and left to the next faster than `max_speed_mps`) is dropped; a
+    track that still jumps keeps only the samples from its last jump on. Unchanged where nothing
+    jumps (the common case, a track with no gap and no fast step, costs one pass over its steps)."""
+    xy = np.asarray(xy, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool)
+    step = np.diff(xy, axis=-2)
+    fast = (np.hypot(step[..., 0], step[..., 1]) > max_speed_mps / STEP_HZ) & valid[..., 1:] & valid[..., :-1]
+    suspect = fast.any(axis=-1) | (~valid.all(axis=-1) & valid.any(axis=-1))
+    if not suspect.any():
+        return valid
+    out = valid.copy()
+    out[suspect] = _without_glitches(xy[suspect], valid[suspect], max_speed_mps)
+    return out
+
+
+def _without_glitches(xy: np.ndarray, valid: np.ndarray, max_speed_mps: float) -> np.ndarray:
+    """`plausible_samples` of tracks that may have gaps or jumps (observed samples not adjacent)."""
+    jump_in = _jumps_in(xy, valid, max_speed_mps)
+    if not jump_in.any():
+        return valid
+    length = valid.shape[-1]
+    jump_out = np.zeros_like(jump_in)  # sample i jumps out iff the next observed one jumps in
+    nxt = _next_observed(valid)
+    has_next = nxt < length
+    jump_out[has_next] = np.take_along_axis(jump_in, np.minimum(nxt, length - 1), axis=-1)[has_next]
+    kept = valid & ~(jump_in & jump_out)
+    jump_in = _jumps_in(xy, kept, max_speed_mps)
+    last_jump = np.max(np.where(jump_in, np.arange(length), -1), axis=-1, keepdims=True)
+    return kept & (np.arange(length) >= last_jump)
+
+
+def _previous_observed(valid: np.ndarray) -> np.ndarray:
+    """Index of the observed sample before each one (-1: none)."""
+    idx = np.arange(valid.shape[-1])
+    upto = np.maximum.accumulate(np.where(valid, idx, -1), axis=-1)
+    return np.concatenate([np.full(valid.shape[:-1] + (1,), -1), upto[..., :-1]], axis=-1)
+
+
+def _next_observed(valid: np.ndarray) -> np.ndarray:
+    """Index of the observed sample after each one (L: none)."""
+    length = valid.shape[-1]
+    idx = np.arange(length)
+    reversed_ = np.flip(np.where(valid, idx, length), axis=-1)
+    fromhere = np.flip(np.minimum.accumulate(reversed_, axis=-1), axis=-1)
+    return np.concatenate([fromhere[..., 1:], np.full(valid.shape[:-1] + (1,), length)], axis=-1)
+
+
+def _jumps_in(xy: np.ndarray, valid: np.ndarray, max_speed_mps: float) -> np.ndarray:
+    """[M, L]: an observed sample reached from the previous observed one faster than max_speed_mps."""
+    prev = _previous_observed(valid)
+    before = np.take_along_axis(np.asarray(xy, dtype=np.float64), np.maximum(prev, 0)[..., None], axis=-2)
+    d = np.asarray(xy, dtype=np.float64) - before
+    dt_s = (np.arange(valid.shape[-1]) - prev) / STEP_HZ
+    return valid & (prev >= 0) & (np.hypot(d[..., 0], d[..., 1]) > max_speed_mps * dt_s)
 
 
 def estimate_heading(

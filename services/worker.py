@@ -1174,13 +1174,13 @@ class Worker:
         # whose east scale differs from this one's across a latitude border (0.2 m at 87 deg, 60 m/s)
         k = len(names)
         errors = np.full(k, np.nan)
-        valid = np.zeros(k, dtype=bool)
+        found = np.zeros(k, dtype=bool)
         for r in self.halo(it.region):
             blob = self.preds.get((r, it.step - HORIZON_STEPS))
             if blob is None:
                 continue
             get = blob.index.get
-            j = np.fromiter((-1 if valid[i] else get(name, -1) for i, name in enumerate(names)), np.int64, k)
+            j = np.fromiter((-1 if found[i] else get(name, -1) for i, name in enumerate(names)), np.int64, k)
             hit = np.flatnonzero(j >= 0)
             if hit.size == 0:
                 continue
@@ -1192,9 +1192,15 @@ class Worker:
             else:
                 z_xy = frame.to_m(lonlat[rows[hit], 0], lonlat[rows[hit], 1])
             errors[hit] = prediction_errors_m(blob.pred[jj], origin, blob.heading[jj], z_xy)
-            valid[hit] = True
-            if valid.all():
+            # Z farther from the prediction's t0 than any vehicle drives in 0.2 s is a glitch (a GPS
+            # jump): not scored, as `windows.plausible_samples` keeps it out of the next windows
+            moved_m = np.hypot(z_xy[:, 0] - origin[:, 0], z_xy[:, 1] - origin[:, 1])
+            errors[hit[moved_m > windows.MAX_PLAUSIBLE_SPEED_MPS * windows.MODEL_STEP_S]] = np.nan
+            found[hit] = True
+            if found.all():
                 break
+        valid = np.isfinite(errors)
+        self.stats.add("errors_implausible", int((found & ~valid).sum()))
         sub = state_take(st.det, idx)
         new_sub, alarm = self.detector.update(sub, errors, valid)
         for name_, arr in new_sub.items():
@@ -1378,8 +1384,13 @@ class Worker:
             # (`fresher_rows`), so a wave's regions do not depend on each other; its waves do (the
             # heading chain), so they go one after another
             regions, chains = [], []
-            for it in w.items:
-                fused, lonlat, xy, valid, rows = w.snapshots[(it.region, it.step)]
+            snaps = [w.snapshots[(it.region, it.step)] for it in w.items]
+            # glitches out of every track of the wave in one call (numpy's per-call cost)
+            plausible = windows.plausible_samples(np.concatenate([sn[2] for sn in snaps]),
+                                                  np.concatenate([sn[3] for sn in snaps]))
+            cuts = np.cumsum([len(sn[3]) for sn in snaps])[:-1]
+            for it, (fused, _lonlat, xy, _seen, rows), valid in zip(w.items, snaps, np.split(plausible, cuts),
+                                                                  strict=True):
                 rows = rows[valid[rows, 0]]  # 3 s of history: seen at n - 30 (and at n)
                 if rows.size == 0:
                     parts.append((it, fused, rows, None))

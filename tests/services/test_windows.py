@@ -285,3 +285,29 @@ def test_inputs_of_many_regions_in_one_pass_are_those_of_one_region_at_a_time() 
     with pytest.raises(ValueError, match="every region or for none"):
         build_inputs_of_regions([regions[0], RegionTracks(regions[3].tracks_xy, regions[3].tracks_valid,
                                                           regions[3].target_rows)], lane_width_m=3.5)
+
+
+def test_plausible_samples_drop_spikes_and_restart_a_track_after_a_jump() -> None:
+    from services.windows import plausible_samples
+
+    t_s = np.arange(HIST_SAMPLES) / 10
+    xy = np.zeros((6, HIST_SAMPLES, 2))
+    xy[..., 0] = 25.0 * t_s
+    seen = np.ones((6, HIST_SAMPLES), dtype=bool)
+    seen[0, 5:8] = False               # 0: a gap, nothing fast
+    xy[1, 10, 1] += 1000.0             # 1: one sample 1 km off, back at the next: dropped
+    xy[2, 10:20, 1] += 1000.0          # 2: 1 s off then back: only the samples after the return
+    xy[3, 25:, 1] += 1000.0            # 3: a jump that stays: the track restarts at it
+    xy[4, -1, 1] += 1000.0             # 4: a jump at t0: t0 alone
+    seen[5, 5:8] = False
+    xy[5, 8:, 1] += 30.0               # 5: 30 m across a 0.4 s gap is 75 m/s, plausible
+    got = plausible_samples(xy, seen)
+    want = seen.copy()
+    want[1, 10] = False
+    want[2, :20] = False
+    want[3, :25] = False
+    want[4, :-1] = False
+    np.testing.assert_array_equal(got, want)
+    # the neighbours' tracks of real traffic go through unchanged, and the input is not modified
+    assert plausible_samples(xy[[0, 5]], seen[[0, 5]]).tolist() == seen[[0, 5]].tolist()
+    assert seen[1, 10]

@@ -173,6 +173,42 @@ def test_a_target_crossing_a_latitude_border_is_scored_in_the_frame_of_its_predi
     assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
 
 
+@pytest.mark.parametrize("jump_steps", [1, 20], ids=["one-sample", "two-seconds"])
+def test_a_gps_jump_in_the_reports_raises_no_alarm(redis_url: str, artifacts: Path, jump_steps: int) -> None:
+    # every CAV's report of hv-3 jumps 1.1 km north (a glitch, e.g. the observers' GNSS) for
+    # jump_steps steps from step 80: no vehicle moves so fast, so none of it is scored or predicted from
+    settings = make_settings(redis_url, artifacts)
+    fleet = build_fleet(steps=120, abnormal_at=None)
+    predictor, detector = load_models(settings)
+    expected_alarms, expected_counts = offline_reference(fleet, predictor, detector)
+    assert not expected_alarms
+
+    async def go() -> None:
+        client = redis_client.async_client(settings)
+        store = ShareStore(client, settings)
+        for s in range(fleet.x_m.shape[0]):
+            msgs = messages_at(fleet, s, T0_S)
+            if 80 <= s < 80 + jump_steps:
+                for m in msgs:
+                    for o in m["sensed"]:
+                        if o["object_id"] == "hv-3":
+                            o["lat"] += 0.01
+            await store.apply([ShareMessage(**m) for m in msgs])
+        await client.aclose()
+
+    asyncio.run(go())
+    worker = Worker(settings, "w-test", models=(predictor, detector))
+    drain(worker, settings)
+    assert service_alarms(settings) == set()
+    counts = committed_counts(settings, detector)
+    assert {k: v for k, v in counts.items() if k != "hv-3"} == {k: v for k, v in expected_counts.items()
+                                                                 if k != "hv-3" and v}
+    # hv-3 is scored until the jump and again once a prediction from clean samples meets clean ones
+    assert 0 < counts["hv-3"] < expected_counts["hv-3"]
+    client = redis_client.sync_client(settings)
+    assert float(client.hget(keys.STATS, "errors_implausible")) >= 1
+
+
 def test_an_idle_regions_targets_expire_with_the_forget_window(redis_url: str, artifacts: Path) -> None:
     """Privacy: a region that stops getting data keeps its targets' ids, statistics and last positions
     no longer than the forget window (the next commit would drop them all), not the whole state TTL;
