@@ -149,12 +149,15 @@ def check_limits(
     for i, msg in enumerate(messages):
         loc = (*loc_prefix, i) if indexed else loc_prefix
         ahead = min(skew, settings.max_clock_ahead_s)
+        # the bound that binds is named (ahead is capped by the skew); the offset to the ms, so that
+        # one just past a limit never reads as the limit itself
+        ahead_name = "HVWATCH_MAX_CLOCK_" + ("AHEAD_S" if ahead == settings.max_clock_ahead_s else "SKEW_S")
         if skew > 0 and msg.t - now_s > ahead:
             errors.append(
                 _error(
                     (*loc, "t"),
-                    f"t is {msg.t - now_s:+.1f} s ahead of the server clock (limit +{ahead:g} s, "
-                    "HVWATCH_MAX_CLOCK_AHEAD_S: is the CAV's clock running fast?)",
+                    f"t is {msg.t - now_s:+.3f} s ahead of the server clock (limit +{ahead:g} s, "
+                    f"{ahead_name}: is the CAV's clock running fast?)",
                     msg.t,
                 )
             )
@@ -162,7 +165,7 @@ def check_limits(
             errors.append(
                 _error(
                     (*loc, "t"),
-                    f"t is {msg.t - now_s:+.1f} s from the server clock (limit -{skew:g} s, "
+                    f"t is {msg.t - now_s:+.3f} s from the server clock (limit -{skew:g} s, "
                     "HVWATCH_MAX_CLOCK_SKEW_S)",
                     msg.t,
                 )

@@ -48,7 +48,7 @@ def test_limits() -> None:
     ok = msg(t=NOW)
     assert check_limits([ok], s, NOW + 4.9) == []
     (skew,) = check_limits([ok], s, NOW + 6)
-    assert skew["loc"] == ("body", "t") and "-6.0 s" in skew["msg"]
+    assert skew["loc"] == ("body", "t") and "-6.000 s" in skew["msg"]
     many = msg(sensed=[{"object_id": f"o{i}", "lat": 41.8078, "lon": -72.2540} for i in range(3)])
     (too_many,) = check_limits([many], s, NOW)
     assert too_many["loc"] == ("body", "sensed")
@@ -65,12 +65,15 @@ def test_a_message_dated_ahead_of_the_server_clock_has_its_own_tighter_limit() -
     assert check_limits([msg(t=NOW + 0.9)], s, NOW) == []
     assert check_limits([msg(t=NOW - 29.0)], s, NOW) == []
     (ahead,) = check_limits([msg(t=NOW + 1.5)], s, NOW)
-    assert ahead["loc"] == ("body", "t") and "+1.5 s ahead" in ahead["msg"]
+    assert ahead["loc"] == ("body", "t") and "+1.500 s ahead" in ahead["msg"]
     assert "HVWATCH_MAX_CLOCK_AHEAD_S" in ahead["msg"]
     (late,) = check_limits([msg(t=NOW - 31.0)], s, NOW)
-    assert "-31.0 s" in late["msg"] and "HVWATCH_MAX_CLOCK_SKEW_S" in late["msg"]
+    assert "-31.000 s" in late["msg"] and "HVWATCH_MAX_CLOCK_SKEW_S" in late["msg"]
+    (just_late,) = check_limits([msg(t=NOW - 30.04)], s, NOW)  # never "-30.0 s (limit -30 s)"
+    assert "-30.040 s" in just_late["msg"]
     tight_skew = Settings(max_clock_skew_s=1.5, max_clock_ahead_s=5.0)
-    assert check_limits([msg(t=NOW + 2.0)], tight_skew, NOW)  # the lower of the two limits
+    (capped,) = check_limits([msg(t=NOW + 2.0)], tight_skew, NOW)  # the lower of the two limits, named
+    assert "limit +1.5 s, HVWATCH_MAX_CLOCK_SKEW_S" in capped["msg"]
     assert check_limits([msg(t=NOW + 100.0)], Settings(max_clock_skew_s=0, max_clock_ahead_s=1.0), NOW) == []
 
 
