@@ -9,6 +9,12 @@ rule is "every report".) A CAV's own fix counts as its report of itself, exact a
 Idempotent under replays: a CAV that reports the same vehicle twice at one step (a retried message,
 or a past sample repeated in a later message) counts once, with its latest report.
 
+Reports that disagree (farther apart than `gate`, more than any sensor's error: a CAV whose clock
+is off, whose GNSS jumped, or an id mis-associated) do not average into a position nobody saw: a
+report farther than half the gate from the vehicle's median is outvoted when the rest are a strict
+majority; otherwise (e.g. two reports apart) the vehicle is left out of the step, a gap like any
+other.
+
 The same reports give the same mean, bit for bit, whatever their order: each worker numbers the
 CAVs itself, so two workers sum a vehicle's reports in different orders, and a float sum of three
 or more terms can differ in its last bit; on a tile border that bit decides which region owns the
@@ -41,9 +47,18 @@ def empty_step() -> FusedStep:
 
 
 def fuse_step(
-    vehicle: np.ndarray, observer: np.ndarray, x_m: np.ndarray, y_m: np.ndarray, own: np.ndarray
+    vehicle: np.ndarray,
+    observer: np.ndarray,
+    x_m: np.ndarray,
+    y_m: np.ndarray,
+    own: np.ndarray,
+    gate: tuple[float, float] | None = None,
 ) -> FusedStep:
-    """Reports (vehicle code, observer code, position, own fix?) in arrival order -> one row per vehicle."""
+    """Reports (vehicle code, observer code, position, own fix?) in arrival order -> one row per vehicle.
+
+    `gate` (x, y in the positions' unit; None: every report counts): how far apart two reports of one
+    vehicle may be; past it, those beyond half of it from the median are outvoted or, with no
+    majority left, the vehicle is left out."""
     vehicle = np.asarray(vehicle, dtype=np.int64)
     observer = np.asarray(observer, dtype=np.int64)
     if vehicle.size == 0:
@@ -51,7 +66,12 @@ def fuse_step(
     # last report of each (vehicle, observer) pair: unique over the reversed arrival order
     pair = vehicle * (int(observer.max()) + 1) + observer
     _, first_in_reversed = np.unique(pair[::-1], return_index=True)
-    keep = vehicle.size - 1 - first_in_reversed
+    keep = vehicle.size - 1 - first_in_reversed  # sorted by vehicle
+    if gate is not None:
+        keep = _agreeing(keep, vehicle[keep], np.asarray(x_m, dtype=np.float64)[keep],
+                         np.asarray(y_m, dtype=np.float64)[keep], gate)
+        if keep.size == 0:
+            return empty_step()
     v = vehicle[keep]
     codes, inverse = np.unique(v, return_inverse=True)
     count = np.bincount(inverse, minlength=codes.size)
@@ -65,6 +85,26 @@ def fuse_step(
         vehicle=codes, x_m=sx / count * SUM_GRID, y_m=sy / count * SUM_GRID, is_cav=cav,
         n_reports=count.astype(np.int64),
     )
+
+
+def _agreeing(keep: np.ndarray, v: np.ndarray, x: np.ndarray, y: np.ndarray, gate: tuple[float, float]
+              ) -> np.ndarray:
+    """`keep` (report indices, sorted by vehicle `v`) less the reports outvoted or left without a majority."""
+    starts = np.flatnonzero(np.r_[True, v[1:] != v[:-1]])
+    spread_x = np.maximum.reduceat(x, starts) - np.minimum.reduceat(x, starts)
+    spread_y = np.maximum.reduceat(y, starts) - np.minimum.reduceat(y, starts)
+    disputed = np.flatnonzero((spread_x > gate[0]) | (spread_y > gate[1]))
+    if disputed.size == 0:
+        return keep  # the common case: every vehicle's reports within the gate of each other
+    ends = np.r_[starts[1:], v.size]
+    ok = np.ones(v.size, dtype=bool)
+    for g in disputed:  # rare: a loop over the disputed vehicles only
+        a, b = starts[g], ends[g]
+        dx = (x[a:b] - np.median(x[a:b])) / (gate[0] / 2)
+        dy = (y[a:b] - np.median(y[a:b])) / (gate[1] / 2)
+        inlier = dx * dx + dy * dy <= 1.0
+        ok[a:b] = inlier if 2 * inlier.sum() > b - a else False
+    return keep[ok]
 
 
 def tracks_of(vehicles: np.ndarray, steps: list[FusedStep]) -> tuple[np.ndarray, np.ndarray]:

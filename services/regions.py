@@ -52,6 +52,11 @@ class RegionFrame:
     def to_lonlat(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return local_m_to_lonlat(xy[..., 0], xy[..., 1], self.lon0, self.lat0)
 
+    def degrees_of_m(self, length_m: float) -> tuple[float, float]:
+        """(degrees of lon, degrees of lat) that `length_m` east and north span in this frame."""
+        east, north = lonlat_to_local_m(self.lon0 + 1.0, self.lat0 + 1.0, self.lon0, self.lat0)
+        return length_m / float(east), length_m / float(north)
+
     def unwrap_lon(self, lon: np.ndarray) -> np.ndarray:
         """lon within 180 degrees of the tile's centre (may pass +-180), so that means of reports
         straddling the antimeridian stay there; the identity (same floats) everywhere else."""

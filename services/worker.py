@@ -1043,7 +1043,9 @@ class Worker:
             near = frame.near(lon, lat, keys.HALO_MARGIN_M)
             lon = frame.unwrap_lon(lon)
             # fuse in degrees (the local frame is affine in lon/lat, so the mean commutes), then convert
-            f = fuse_step(v[near], o[near], lon[near], lat[near], own[near])
+            gate_m = self.settings.fusion_gate_m
+            f = fuse_step(v[near], o[near], lon[near], lat[near], own[near],
+                          gate=frame.degrees_of_m(gate_m) if gate_m > 0 else None)
             lonlat = np.stack([wrap_lon(f.x_m), f.y_m], axis=-1)
             xy = frame.to_m(f.x_m, f.y_m)
             fused = FusedStep(f.vehicle, xy[:, 0].copy(), xy[:, 1].copy(), f.is_cav, f.n_reports)

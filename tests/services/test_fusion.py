@@ -105,3 +105,37 @@ def test_the_mean_does_not_depend_on_how_a_worker_numbers_the_cavs() -> None:
     np.testing.assert_array_equal(first.y_m, second.y_m)
     np.testing.assert_array_equal(first.x_m, second.x_m)
     np.testing.assert_allclose(first.y_m, lat.reshape(-1, n_reports).mean(axis=1), rtol=0, atol=1e-9)
+
+
+def test_reports_that_disagree_are_outvoted_or_leave_the_vehicle_out() -> None:
+    """A CAV whose clock is off or whose GNSS jumped puts a vehicle metres from where the others
+    see it: the mean of the two would be a place nobody saw."""
+    gate = (5.0, 5.0)
+    f = fuse_step(
+        vehicle=[1, 1, 1, 2, 2, 3, 3],
+        observer=[1, 2, 3, 1, 2, 1, 2],
+        x_m=[10.0, 10.4, 17.5, 50.0, 57.5, 80.0, 80.6],
+        y_m=[0.0, 0.2, 0.0, 0.0, 0.0, 3.0, 3.3],
+        own=[0, 0, 0, 0, 0, 0, 0],
+        gate=gate,
+    )
+    # 1: the 7.5 m-off report outvoted by the two that agree; 2: two reports apart, no majority:
+    # left out; 3: within the gate (sensor noise), averaged as ever
+    np.testing.assert_array_equal(f.vehicle, [1, 3])
+    np.testing.assert_allclose(f.x_m, [10.2, 80.3])
+    np.testing.assert_array_equal(f.n_reports, [2, 2])
+    assert fuse_step([2, 2], [1, 2], [50.0, 57.5], [0.0, 0.0], [0, 0], gate=gate).vehicle.size == 0
+    # no gate: every report counts
+    assert fuse_step([2, 2], [1, 2], [50.0, 57.5], [0.0, 0.0], [0, 0]).x_m.tolist() == [53.75]
+
+
+def test_the_gate_never_drops_a_report_at_the_protocols_noise() -> None:
+    rng = np.random.default_rng(11)
+    n_vehicles, n_reports = 2000, 6
+    vehicle = np.repeat(np.arange(n_vehicles), n_reports)
+    observer = np.tile(np.arange(n_reports), n_vehicles)
+    x = rng.normal(0.6, 0.4, vehicle.size)  # PROTOCOL noise level 4, per coordinate
+    y = rng.normal(0.6, 0.4, vehicle.size)
+    own = np.zeros(vehicle.size, bool)
+    gated = fuse_step(vehicle, observer, x, y, own, gate=(5.0, 5.0))
+    np.testing.assert_array_equal(gated.n_reports, np.full(n_vehicles, n_reports))

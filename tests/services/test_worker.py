@@ -209,6 +209,37 @@ def test_a_gps_jump_in_the_reports_raises_no_alarm(redis_url: str, artifacts: Pa
     assert float(client.hget(keys.STATS, "errors_implausible")) >= 1
 
 
+@pytest.mark.parametrize("gate_m", [5.0, 0.0], ids=["gated", "ungated"])
+def test_a_cav_whose_clock_is_slow_is_outvoted_not_averaged(redis_url: str, artifacts: Path,
+                                                            gate_m: float) -> None:
+    # cav-1's clock runs 0.3 s slow: each of its reports lands 3 steps early, where the others saw
+    # the vehicle 7.5 m behind, and arrives after that step was scored (as live): averaged in, it
+    # bends every history the model reads; past HVWATCH_FUSION_GATE_M it is outvoted or dropped
+    settings = make_settings(redis_url, artifacts, fusion_gate_m=gate_m)
+    fleet = build_fleet(steps=120, abnormal_at=None)
+    predictor, detector = load_models(settings)
+    worker = Worker(settings, "w-test", models=(predictor, detector))
+
+    async def send(s: int) -> None:
+        client = redis_client.async_client(settings)
+        store = ShareStore(client, settings)
+        msgs = messages_at(fleet, s, T0_S)
+        for m in msgs:
+            if m["cav_id"] == "cav-1":
+                m["t"] = round(T0_S + (s - 3) * 0.1, 1)
+        await store.apply([ShareMessage(**m) for m in msgs if s >= 3 or m["cav_id"] != "cav-1"])
+        await client.aclose()
+
+    for s in range(fleet.x_m.shape[0]):
+        asyncio.run(send(s))
+        drain(worker, settings)
+    alarms = service_alarms(settings)
+    if gate_m:
+        assert alarms == set()
+    else:
+        assert len(alarms) >= 5  # what the gate is for
+
+
 def test_an_idle_regions_targets_expire_with_the_forget_window(redis_url: str, artifacts: Path) -> None:
     """Privacy: a region that stops getting data keeps its targets' ids, statistics and last positions
     no longer than the forget window (the next commit would drop them all), not the whole state TTL;
