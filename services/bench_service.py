@@ -376,7 +376,7 @@ def run(args: Any) -> int:
     with Stack(env) as stack:
         # the ingest figure's steps lie an hour back (the skew check is off), so they never share a
         # region step with the latency run's
-        t_now = time.time() - 3600.0
+        t_now = round(time.time() - 3600.0, 1)  # on the 10 Hz grid (HVWATCH_T_GRID_TOLERANCE_S)
         bodies = [
             step_body(fleet, s % fleet.lon.shape[0], round(t_now + STEP_S * s, 1), 10_000 + s)
             for s in range(args.ingest_requests)

@@ -52,7 +52,7 @@ from typing import Any
 
 import orjson
 
-from api.schemas import ShareMessage, step_of
+from api.schemas import STEP_HZ, STEP_S, ShareMessage, step_of
 from services import keys
 from services.association import target_ids
 from services.lua import SERVER_MS_LUA, LuaScript, ScriptCall, run_scripts_async
@@ -170,6 +170,7 @@ def check_limits(
                     msg.t,
                 )
             )
+        errors.extend(_off_grid(msg, loc, settings.t_grid_tolerance_s))
         if len(msg.sensed) > settings.max_objects:
             errors.append(
                 _error(
@@ -199,6 +200,23 @@ def check_limits(
         # and "65 objects, at most 64" says more than 65 lines of one per object
         errors.extend(_beyond_coverage(msg, loc, max_lat))
         errors.extend(_beyond_sense_range(msg, loc, settings.max_sense_range_m))
+    return errors
+
+
+def _off_grid(msg: ShareMessage, loc: tuple[Any, ...], tolerance_s: float) -> list[dict[str, Any]]:
+    """Sample times farther than `tolerance_s` from the 10 Hz grid, one reason each. Put on the
+    nearest step (`step_of`), two samples 0.1 s apart half a step off the grid can fall on one step
+    (the later replaces the earlier) and leave the next empty: positions dated up to 50 ms wrong."""
+    if tolerance_s >= STEP_S / 2:
+        return []  # every t is within half a step of the grid: the check is off
+    errors = []
+    times = [((*loc, "t"), msg.t)] + [((*loc, "past", j, "t"), p.t) for j, p in enumerate(msg.past)]
+    for field_loc, t in times:
+        off_s = (t * STEP_HZ - step_of(t)) / STEP_HZ
+        if abs(off_s) > tolerance_s:
+            errors.append(_error(field_loc, f"t is {off_s * 1000:+.0f} ms off the 10 Hz grid (limit "
+                                 f"+-{tolerance_s * 1000:g} ms, HVWATCH_T_GRID_TOLERANCE_S): sample on the "
+                                 "tenths of a second, or interpolate to them", t))
     return errors
 
 

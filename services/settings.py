@@ -124,6 +124,11 @@ class Settings(BaseSettings):
         300.0, gt=0.0, description="a sensed object (or past sample's) farther than this from the CAV's own "
         "fix is refused (422): no sensor sees that far, and each far object costs a region tile step"
     )
+    t_grid_tolerance_s: float = Field(
+        0.02, ge=0.0, le=0.05, description="a sample's t farther than this from the 10 Hz grid (tenths of a "
+        "second) is refused (422): put on the nearest step, two samples 0.1 s apart half a step off the "
+        "grid fall on one step and leave the next empty. 0.05 (half a step) accepts any t"
+    )
     fusion_gate_m: float = Field(
         5.0, ge=0.0, description="two CAVs' reports of one vehicle at one step farther apart than this "
         "(east or north) disagree: beyond any sensor's error (PROTOCOL's noise: SD 0.4 m), it is a CAV "

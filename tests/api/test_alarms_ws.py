@@ -360,7 +360,7 @@ def test_a_slow_subscriber_is_closed_and_ingestion_goes_on(redis_url: str) -> No
                         body = {
                             "cav_id": "cav-1",
                             "seq": round_,
-                            "t": time.time(),
+                            "t": round(time.time(), 1),
                             "own": {"lat": 41.8, "lon": -72.25},
                             "sensed": [],
                         }

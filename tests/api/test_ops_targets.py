@@ -58,7 +58,8 @@ def test_not_ready_without_models_or_redis(redis_url: str, tmp_path) -> None:
             assert httpx.get(f"{url}/healthz").status_code == 200
             if settings.redis_url.endswith(":1/0"):
                 # a share while Redis is away: 503 with the reason and when to retry, not a bare 500
-                share = {"cav_id": "cav-1", "seq": 1, "t": time.time(), "own": {"lat": 41.81, "lon": -72.26}}
+                share = {"cav_id": "cav-1", "seq": 1, "t": round(time.time(), 1),
+                         "own": {"lat": 41.81, "lon": -72.26}}
                 auth = {"Authorization": f"Bearer {CAV_TOKEN}"}
                 r = httpx.post(f"{url}/v1/shares", json=share, headers=auth, timeout=30)
                 assert r.status_code == 503 and r.headers["retry-after"] == "1"
@@ -75,7 +76,7 @@ def test_metrics_cover_ingest_streams_and_workers(live_api: LiveApi, worker_thre
     body = {
         "cav_id": "cav-1",
         "seq": 1,
-        "t": time.time(),
+        "t": round(time.time(), 1),
         "own": {"lat": 41.81, "lon": -72.26},  # well inside one region tile
         "sensed": [{"object_id": "o1", "lat": 41.8101, "lon": -72.26}],
     }
@@ -325,7 +326,7 @@ def test_refused_share_requests_are_counted_by_status(live_api: LiveApi) -> None
     body (422), a wrong content type (415) or an oversized body (413) left no trace in /metrics."""
     import re
 
-    good = {"cav_id": "cav-1", "seq": 1, "t": time.time(), "own": {"lat": 41.81, "lon": -72.26}}
+    good = {"cav_id": "cav-1", "seq": 1, "t": round(time.time(), 1), "own": {"lat": 41.81, "lon": -72.26}}
     with live_api.client(None) as anonymous:
         anonymous.post("/v1/shares", json=good)
     with live_api.client(SUB_TOKEN) as wrong:
@@ -396,7 +397,8 @@ def test_the_api_logs_a_redis_outage_when_it_begins_and_ends(tmp_path, capsys, m
     auth = {"Authorization": f"Bearer {CAV_TOKEN}"}
 
     def share(seq: int) -> int:
-        body = {"cav_id": "cav-1", "seq": seq, "t": time.time(), "own": {"lat": 41.81, "lon": -72.26}}
+        body = {"cav_id": "cav-1", "seq": seq, "t": round(time.time(), 1),
+                "own": {"lat": 41.81, "lon": -72.26}}
         return httpx.post(f"{url}/v1/shares", json=body, headers=auth, timeout=30).status_code
 
     try:
@@ -456,7 +458,7 @@ def test_status_and_metrics_count_due_work_no_worker_has_read(live_api: LiveApi)
     from services import keys
 
     sync = redis.Redis.from_url(live_api.settings.redis_url)
-    t0 = time.time() - 5.0
+    t0 = round(time.time() - 5.0, 1)
     with live_api.client(CAV_TOKEN) as c:
         for i in range(20):  # one CAV, 20 successive 10 Hz steps of one region: 20 due entries
             body = {"cav_id": "cav-1", "seq": i + 1, "t": round(t0 + i / 10, 1),
@@ -499,7 +501,7 @@ def test_a_full_redis_is_not_ready(tmp_path) -> None:
     server, thread, url = start_api(service_settings(f"redis://127.0.0.1:{port}/0"))
     sync = redis.Redis(port=port)
     subscriber = {"Authorization": f"Bearer {SUB_TOKEN}"}
-    share = {"cav_id": "cav-1", "seq": 1, "t": time.time(), "own": {"lat": 41.81, "lon": -72.26}}
+    share = {"cav_id": "cav-1", "seq": 1, "t": round(time.time(), 1), "own": {"lat": 41.81, "lon": -72.26}}
     try:
         for i in range(8):
             sync.set(f"filler:{i}", b"x" * 2**20)

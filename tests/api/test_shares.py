@@ -20,7 +20,7 @@ def message(seq: int = 1, t: float | None = None, **extra) -> dict:
     body = {
         "cav_id": "cav-17",
         "seq": seq,
-        "t": time.time() if t is None else t,
+        "t": round(time.time(), 1) if t is None else t,
         "own": {"lat": 41.8077, "lon": -72.2540},
         "sensed": [{"object_id": "o5", "lat": 41.8079, "lon": -72.2538, "sd_m": 0.3}],
     }
@@ -119,7 +119,7 @@ def test_bodies_the_parser_refuses_are_422_with_its_reason_after_the_token(live_
 
 
 def test_past_samples_are_stored_on_their_steps(live_api: LiveApi) -> None:
-    now = time.time()
+    now = round(time.time(), 1)
     past = [
         {
             "t": now - 0.1 * k,
@@ -247,7 +247,7 @@ def test_a_request_over_too_many_region_steps_is_422_and_stores_nothing(redis_ur
     worker's time); 4 of them (40) pass."""
     settings = service_settings(redis_url, max_region_steps_per_request=50)
     server, thread, url = start_api(settings)
-    now = time.time()
+    now = round(time.time(), 1)
 
     def spread(i: int) -> dict:
         own = {"lat": 41.8077 + 0.1 * i, "lon": -72.2540}  # 0.1 degrees apart: two tiles apart

@@ -69,12 +69,28 @@ def test_a_message_dated_ahead_of_the_server_clock_has_its_own_tighter_limit() -
     assert "HVWATCH_MAX_CLOCK_AHEAD_S" in ahead["msg"]
     (late,) = check_limits([msg(t=NOW - 31.0)], s, NOW)
     assert "-31.000 s" in late["msg"] and "HVWATCH_MAX_CLOCK_SKEW_S" in late["msg"]
-    (just_late,) = check_limits([msg(t=NOW - 30.04)], s, NOW)  # never "-30.0 s (limit -30 s)"
+    any_t = Settings(max_clock_skew_s=30, t_grid_tolerance_s=0.05)
+    (just_late,) = check_limits([msg(t=NOW - 30.04)], any_t, NOW)  # never "-30.0 s (limit -30 s)"
     assert "-30.040 s" in just_late["msg"]
     tight_skew = Settings(max_clock_skew_s=1.5, max_clock_ahead_s=5.0)
     (capped,) = check_limits([msg(t=NOW + 2.0)], tight_skew, NOW)  # the lower of the two limits, named
     assert "limit +1.5 s, HVWATCH_MAX_CLOCK_SKEW_S" in capped["msg"]
     assert check_limits([msg(t=NOW + 100.0)], Settings(max_clock_skew_s=0, max_clock_ahead_s=1.0), NOW) == []
+
+
+def test_a_sample_off_the_10_hz_grid_is_refused_with_its_offset() -> None:
+    """Put on the nearest step, samples 0.1 s apart half a step off the grid (a sensor at another
+    phase, with jitter) fell on one step and left the next empty: dated up to 50 ms wrong."""
+    s = Settings(max_clock_skew_s=30)
+    grid = round(NOW, 1)
+    assert check_limits([msg(t=grid + 0.019)], s, grid) == []
+    (off,) = check_limits([msg(t=grid + 0.048)], s, grid)
+    assert off["loc"] == ("body", "t") and "+48 ms off the 10 Hz grid" in off["msg"]
+    assert "HVWATCH_T_GRID_TOLERANCE_S" in off["msg"]
+    past = [{"t": grid - 0.1 - 0.03, "own": {"lat": 41.8, "lon": -72.2}}]
+    (late,) = check_limits([msg(t=grid, past=past)], s, grid)
+    assert late["loc"] == ("body", "past", 0, "t") and "-30 ms" in late["msg"]
+    assert check_limits([msg(t=grid + 0.048)], Settings(t_grid_tolerance_s=0.05), grid) == []  # off
 
 
 def test_sensed_objects_beyond_the_sense_range_are_refused() -> None:

@@ -62,7 +62,7 @@ def test_up_runs_everything_and_ctrl_c_stops_it_all(tmp_path: Path) -> None:
         body = {
             "cav_id": "cav-1",
             "seq": 1,
-            "t": time.time(),
+            "t": round(time.time(), 1),
             "own": {"lat": 41.8, "lon": -72.25},
             "sensed": [],
         }
