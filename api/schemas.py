@@ -352,8 +352,21 @@ class Readiness(BaseModel):
     detail: str
 
 
+class Serving(BaseModel):
+    """What this API serves and accepts (its settings): a client checks its input against them."""
+
+    scenario: str = Field(description="whose shipped predictor and calibration (HVWATCH_SCENARIO)")
+    predictor: str = Field(description="HVWATCH_PREDICTOR")
+    detector: str = Field(description="HVWATCH_DETECTOR")
+    lane_width_m: float = Field(description="the neighbour rule's lane width (HVWATCH_LANE_WIDTH_M): "
+                                "that of the roads served")
+    max_clock_skew_s: float = Field(description="t at most this far behind the server clock (0: no check)")
+    max_clock_ahead_s: float = Field(description="t at most this far ahead (capped by max_clock_skew_s)")
+    t_grid_tolerance_s: float = Field(description="t at most this far from the 10 Hz grid (0.05: any)")
+
+
 class ServiceStatus(BaseModel):
-    """`GET /v1/status`: whether alarms are timely (the operator page's status line)."""
+    """`GET /v1/status`: whether alarms are timely (the operator page's status line), and what is served."""
 
     redis: bool = Field(description="the workers' figures could be read from Redis (within 2 s)")
     redis_full: bool = Field(description="Redis is over its maxmemory and refuses writes (shares get 503, "
@@ -365,3 +378,4 @@ class ServiceStatus(BaseModel):
                             "(HVWATCH_WORKER_MAX_LAG_S)")
     expired_steps: int = Field(description="region steps detected after their observations expired")
     alarms_retained: int = Field(description="alarms in the capped stream (a `since` reaches them)")
+    serving: Serving

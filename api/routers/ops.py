@@ -16,7 +16,7 @@ from redis.exceptions import RedisClusterException
 
 from api.deps import RedisDep, SettingsDep, SubscriberToken
 from api.routers.alarms import id_tuple
-from api.schemas import Health, Readiness, ServiceStatus
+from api.schemas import Health, Readiness, ServiceStatus, Serving
 from services import keys
 from services.redis_client import info_per_server
 from services.settings import Settings
@@ -184,11 +184,18 @@ async def _bounded_snapshot(client: Any, settings: Settings) -> dict[str, Any] |
 )
 async def service_status(_token: SubscriberToken, client: RedisDep, settings: SettingsDep) -> ServiceStatus:
     snap = await _bounded_snapshot(client, settings)
+    serving = Serving(
+        scenario=settings.scenario, predictor=settings.predictor, detector=settings.detector,
+        lane_width_m=settings.lane_width_m, max_clock_skew_s=settings.max_clock_skew_s,
+        max_clock_ahead_s=min(settings.max_clock_skew_s, settings.max_clock_ahead_s),
+        t_grid_tolerance_s=settings.t_grid_tolerance_s,
+    )
     if snap is None:
         return ServiceStatus(redis=False, redis_full=False, workers_alive=0, lag_s=0.0, backlog=0,
-                             shed_steps=0, expired_steps=0, alarms_retained=0)
+                             shed_steps=0, expired_steps=0, alarms_retained=0, serving=serving)
     stats = snap["stats"]
     return ServiceStatus(
+        serving=serving,
         redis=True,
         redis_full=snap["redis_full"],
         workers_alive=snap["workers_alive"],

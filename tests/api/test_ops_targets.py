@@ -118,8 +118,14 @@ def test_status_says_whether_alarms_are_timely(live_api: LiveApi, worker_thread,
             time.sleep(0.2)
     assert body["redis"] is True and body["backlog"] == 0 and body["lag_s"] == 0.0
     assert set(body) == {"redis", "redis_full", "workers_alive", "lag_s", "backlog", "shed_steps",
-                         "expired_steps", "alarms_retained"}
+                         "expired_steps", "alarms_retained", "serving"}
     assert body["redis_full"] is False
+    # what a client (the load test) checks its input against: the settings of this API
+    s = live_api.settings
+    assert body["serving"] == {"scenario": s.scenario, "predictor": s.predictor, "detector": s.detector,
+                               "lane_width_m": s.lane_width_m, "max_clock_skew_s": s.max_clock_skew_s,
+                               "max_clock_ahead_s": min(s.max_clock_skew_s, s.max_clock_ahead_s),
+                               "t_grid_tolerance_s": s.t_grid_tolerance_s}
     server, thread, url = start_api(service_settings("redis://127.0.0.1:1/0"))  # nothing listens there
     try:
         import httpx
