@@ -290,11 +290,19 @@ def load_models(settings: Settings) -> tuple[Any, Detector]:
         settings.alpha,
         settings.artifacts_dir,
     )
-    trained = trained_lane_width_m(settings)
-    if trained is not None and abs(trained - settings.lane_width_m) > 1e-6:
-        log(f"warning: HVWATCH_LANE_WIDTH_M = {settings.lane_width_m} m but {settings.scenario}-"
-            f"{settings.predictor} was trained on {trained} m lanes: its neighbour slots will differ")
     return predictor, detector
+
+
+def lane_width_note(settings: Settings) -> str | None:
+    """A line for the worker's log when the roads served (HVWATCH_LANE_WIDTH_M) are not as wide as
+    the predictor's training roads: the neighbour rule follows the roads served (right), but the
+    model has not seen their geometry, and the published figures are for its training roads."""
+    trained = trained_lane_width_m(settings)
+    if trained is None or abs(trained - settings.lane_width_m) <= 0.01:
+        return None
+    return (f"note: HVWATCH_LANE_WIDTH_M = {settings.lane_width_m:g} m (the roads served) but "
+            f"{settings.scenario}-{settings.predictor} was trained on {trained:g} m lanes: neighbours are "
+            f"chosen on the roads served; the README's and reports/' figures are for {trained:g} m lanes")
 
 
 def trained_lane_width_m(settings: Settings) -> float | None:
@@ -525,6 +533,9 @@ class Worker:
             f"{self.name}: predictor {self.settings.scenario}-{self.settings.predictor}, detector "
             f"{self.detector.kind} (b = {self.detector.threshold:.3f}), {self.settings.partitions} partitions"
         )
+        note = lane_width_note(self.settings)
+        if note:
+            log(f"{self.name}: {note}")
         try:
             while not self.stop_event.is_set():
                 wait_s = self.run_round()

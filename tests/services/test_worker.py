@@ -1292,3 +1292,13 @@ def test_each_regions_publication_mark_expires_on_its_own(redis_url: str) -> Non
     assert not client.exists(keys.published_mark("r-quiet"))
     assert int(client.get(keys.published_mark("r-busy"))) == 104
     assert not client.exists("hv:{g}:published")  # the former one hash of every region's mark
+
+
+def test_the_worker_notes_roads_narrower_than_its_models_training_roads(redis_url: str) -> None:
+    """Said once, by the worker (not by `up` and the API loading the same models), and what it means."""
+    from services.worker import lane_width_note
+
+    assert lane_width_note(Settings(redis_url=redis_url)) is None  # the shipped models' 3.5 m roads
+    note = lane_width_note(Settings(redis_url=redis_url, lane_width_m=3.0))
+    assert note is not None and "HVWATCH_LANE_WIDTH_M = 3 m" in note and "trained on 3.5 m lanes" in note
+    assert "neighbours are chosen on the roads served" in note
