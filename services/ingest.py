@@ -35,7 +35,8 @@ request a second round trip; the ack then says "conflict" with the positions it 
 Fusion additionally keeps only a CAV's latest report of a vehicle per step (`services.fusion`).
 
 When is a step due? Observations of step n arrive from many CAVs in separate requests. The due
-entry carries the server time the step's first observation arrived; the worker treats the step as
+entry carries the time the step's first observation arrived, by Redis's clock (TIME: the one clock
+the service keeps time by, whatever its hosts' clocks say); the worker treats the step as
 due `due_grace_ms` after that, or at once when an entry for a later step of the same region arrives,
 a step whose predecessor is missing waiting up to `reorder_wait_ms` for it (see `services.worker`).
 Later observations of a step already processed still join the history used by later predictions,
@@ -46,7 +47,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -60,9 +60,11 @@ from services.redis_client import AsyncClient
 from services.settings import Settings
 
 INGEST_LUA = LuaScript(SERVER_MS_LUA + """
-local now_ms, obs_ttl, replay_ttl, maxlen, due_keep = ARGV[1], ARGV[2], ARGV[3], ARGV[4], ARGV[5]
-local n_slots, n_msg = tonumber(ARGV[6]), tonumber(ARGV[7])
-local a = 8
+local obs_ttl, replay_ttl, maxlen, due_keep = ARGV[1], ARGV[2], ARGV[3], ARGV[4]
+local n_slots, n_msg = tonumber(ARGV[5]), tonumber(ARGV[6])
+local a = 7
+-- arrival by Redis's clock, the one the workers keep time by: not this API host's
+local now_ms = string.format('%.0f', server_ms())
 local due_added = false
 local slot_region, slot_step, slot_past = {}, {}, {}
 for s = 1, n_slots do
@@ -360,12 +362,11 @@ class ShareStore:
         self.settings = settings
 
     def _call_args(
-        self, partition: int, plan: PartitionPlan, messages: list[ShareMessage], now_ms: int
+        self, partition: int, plan: PartitionPlan, messages: list[ShareMessage]
     ) -> tuple[list[str], list[Any]]:
         s = self.settings
         key_list: list[str] = [keys.due_stream(partition)]
         argv: list[Any] = [
-            now_ms,
             int(s.obs_ttl_s * 1000),
             int(s.replay_ttl_s * 1000),
             DUE_STREAM_MAXLEN,
@@ -407,12 +408,11 @@ class ShareStore:
                 applied[index] = False
         return applied
 
-    async def apply(self, messages: list[ShareMessage], now_ms: int | None = None) -> list[dict[str, Any]]:
+    async def apply(self, messages: list[ShareMessage]) -> list[dict[str, Any]]:
         """Write the messages; per message `api.schemas.ShareAck` fields as a plain dict (the hot path).
         Raises `RegionStepLimit`, before writing anything, for a request spread over too many region
         steps (200 messages in 200 tiles with 31 past samples each were 6,400 region steps, 8 s of a
         worker's time, for 386 kB)."""
-        now_ms = int(time.time() * 1000) if now_ms is None else now_ms
         plans = plan_messages(messages, self.settings)
         n_region_steps = sum(len(plan.slots) for plan in plans.values())
         if n_region_steps > self.settings.max_region_steps_per_request:
@@ -422,7 +422,7 @@ class ShareStore:
         order: list[PartitionPlan] = []
         calls: list[ScriptCall] = []
         for partition, plan in plans.items():
-            key_list, argv = self._call_args(partition, plan, messages, now_ms)
+            key_list, argv = self._call_args(partition, plan, messages)
             calls.append(ScriptCall(INGEST_LUA, key_list, argv))
             order.append(plan)
         # one pipeline of EVALSHAs (`services.lua`: no SCRIPT EXISTS round trip per request)

@@ -362,6 +362,11 @@ class Worker:
         self.settings = settings
         self.name = name or f"{socket.gethostname()}-{os.getpid()}"
         self.client = client or redis_client.sync_client(settings)
+        # the service keeps time by Redis's clock (the due entries' arrival times are its TIME): this
+        # host's clock plus the offset measured at each heartbeat, so a host clock off by seconds
+        # neither delays the due grace nor misdates alarms and heartbeats; `wall_s` is this host's
+        self.wall_s: Callable[[], float] = time.time
+        self.clock_offset_ms = 0.0
         self.predictor, self.detector = models or load_models(settings)
         self._lease = self.client.register_script(LEASE_LUA)
         self._release = self.client.register_script(RELEASE_LUA)
@@ -410,9 +415,24 @@ class Worker:
             f = self.frames[region] = RegionFrame.of(region, self.settings.region_deg)
         return f
 
+    def now_ms(self) -> int:
+        """Redis's clock, as this worker estimates it (ms since the epoch)."""
+        return int(self.wall_s() * 1000.0 + self.clock_offset_ms)
+
+    def sync_clock(self) -> None:
+        """Measure the offset of Redis's clock from this host's (half a round trip of error)."""
+        before = self.wall_s()
+        now = self.client.time()
+        after = self.wall_s()
+        if isinstance(now, dict):  # a cluster client's reply, keyed by node
+            now = next(iter(now.values()))
+        seconds, micros = now
+        self.clock_offset_ms = seconds * 1000.0 + micros / 1000.0 - (before + after) * 500.0
+
     def rebalance(self) -> None:
         """Heartbeat, then hold exactly the partitions of this worker's rank among the live ones."""
-        now_ms = int(time.time() * 1000)
+        self.sync_clock()
+        now_ms = self.now_ms()
         ttl = self.settings.lease_ttl_ms
         pipe = self.client.pipeline(transaction=False)
         pipe.zadd(keys.WORKERS, {self.name: now_ms})
@@ -684,7 +704,7 @@ class Worker:
                 self._buffer_entries(partition, entries)
         else:
             time.sleep(self.settings.worker_block_ms / 1000.0)
-        now_ms = int(time.time() * 1000)
+        now_ms = self.now_ms()
         items = self._due_items(now_ms)
         if items or self.pending:
             self._worked_at = time.monotonic()
@@ -872,7 +892,7 @@ class Worker:
         self._batch += 1
         regions = sorted({(it.partition, it.region) for it in items})
         states = self._load_states(regions)
-        now_ms = int(time.time() * 1000)
+        now_ms = self.now_ms()
         max_lag_ms = self.settings.worker_max_lag_s * 1000.0
         for it in items:
             committed = states[it.region].step
@@ -1261,7 +1281,7 @@ class Worker:
             return
         calls: list[ScriptCall] = []
         order = []
-        emitted_ms = int(time.time() * 1000)
+        emitted_ms = self.now_ms()
         forget = self.settings.target_forget_steps
         data_ttl_ms = int(self.settings.region_data_ttl_s * 1000)  # of the states and the index
         marks_ttl_ms = int(self.settings.state_ttl_s * 1000)  # outlive the states: never republish

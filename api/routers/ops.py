@@ -4,7 +4,6 @@ loaded), /metrics."""
 from __future__ import annotations
 
 import asyncio
-import time
 from typing import Any
 
 import redis
@@ -92,6 +91,16 @@ def _text(value: bytes | str) -> str:
     return value.decode() if isinstance(value, bytes) else value
 
 
+async def redis_ms(client: Any) -> int:
+    """Redis's clock (TIME), the one the service keeps time by (ms). Never in a pipeline: a cluster
+    pipeline refuses keyless commands."""
+    now = await client.time()
+    if isinstance(now, dict):  # a cluster client's reply, keyed by node
+        now = next(iter(now.values()))
+    seconds, micros = now
+    return int(seconds) * 1000 + int(micros) // 1000
+
+
 async def _oldest_work_age_s(client: Any, delivered: dict[int, bytes | str | None]) -> dict[int, float]:
     """Per partition, how long ago the oldest due entry not yet acknowledged was added (0: none): the
     worker's lag in time, which the entry counts do not give (the ids are the server's ms clock).
@@ -99,11 +108,7 @@ async def _oldest_work_age_s(client: Any, delivered: dict[int, bytes | str | Non
     consumer group yet: no worker read it, so its oldest entry is the oldest waiting."""
     if not delivered:
         return {}
-    now = await client.time()  # not in the pipeline: a cluster pipeline refuses keyless commands
-    if isinstance(now, dict):  # a cluster client's reply, keyed by node
-        now = next(iter(now.values()))
-    seconds, micros = now
-    now_ms = int(seconds) * 1000 + int(micros) // 1000
+    now_ms = await redis_ms(client)
     pipe = client.pipeline(transaction=False)
     for p, last in delivered.items():
         stream = keys.due_stream(p)
@@ -136,7 +141,7 @@ async def redis_snapshot(client: Any, partitions: int, lease_ttl_ms: int) -> dic
         pipe.xinfo_groups(keys.due_stream(p))
         pipe.xlen(keys.due_stream(p))
     pipe.xlen(keys.ALARMS)
-    now_ms = int(time.time() * 1000)
+    now_ms = await redis_ms(client)  # the workers' heartbeats are by Redis's clock, not this host's
     pipe.zcount(keys.WORKERS, now_ms - lease_ttl_ms, "+inf")
     pipe.hgetall(keys.STATS)
     replies = await pipe.execute(raise_on_error=False)

@@ -702,17 +702,11 @@ def test_a_held_step_is_counted_once_however_long_it_waits(redis_url: str, artif
     assert not worker.held_since and not worker.held_counted
 
 
-class _ShiftedClock:
-    """The `time` module with `time()` `shift_s` ahead: due entries look that much older to a worker."""
-
-    def __init__(self, shift_s: float) -> None:
-        self.shift_s = shift_s
-
-    def time(self) -> float:
-        return time.time() + self.shift_s
-
-    def __getattr__(self, name: str):
-        return getattr(time, name)
+def _running_behind(m: pytest.MonkeyPatch, worker: Worker, behind_s: float) -> None:
+    """The worker's clock `behind_s` ahead of Redis's (and kept there): due entries look that much
+    older to it, as to a worker that far behind its work."""
+    m.setattr(worker, "sync_clock", lambda: None)
+    m.setattr(worker, "clock_offset_ms", behind_s * 1000.0)
 
 
 def test_an_overloaded_worker_sheds_late_steps_and_resumes(redis_url: str, artifacts: Path,
@@ -720,8 +714,6 @@ def test_an_overloaded_worker_sheds_late_steps_and_resumes(redis_url: str, artif
     """With worker_max_lag_s, region steps older than that are committed as they stand (counted, not
     detected, not predicted, no alarm); the next fresh steps are detected again, with errors from the
     third on (the first two find no prediction), on windows that still hold the shed steps' data."""
-    import services.worker as worker_module
-
     settings = make_settings(redis_url, artifacts, worker_max_lag_s=10.0)
     fleet = build_fleet(steps=100, abnormal_at=None)
     predictor, detector = load_models(settings)
@@ -729,7 +721,7 @@ def test_an_overloaded_worker_sheds_late_steps_and_resumes(redis_url: str, artif
     client = redis.Redis.from_url(redis_url)
     ingest(settings, fleet, range(0, 60))
     with monkeypatch.context() as m:
-        m.setattr(worker_module, "time", _ShiftedClock(12.0))  # 12 s behind: above the lag, below obs_ttl
+        _running_behind(m, worker, 12.0)  # 12 s behind: above the lag, below obs_ttl
         drain(worker, settings)
     worker.stats.flush(client)
     shed = float(client.hget(keys.STATS, "shed_steps"))
@@ -747,7 +739,7 @@ def test_an_overloaded_worker_sheds_late_steps_and_resumes(redis_url: str, artif
         if client.exists(keys.due_stream(p)):
             client.xgroup_setid(keys.due_stream(p), keys.GROUP, id="0")
     with monkeypatch.context() as m:
-        m.setattr(worker_module, "time", _ShiftedClock(12.0))
+        _running_behind(m, worker, 12.0)
         drain(worker, settings)
     worker.stats.flush(client)
     assert float(client.hget(keys.STATS, "late_steps")) == shed  # each one seen again, as late
@@ -1302,3 +1294,29 @@ def test_the_worker_notes_roads_narrower_than_its_models_training_roads(redis_ur
     note = lane_width_note(Settings(redis_url=redis_url, lane_width_m=3.0))
     assert note is not None and "HVWATCH_LANE_WIDTH_M = 3 m" in note and "trained on 3.5 m lanes" in note
     assert "neighbours are chosen on the roads served" in note
+
+
+@pytest.mark.parametrize("host_off_s", [-5.0, 5.0])
+def test_a_worker_whose_host_clock_is_off_keeps_time_by_redis(redis_url: str, artifacts: Path,
+                                                               host_off_s: float) -> None:
+    """Arrival times are Redis's (the ingest script's TIME); a worker host clock 5 s off misdated
+    every alarm's emitted_ms and every heartbeat by 5 s (a 0.5 s skew in a time review: latency
+    figures 35 ms while subscribers waited 0.5 s more, and each worker saw its own set of live ones)."""
+    settings = make_settings(redis_url, artifacts)
+    fleet = build_fleet(steps=120, abnormal_at=70)
+    ingest(settings, fleet)
+    predictor, detector = load_models(settings)
+    worker = Worker(settings, "w-test", models=(predictor, detector))
+    worker.wall_s = lambda: time.time() + host_off_s
+    worker.rebalance()
+    drain(worker, settings)
+    client = redis_client.sync_client(settings)
+    alarms = client.xrange(keys.ALARMS)
+    assert alarms
+    for entry_id, fields in alarms:
+        stream_ms = int(entry_id.split(b"-")[0])  # Redis's clock when the alarm was added
+        assert abs(int(fields[b"emitted_ms"]) - stream_ms) < 1000
+        assert 0 <= int(fields[b"emitted_ms"]) - int(fields[b"obs_ms"]) < 60_000  # the backlog's age
+    seconds, _micros = client.time()
+    (heartbeat,) = client.zrange(keys.WORKERS, 0, -1, withscores=True)
+    assert abs(heartbeat[1] / 1000.0 - seconds) < 2.0
