@@ -154,6 +154,25 @@ def load_card(scenario: str, name: str, directory: Path | str | None = None) -> 
     return json.loads(path.read_text())
 
 
+LANE_WIDTH_TOLERANCE_M = 0.01  # roads this close to the training roads' width are "as wide"
+
+
+def trained_lane_width_m(scenario: str, name: str, directory: Path | str | None = None) -> float | None:
+    """The lane width of a predictor's training data (its model card, `data.lane_width_m`); None
+    without a card (the constant-velocity baseline learns nothing) or without the figure. A card
+    that is no JSON is a ModelFileError naming the file."""
+    path = models_dir(directory) / f"{scenario}-{name}.card.json"
+    try:
+        card = json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except ValueError as exc:  # bad JSON or not UTF-8: one line naming the file, not a traceback
+        raise ModelFileError(f"{path}: not readable JSON ({exc})") from None
+    data = card.get("data") if isinstance(card, dict) else None
+    width = data.get("lane_width_m") if isinstance(data, dict) else None
+    return None if width is None else float(width)
+
+
 def load_predictor(scenario: str, name: str, horizon_points: int = FUTURE_POINTS, *,
                    directory: Path | str | None = None, threads: int | None = None,
                    chunk_targets: int = DEFAULT_CHUNK_TARGETS, verify_sha256: bool = False):

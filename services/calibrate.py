@@ -41,6 +41,9 @@ File `models/artifacts/<scenario>-<predictor>.detector.json` (schema "hvwatch.de
          "mcusum": {"mu0", "sigma0", "candidates": [[mu, sigma] x 4]},
          "glrt": {"mu0", "sigma0", "nu_m", "delta_m", "window"}}, "1": ..., ...}}
 
+`hvwatch calibrate` writes that file only from the standard run (no --data: how the shipped files are
+regenerated); a fit on `--data DIR` goes to `--out PATH` and nowhere else (`output_path`).
+
 `services.detectors.build_detector(kind, doc["noise_levels"][str(level)], alpha)` builds a
 detector from one level's section; `load_detector` here does the file part.
 """
@@ -48,8 +51,9 @@ detector from one level's section; `load_detector` here does the file part.
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -57,6 +61,9 @@ from services.cli import NOISE_LEVELS
 from services.detectors import GLRT_DEFAULT_WINDOW, Detector, build_detector
 from services.files import write_json
 from services.settings import artifacts_dir
+
+if TYPE_CHECKING:
+    from services.errors import VehicleSets
 
 SCHEMA = "hvwatch.detector/1"
 MCUSUM_SEED = 0
@@ -199,6 +206,17 @@ def calibration_doc(run, scenario: str, predictor: str, series_by_level: dict[in
     }
 
 
+def calibration_sets(run) -> VehicleSets:
+    """The run's `services.errors.VehicleSets`, or ValueError when it lacks the vehicles f or g needs."""
+    from services.errors import detection_vehicle_sets
+
+    sets = detection_vehicle_sets(run)
+    if not sets.calib_normal or not sets.calib_abnormal:
+        raise ValueError(f"{run.path}: calibration needs normal validation and abnormal training vehicles "
+                         f"(have {len(sets.calib_normal)} and {len(sets.calib_abnormal)})")
+    return sets
+
+
 def calibrate(run, scenario: str, predictors: list[str], noise_levels=NOISE_LEVELS, *, progress: bool = True,
               artifacts: Path | None = None, cache_dir: Path | None = None, horizon_points: int = 1,
               write: bool = True) -> dict[str, dict[str, Any]]:
@@ -206,12 +224,9 @@ def calibrate(run, scenario: str, predictors: list[str], noise_levels=NOISE_LEVE
 
     `horizon_points` > 1 calibrates on errors of point h of the prediction made 2 h samples earlier
     (a sensitivity study only: the service and the shipped files use h = 1)."""
-    from services.errors import detection_vehicle_sets, error_series
+    from services.errors import error_series
 
-    sets = detection_vehicle_sets(run)
-    if not sets.calib_normal or not sets.calib_abnormal:
-        raise ValueError(f"{run.path}: calibration needs normal validation and abnormal training vehicles "
-                         f"(have {len(sets.calib_normal)} and {len(sets.calib_abnormal)})")
+    sets = calibration_sets(run)
     by_predictor: dict[str, dict[int, Any]] = {p: {} for p in predictors}
     for level in noise_levels:
         series = error_series(run, scenario, predictors, level, sets.all(), progress=progress,
@@ -241,21 +256,52 @@ def resolve_run(scenario: str, data: str | None):
     return run_
 
 
-def run(args) -> int:
-    """`hvwatch calibrate --scenario S --predictor P [--data DIR]`."""
+def output_path(scenario: str, predictor: str, data: str | None, out: str | None) -> Path:
+    """Where `hvwatch calibrate` writes: --out when given; else, from the standard run (no --data),
+    the shipped file that the service and eval-detect load. A fit on --data needs --out: it went over
+    the shipped, git-tracked calibration without a word. Asked for always with --data, not only for
+    a run other than the standard one: a folder cannot be told to be the standard run (a copy, or one
+    simulated again elsewhere), and the shipped files are regenerated without --data."""
     from services.cli import CliError
-    from services.errors import predictor_artifact, predictor_available
+
+    if out is not None:
+        return Path(out)
+    if data:
+        raise CliError(f"--out: a calibration fitted on --data {data} is not written over the shipped "
+                       f"{detector_path(scenario, predictor)}; name the file to write with --out PATH "
+                       "(without --data, the shipped one is regenerated from the standard run)")
+    return detector_path(scenario, predictor)
+
+
+def run(args) -> int:
+    """`hvwatch calibrate --scenario S --predictor P [--data DIR --out PATH]`."""
+    from services.cli import CliError
+    from services.errors import (
+        lane_width_note,
+        predictor_artifact,
+        predictor_available,
+        run_lane_width_m,
+        trained_lane_width_m,
+    )
 
     if not predictor_available(args.scenario, args.predictor):
         raise CliError(f"--predictor: {args.predictor} has no shipped model for {args.scenario} "
                        f"({predictor_artifact(args.scenario, args.predictor)} is missing)")
     run_ = resolve_run(args.scenario, args.data)
+    # what is wrong with --data is said first (a damaged run, too few vehicles), then a missing
+    # --out: both before the error series, the long part
     try:
-        docs = calibrate(run_, args.scenario, [args.predictor])
+        calibration_sets(run_)
     except ValueError as exc:  # a run without the vehicles a calibration needs: the flag that named it
         raise CliError(f"--data: {exc}" if args.data else str(exc)) from None
-    doc = docs[args.predictor]
-    print(f"wrote {detector_path(args.scenario, args.predictor)}")
+    out = output_path(args.scenario, args.predictor, args.data, getattr(args, "out", None))
+    note = lane_width_note(run_lane_width_m(run_), trained_lane_width_m(args.scenario, args.predictor),
+                           args.scenario, args.predictor)
+    if note is not None:
+        print(note, file=sys.stderr)
+    doc = calibrate(run_, args.scenario, [args.predictor], write=False)[args.predictor]
+    write_json(out, doc)
+    print(f"wrote {out}")
     print(f"{'noise':>5} {'mu0':>6} {'sigma0':>6} {'n_f':>8} {'mu1':>6} {'sigma1':>6} {'n_g':>8}")
     for level, sec in doc["noise_levels"].items():
         f, g = sec["f"], sec["g"]

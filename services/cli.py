@@ -248,7 +248,10 @@ def _bench_infer(p: argparse.ArgumentParser) -> None:
 def _calibrate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", choices=SCENARIOS, required=True)
     p.add_argument("--predictor", choices=PREDICTORS, required=True)
-    p.add_argument("--data", help="an `hvwatch simulate` output folder (default: the standard run)")
+    p.add_argument("--data", help="an `hvwatch simulate` output folder (default: the standard run); "
+                   "needs --out")
+    p.add_argument("--out", type=_out_file, help="the calibration file to write (default, without --data: "
+                   "the shipped <artifacts>/S-P.detector.json, regenerated from the standard run)")
 
 
 @command("eval-detect", "services.eval_detect", "detection rate, false alarms and ADD (PROTOCOL §4)")

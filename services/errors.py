@@ -180,6 +180,9 @@ class VehicleSets:
     calib_normal: list[str]  # normal vehicles of the validation split (f)
     calib_abnormal: list[str]  # abnormal vehicles of the training split (g)
     available: dict[str, int]  # how many qualified before drawing
+    # the split's size, so that a short test set can be told apart from a short run
+    n_test_split: int = 0  # HVs in the test split (30 % of them)
+    n_hvs: int = 0  # HVs of the run (CAVs are never targets)
 
     def all(self) -> list[str]:
         return sorted(set(self.test_abnormal) | set(self.test_normal) | set(self.calib_normal)
@@ -230,6 +233,8 @@ def detection_vehicle_sets(run, seed: int = 0, n_each: int = N_TEST_EACH,
         calib_normal=_draw(groups["calib_normal"], None, seed, 3),
         calib_abnormal=_draw(groups["calib_abnormal"], n_calib_abnormal, seed, 4),
         available={k: int(len(v)) for k, v in groups.items()},
+        n_test_split=int(len(split.test)),
+        n_hvs=int(len(split.train) + len(split.val) + len(split.test)),
     )
 
 
@@ -246,6 +251,37 @@ def predictor_artifact(scenario: str, predictor: str) -> Path | None:
 def predictor_available(scenario: str, predictor: str) -> bool:
     path = predictor_artifact(scenario, predictor)
     return path is None or path.is_file()
+
+
+def run_lane_width_m(run) -> float:
+    """The lane width of the run's roads, which the neighbour rule uses (PROTOCOL §2)."""
+    return float(run.meta["lane_width_m"])  # required and checked by read_run
+
+
+def trained_lane_width_m(scenario: str, predictor: str) -> float | None:
+    """`models.runtime.trained_lane_width_m` of the predictor in the folder it is loaded from."""
+    from models.runtime import trained_lane_width_m as of_card
+
+    return of_card(scenario, predictor, artifacts_dir())
+
+
+def lane_width_note(run_width_m: float, trained_width_m: float | None, scenario: str,
+                    predictor: str) -> str | None:
+    """A line when the run's lanes are not as wide as the predictor's training lanes (pure): the
+    neighbour rule follows the run's roads (right for them), but the model has not seen that geometry,
+    and its errors, so the detector's figures, differ from those on its training roads."""
+    from models.runtime import LANE_WIDTH_TOLERANCE_M
+
+    if trained_width_m is None or abs(run_width_m - trained_width_m) <= LANE_WIDTH_TOLERANCE_M:
+        return None
+    return (f"run lane width {_metres(run_width_m)} m; {scenario}-{predictor} was trained on "
+            f"{_metres(trained_width_m)} m lanes: its neighbour slots are chosen on the run's roads")
+
+
+def _metres(value_m: float) -> str:
+    """3.0 as "3.0", 3.25 as "3.25": a width of "3" reads as a count."""
+    text = f"{value_m:g}"
+    return text if "." in text else f"{value_m:.1f}"
 
 
 def predictor_fingerprint(scenario: str, predictor: str) -> str:
@@ -357,7 +393,7 @@ def error_series(
     kind = vehicle_kinds(run)
     sw = switch_steps(run)
     targets = np.flatnonzero(np.isin(ids, np.asarray(vehicles, dtype=str)))
-    lane_width_m = float(run.meta["lane_width_m"])  # required and checked by read_run
+    lane_width_m = run_lane_width_m(run)
     # The fleet's fused view (with sharing) gives Z for every predictor, and the inputs of the
     # sharing ones; the no-sharing inputs come from each target's ego CAV (models.dataset).
     tracks = tracks_of_run(run, noise_level, True, PERCEPTION_SEED)

@@ -5,12 +5,15 @@ One cell: the shipped predictor and detector of `--scenario` (ONNX + detector JS
 run (`--data DIR`, default the scenario's standard run), at `--noise L` and `--alpha A`:
 
 - test vehicles: `services.errors.detection_vehicle_sets` (300 abnormal + 300 normal HVs of the
-  test split, drawn by seed 0; all of them, said on stderr, if the run has fewer);
+  test split, drawn by seed 0; all of the test split's, said on stderr, if it has fewer);
 - every vehicle's detector starts at its first error and runs over every 10 Hz sample it has
   (a sample without an error leaves the state as it is); after an alarm it resets and goes on;
 - scoring: `services.metrics.score_detection` (each vehicle judged by its first alarm; false
   alarms are vehicles, `false_alarms = fa_abnormal + fa_normal`, over the 600 vehicles).
-The JSON has exactly PROTOCOL §4's keys.
+- the run's lane width (the neighbour rule's, PROTOCOL §2) against the predictor's training data's
+  (its model card): a line on stderr when they differ, as the model has not seen those roads.
+The JSON has exactly PROTOCOL §4's keys (what the cell is of is in the command that wrote it, and
+on stdout).
 
 `--all`: every (scenario, predictor, detector, noise level) on the standard runs into
 `reports/detection.json` and `reports/detection.md` (tables laid out like the paper's Tables 5-7,
@@ -167,14 +170,17 @@ def scored_truth(run, sets) -> dict[str, int | None]:
     return truth
 
 
-def _say_if_short(sets, scenario: str) -> list[str]:
+def _say_if_short(sets, where: str) -> list[str]:
+    """A line per kind the test split has fewer than N_TEST_EACH of. Each says that only the test
+    split is scored, and its share of the run: "using all of them" read as every vehicle of the run."""
     from services.errors import N_TEST_EACH
 
     notes = []
     for name, chosen in (("abnormal", sets.test_abnormal), ("normal", sets.test_normal)):
         if len(chosen) < N_TEST_EACH:
-            notes.append(f"{scenario}: the test split has only {len(chosen)} {name} vehicles "
-                         f"(< {N_TEST_EACH}); using all of them")
+            notes.append(f"{where}: only {len(chosen)} {name} vehicles in the test split (< {N_TEST_EACH}): "
+                         f"scoring all {len(chosen)} of the test split, which holds {sets.n_test_split} "
+                         f"of the run's {sets.n_hvs} HVs")
     return notes
 
 
@@ -195,7 +201,15 @@ ALL_IGNORES = {
 def run(args) -> int:
     from services.calibrate import DetectorFileError
     from services.cli import CliError
-    from services.errors import detection_vehicle_sets, error_series, predictor_artifact, predictor_available
+    from services.errors import (
+        detection_vehicle_sets,
+        error_series,
+        lane_width_note,
+        predictor_artifact,
+        predictor_available,
+        run_lane_width_m,
+        trained_lane_width_m,
+    )
 
     if getattr(args, "update_scenario", None) and not args.all:
         raise CliError("--update-scenario: goes with --all (it updates the full report)")
@@ -230,6 +244,11 @@ def run(args) -> int:
         print(note, file=sys.stderr)
     if not sets.test_abnormal and not sets.test_normal:
         raise CliError(f"--data: {run_.path} has no test vehicles to score")
+    run_width_m = run_lane_width_m(run_)
+    trained_width_m = trained_lane_width_m(args.scenario, args.predictor)
+    note = lane_width_note(run_width_m, trained_width_m, args.scenario, args.predictor)
+    if note is not None:
+        print(note, file=sys.stderr)
     series = error_series(run_, args.scenario, [args.predictor], args.noise, sets.all())[args.predictor]
     result = evaluate(series, scored_truth(run_, sets), detector, args.alpha)
     assert tuple(result) == DETECTION_KEYS

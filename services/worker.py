@@ -297,24 +297,14 @@ def lane_width_note(settings: Settings) -> str | None:
     """A line for the worker's log when the roads served (HVWATCH_LANE_WIDTH_M) are not as wide as
     the predictor's training roads: the neighbour rule follows the roads served (right), but the
     model has not seen their geometry, and the published figures are for its training roads."""
-    trained = trained_lane_width_m(settings)
-    if trained is None or abs(trained - settings.lane_width_m) <= 0.01:
+    from models.runtime import LANE_WIDTH_TOLERANCE_M, trained_lane_width_m
+
+    trained = trained_lane_width_m(settings.scenario, settings.predictor, settings.artifacts_dir)
+    if trained is None or abs(trained - settings.lane_width_m) <= LANE_WIDTH_TOLERANCE_M:
         return None
     return (f"note: HVWATCH_LANE_WIDTH_M = {settings.lane_width_m:g} m (the roads served) but "
             f"{settings.scenario}-{settings.predictor} was trained on {trained:g} m lanes: neighbours are "
             f"chosen on the roads served; the README's and reports/' figures are for {trained:g} m lanes")
-
-
-def trained_lane_width_m(settings: Settings) -> float | None:
-    """The lane width of the predictor's training windows (its model card), if it has one."""
-    from models.runtime import load_card
-
-    try:
-        card = load_card(settings.scenario, settings.predictor, settings.artifacts_dir)
-    except FileNotFoundError:
-        return None
-    width = card.get("data", {}).get("lane_width_m")
-    return None if width is None else float(width)
 
 
 # ------------------------------------------------------------------------------------------ worker

@@ -137,3 +137,83 @@ def test_every_shipped_calibration_names_the_predictor_it_was_made_with() -> Non
         doc = json.loads(path.read_text())
         scenario, predictor = path.name.removesuffix(".detector.json").split("-", 1)
         assert doc["data"]["predictor_sha256"] == predictor_fingerprint(scenario, predictor), path.name
+
+
+# ------------------------------------------------------------------------ the CLI: where it writes
+
+
+@pytest.fixture(scope="module")
+def shared_errors_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One error cache for this module's CLI runs (never the repository's .cache/errors)."""
+    return tmp_path_factory.mktemp("errors-cache")
+
+
+@pytest.fixture()
+def own_artifacts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, shared_errors_cache: Path) -> Path:
+    """HVWATCH_ARTIFACTS_DIR at a copy of the shipped highway-cv calibration: should a refusal regress,
+    the copy is what gets replaced, not the git-tracked file."""
+    import shutil
+
+    import services.errors
+    from services.paths import ARTIFACTS_DIR
+
+    folder = tmp_path / "artifacts"
+    folder.mkdir()
+    shutil.copy(ARTIFACTS_DIR / "highway-cv.detector.json", folder)
+    monkeypatch.setenv("HVWATCH_ARTIFACTS_DIR", str(folder))
+    monkeypatch.setattr(services.errors, "ERRORS_CACHE", shared_errors_cache)
+    return folder
+
+
+def test_the_output_is_the_shipped_file_only_without_data(own_artifacts: Path) -> None:
+    from services.calibrate import detector_path, output_path
+    from services.cli import CliError
+
+    assert output_path("highway", "cv", None, None) == detector_path("highway", "cv") == \
+        own_artifacts / "highway-cv.detector.json"
+    assert output_path("highway", "cv", None, "elsewhere.json") == Path("elsewhere.json")
+    assert output_path("highway", "cv", "runs/grid30", "mine.json") == Path("mine.json")
+    with pytest.raises(CliError, match=r"^--out: .*--data runs/grid30.*--out PATH"):
+        output_path("highway", "cv", "runs/grid30", None)
+
+
+@pytest.mark.slow
+def test_calibrate_on_own_data_needs_out_and_never_replaces_the_shipped_file(
+        short_highway_run, own_artifacts: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A reviewer's `hvwatch calibrate --scenario urban --predictor meatp --data runs/grid30` replaced
+    the shipped, git-tracked urban-meatp.detector.json with a fit on their own network, silently."""
+    from services.cli import main
+
+    shipped = own_artifacts / "highway-cv.detector.json"
+    before = shipped.read_bytes()
+    argv = ["calibrate", "--scenario", "highway", "--predictor", "cv", "--data", str(short_highway_run.path)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("hvwatch calibrate: error: --out: "), err
+    assert shipped.read_bytes() == before
+
+    mine = tmp_path / "mine" / "highway-cv.detector.json"
+    assert main([*argv, "--out", str(mine)]) == 0
+    assert f"wrote {mine}" in capsys.readouterr().out
+    assert shipped.read_bytes() == before
+    doc = json.loads(mine.read_text())
+    assert doc["schema"] == SCHEMA and doc["data"]["run"] == short_highway_run.label
+    assert set(doc["noise_levels"]) == {"0", "1", "2", "3", "4"}
+
+
+@pytest.mark.slow
+def test_calibrate_without_data_still_regenerates_the_shipped_file(
+        short_highway_run, own_artifacts: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """README's way of regenerating a shipped calibration, `hvwatch calibrate --scenario S --predictor P`
+    (the standard run, no --data), writes the file the service loads, as before."""
+    import services.calibrate
+    from services.cli import main
+
+    # the short run stands in for the standard one (60 simulated minutes)
+    monkeypatch.setattr(services.calibrate, "resolve_run",
+                        lambda scenario, data: short_highway_run if data is None else pytest.fail(data))
+    shipped = own_artifacts / "highway-cv.detector.json"
+    assert main(["calibrate", "--scenario", "highway", "--predictor", "cv"]) == 0
+    assert f"wrote {shipped}" in capsys.readouterr().out
+    assert json.loads(shipped.read_text())["data"]["run"] == short_highway_run.label

@@ -301,3 +301,108 @@ def test_cli_update_scenario_checks_the_report_before_the_grid(tmp_path: Path,
         assert main(["eval-detect", "--all", "--update-scenario", "highway", "--json",
                      str(tmp_path / "old.json")]) == 2
         assert "--json" in capsys.readouterr().err.strip().splitlines()[-1]
+
+
+# ------------------------------------------------------- one cell on a user's own run (--data, --json)
+
+
+def _sets(n_abnormal: int, n_normal: int, n_test_split: int, n_hvs: int):
+    from services.errors import VehicleSets
+
+    return VehicleSets(test_abnormal=[f"a{i}" for i in range(n_abnormal)],
+                       test_normal=[f"n{i}" for i in range(n_normal)], calib_normal=[], calib_abnormal=[],
+                       available={}, n_test_split=n_test_split, n_hvs=n_hvs)
+
+
+def test_a_short_test_set_says_only_the_test_split_is_scored() -> None:
+    """"only 6 abnormal vehicles (< 300); using all of them" read as every vehicle of the run scored."""
+    from services.eval_detect import _say_if_short
+
+    notes = _say_if_short(_sets(6, 300, 95, 317), "runs/grid30")
+    assert notes == ["runs/grid30: only 6 abnormal vehicles in the test split (< 300): scoring all 6 of the "
+                     "test split, which holds 95 of the run's 317 HVs"]
+    assert _say_if_short(_sets(300, 300, 1000, 3333), "highway") == []
+
+
+def test_the_lane_width_note_names_both_widths() -> None:
+    from services.errors import lane_width_note
+
+    assert lane_width_note(3.0, 3.5, "urban", "meatp") == (
+        "run lane width 3.0 m; urban-meatp was trained on 3.5 m lanes: its neighbour slots are chosen "
+        "on the run's roads")
+    assert "3.25 m; highway-cslstm was trained on 3.5 m" in lane_width_note(3.25, 3.5, "highway", "cslstm")
+    assert lane_width_note(3.5, 3.5, "urban", "meatp") is None
+    assert lane_width_note(3.0, None, "urban", "cv") is None  # nothing trained: nothing to compare
+
+
+def test_the_training_lane_width_is_read_from_the_model_card(tmp_path: Path, monkeypatch) -> None:
+    from models.runtime import ModelFileError
+    from services.errors import trained_lane_width_m
+
+    assert trained_lane_width_m("highway", "meatp") == 3.5  # the shipped card
+    assert trained_lane_width_m("highway", "cv") is None  # the baseline has no card
+    monkeypatch.setenv("HVWATCH_ARTIFACTS_DIR", str(tmp_path))  # where the predictor is loaded from
+    (tmp_path / "urban-meatp.card.json").write_text('{"data": {"lane_width_m": 3.2}}')
+    assert trained_lane_width_m("urban", "meatp") == 3.2
+    (tmp_path / "urban-cslstm.card.json").write_text('{"data": ')
+    with pytest.raises(ModelFileError, match=r"urban-cslstm\.card\.json: not readable JSON"):
+        trained_lane_width_m("urban", "cslstm")
+
+
+@pytest.fixture()
+def narrow_run(short_highway_run, tmp_path: Path) -> Path:
+    """The short run as a user's own network of 3.0 m lanes (the shipped predictors': 3.5 m)."""
+    import json
+    import shutil
+
+    out = tmp_path / "own"
+    shutil.copytree(short_highway_run.path, out)
+    meta = json.loads((out / "meta.json").read_text())
+    (out / "meta.json").write_text(json.dumps({**meta, "scenario": "custom", "lane_width_m": 3.0}))
+    return out
+
+
+@pytest.mark.slow
+def test_one_cell_on_own_data_says_the_lane_widths(
+        narrow_run: Path, tmp_path: Path, monkeypatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """On a 3.0 m network the neighbour slots (so the errors) differ from those on the 3.5 m roads the
+    shipped MEATP was trained on, with no word. The --json stays PROTOCOL §4's keys exactly."""
+    import json
+
+    import services.errors
+    from loadtest.simulate import load_run
+    from models.dataset import run_split
+
+    monkeypatch.setattr(services.errors, "ERRORS_CACHE", tmp_path / "cache")
+    monkeypatch.chdir(tmp_path)  # --data relative: the JSON records it absolute
+    out = tmp_path / "cell.json"
+    assert main(["eval-detect", "--predictor", "meatp", "--detector", "glrt", "--noise", "2",
+                 "--alpha", "0.01", "--data", "own", "--json", str(out)]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert ("run lane width 3.0 m; highway-meatp was trained on 3.5 m lanes: its neighbour slots are "
+            "chosen on the run's roads") in err
+    run = load_run(narrow_run)
+    sets = detection_vehicle_sets(run)
+    split = run_split(run)
+    assert len(sets.test_abnormal) < 300
+    assert (f"own: only {len(sets.test_abnormal)} abnormal vehicles in the test split (< 300): "
+            f"scoring all {len(sets.test_abnormal)} of the test split, which holds {len(split.test)} of the "
+            f"run's {len(split.train) + len(split.val) + len(split.test)} HVs") in err
+    doc = json.loads(out.read_text())
+    assert list(doc) == list(DETECTION_KEYS) and doc["alpha"] == 0.01
+    assert doc["n_abnormal"] == len(sets.test_abnormal) and doc["n_normal"] == len(sets.test_normal)
+
+
+@pytest.mark.slow
+def test_one_cell_says_nothing_of_lanes_as_wide_as_the_training_ones(
+        short_highway_run, tmp_path: Path, monkeypatch, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    import services.errors
+
+    monkeypatch.setattr(services.errors, "ERRORS_CACHE", tmp_path / "cache")
+    out = tmp_path / "cell.json"
+    assert main(["eval-detect", "--predictor", "cv", "--data", str(short_highway_run.path),
+                 "--json", str(out)]) == 0
+    assert "lane width" not in capsys.readouterr().err  # cv: nothing trained, nothing to compare
+    assert list(json.loads(out.read_text())) == list(DETECTION_KEYS)
