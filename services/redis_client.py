@@ -49,6 +49,20 @@ def cluster_enabled(client: SyncClient) -> bool:
     return bool(int(client.info("cluster").get("cluster_enabled", 0)))
 
 
+def time_reply_ms(reply: Any) -> float:
+    """A TIME reply as ms since the epoch (a cluster client's reply is keyed by node: any one). Redis's
+    clock is the one the service keeps time by (arrivals, heartbeats, alarm ids)."""
+    if isinstance(reply, dict):
+        reply = next(iter(reply.values()))
+    seconds, micros = reply
+    return int(seconds) * 1000.0 + int(micros) / 1000.0
+
+
+async def time_ms(client: AsyncClient) -> int:
+    """Redis's clock (ms). Never in a pipeline: a cluster pipeline refuses keyless commands."""
+    return int(time_reply_ms(await client.time()))
+
+
 def info_per_server(reply: dict[str, Any], field: str) -> list[dict[str, Any]]:
     """The per-server parts of an INFO (or CONFIG GET) reply: the reply itself from one server (it
     holds `field`, one of the section's own fields or the parameter asked for), or each node's from a

@@ -412,12 +412,9 @@ class Worker:
     def sync_clock(self) -> None:
         """Measure the offset of Redis's clock from this host's (half a round trip of error)."""
         before = self.wall_s()
-        now = self.client.time()
+        reply = self.client.time()
         after = self.wall_s()
-        if isinstance(now, dict):  # a cluster client's reply, keyed by node
-            now = next(iter(now.values()))
-        seconds, micros = now
-        self.clock_offset_ms = seconds * 1000.0 + micros / 1000.0 - (before + after) * 500.0
+        self.clock_offset_ms = redis_client.time_reply_ms(reply) - (before + after) * 500.0
 
     def rebalance(self) -> None:
         """Heartbeat, then hold exactly the partitions of this worker's rank among the live ones."""

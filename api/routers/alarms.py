@@ -41,7 +41,7 @@ from redis.exceptions import ResponseError
 from api.deps import token_allowed
 from api.schemas import ID_CHARS, ID_MAX_LENGTH
 from services import keys
-from services.redis_client import AsyncClient
+from services.redis_client import AsyncClient, time_ms
 from services.settings import Settings
 
 router = APIRouter(tags=["alarms"])
@@ -51,6 +51,8 @@ TOKEN_PROTOCOL_PREFIX = "bearer."
 CLOSE_NO_TOKEN = 4401
 CLOSE_BAD_TOKEN = 4403
 CLOSE_BAD_FILTER = 1008
+SINCE_MIN_MS = 100_000_000_000  # 1973: an id before it was never made, it is a time in seconds
+SINCE_MAX_AHEAD_MS = 60_000  # a since this far past Redis's clock would hold back every alarm for as long
 CLOSE_TOO_SLOW = 1013
 CLOSE_TRY_LATER = 1013  # also: the process has `ws_max_subscribers` subscribers already
 MAX_FILTER_TARGETS = 10_000
@@ -303,7 +305,26 @@ def parse_filters(
             raise ValueError("since must be an alarm id like 1765600000412-0 (two 64-bit numbers, "
                              "not both the largest: nothing can follow it)")
         since = since if "-" in since else f"{since}-0"
+        if 0 < id_tuple(since)[0] < SINCE_MIN_MS:
+            raise ValueError(f"since {since} is an id of {id_tuple(since)[0] / 1000:.0f} s after 1970: alarm "
+                             "ids are ms since the epoch (was it in seconds?)")
     return targets, bbox, since
+
+
+async def _since_ahead(client: AsyncClient, since: str) -> str | None:
+    """Why `since` cannot be an id of this stream, being ahead of Redis's clock (alarm ids are its ms)
+    by more than SINCE_MAX_AHEAD_MS (a time in µs or ns, say), else None. Unchecked, it held back every
+    alarm until the clock reached it, as no alarm up to `since` is sent. Redis away: None (the hub's
+    start says so next)."""
+    try:
+        now_ms = await time_ms(client)
+    except Exception:  # noqa: BLE001 - any failure here is the hub's to report
+        return None
+    ahead_ms = id_tuple(since)[0] - now_ms
+    if ahead_ms <= SINCE_MAX_AHEAD_MS:
+        return None
+    return (f"since {since} is {ahead_ms / 1000:.0f} s ahead of the server's clock: alarm ids are ms "
+            "since the epoch (was it in us or ns?)")
 
 
 async def _send(websocket: WebSocket, frame: dict[str, Any]) -> None:
@@ -341,6 +362,12 @@ async def alarms_ws(websocket: WebSocket) -> None:
         await websocket.close(CLOSE_BAD_FILTER, str(exc)[:120])
         return
     client: AsyncClient = app.state.redis
+    if since is not None:
+        reason = await _since_ahead(client, since)
+        if reason:
+            metrics.ws_refused.labels("bad_filter").inc()
+            await websocket.close(CLOSE_BAD_FILTER, reason[:120])
+            return
     hub: AlarmHub = app.state.hub
     sub = Subscriber(targets, bbox, settings.ws_queue_max)
     if not hub.join(sub, settings.ws_max_subscribers):
@@ -383,7 +410,9 @@ async def alarms_ws(websocket: WebSocket) -> None:
         hello = {"type": "hello", "since": since, "oldest_id": oldest_id,
                  "resume_id": await resume_id(client, keys.ALARMS, info), "gap": gap}
         await _send(websocket, hello)
-        last_sent = (0, 0)
+        # nothing up to `since` is sent: a live alarm below it (since a little ahead of the stream,
+        # say) was delivered while a reconnect with the same since did not replay it
+        last_sent = (0, 0) if since is None else id_tuple(since)
         if since is not None:
             cursor = since
             while True:

@@ -17,7 +17,7 @@ from api.deps import RedisDep, SettingsDep, SubscriberToken
 from api.routers.alarms import id_tuple
 from api.schemas import Health, Readiness, ServiceStatus, Serving
 from services import keys
-from services.redis_client import info_per_server
+from services.redis_client import info_per_server, time_ms
 from services.settings import Settings
 
 router = APIRouter(tags=["ops"])
@@ -91,16 +91,6 @@ def _text(value: bytes | str) -> str:
     return value.decode() if isinstance(value, bytes) else value
 
 
-async def redis_ms(client: Any) -> int:
-    """Redis's clock (TIME), the one the service keeps time by (ms). Never in a pipeline: a cluster
-    pipeline refuses keyless commands."""
-    now = await client.time()
-    if isinstance(now, dict):  # a cluster client's reply, keyed by node
-        now = next(iter(now.values()))
-    seconds, micros = now
-    return int(seconds) * 1000 + int(micros) // 1000
-
-
 async def _oldest_work_age_s(client: Any, delivered: dict[int, bytes | str | None]) -> dict[int, float]:
     """Per partition, how long ago the oldest due entry not yet acknowledged was added (0: none): the
     worker's lag in time, which the entry counts do not give (the ids are the server's ms clock).
@@ -108,7 +98,7 @@ async def _oldest_work_age_s(client: Any, delivered: dict[int, bytes | str | Non
     consumer group yet: no worker read it, so its oldest entry is the oldest waiting."""
     if not delivered:
         return {}
-    now_ms = await redis_ms(client)
+    now_ms = await time_ms(client)
     pipe = client.pipeline(transaction=False)
     for p, last in delivered.items():
         stream = keys.due_stream(p)
@@ -141,7 +131,7 @@ async def redis_snapshot(client: Any, partitions: int, lease_ttl_ms: int) -> dic
         pipe.xinfo_groups(keys.due_stream(p))
         pipe.xlen(keys.due_stream(p))
     pipe.xlen(keys.ALARMS)
-    now_ms = await redis_ms(client)  # the workers' heartbeats are by Redis's clock, not this host's
+    now_ms = await time_ms(client)  # the workers' heartbeats are by Redis's clock, not this host's
     pipe.zcount(keys.WORKERS, now_ms - lease_ttl_ms, "+inf")
     pipe.hgetall(keys.STATS)
     replies = await pipe.execute(raise_on_error=False)

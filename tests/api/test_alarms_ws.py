@@ -9,6 +9,7 @@ import time
 
 import httpx
 import pytest
+import redis as redis_sync
 import websockets
 from service_fleet import build_fleet, messages_at
 from service_live import CAV_TOKEN, SUB_TOKEN, LiveApi, publish, service_settings, start_api
@@ -161,7 +162,8 @@ def test_since_reports_a_gap_when_the_stream_was_made_anew(tmp_path) -> None:
         assert asyncio.run(hello_for(old[2]))["gap"] is True  # no alarm in the new stream yet
         new = publish(redis_url, 3)
         assert asyncio.run(hello_for(old[2]))["gap"] is True  # older than the new stream's first
-        assert asyncio.run(hello_for("99999999999999-0"))["gap"] is True  # newer than any id it made
+        ahead = f"{int(new[-1].split('-')[0]) + 10_000}-0"  # within the minute a since may be ahead
+        assert asyncio.run(hello_for(ahead))["gap"] is True  # newer than any id it made
         assert asyncio.run(hello_for(new[0]))["gap"] is False
         assert asyncio.run(hello_for("0-0"))["gap"] is False  # everything the new stream holds
     finally:
@@ -249,6 +251,29 @@ def test_since_while_alarms_keep_coming(live_api: LiveApi) -> None:
     assert [f["id"] for f in frames] == (first + extra)[:500]
 
 
+def test_no_alarm_up_to_since_is_sent_even_live(live_api: LiveApi) -> None:
+    """A since a little ahead of the stream (a clock, a copied id): the live alarms below it were
+    delivered, while a reconnect with the same since did not replay them."""
+    url = live_api.settings.redis_url
+    client = redis_sync.Redis.from_url(url)
+    seconds, _ = client.time()
+    since_ms = seconds * 1000 + 20_000  # within the minute a since may be ahead of Redis's clock
+
+    async def go() -> list[dict]:
+        query = f"token={SUB_TOKEN}&since={since_ms}-0"
+        async with websockets.connect(f"{live_api.ws_url}/v1/alarms?{query}") as ws:
+            hello = json.loads(await asyncio.wait_for(ws.recv(), 10))
+            assert hello["since"] == f"{since_ms}-0"
+            await asyncio.sleep(0.3)  # subscribed
+            publish(url, 3)  # ids now: below since
+            fields = {k.decode(): v for k, v in client.xrange(keys.ALARMS, count=1)[0][1].items()}
+            client.xadd(keys.ALARMS, fields, id=f"{since_ms}-1")  # after since
+            return [json.loads(await asyncio.wait_for(ws.recv(), 10))]
+
+    (frame,) = asyncio.run(go())
+    assert frame["id"] == f"{since_ms}-1"
+
+
 def test_filters_by_target_and_bbox(live_api: LiveApi) -> None:
     url = live_api.settings.redis_url
     publish(url, 3, target="a", lon=-72.25, lat=41.80)
@@ -286,6 +311,10 @@ def test_filters_by_target_and_bbox(live_api: LiveApi) -> None:
         (f"?token={SUB_TOKEN}&target=o5", 1008),  # a typo would subscribe to every alarm
         # the largest id: Redis refuses an interval after it (1011 "unavailable", a reconnect loop)
         (f"?token={SUB_TOKEN}&since=18446744073709551615-18446744073709551615", 1008),
+        # a time in seconds (an id of 1970: every retained alarm replayed, gap: true) or in us (years
+        # ahead: every alarm held back until the clock got there)
+        (f"?token={SUB_TOKEN}&since=1766600000", 1008),
+        (f"?token={SUB_TOKEN}&since={int(time.time() * 1e6)}-0", 1008),
     ],
 )
 def test_refusals_have_clear_close_codes(live_api: LiveApi, query: str, code: int) -> None:
