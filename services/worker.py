@@ -97,7 +97,7 @@ import numpy as np
 import redis
 from redis.cluster import RedisCluster
 
-from api.schemas import STEP_HZ, STEP_MS
+from api.schemas import STEP_HZ, STEP_MS, STEP_S
 from services import heap, keys, logs, redis_client, windows
 from services.detectors import Detector, state_concat, state_take
 from services.fusion import FusedStep, empty_step, fuse_step, tracks_of
@@ -740,14 +740,16 @@ class Worker:
     def _not_before_ms(self, step: int, entry: DueEntry) -> int:
         """When a step's grace starts: its first report's arrival; on a live clock (the skew check
         on: message times are the server's time), when that report came before the step's grid time
-        (a CAV's clock running fast, within the API's limit), the step's end instead, when every
-        on-time report of it has been sampled. Committed at the fast report's arrival (+ grace), the
-        step would make every other CAV's reports of it, and of the steps before it, late: a region
-        blind for as long as one clock runs fast (a lone early message, or one on every step)."""
+        (a CAV's clock running fast, within the API's limit), the latest time an on-time report of
+        it can have been sampled instead (its grid time + HVWATCH_T_GRID_TOLERANCE_S). Committed at
+        the fast report's arrival (+ grace), the step would make every other CAV's reports of it,
+        and of the steps before it, late: a region blind for as long as one clock runs fast (a lone
+        early message, or one on every step). (The step's end, 50 ms, was waited for before samples
+        had to be on the grid: 30 ms more for a clock 1 ms fast.)"""
         step_ms = step * STEP_MS
         if self.settings.max_clock_skew_s <= 0 or entry.first_ms >= step_ms:
             return entry.first_ms  # on time (replays: simulated time runs ahead of the wall clock)
-        return step_ms + STEP_MS // 2
+        return step_ms + round(min(self.settings.t_grid_tolerance_s, STEP_S / 2) * 1000)
 
     def _due_items(self, now_ms: int) -> list[Item]:
         grace = self.settings.due_grace_ms

@@ -1320,3 +1320,24 @@ def test_a_worker_whose_host_clock_is_off_keeps_time_by_redis(redis_url: str, ar
     seconds, _micros = client.time()
     (heartbeat,) = client.zrange(keys.WORKERS, 0, -1, withscores=True)
     assert abs(heartbeat[1] / 1000.0 - seconds) < 2.0
+
+
+def test_a_step_whose_first_report_came_a_little_early_waits_only_for_on_grid_sampling(
+    redis_url: str, artifacts: Path
+) -> None:
+    """A report 1 ms before its step's grid time (a CAV clock 1 ms fast) held the step to its end
+    (+50 ms): samples are on the grid within HVWATCH_T_GRID_TOLERANCE_S now, so the last on-time
+    sample of the step is taken by grid time + that."""
+    from services.worker import DueEntry
+
+    settings = make_settings(redis_url, artifacts, max_clock_skew_s=30.0, t_grid_tolerance_s=0.02)
+    predictor, detector = load_models(settings)
+    worker = Worker(settings, "w-early", models=(predictor, detector))
+    step = STEP0 + 5
+    step_ms = step * 100
+    assert worker._not_before_ms(step, DueEntry([b"1-0"], step_ms + 7)) == step_ms + 7  # on time
+    assert worker._not_before_ms(step, DueEntry([b"1-0"], step_ms - 1)) == step_ms + 20
+    assert worker._not_before_ms(step, DueEntry([b"1-0"], step_ms - 900)) == step_ms + 20  # 0.9 s fast
+    anytime = Worker(make_settings(redis_url, artifacts, max_clock_skew_s=30.0, t_grid_tolerance_s=0.05),
+                     "w-any", models=(predictor, detector))
+    assert anytime._not_before_ms(step, DueEntry([b"1-0"], step_ms - 1)) == step_ms + 50  # the step's end
