@@ -31,6 +31,9 @@ class ApiMetrics:
             "hvwatch_ingest_messages", "share messages by outcome", ["status"], registry=r
         )
         self.observations = Counter("hvwatch_ingest_observations", "positions stored", registry=r)
+        self.late_samples = Counter(
+            "hvwatch_ingest_late_samples", "samples stored on a step its region had already detected "
+            "(history only: that step's detection is not redone)", registry=r)
         self.ingest_seconds = Histogram(
             "hvwatch_ingest_seconds",
             "time to validate and store a request",

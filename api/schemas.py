@@ -232,6 +232,10 @@ class ShareAck(BaseModel):
         "HVWATCH_CAV_MAX_MESSAGES_PER_S, nothing of it was stored: send it again after Retry-After"
     )
     observations: int = Field(description="positions stored (own and sensed, all samples)")
+    late_samples: int = Field(0, description="of this message's samples (t and past), those on a 10 Hz "
+                              "step whose region was already detected when they came (a backlog sent "
+                              "after being offline, a reply slower than the due grace): stored for the "
+                              "history of later predictions, but that step's detection is not redone")
 
 
 class BatchAck(BaseModel):
@@ -240,6 +244,7 @@ class BatchAck(BaseModel):
     conflicts: int
     rate_limited: int = Field(0, description="messages refused by the per-CAV rate limit (not stored)")
     observations: int
+    late_samples: int = Field(0, description="the messages' late samples (ShareAck.late_samples)")
     results: list[ShareAck]
 
 

@@ -92,9 +92,14 @@ for m = 1, n_msg do
     if redis.call('HGET', guard, seq) == digest then out[m] = 0 else out[m] = -1 end
   end
 end
+local late = {}
 for s = 1, n_slots do
   local list = parts[s]
   if list then
+    -- a step its region has already detected (the index's score: its last committed step): stored
+    -- for the history of later predictions, but its detection is not redone; said in the ack
+    local done = redis.call('ZSCORE', KEYS[#KEYS], slot_region[s])
+    if done and tonumber(done) >= tonumber(slot_step[s]) then late[#late + 1] = s end
     local obs_key, mark_key = KEYS[2 * s], KEYS[2 * s + 1]
     redis.call('RPUSH', obs_key, '[' .. table.concat(list, ',') .. ']')
     -- NX: the TTL runs from the step's first chunk; a later write (a late or re-sent sample of the
@@ -123,7 +128,7 @@ if due_added then
   redis.call('XTRIM', KEYS[1], 'MINID', string.format('%.0f', server_ms() - tonumber(due_keep)))
   redis.call('PEXPIRE', KEYS[1], due_keep)
 end
-return out
+return {out, late}
 """)
 
 DUE_STREAM_MAXLEN = 1_000_000
@@ -428,16 +433,20 @@ class ShareStore:
         # one pipeline of EVALSHAs (`services.lua`: no SCRIPT EXISTS round trip per request)
         results = await run_scripts_async(self.client, calls) if calls else []
         conflict = [False] * len(messages)
-        for plan, flags in zip(order, results, strict=True):
-            for index, n_rows, flag in zip(plan.messages, plan.rows, flags, strict=True):
+        late_steps: list[set[int]] = [set() for _ in messages]  # a sample's step, in any partition
+        for plan, (flags, late_slots) in zip(order, results, strict=True):
+            late = {int(s) - 1 for s in late_slots}
+            step_of_slot = {slot: step for (_region, step), slot in plan.slots.items()} if late else {}
+            for index, n_rows, flag, chunks in zip(plan.messages, plan.rows, flags, plan.chunks, strict=True):
                 if int(flag) == 1:
                     applied[index] = True
                     rows[index] += n_rows
+                    late_steps[index].update(step_of_slot[slot] for slot, _ in chunks if slot in late)
                 elif int(flag) == -1:
                     conflict[index] = True
         return [
             {"cav_id": m.cav_id, "seq": m.seq,
              "status": "conflict" if conflict[i] else "accepted" if applied[i] else "duplicate",
-             "observations": rows[i]}
+             "observations": rows[i], "late_samples": len(late_steps[i])}
             for i, m in enumerate(messages)
         ]

@@ -140,6 +140,7 @@ def _count(request: Request, acks: list[dict]) -> Counter[str]:
     for outcome in ("accepted", "duplicate", "conflict", "rate_limited"):
         metrics.messages.labels(outcome).inc(counts[outcome])
     metrics.observations.inc(sum(a["observations"] for a in acks))
+    metrics.late_samples.inc(sum(a.get("late_samples", 0) for a in acks))
     return counts
 
 
@@ -220,7 +221,8 @@ async def post_share_batch(
         stored = iter(await _apply(store, kept) if kept else [])
         # in the batch's order: a message over the rate limit stored nothing
         acks = [next(stored) if ok else
-                {"cav_id": m.cav_id, "seq": m.seq, "status": "rate_limited", "observations": 0}
+                {"cav_id": m.cav_id, "seq": m.seq, "status": "rate_limited", "observations": 0,
+                 "late_samples": 0}
                 for m, ok in zip(batch.messages, admitted, strict=True)]
     counts = _count(request, acks)
     reply = orjson.dumps(
@@ -230,6 +232,7 @@ async def post_share_batch(
             "conflicts": counts["conflict"],
             "rate_limited": counts["rate_limited"],
             "observations": sum(a["observations"] for a in acks),
+            "late_samples": sum(a.get("late_samples", 0) for a in acks),
             "results": acks,
         }
     )

@@ -36,7 +36,8 @@ def test_accepts_and_stores(live_api: LiveApi) -> None:
     with live_api.client() as c:
         r = c.post("/v1/shares", json=message())
     assert r.status_code == 202
-    assert r.json() == {"cav_id": "cav-17", "seq": 1, "status": "accepted", "observations": 2}
+    assert r.json() == {"cav_id": "cav-17", "seq": 1, "status": "accepted", "observations": 2,
+                        "late_samples": 0}
     client = redis.Redis.from_url(live_api.settings.redis_url)
     obs = [k for k in client.keys("hv:*:obs:*")]
     assert len(obs) == 1 and client.llen(obs[0]) == 1
@@ -425,7 +426,8 @@ def test_a_batch_refuses_only_the_messages_over_the_rate_limit(limited_api: Live
     assert reply.status_code == 202, reply.text
     body = reply.json()
     assert [r["status"] for r in body["results"]] == ["accepted", "accepted", "rate_limited", "accepted"]
-    assert body["results"][2] == {"cav_id": "cav-17", "seq": 3, "status": "rate_limited", "observations": 0}
+    assert body["results"][2] == {"cav_id": "cav-17", "seq": 3, "status": "rate_limited", "observations": 0,
+                                  "late_samples": 0}
     assert (body["accepted"], body["rate_limited"], body["duplicates"]) == (3, 1, 0)
     assert reply.headers["retry-after"] == "1"
     # the refused message was not stored, so sent again once a token is back it is accepted, not a duplicate

@@ -190,6 +190,29 @@ def test_store_applies_once_per_partition_and_reports_duplicates(redis_url: str)
     assert all(0 < r.pttl(k) <= s.obs_ttl_s * 1000 for k in obs_keys)
 
 
+def test_the_ack_says_which_samples_came_after_their_step_was_detected(redis_url: str) -> None:
+    """A CAV's backlog after being offline is stored (history) but its steps are not detected again;
+    the ack said nothing of it, and nothing counted it (a swerve in such a backlog is never alarmed)."""
+    s = Settings(redis_url=redis_url, partitions=1, max_clock_skew_s=0)
+    region = keys.region_of(41.8077, -72.2540, s.region_deg)
+    r = redis.Redis.from_url(redis_url)
+
+    async def apply(m: ShareMessage) -> dict:
+        client = aioredis.Redis.from_url(redis_url)
+        (ack,) = await ShareStore(client, s).apply([m])
+        await client.aclose()
+        return ack
+
+    assert asyncio.run(apply(msg(seq=1, cav="cav-1")))["late_samples"] == 0
+    r.zadd(keys.region_index(0), {region: step_of(NOW)})  # a worker committed the region at NOW's step
+    assert asyncio.run(apply(msg(seq=1, cav="cav-2")))["late_samples"] == 1
+    assert asyncio.run(apply(msg(seq=2, cav="cav-2", t=NOW + 0.1)))["late_samples"] == 0
+    past = [{"t": NOW - 0.1 * k, "own": {"lat": 41.8077, "lon": -72.2540}} for k in (1, 2)]
+    backlog = asyncio.run(apply(msg(seq=3, cav="cav-3", t=NOW + 0.2, past=past)))
+    assert backlog["late_samples"] == 2 and backlog["status"] == "accepted"
+    assert asyncio.run(apply(msg(seq=3, cav="cav-3", t=NOW + 0.2, past=past)))["late_samples"] == 0  # a retry
+
+
 def test_a_later_write_does_not_keep_a_steps_raw_positions_alive(redis_url: str) -> None:
     """Privacy: a step's raw chunks expire obs_ttl_s after its FIRST chunk; a late or re-sent sample of
     the same step (any t within the clock-skew limit) must not restart the clock."""
