@@ -342,8 +342,12 @@ class Alarm(BaseModel):
     detector: str
     predictor: str
     region: str
-    obs_ms: int = Field(description="server time (ms) the step's first observation arrived")
-    emitted_ms: int = Field(description="server time (ms) the alarm was published")
+    obs_ms: int = Field(description="Redis's clock (ms) when the step could be detected: its first "
+                        "observation's arrival, or, when that came before the step's time (a CAV clock "
+                        "running fast), the step's time + HVWATCH_T_GRID_TOLERANCE_S (the wait for the "
+                        "step's own time is not latency)")
+    emitted_ms: int = Field(description="Redis's clock (ms, as the worker keeps it) when the alarm was "
+                            "published")
 
 
 class Health(BaseModel):
