@@ -18,8 +18,19 @@ Pacing (`Pacer`):
 - `max`: as fast as the service keeps up, step by step: step i + 1 is due the moment every request of
   step i is acknowledged (the service processes a region step when a later step of it arrives, so a
   step must be complete before the next one starts). Simulated time then runs ahead of the wall
-  clock: run the service with `HVWATCH_MAX_CLOCK_SKEW_S=0` (skew check off). Lateness is still
-  measured (time a request waited for a free connection).
+  clock: run the service with `HVWATCH_MAX_CLOCK_SKEW_S=0` (skew check off); the load test refuses
+  to start against one that checks it (below). Lateness is still measured (time a request waited
+  for a free connection).
+
+The service's limits. Before sending, `GET /v1/status` (with the subscriber token) says what the
+service accepts (`serving`, `api.schemas.Serving`). A run it would refuse message by message is
+refused at start instead, with what to set (exit status 2): `--rate max` against a service that checks
+the clock (`max_clock_skew_s` > 0) dates its messages ahead of the server clock, by up to the run's
+simulated length, past `max_clock_ahead_s` (before, ~100 % of them came back 422 and the run exited
+0). A lane width of the run other than the service's `HVWATCH_LANE_WIDTH_M` (the neighbour
+rule's) is a warning. A status that cannot be read (no subscriber token, an older service) is a
+warning too, and the run goes on. The run's exit status is 1 when more than half of its requests
+failed; the summary shows the first failure's reason.
 
 Measures (`LiveReport`, JSON with `--json`):
 - observation-to-alarm latency (`obs_to_alarm_ms`): alarm arrival (client wall clock) minus the time
@@ -67,6 +78,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import sys
 import time
 from collections import Counter, defaultdict
@@ -85,6 +97,9 @@ from services.errors import MIN_NORMAL_SAMPLES, PERCEPTION_SEED  # the offline p
 from services.files import write_json
 
 ALARMS_PATH = "/v1/alarms"
+STATUS_PATH = "/v1/status"
+SERVING_KEYS = ("max_clock_skew_s", "max_clock_ahead_s", "lane_width_m")  # of `serving` the checks read
+FAILED_SHARE_LIMIT = 0.5  # more than this share of the requests failed: the run's exit status is 1
 LIVE_MINUTES = 5.0  # simulated minutes of a live run unless --minutes says otherwise
 SHARES_PATH = "/v1/shares"
 BATCH_PATH = "/v1/shares:batch"
@@ -404,6 +419,8 @@ class StepSource:
     switch_steps: Callable[[], dict[str, int]]  # vid -> switch step, asked after the run
     group_of: Callable[[str], str] | None = None
     description: dict[str, Any] = field(default_factory=dict)
+    lane_width_m: float | None = None  # the roads' lane width, checked against the service's
+    close: Callable[[], None] | None = None  # ends what the source holds (a live run's libsumo)
 
 
 @dataclass
@@ -960,6 +977,24 @@ def _first_alarms(pairs: list[tuple[str, int]]) -> dict[str, int]:
     return first
 
 
+def error_reason(sample: str) -> str:
+    """An error sample ("422: {body}" or "ExceptionName: text") as one short line: an HTTP error's
+    first reason (a 422's first `msg`, else its `detail`), else the text, cut to 200 characters."""
+    status, _, body = sample.partition(": ")
+    if not status.isdigit():
+        return sample[:200]
+    reason = body
+    # by pattern, not by parsing: the sample keeps the reply's first 300 bytes only
+    for key in ("msg", "detail"):
+        found = re.search(rf'"{key}"\s*:\s*"((?:[^"\\]|\\.)*)', body)  # to its end, or the cut
+        if found:
+            reason = found.group(1)
+            with contextlib.suppress(ValueError):  # an escape cut in two: the text as it is
+                reason = json.loads(f'"{reason}"')
+            break
+    return f"HTTP {status}: {reason}"[:200]
+
+
 def format_summary(report: dict[str, Any]) -> str:
     """A small table a person reads at the end of a run."""
     d = report["detection"]
@@ -985,6 +1020,7 @@ def format_summary(report: dict[str, Any]) -> str:
                                      ("conflict_messages", "refused as conflicts"),
                                      ("duplicate_messages", "duplicates"))
                    if report.get(key))),
+        *([("first error", error_reason(report["error_samples"][0]))] if report.get("error_samples") else []),
         ("alarms (unique / dup / lost)", f"{al['unique']} / {al['duplicate_ids'] + al['duplicate_steps']} / "
                                          f"{fmt(al['lost'])}"),
         ("abnormal HVs detected", f"{d['detected']} of {d['n_abnormal']} "
@@ -1009,14 +1045,24 @@ def event_loop_runner() -> Callable[[Any], Any]:
         return asyncio.run
 
 
+def message_builder(source: StepSource, cfg: LoadConfig) -> MessageBuilder:
+    """The builder of a run's bodies: sensed positions go from the source's local frame to lon/lat
+    around its origin (that of the CAVs' own fixes)."""
+    return MessageBuilder(cfg.noise_level, source.origin_lon, source.origin_lat, cfg.gateway,
+                          group_of=source.group_of)
+
+
 def run_load(source: StepSource, cfg: LoadConfig, signals: StopRequest | None = None) -> dict[str, Any]:
     """Drive a source against the service and summarise (blocking). With `signals` (the CLI's, its
     handlers installed by the caller), a signal stops the run as `StopRequest` says."""
-    builder = MessageBuilder(cfg.noise_level, source.origin_lon, source.origin_lat, cfg.gateway,
-                             group_of=source.group_of)
+    builder = message_builder(source, cfg)
     timeline = Timeline()
-    raw = event_loop_runner()(_drive(cfg, prepare_steps(source, builder, timeline), source.n_steps, timeline,
-                                     signals))
+    try:
+        raw = event_loop_runner()(_drive(cfg, prepare_steps(source, builder, timeline), source.n_steps,
+                                         timeline, signals))
+    finally:
+        if source.close is not None:  # a live SUMO run started by `live_source`, even if never sent
+            source.close()
     if signals is not None:
         signals.phase = "reporting"  # the run is over: its report is finished first
     return summarise(raw, source, cfg)
@@ -1027,18 +1073,31 @@ def run_load(source: StepSource, cfg: LoadConfig, signals: StopRequest | None = 
 
 
 def live_source(world: Any, minutes: float, seed: int) -> StepSource:
+    """A live SUMO run of `world`. SUMO is started here, with the first step: a geo-referenced network's
+    origin is fitted from SUMO's projection only then (`Simulation.steps`), and the sensed objects must
+    be placed around that origin, as the CAVs' own fixes are (around the world's default origin they
+    lay thousands of km from the CAV, and the service refused every message)."""
     from loadtest.simulate import Simulation
 
     sim = Simulation(world, minutes, seed)
+    snapshots = sim.steps()
+    first = next(snapshots, None)
+    fitted = sim.world
 
     def steps() -> Iterator[StepTruth]:
-        for snap in sim.steps():
+        if first is None:
+            return
+        yield truth_from_snapshot(first)
+        for snap in snapshots:
             yield truth_from_snapshot(snap)
 
-    return StepSource(steps=steps(), n_steps=sim.n_steps, origin_lon=world.origin_lon,
-                      origin_lat=world.origin_lat,
+    description: dict[str, Any] = {"source": "sumo", "world": world.name, "minutes": minutes, "seed": seed}
+    if not world.builtin:  # the user's files, absolute (`loadtest.scenarios.custom_world`)
+        description.update(net=str(world.net_file), routes=str(world.routes_file))
+    return StepSource(steps=steps(), n_steps=sim.n_steps, origin_lon=fitted.origin_lon,
+                      origin_lat=fitted.origin_lat,
                       switch_steps=lambda: dict(sim.switch_step),
-                      description={"source": "sumo", "world": world.name, "minutes": minutes, "seed": seed})
+                      description=description, lane_width_m=fitted.lane_width_m, close=snapshots.close)
 
 
 def replay_source(path: str | Path, replicas: int, shift_m: tuple[float, float] = (0.0, 0.0),
@@ -1060,9 +1119,83 @@ def replay_source(path: str | Path, replicas: int, shift_m: tuple[float, float] 
     n_steps = len(rep) if minutes is None else min(len(rep), round(minutes * 60 / STEP_S))
     return StepSource(steps=islice(iter(rep), n_steps), n_steps=n_steps, origin_lon=rep.origin_lon,
                       origin_lat=rep.origin_lat, switch_steps=lambda: switch, group_of=replica_group,
+                      lane_width_m=float(run.meta["lane_width_m"]),
                       description={"source": "replay", "path": str(path), "replicas": replicas,
                                    "shift_m": list(shift_m), "minutes": minutes,
                                    "scenario": run.meta.get("scenario"), "seed": run.meta.get("seed")})
+
+
+def read_serving(url: str, sub_token: str | None,
+                 timeout_s: float = 5.0) -> tuple[dict[str, Any] | None, str]:
+    """The service's `serving` (GET /v1/status, `api.schemas.Serving`), or None and why it could not
+    be read."""
+    import httpx
+
+    if not sub_token:
+        return None, "no --sub-token (or --token) to read it with"
+    try:
+        resp = httpx.get(url.rstrip("/") + STATUS_PATH, headers={"authorization": f"Bearer {sub_token}"},
+                         timeout=timeout_s)
+    except httpx.HTTPError as exc:
+        return None, f"{type(exc).__name__}: {exc}"
+    if resp.status_code != 200:
+        hint = ": is --sub-token a subscriber token?" if resp.status_code in (401, 403) else ""
+        return None, f"HTTP {resp.status_code}{hint}"
+    try:
+        body = resp.json()
+    except ValueError:
+        return None, "the reply is not JSON"
+    serving = body.get("serving") if isinstance(body, dict) else None
+    if not isinstance(serving, dict):
+        return None, "it has no `serving` (a service older than this load test)"
+    bad = [k for k in SERVING_KEYS
+           if not isinstance(serving.get(k), int | float) or isinstance(serving.get(k), bool)]
+    if bad:
+        return None, f"its `serving` lacks {', '.join(bad)}"
+    return serving, ""
+
+
+def check_serving(serving: dict[str, Any], rate: str, simulated_s: float,
+                  lane_width_m: float | None) -> list[str]:
+    """Refuse (CliError) a run the service would refuse message by message; the warnings, one line each.
+
+    `--rate max` dates step i `i * 0.1` s after the start however fast it sends, so against a service
+    that checks the clock its messages run ahead of the server clock, up to the run's simulated length,
+    and every one past `max_clock_ahead_s` is a 422."""
+    from models.runtime import LANE_WIDTH_TOLERANCE_M
+    from services.cli import CliError
+
+    skew_s, ahead_s = float(serving["max_clock_skew_s"]), float(serving["max_clock_ahead_s"])
+    if rate == "max" and skew_s > 0 and simulated_s > ahead_s:
+        raise CliError(f"--rate max: runs simulated time ahead of the wall clock (up to {simulated_s:g} s "
+                       f"here), and the service refuses a t more than {ahead_s:g} s ahead of its clock: "
+                       "start the service with HVWATCH_MAX_CLOCK_SKEW_S=0, or use --rate realtime")
+    warnings = []
+    served_m = float(serving["lane_width_m"])
+    if lane_width_m is not None and abs(lane_width_m - served_m) > LANE_WIDTH_TOLERANCE_M:
+        width = f"{round(lane_width_m, 3):g}"
+        warnings.append(f"the roads' lane width is {width} m, the service's {served_m:g} m (its neighbour "
+                        f"rule): start the service with HVWATCH_LANE_WIDTH_M={width} for figures that mean "
+                        "what they would offline")
+    return warnings
+
+
+def _check_service(cfg: LoadConfig, simulated_s: float, lane_width_m: float | None) -> dict[str, Any] | None:
+    """Read the service's limits and check the run against them (module docstring, "The service's
+    limits"); the `serving` read, or None."""
+    serving, why = read_serving(cfg.url, cfg.sub_token)
+    if serving is None:
+        print(f"hvwatch loadtest: warning: could not read the service's limits from {STATUS_PATH} ({why}); "
+              "sending unchecked", file=sys.stderr)
+        return None
+    for line in check_serving(serving, cfg.rate, simulated_s, lane_width_m):
+        print(f"hvwatch loadtest: warning: {line}", file=sys.stderr)
+    return serving
+
+
+def failed_requests(report: dict[str, Any]) -> int:
+    """Requests that failed: HTTP errors and transport errors (no reply)."""
+    return sum(report["http_errors"].values()) + sum(report["transport_errors"].values())
 
 
 def run(args: Any) -> int:
@@ -1071,6 +1204,10 @@ def run(args: Any) -> int:
     replicas = int(getattr(args, "replicas", 1) or 1)
     if replicas < 1:
         raise CliError(f"--replicas must be at least 1, got {replicas}")
+    cfg = LoadConfig(url=args.url, cav_token=args.token,
+                     sub_token=getattr(args, "sub_token", None) or args.token,
+                     rate=args.rate, noise_level=args.noise, gateway=bool(getattr(args, "gateway", False)),
+                     connections=int(getattr(args, "connections", 32) or 32))
     if getattr(args, "replay", None):
         if not (Path(args.replay) / "meta.json").is_file():
             raise CliError(f"--replay: {args.replay} is not an `hvwatch simulate` folder (no meta.json)")
@@ -1080,17 +1217,19 @@ def run(args: Any) -> int:
         if given:  # silently ignored before: the recorded run decides all of them
             raise CliError(f"{given[0]}: not with --replay (the recorded run decides its world)")
         source = replay_source(args.replay, replicas, minutes=getattr(args, "minutes", None))
+        serving = _check_service(cfg, source.n_steps * STEP_S, source.lane_width_m)
     else:
         if replicas != 1:
             raise CliError("--replicas: only with --replay")
         from loadtest.scenarios import resolve_world
+        from loadtest.simulate import DEFAULT_CAV_SHARE, print_notices
 
         minutes = LIVE_MINUTES if getattr(args, "minutes", None) is None else args.minutes
-        source = live_source(resolve_world(args), minutes, args.seed)
-    cfg = LoadConfig(url=args.url, cav_token=args.token,
-                     sub_token=getattr(args, "sub_token", None) or args.token,
-                     rate=args.rate, noise_level=args.noise, gateway=bool(getattr(args, "gateway", False)),
-                     connections=int(getattr(args, "connections", 32) or 32))
+        world = resolve_world(args)
+        print_notices("loadtest", world, DEFAULT_CAV_SHARE)
+        # before SUMO starts: a run the service would refuse is refused at once
+        serving = _check_service(cfg, minutes * 60.0, world.lane_width_m)
+        source = live_source(world, minutes, args.seed)
     # one count of signals from here to the report's last byte (`StopRequest`)
     with StopRequest().python_handlers() as signals:
         try:
@@ -1099,6 +1238,7 @@ def run(args: Any) -> int:
             raise CliError(f"--url: {args.url}: {exc}") from exc
         except RuntimeError as exc:
             raise CliError(str(exc)) from exc
+        report["serving"] = serving  # what the service said it accepts (None: not read)
         # the file first: a stdout that fails (a closed pipe) must not cost the report
         if getattr(args, "json", None):
             write_json(args.json, report, default=_json_default)
@@ -1107,6 +1247,13 @@ def run(args: Any) -> int:
             print(f"report: {args.json}")
     if report["interrupted"]:  # the report stands for the steps sent; the exit says the run was cut
         return exit_status(report["interrupted"])
+    failed = failed_requests(report)
+    if failed > FAILED_SHARE_LIMIT * report["requests"]:
+        # its figures measure the refusals, not the service: a script must not take it for a run
+        first = f": first: {error_reason(report['error_samples'][0])}" if report["error_samples"] else ""
+        print(f"hvwatch loadtest: error: {failed} of {report['requests']} requests failed (more than half)"
+              f"{first}", file=sys.stderr)
+        return 1
     return 0
 
 

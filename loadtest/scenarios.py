@@ -292,30 +292,91 @@ def builtin_world(scenario: str) -> World:
                  max_speed_normal_mps=normal, max_speed_abnormal_mps=abnormal)
 
 
+CAR_VCLASS = "passenger"  # the vehicle class a lane must allow to count for the lane width
+ROUTE_VEHICLE_TAGS = ("vehicle", "flow", "trip")  # the route-file elements that put a vehicle on the road
+
+
+def _input_file(option: str, path: Path) -> None:
+    """`path` is a file the option can read, else a one-line CliError naming the option."""
+    if path.is_dir():
+        raise CliError(f"{option}: {path} is a folder (give the file itself)")
+    if not path.is_file():
+        raise CliError(f"{option}: file not found: {path}")
+
+
+def _has_vehicles(routes_path: Path) -> bool:
+    """Whether a route file defines at least one vehicle, flow or trip. Read until the first one (a
+    large file is not parsed whole); a file that is no XML (or unreadable) counts as having them:
+    SUMO's own message on loading it says more (`Simulation._sumo_call`)."""
+    try:
+        with open(routes_path, "rb") as stream:  # closed on the early return too
+            for _event, elem in ET.iterparse(stream, events=("start",)):
+                if elem.tag.rsplit("}", 1)[-1] in ROUTE_VEHICLE_TAGS:
+                    return True
+    except (ET.ParseError, OSError):
+        return True
+    return False
+
+
+def car_lane_width_m(net) -> float | None:
+    """Lane width of a sumolib network as vehicles see it: the length-weighted median width over the
+    lanes that allow passenger cars (sidewalks and bike lanes, which allow only pedestrians or
+    bicycles, would pull it down: a 3.0 m grid with 2.0 m sidewalks read 2.5 m); None when no lane
+    allows cars."""
+    lanes = [lane for edge in net.getEdges() for lane in edge.getLanes() if lane.allows(CAR_VCLASS)]
+    if not lanes:
+        return None
+    widths_m = np.array([lane.getWidth() for lane in lanes], dtype=np.float64)
+    lengths_m = np.array([lane.getLength() for lane in lanes], dtype=np.float64)
+    order = np.argsort(widths_m, kind="stable")
+    widths_m, lengths_m = widths_m[order], lengths_m[order]
+    half = np.searchsorted(np.cumsum(lengths_m), 0.5 * lengths_m.sum())
+    return float(widths_m[half])
+
+
 def custom_world(net_file: str | Path, routes_file: str | Path) -> World:
-    """The user's own network and routes. lon/lat from the net's <location> when it is geo-referenced."""
-    net_path, routes_path = Path(net_file), Path(routes_file)
-    if not net_path.is_file():
-        raise CliError(f"--net: file not found: {net_path}")
-    if not routes_path.is_file():
-        raise CliError(f"--routes: file not found: {routes_path}")
+    """The user's own network and routes. lon/lat from the net's <location> when it is geo-referenced.
+
+    The paths are kept absolute (meta.json and the load test's report record them): a run stays
+    traceable to its files from wherever it is read."""
+    net_path, routes_path = Path(net_file).absolute(), Path(routes_file).absolute()
+    _input_file("--net", net_path)
+    _input_file("--routes", routes_path)
+    # refused before SUMO runs: an empty route file was found out only after simulating every step
+    if not _has_vehicles(routes_path):
+        raise CliError(f"--routes: no vehicles, flows or trips in {routes_path}")
     import sumolib
 
     try:
         net = sumolib.net.readNet(str(net_path))
     except Exception as exc:  # noqa: BLE001 - any parse failure is the user's file
         raise CliError(f"--net: not a SUMO network ({net_path}): {exc}") from None
-    xmin, ymin, xmax, ymax = net.getBoundary()
+    try:
+        xmin, ymin, xmax, ymax = net.getBoundary()
+    except KeyError:  # valid XML without a <location> (a route file given as --net, say)
+        raise CliError(f"--net: not a SUMO network (no <location>): {net_path}") from None
+    lane_width_m = car_lane_width_m(net)
+    if lane_width_m is None:
+        raise CliError(f"--net: has no lanes for cars ({net_path}: no lane allows vClass {CAR_VCLASS})")
     cx, cy = (xmin + xmax) / 2, (ymin + ymax) / 2
     # Geo-referenced (a real projection in <location>): the local frame is centred on the network and
     # fitted to SUMO's projection at start (see Simulation); otherwise SUMO's x/y around a default origin.
     geo = net.hasGeoProj()
-    widths = [lane.getWidth() for edge in net.getEdges() for lane in edge.getLanes()]
     return World(name="custom", net_file=net_path, routes_file=routes_path,
                  geo_pending=bool(geo), net_center_xy=(float(cx), float(cy)),
-                 lane_width_m=float(np.median(widths)) if widths else LANE_WIDTH_M,
+                 lane_width_m=lane_width_m,
                  max_speed_normal_mps=MAX_SPEED_MPS["highway"][0],
                  max_speed_abnormal_mps=MAX_SPEED_MPS["highway"][1])
+
+
+def placement_notice(world: World) -> str | None:
+    """The line that says where a user's network that is not geo-referenced is placed (its SUMO x/y
+    as metres around the default origin), None for any other world."""
+    if world.builtin or world.geo_pending:
+        return None
+    return (f"--net: {world.net_file} is not geo-referenced (its <location> has no projParameter): placed "
+            f"with SUMO x/y as metres east/north of lon {world.origin_lon:g}, lat {world.origin_lat:g} "
+            "(near UConn, Connecticut); a projParameter in the net places it where it really is")
 
 
 def resolve_world(args) -> World:

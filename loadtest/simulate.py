@@ -19,6 +19,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import tempfile
 import time
 import uuid
@@ -41,6 +42,7 @@ from loadtest.scenarios import (
     World,
     builtin_world,
     make_demand,
+    placement_notice,
     repo_label,
     resolve_world,
     write_routes,
@@ -112,6 +114,47 @@ def _validate(minutes: float, cav_share: float) -> None:
         raise CliError(f"--cav-share must be in [0, 1], got {cav_share!r}")
 
 
+def custom_abnormal_share(cav_share: float) -> float:
+    """The chance that a human-driven vehicle of the user's routes is designated abnormal: the built-in
+    scenarios' 1000 abnormal vehicles an hour among the human drivers of an 8000 veh/h road (its CAVs
+    taken out), whatever the user's demand (~18 % at 30 % CAVs)."""
+    return min(1.0, ABNORMAL_PER_HOUR / (8000.0 * max(1e-9, 1.0 - cav_share)))
+
+
+def own_routes_notice(world: World, cav_share: float) -> str:
+    """The line that says how the vehicles of the user's routes are treated (printed at start)."""
+    slow, fast = world.max_speed_abnormal_mps
+    return (f"--routes: vehicles keep the vTypes of {world.routes_file} (SUMO's default car where none "
+            f"is named), not Table 3's normal type; {cav_share:.0%} are drawn as CAVs and "
+            f"{custom_abnormal_share(cav_share):.1%} of the others turn abnormal part-way along their route "
+            f"(Table 3's abnormal parameters set on the vehicle, maxSpeed {slow:g} or {fast:g} m/s)")
+
+
+def start_notices(world: World, cav_share: float) -> list[str]:
+    """What a run of the user's own network and routes does that they may not expect, one line each."""
+    if world.builtin:
+        return []
+    placed = placement_notice(world)
+    return ([placed] if placed else []) + [own_routes_notice(world, cav_share)]
+
+
+def print_notices(command: str, world: World, cav_share: float) -> None:
+    """`start_notices` on stderr (stdout is the command's result), one line each."""
+    for line in start_notices(world, cav_share):
+        print(f"hvwatch {command}: note: {line}", file=sys.stderr)
+
+
+def _vtype_params(vtype: str) -> dict[str, float | str]:
+    """A vehicle type's parameters as SUMO runs it (the Table 3 names where SUMO has them)."""
+    import libsumo
+
+    t = libsumo.vehicletype
+    return {"accel": t.getAccel(vtype), "decel": t.getDecel(vtype), "minGap": t.getMinGap(vtype),
+            "sigma": t.getImperfection(vtype), "speedFactor": t.getSpeedFactor(vtype),
+            "speedDev": t.getSpeedDeviation(vtype), "maxSpeed": t.getMaxSpeed(vtype),
+            "length": t.getLength(vtype), "vClass": t.getVehicleClass(vtype)}
+
+
 def _fit_geo(world: World) -> World:
     """A geo-referenced network: origin at its centre, SUMO x/y -> local east/north fitted (affine,
     least squares on a grid of points converted by SUMO's own projection), so that grid convergence
@@ -168,6 +211,8 @@ class Simulation:
         self._demand_index: dict[str, int] = {}
         self._route_length_m: dict[tuple[str, ...], float] = {}
         self._sumolib_net = None
+        # the user's routes: the vTypes the vehicles really had (what meta.json records), by first use
+        self.vtypes_used: dict[str, dict[str, float | str]] = {}
 
     # -- set-up -------------------------------------------------------------------------------
 
@@ -195,7 +240,7 @@ class Simulation:
         else:
             # the user's routes: kinds drawn on departure (departure order is deterministic for a seed)
             u = self._rng.random(3)
-            p_abnormal = ABNORMAL_PER_HOUR / (8000.0 * max(1e-9, 1.0 - self.cav_share))
+            p_abnormal = custom_abnormal_share(self.cav_share)
             if u[0] < self.cav_share:
                 kind = KIND_CAV
             elif u[1] < p_abnormal:
@@ -241,9 +286,28 @@ class Simulation:
         v.setMaxSpeed(vid, params["maxSpeed"])
         for name in LC_PARAMS:
             v.setParameter(vid, f"laneChangeModel.{name}", f"{params[name]:g}")
+        if not self.world.builtin and vtype not in self.vtypes_used:
+            # the Table 3 parameters are the vehicle's own now; the rest (length, class) the type's
+            self.vtypes_used[vtype] = {**params, "length": libsumo.vehicletype.getLength(vtype),
+                                       "vClass": libsumo.vehicletype.getVehicleClass(vtype)}
         self.switch_step[vid] = step + 1  # the next step is the first simulated with these parameters
         self.switched_of_code[self.code_of[vid]] = True
         del self._pending_switch_m[vid]
+
+    def _record_own_vtype(self, vid: str) -> None:
+        """The user's routes: the type a departing vehicle has, read from SUMO at its first use."""
+        import libsumo
+
+        vtype = libsumo.vehicle.getTypeID(vid)
+        if vtype in self.vtypes_used:
+            return
+        params = _vtype_params(vtype)
+        for name in LC_PARAMS:  # lane-change parameters are readable from a vehicle, not from its type
+            try:
+                params[name] = float(libsumo.vehicle.getParameter(vid, f"laneChangeModel.{name}"))
+            except (libsumo.TraCIException, ValueError):  # the type's model has no such parameter
+                continue
+        self.vtypes_used[vtype] = params
 
     def _ensure_custom_vtypes(self) -> None:
         import libsumo
@@ -298,6 +362,8 @@ class Simulation:
                     for vid in departed:
                         libsumo.vehicle.subscribe(vid, sub_vars)
                         self._register(vid)
+                        if not w.builtin:
+                            self._record_own_vtype(vid)
                     res = libsumo.vehicle.getAllSubscriptionResults()
                     n = len(res)
                     codes = np.fromiter((self.code_of[v] for v in res), dtype=np.int32, count=n)
@@ -520,7 +586,7 @@ def write_run(sim: Simulation, parts: dict[str, list[np.ndarray]], out_tmp: Path
                        for v, s in sim.switch_step.items()), key=lambda a: a["id"])
     cavs = sorted(sim.cavs)
     n_abn_vehicles = len(abnormal)
-    meta = {
+    meta: dict = {
         "scenario": scenario,
         "seed": sim.seed,
         "minutes": sim.minutes,
@@ -531,7 +597,8 @@ def write_run(sim: Simulation, parts: dict[str, list[np.ndarray]], out_tmp: Path
         "counts": {"normal": int(ids.size) - len(cavs) - n_abn_vehicles, "abnormal": n_abn_vehicles,
                    "cav": len(cavs)},
         "cav_share": sim.cav_share,
-        "vtypes": sim.world.vtypes(),
+        # built-in: the Table 3 types of its routes; the user's routes: the types their vehicles had
+        "vtypes": sim.world.vtypes() if sim.world.builtin else sim.vtypes_used,
         "cavs": cavs,
         "abnormal": abnormal,
         "origin_lon": sim.world.origin_lon,
@@ -543,6 +610,9 @@ def write_run(sim: Simulation, parts: dict[str, list[np.ndarray]], out_tmp: Path
         "lane_change": f"SL2015 sublane model, lateral resolution {sim.lateral_resolution_m} m",
         "position": "front-bumper centre, local east/north metres of (origin_lon, origin_lat)",
     }
+    if not sim.world.builtin:
+        meta["vtypes_note"] = ("the route file's vTypes as SUMO ran them (maxSpeed etc. from SUMO); "
+                               "abnormal_*: Table 3's parameters, set on each vehicle at its switch")
     (out_tmp / "meta.json").write_text(json.dumps(meta, indent=1))
     return meta
 
@@ -709,7 +779,9 @@ def run(args) -> int:
     if minutes is None or minutes <= 0:
         raise CliError(f"--minutes must be positive, got {minutes!r}")
     world = resolve_world(args)
-    meta = simulate(world, minutes, args.seed, args.out, getattr(args, "cav_share", DEFAULT_CAV_SHARE))
+    cav_share = getattr(args, "cav_share", DEFAULT_CAV_SHARE)
+    print_notices("simulate", world, cav_share)
+    meta = simulate(world, minutes, args.seed, args.out, cav_share)
     c = meta["counts"]
     print(f"{args.out}: {meta['n_rows']} rows, {meta['n_vehicles']} vehicles "
           f"({c['normal']} normal HVs, {c['abnormal']} abnormal, {c['cav']} CAVs), "
@@ -722,6 +794,7 @@ def run_bench(args) -> int:
     if minutes is None or minutes <= 0:
         raise CliError(f"--minutes must be positive, got {minutes!r}")
     world = resolve_world(args)
+    print_notices("bench-sim", world, DEFAULT_CAV_SHARE)
     with tempfile.TemporaryDirectory(prefix="hvwatch-bench-") as tmp:
         t0 = time.perf_counter()
         meta = simulate(world, minutes, args.seed, Path(tmp) / "run", progress=True)

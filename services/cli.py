@@ -336,7 +336,11 @@ def _loadtest(p: argparse.ArgumentParser) -> None:
     p.add_argument("--url", type=_http_url, default="http://127.0.0.1:8000")
     p.add_argument("--token", default=None, help="CAV bearer token (also subscribes unless --sub-token)")
     p.add_argument("--sub-token", default=None, help="subscriber bearer token")
-    p.add_argument("--rate", choices=("realtime", "max"), default="max")
+    p.add_argument("--rate", choices=("realtime", "max"), default="max",
+                   help="realtime: dated as sent, at 10 Hz; max (default): as fast as the service takes "
+                   "them, simulated time running ahead of the clock, so the service needs "
+                   "HVWATCH_MAX_CLOCK_SKEW_S=0 (the load test reads GET /v1/status and refuses to start "
+                   "otherwise)")
     p.add_argument("--noise", type=int, choices=NOISE_LEVELS, default=0)
     p.add_argument("--replay", help="replay a recorded `hvwatch simulate` folder instead of running SUMO")
     p.add_argument("--replicas", type=_int_in(1), default=1)

@@ -19,6 +19,10 @@ from loadtest.scenarios import (
 )
 from services.cli import CliError
 
+# a route file needs a vehicle, flow or trip (an empty one is refused up front); its edges are checked
+# only by SUMO, when a simulation starts
+ONE_TRIP = '<routes><trip id="t" depart="0" from="hw" to="hw"/></routes>'
+
 
 def _args(**kw) -> argparse.Namespace:
     base = {"scenario": None, "net": None, "routes": None}
@@ -133,14 +137,14 @@ def test_bad_world_arguments(tmp_path: Path) -> None:
         resolve_world(_args(net=str(net), routes=str(tmp_path / "missing.rou.xml")))
     bad = tmp_path / "bad.net.xml"
     bad.write_text("not xml at all")
-    (tmp_path / "r.rou.xml").write_text("<routes/>")
+    (tmp_path / "r.rou.xml").write_text(ONE_TRIP)
     with pytest.raises(CliError, match="--net"):
         resolve_world(_args(net=str(bad), routes=str(tmp_path / "r.rou.xml")))
 
 
 def test_custom_world_without_geo_reference(tmp_path: Path) -> None:
     routes = tmp_path / "r.rou.xml"
-    routes.write_text("<routes/>")
+    routes.write_text(ONE_TRIP)
     world = resolve_world(_args(net=str(builtin_world("highway").net_file), routes=str(routes)))
     assert world.name == "custom" and not world.builtin and not world.geo_pending
     assert world.lane_width_m == pytest.approx(LANE_WIDTH_M)
@@ -148,6 +152,6 @@ def test_custom_world_without_geo_reference(tmp_path: Path) -> None:
 
 def test_custom_world_geo_referenced_is_flagged(tmp_path: Path, geo_net_file: Path) -> None:
     routes = tmp_path / "r.rou.xml"
-    routes.write_text("<routes/>")
+    routes.write_text(ONE_TRIP)
     world = custom_world(geo_net_file, routes)
     assert world.geo_pending  # origin and frame fitted from SUMO's projection at simulation start

@@ -330,8 +330,10 @@ def test_runs_without_vehicles_and_bad_routes_name_the_field(tmp_path: Path, geo
                                                              capsys: pytest.CaptureFixture) -> None:
     with pytest.raises(CliError, match="--minutes: no vehicle entered the network"):
         simulate(builtin_world("highway"), 1e-9, 0, tmp_path / "x", progress=False)
+    late = tmp_path / "late.rou.xml"  # its one vehicle departs after the run's end
+    late.write_text('<routes><vehicle id="v" depart="500"><route edges="ab"/></vehicle></routes>')
     with pytest.raises(CliError, match="--routes: no vehicle entered the network"):
-        simulate(custom_world(geo_net_file, geo_net_file), 0.1, 0, tmp_path / "x", progress=False)
+        simulate(custom_world(geo_net_file, late), 0.1, 0, tmp_path / "x", progress=False)
     not_xml = tmp_path / "not.rou.xml"
     not_xml.write_text("hello\n")
     unknown_edge = tmp_path / "edge.rou.xml"
