@@ -449,13 +449,15 @@ def train_and_ship(model_name: str, scenario: str, data_dir: Path, out_dir: Path
 
 
 def run(args) -> int:
-    from services.cli import CliError
+    from services.cli import SCENARIOS, CliError
 
     data_dir = Path(args.data)
     if not (data_dir / "meta.json").is_file():
         raise CliError(f"--data: {data_dir} is not an `hvwatch simulate` folder (no meta.json)")
     run_scenario = json.loads((data_dir / "meta.json").read_text()).get("scenario")
-    if run_scenario not in (None, args.scenario):
+    # another built-in scenario's run is a mistake; a run of the user's own network ("custom") is what
+    # --data is for, as for calibrate and export
+    if run_scenario in SCENARIOS and run_scenario != args.scenario:
         raise CliError(f"--data: {data_dir} is a {run_scenario} run, not --scenario {args.scenario}")
     overrides = {}
     for name in ("epochs", "samples_per_epoch", "batch_size", "max_minutes", "threads", "stride", "lr"):

@@ -307,3 +307,17 @@ def test_a_flag_all_would_ignore_is_refused_at_once(argv: list[str], flag: str, 
     assert proc.stderr.startswith(f"hvwatch {argv[0]}: error: {flag}: not with --all ("), proc.stderr
     assert proc.stderr.count("\n") == 1  # one line, no traceback
     assert list(tmp_path.iterdir()) == []
+
+
+def test_train_takes_a_run_of_your_own_network(tmp_path: Path, capsys) -> None:
+    """`train --data` refused every run but its scenario's (a run of the user's network is "custom"),
+    while calibrate and export take one; another built-in scenario's run is still refused."""
+    other = _fake_run(tmp_path / "highway-run", "highway")
+    assert main(["train", "--model", "meatp", "--scenario", "urban", "--data", str(other),
+                 "--out", str(tmp_path / "out")]) == 2
+    assert "is a highway run, not --scenario urban" in capsys.readouterr().err
+    own = _fake_run(tmp_path / "own-run", "custom")  # no trajectories: refused further on, for that
+    rc = main(["train", "--model", "meatp", "--scenario", "urban", "--data", str(own),
+               "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "is a custom run" not in err and "--data" in err, err
