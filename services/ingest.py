@@ -35,8 +35,9 @@ request a second round trip; the ack then says "conflict" with the positions it 
 Fusion additionally keeps only a CAV's latest report of a vehicle per step (`services.fusion`).
 
 When is a step due? Observations of step n arrive from many CAVs in separate requests. The due
-entry carries the time the step's first observation arrived, by Redis's clock (TIME: the one clock
-the service keeps time by, whatever its hosts' clocks say); the worker treats the step as
+entry carries the time the step's first observation arrived at the API, on Redis's clock (this
+host's plus its offset to TIME, `redis_client.RedisClock`: the one clock the service keeps time by,
+whatever its hosts' clocks say); the worker treats the step as
 due `due_grace_ms` after that, or at once when an entry for a later step of the same region arrives,
 a step whose predecessor is missing waiting up to `reorder_wait_ms` for it (see `services.worker`).
 Later observations of a step already processed still join the history used by later predictions,
@@ -53,18 +54,16 @@ from typing import Any
 import orjson
 
 from api.schemas import STEP_HZ, STEP_S, ShareMessage, step_of
-from services import keys
+from services import keys, redis_client
 from services.association import target_ids
 from services.lua import SERVER_MS_LUA, LuaScript, ScriptCall, run_scripts_async
 from services.redis_client import AsyncClient
 from services.settings import Settings
 
 INGEST_LUA = LuaScript(SERVER_MS_LUA + """
-local obs_ttl, replay_ttl, maxlen, due_keep = ARGV[1], ARGV[2], ARGV[3], ARGV[4]
-local n_slots, n_msg = tonumber(ARGV[5]), tonumber(ARGV[6])
-local a = 7
--- arrival by Redis's clock, the one the workers keep time by: not this API host's
-local now_ms = string.format('%.0f', server_ms())
+local now_ms, obs_ttl, replay_ttl, maxlen, due_keep = ARGV[1], ARGV[2], ARGV[3], ARGV[4], ARGV[5]
+local n_slots, n_msg = tonumber(ARGV[6]), tonumber(ARGV[7])
+local a = 8
 local due_added = false
 local slot_region, slot_step, slot_past = {}, {}, {}
 for s = 1, n_slots do
@@ -365,13 +364,15 @@ class ShareStore:
     def __init__(self, client: AsyncClient, settings: Settings) -> None:
         self.client = client
         self.settings = settings
+        self.clock = redis_client.RedisClock()  # arrivals stamped on Redis's clock, without a round trip
 
     def _call_args(
-        self, partition: int, plan: PartitionPlan, messages: list[ShareMessage]
+        self, partition: int, plan: PartitionPlan, messages: list[ShareMessage], now_ms: int
     ) -> tuple[list[str], list[Any]]:
         s = self.settings
         key_list: list[str] = [keys.due_stream(partition)]
         argv: list[Any] = [
+            now_ms,
             int(s.obs_ttl_s * 1000),
             int(s.replay_ttl_s * 1000),
             DUE_STREAM_MAXLEN,
@@ -418,6 +419,10 @@ class ShareStore:
         Raises `RegionStepLimit`, before writing anything, for a request spread over too many region
         steps (200 messages in 200 tiles with 31 past samples each were 6,400 region steps, 8 s of a
         worker's time, for 386 kB)."""
+        arrived_s = self.clock.wall_s()
+        if self.clock.due():
+            await self.clock.sync_async(self.client)
+        now_ms = self.clock.now_ms(arrived_s)  # the arrival, on Redis's clock (the workers' time)
         plans = plan_messages(messages, self.settings)
         n_region_steps = sum(len(plan.slots) for plan in plans.values())
         if n_region_steps > self.settings.max_region_steps_per_request:
@@ -427,7 +432,7 @@ class ShareStore:
         order: list[PartitionPlan] = []
         calls: list[ScriptCall] = []
         for partition, plan in plans.items():
-            key_list, argv = self._call_args(partition, plan, messages)
+            key_list, argv = self._call_args(partition, plan, messages, now_ms)
             calls.append(ScriptCall(INGEST_LUA, key_list, argv))
             order.append(plan)
         # one pipeline of EVALSHAs (`services.lua`: no SCRIPT EXISTS round trip per request)

@@ -9,6 +9,7 @@ the exception it handles itself (`cluster_enabled`).
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import redis
@@ -56,6 +57,41 @@ def time_reply_ms(reply: Any) -> float:
         reply = next(iter(reply.values()))
     seconds, micros = reply
     return int(seconds) * 1000.0 + int(micros) / 1000.0
+
+
+class RedisClock:
+    """Redis's clock as this host reads it: its own clock plus the offset to Redis's TIME, measured
+    with half a round trip of error (`measured`) and re-measured every `every_s` (`due`), so that a
+    timestamp costs no round trip and is taken when the event happens (an arrival at the API, not
+    when its script runs a batch's planning later)."""
+
+    def __init__(self, every_s: float = 10.0, wall_s: Any = time.time) -> None:
+        self.every_s = every_s
+        self.wall_s = wall_s  # this host's clock (seconds); tests replace it
+        self.offset_ms = 0.0
+        self._measured_at: float | None = None  # monotonic
+
+    def due(self) -> bool:
+        return self._measured_at is None or time.monotonic() - self._measured_at >= self.every_s
+
+    def measured(self, reply: Any, before_s: float, after_s: float) -> None:
+        """Take a TIME reply read between this host's `before_s` and `after_s`."""
+        self.offset_ms = time_reply_ms(reply) - (before_s + after_s) * 500.0
+        self._measured_at = time.monotonic()
+
+    def now_ms(self, wall_s: float | None = None) -> int:
+        """Redis's clock now, or at this host's `wall_s` (ms since the epoch)."""
+        return int((self.wall_s() if wall_s is None else wall_s) * 1000.0 + self.offset_ms)
+
+    def sync(self, client: SyncClient) -> None:
+        before = self.wall_s()
+        reply = client.time()
+        self.measured(reply, before, self.wall_s())
+
+    async def sync_async(self, client: AsyncClient) -> None:
+        before = self.wall_s()
+        reply = await client.time()
+        self.measured(reply, before, self.wall_s())
 
 
 async def time_ms(client: AsyncClient) -> int:

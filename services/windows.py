@@ -113,7 +113,14 @@ def plausible_samples(
     valid = np.asarray(valid, dtype=bool)
     step = np.diff(xy, axis=-2)
     fast = (np.hypot(step[..., 0], step[..., 1]) > max_speed_mps / STEP_HZ) & valid[..., 1:] & valid[..., :-1]
-    suspect = fast.any(axis=-1) | (~valid.all(axis=-1) & valid.any(axis=-1))
+    suspect = fast.any(axis=-1)
+    if not valid.all():
+        # a gap inside a track (not before its first sample or after its last, as for a vehicle just
+        # seen) puts observed samples apart that the adjacent-pair check does not compare
+        length = valid.shape[-1]
+        first = np.argmax(valid, axis=-1)
+        last = length - 1 - np.argmax(valid[..., ::-1], axis=-1)
+        suspect |= (valid.sum(axis=-1) < last - first + 1) & valid.any(axis=-1)
     if not suspect.any():
         return valid
     out = valid.copy()

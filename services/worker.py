@@ -352,11 +352,10 @@ class Worker:
         self.settings = settings
         self.name = name or f"{socket.gethostname()}-{os.getpid()}"
         self.client = client or redis_client.sync_client(settings)
-        # the service keeps time by Redis's clock (the due entries' arrival times are its TIME): this
+        # the service keeps time by Redis's clock (the due entries' arrival times are on it): this
         # host's clock plus the offset measured at each heartbeat, so a host clock off by seconds
-        # neither delays the due grace nor misdates alarms and heartbeats; `wall_s` is this host's
-        self.wall_s: Callable[[], float] = time.time
-        self.clock_offset_ms = 0.0
+        # neither delays the due grace nor misdates alarms and heartbeats
+        self.clock = redis_client.RedisClock()
         self.predictor, self.detector = models or load_models(settings)
         self._lease = self.client.register_script(LEASE_LUA)
         self._release = self.client.register_script(RELEASE_LUA)
@@ -407,18 +406,11 @@ class Worker:
 
     def now_ms(self) -> int:
         """Redis's clock, as this worker estimates it (ms since the epoch)."""
-        return int(self.wall_s() * 1000.0 + self.clock_offset_ms)
-
-    def sync_clock(self) -> None:
-        """Measure the offset of Redis's clock from this host's (half a round trip of error)."""
-        before = self.wall_s()
-        reply = self.client.time()
-        after = self.wall_s()
-        self.clock_offset_ms = redis_client.time_reply_ms(reply) - (before + after) * 500.0
+        return self.clock.now_ms()
 
     def rebalance(self) -> None:
         """Heartbeat, then hold exactly the partitions of this worker's rank among the live ones."""
-        self.sync_clock()
+        self.clock.sync(self.client)  # at each heartbeat: the offset to Redis's clock
         now_ms = self.now_ms()
         ttl = self.settings.lease_ttl_ms
         pipe = self.client.pipeline(transaction=False)

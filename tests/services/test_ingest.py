@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import time
 
 import orjson
+import pytest
 import redis
 import redis.asyncio as aioredis
 
@@ -211,6 +213,25 @@ def test_the_ack_says_which_samples_came_after_their_step_was_detected(redis_url
     backlog = asyncio.run(apply(msg(seq=3, cav="cav-3", t=NOW + 0.2, past=past)))
     assert backlog["late_samples"] == 2 and backlog["status"] == "accepted"
     assert asyncio.run(apply(msg(seq=3, cav="cav-3", t=NOW + 0.2, past=past)))["late_samples"] == 0  # a retry
+
+
+@pytest.mark.parametrize("host_off_s", [-5.0, 5.0])
+def test_arrivals_are_stamped_on_redis_clock(redis_url: str, host_off_s: float) -> None:
+    """The due entry's arrival time is what the workers' grace runs from, on Redis's clock: an API
+    host clock 5 s off stamped it 5 s off (a step detected 5 s late, or at once without its grace)."""
+    s = Settings(redis_url=redis_url, partitions=1, max_clock_skew_s=0)
+
+    async def apply() -> None:
+        client = aioredis.Redis.from_url(redis_url)
+        store = ShareStore(client, s)
+        store.clock.wall_s = lambda: time.time() + host_off_s
+        await store.apply([msg(seq=1)])
+        await client.aclose()
+
+    asyncio.run(apply())
+    r = redis.Redis.from_url(redis_url)
+    ((entry_id, fields),) = r.xrange(keys.due_stream(0))
+    assert abs(int(fields[b"ms"]) - int(entry_id.split(b"-")[0])) < 1000  # the XADD's id: Redis's ms
 
 
 def test_a_later_write_does_not_keep_a_steps_raw_positions_alive(redis_url: str) -> None:

@@ -705,8 +705,8 @@ def test_a_held_step_is_counted_once_however_long_it_waits(redis_url: str, artif
 def _running_behind(m: pytest.MonkeyPatch, worker: Worker, behind_s: float) -> None:
     """The worker's clock `behind_s` ahead of Redis's (and kept there): due entries look that much
     older to it, as to a worker that far behind its work."""
-    m.setattr(worker, "sync_clock", lambda: None)
-    m.setattr(worker, "clock_offset_ms", behind_s * 1000.0)
+    m.setattr(worker.clock, "sync", lambda client: None)
+    m.setattr(worker.clock, "offset_ms", behind_s * 1000.0)
 
 
 def test_an_overloaded_worker_sheds_late_steps_and_resumes(redis_url: str, artifacts: Path,
@@ -1307,7 +1307,7 @@ def test_a_worker_whose_host_clock_is_off_keeps_time_by_redis(redis_url: str, ar
     ingest(settings, fleet)
     predictor, detector = load_models(settings)
     worker = Worker(settings, "w-test", models=(predictor, detector))
-    worker.wall_s = lambda: time.time() + host_off_s
+    worker.clock.wall_s = lambda: time.time() + host_off_s
     worker.rebalance()
     drain(worker, settings)
     client = redis_client.sync_client(settings)
