@@ -9,6 +9,7 @@ the exception it handles itself (`cluster_enabled`).
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -63,21 +64,32 @@ class RedisClock:
     """Redis's clock as this host reads it: its own clock plus the offset to Redis's TIME, measured
     with half a round trip of error (`measured`) and re-measured every `every_s` (`due`), so that a
     timestamp costs no round trip and is taken when the event happens (an arrival at the API, not
-    when its script runs a batch's planning later)."""
+    when its script runs a batch's planning later).
 
-    def __init__(self, every_s: float = 10.0, wall_s: Any = time.time) -> None:
+    The offset kept is that of the quickest round trip of the last `keep_best_s` (as NTP does): on
+    a loaded host a reply read late (the process descheduled for 20 ms) would put the offset 10 ms
+    off, and every grace deadline with it until the next measurement."""
+
+    def __init__(self, every_s: float = 10.0, wall_s: Any = time.time, keep_best_s: float = 60.0) -> None:
         self.every_s = every_s
+        self.keep_best_s = keep_best_s
         self.wall_s = wall_s  # this host's clock (seconds); tests replace it
         self.offset_ms = 0.0
         self._measured_at: float | None = None  # monotonic
+        self._best_rtt_ms = math.inf
+        self._best_at = -math.inf  # monotonic
 
     def due(self) -> bool:
         return self._measured_at is None or time.monotonic() - self._measured_at >= self.every_s
 
     def measured(self, reply: Any, before_s: float, after_s: float) -> None:
         """Take a TIME reply read between this host's `before_s` and `after_s`."""
-        self.offset_ms = time_reply_ms(reply) - (before_s + after_s) * 500.0
-        self._measured_at = time.monotonic()
+        now = time.monotonic()
+        rtt_ms = (after_s - before_s) * 1000.0
+        if rtt_ms <= self._best_rtt_ms or now - self._best_at > self.keep_best_s:
+            self.offset_ms = time_reply_ms(reply) - (before_s + after_s) * 500.0
+            self._best_rtt_ms, self._best_at = rtt_ms, now
+        self._measured_at = now
 
     def now_ms(self, wall_s: float | None = None) -> int:
         """Redis's clock now, or at this host's `wall_s` (ms since the epoch)."""

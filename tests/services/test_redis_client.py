@@ -78,3 +78,24 @@ def test_a_redis_that_refuses_config_cannot_be_checked(redis_url: str) -> None:
     finally:
         client.acl_deluser("no-config")
     assert found is not None and found.startswith("persistence could not be checked")
+
+
+def test_the_clock_keeps_the_offset_of_the_quickest_round_trip(monkeypatch) -> None:
+    """A TIME reply read late (the process descheduled on a loaded host) put the offset half that
+    delay off, and every grace deadline with it (bench-service's p99 went from ~90 to ~150 ms)."""
+    import time as time_module
+
+    from services.redis_client import RedisClock
+
+    now = [1000.0]
+    monkeypatch.setattr(time_module, "monotonic", lambda: now[0])
+    clock = RedisClock(keep_best_s=60.0)
+    clock.measured((100, 0), 99.9995, 100.0005)  # 1 ms round trip: Redis 0.0 ms ahead
+    assert clock.offset_ms == 0.0
+    clock.measured((100, 0), 99.98, 100.0)  # a 20 ms round trip, read late: its offset is 10 ms off
+    assert clock.offset_ms == 0.0
+    clock.measured((200, 3000), 199.9995, 200.0005)  # as quick: taken (the clocks drifted 3 ms)
+    assert clock.offset_ms == 3.0
+    now[0] += 61.0  # past keep_best_s, any measurement is taken (a host clock that stepped)
+    clock.measured((300, 0), 299.99, 300.01)
+    assert clock.offset_ms == 0.0
