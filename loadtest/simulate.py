@@ -74,7 +74,7 @@ class Snapshot:
     lon: np.ndarray
     lat: np.ndarray
     speed_mps: np.ndarray  # float32
-    lane: np.ndarray  # int16, 0 = rightmost
+    lane: np.ndarray  # int16, 0 = the outermost (rightmost; leftmost in a left-hand net)
     edge_code: np.ndarray  # int32 index into `edge_names`
     heading_rad: np.ndarray  # float32, counter-clockwise from east
     kind: np.ndarray  # int8: 0 normal HV, 1 abnormal HV (designated, switched or not yet), 2 CAV
