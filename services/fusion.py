@@ -13,7 +13,8 @@ Reports that disagree (farther apart than `gate`, more than any sensor's error: 
 is off, whose GNSS jumped, or an id mis-associated) do not average into a position nobody saw: a
 report farther than half the gate from the vehicle's median is outvoted when the rest are a strict
 majority; otherwise (e.g. two reports apart) the vehicle is left out of the step, a gap like any
-other.
+other. A CAV's own fix is its vehicle's reference instead of the median: what others sense of it
+far from it is dropped, and a CAV is never left out.
 
 The same reports give the same mean, bit for bit, whatever their order: each worker numbers the
 CAVs itself, so two workers sum a vehicle's reports in different orders, and a float sum of three
@@ -69,7 +70,7 @@ def fuse_step(
     keep = vehicle.size - 1 - first_in_reversed  # sorted by vehicle
     if gate is not None:
         keep = _agreeing(keep, vehicle[keep], np.asarray(x_m, dtype=np.float64)[keep],
-                         np.asarray(y_m, dtype=np.float64)[keep], gate)
+                         np.asarray(y_m, dtype=np.float64)[keep], np.asarray(own, dtype=bool)[keep], gate)
         if keep.size == 0:
             return empty_step()
     v = vehicle[keep]
@@ -87,9 +88,11 @@ def fuse_step(
     )
 
 
-def _agreeing(keep: np.ndarray, v: np.ndarray, x: np.ndarray, y: np.ndarray, gate: tuple[float, float]
-              ) -> np.ndarray:
-    """`keep` (report indices, sorted by vehicle `v`) less the reports outvoted or left without a majority."""
+def _agreeing(keep: np.ndarray, v: np.ndarray, x: np.ndarray, y: np.ndarray, own: np.ndarray,
+              gate: tuple[float, float]) -> np.ndarray:
+    """`keep` (report indices, sorted by vehicle `v`) less the reports outvoted or left without a
+    majority. A CAV's own fix (GNSS, exact in the protocol) is the reference of its vehicle instead
+    of the median: what others sense of it far from it is dropped, the CAV is never left out."""
     starts = np.flatnonzero(np.r_[True, v[1:] != v[:-1]])
     spread_x = np.maximum.reduceat(x, starts) - np.minimum.reduceat(x, starts)
     spread_y = np.maximum.reduceat(y, starts) - np.minimum.reduceat(y, starts)
@@ -100,10 +103,12 @@ def _agreeing(keep: np.ndarray, v: np.ndarray, x: np.ndarray, y: np.ndarray, gat
     ok = np.ones(v.size, dtype=bool)
     for g in disputed:  # rare: a loop over the disputed vehicles only
         a, b = starts[g], ends[g]
-        dx = (x[a:b] - np.median(x[a:b])) / (gate[0] / 2)
-        dy = (y[a:b] - np.median(y[a:b])) / (gate[1] / 2)
+        fix = np.flatnonzero(own[a:b])
+        cx, cy = (x[a + fix[0]], y[a + fix[0]]) if fix.size else (np.median(x[a:b]), np.median(y[a:b]))
+        dx = (x[a:b] - cx) / (gate[0] / 2)
+        dy = (y[a:b] - cy) / (gate[1] / 2)
         inlier = dx * dx + dy * dy <= 1.0
-        ok[a:b] = inlier if 2 * inlier.sum() > b - a else False
+        ok[a:b] = inlier if fix.size or 2 * inlier.sum() > b - a else False
     return keep[ok]
 
 

@@ -139,3 +139,12 @@ def test_the_gate_never_drops_a_report_at_the_protocols_noise() -> None:
     own = np.zeros(vehicle.size, bool)
     gated = fuse_step(vehicle, observer, x, y, own, gate=(5.0, 5.0))
     np.testing.assert_array_equal(gated.n_reports, np.full(n_vehicles, n_reports))
+
+
+def test_a_cavs_own_fix_outvotes_what_others_sense_of_it() -> None:
+    """A CAV seen by one other CAV 7.5 m off (its clock slow, say): the CAV's own GNSS fix stands,
+    the other's report goes; two reports apart would otherwise leave the CAV out of the step."""
+    f = fuse_step([4, 4], [4, 9], [100.0, 107.5], [0.0, 0.0], [1, 0], gate=(5.0, 5.0))
+    np.testing.assert_array_equal(f.vehicle, [4])
+    np.testing.assert_allclose(f.x_m, [100.0])
+    assert f.is_cav[0] and f.n_reports[0] == 1
