@@ -133,8 +133,9 @@ class Settings(BaseSettings):
         5.0, ge=0.0, description="two CAVs' reports of one vehicle at one step farther apart than this "
         "(east or north) disagree: beyond any sensor's error (PROTOCOL's noise: SD 0.4 m), it is a CAV "
         "whose clock is off, whose GNSS jumped, or a mis-associated id. The reports far from the "
-        "vehicle's median are outvoted, or with no majority (two reports) the vehicle is left out of "
-        "that step, rather than averaged into a place nobody saw. 0: every report averaged"
+        "vehicle's median (a CAV's: from its own fix) are outvoted, or with no majority (two reports) "
+        "the vehicle is left out of that step, rather than averaged into a place nobody saw. 0: every "
+        "report averaged"
     )
     partitions: int = Field(16, ge=1, le=4096, description="due-work streams; a region maps to exactly one")
     region_deg: float = Field(
