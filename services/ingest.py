@@ -217,10 +217,13 @@ def _off_grid(msg: ShareMessage, loc: tuple[Any, ...], tolerance_s: float) -> li
         return []  # every t is within half a step of the grid: the check is off
     errors = []
     times = [((*loc, "t"), msg.t)] + [((*loc, "past", j, "t"), p.t) for j, p in enumerate(msg.past)]
+    limit_us = round(tolerance_s * 1e6)
     for field_loc, t in times:
-        off_s = (t * STEP_HZ - step_of(t)) / STEP_HZ
-        if abs(off_s) > tolerance_s:
-            errors.append(_error(field_loc, f"t is {off_s * 1000:+.0f} ms off the 10 Hz grid (limit "
+        # in whole microseconds: t * 10 at ~1.8e9 s carries ~1e-7 s of float error, which decided
+        # whether exactly 20 ms off passed
+        off_us = round(t * 1e6) - step_of(t) * round(1e6 / STEP_HZ)
+        if abs(off_us) > limit_us:
+            errors.append(_error(field_loc, f"t is {off_us / 1000:+.3f} ms off the 10 Hz grid (limit "
                                  f"+-{tolerance_s * 1000:g} ms, HVWATCH_T_GRID_TOLERANCE_S): sample on the "
                                  "tenths of a second, or interpolate to them", t))
     return errors

@@ -87,11 +87,16 @@ def test_a_sample_off_the_10_hz_grid_is_refused_with_its_offset() -> None:
     grid = round(NOW, 1)
     assert check_limits([msg(t=grid + 0.019)], s, grid) == []
     (off,) = check_limits([msg(t=grid + 0.048)], s, grid)
-    assert off["loc"] == ("body", "t") and "+48 ms off the 10 Hz grid" in off["msg"]
+    assert off["loc"] == ("body", "t") and "+48.000 ms off the 10 Hz grid" in off["msg"]
+    # exactly the limit passes whatever the float rounding of t (x.08 was refused, x.12 not)
+    for frac in (0.02, 0.08, 0.12, 0.88, 0.92, 0.98):
+        assert check_limits([msg(t=round(NOW) + 7 + frac)], s, round(NOW) + 7) == [], frac
+    (just_past,) = check_limits([msg(t=grid + 0.020001)], s, grid)
+    assert "+20.001 ms" in just_past["msg"]
     assert "HVWATCH_T_GRID_TOLERANCE_S" in off["msg"]
     past = [{"t": grid - 0.1 - 0.03, "own": {"lat": 41.8, "lon": -72.2}}]
     (late,) = check_limits([msg(t=grid, past=past)], s, grid)
-    assert late["loc"] == ("body", "past", 0, "t") and "-30 ms" in late["msg"]
+    assert late["loc"] == ("body", "past", 0, "t") and "-30.000 ms" in late["msg"]
     assert check_limits([msg(t=grid + 0.048)], Settings(t_grid_tolerance_s=0.05), grid) == []  # off
 
 
