@@ -68,7 +68,9 @@ class RedisClock:
 
     The offset kept is that of the quickest round trip of the last `keep_best_s` (as NTP does): on
     a loaded host a reply read late (the process descheduled for 20 ms) would put the offset 10 ms
-    off, and every grace deadline with it until the next measurement."""
+    off, and every grace deadline with it until the next measurement. A measurement that disagrees
+    with the kept offset by more than both their error bounds is a clock that stepped (NTP, a
+    failover to another Redis host), taken at once. Round trips are timed on the monotonic clock."""
 
     def __init__(self, every_s: float = 10.0, wall_s: Any = time.time, keep_best_s: float = 60.0) -> None:
         self.every_s = every_s
@@ -82,12 +84,15 @@ class RedisClock:
     def due(self) -> bool:
         return self._measured_at is None or time.monotonic() - self._measured_at >= self.every_s
 
-    def measured(self, reply: Any, before_s: float, after_s: float) -> None:
-        """Take a TIME reply read between this host's `before_s` and `after_s`."""
+    def measured(self, reply: Any, wall_s: float, rtt_s: float) -> None:
+        """Take a TIME reply read at this host's `wall_s` (the midpoint) over a round trip of `rtt_s`
+        (monotonic)."""
         now = time.monotonic()
-        rtt_ms = (after_s - before_s) * 1000.0
-        if rtt_ms <= self._best_rtt_ms or now - self._best_at > self.keep_best_s:
-            self.offset_ms = time_reply_ms(reply) - (before_s + after_s) * 500.0
+        rtt_ms = max(0.0, rtt_s * 1000.0)
+        offset_ms = time_reply_ms(reply) - wall_s * 1000.0
+        stepped = abs(offset_ms - self.offset_ms) > (rtt_ms + self._best_rtt_ms) / 2.0
+        if rtt_ms <= self._best_rtt_ms or stepped or now - self._best_at > self.keep_best_s:
+            self.offset_ms = offset_ms
             self._best_rtt_ms, self._best_at = rtt_ms, now
         self._measured_at = now
 
@@ -96,14 +101,16 @@ class RedisClock:
         return int((self.wall_s() if wall_s is None else wall_s) * 1000.0 + self.offset_ms)
 
     def sync(self, client: SyncClient) -> None:
-        before = self.wall_s()
+        started = time.monotonic()
         reply = client.time()
-        self.measured(reply, before, self.wall_s())
+        rtt_s = time.monotonic() - started
+        self.measured(reply, self.wall_s() - rtt_s / 2.0, rtt_s)
 
     async def sync_async(self, client: AsyncClient) -> None:
-        before = self.wall_s()
+        started = time.monotonic()
         reply = await client.time()
-        self.measured(reply, before, self.wall_s())
+        rtt_s = time.monotonic() - started
+        self.measured(reply, self.wall_s() - rtt_s / 2.0, rtt_s)
 
 
 async def time_ms(client: AsyncClient) -> int:

@@ -7,6 +7,7 @@ import asyncio
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+import pytest
 import redis
 from redis.cluster import RedisCluster
 
@@ -82,7 +83,8 @@ def test_a_redis_that_refuses_config_cannot_be_checked(redis_url: str) -> None:
 
 def test_the_clock_keeps_the_offset_of_the_quickest_round_trip(monkeypatch) -> None:
     """A TIME reply read late (the process descheduled on a loaded host) put the offset half that
-    delay off, and every grace deadline with it (bench-service's p99 went from ~90 to ~150 ms)."""
+    delay off, and every grace deadline with it (bench-service's p99 went from ~90 to ~150 ms); a
+    clock that stepped is taken at once, not after a minute (a review of the day's features)."""
     import time as time_module
 
     from services.redis_client import RedisClock
@@ -90,12 +92,16 @@ def test_the_clock_keeps_the_offset_of_the_quickest_round_trip(monkeypatch) -> N
     now = [1000.0]
     monkeypatch.setattr(time_module, "monotonic", lambda: now[0])
     clock = RedisClock(keep_best_s=60.0)
-    clock.measured((100, 0), 99.9995, 100.0005)  # 1 ms round trip: Redis 0.0 ms ahead
+    clock.measured((100, 0), 100.0, 0.001)  # 1 ms round trip: Redis 0.0 ms ahead
     assert clock.offset_ms == 0.0
-    clock.measured((100, 0), 99.98, 100.0)  # a 20 ms round trip, read late: its offset is 10 ms off
+    clock.measured((100, 8000), 100.0, 0.020)  # a 20 ms round trip read late: 8 ms, within its error
     assert clock.offset_ms == 0.0
-    clock.measured((200, 3000), 199.9995, 200.0005)  # as quick: taken (the clocks drifted 3 ms)
-    assert clock.offset_ms == 3.0
-    now[0] += 61.0  # past keep_best_s, any measurement is taken (a host clock that stepped)
-    clock.measured((300, 0), 299.99, 300.01)
-    assert clock.offset_ms == 0.0
+    clock.measured((200, 300), 200.0, 0.001)  # as quick: taken (the clocks drifted 0.3 ms)
+    assert clock.offset_ms == pytest.approx(0.3)
+    clock.measured((303, 0), 300.0, 0.020)  # Redis 3 s ahead now (a failover, a stepped clock): at once
+    assert clock.offset_ms == 3000.0
+    clock.measured((400, 0), 400.0, -0.5)  # a round trip timed negative is no better than 0 ms
+    assert clock.offset_ms == 0.0  # (3 s apart again: a step, taken)
+    now[0] += 61.0  # past keep_best_s, any measurement is taken
+    clock.measured((500, 2000), 500.0, 0.010)
+    assert clock.offset_ms == pytest.approx(2.0)
