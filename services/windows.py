@@ -25,10 +25,11 @@ Conventions (PROTOCOL §2-3, ARCHITECTURE "Model inputs"):
   sample holds the first (last) observed position. Targets and neighbours must be observed at t0
   (the worker only knows where a vehicle is if it was seen now).
 - Glitches (`plausible_samples`, the service's guard; the protocol's data never trips it): a
-  sample reached from the one before faster than `MAX_PLAUSIBLE_SPEED_MPS` is a glitch (a GPS
-  jump of the observing CAV, a mis-associated id). One left as fast as it was reached is a spike
-  and dropped (the gap is filled); a jump that stays restarts the track there (the samples before
-  it are dropped), so no window spans a discontinuity.
+  sample reached from the one before faster than `MAX_PLAUSIBLE_SPEED_MPS`, or more than
+  `MAX_STEP_DEVIATION_M` from where the two before it put it, is a glitch (a GPS jump of the
+  observing CAV, a mis-associated id). One after which the track goes on with the motion from
+  before it is a spike and dropped (the gap is filled); a jump that lasts restarts the track there
+  (the samples before it are dropped), so no window spans a discontinuity.
 - Neighbour slots (`select_neighbours`): every other vehicle observed at t0 with |y| <= 30 m and
   |x| <= 1.5 lane widths (own or adjacent lanes) in the target frame. Slot order is fixed: nearest
   first by Euclidean distance at t0; ties broken by y (ahead first), then by candidate index. The
@@ -58,6 +59,11 @@ NEIGHBOUR_LATERAL_LANES = 1.5
 HEADING_MIN_DISPLACEMENT_M = 1.0
 HEADING_AVG_SAMPLES = 5
 MAX_PLAUSIBLE_SPEED_MPS = 80.0  # 288 km/h: faster implied motion is no vehicle's, it is a glitch
+# a sample this far from where its two predecessors' motion puts it is a glitch too: 0.1 s after
+# them that is 500 m/s^2 of acceleration (a hard stop is 10); the protocol's noise (level 4, SD
+# 0.4 m per coordinate) makes it a 5-sigma event, and a GNSS jump of 5-15 m at road speed passes
+# the speed test (a 6 m lateral one at 25 m/s moves 6.5 m in 0.1 s)
+MAX_STEP_DEVIATION_M = 5.0
 
 
 def neighbour_radius_m(lane_width_m: float) -> float:
@@ -113,7 +119,10 @@ def plausible_samples(
     valid = np.asarray(valid, dtype=bool)
     step = np.diff(xy, axis=-2)
     fast = (np.hypot(step[..., 0], step[..., 1]) > max_speed_mps / STEP_HZ) & valid[..., 1:] & valid[..., :-1]
-    suspect = fast.any(axis=-1)
+    bend = np.diff(step, axis=-2)  # second differences: off where the motion before put it
+    odd = (np.hypot(bend[..., 0], bend[..., 1]) > MAX_STEP_DEVIATION_M) & valid[..., 2:] & valid[..., 1:-1] \
+        & valid[..., :-2]
+    suspect = fast.any(axis=-1) | odd.any(axis=-1)
     if not valid.all():
         # a gap inside a track (not before its first sample or after its last, as for a vehicle just
         # seen) puts observed samples apart that the adjacent-pair check does not compare
@@ -138,9 +147,26 @@ def _without_glitches(xy: np.ndarray, valid: np.ndarray, max_speed_mps: float) -
     nxt = _next_observed(valid)
     has_next = nxt < length
     jump_out[has_next] = np.take_along_axis(jump_in, np.minimum(nxt, length - 1), axis=-1)[has_next]
-    kept = valid & ~(jump_in & jump_out)
+    # a spike's next sample goes on with the motion from before it; after a jump that lasts it does
+    # not (and "jumps out" too, by the deviation test, measured from the jumped sample)
+    prev = _previous_observed(valid)
+    prev2 = np.take_along_axis(prev, np.maximum(prev, 0), axis=-1)
+    apart, ahead = prev - prev2, nxt - prev
+    judged = (prev >= 0) & (prev2 >= 0) & has_next & (ahead <= 3 * apart)
+    def at(i: np.ndarray) -> np.ndarray:
+        return np.take_along_axis(xy, np.clip(i, 0, length - 1)[..., None], axis=-2)
+
+    ratio = np.divide(ahead, apart, out=np.zeros(ahead.shape), where=apart > 0)[..., None]
+    miss = at(nxt) - (at(prev) + (at(prev) - at(prev2)) * ratio)
+    resumes = np.hypot(miss[..., 0], miss[..., 1]) <= MAX_STEP_DEVIATION_M
+    kept = valid & ~(jump_in & np.where(judged, resumes, jump_out))
     jump_in = _jumps_in(xy, kept, max_speed_mps)
-    last_jump = np.max(np.where(jump_in, np.arange(length), -1), axis=-1, keepdims=True)
+    # the track restarts at its last jump: the first of the last run of flagged samples (the one
+    # after a jump is flagged too, its motion measured from the jumped sample)
+    prev = _previous_observed(kept)
+    follows = np.take_along_axis(jump_in, np.maximum(prev, 0), axis=-1) & (prev >= 0)
+    starts = jump_in & ~follows
+    last_jump = np.max(np.where(starts, np.arange(length), -1), axis=-1, keepdims=True)
     return kept & (np.arange(length) >= last_jump)
 
 
@@ -161,12 +187,26 @@ def _next_observed(valid: np.ndarray) -> np.ndarray:
 
 
 def _jumps_in(xy: np.ndarray, valid: np.ndarray, max_speed_mps: float) -> np.ndarray:
-    """[M, L]: an observed sample reached from the previous observed one faster than max_speed_mps."""
+    """[M, L]: an observed sample reached from the previous observed one faster than max_speed_mps,
+    or farther than MAX_STEP_DEVIATION_M from where the two observed before it put it (extrapolated
+    no farther than 2 samples, nor farther than their own distance apart: beyond that the
+    extrapolation's noise grows past the threshold)."""
+    xy = np.asarray(xy, dtype=np.float64)
+    idx = np.arange(valid.shape[-1])
     prev = _previous_observed(valid)
-    before = np.take_along_axis(np.asarray(xy, dtype=np.float64), np.maximum(prev, 0)[..., None], axis=-2)
-    d = np.asarray(xy, dtype=np.float64) - before
-    dt_s = (np.arange(valid.shape[-1]) - prev) / STEP_HZ
-    return valid & (prev >= 0) & (np.hypot(d[..., 0], d[..., 1]) > max_speed_mps * dt_s)
+    p1 = np.maximum(prev, 0)
+    before = np.take_along_axis(xy, p1[..., None], axis=-2)
+    d = xy - before
+    dt_s = (idx - prev) / STEP_HZ
+    too_fast = (prev >= 0) & (np.hypot(d[..., 0], d[..., 1]) > max_speed_mps * dt_s)
+    prev2 = np.take_along_axis(prev, p1, axis=-1)  # the observed sample before that one
+    ahead, apart = idx - prev, prev - prev2
+    near = (prev >= 0) & (prev2 >= 0) & (ahead <= 2) & (ahead <= apart)
+    before2 = np.take_along_axis(xy, np.maximum(prev2, 0)[..., None], axis=-2)
+    ratio = np.divide(ahead, apart, out=np.zeros(ahead.shape), where=apart > 0)[..., None]
+    off = xy - (before + (before - before2) * ratio)
+    bent = near & (np.hypot(off[..., 0], off[..., 1]) > MAX_STEP_DEVIATION_M)
+    return valid & (too_fast | bent)
 
 
 def estimate_heading(

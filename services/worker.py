@@ -1114,15 +1114,36 @@ class Worker:
         snapshots: dict[
             tuple[str, int], tuple[FusedStep, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
         ] = {}
+        seen_of: dict[tuple[str, int], np.ndarray] = {}
         for it in wave:
             if it.shed:
                 continue  # committed below as it stands: its step is decided, nothing detected
-            fused, lonlat, xy, valid = self.tracks_at(it.region, it.step)
+            fused, lonlat, xy, seen = self.tracks_at(it.region, it.step)
             owned = ~fused.is_cav & self.frame(it.region).owns(lonlat[:, 0], lonlat[:, 1])
-            rows = np.flatnonzero(owned)
-            snapshots[(it.region, it.step)] = (fused, lonlat, xy, valid, rows)
-            if it.detect and rows.size:
-                alarms[it.region].extend(self._detect(it, fused, lonlat, rows, states))
+            seen_of[(it.region, it.step)] = seen
+            snapshots[(it.region, it.step)] = (fused, lonlat, xy, seen, np.flatnonzero(owned))
+        if snapshots:
+            # glitches out of every track of the wave in one call (numpy's per-call cost): the
+            # detector skips what they touch, the predictions take the tracks without them
+            order = list(snapshots)
+            plausible = windows.plausible_samples(np.concatenate([snapshots[k][2] for k in order]),
+                                                  np.concatenate([snapshots[k][3] for k in order]))
+            cuts = np.cumsum([len(snapshots[k][3]) for k in order])[:-1]
+            for k, valid in zip(order, np.split(plausible, cuts), strict=True):
+                fused, lonlat, xy, _seen, rows = snapshots[k]
+                snapshots[k] = (fused, lonlat, xy, valid, rows)
+        for it in wave:
+            if it.shed or not it.detect:
+                continue
+            fused, lonlat, _xy, valid, rows = snapshots[(it.region, it.step)]
+            if rows.size:
+                seen = seen_of[(it.region, it.step)]
+                # a prediction whose t0 sample was a glitch (a spike, or before a track restart),
+                # or a Z that restarts its track (a jump): the error would be the glitch's, not the
+                # driver's
+                glitched = (seen[rows, -1 - HORIZON_STEPS] & ~valid[rows, -1 - HORIZON_STEPS]) | (
+                    seen[rows, :-1].any(axis=-1) & ~valid[rows, :-1].any(axis=-1))
+                alarms[it.region].extend(self._detect(it, fused, lonlat, rows, states, glitched))
         self._commit_wave(wave, states, alarms)
         self._defer_predictions(wave, snapshots, states)
 
@@ -1166,6 +1187,7 @@ class Worker:
         lonlat: np.ndarray,
         rows: np.ndarray,
         states: dict[str, RegionState],
+        glitched: np.ndarray,
     ) -> list[dict[str, Any]]:
         names = self.interner.names_of(fused.vehicle[rows])
         self._adopt(it.region, names, it.step, states)
@@ -1213,6 +1235,7 @@ class Worker:
             found[hit] = True
             if found.all():
                 break
+        errors[glitched] = np.nan
         valid = np.isfinite(errors)
         self.stats.add("errors_implausible", int((found & ~valid).sum()))
         sub = state_take(st.det, idx)
@@ -1398,13 +1421,9 @@ class Worker:
             # (`fresher_rows`), so a wave's regions do not depend on each other; its waves do (the
             # heading chain), so they go one after another
             regions, chains = [], []
-            snaps = [w.snapshots[(it.region, it.step)] for it in w.items]
-            # glitches out of every track of the wave in one call (numpy's per-call cost)
-            plausible = windows.plausible_samples(np.concatenate([sn[2] for sn in snaps]),
-                                                  np.concatenate([sn[3] for sn in snaps]))
-            cuts = np.cumsum([len(sn[3]) for sn in snaps])[:-1]
-            for it, (fused, _lonlat, xy, _seen, rows), valid in zip(w.items, snaps, np.split(plausible, cuts),
-                                                                  strict=True):
+            for it in w.items:
+                # the tracks without their glitches (`windows.plausible_samples`, in `_wave`)
+                fused, lonlat, xy, valid, rows = w.snapshots[(it.region, it.step)]
                 rows = rows[valid[rows, 0]]  # 3 s of history: seen at n - 30 (and at n)
                 if rows.size == 0:
                     parts.append((it, fused, rows, None))

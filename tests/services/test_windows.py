@@ -299,8 +299,7 @@ def test_plausible_samples_drop_spikes_and_restart_a_track_after_a_jump() -> Non
     xy[2, 10:20, 1] += 1000.0          # 2: 1 s off then back: only the samples after the return
     xy[3, 25:, 1] += 1000.0            # 3: a jump that stays: the track restarts at it
     xy[4, -1, 1] += 1000.0             # 4: a jump at t0: t0 alone
-    seen[5, 5:8] = False
-    xy[5, 8:, 1] += 30.0               # 5: 30 m across a 0.4 s gap is 75 m/s, plausible
+    seen[5, 5:8] = False               # 5: 0.4 s unseen, going on at 25 m/s: nothing dropped
     got = plausible_samples(xy, seen)
     want = seen.copy()
     want[1, 10] = False
@@ -308,6 +307,25 @@ def test_plausible_samples_drop_spikes_and_restart_a_track_after_a_jump() -> Non
     want[3, :25] = False
     want[4, :-1] = False
     np.testing.assert_array_equal(got, want)
+    # GNSS jumps of a few metres pass any speed test at road speed (25 m/s moves 2.5 m per sample),
+    # not the motion test: a 6 m lateral spike, a 6 m lateral jump that lasts, 10 m back for 1 s
+    small = np.repeat(xy[:1], 3, axis=0)
+    small[0, 10, 1] += 6.0
+    small[1, 10:, 1] += 6.0
+    small[2, 10:20, 0] -= 10.0
+    got = plausible_samples(small, np.ones(small.shape[:2], dtype=bool))
+    assert got[0].tolist() == [i != 10 for i in range(HIST_SAMPLES)]
+    assert got[1].tolist() == [i >= 10 for i in range(HIST_SAMPLES)]
+    assert got[2].tolist() == [i >= 20 for i in range(HIST_SAMPLES)]
+    # a violent but real manoeuvre is no glitch: 35 m/s, braking at 8 m/s^2, a 3.5 m lane change in 1 s
+    t_s = np.arange(HIST_SAMPLES) / 10
+    hard = np.stack([35.0 * t_s - 4.0 * np.maximum(t_s - 1.0, 0) ** 2,
+                     3.5 * np.sin(np.clip(t_s - 1.0, 0, 1) * np.pi / 2)], axis=-1)[None]
+    assert plausible_samples(hard, np.ones((1, HIST_SAMPLES), dtype=bool)).all()
+    # nor is the protocol's noise (level 4: mean 0.6 m, SD 0.4 m per coordinate) on 5,000 tracks
+    rng = np.random.default_rng(5)
+    noisy = np.repeat(xy[:1], 5000, axis=0) + rng.normal(0.6, 0.4, (5000, HIST_SAMPLES, 2))
+    assert plausible_samples(noisy, np.ones((5000, HIST_SAMPLES), dtype=bool)).all()
     # the neighbours' tracks of real traffic go through unchanged, and the input is not modified
     assert plausible_samples(xy[[0, 5]], seen[[0, 5]]).tolist() == seen[[0, 5]].tolist()
     assert seen[1, 10]

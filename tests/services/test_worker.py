@@ -173,10 +173,15 @@ def test_a_target_crossing_a_latitude_border_is_scored_in_the_frame_of_its_predi
     assert {k: v for k, v in counts.items() if v} == {k: v for k, v in expected_counts.items() if v}
 
 
-@pytest.mark.parametrize("jump_steps", [1, 20], ids=["one-sample", "two-seconds"])
-def test_a_gps_jump_in_the_reports_raises_no_alarm(redis_url: str, artifacts: Path, jump_steps: int) -> None:
-    # every CAV's report of hv-3 jumps 1.1 km north (a glitch, e.g. the observers' GNSS) for
-    # jump_steps steps from step 80: no vehicle moves so fast, so none of it is scored or predicted from
+@pytest.mark.parametrize(("jump_steps", "dlat", "dlon"), [
+    (1, 0.01, 0.0), (20, 0.01, 0.0),  # 1.1 km north
+    (1, 6 / 111_320, 0.0), (20, 6 / 111_320, 0.0),  # 6 m to the side: at 25 m/s no speed test sees it
+    (20, 0.0, -10 / 83_000),  # 10 m back: less than the car's own 2.5 m per sample ahead, net
+], ids=["1km-one-sample", "1km-two-seconds", "6m-one-sample", "6m-two-seconds", "10m-back-two-seconds"])
+def test_a_gps_jump_in_the_reports_raises_no_alarm(redis_url: str, artifacts: Path, jump_steps: int,
+                                                   dlat: float, dlon: float) -> None:
+    # every CAV's report of hv-3 jumps (a glitch, e.g. the observers' GNSS) for jump_steps steps
+    # from step 80: no vehicle moves so, so none of it is scored or predicted from
     settings = make_settings(redis_url, artifacts)
     fleet = build_fleet(steps=120, abnormal_at=None)
     predictor, detector = load_models(settings)
@@ -192,7 +197,8 @@ def test_a_gps_jump_in_the_reports_raises_no_alarm(redis_url: str, artifacts: Pa
                 for m in msgs:
                     for o in m["sensed"]:
                         if o["object_id"] == "hv-3":
-                            o["lat"] += 0.01
+                            o["lat"] += dlat
+                            o["lon"] += dlon
             await store.apply([ShareMessage(**m) for m in msgs])
         await client.aclose()
 
