@@ -323,8 +323,8 @@ async def _since_ahead(client: AsyncClient, since: str) -> str | None:
     ahead_ms = id_tuple(since)[0] - now_ms
     if ahead_ms <= SINCE_MAX_AHEAD_MS:
         return None
-    return (f"since {since} is {ahead_ms / 1000:.0f} s ahead of the server's clock: alarm ids are ms "
-            "since the epoch (was it in us or ns?)")
+    return (f"since {since} is {ahead_ms / 1000:.1f} s ahead of the server's clock (limit "
+            f"{SINCE_MAX_AHEAD_MS / 1000:g} s): alarm ids are ms since the epoch (in us or ns?)")
 
 
 async def _send(websocket: WebSocket, frame: dict[str, Any]) -> None:
