@@ -157,7 +157,7 @@ async def post_share(request: Request, allowed: CavAuth, settings: SettingsDep, 
     started = time.perf_counter()
     message = await _parse(request, ShareMessage)
     _refuse_foreign_cav_ids(allowed, [message], batch=False)
-    errors = check_limits([message], settings, time.time())
+    errors = check_limits([message], settings, store.clock.now_ms() / 1000.0)  # Redis's clock
     if errors:
         raise RequestValidationError(errors)
     if rate is not None:
@@ -208,7 +208,8 @@ async def post_share_batch(
         )
     _refuse_foreign_cav_ids(allowed, batch.messages, batch=True)
     errors = check_limits(
-        batch.messages, settings, time.time(), loc_prefix=("body", "messages"), indexed=True
+        batch.messages, settings, store.clock.now_ms() / 1000.0, loc_prefix=("body", "messages"),
+        indexed=True
     )
     if errors:
         raise RequestValidationError(errors)
