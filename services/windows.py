@@ -149,16 +149,9 @@ def _without_glitches(xy: np.ndarray, valid: np.ndarray, max_speed_mps: float) -
     jump_out[has_next] = np.take_along_axis(jump_in, np.minimum(nxt, length - 1), axis=-1)[has_next]
     # a spike's next sample goes on with the motion from before it; after a jump that lasts it does
     # not (and "jumps out" too, by the deviation test, measured from the jumped sample)
-    prev = _previous_observed(valid)
-    prev2 = np.take_along_axis(prev, np.maximum(prev, 0), axis=-1)
-    apart, ahead = prev - prev2, nxt - prev
-    judged = (prev >= 0) & (prev2 >= 0) & has_next & (ahead <= 3 * apart)
-    def at(i: np.ndarray) -> np.ndarray:
-        return np.take_along_axis(xy, np.clip(i, 0, length - 1)[..., None], axis=-2)
-
-    ratio = np.divide(ahead, apart, out=np.zeros(ahead.shape), where=apart > 0)[..., None]
-    miss = at(nxt) - (at(prev) + (at(prev) - at(prev2)) * ratio)
-    resumes = np.hypot(miss[..., 0], miss[..., 1]) <= MAX_STEP_DEVIATION_M
+    prev, prev2 = _two_previous_observed(valid)
+    judged = (prev >= 0) & (prev2 >= 0) & has_next & (nxt - prev <= 3 * (prev - prev2))
+    resumes = _off_path_m(xy, nxt, prev, prev2) <= MAX_STEP_DEVIATION_M
     kept = valid & ~(jump_in & np.where(judged, resumes, jump_out))
     jump_in = _jumps_in(xy, kept, max_speed_mps)
     # the track restarts at its last jump: the first of the last run of flagged samples (the one
@@ -177,6 +170,27 @@ def _previous_observed(valid: np.ndarray) -> np.ndarray:
     return np.concatenate([np.full(valid.shape[:-1] + (1,), -1), upto[..., :-1]], axis=-1)
 
 
+def _two_previous_observed(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The two observed samples before each one (-1: none), the nearer first."""
+    prev = _previous_observed(valid)
+    return prev, np.take_along_axis(prev, np.maximum(prev, 0), axis=-1)
+
+
+def _off_path_m(xy: np.ndarray, at: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
+    """[M, L]: how far sample `at` lies from where samples p2 then p1 put it, going on at their
+    velocity (indices [M, L]; where one is out of range the figure is meaningless, masked by the
+    caller)."""
+    length = xy.shape[-2]
+
+    def sample(i: np.ndarray) -> np.ndarray:
+        return np.take_along_axis(xy, np.clip(i, 0, length - 1)[..., None], axis=-2)
+
+    apart = p1 - p2
+    ratio = np.divide(at - p1, apart, out=np.zeros(apart.shape), where=apart > 0)[..., None]
+    miss = sample(at) - (sample(p1) + (sample(p1) - sample(p2)) * ratio)
+    return np.hypot(miss[..., 0], miss[..., 1])
+
+
 def _next_observed(valid: np.ndarray) -> np.ndarray:
     """Index of the observed sample after each one (L: none)."""
     length = valid.shape[-1]
@@ -192,20 +206,14 @@ def _jumps_in(xy: np.ndarray, valid: np.ndarray, max_speed_mps: float) -> np.nda
     no farther than 2 samples, nor farther than their own distance apart: beyond that the
     extrapolation's noise grows past the threshold)."""
     xy = np.asarray(xy, dtype=np.float64)
-    idx = np.arange(valid.shape[-1])
-    prev = _previous_observed(valid)
-    p1 = np.maximum(prev, 0)
-    before = np.take_along_axis(xy, p1[..., None], axis=-2)
-    d = xy - before
+    idx = np.broadcast_to(np.arange(valid.shape[-1]), valid.shape)
+    prev, prev2 = _two_previous_observed(valid)
+    d = xy - np.take_along_axis(xy, np.maximum(prev, 0)[..., None], axis=-2)
     dt_s = (idx - prev) / STEP_HZ
     too_fast = (prev >= 0) & (np.hypot(d[..., 0], d[..., 1]) > max_speed_mps * dt_s)
-    prev2 = np.take_along_axis(prev, p1, axis=-1)  # the observed sample before that one
     ahead, apart = idx - prev, prev - prev2
     near = (prev >= 0) & (prev2 >= 0) & (ahead <= 2) & (ahead <= apart)
-    before2 = np.take_along_axis(xy, np.maximum(prev2, 0)[..., None], axis=-2)
-    ratio = np.divide(ahead, apart, out=np.zeros(ahead.shape), where=apart > 0)[..., None]
-    off = xy - (before + (before - before2) * ratio)
-    bent = near & (np.hypot(off[..., 0], off[..., 1]) > MAX_STEP_DEVIATION_M)
+    bent = near & (_off_path_m(xy, idx, prev, prev2) > MAX_STEP_DEVIATION_M)
     return valid & (too_fast | bent)
 
 

@@ -1114,36 +1114,26 @@ class Worker:
         snapshots: dict[
             tuple[str, int], tuple[FusedStep, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
         ] = {}
-        seen_of: dict[tuple[str, int], np.ndarray] = {}
-        for it in wave:
-            if it.shed:
-                continue  # committed below as it stands: its step is decided, nothing detected
-            fused, lonlat, xy, seen = self.tracks_at(it.region, it.step)
-            owned = ~fused.is_cav & self.frame(it.region).owns(lonlat[:, 0], lonlat[:, 1])
-            seen_of[(it.region, it.step)] = seen
-            snapshots[(it.region, it.step)] = (fused, lonlat, xy, seen, np.flatnonzero(owned))
-        if snapshots:
+        # (a shed step is committed below as it stands: its step is decided, nothing detected)
+        live_tracks = [(it, self.tracks_at(it.region, it.step)) for it in live]
+        if live_tracks:
             # glitches out of every track of the wave in one call (numpy's per-call cost): the
             # detector skips what they touch, the predictions take the tracks without them
-            order = list(snapshots)
-            plausible = windows.plausible_samples(np.concatenate([snapshots[k][2] for k in order]),
-                                                  np.concatenate([snapshots[k][3] for k in order]))
-            cuts = np.cumsum([len(snapshots[k][3]) for k in order])[:-1]
-            for k, valid in zip(order, np.split(plausible, cuts), strict=True):
-                fused, lonlat, xy, _seen, rows = snapshots[k]
-                snapshots[k] = (fused, lonlat, xy, valid, rows)
-        for it in wave:
-            if it.shed or not it.detect:
-                continue
-            fused, lonlat, _xy, valid, rows = snapshots[(it.region, it.step)]
-            if rows.size:
-                seen = seen_of[(it.region, it.step)]
-                # a prediction whose t0 sample was a glitch (a spike, or before a track restart),
-                # or a Z that restarts its track (a jump): the error would be the glitch's, not the
-                # driver's
-                glitched = (seen[rows, -1 - HORIZON_STEPS] & ~valid[rows, -1 - HORIZON_STEPS]) | (
-                    seen[rows, :-1].any(axis=-1) & ~valid[rows, :-1].any(axis=-1))
-                alarms[it.region].extend(self._detect(it, fused, lonlat, rows, states, glitched))
+            plausible = windows.plausible_samples(np.concatenate([tr[2] for _, tr in live_tracks]),
+                                                  np.concatenate([tr[3] for _, tr in live_tracks]))
+            cuts = np.cumsum([len(tr[3]) for _, tr in live_tracks])[:-1]
+            for (it, (fused, lonlat, xy, seen)), valid in zip(live_tracks, np.split(plausible, cuts),
+                                                              strict=True):
+                owned = ~fused.is_cav & self.frame(it.region).owns(lonlat[:, 0], lonlat[:, 1])
+                rows = np.flatnonzero(owned)
+                snapshots[(it.region, it.step)] = (fused, lonlat, xy, valid, rows)
+                if it.detect and rows.size:
+                    # a prediction whose t0 sample was a glitch (a spike, or before a track restart),
+                    # or a Z that restarts its track (a jump): the error would be the glitch's, not
+                    # the driver's
+                    glitched = (seen[rows, -1 - HORIZON_STEPS] & ~valid[rows, -1 - HORIZON_STEPS]) | (
+                        seen[rows, :-1].any(axis=-1) & ~valid[rows, :-1].any(axis=-1))
+                    alarms[it.region].extend(self._detect(it, fused, lonlat, rows, states, glitched))
         self._commit_wave(wave, states, alarms)
         self._defer_predictions(wave, snapshots, states)
 
