@@ -113,9 +113,10 @@ class RedisClock:
         self.measured(reply, self.wall_s() - rtt_s / 2.0, rtt_s)
 
 
-async def time_ms(client: AsyncClient) -> int:
-    """Redis's clock (ms). Never in a pipeline: a cluster pipeline refuses keyless commands."""
-    return int(time_reply_ms(await client.time()))
+async def time_ms(client: AsyncClient, **options: Any) -> int:
+    """Redis's clock (ms; `options` such as target_nodes go to TIME). Never in a pipeline: a cluster
+    pipeline refuses keyless commands."""
+    return int(time_reply_ms(await client.time(**options)))
 
 
 def info_per_server(reply: dict[str, Any], field: str) -> list[dict[str, Any]]:

@@ -86,8 +86,7 @@ async def resume_id(client: AsyncClient, key: str, info: dict | None) -> str:
     if info is not None:
         last = info["last-generated-id"]
         return last.decode() if isinstance(last, bytes) else str(last)
-    seconds, micros = await client.time(**_on_node_of(client, key))
-    return f"{int(seconds) * 1000 + int(micros) // 1000 - 1}-0"
+    return f"{await time_ms(client, **_on_node_of(client, key)) - 1}-0"
 
 
 def alarms_lost_after(since: str, oldest_id: str | None, info: dict | None, started_ms: int) -> bool:
