@@ -276,13 +276,7 @@ def output_path(scenario: str, predictor: str, data: str | None, out: str | None
 def run(args) -> int:
     """`hvwatch calibrate --scenario S --predictor P [--data DIR --out PATH]`."""
     from services.cli import CliError
-    from services.errors import (
-        lane_width_note,
-        predictor_artifact,
-        predictor_available,
-        run_lane_width_m,
-        trained_lane_width_m,
-    )
+    from services.errors import predictor_artifact, predictor_available, run_lane_width_note
 
     if not predictor_available(args.scenario, args.predictor):
         raise CliError(f"--predictor: {args.predictor} has no shipped model for {args.scenario} "
@@ -295,8 +289,7 @@ def run(args) -> int:
     except ValueError as exc:  # a run without the vehicles a calibration needs: the flag that named it
         raise CliError(f"--data: {exc}" if args.data else str(exc)) from None
     out = output_path(args.scenario, args.predictor, args.data, getattr(args, "out", None))
-    note = lane_width_note(run_lane_width_m(run_), trained_lane_width_m(args.scenario, args.predictor),
-                           args.scenario, args.predictor)
+    note = run_lane_width_note(run_, args.scenario, args.predictor)
     if note is not None:
         print(note, file=sys.stderr)
     doc = calibrate(run_, args.scenario, [args.predictor], write=False)[args.predictor]

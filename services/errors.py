@@ -278,6 +278,12 @@ def lane_width_note(run_width_m: float, trained_width_m: float | None, scenario:
             f"{_metres(trained_width_m)} m lanes: its neighbour slots are chosen on the run's roads")
 
 
+def run_lane_width_note(run, scenario: str, predictor: str) -> str | None:
+    """`lane_width_note` of a run against the shipped predictor it is evaluated or calibrated with."""
+    trained_m = trained_lane_width_m(scenario, predictor)
+    return lane_width_note(run_lane_width_m(run), trained_m, scenario, predictor)
+
+
 def _metres(value_m: float) -> str:
     """3.0 as "3.0", 3.25 as "3.25": a width of "3" reads as a count."""
     text = f"{value_m:g}"

@@ -204,11 +204,9 @@ def run(args) -> int:
     from services.errors import (
         detection_vehicle_sets,
         error_series,
-        lane_width_note,
         predictor_artifact,
         predictor_available,
-        run_lane_width_m,
-        trained_lane_width_m,
+        run_lane_width_note,
     )
 
     if getattr(args, "update_scenario", None) and not args.all:
@@ -244,9 +242,7 @@ def run(args) -> int:
         print(note, file=sys.stderr)
     if not sets.test_abnormal and not sets.test_normal:
         raise CliError(f"--data: {run_.path} has no test vehicles to score")
-    run_width_m = run_lane_width_m(run_)
-    trained_width_m = trained_lane_width_m(args.scenario, args.predictor)
-    note = lane_width_note(run_width_m, trained_width_m, args.scenario, args.predictor)
+    note = run_lane_width_note(run_, args.scenario, args.predictor)
     if note is not None:
         print(note, file=sys.stderr)
     series = error_series(run_, args.scenario, [args.predictor], args.noise, sets.all())[args.predictor]
