@@ -124,19 +124,6 @@ class Settings(BaseSettings):
         300.0, gt=0.0, description="a sensed object (or past sample's) farther than this from the CAV's own "
         "fix is refused (422): no sensor sees that far, and each far object costs a region tile step"
     )
-    t_grid_tolerance_s: float = Field(
-        0.02, ge=0.0, le=0.05, description="a sample's t farther than this from the 10 Hz grid (tenths of a "
-        "second) is refused (422): put on the nearest step, two samples 0.1 s apart half a step off the "
-        "grid fall on one step and leave the next empty. 0.05 (half a step) accepts any t"
-    )
-    fusion_gate_m: float = Field(
-        5.0, ge=0.0, description="two CAVs' reports of one vehicle at one step farther apart than this "
-        "(east or north) disagree: beyond any sensor's error (PROTOCOL's noise: SD 0.4 m), it is a CAV "
-        "whose clock is off, whose GNSS jumped, or a mis-associated id. The reports far from the "
-        "vehicle's median (a CAV's: from its own fix) are outvoted, or with no majority (two reports) "
-        "the vehicle is left out of that step, rather than averaged into a place nobody saw. 0: every "
-        "report averaged"
-    )
     partitions: int = Field(16, ge=1, le=4096, description="due-work streams; a region maps to exactly one")
     region_deg: float = Field(
         0.05,
@@ -166,6 +153,11 @@ class Settings(BaseSettings):
         1.0, ge=0.0, description="422 when t is more than this ahead of the server clock (a CAV clock "
         "running fast; GPS or NTP time is within milliseconds). A step dated ahead within it waits "
         "in the worker for its time"
+    )
+    t_grid_tolerance_s: float = Field(
+        0.02, ge=0.0, le=0.05, description="a sample's t farther than this from the 10 Hz grid (tenths of a "
+        "second) is refused (422): put on the nearest step, two samples 0.1 s apart half a step off the "
+        "grid fall on one step and leave the next empty. 0.05 (half a step) accepts any t"
     )
     max_objects: int = Field(64, ge=1, le=1024, description="sensed objects per sample")
     max_past_samples: int = Field(31, ge=0, le=64, description="past samples a message may carry")
@@ -263,6 +255,14 @@ class Settings(BaseSettings):
         description="lane width of the roads served: the neighbour rule keeps the own and adjacent "
         "lanes (|x| <= 1.5 lane widths), as in the predictor's training windows (the built-in "
         "scenarios' 3.5 m; the model card records its data's, and the worker warns on a mismatch)",
+    )
+    fusion_gate_m: float = Field(
+        5.0, ge=0.0, description="two CAVs' reports of one vehicle at one step farther apart than this "
+        "(east or north) disagree: beyond any sensor's error (PROTOCOL's noise: SD 0.4 m), it is a CAV "
+        "whose clock is off, whose GNSS jumped, or a mis-associated id. The reports far from the "
+        "vehicle's median (a CAV's: from its own fix) are outvoted, or with no majority (two reports) "
+        "the vehicle is left out of that step, rather than averaged into a place nobody saw. 0: every "
+        "report averaged"
     )
     predictor: Literal["cv", "cslstm", "meatp-noshare", "meatp"] = Field(
         "meatp", description="the trajectory predictor whose errors feed the detector (cv: constant velocity)"
