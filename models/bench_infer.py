@@ -79,7 +79,10 @@ def torch_model(scenario: str, predictor: str, directory: Path):
         return model.eval(), str(ckpt)
     card = directory / f"{scenario}-{predictor}.card.json"
     config = json.loads(card.read_text()).get("config") if card.is_file() else None
-    return build_model(predictor, config).eval(), "fresh weights (no checkpoint here; same cost)"
+    from loadtest.scenarios import LANE_WIDTH_M  # the built-in roads' (only a CS-LSTM reads it)
+
+    return (build_model(predictor, config, lane_width_m=LANE_WIDTH_M).eval(),
+            "fresh weights (no checkpoint here; same cost)")
 
 
 def bench_inputs(scenario: str, n: int) -> tuple[tuple, str]:

@@ -40,6 +40,9 @@ from services.windows import FUTURE_POINTS, HIST_POINTS, N_MAX
 
 @dataclass(frozen=True)
 class CSLSTMConfig:
+    # lane width of the training roads (the run's meta.json): no default, a guessed width would put
+    # neighbours in the wrong grid lanes without a word (SUMO's default 3.2 m, our scenarios 3.5 m)
+    lane_width_m: float
     hist_len: int = HIST_POINTS
     fut_len: int = FUTURE_POINTS
     n_nbr: int = N_MAX
@@ -52,7 +55,6 @@ class CSLSTMConfig:
     grid_cells: int = 13          # longitudinal cells
     grid_lanes: int = 3           # target lane and its two neighbours
     grid_length_m: float = 60.0   # y in [-grid_length_m / 2, grid_length_m / 2)
-    lane_width_m: float = 3.2     # SUMO's default lane width; the run's meta.json gives the real one
     leaky_slope: float = 0.1
     pos_scale_m: float = 10.0
     mean_offset_scale_m: float = 1.0  # the head's mean output unit (an offset from point k's prior)

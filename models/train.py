@@ -123,8 +123,9 @@ def build_model(name: str, config: dict | None = None, lane_width_m: float | Non
     if name == "cslstm":
         if config:
             return CSLSTM(CSLSTMConfig(**config))
-        cfg = CSLSTMConfig() if lane_width_m is None else CSLSTMConfig(lane_width_m=lane_width_m)
-        return CSLSTM(cfg)
+        if lane_width_m is None:
+            raise ValueError("a fresh CS-LSTM needs the lane width of its training roads (lane_width_m)")
+        return CSLSTM(CSLSTMConfig(lane_width_m=lane_width_m))
     raise ValueError(f"model must be one of {', '.join(LEARNT_PREDICTORS)}, got {name!r}")
 
 

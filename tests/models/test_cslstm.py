@@ -16,7 +16,7 @@ def inputs(batch: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
 @pytest.fixture()
 def model() -> CSLSTM:
     torch.manual_seed(0)
-    model = CSLSTM(CSLSTMConfig()).eval()
+    model = CSLSTM(CSLSTMConfig(lane_width_m=3.5)).eval()
     # the output layer starts at zero (constant velocity); give it weights so every input shows
     torch.nn.init.normal_(model.op.weight, std=0.3)
     return model
@@ -86,3 +86,14 @@ def test_packed_neighbours_equal_the_dense_form(model: CSLSTM) -> None:
     with torch.no_grad():
         dense = model.decode(t, n, m, packed=False)
         assert torch.allclose(model.decode(t, n, m, packed=True), dense, atol=1e-5)
+
+
+def test_lane_width_has_no_default() -> None:
+    # a guessed width (SUMO's 3.2 m on our 3.5 m roads) would put neighbours in the wrong grid lanes
+    from models.train import build_model
+
+    with pytest.raises(TypeError):
+        CSLSTMConfig()  # type: ignore[call-arg]
+    with pytest.raises(ValueError, match="lane width"):
+        build_model("cslstm")
+    assert build_model("cslstm", lane_width_m=3.0).cfg.lane_width_m == 3.0

@@ -30,7 +30,7 @@ def make(name: str) -> torch.nn.Module:
     """An untrained model whose zero-initialised output layer is given weights (so parity means something)."""
     torch.manual_seed(0)
     if name == "cslstm":
-        model = CSLSTM(CSLSTMConfig())
+        model = CSLSTM(CSLSTMConfig(lane_width_m=3.5))
         torch.nn.init.normal_(model.op.weight, std=0.3)
     else:
         model = MEATP(MEATPConfig(share_nbr_encoders=name == "meatp"))
