@@ -30,7 +30,8 @@ simulated length, past `max_clock_ahead_s` (before, ~100 % of them came back 422
 0). A lane width of the run other than the service's `HVWATCH_LANE_WIDTH_M` (the neighbour
 rule's) is a warning. A status that cannot be read (no subscriber token, an older service) is a
 warning too, and the run goes on. The run's exit status is 1 when more than half of its requests
-failed; the summary shows the first failure's reason.
+failed (the summary shows the first failure's reason) or when none was sent (no CAV on the roads in
+the simulated minutes: its figures would read as a clean run).
 
 Measures (`LiveReport`, JSON with `--json`):
 - observation-to-alarm latency (`obs_to_alarm_ms`): alarm arrival (client wall clock) minus the time
@@ -1198,6 +1199,22 @@ def failed_requests(report: dict[str, Any]) -> int:
     return sum(report["http_errors"].values()) + sum(report["transport_errors"].values())
 
 
+def run_error(report: dict[str, Any]) -> str | None:
+    """Why a finished run measured nothing of the service (its exit status is then 1), or None.
+
+    Its figures would read as a clean run (0 false alarms, nothing lost) where nothing was tested:
+    a script must not take it for one."""
+    failed = failed_requests(report)
+    if report["requests"] == 0:
+        return (f"no request was sent in the {report['simulated_s']:g} s simulated: no CAV was on the "
+                "roads (do the routes' vehicles depart after --minutes, or is none of them a CAV?)")
+    if failed > FAILED_SHARE_LIMIT * report["requests"]:
+        # its figures measure the refusals, not the service
+        first = f": first: {error_reason(report['error_samples'][0])}" if report["error_samples"] else ""
+        return f"{failed} of {report['requests']} requests failed (more than half){first}"
+    return None
+
+
 def run(args: Any) -> int:
     from services.cli import CliError
 
@@ -1247,12 +1264,9 @@ def run(args: Any) -> int:
             print(f"report: {args.json}")
     if report["interrupted"]:  # the report stands for the steps sent; the exit says the run was cut
         return exit_status(report["interrupted"])
-    failed = failed_requests(report)
-    if failed > FAILED_SHARE_LIMIT * report["requests"]:
-        # its figures measure the refusals, not the service: a script must not take it for a run
-        first = f": first: {error_reason(report['error_samples'][0])}" if report["error_samples"] else ""
-        print(f"hvwatch loadtest: error: {failed} of {report['requests']} requests failed (more than half)"
-              f"{first}", file=sys.stderr)
+    error = run_error(report)
+    if error:
+        print(f"hvwatch loadtest: error: {error}", file=sys.stderr)
         return 1
     return 0
 

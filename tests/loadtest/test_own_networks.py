@@ -239,6 +239,20 @@ def test_loadtest_exits_1_when_more_than_half_of_the_requests_failed(
         assert captured.err == ""
 
 
+def test_a_run_that_sent_nothing_exits_1_naming_why(status_stub: _StatusStub, monkeypatch: pytest.MonkeyPatch,
+                                                  capsys: pytest.CaptureFixture) -> None:
+    """Every vehicle departing after --minutes (or no CAV among them): before, exit 0 and a summary
+    of 0 false alarms, 0 lost, as a clean run reads."""
+    status_stub.serve(_serving(max_clock_skew_s=0.0))
+    empty = StepSource(steps=[], n_steps=0, origin_lon=0.0, origin_lat=0.0, switch_steps=dict)
+    monkeypatch.setattr(client, "live_source", lambda *_a: empty)
+    monkeypatch.setattr(client, "run_load", lambda *_a: _report(0, 0))
+    assert main(_loadtest_argv(status_stub.url)) == 1
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("hvwatch loadtest: error: no request was sent in the 60 s simulated")
+    assert "depart after --minutes" in line
+
+
 def test_loadtest_goes_on_with_a_warning_when_the_status_cannot_be_read(
         status_stub: _StatusStub, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
     status_stub.serve(None, status=404)  # a service older than /v1/status
