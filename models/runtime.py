@@ -71,6 +71,12 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+def check_sha256(path: Path, expected: str) -> None:
+    if _sha256(path) != expected:
+        raise ModelFileError(f"{path}: sha256 differs from its model card's (the graph was replaced or "
+                             "damaged; export it again: `hvwatch export`, or restore the file)")
+
+
 def check_inputs(target_hist: np.ndarray, nbr_hist: np.ndarray, nbr_mask: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """float32 C-contiguous arrays of the contract shapes, or ValueError naming the bad field."""
@@ -96,8 +102,8 @@ class OnnxPredictor:
 
         if not path.is_file():
             raise FileNotFoundError(f"no predictor graph {path}")
-        if expected_sha256 is not None and _sha256(path) != expected_sha256:
-            raise ValueError(f"{path.name}: sha256 differs from its model card")
+        if expected_sha256 is not None:
+            check_sha256(path, expected_sha256)
         options = ort.SessionOptions()
         options.intra_op_num_threads = 1
         options.inter_op_num_threads = 1
@@ -151,6 +157,8 @@ class CvPredictor:
 
 def load_card(scenario: str, name: str, directory: Path | str | None = None) -> dict:
     path = models_dir(directory) / f"{scenario}-{name}.card.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"no model card {path}")
     return json.loads(path.read_text())
 
 
@@ -185,11 +193,11 @@ def load_predictor(scenario: str, name: str, horizon_points: int = FUTURE_POINTS
         raise ValueError(f"predictor must be one of cv, {', '.join(LEARNT_PREDICTORS)}; got {name!r}")
     base = models_dir(directory)
     path = base / (f"{scenario}-{name}.h1.onnx" if horizon_points == 1 else f"{scenario}-{name}.onnx")
-    expected = None
-    if verify_sha256:
+    predictor = OnnxPredictor(path, horizon_points, threads=threads, chunk_targets=chunk_targets)
+    if verify_sha256:  # once the graph loads: a missing or damaged one is named first, not its card
         files = load_card(scenario, name, base).get("onnx", {})
         expected = files.get(path.name, {}).get("sha256")
         if expected is None:
             raise ValueError(f"{scenario}-{name}.card.json has no sha256 for {path.name}")
-    return OnnxPredictor(path, horizon_points, threads=threads, chunk_targets=chunk_targets,
-                         expected_sha256=expected)
+        check_sha256(path, expected)
+    return predictor

@@ -100,6 +100,10 @@ def load_detector_doc(scenario: str, predictor: str, artifacts: Path | None = No
         raise DetectorFileError(f"{path}: schema {doc.get('schema')!r} is not {SCHEMA!r}")
     if not isinstance(doc.get("noise_levels"), dict):
         raise DetectorFileError(f"{path}: noise_levels is not an object of noise level sections")
+    made_for = (doc.get("scenario", scenario), doc.get("predictor", predictor))  # (older files: unsaid)
+    if made_for != (scenario, predictor):  # another model's errors: its f and g mean nothing here
+        raise DetectorFileError(f"{path}: the calibration of {made_for[0]}-{made_for[1]}, not of "
+                                f"{scenario}-{predictor} (a file copied under another name?)")
     return doc
 
 

@@ -281,6 +281,7 @@ def load_models(settings: Settings) -> tuple[Any, Detector]:
         horizon_points=1,
         directory=settings.artifacts_dir,
         threads=settings.onnx_threads,
+        verify_sha256=True,  # the graph its card and calibration describe, not one copied over it
     )
     detector = load_detector(
         settings.scenario,

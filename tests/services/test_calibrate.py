@@ -121,6 +121,19 @@ def test_a_damaged_detector_file_is_named(tmp_path: Path, text: str) -> None:
     assert str(info.value).startswith(f"{path}: ")
 
 
+def test_a_calibration_of_another_model_copied_under_this_name_is_refused(tmp_path: Path) -> None:
+    """Before: urban-cv.detector.json copied in as highway-meatp.detector.json was served (its f and g
+    fitted to another predictor's errors)."""
+    from services.paths import ARTIFACTS_DIR
+
+    path = tmp_path / "highway-meatp.detector.json"
+    path.write_text((ARTIFACTS_DIR / "urban-cv.detector.json").read_text())
+    with pytest.raises(DetectorFileError, match=f"{path}: the calibration of urban-cv, not of highway-meatp"):
+        load_detector("highway", "meatp", "cusum", 0, 1e-3, tmp_path)
+    (tmp_path / "urban-cv.detector.json").write_text(path.read_text())  # under its own name: served
+    assert isinstance(load_detector("urban", "cv", "cusum", 0, 1e-3, tmp_path), CuSum)
+
+
 def test_every_shipped_calibration_names_the_predictor_it_was_made_with() -> None:
     """A shipped detector file's `predictor_sha256` is the fingerprint of the predictor shipped beside
     it, else `eval-detect` says "recalibrate" and recomputes its errors. The constant-velocity
