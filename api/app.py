@@ -35,6 +35,7 @@ from api.rate_limit import CavRateLimit
 from api.routers import alarms, operator, ops, shares, targets
 from api.schemas import ShareBatch, ShareMessage
 from services import heap, logs, redis_client
+from services.deployment import DeploymentConflict
 from services.ingest import ShareStore
 from services.settings import Settings, get_settings
 
@@ -193,6 +194,13 @@ async def storage_unavailable(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
+async def deployment_conflict(request: Request, exc: Exception) -> JSONResponse:
+    """503 with the reason when this API runs another layout than the processes on its Redis
+    (`services.deployment`): nothing of the request was written; retry once the layouts agree."""
+    return JSONResponse({"detail": f"not accepting shares: {exc}"}, status_code=503,
+                        headers={"Retry-After": "10"})
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
 
@@ -229,6 +237,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_exception_handler(RequestValidationError, validation_error)
     for error in (redis.RedisError, RedisClusterException):
         app.add_exception_handler(error, storage_unavailable)
+    app.add_exception_handler(DeploymentConflict, deployment_conflict)
     for module in (shares, alarms, targets, ops, operator):
         app.include_router(module.router)
 

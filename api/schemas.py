@@ -362,7 +362,9 @@ class Readiness(BaseModel):
 
 
 class Serving(BaseModel):
-    """What this API serves and accepts (its settings): a client checks its input against them."""
+    """What this service serves and accepts: a client checks its input against them. The model fields
+    (scenario, predictor, detector, lane width) are the live workers' where they all agree (a worker
+    applies them), else this API's settings; the limits are this API's."""
 
     scenario: str = Field(description="whose shipped predictor and calibration (HVWATCH_SCENARIO)")
     predictor: str = Field(description="HVWATCH_PREDICTOR")
@@ -372,6 +374,22 @@ class Serving(BaseModel):
     max_clock_skew_s: float = Field(description="t at most this far behind the server clock (0: no check)")
     max_clock_ahead_s: float = Field(description="t at most this far ahead (capped by max_clock_skew_s)")
     t_grid_tolerance_s: float = Field(description="t at most this far from the 10 Hz grid (0.05: any)")
+
+
+class WorkerConfig(BaseModel):
+    """A live worker's configuration (`services.deployment.worker_config`): one deployment's agree."""
+
+    name: str
+    scenario: str
+    predictor: str
+    predictor_sha256: str | None = Field(description="its graph's sha256, first 16 hex digits (none: cv)")
+    detector: str
+    calibration: str = Field(description="digest of the detector's distributions (its statistic's meaning)")
+    alpha: float
+    threshold: float
+    noise_level: int
+    lane_width_m: float
+    joined_ms: int = Field(description="when it joined (Redis's clock, ms since the epoch)")
 
 
 class ServiceStatus(BaseModel):
@@ -388,3 +406,9 @@ class ServiceStatus(BaseModel):
     expired_steps: int = Field(description="region steps detected after their observations expired")
     alarms_retained: int = Field(description="alarms in the capped stream (a `since` reaches them)")
     serving: Serving
+    workers: list[WorkerConfig] = Field(default_factory=list, description="the live workers' configurations")
+    workers_agree: bool = Field(True, description="every live worker runs one configuration (a worker of "
+                                "another one refuses to start: `services.deployment`)")
+    layout_conflict: str | None = Field(None, description="why this API refuses shares: its layout "
+                                        "(HVWATCH_REGION_DEG, HVWATCH_PARTITIONS) is not the one the "
+                                        "processes on Redis run; null when they agree")

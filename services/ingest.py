@@ -56,6 +56,7 @@ import orjson
 from api.schemas import STEP_HZ, STEP_S, ShareMessage, step_of
 from services import keys, redis_client
 from services.association import target_ids
+from services.deployment import AsyncLayoutClaim
 from services.lua import SERVER_MS_LUA, LuaScript, ScriptCall, run_scripts_async
 from services.redis_client import AsyncClient
 from services.settings import Settings
@@ -368,6 +369,7 @@ class ShareStore:
         self.client = client
         self.settings = settings
         self.clock = redis_client.RedisClock()  # arrivals stamped on Redis's clock, without a round trip
+        self.layout = AsyncLayoutClaim(client, settings)  # nothing is written under another layout
 
     def _call_args(
         self, partition: int, plan: PartitionPlan, messages: list[ShareMessage], now_ms: int
@@ -430,6 +432,7 @@ class ShareStore:
         n_region_steps = sum(len(plan.slots) for plan in plans.values())
         if n_region_steps > self.settings.max_region_steps_per_request:
             raise RegionStepLimit(n_region_steps, self.settings.max_region_steps_per_request)
+        await self.layout.check()  # DeploymentConflict: the workers would misread every key written
         applied = [False] * len(messages)
         rows = [0] * len(messages)
         order: list[PartitionPlan] = []

@@ -123,11 +123,15 @@ def load_worker_models(settings: Settings) -> tuple[Any, Any]:
 
 def run_worker(args: Any) -> int:
     from services import worker
+    from services.deployment import DeploymentConflict
 
     settings = _settings("worker")
     _require_redis(settings)
     models = load_worker_models(settings)
-    return worker.run(settings, args.name, models)
+    try:
+        return worker.run(settings, args.name, models)
+    except DeploymentConflict as exc:  # at its first heartbeat (nothing taken), or met later (all given up)
+        raise CliError(str(exc)) from None
 
 
 def free_port(host: str = "127.0.0.1") -> int:

@@ -83,6 +83,7 @@ frame measures longitude differences modulo 360 (`services.geo`). Tiles narrower
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -99,6 +100,7 @@ from redis.cluster import RedisCluster
 
 from api.schemas import STEP_HZ, STEP_MS, STEP_S
 from services import heap, keys, logs, redis_client, windows
+from services.deployment import DeploymentConflict, LayoutClaim, config_conflict, read_configs, worker_config
 from services.detectors import Detector, state_concat, state_take
 from services.fusion import FusedStep, empty_step, fuse_step, tracks_of
 from services.geo import from_target_frame, wrap_lon
@@ -360,6 +362,10 @@ class Worker:
         self.predictor, self.detector = models or load_models(settings)
         self._lease = self.client.register_script(LEASE_LUA)
         self._release = self.client.register_script(RELEASE_LUA)
+        # what every process on this Redis must agree on (`services.deployment`), checked at each heartbeat
+        self.layout = LayoutClaim(self.client, settings)
+        self.config = worker_config(settings, self.predictor, self.detector)
+        self.joined_ms: int | None = None  # its first heartbeat (of two configurations the later yields)
         self.interner = Interner()
         self.interner_resets = 0
         self._worked_at = time.monotonic()  # the last round that processed or predicted something
@@ -410,17 +416,34 @@ class Worker:
         return self.clock.now_ms()
 
     def rebalance(self) -> None:
-        """Heartbeat, then hold exactly the partitions of this worker's rank among the live ones."""
+        """Heartbeat, then hold exactly the partitions of this worker's rank among the live ones.
+        DeploymentConflict (nothing taken) when this worker may not run beside the others: another
+        layout holds Redis, or a live worker that joined first runs another configuration."""
         self.clock.sync(self.client)  # at each heartbeat: the offset to Redis's clock
         now_ms = self.now_ms()
         ttl = self.settings.lease_ttl_ms
+        if self.layout.refresh() == "claimed":
+            log(f"{self.name}: layout {self.layout.layout} claimed on this Redis")
+        if self.joined_ms is None:
+            self.joined_ms = now_ms
+        config = {**self.config, "joined_ms": self.joined_ms}
         pipe = self.client.pipeline(transaction=False)
         pipe.zadd(keys.WORKERS, {self.name: now_ms})
         pipe.zremrangebyscore(keys.WORKERS, "-inf", now_ms - 10 * ttl)
         pipe.zrangebyscore(keys.WORKERS, now_ms - ttl, "+inf")
-        alive = sorted(n.decode() for n in pipe.execute()[2])
+        pipe.hset(keys.WORKER_CONFIGS, self.name, json.dumps(config, sort_keys=True))
+        pipe.hgetall(keys.WORKER_CONFIGS)
+        replies = pipe.execute()
+        alive = sorted(n.decode() for n in replies[2])
         if self.name not in alive:
             alive = sorted([*alive, self.name])
+        configs = read_configs(replies[4])
+        gone = [name for name in configs if name not in alive]
+        if gone:  # their heartbeats lapsed: a late one's configuration comes back at its next heartbeat
+            self.client.hdel(keys.WORKER_CONFIGS, *gone)
+        conflict = config_conflict(self.name, config, configs, alive)
+        if conflict:
+            raise DeploymentConflict(conflict)
         rank = alive.index(self.name)
         desired = {p for p in range(self.settings.partitions) if p % len(alive) == rank}
         for p in sorted(self.owned - desired):
@@ -646,6 +669,7 @@ class Worker:
         self.held.clear()
         try:
             self.client.zrem(keys.WORKERS, self.name)
+            self.client.hdel(keys.WORKER_CONFIGS, self.name)
             self.stats.flush(self.client)
         except redis.RedisError:
             pass

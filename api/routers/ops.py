@@ -10,13 +10,15 @@ import redis
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from pydantic import ValidationError
 from redis.asyncio.cluster import RedisCluster as AsyncRedisCluster
 from redis.exceptions import RedisClusterException
 
-from api.deps import RedisDep, SettingsDep, SubscriberToken
+from api.deps import RedisDep, SettingsDep, StoreDep, SubscriberToken
 from api.routers.alarms import id_tuple
-from api.schemas import Health, Readiness, ServiceStatus, Serving
+from api.schemas import Health, Readiness, ServiceStatus, Serving, WorkerConfig
 from services import keys
+from services.deployment import DeploymentConflict, config_differences, read_configs
 from services.redis_client import info_per_server, time_ms
 from services.settings import Settings
 
@@ -67,8 +69,8 @@ async def memory_info(client: Any) -> dict:
     "/readyz",
     response_model=Readiness,
     responses={503: {"model": Readiness}},
-    summary="ready to serve: Redis reachable and accepting writes (not over maxmemory), the configured "
-    "models load",
+    summary="ready to serve: Redis reachable and accepting writes (not over maxmemory) and run in this "
+    "API's layout (`services.deployment`), the configured models load",
 )
 async def readyz(request: Request, client: RedisDep) -> JSONResponse:
     try:
@@ -81,6 +83,15 @@ async def readyz(request: Request, client: RedisDep) -> JSONResponse:
             redis_ok, redis_detail = False, f"{redis_detail}; {full}"
     except Exception as exc:  # unreachable, auth, timeout: all mean "not ready"
         redis_ok, redis_detail = False, f"redis unreachable: {type(exc).__name__}"
+    if redis_ok:
+        layout = request.app.state.store.layout
+        try:
+            await layout.refresh()
+        except Exception as exc:  # as above: any failure to ask means "not ready"
+            redis_ok, redis_detail = False, f"{redis_detail}; layout unknown: {type(exc).__name__}"
+        else:
+            if layout.conflict:
+                redis_ok, redis_detail = False, f"{redis_detail}; {layout.conflict}"
     models_ok, models_detail = request.app.state.models
     ready = redis_ok and models_ok
     body = Readiness(ready=ready, redis=redis_ok, models=models_ok, detail=f"{redis_detail}; {models_detail}")
@@ -132,8 +143,9 @@ async def redis_snapshot(client: Any, partitions: int, lease_ttl_ms: int) -> dic
         pipe.xlen(keys.due_stream(p))
     pipe.xlen(keys.ALARMS)
     now_ms = await time_ms(client)  # the workers' heartbeats are by Redis's clock, not this host's
-    pipe.zcount(keys.WORKERS, now_ms - lease_ttl_ms, "+inf")
+    pipe.zrangebyscore(keys.WORKERS, now_ms - lease_ttl_ms, "+inf")
     pipe.hgetall(keys.STATS)
+    pipe.hgetall(keys.WORKER_CONFIGS)
     replies = await pipe.execute(raise_on_error=False)
     streams: dict[int, tuple[float, float]] = {}
     delivered: dict[int, bytes | str | None] = {}
@@ -148,14 +160,17 @@ async def redis_snapshot(client: Any, partitions: int, lease_ttl_ms: int) -> dic
         elif not isinstance(length, Exception):
             streams[p] = (float(length), 0.0)
             delivered[p] = None
-    alarm_len, alive, stats = replies[2 * partitions:]
+    alarm_len, alive, stats, configs = replies[2 * partitions:]
+    alive = [] if isinstance(alive, Exception) else sorted(_text(name) for name in alive)
+    configs = {} if isinstance(configs, Exception) else read_configs(configs)
     full = memory_full(await memory_info(client))  # not in the pipeline: a keyless command
     return {
         "redis_full": full is not None,
         "streams": streams,
         "oldest_age_s": await _oldest_work_age_s(client, delivered),
         "alarm_stream_length": 0 if isinstance(alarm_len, Exception) else int(alarm_len),
-        "workers_alive": 0 if isinstance(alive, Exception) else int(alive),
+        "workers_alive": len(alive),
+        "worker_configs": {name: configs[name] for name in alive if name in configs},
         "stats": {} if isinstance(stats, Exception) else {k.decode(): float(v) for k, v in stats.items()},
     }
 
@@ -170,6 +185,18 @@ async def _bounded_snapshot(client: Any, settings: Settings) -> dict[str, Any] |
         return None  # not anything else: a bug here must not read as "Redis down" for ever
 
 
+def _worker_list(configs: dict[str, dict[str, Any]]) -> list[WorkerConfig]:
+    """The live workers' configurations; one a worker of another version wrote, unlike this schema,
+    is left out rather than failing the status."""
+    out = []
+    for name, config in configs.items():
+        try:
+            out.append(WorkerConfig(name=name, **config))
+        except (ValidationError, TypeError):
+            continue
+    return out
+
+
 @router.get(
     "/v1/status",
     response_model=ServiceStatus,
@@ -177,20 +204,38 @@ async def _bounded_snapshot(client: Any, settings: Settings) -> dict[str, Any] |
     summary="whether alarms are timely: Redis (and whether it is full), live workers, the workers' lag and "
     "backlog",
 )
-async def service_status(_token: SubscriberToken, client: RedisDep, settings: SettingsDep) -> ServiceStatus:
+async def service_status(_token: SubscriberToken, client: RedisDep, settings: SettingsDep,
+                         store: StoreDep) -> ServiceStatus:
     snap = await _bounded_snapshot(client, settings)
+    configs = (snap or {}).get("worker_configs", {})
+    workers = _worker_list(configs)
+    models = {"scenario": settings.scenario, "predictor": settings.predictor, "detector": settings.detector,
+              "lane_width_m": settings.lane_width_m}
+    served = {tuple(getattr(w, k) for k in models) for w in workers}
+    if len(served) == 1:  # what the live workers really run, where they agree (a worker decides them)
+        models = dict(zip(models, served.pop(), strict=True))
     serving = Serving(
-        scenario=settings.scenario, predictor=settings.predictor, detector=settings.detector,
-        lane_width_m=settings.lane_width_m, max_clock_skew_s=settings.max_clock_skew_s,
+        **models, max_clock_skew_s=settings.max_clock_skew_s,
         max_clock_ahead_s=min(settings.max_clock_skew_s, settings.max_clock_ahead_s),
         t_grid_tolerance_s=settings.t_grid_tolerance_s,
     )
     if snap is None:
         return ServiceStatus(redis=False, redis_full=False, workers_alive=0, lag_s=0.0, backlog=0,
                              shed_steps=0, expired_steps=0, alarms_retained=0, serving=serving)
+    try:
+        await asyncio.wait_for(store.layout.check(), METRICS_REDIS_TIMEOUT_S)
+        layout_conflict = None
+    except DeploymentConflict as exc:
+        layout_conflict = str(exc)
+    except (redis.RedisError, RedisClusterException, OSError, TimeoutError):
+        layout_conflict = store.layout.conflict  # as last known
     stats = snap["stats"]
+    first = next(iter(configs.values()), {})
     return ServiceStatus(
         serving=serving,
+        workers=workers,
+        workers_agree=all(not config_differences(config, first) for config in configs.values()),
+        layout_conflict=layout_conflict,
         redis=True,
         redis_full=snap["redis_full"],
         workers_alive=snap["workers_alive"],

@@ -269,11 +269,14 @@ export function serviceLine(status, since = null) {
   if (status.redis_full) {
     return { text: "service: Redis full (over its maxmemory): shares are refused, no alarms can be raised", kind: "err" };
   }
+  if (status.layout_conflict) return { text: `service: refusing shares: ${status.layout_conflict}`, kind: "err" };
   const lag = status.lag_s < 1 ? `${Math.round(status.lag_s * 1000)} ms` : `${status.lag_s.toFixed(1)} s`;
   const queue = `behind by ${lag} · ${plural(status.backlog, "step")} queued`;
   // a stalled worker drops out of the alive count within its lease: the lag says how long
   if (status.workers_alive === 0) return { text: `service: no worker alive: no alarms are being raised (${queue})`, kind: "err" };
   const parts = [plural(status.workers_alive, "worker"), queue];
+  // a worker of another configuration refuses to start, or stops: a mix lasts a heartbeat at most
+  if (status.workers_agree === false) parts.push("the workers run different configurations (see /v1/status)");
   const shed = status.shed_steps - (since ? since.shed_steps : 0);
   const expired = status.expired_steps - (since ? since.expired_steps : 0);
   if (shed > 0) parts.push(`${plural(shed, "step")} shed for lateness since you connected`);

@@ -238,6 +238,12 @@ def test_the_page_shows_whether_alarms_are_timely(live_api: LiveApi, worker_thre
     assert full["kind"] == "err" and full["text"].startswith("service: Redis full (over its maxmemory)")
     one_expired = _view({"line": [{**ok, "expired_steps": 6}, {**ok, "expired_steps": 5}]})["text"]
     assert one_expired.endswith("· 1 step seen after its data expired since you connected")
+    # what the processes on Redis must agree on (`services.deployment`): red, and said
+    conflict = _view({"line": [{**ok, "layout_conflict": "another layout (HVWATCH_REGION_DEG ...)"}]})
+    assert conflict == {"kind": "err",
+                        "text": "service: refusing shares: another layout (HVWATCH_REGION_DEG ...)"}
+    mixed = _view({"line": [{**ok, "workers_agree": False}]})["text"]
+    assert mixed.endswith("· the workers run different configurations (see /v1/status)")
     down = _view({"down": {"ok": False, "status": 0, "reason": "Failed to fetch"}})
     assert down == {"text": "service: not answering (Failed to fetch)", "kind": "err"}
     assert _view({"down": {"ok": False, "status": 403, "reason": "no"}})["kind"] == "warn"

@@ -118,7 +118,8 @@ def test_status_says_whether_alarms_are_timely(live_api: LiveApi, worker_thread,
             time.sleep(0.2)
     assert body["redis"] is True and body["backlog"] == 0 and body["lag_s"] == 0.0
     assert set(body) == {"redis", "redis_full", "workers_alive", "lag_s", "backlog", "shed_steps",
-                         "expired_steps", "alarms_retained", "serving"}
+                         "expired_steps", "alarms_retained", "serving", "workers", "workers_agree",
+                         "layout_conflict"}
     assert body["redis_full"] is False
     # what a client (the load test) checks its input against: the settings of this API
     s = live_api.settings
