@@ -83,6 +83,7 @@ async def readyz(request: Request, client: RedisDep) -> JSONResponse:
             redis_ok, redis_detail = False, f"{redis_detail}; {full}"
     except Exception as exc:  # unreachable, auth, timeout: all mean "not ready"
         redis_ok, redis_detail = False, f"redis unreachable: {type(exc).__name__}"
+    layout_ok = False  # this API runs the layout of the processes on its Redis (`services.deployment`)
     if redis_ok:
         layout = request.app.state.store.layout
         try:
@@ -90,10 +91,11 @@ async def readyz(request: Request, client: RedisDep) -> JSONResponse:
         except Exception as exc:  # as above: any failure to ask means "not ready"
             redis_ok, redis_detail = False, f"{redis_detail}; layout unknown: {type(exc).__name__}"
         else:
-            if layout.conflict:
-                redis_ok, redis_detail = False, f"{redis_detail}; {layout.conflict}"
+            layout_ok = layout.conflict is None
+            if not layout_ok:
+                redis_detail = f"{redis_detail}; {layout.conflict}"
     models_ok, models_detail = request.app.state.models
-    ready = redis_ok and models_ok
+    ready = redis_ok and layout_ok and models_ok
     body = Readiness(ready=ready, redis=redis_ok, models=models_ok, detail=f"{redis_detail}; {models_detail}")
     return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
 

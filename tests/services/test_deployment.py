@@ -175,6 +175,7 @@ def test_the_api_refuses_shares_of_another_layout_with_503_and_is_not_ready(redi
     assert "HVWATCH_REGION_DEG 0.005 here, 0.05 in Redis" in share.json()["detail"]
     assert not [k for k in client.keys("*") if k != keys.LAYOUT.encode()]  # nothing of it was written
     assert ready.status_code == 503 and "HVWATCH_REGION_DEG" in ready.json()["detail"]
+    assert ready.json()["redis"] is True  # Redis itself is fine
     assert "HVWATCH_REGION_DEG 0.005 here" in status.json()["layout_conflict"]
 
 
