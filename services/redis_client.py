@@ -25,15 +25,19 @@ AsyncClient = aioredis.Redis | AsyncRedisCluster
 
 
 def sync_client(settings: Settings) -> SyncClient:
+    """The worker's client. Every command fails after `redis_timeout_s` unanswered (as all clients
+    here): without a socket timeout a hung node (SIGSTOPped, a stalled VM) held every command for as
+    long as it hung, where a dead one fails at once (review, session 20)."""
     if settings.redis_cluster:
-        return RedisCluster.from_url(settings.redis_url)
-    return redis.Redis.from_url(settings.redis_url)
+        return RedisCluster.from_url(settings.redis_url, socket_timeout=settings.redis_timeout_s)
+    return redis.Redis.from_url(settings.redis_url, socket_timeout=settings.redis_timeout_s)
 
 
 def async_client(settings: Settings, **options: Any) -> AsyncClient:
     """The API's client. A burst of requests beyond `redis_max_connections` waits for a connection
     (a blocking pool, up to `redis_pool_wait_s`): redis-py's default pool raised at once, so 300
     concurrent requests got 201 503s and /readyz said Redis was down."""
+    options.setdefault("socket_timeout", settings.redis_timeout_s)
     if settings.redis_cluster:
         return AsyncRedisCluster.from_url(settings.redis_url, max_connections=settings.redis_max_connections,
                                           **options)

@@ -120,6 +120,11 @@ class Settings(BaseSettings):
     redis_pool_wait_s: float = Field(
         5.0, gt=0.0, description="how long a request waits for a free Redis connection before its 503"
     )
+    redis_timeout_s: float = Field(
+        5.0, ge=2.0, le=600.0, description="a Redis command unanswered this long fails as Redis away (a "
+        "hung node: the API answers 503 with Retry-After, the worker waits and retries); above the "
+        "blocking reads' 1 s (the alarm feed's) and worker_block_ms"
+    )
     max_sense_range_m: float = Field(
         300.0, gt=0.0, description="a sensed object (or past sample's) farther than this from the CAV's own "
         "fix is refused (422): no sensor sees that far, and each far object costs a region tile step"
@@ -325,6 +330,15 @@ class Settings(BaseSettings):
     def _split_commas(cls, value: object) -> object:
         if isinstance(value, str):
             return tuple(token.strip() for token in value.split(",") if token.strip())
+        return value
+
+    @field_validator("worker_block_ms")
+    @classmethod
+    def _block_below_the_timeout(cls, value: int, info: ValidationInfo) -> int:
+        timeout_s = info.data.get("redis_timeout_s")
+        if timeout_s is not None and value >= timeout_s * 1000:
+            raise ValueError(f"must be below redis_timeout_s ({timeout_s:g} s): every idle read would "
+                             "time out and count as Redis away")
         return value
 
     @field_validator("replay_ttl_s")

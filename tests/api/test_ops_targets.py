@@ -434,6 +434,49 @@ def test_the_api_logs_a_redis_outage_when_it_begins_and_ends(tmp_path, capsys, m
     assert answered_503 and int(answered_503.group(1)) >= 2, err  # shares 2 and 3, and any retried
 
 
+def test_a_hung_redis_is_a_503_after_the_timeout_not_a_request_held_for_ever(tmp_path) -> None:
+    """A review (a cluster node SIGSTOPped for 3 s) saw shares and /readyz held for as long as it
+    hung: the clients set no socket timeout, so how long depended on redis-py's default (5 s in 8.x,
+    none before). A command unanswered for HVWATCH_REDIS_TIMEOUT_S is Redis away: a 503 with
+    Retry-After, and /readyz not ready."""
+    import os
+    import signal
+
+    import httpx
+    from redis_servers import start_redis_server
+
+    proc, port = start_redis_server(tmp_path)
+    server, thread, url = start_api(service_settings(f"redis://127.0.0.1:{port}/0", redis_timeout_s=2.0))
+    auth = {"Authorization": f"Bearer {CAV_TOKEN}"}
+
+    def share(seq: int) -> tuple[int, float, dict]:
+        body = {"cav_id": "cav-1", "seq": seq, "t": round(time.time(), 1),
+                "own": {"lat": 41.81, "lon": -72.26}}
+        started = time.monotonic()
+        reply = httpx.post(f"{url}/v1/shares", json=body, headers=auth, timeout=60)
+        return reply.status_code, time.monotonic() - started, dict(reply.headers)
+
+    try:
+        assert share(1)[0] == 202
+        os.kill(proc.pid, signal.SIGSTOP)
+        status, took_s, headers = share(2)
+        assert status == 503 and headers["retry-after"] == "1" and 1.5 < took_s < 4  # redis-py 8: 5 s
+        started = time.monotonic()
+        assert httpx.get(f"{url}/readyz", timeout=60).status_code == 503
+        assert time.monotonic() - started < 4
+        os.kill(proc.pid, signal.SIGCONT)
+        deadline = time.monotonic() + 20
+        while share(3)[0] != 202:  # the same request again, once Redis answers
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+        server.should_exit = True
+        thread.join(timeout=10)
+        proc.terminate()
+        proc.wait(10)
+
+
 def test_a_flapping_redis_is_one_outage_not_a_line_per_request(monkeypatch, capsys) -> None:
     """Found by a review: a partial outage (a cluster node down, a full pool) alternates 503s and
     202s, and each pair was an outage's begin and end line: thousands a second at fleet rates."""
