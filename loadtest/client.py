@@ -100,6 +100,7 @@ from services.files import write_json
 ALARMS_PATH = "/v1/alarms"
 STATUS_PATH = "/v1/status"
 SERVING_KEYS = ("max_clock_skew_s", "max_clock_ahead_s", "lane_width_m")  # of `serving` the checks read
+LATE_IN_ACK = re.compile(rb'"late_samples":[1-9]')  # an ack (single, or a batch's total) with late samples
 FAILED_SHARE_LIMIT = 0.5  # more than this share of the requests failed: the run's exit status is 1
 LIVE_MINUTES = 5.0  # simulated minutes of a live run unless --minutes says otherwise
 SHARES_PATH = "/v1/shares"
@@ -458,6 +459,7 @@ class RawRun:
     rate_limited: int = 0  # messages a 202 batch refused (`rate_limited`): sent, not stored
     conflicts: int = 0  # messages a 202 batch did not store: (cav_id, seq) used before, other content
     duplicates: int = 0  # messages a 202 batch had stored before (a retry)
+    late_samples: int = 0  # samples the service stored after their step's detection (`ShareAck`)
 
 
 def _ws_url(http_url: str, since: str | None) -> str:
@@ -750,13 +752,16 @@ async def _send_and_collect(cfg: LoadConfig, steps: Iterable[PreparedStep], n_st
                     reply = await resp.read()  # read to the end: the connection goes back to the pool
                 if status != 202 and len(raw.error_samples) < 10:
                     raw.error_samples.append(f"{status}: {reply[:300].decode(errors='replace')}")
-                elif status == 202 and b'"duplicates":0,"conflicts":0,"rate_limited":0,' not in reply:
-                    # a batch stored all but these (api.schemas.BatchAck; the bytes test spares the
-                    # parse of every clean reply)
+                elif status == 202 and (LATE_IN_ACK.search(reply) or (
+                        reply.startswith(b'{"accepted":')
+                        and b'"duplicates":0,"conflicts":0,"rate_limited":0,' not in reply)):
+                    # a batch stored all but these, or samples came after their step's detection
+                    # (api.schemas.BatchAck, ShareAck: the bytes tests spare the parse of a clean reply)
                     ack = orjson.loads(reply)
                     raw.rate_limited += int(ack.get("rate_limited", 0))
                     raw.conflicts += int(ack.get("conflicts", 0))
                     raw.duplicates += int(ack.get("duplicates", 0))
+                    raw.late_samples += int(ack.get("late_samples", 0))
             except Exception as exc:  # noqa: BLE001 - any failure is a failed request, counted, never lost
                 status = 0
                 raw.transport_errors[type(exc).__name__] += 1
@@ -940,6 +945,7 @@ def summarise(raw: RawRun, source: StepSource, cfg: LoadConfig) -> dict[str, Any
         "rate_limited_messages": raw.rate_limited,
         "conflict_messages": raw.conflicts,
         "duplicate_messages": raw.duplicates,
+        "late_samples": raw.late_samples,
         "transport_errors": dict(raw.transport_errors),
         "error_samples": raw.error_samples,
         "lateness_ms": latency_summary_ms(lateness),
@@ -954,7 +960,10 @@ def summarise(raw: RawRun, source: StepSource, cfg: LoadConfig) -> dict[str, Any
             "duplicate_ids": raw.alarms.duplicate_ids,
             "duplicate_steps": raw.alarms.duplicate_steps(),
             "in_stream": len(ours),
-            "lost": len(lost) if raw.read_back_ok else None,  # None: the stream could not be read back
+            # None: the stream could not be read back, or the service had not caught up when the run
+            # stopped listening (alarms still being published are not lost)
+            "lost": len(lost) if raw.read_back_ok and raw.drained else None,
+            "not_received": len(lost),
             "lost_ids": lost[:20],
             "trimmed_before_read": raw.alarm_gaps,
             "alarmed_targets": len({p[0] for p in pairs}),
@@ -1016,14 +1025,21 @@ def format_summary(report: dict[str, Any]) -> str:
                                     f"{fmt(report['observations_per_s'])} obs/s)"),
         ("HTTP errors (incl. transport)",
          f"{sum(report['http_errors'].values()) + sum(report['transport_errors'].values())}"
+         + _errors_by_kind(report)
          + "".join(f" (and {report[key]} messages {what} in batches)"
                    for key, what in (("rate_limited_messages", "rate-limited"),
                                      ("conflict_messages", "refused as conflicts"),
                                      ("duplicate_messages", "duplicates"))
                    if report.get(key))),
         *([("first error", error_reason(report["error_samples"][0]))] if report.get("error_samples") else []),
+        *([("late samples", f"{report['late_samples']} (stored after their step's detection, not scored)")]
+          if report.get("late_samples") else []),
         ("alarms (unique / dup / lost)", f"{al['unique']} / {al['duplicate_ids'] + al['duplicate_steps']} / "
                                          f"{fmt(al['lost'])}"),
+        *([("not drained", f"the service had not processed the last step after {report['drain_s']:g} s "
+                           f"(--drain-s): {al.get('not_received', 0)} alarms of the stream not received "
+                           "yet, the figures below miss those still to come")]
+          if report.get("drained") is False else []),
         ("abnormal HVs detected", f"{d['detected']} of {d['n_abnormal']} "
                                   f"(rate {fmt(d['detection_rate'], '.3f')})"),
         ("false alarms (abnormal / normal)", f"{d['false_alarms']} ({d['fa_abnormal']} / {d['fa_normal']} "
@@ -1035,6 +1051,13 @@ def format_summary(report: dict[str, Any]) -> str:
     ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k.ljust(width)}  {v}" for k, v in rows)
+
+
+def _errors_by_kind(report: dict[str, Any]) -> str:
+    """' (401: 600, ClientConnectorError: 18)', most first; '' without errors. The first error alone
+    misled: a connection error at an API restart named, 600 refused tokens after it not."""
+    kinds = Counter({**report["http_errors"], **report["transport_errors"]})
+    return f" ({', '.join(f'{kind}: {n}' for kind, n in kinds.most_common())})" if kinds else ""
 
 
 def event_loop_runner() -> Callable[[Any], Any]:
@@ -1200,10 +1223,10 @@ def failed_requests(report: dict[str, Any]) -> int:
 
 
 def run_error(report: dict[str, Any]) -> str | None:
-    """Why a finished run measured nothing of the service (its exit status is then 1), or None.
-
-    Its figures would read as a clean run (0 false alarms, nothing lost) where nothing was tested:
-    a script must not take it for one."""
+    """Why a finished run's figures are no measurement of the service (its exit status is then 1), or
+    None: nothing sent, mostly refusals, or a service not caught up with when the run stopped
+    listening. They would read as a clean run (0 false alarms, nothing lost): a script must not take
+    them for one."""
     failed = failed_requests(report)
     if report["requests"] == 0:
         return (f"no request was sent in the {report['simulated_s']:g} s simulated: no CAV was on the "
@@ -1212,6 +1235,9 @@ def run_error(report: dict[str, Any]) -> str | None:
         # its figures measure the refusals, not the service
         first = f": first: {error_reason(report['error_samples'][0])}" if report["error_samples"] else ""
         return f"{failed} of {report['requests']} requests failed (more than half){first}"
+    if report.get("drained") is False and not report.get("interrupted"):
+        return (f"the service had not processed the last step {report['drain_s']:g} s after the sending "
+                "ended (--drain-s): its alarms were still coming, the figures are incomplete")
     return None
 
 
@@ -1224,7 +1250,8 @@ def run(args: Any) -> int:
     cfg = LoadConfig(url=args.url, cav_token=args.token,
                      sub_token=getattr(args, "sub_token", None) or args.token,
                      rate=args.rate, noise_level=args.noise, gateway=bool(getattr(args, "gateway", False)),
-                     connections=int(getattr(args, "connections", 32) or 32))
+                     connections=int(getattr(args, "connections", 32) or 32),
+                     drain_timeout_s=float(getattr(args, "drain_s", None) or LoadConfig.drain_timeout_s))
     if getattr(args, "replay", None):
         if not (Path(args.replay) / "meta.json").is_file():
             raise CliError(f"--replay: {args.replay} is not an `hvwatch simulate` folder (no meta.json)")

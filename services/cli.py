@@ -348,6 +348,9 @@ def _loadtest(p: argparse.ArgumentParser) -> None:
                    help="one POST /v1/shares:batch per replica and step instead of one request per CAV")
     p.add_argument("--connections", type=_int_in(1),
                    default=32, help="HTTP connection pool size")
+    p.add_argument("--drain-s", type=_positive_float(), default=30.0,
+                   help="after the sending, wait at most this long for the service to process the last "
+                   "step (a run it has not caught up with by then exits 1: alarms would still come)")
     p.add_argument("--json", type=_out_file, help="write the report here")
 
 

@@ -124,7 +124,7 @@ def test_summary_measures_latency_from_the_due_time_and_counts_each_failure_once
     assert report["http_errors"] == {"503": 1}
     assert report["transport_errors"] == {"ServerDisconnectedError": 1}
     (errors_row,) = [r for r in format_summary(report).splitlines() if "HTTP errors" in r]
-    assert errors_row.split()[-1] == "2"
+    assert errors_row.rstrip().endswith(" 2 (503: 1, ServerDisconnectedError: 1)")  # each failure once
     assert report["alarms"]["lost"] is None
     gaps = RawRun(start_t=start_t, first_sim_step=0, n_steps_sent=0, sim_steps=[])
     assert read_frame('{"type": "hello", "gap": true}', 0.0, gaps) is None and gaps.alarm_gaps == 1
@@ -518,3 +518,50 @@ def test_a_signal_ends_the_bench_ramp_after_its_level_and_a_second_aborts() -> N
         os.kill(os.getpid(), signal.SIGTERM)
     assert aborted.value.code == 128 + signal.SIGTERM
     assert signal.getsignal(signal.SIGTERM) is previous
+
+
+@pytest.mark.slow
+def test_a_run_the_service_has_not_caught_up_with_exits_1_and_says_so(tmp_path, capsys) -> None:
+    """Found by a review: a service 30 s behind at the end (the fixed drain) had its alarms still to
+    come counted as lost (468 "lost" of 1,508 that were all in the stream) and left out of the figures,
+    the summary silent and the exit 0. Here the worker holds every step back for a minute (its due
+    grace), so no step is processed within --drain-s."""
+    from loadtest.demo import ServiceProcess
+    from loadtest.scenarios import builtin_world
+    from loadtest.simulate import simulate
+    from services.cli import main
+
+    run = tmp_path / "run"
+    simulate(builtin_world("highway"), 0.3, 3, run, progress=False)
+    env = {"HVWATCH_CAV_TOKENS": "cav", "HVWATCH_SUBSCRIBER_TOKENS": "sub", "HVWATCH_PREDICTOR": "cv",
+           "HVWATCH_MAX_CLOCK_SKEW_S": "0", "HVWATCH_DUE_GRACE_MS": "60000"}
+    with ServiceProcess(env=env, log_path=tmp_path / "up.log") as service:
+        status = main(["loadtest", "--replay", str(run), "--url", service.url, "--token", "cav",
+                       "--sub-token", "sub", "--drain-s", "2", "--json", str(tmp_path / "r.json")])
+    out, err = capsys.readouterr()
+    assert status == 1, err
+    line = err.strip().splitlines()[-1]
+    assert line.startswith("hvwatch loadtest: error: the service had not processed the last step 2")
+    assert "not drained" in out and "--drain-s" in out
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["drained"] is False and report["alarms"]["lost"] is None  # unknown, not 0 or all
+
+
+def test_the_summary_shows_late_samples_and_errors_by_kind() -> None:
+    """A review: after a token rotation the summary named a connection error first while 600 of its
+    618 failures were 401s; and samples stored after their step's detection were not shown at all."""
+    report = {"simulated_s": 60.0, "send_wall_s": 20.0, "speedup_vs_realtime": 3.0, "rate": "max",
+              "mode": "per-cav", "hvs": 120, "requests": 876, "requests_per_s": 650.0,
+              "observations_per_s": 4000.0, "http_errors": {"401": 600}, "late_samples": 1195,
+              "transport_errors": {"ClientConnectorError": 18}, "error_samples": ["ClientConnectorError: x"],
+              "interrupted": None, "drained": True, "drain_s": 1.0,
+              "alarms": {"unique": 0, "duplicate_ids": 0, "duplicate_steps": 0, "lost": 0},
+              "detection": {"detected": 0, "n_abnormal": 8, "detection_rate": 0.0, "false_alarms": 0,
+                            "fa_abnormal": 0, "fa_normal": 0, "n_normal": 100, "add_samples": None},
+              "obs_to_alarm_ms": {"p50_ms": None, "p95_ms": None, "p99_ms": None, "n": 0},
+              "lateness_ms": {"p99_ms": 1.0}}
+    rows = dict(line.strip().split("  ", 1) for line in format_summary(report).splitlines())
+    rows = {k.strip(): v.strip() for k, v in rows.items()}
+    assert rows["HTTP errors (incl. transport)"].startswith("618 (401: 600, ClientConnectorError: 18)")
+    assert rows["late samples"].startswith("1195 (stored after their step's detection")
+    assert "not drained" not in rows
