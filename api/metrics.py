@@ -121,6 +121,8 @@ class RedisView:
             ("states_restarted", "region states summed under another calibration, restarted at zero"),
             ("states_unreadable", "region states that did not decode (corrupt, foreign), restarted at zero"),
             ("blobs_unreadable", "track or prediction blobs that did not decode, read as absent"),
+            ("foreign_layout_entries", "due entries an API of another layout wrote, skipped "
+             "(services.deployment)"),
         ):
             yield CounterMetricFamily(f"hvwatch_worker_{name}", help_text, value=stats.get(name, 0.0))
         for name, help_text, buckets in (

@@ -377,19 +377,13 @@ class Serving(BaseModel):
 
 
 class WorkerConfig(BaseModel):
-    """A live worker's configuration (`services.deployment.worker_config`): one deployment's agree."""
+    """A live worker and its configuration (`services.deployment.worker_config`): one deployment's agree."""
 
     name: str
-    scenario: str
-    predictor: str
-    predictor_sha256: str | None = Field(description="its graph's sha256, first 16 hex digits (none: cv)")
-    detector: str
-    calibration: str = Field(description="digest of the detector's distributions (its statistic's meaning)")
-    alpha: float
-    threshold: float
-    noise_level: int
-    lane_width_m: float
-    joined_ms: int = Field(description="when it joined (Redis's clock, ms since the epoch)")
+    joined_ms: int = Field(description="when it joined the live workers (Redis's clock, ms since the epoch)")
+    config: dict[str, str | float | int | bool | None] = Field(
+        description="every setting that changes what it computes (HVWATCH_<NAME>), its predictor graph's "
+        "sha256 (first 16 hex digits; none for cv), its calibration's digest and threshold")
 
 
 class ServiceStatus(BaseModel):
@@ -408,7 +402,7 @@ class ServiceStatus(BaseModel):
     serving: Serving
     workers: list[WorkerConfig] = Field(default_factory=list, description="the live workers' configurations")
     workers_agree: bool = Field(True, description="every live worker runs one configuration (a worker of "
-                                "another one refuses to start: `services.deployment`)")
+                                "another one refuses to start, or stops: `services.deployment`)")
     layout_conflict: str | None = Field(None, description="why this API refuses shares: its layout "
-                                        "(HVWATCH_REGION_DEG, HVWATCH_PARTITIONS) is not the one the "
-                                        "processes on Redis run; null when they agree")
+                                        "(HVWATCH_REGION_DEG, HVWATCH_PARTITIONS) is not the workers'; "
+                                        "null when they agree or none is alive")

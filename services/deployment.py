@@ -1,28 +1,34 @@
 """What every process on one Redis must agree on, and the checks that they do.
 
-Two agreements, each checked against Redis where the processes meet:
+A review of day-2 operations (session 20) found that processes of one service could differ without
+a word: an API restarted with `HVWATCH_REGION_DEG=0.005` beside a worker at 0.05 stopped all
+monitoring (the worker read the new region names as 0.05-degree tiles at latitude 418 N and
+committed them empty, `/v1/status` green), and a cusum worker beside an mcusum one reset each other's
+statistics at every hand-over (515 restarts in 90 s, 14 of 102 alarmed vehicles never alarmed).
 
-* The layout (`HVWATCH_REGION_DEG`, `HVWATCH_PARTITIONS`): every key of a region's data is named
-  from it (`services.keys`). An API and a worker of different layouts stopped all monitoring without
-  a word: the worker read region names of 0.005-degree tiles as 0.05-degree ones (latitude 418 N)
-  and committed empty steps, while `/v1/status` stayed green (review, session 20). The first process
-  claims its layout (`keys.LAYOUT`); every live process refreshes the claim (the API every
-  `LAYOUT_REFRESH_S`, a worker at each heartbeat), and it lapses `LAYOUT_FRESH_MS` after the last of
-  them stops. A process of another layout is refused while it holds: a worker at start (exit 2) or,
-  met later, it stops; the API answers shares 503 with the reason and is not ready. A new layout
-  started once the old one's processes are all gone is logged as claimed; the old layout's data is
-  left to expire (its statistics are not carried over: they restart at zero).
-* The worker configuration (`worker_config`: scenario, predictor graph, detector and calibration,
-  alpha, lane width, noise level): two workers of different ones reset each other's statistics at
-  every hand-over (515 restarts in 90 s and 14 of 102 alarmed vehicles never alarmed, in the same
-  review). Each worker publishes its own beside its heartbeat (`keys.WORKER_CONFIGS`); a worker whose
-  configuration differs from that of a live worker that joined before it refuses to start, or stops
-  if both joined at once. Stop the old workers before starting the new ones (a gap of a few seconds:
-  the due work waits in Redis, nothing is lost).
+The rules, all decided by the live workers (they hold the state the settings give meaning to):
+
+* One worker configuration (`worker_config`: every setting that changes what a worker computes,
+  the layout `HVWATCH_REGION_DEG` and `HVWATCH_PARTITIONS` included, with the predictor graph's
+  sha256 and the calibration's digest). Each worker publishes its own beside its heartbeat
+  (`keys.WORKER_CONFIGS`). The configuration in force is that of the live worker that joined first;
+  a worker of another one refuses to start (exit 2, naming the differences), before it registers,
+  or stops when it meets it later (two that joined at once: the later one). A worker that was gone
+  longer than its lease (paused, cut off) joins anew: it does not outrank the workers that ran
+  meanwhile. So a change of detector, alpha or model is a restart of every worker, the old ones
+  stopped first (the due work waits in Redis; a new calibration restarts the statistics, logged).
+* One layout for the API: it answers shares 503 with the reason, writing nothing, and is not
+  ready while the configuration in force has another layout (checked on the request path every
+  `CHECK_EVERY_S`, one check at a time). With no worker alive it accepts: nothing reads its keys
+  yet. Every due entry carries its writer's layout (`layout_tag`), and a worker skips (acknowledges,
+  counts and logs once) the entries of another layout: an API that wrote before a worker of another
+  layout started is never misread. No claim key decides it: a refused process can never take the
+  deployment over after a Redis restart or flush, whoever heartbeats first.
 """
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import json
 import time
@@ -30,105 +36,34 @@ from pathlib import Path
 from typing import Any
 
 from services import keys, logs
+from services.redis_client import time_ms
 from services.settings import Settings
 
-LAYOUT_FRESH_MS = 10_000  # a layout claim lapses this long after its last process stopped refreshing it
-LAYOUT_REFRESH_S = 2.0  # the API refreshes its claim this often (a worker at each heartbeat, ~1 s)
+CHECK_EVERY_S = 2.0  # the API reads the live workers' configurations this often (on the request path)
 
-# KEYS[1] the layout; ARGV[1] this process's layout (canonical JSON), ARGV[2] the claim's lifetime (ms).
-# -> {'claimed' | 'held' | 'other', the layout held}: one round trip, and two processes claiming at
-# once cannot both win
-CLAIM_LAYOUT_LUA = """
-local current = redis.call('GET', KEYS[1])
-if current and current ~= ARGV[1] then
-  return {'other', current}
-end
-redis.call('SET', KEYS[1], ARGV[1], 'PX', ARGV[2])
-if current then
-  return {'held', current}
-end
-return {'claimed', ARGV[1]}
-"""
-
-LAYOUT_SETTINGS = {"region_deg": "HVWATCH_REGION_DEG", "partitions": "HVWATCH_PARTITIONS"}
+# Settings that change what a worker computes from the same shares (the rest are its own: threads,
+# batch sizes, block times, connections, tokens)
+WORKER_SETTINGS = (
+    "region_deg", "partitions",  # the layout: every key name is made of it
+    "scenario", "predictor", "detector", "alpha", "noise_level", "lane_width_m", "fusion_gate_m",
+    "alarm_episode_gap_s", "target_forget_steps", "max_clock_skew_s", "t_grid_tolerance_s",
+    "due_grace_ms", "reorder_wait_ms", "handoff_wait_ms", "worker_max_lag_s", "obs_ttl_s",
+    "state_ttl_s", "lease_ttl_ms", "alarms_ttl_s", "alarms_maxlen",
+)
+LAYOUT_SETTINGS = ("region_deg", "partitions")
 
 
 class DeploymentConflict(Exception):
     """This process may not run beside the others on this Redis; the message says why and what to do."""
 
 
-def layout_json(settings: Settings) -> str:
-    """The layout as canonical JSON: every process of one layout writes the same bytes."""
-    return json.dumps({name: getattr(settings, name) for name in LAYOUT_SETTINGS}, sort_keys=True)
+def env_name(setting: str) -> str:
+    return f"HVWATCH_{setting.upper()}"
 
 
-def layout_conflict(mine: str, held: str | bytes) -> str:
-    """The reason a process of layout `mine` may not run while Redis holds layout `held`."""
-    ours, theirs = json.loads(mine), json.loads(held)
-    diffs = "; ".join(f"{env} {ours[name]:g} here, {theirs.get(name)} in Redis"
-                      for name, env in LAYOUT_SETTINGS.items() if ours[name] != theirs.get(name))
-    return (f"the processes on this Redis run another layout ({diffs}): key names mean other tiles and "
-            "partitions there, and nothing would be monitored. Run every API and worker with one "
-            f"{' and '.join(LAYOUT_SETTINGS.values())}; a new layout can start "
-            f"{LAYOUT_FRESH_MS / 1000:g} s after the last process of the old one stopped")
-
-
-def claim_reply(reply: list[Any], mine: str) -> str:
-    """'claimed' or 'held' (this layout's claim was made or refreshed), or DeploymentConflict."""
-    status, held = (v.decode() if isinstance(v, bytes) else v for v in reply)
-    if status == "other":
-        raise DeploymentConflict(layout_conflict(mine, held))
-    return status
-
-
-class LayoutClaim:
-    """This process's claim on the layout (sync client: the worker)."""
-
-    def __init__(self, client: Any, settings: Settings) -> None:
-        self.layout = layout_json(settings)
-        self._script = client.register_script(CLAIM_LAYOUT_LUA)
-
-    def refresh(self) -> str:
-        return claim_reply(self._script(keys=[keys.LAYOUT], args=[self.layout, LAYOUT_FRESH_MS]), self.layout)
-
-
-class AsyncLayoutClaim:
-    """The API's claim (async client), refreshed on the request path when `LAYOUT_REFRESH_S` has
-    passed, as `redis_client.RedisClock` is synced: an idle API lets it lapse, and its next share
-    finds out whether another layout took Redis meanwhile, before writing anything."""
-
-    def __init__(self, client: Any, settings: Settings) -> None:
-        self.layout = layout_json(settings)
-        self._script = client.register_script(CLAIM_LAYOUT_LUA)
-        self._next_s = 0.0  # monotonic time of the next refresh (0: at the first request)
-        self.conflict: str | None = None  # the last refresh's reason this API may not write, or None
-
-    async def refresh(self) -> None:
-        """Claim or refresh now (Redis errors propagate: the caller's outage handling; the claim is
-        then tried again at the next request). A conflict, and its end, are logged once."""
-        reply = await self._script(keys=[keys.LAYOUT], args=[self.layout, LAYOUT_FRESH_MS])
-        before = self.conflict
-        try:
-            status = claim_reply(reply, self.layout)
-        except DeploymentConflict as exc:
-            self.conflict = str(exc)
-        else:
-            self.conflict = None
-            if status == "claimed":
-                logs.log("api", f"layout {self.layout} claimed on this Redis")
-        if self.conflict != before:
-            logs.log("api", f"refusing shares: {self.conflict}" if self.conflict else "layout agreed again")
-        self._next_s = time.monotonic() + LAYOUT_REFRESH_S
-
-    async def check(self) -> None:
-        """DeploymentConflict unless this API's layout is the one the processes on Redis run."""
-        if time.monotonic() >= self._next_s:
-            await self.refresh()
-        if self.conflict:
-            raise DeploymentConflict(self.conflict)
-
-
-# ------------------------------------------------------------------------------ worker configuration
+def layout_tag(settings: Settings) -> str:
+    """The layout in a due entry: '<region_deg>/<partitions>' (short: it is in every entry)."""
+    return f"{settings.region_deg:g}/{settings.partitions}"
 
 
 def file_sha256(path: Path) -> str:
@@ -140,44 +75,55 @@ def file_sha256(path: Path) -> str:
 
 
 def worker_config(settings: Settings, predictor: Any, detector: Any) -> dict[str, Any]:
-    """What a worker's alarms depend on, beyond the layout: two workers of one deployment must agree."""
+    """What a worker computes depends on, beyond the shares: two workers of one deployment agree."""
     graph = getattr(predictor, "path", None)  # an onnxruntime predictor's graph; None for cv
     return {
-        "scenario": settings.scenario,
-        "predictor": settings.predictor,
+        **{name: getattr(settings, name) for name in WORKER_SETTINGS},
         "predictor_sha256": file_sha256(graph)[:16] if graph is not None else None,
-        "detector": detector.kind,
         "calibration": detector.identity(),
-        "alpha": settings.alpha,
         "threshold": round(float(detector.threshold), 6),
-        "noise_level": settings.noise_level,
-        "lane_width_m": settings.lane_width_m,
     }
 
 
 def config_differences(mine: dict[str, Any], theirs: dict[str, Any]) -> list[str]:
-    """'name: mine here, theirs there' for every item that differs."""
+    """'NAME mine here, theirs there' for every item that differs (settings by their env name)."""
     names = sorted((set(mine) | set(theirs)) - {"joined_ms"})
-    return [f"{name} {mine.get(name)!r} here, {theirs.get(name)!r} there"
-            for name in names if mine.get(name) != theirs.get(name)]
+    return [f"{env_name(n) if n in WORKER_SETTINGS else n} {mine.get(n)!r} here, {theirs.get(n)!r} there"
+            for n in names if mine.get(n) != theirs.get(n)]
+
+
+def in_force(configs: dict[str, dict[str, Any]], alive: list[str]) -> tuple[str, dict[str, Any]] | None:
+    """(name, configuration) of the live worker that joined first (by name at a tie), or None."""
+    ranked = sorted((int(configs[n].get("joined_ms", 0)), n) for n in alive if n in configs)
+    return (ranked[0][1], configs[ranked[0][1]]) if ranked else None
 
 
 def config_conflict(name: str, mine: dict[str, Any], configs: dict[str, dict[str, Any]],
                     alive: list[str]) -> str | None:
     """Why worker `name` (configuration `mine`, joined at mine['joined_ms']) must not run beside the
-    live workers `alive` (configurations `configs`), or None. The worker that joined later yields
-    (by name when both joined in the same ms), so one configuration stays whatever the timing."""
-    key = (mine["joined_ms"], name)
-    for other in sorted(alive):
-        theirs = configs.get(other)
-        if other == name or theirs is None or not config_differences(mine, theirs):
-            continue
-        if (int(theirs.get("joined_ms", 0)), other) < key:
-            diffs = "; ".join(config_differences(mine, theirs))
-            return (f"worker {other} (alive) runs another configuration ({diffs}): two configurations "
-                    "reset each other's statistics at every hand-over and lose detections. Stop the old "
-                    "workers before starting new ones (the due work waits in Redis)")
-    return None
+    live workers `alive` (configurations `configs`), or None: its configuration is not the one in
+    force, that of the live worker that joined first (itself included)."""
+    first = in_force({**configs, name: mine}, sorted({*alive, name}))
+    if first is None or first[0] == name or not config_differences(mine, first[1]):
+        return None
+    diffs = "; ".join(config_differences(mine, first[1]))
+    return (f"worker {first[0]} (alive, joined first) runs another configuration ({diffs}): two "
+            "configurations reset each other's statistics at every hand-over and lose detections. "
+            "Stop the old workers before starting new ones (the due work waits in Redis)")
+
+
+def layout_conflict(settings: Settings, first: tuple[str, dict[str, Any]] | None) -> str | None:
+    """Why an API of `settings` may not write beside the configuration in force (`in_force`), or None."""
+    if first is None:
+        return None
+    name, config = first
+    diffs = [f"{env_name(n)} {getattr(settings, n)!r} here, {config.get(n)!r} in worker {name}"
+             for n in LAYOUT_SETTINGS if getattr(settings, n) != config.get(n)]
+    if not diffs:
+        return None
+    return (f"the workers run another layout ({'; '.join(diffs)}): key names mean other tiles and "
+            "partitions there, and nothing would be monitored; run every API and worker with one "
+            f"{' and '.join(env_name(n) for n in LAYOUT_SETTINGS)}")
 
 
 def read_configs(raw: dict[bytes, bytes]) -> dict[str, dict[str, Any]]:
@@ -191,3 +137,42 @@ def read_configs(raw: dict[bytes, bytes]) -> dict[str, dict[str, Any]]:
         if isinstance(config, dict):
             out[name.decode() if isinstance(name, bytes) else name] = config
     return out
+
+
+class ApiLayoutCheck:
+    """The API's check against the configuration in force, read every `CHECK_EVERY_S` on the request
+    path (as `redis_client.RedisClock` is synced), one read at a time however many requests wait."""
+
+    def __init__(self, client: Any, settings: Settings) -> None:
+        self.client, self.settings = client, settings
+        self._next_s = 0.0  # monotonic time of the next read (0: at the first request)
+        self._reading: asyncio.Task | None = None
+        self.conflict: str | None = None  # the last read's reason this API may not write, or None
+
+    async def refresh(self) -> None:
+        """Read the live workers' configurations now (Redis errors propagate: the caller's outage
+        handling, and the next request reads again). A conflict, and its end, are logged once."""
+        if self._reading is None or self._reading.done():
+            self._reading = asyncio.ensure_future(self._read())
+        await asyncio.shield(self._reading)
+
+    async def _read(self) -> None:
+        now_ms = await time_ms(self.client)  # the heartbeats are on Redis's clock (not in a pipeline)
+        pipe = self.client.pipeline(transaction=False)
+        pipe.zrange(keys.WORKERS, 0, -1, withscores=True)
+        pipe.hgetall(keys.WORKER_CONFIGS)
+        beats, raw = await pipe.execute()
+        alive = sorted(n.decode() for n, at in beats if at >= now_ms - self.settings.lease_ttl_ms)
+        before = self.conflict
+        self.conflict = layout_conflict(self.settings, in_force(read_configs(raw), alive))
+        if self.conflict != before:
+            logs.log("api", f"refusing shares: {self.conflict}" if self.conflict else
+                     "accepting shares again: the workers run this API's layout")
+        self._next_s = time.monotonic() + CHECK_EVERY_S
+
+    async def check(self) -> None:
+        """DeploymentConflict unless this API's layout is that of the workers (or none is alive)."""
+        if time.monotonic() >= self._next_s:
+            await self.refresh()
+        if self.conflict:
+            raise DeploymentConflict(self.conflict)

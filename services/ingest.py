@@ -21,7 +21,8 @@ For each message, in order:
 2. else its chunks join those of the request's other new messages: per region step ONE list element
    `[chunk, chunk, ...]` is RPUSHed on `hv:{p}:obs:<region>:<step>` (TTL `obs_ttl_s`; the worker
    reads each element once), and for a region step seen for the first time (`SET NX` of its mark),
-   or any that holds a past sample (a late notice), `{r, s, ms}` is XADDed to the due stream; a
+   or any that holds a past sample (a late notice), `{r, s, ms, l}` is XADDed to the due stream (l:
+   the API's layout, `services.deployment.layout_tag`, which a worker of another layout skips); a
    region step seen for the first time also puts its region in the partition's index
    `hv:{p}:regions` (score -1 until a worker commits it), so the workers' halos know it.
 
@@ -56,15 +57,15 @@ import orjson
 from api.schemas import STEP_HZ, STEP_S, ShareMessage, step_of
 from services import keys, redis_client
 from services.association import target_ids
-from services.deployment import AsyncLayoutClaim
+from services.deployment import ApiLayoutCheck, layout_tag
 from services.lua import SERVER_MS_LUA, LuaScript, ScriptCall, run_scripts_async
 from services.redis_client import AsyncClient
 from services.settings import Settings
 
 INGEST_LUA = LuaScript(SERVER_MS_LUA + """
 local now_ms, obs_ttl, replay_ttl, maxlen, due_keep = ARGV[1], ARGV[2], ARGV[3], ARGV[4], ARGV[5]
-local n_slots, n_msg = tonumber(ARGV[6]), tonumber(ARGV[7])
-local a = 8
+local n_slots, n_msg, layout = tonumber(ARGV[6]), tonumber(ARGV[7]), ARGV[8]
+local a = 9
 local due_added = false
 local slot_region, slot_step, slot_past = {}, {}, {}
 for s = 1, n_slots do
@@ -113,7 +114,7 @@ for s = 1, n_slots do
     end
     if first or slot_past[s] == '1' then
       redis.call('XADD', KEYS[1], 'MAXLEN', '~', maxlen, '*',
-                 'r', slot_region[s], 's', slot_step[s], 'ms', now_ms)
+                 'r', slot_region[s], 's', slot_step[s], 'ms', now_ms, 'l', layout)
       due_added = true
     end
   end
@@ -369,7 +370,8 @@ class ShareStore:
         self.client = client
         self.settings = settings
         self.clock = redis_client.RedisClock()  # arrivals stamped on Redis's clock, without a round trip
-        self.layout = AsyncLayoutClaim(client, settings)  # nothing is written under another layout
+        self.layout = ApiLayoutCheck(client, settings)  # nothing is written under another layout
+        self.layout_tag = layout_tag(settings)  # in every due entry: a worker of another layout skips it
 
     def _call_args(
         self, partition: int, plan: PartitionPlan, messages: list[ShareMessage], now_ms: int
@@ -384,6 +386,7 @@ class ShareStore:
             int(s.state_ttl_s * 1000),  # due entries kept (acknowledged or not) at most this long
             len(plan.past),
             len(plan.messages),
+            self.layout_tag,
         ]
         for (region, step), slot in plan.slots.items():
             key_list.append(keys.obs_list(partition, region, step))

@@ -6,8 +6,8 @@ a circle of latitude, so the tiles meet at the antimeridian (`neighbour_regions`
 maps to exactly one of `partitions` due-work streams by a stable hash (crc32), and every key holding
 a region's data carries that partition's hash tag `{p<k>}`, so under Redis Cluster a partition's keys
 (its due stream, its regions' observations, state, predictions and index entries, its replay guards)
-share one slot. The alarm stream and its publication marks share the tag `{g}` (so does the layout
-claim); worker heartbeats, their configurations and the stats hash are one key each.
+share one slot. The alarm stream and its publication marks share the tag `{g}`; worker heartbeats,
+their configurations and the stats hash are one key each.
 
 Cluster slot discipline: every Lua script and every multi-key command touches keys of one slot (the
 ingest script one partition's, the worker's commit script a region's state and its partition's region
@@ -33,7 +33,6 @@ one-node one, which refuses a cross-slot request (CROSSSLOT) as any cluster does
 | `hv:{g}:published:<region>` | string | its newest step whose alarms are in the stream | `state_ttl_s` |
 | `hv:workers` | zset | consumer name -> last heartbeat (ms) | pruned |
 | `hv:workers:configs` | hash | consumer name -> its configuration (`services.deployment`) | pruned |
-| `hv:{g}:layout` | string | the layout (tile size, partitions) of the live processes | 10 s after the last |
 | `hv:stats` | hash | counters the workers add to (batches, inference time, histograms) | forever |
 
 `region_data_ttl_s` (`services.settings`) is `state_ttl_s`, but at most the forget window
@@ -68,7 +67,6 @@ GLOBAL_TAG = "{g}"  # the one slot of the alarm stream and its publication marks
 ALARMS = f"{PREFIX}:{GLOBAL_TAG}:alarms"
 WORKERS = f"{PREFIX}:workers"
 WORKER_CONFIGS = f"{PREFIX}:workers:configs"
-LAYOUT = f"{PREFIX}:{GLOBAL_TAG}:layout"
 STATS = f"{PREFIX}:stats"
 
 

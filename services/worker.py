@@ -100,7 +100,7 @@ from redis.cluster import RedisCluster
 
 from api.schemas import STEP_HZ, STEP_MS, STEP_S
 from services import heap, keys, logs, redis_client, windows
-from services.deployment import DeploymentConflict, LayoutClaim, config_conflict, read_configs, worker_config
+from services.deployment import DeploymentConflict, config_conflict, layout_tag, read_configs, worker_config
 from services.detectors import Detector, state_concat, state_take
 from services.fusion import FusedStep, empty_step, fuse_step, tracks_of
 from services.geo import from_target_frame, wrap_lon
@@ -363,9 +363,11 @@ class Worker:
         self._lease = self.client.register_script(LEASE_LUA)
         self._release = self.client.register_script(RELEASE_LUA)
         # what every process on this Redis must agree on (`services.deployment`), checked at each heartbeat
-        self.layout = LayoutClaim(self.client, settings)
         self.config = worker_config(settings, self.predictor, self.detector)
-        self.joined_ms: int | None = None  # its first heartbeat (of two configurations the later yields)
+        self.joined_ms: int | None = None  # when it joined the live workers (the first one's rules)
+        self._heartbeat_ms: int | None = None  # its last heartbeat (Redis's clock)
+        self.layout_tag = layout_tag(settings)
+        self.foreign_layouts: set[bytes] = set()  # layouts of skipped due entries, logged once each
         self.interner = Interner()
         self.interner_resets = 0
         self._worked_at = time.monotonic()  # the last round that processed or predicted something
@@ -422,28 +424,32 @@ class Worker:
         self.clock.sync(self.client)  # at each heartbeat: the offset to Redis's clock
         now_ms = self.now_ms()
         ttl = self.settings.lease_ttl_ms
-        if self.layout.refresh() == "claimed":
-            log(f"{self.name}: layout {self.layout.layout} claimed on this Redis")
-        if self.joined_ms is None:
+        if self._heartbeat_ms is None or now_ms - self._heartbeat_ms > ttl:
+            # first, or gone longer than a lease (paused, cut off): the others ran without it meanwhile,
+            # and it joins after them
             self.joined_ms = now_ms
         config = {**self.config, "joined_ms": self.joined_ms}
+        # checked before it registers: a refused worker never shows among the live ones
         pipe = self.client.pipeline(transaction=False)
-        pipe.zadd(keys.WORKERS, {self.name: now_ms})
-        pipe.zremrangebyscore(keys.WORKERS, "-inf", now_ms - 10 * ttl)
         pipe.zrangebyscore(keys.WORKERS, now_ms - ttl, "+inf")
-        pipe.hset(keys.WORKER_CONFIGS, self.name, json.dumps(config, sort_keys=True))
         pipe.hgetall(keys.WORKER_CONFIGS)
-        replies = pipe.execute()
-        alive = sorted(n.decode() for n in replies[2])
-        if self.name not in alive:
-            alive = sorted([*alive, self.name])
-        configs = read_configs(replies[4])
-        gone = [name for name in configs if name not in alive]
-        if gone:  # their heartbeats lapsed: a late one's configuration comes back at its next heartbeat
-            self.client.hdel(keys.WORKER_CONFIGS, *gone)
-        conflict = config_conflict(self.name, config, configs, alive)
+        seen, raw = pipe.execute()
+        others = sorted({n.decode() for n in seen} - {self.name})
+        conflict = config_conflict(self.name, config, read_configs(raw), others)
         if conflict:
             raise DeploymentConflict(conflict)
+        pipe = self.client.pipeline(transaction=False)
+        pipe.zadd(keys.WORKERS, {self.name: now_ms})
+        pipe.hset(keys.WORKER_CONFIGS, self.name, json.dumps(config, sort_keys=True))
+        pipe.zremrangebyscore(keys.WORKERS, "-inf", now_ms - 10 * ttl)
+        pipe.zrangebyscore(keys.WORKERS, now_ms - ttl, "+inf")
+        alive = sorted(n.decode() for n in pipe.execute()[3])
+        self._heartbeat_ms = now_ms
+        if self.name not in alive:
+            alive = sorted([*alive, self.name])
+        gone = [name.decode() for name in raw if name.decode() not in alive]
+        if gone:  # their heartbeats lapsed: a late one's configuration comes back at its next heartbeat
+            self.client.hdel(keys.WORKER_CONFIGS, *gone)
         rank = alive.index(self.name)
         desired = {p for p in range(self.settings.partitions) if p % len(alive) == rank}
         for p in sorted(self.owned - desired):
@@ -534,8 +540,18 @@ class Worker:
             log(f"{self.name}: partition {partition}: {'; '.join(done)}")
 
     def _buffer_entries(self, partition: int, entries: list[tuple[bytes, dict[bytes, bytes]]]) -> None:
+        foreign: list[bytes] = []
         for entry_id, fields in entries:
             if not fields:
+                continue
+            layout = fields.get(b"l")
+            if layout is not None and layout.decode() != self.layout_tag:
+                foreign.append(entry_id)  # an API of another layout wrote it: its names mean other tiles
+                if layout not in self.foreign_layouts:
+                    self.foreign_layouts.add(layout)
+                    log(f"{self.name}: skipping due entries written under layout {layout.decode()} "
+                        f"(HVWATCH_REGION_DEG/HVWATCH_PARTITIONS; this worker's: {self.layout_tag}): an "
+                        "API runs another layout")
                 continue
             region = fields[b"r"].decode()
             step = int(fields[b"s"])
@@ -548,6 +564,9 @@ class Worker:
                 due.ids.append(entry_id)
                 due.first_ms = min(due.first_ms, first_ms)
             self.active.add(region)
+        if foreign:
+            self.client.xack(keys.due_stream(partition), keys.GROUP, *foreign)
+            self.stats.add("foreign_layout_entries", len(foreign))
 
     # ----------------------------------------------------------------------------------- loop
 

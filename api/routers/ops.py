@@ -69,8 +69,8 @@ async def memory_info(client: Any) -> dict:
     "/readyz",
     response_model=Readiness,
     responses={503: {"model": Readiness}},
-    summary="ready to serve: Redis reachable and accepting writes (not over maxmemory) and run in this "
-    "API's layout (`services.deployment`), the configured models load",
+    summary="ready to serve: Redis reachable and accepting writes (not over maxmemory), the live workers "
+    "on this API's layout (`services.deployment`), the configured models load",
 )
 async def readyz(request: Request, client: RedisDep) -> JSONResponse:
     try:
@@ -83,7 +83,7 @@ async def readyz(request: Request, client: RedisDep) -> JSONResponse:
             redis_ok, redis_detail = False, f"{redis_detail}; {full}"
     except Exception as exc:  # unreachable, auth, timeout: all mean "not ready"
         redis_ok, redis_detail = False, f"redis unreachable: {type(exc).__name__}"
-    layout_ok = False  # this API runs the layout of the processes on its Redis (`services.deployment`)
+    layout_ok = False  # this API runs the workers' layout, or none is alive (`services.deployment`)
     if redis_ok:
         layout = request.app.state.store.layout
         try:
@@ -192,8 +192,9 @@ def _worker_list(configs: dict[str, dict[str, Any]]) -> list[WorkerConfig]:
     is left out rather than failing the status."""
     out = []
     for name, config in configs.items():
+        settings = {k: v for k, v in config.items() if k != "joined_ms"}
         try:
-            out.append(WorkerConfig(name=name, **config))
+            out.append(WorkerConfig(name=name, joined_ms=config.get("joined_ms", 0), config=settings))
         except (ValidationError, TypeError):
             continue
     return out
@@ -213,7 +214,7 @@ async def service_status(_token: SubscriberToken, client: RedisDep, settings: Se
     workers = _worker_list(configs)
     models = {"scenario": settings.scenario, "predictor": settings.predictor, "detector": settings.detector,
               "lane_width_m": settings.lane_width_m}
-    served = {tuple(getattr(w, k) for k in models) for w in workers}
+    served = {tuple(w.config.get(k) for k in models) for w in workers}
     if len(served) == 1:  # what the live workers really run, where they agree (a worker decides them)
         models = dict(zip(models, served.pop(), strict=True))
     serving = Serving(

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import time
 from pathlib import Path
 
 import httpx
@@ -15,9 +14,7 @@ import redis
 from api.app import create_app
 from services import keys
 from services.deployment import (
-    LAYOUT_FRESH_MS,
     DeploymentConflict,
-    LayoutClaim,
     config_conflict,
     config_differences,
     layout_conflict,
@@ -51,63 +48,50 @@ def worker_of(settings: Settings, name: str) -> Worker:
 # ----------------------------------------------------------------------------- the pure rules
 
 
-def test_a_layout_conflict_names_each_setting_that_differs() -> None:
-    mine = json.dumps({"partitions": 16, "region_deg": 0.005}, sort_keys=True)
-    held = json.dumps({"partitions": 16, "region_deg": 0.05}, sort_keys=True)
-    reason = layout_conflict(mine, held)
-    assert "HVWATCH_REGION_DEG 0.005 here, 0.05 in Redis" in reason
-    assert "HVWATCH_PARTITIONS" in reason.split("):")[1] and "PARTITIONS 16 here" not in reason
-    assert f"{LAYOUT_FRESH_MS / 1000:g} s after the last process of the old one stopped" in reason
-
-
-def test_of_two_configurations_the_worker_that_joined_later_yields() -> None:
-    old = {"detector": "cusum", "alpha": 0.001, "joined_ms": 1_000}
-    new = {"detector": "mcusum", "alpha": 0.001, "joined_ms": 2_000}
-    configs = {"w-old": old, "w-new": new}
-    alive = ["w-new", "w-old"]
-    reason = config_conflict("w-new", new, configs, alive)
-    assert reason is not None and "worker w-old (alive)" in reason
-    assert "detector 'mcusum' here, 'cusum' there" in reason and "alpha" not in reason
-    assert config_conflict("w-old", old, configs, alive) is None  # the first stays
+def test_the_configuration_in_force_is_the_first_live_workers() -> None:
+    a = {"detector": "cusum", "alpha": 0.001, "joined_ms": 1_000}
+    b = {"detector": "mcusum", "alpha": 0.001, "joined_ms": 2_000}
+    c = {"detector": "cusum", "alpha": 0.001, "joined_ms": 3_000}
+    configs = {"w-a": a, "w-b": b, "w-c": c}
+    alive = ["w-a", "w-b", "w-c"]
+    reason = config_conflict("w-b", b, configs, alive)
+    assert reason is not None and reason.startswith("worker w-a (alive, joined first)")
+    assert "HVWATCH_DETECTOR 'mcusum' here, 'cusum' there" in reason and "ALPHA" not in reason
+    assert config_conflict("w-a", a, configs, alive) is None  # the first stays
+    assert config_conflict("w-c", c, configs, alive) is None  # as the first: not refused for w-b's sake
     # joined in the same ms: by name, so exactly one of the two yields
-    tie = {"w-a": {**old, "joined_ms": 5}, "w-b": {**new, "joined_ms": 5}}
-    assert config_conflict("w-a", tie["w-a"], tie, ["w-a", "w-b"]) is None
-    assert config_conflict("w-b", tie["w-b"], tie, ["w-a", "w-b"]) is not None
-    # a dead worker's configuration, and one equal to ours but for its joining time, do not count
-    assert config_conflict("w-new", new, configs, ["w-new"]) is None
-    assert config_differences({**old, "joined_ms": 9}, old) == []
+    tie = {"w-a": {**a, "joined_ms": 5}, "w-b": {**b, "joined_ms": 5}}
+    assert config_conflict("w-a", tie["w-a"], tie, ["w-b"]) is None
+    assert config_conflict("w-b", tie["w-b"], tie, ["w-a"]) is not None
+    # a dead worker's configuration, and one equal but for its joining time, do not count
+    assert config_conflict("w-b", b, configs, []) is None
+    assert config_differences({**a, "joined_ms": 9}, a) == []
+
+
+def test_an_api_layout_conflict_names_each_setting_that_differs(artifacts: Path) -> None:
+    settings = settings_of("redis://x", artifacts, region_deg=0.005)
+    first = ("w-1", {"region_deg": 0.05, "partitions": 4, "joined_ms": 1})
+    reason = layout_conflict(settings, first)
+    assert reason is not None and "HVWATCH_REGION_DEG 0.005 here, 0.05 in worker w-1" in reason
+    assert "HVWATCH_PARTITIONS 4 here" not in reason
+    assert layout_conflict(settings, None) is None  # no worker alive: nothing reads its keys yet
+    assert layout_conflict(settings_of("redis://x", artifacts), first) is None
 
 
 # ----------------------------------------------------------------------------- against Redis
 
 
-def test_the_first_layout_claims_redis_and_another_is_refused_until_it_lapses(redis_url: str,
-                                                                               artifacts: Path) -> None:
-    client = redis.Redis.from_url(redis_url)
-    first = LayoutClaim(client, settings_of(redis_url, artifacts))
-    assert first.refresh() == "claimed"
-    assert first.refresh() == "held"
-    assert 0 < client.pttl(keys.LAYOUT) <= LAYOUT_FRESH_MS
-    other = LayoutClaim(client, settings_of(redis_url, artifacts, region_deg=0.005))
-    with pytest.raises(DeploymentConflict, match="HVWATCH_REGION_DEG 0.005 here, 0.05 in Redis"):
-        other.refresh()
-    assert client.get(keys.LAYOUT).decode() == first.layout  # the refusal wrote nothing
-    client.pexpire(keys.LAYOUT, 1)  # as when the old layout's last process stopped LAYOUT_FRESH_MS ago
-    time.sleep(0.01)
-    assert other.refresh() == "claimed"
-    with pytest.raises(DeploymentConflict, match="HVWATCH_REGION_DEG 0.05 here, 0.005 in Redis"):
-        first.refresh()
-
-
 def test_a_worker_of_another_layout_refuses_to_start_and_takes_nothing(redis_url: str,
                                                                        artifacts: Path) -> None:
-    """Before: an API at 0.005-degree tiles and a worker at 0.05 committed empty steps for ever."""
     client = redis.Redis.from_url(redis_url)
-    LayoutClaim(client, settings_of(redis_url, artifacts, region_deg=0.005)).refresh()  # e.g. the API's
-    worker = worker_of(settings_of(redis_url, artifacts), "w-1")
-    with pytest.raises(DeploymentConflict, match="HVWATCH_REGION_DEG 0.05 here, 0.005 in Redis"):
-        worker.run_once()
-    assert not worker.owned and not any(client.exists(keys.lease(p)) for p in range(4))
+    old = worker_of(settings_of(redis_url, artifacts), "w-old")
+    old.run_once()
+    new = worker_of(settings_of(redis_url, artifacts, region_deg=0.005), "w-new")
+    with pytest.raises(DeploymentConflict, match="HVWATCH_REGION_DEG 0.005 here, 0.05 there"):
+        new.run_once()
+    assert not new.owned and client.zrange(keys.WORKERS, 0, -1) == [b"w-old"]  # never registered
+    assert client.hkeys(keys.WORKER_CONFIGS) == [b"w-old"]
+    old.shutdown()
 
 
 def test_a_worker_of_another_configuration_refuses_to_start_beside_a_live_one(redis_url: str,
@@ -119,8 +103,9 @@ def test_a_worker_of_another_configuration_refuses_to_start_beside_a_live_one(re
     old.run_once()
     assert old.owned == {0, 1, 2, 3}
     new = worker_of(settings_of(redis_url, artifacts, detector="mcusum"), "w-new")
-    with pytest.raises(DeploymentConflict, match=r"worker w-old \(alive\) runs another configuration "
-                                                 r"\(.*detector 'mcusum' here, 'cusum' there"):
+    with pytest.raises(DeploymentConflict, match=r"worker w-old \(alive, joined first\) runs another "
+                                                 r"configuration \(.*HVWATCH_DETECTOR 'mcusum' here, "
+                                                 r"'cusum' there"):
         new.run_once()
     new.shutdown()
     assert not new.owned and client.hkeys(keys.WORKER_CONFIGS) == [b"w-old"]
@@ -140,64 +125,110 @@ def test_a_worker_of_another_configuration_refuses_to_start_beside_a_live_one(re
     new.shutdown()
 
 
-def test_a_different_alpha_is_another_configuration(redis_url: str, artifacts: Path) -> None:
-    """The threshold is not in the detector's identity (its statistic stays valid), but two workers
-    alarming at two thresholds make the alarms depend on which worker holds the region."""
+@pytest.mark.parametrize("change", [{"alpha": 0.01}, {"fusion_gate_m": 0.0}, {"alarm_episode_gap_s": 60.0},
+                                    {"target_forget_steps": 20}, {"due_grace_ms": 100}])
+def test_every_setting_that_changes_the_alarms_is_in_the_configuration(redis_url: str, artifacts: Path,
+                                                                       change: dict) -> None:
+    """A review: alpha (the threshold is not in the detector's identity), the fusion gate, the alarm
+    episode gap and the forget window could differ between two workers, workers_agree true."""
     old = worker_of(settings_of(redis_url, artifacts), "w-old")
     old.run_once()
-    new = worker_of(settings_of(redis_url, artifacts, alpha=0.01), "w-new")
-    with pytest.raises(DeploymentConflict, match="alpha 0.01 here, 0.001 there"):
+    new = worker_of(settings_of(redis_url, artifacts, **change), "w-new")
+    (name,) = change
+    with pytest.raises(DeploymentConflict, match=f"HVWATCH_{name.upper()} "):
         new.run_once()
     old.shutdown()
 
 
-def test_the_api_refuses_shares_of_another_layout_with_503_and_is_not_ready(redis_url: str,
-                                                                            artifacts: Path) -> None:
+def test_a_worker_back_from_a_pause_joins_after_those_that_ran_meanwhile(redis_url: str,
+                                                                         artifacts: Path) -> None:
+    """A review: a cusum worker SIGSTOPped while an mcusum one started alone, then resumed, made the
+    running one stop (it had joined first, once). Gone longer than a lease, it joins anew: it stops."""
+    old = worker_of(settings_of(redis_url, artifacts), "w-old")
+    old.run_once()
+    old.forget_in_flight()
     client = redis.Redis.from_url(redis_url)
-    LayoutClaim(client, settings_of(redis_url, artifacts)).refresh()  # the workers' 0.05-degree tiles
-    settings = settings_of(redis_url, artifacts, region_deg=0.005)
-    message = {"cav_id": "cav-1", "seq": 1, "t": 1_765_600_000.0,
-               "own": {"lat": 41.8077, "lon": -72.2540},
-               "sensed": [{"object_id": "o5", "lat": 41.8079, "lon": -72.2538}]}
+    client.zadd(keys.WORKERS, {"w-old": 0})  # meanwhile its heartbeat lapsed, and its leases
+    client.delete(*[keys.lease(p) for p in range(4)])
+    new = worker_of(settings_of(redis_url, artifacts, detector="mcusum"), "w-new")
+    new.run_once()
+    assert new.owned == {0, 1, 2, 3}
+    old._heartbeat_ms -= 60_000  # as after a minute stopped
+    with pytest.raises(DeploymentConflict, match=r"worker w-new \(alive, joined first\)"):
+        old.rebalance()
+    new.rebalance()
+    assert new.owned == {0, 1, 2, 3}
+    new.shutdown()
 
-    async def go() -> tuple[httpx.Response, httpx.Response, httpx.Response]:
+
+def _api_calls(settings: Settings, *calls: tuple[str, str, dict | None]) -> list[httpx.Response]:
+    async def go() -> list[httpx.Response]:
         app = create_app(settings)
+        out = []
         async with app.router.lifespan_context(app):
             transport = httpx.ASGITransport(app=app)
             async with httpx.AsyncClient(transport=transport, base_url="http://api") as http:
-                share = await http.post("/v1/shares", json=message, headers={"authorization": "Bearer cav"})
-                ready = await http.get("/readyz")
-                status = await http.get("/v1/status", headers={"authorization": "Bearer sub"})
-        return share, ready, status
+                for method, path, body in calls:
+                    token = "cav" if path.startswith("/v1/shares") else "sub"
+                    out.append(await http.request(method, path, json=body,
+                                                  headers={"authorization": f"Bearer {token}"}))
+        return out
 
-    share, ready, status = asyncio.run(go())
+    return asyncio.run(go())
+
+
+def _message(seq: int) -> dict:
+    return {"cav_id": "cav-1", "seq": seq, "t": 1_765_600_000.0 + seq / 10,
+            "own": {"lat": 41.8077, "lon": -72.2540},
+            "sensed": [{"object_id": "o5", "lat": 41.8079, "lon": -72.2538}]}
+
+
+def test_the_api_refuses_shares_of_another_layout_than_the_workers_with_503(redis_url: str,
+                                                                            artifacts: Path) -> None:
+    """Before: an API at 0.005-degree tiles beside a worker at 0.05 stopped all monitoring."""
+    client = redis.Redis.from_url(redis_url)
+    worker = worker_of(settings_of(redis_url, artifacts), "w-1")
+    worker.run_once()
+    before = set(client.keys("*"))
+    share, ready, status = _api_calls(settings_of(redis_url, artifacts, region_deg=0.005),
+                                      ("POST", "/v1/shares", _message(1)), ("GET", "/readyz", None),
+                                      ("GET", "/v1/status", None))
     assert share.status_code == 503 and share.headers["retry-after"] == "10"
-    assert "HVWATCH_REGION_DEG 0.005 here, 0.05 in Redis" in share.json()["detail"]
-    assert not [k for k in client.keys("*") if k != keys.LAYOUT.encode()]  # nothing of it was written
+    assert "HVWATCH_REGION_DEG 0.005 here, 0.05 in worker w-1" in share.json()["detail"]
+    assert set(client.keys("*")) == before  # nothing of it was written
     assert ready.status_code == 503 and "HVWATCH_REGION_DEG" in ready.json()["detail"]
     assert ready.json()["redis"] is True  # Redis itself is fine
     assert "HVWATCH_REGION_DEG 0.005 here" in status.json()["layout_conflict"]
-
-
-def test_the_status_serves_what_the_live_workers_run(redis_url: str, artifacts: Path) -> None:
-    """Before: the API's own settings (meatp, cusum, 3.5 m) whatever the workers ran."""
-    worker = worker_of(settings_of(redis_url, artifacts, detector="glrt", lane_width_m=3.0), "w-1")
-    worker.run_once()
-    settings = settings_of(redis_url, artifacts)
-
-    async def go() -> dict:
-        app = create_app(settings)
-        async with app.router.lifespan_context(app):
-            transport = httpx.ASGITransport(app=app)
-            async with httpx.AsyncClient(transport=transport, base_url="http://api") as http:
-                return (await http.get("/v1/status", headers={"authorization": "Bearer sub"})).json()
-
-    status = asyncio.run(go())
+    # a flushed (or restarted) Redis: the workers decide again at their next heartbeat, and a refused
+    # API can never take the deployment over (a review: it claimed the empty Redis, the worker stopped)
+    client.flushall()
+    worker.rebalance()
+    (share,) = _api_calls(settings_of(redis_url, artifacts, region_deg=0.005),
+                          ("POST", "/v1/shares", _message(2)))
+    assert share.status_code == 503
     worker.shutdown()
-    assert status["serving"]["detector"] == "glrt" and status["serving"]["lane_width_m"] == 3.0
-    (config,) = status["workers"]
-    assert config["name"] == "w-1" and config["predictor"] == "cv" and config["predictor_sha256"] is None
-    assert status["workers_agree"] is True and status["layout_conflict"] is None
+
+
+def test_a_worker_skips_the_due_entries_an_api_of_another_layout_wrote(
+        redis_url: str, artifacts: Path, capsys: pytest.CaptureFixture) -> None:
+    """With no worker alive the API accepts (nothing reads its keys yet); a worker of another layout
+    that starts then must not read those region names as its own tiles."""
+    client = redis.Redis.from_url(redis_url)
+    (share,) = _api_calls(settings_of(redis_url, artifacts, region_deg=0.005),
+                          ("POST", "/v1/shares", _message(1)))
+    assert share.status_code == 202
+    worker = worker_of(settings_of(redis_url, artifacts), "w-1")
+    for _ in range(3):
+        worker.run_once()
+    assert not worker.buffer and not client.keys("hv:*:state:*")  # nothing of it processed
+    worker.stats.flush(client)
+    assert float(client.hget(keys.STATS, "foreign_layout_entries")) == 1.0  # the one region step
+    streams = [keys.due_stream(p) for p in range(4) if client.exists(keys.due_stream(p))]
+    groups = [g for stream in streams for g in client.xinfo_groups(stream)]
+    assert groups and sum(g["pending"] + (g.get("lag") or 0) for g in groups) == 0
+    # (acknowledged: not read again, not counted in the workers' lag)
+    assert capsys.readouterr().err.count("skipping due entries written under layout 0.005/4") == 1
+    worker.shutdown()
 
 
 def test_a_graph_copied_over_the_served_one_is_refused_at_start(tmp_path: Path) -> None:

@@ -1160,8 +1160,7 @@ def test_partition_ownership_changes_are_logged_once_each(redis_url: str, artifa
         return [line.split("] ", 1)[1] for line in capsys.readouterr().err.splitlines()]
 
     a.rebalance()
-    assert lines() == ['w-a: layout {"partitions": 4, "region_deg": 0.05} claimed on this Redis',
-                       *[f"w-a: took partition {p} over" for p in range(4)]]
+    assert lines() == [f"w-a: took partition {p} over" for p in range(4)]
     for _ in range(3):  # renewals
         a.rebalance()
     a.forget_in_flight()  # as after an outage: everything taken again, the leases kept
