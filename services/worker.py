@@ -710,7 +710,9 @@ class Worker:
             try:
                 reply = self._read_due(block)
             except redis.ResponseError as exc:
-                if not str(exc).startswith(("NOGROUP", "UNBLOCKED")):
+                # (a cluster pipeline's error says which command first: "Command # 2 (XREADGROUP ...) of
+                # pipeline caused error: NOGROUP ...", which crashed every worker at a cluster's flush)
+                if not str(exc).rsplit("caused error: ", 1)[-1].startswith(("NOGROUP", "UNBLOCKED")):
                     raise
                 # the stream or its group vanished (a restart without the data, unnoticed; a flush; a
                 # quiet partition's stream expired, state_ttl_s after its last entry): NOGROUP when it

@@ -565,3 +565,48 @@ def test_the_summary_shows_late_samples_and_errors_by_kind() -> None:
     assert rows["HTTP errors (incl. transport)"].startswith("618 (401: 600, ClientConnectorError: 18)")
     assert rows["late samples"].startswith("1195 (stored after their step's detection")
     assert "not drained" not in rows
+
+
+def test_the_client_reads_late_samples_from_the_apis_own_reply_bytes(redis_url: str) -> None:
+    """The load test parses an ack only when its bytes say it must (`LATE_IN_ACK`, the batch test):
+    checked on the replies the API really sends, single and batch, clean and with a late sample."""
+    import asyncio
+
+    import httpx
+
+    from api.app import create_app
+    from loadtest.client import LATE_IN_ACK
+    from services import keys
+    from services.settings import Settings
+
+    settings = Settings(redis_url=redis_url, partitions=1, max_clock_skew_s=0, cav_tokens="cav",
+                        subscriber_tokens="sub", predictor="cv")
+    t = 1_765_600_000.0
+    region = keys.region_of(41.8077, -72.2540, settings.region_deg)
+
+    def message(cav: str, seq: int) -> dict:
+        return {"cav_id": cav, "seq": seq, "t": t, "own": {"lat": 41.8077, "lon": -72.2540}}
+
+    async def go() -> list[bytes]:
+        app = create_app(settings)
+        replies = []
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://api",
+                                         headers={"authorization": "Bearer cav"}) as http:
+                replies.append((await http.post("/v1/shares", json=message("c1", 1))).content)
+                replies.append((await http.post("/v1/shares:batch",
+                                                json={"messages": [message("c2", 1)]})).content)
+                # a worker committed the region at t's step: what comes for it now is late
+                await app.state.redis.zadd(keys.region_index(0), {region: round(t * 10)})
+                replies.append((await http.post("/v1/shares", json=message("c3", 1))).content)
+                two = {"messages": [message("c4", 1), message("c5", 1)]}
+                replies.append((await http.post("/v1/shares:batch", json=two)).content)
+        return replies
+
+    clean_single, clean_batch, late_single, late_batch = asyncio.run(go())
+    assert json.loads(late_single)["late_samples"] == 1 and json.loads(late_batch)["late_samples"] == 2
+    assert not LATE_IN_ACK.search(clean_single) and not LATE_IN_ACK.search(clean_batch)
+    assert LATE_IN_ACK.search(late_single) and LATE_IN_ACK.search(late_batch)
+    assert clean_batch.startswith(b'{"accepted":')
+    assert b'"duplicates":0,"conflicts":0,"rate_limited":0,' in clean_batch

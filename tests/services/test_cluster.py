@@ -173,6 +173,25 @@ def test_two_workers_on_three_nodes_match_the_offline_reference(
     assert_handed_over_exactly(workers, settings, detector, expected_alarms, expected_counts)
 
 
+def test_a_worker_rides_out_a_flushed_cluster(redis_cluster3_url: str, artifacts: Path) -> None:  # noqa: F811
+    """A review: FLUSHALL on every node crashed every worker in cluster mode (its due streams are read
+    in a pipeline there, whose NOGROUP error begins "Command # 2 (XREADGROUP ...)", which the worker did
+    not recognise); on one server it re-creates its consumer groups and goes on."""
+    from redis_servers import flush
+
+    settings = make_settings(redis_cluster3_url, artifacts, redis_cluster=True, partitions=5)
+    fleet = build_fleet(steps=40, abnormal_at=30, origin=(-72.2540, 41.8077))
+    worker = Worker(settings, "w-flush", models=load_models(settings))
+    worker.run_round()
+    assert worker.owned == set(range(5))
+    ingest(settings, fleet, range(10))
+    drain(worker, settings)
+    flush(redis_cluster3_url, cluster=True)
+    ingest(settings, fleet, range(10, 40))
+    drain(worker, settings)  # raised ResponseError (NOGROUP) at its first read after the flush
+    assert committed_regions(redis_client.sync_client(settings), 5)
+
+
 def test_the_worker_rides_out_a_cluster_without_its_slots(tmp_path: Path, artifacts: Path,  # noqa: F811
                                                            capsys: pytest.CaptureFixture[str]) -> None:
     """The cluster loses the node serving the slots (here: the slots are taken off the one node,

@@ -230,3 +230,22 @@ def test_unknown_hvwatch_variables_are_named(capsys: pytest.CaptureFixture[str],
     assert "HVWATCH_CAV_TOKEN: not a setting (a typo?); ignored" in capsys.readouterr().out
     _print_settings(describe(load_settings(), {}), markdown=True)
     assert "| `HVWATCH_REDIS_URL` | - |" in capsys.readouterr().out  # an empty default: no `` cell
+
+
+def test_the_redis_timeout_stays_above_the_blocking_reads() -> None:
+    """A worker's idle read blocks worker_block_ms: at or over the socket timeout every one would fail
+    as Redis away."""
+    assert Settings(redis_timeout_s=2.0, worker_block_ms=1999).worker_block_ms == 1999
+    with pytest.raises(ValidationError, match="must be below redis_timeout_s"):
+        Settings(redis_timeout_s=2.0, worker_block_ms=2000)
+    with pytest.raises(ValidationError, match="redis_timeout_s"):
+        Settings(redis_timeout_s=1.0)  # the alarm feed blocks 1 s
+
+
+def test_every_redis_client_has_the_timeout() -> None:
+    from services import redis_client
+
+    settings = Settings(redis_url="redis://127.0.0.1:1/0", redis_timeout_s=7.0)
+    sync = redis_client.sync_client(settings)
+    assert sync.connection_pool.connection_kwargs["socket_timeout"] == 7.0
+    assert redis_client.async_client(settings).connection_pool.connection_kwargs["socket_timeout"] == 7.0
