@@ -121,6 +121,7 @@ class RedisOutage:
     def __init__(self) -> None:
         self.since: float | None = None  # monotonic time of the outage's first 503
         self.last = 0.0  # of its latest 503
+        self.back: float | None = None  # of the first share stored after its latest 503
         self.count = 0
 
     def failed(self, exc: Exception) -> None:
@@ -128,11 +129,18 @@ class RedisOutage:
         if self.since is None:
             self.since, self.count = now, 0
             logs.log("api", f"redis unavailable ({type(exc).__name__}: {exc}); answering 503 until back")
-        self.last, self.count = now, self.count + 1
+        self.last, self.back, self.count = now, None, self.count + 1
 
     def answered(self) -> None:
-        if self.since is not None and time.monotonic() - self.last >= OUTAGE_QUIET_S:
-            logs.log("api", f"redis reachable again: the outage lasted {self.last - self.since:.1f} s, "
+        if self.since is None:
+            return
+        now = time.monotonic()
+        if self.back is None:
+            self.back = now
+        if now - self.last >= OUTAGE_QUIET_S:
+            # from the first 503 to the first share stored again (the latest 503 alone said 0.0 s for
+            # a Redis hung 12 s: one request waited out the timeout, the next went in)
+            logs.log("api", f"redis reachable again: the outage lasted {self.back - self.since:.1f} s, "
                      f"{self.count} requests answered 503")
             self.since = None
 

@@ -494,6 +494,14 @@ def test_a_flapping_redis_is_one_outage_not_a_line_per_request(monkeypatch, caps
     err = capsys.readouterr().err
     assert err.count("redis unavailable") == 1 and err.count("reachable again") == 1, err
     assert "50 requests answered 503" in err
+    # one 503, then nothing until Redis is back 0.5 s later (a hung Redis: one request waited out the
+    # timeout): the latest 503 alone made it "0.0 s"
+    outage.failed(TimeoutError("hung"))
+    time.sleep(0.5)
+    outage.answered()
+    time.sleep(0.35)
+    outage.answered()
+    assert "the outage lasted 0.5 s, 1 requests answered 503" in capsys.readouterr().err
 
 
 def test_status_and_metrics_count_due_work_no_worker_has_read(live_api: LiveApi) -> None:
