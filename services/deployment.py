@@ -8,22 +8,29 @@ statistics at every hand-over (515 restarts in 90 s, 14 of 102 alarmed vehicles 
 
 The rules, all decided by the live workers (they hold the state the settings give meaning to):
 
-* One worker configuration (`worker_config`: every setting that changes what a worker computes,
-  the layout `HVWATCH_REGION_DEG` and `HVWATCH_PARTITIONS` included, with the predictor graph's
-  sha256 and the calibration's digest). Each worker publishes its own beside its heartbeat
+* One worker configuration (`worker_config`: every setting that changes what a worker computes, the
+  layout `HVWATCH_REGION_DEG` and `HVWATCH_PARTITIONS` included, with the predictor graph's sha256
+  and the calibration's digest). Each worker publishes its own beside its heartbeat
   (`keys.WORKER_CONFIGS`). The configuration in force is that of the live worker that joined first;
-  a worker of another one refuses to start (exit 2, naming the differences), before it registers,
-  or stops when it meets it later (two that joined at once: the later one). A worker that was gone
-  longer than its lease (paused, cut off) joins anew: it does not outrank the workers that ran
-  meanwhile. So a change of detector, alpha or model is a restart of every worker, the old ones
-  stopped first (the due work waits in Redis; a new calibration restarts the statistics, logged).
-* One layout for the API: it answers shares 503 with the reason, writing nothing, and is not
-  ready while the configuration in force has another layout (checked on the request path every
-  `CHECK_EVERY_S`, one check at a time). With no worker alive it accepts: nothing reads its keys
-  yet. Every due entry carries its writer's layout (`layout_tag`), and a worker skips (acknowledges,
-  counts and logs once) the entries of another layout: an API that wrote before a worker of another
-  layout started is never misread. No claim key decides it: a refused process can never take the
-  deployment over after a Redis restart or flush, whoever heartbeats first.
+  a worker of another one refuses to start (exit 2, naming the differences), before it registers, or
+  stops when it meets it later (two that joined at once: the later one); so does one beside a live
+  worker that publishes no configuration (an older version). Each configuration carries its
+  heartbeat and lease, so aliveness never depends on the reader's settings. A worker whose
+  heartbeats stopped longer than its lease while Redis answered (it was paused) joins anew: it does
+  not outrank the workers that ran meanwhile; one that was cut off by a Redis outage keeps its place
+  (after a Redis restart a crash-looping refused worker reconnects first, and must not win). So a
+  change of detector, alpha or model is a restart of every worker, the old ones stopped first (the
+  due work waits in Redis; a new calibration restarts the statistics, logged).
+* One layout for the API: it answers shares 503 with the reason, writing nothing, and is not ready
+  while the configuration in force has another layout (checked on the request path every
+  `CHECK_EVERY_S`, one check at a time). With no worker alive it goes on as it was: an API never
+  refused accepts (nothing reads its keys yet), a refused one stays refused until a worker of its
+  layout is alive (a Redis restart or flush empties the heartbeats for a few seconds). Every due
+  entry carries its writer's layout (`layout_tag`), and a worker skips (acknowledges, counts and
+  logs once) the entries of another layout: an API that wrote before a worker of another layout
+  started is never misread. No claim key decides it: a refused process does not keep the deployment
+  after a Redis restart or flush, whoever reconnects first (it may run a few seconds, until the
+  workers in force are back, then yields).
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ import asyncio
 import hashlib
 import json
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +59,7 @@ WORKER_SETTINGS = (
     "state_ttl_s", "lease_ttl_ms", "alarms_ttl_s", "alarms_maxlen",
 )
 LAYOUT_SETTINGS = ("region_deg", "partitions")
+PROCESS_FIELDS = {"joined_ms", "heartbeat_ms"}  # of a published configuration, the process's own
 
 
 class DeploymentConflict(Exception):
@@ -87,23 +96,35 @@ def worker_config(settings: Settings, predictor: Any, detector: Any) -> dict[str
 
 def config_differences(mine: dict[str, Any], theirs: dict[str, Any]) -> list[str]:
     """'NAME mine here, theirs there' for every item that differs (settings by their env name)."""
-    names = sorted((set(mine) | set(theirs)) - {"joined_ms"})
+    names = sorted((set(mine) | set(theirs)) - PROCESS_FIELDS)
     return [f"{env_name(n) if n in WORKER_SETTINGS else n} {mine.get(n)!r} here, {theirs.get(n)!r} there"
             for n in names if mine.get(n) != theirs.get(n)]
 
 
-def in_force(configs: dict[str, dict[str, Any]], alive: list[str]) -> tuple[str, dict[str, Any]] | None:
+def alive_configs(configs: dict[str, dict[str, Any]], now_ms: int) -> dict[str, dict[str, Any]]:
+    """The configurations of live workers: heartbeat within their own lease (each publishes both, so
+    a reader's own HVWATCH_LEASE_TTL_MS does not decide: an API at 200 ms saw no worker alive)."""
+    return {name: c for name, c in configs.items()
+            if int(c.get("heartbeat_ms", 0)) >= now_ms - int(c.get("lease_ttl_ms", 0))}
+
+
+def in_force(alive: dict[str, dict[str, Any]]) -> tuple[str, dict[str, Any]] | None:
     """(name, configuration) of the live worker that joined first (by name at a tie), or None."""
-    ranked = sorted((int(configs[n].get("joined_ms", 0)), n) for n in alive if n in configs)
-    return (ranked[0][1], configs[ranked[0][1]]) if ranked else None
+    ranked = sorted((int(c.get("joined_ms", 0)), n) for n, c in alive.items())
+    return (ranked[0][1], alive[ranked[0][1]]) if ranked else None
 
 
-def config_conflict(name: str, mine: dict[str, Any], configs: dict[str, dict[str, Any]],
-                    alive: list[str]) -> str | None:
+def config_conflict(name: str, mine: dict[str, Any], alive: dict[str, dict[str, Any]],
+                    unconfigured: Sequence[str] = ()) -> str | None:
     """Why worker `name` (configuration `mine`, joined at mine['joined_ms']) must not run beside the
-    live workers `alive` (configurations `configs`), or None: its configuration is not the one in
-    force, that of the live worker that joined first (itself included)."""
-    first = in_force({**configs, name: mine}, sorted({*alive, name}))
+    live workers (`alive`: their configurations; `unconfigured`: live ones that publish none, of an
+    older version), or None: its configuration is not the one in force, that of the live worker that
+    joined first (itself included)."""
+    if unconfigured:
+        return (f"worker {sorted(unconfigured)[0]} (alive) publishes no configuration (an older version): "
+                "its settings cannot be checked against this one's. Stop the old workers before starting "
+                "new ones (the due work waits in Redis)")
+    first = in_force({**alive, name: mine})
     if first is None or first[0] == name or not config_differences(mine, first[1]):
         return None
     diffs = "; ".join(config_differences(mine, first[1]))
@@ -158,16 +179,16 @@ class ApiLayoutCheck:
 
     async def _read(self) -> None:
         now_ms = await time_ms(self.client)  # the heartbeats are on Redis's clock (not in a pipeline)
-        pipe = self.client.pipeline(transaction=False)
-        pipe.zrange(keys.WORKERS, 0, -1, withscores=True)
-        pipe.hgetall(keys.WORKER_CONFIGS)
-        beats, raw = await pipe.execute()
-        alive = sorted(n.decode() for n, at in beats if at >= now_ms - self.settings.lease_ttl_ms)
+        first = in_force(alive_configs(read_configs(await self.client.hgetall(keys.WORKER_CONFIGS)), now_ms))
         before = self.conflict
-        self.conflict = layout_conflict(self.settings, in_force(read_configs(raw), alive))
+        if first is not None:
+            self.conflict = layout_conflict(self.settings, first)
+        # else no worker is alive (none yet, or a Redis restarted or flushed: they come back within
+        # their retry): as before, so that a refused API does not write, between its workers'
+        # heartbeats, what they would skip as another layout's
         if self.conflict != before:
             logs.log("api", f"refusing shares: {self.conflict}" if self.conflict else
-                     "accepting shares again: the workers run this API's layout")
+                     f"accepting shares again: worker {first[0] if first else '?'} runs this API's layout")
         self._next_s = time.monotonic() + CHECK_EVERY_S
 
     async def check(self) -> None:

@@ -100,7 +100,14 @@ from redis.cluster import RedisCluster
 
 from api.schemas import STEP_HZ, STEP_MS, STEP_S
 from services import heap, keys, logs, redis_client, windows
-from services.deployment import DeploymentConflict, config_conflict, layout_tag, read_configs, worker_config
+from services.deployment import (
+    DeploymentConflict,
+    alive_configs,
+    config_conflict,
+    layout_tag,
+    read_configs,
+    worker_config,
+)
 from services.detectors import Detector, state_concat, state_take
 from services.fusion import FusedStep, empty_step, fuse_step, tracks_of
 from services.geo import from_target_frame, wrap_lon
@@ -366,6 +373,7 @@ class Worker:
         self.config = worker_config(settings, self.predictor, self.detector)
         self.joined_ms: int | None = None  # when it joined the live workers (the first one's rules)
         self._heartbeat_ms: int | None = None  # its last heartbeat (Redis's clock)
+        self._away_since_heartbeat = False  # Redis was away since then (`_away`): its place is kept
         self.layout_tag = layout_tag(settings)
         self.foreign_layouts: set[bytes] = set()  # layouts of skipped due entries, logged once each
         self.interner = Interner()
@@ -424,31 +432,37 @@ class Worker:
         self.clock.sync(self.client)  # at each heartbeat: the offset to Redis's clock
         now_ms = self.now_ms()
         ttl = self.settings.lease_ttl_ms
-        if self._heartbeat_ms is None or now_ms - self._heartbeat_ms > ttl:
-            # first, or gone longer than a lease (paused, cut off): the others ran without it meanwhile,
-            # and it joins after them
+        paused = self._heartbeat_ms is not None and now_ms - self._heartbeat_ms > ttl
+        if self._heartbeat_ms is None or (paused and not self._away_since_heartbeat):
+            # first, or its heartbeats stopped longer than a lease while Redis answered (it was paused):
+            # the others ran without it meanwhile, and it joins after them. Cut off by an outage it keeps
+            # its place: after a Redis restart a crash-looping refused worker reconnects first
             self.joined_ms = now_ms
-        config = {**self.config, "joined_ms": self.joined_ms}
+        config = {**self.config, "joined_ms": self.joined_ms, "heartbeat_ms": now_ms}
         # checked before it registers: a refused worker never shows among the live ones
         pipe = self.client.pipeline(transaction=False)
         pipe.zrangebyscore(keys.WORKERS, now_ms - ttl, "+inf")
         pipe.hgetall(keys.WORKER_CONFIGS)
         seen, raw = pipe.execute()
-        others = sorted({n.decode() for n in seen} - {self.name})
-        conflict = config_conflict(self.name, config, read_configs(raw), others)
+        configs = read_configs(raw)
+        others = alive_configs({n: c for n, c in configs.items() if n != self.name}, now_ms)
+        unconfigured = sorted({n.decode() for n in seen} - set(configs) - {self.name})  # older versions
+        conflict = config_conflict(self.name, config, others, unconfigured)
         if conflict:
             raise DeploymentConflict(conflict)
         pipe = self.client.pipeline(transaction=False)
-        pipe.zadd(keys.WORKERS, {self.name: now_ms})
+        # its configuration before its heartbeat: no reader sees it alive without one
         pipe.hset(keys.WORKER_CONFIGS, self.name, json.dumps(config, sort_keys=True))
+        pipe.zadd(keys.WORKERS, {self.name: now_ms})
         pipe.zremrangebyscore(keys.WORKERS, "-inf", now_ms - 10 * ttl)
         pipe.zrangebyscore(keys.WORKERS, now_ms - ttl, "+inf")
         alive = sorted(n.decode() for n in pipe.execute()[3])
-        self._heartbeat_ms = now_ms
+        self._heartbeat_ms, self._away_since_heartbeat = now_ms, False
         if self.name not in alive:
             alive = sorted([*alive, self.name])
-        gone = [name.decode() for name in raw if name.decode() not in alive]
-        if gone:  # their heartbeats lapsed: a late one's configuration comes back at its next heartbeat
+        gone = [n for n, c in configs.items()
+                if int(c.get("heartbeat_ms", 0)) < now_ms - 10 * int(c.get("lease_ttl_ms", ttl))]
+        if gone:  # pruned as the heartbeats are: long dead
             self.client.hdel(keys.WORKER_CONFIGS, *gone)
         rank = alive.index(self.name)
         desired = {p for p in range(self.settings.partitions) if p % len(alive) == rank}
@@ -619,6 +633,7 @@ class Worker:
         and return the wait before the next round (backing off)."""
         if self.away_since is None:
             self.away_since = time.monotonic()
+        self._away_since_heartbeat = True
         if kind != self.away_kind:
             self.away_kind = kind
             log(f"{self.name}: {message}; retrying, every {REDIS_RETRY_MIN_S:g} to {REDIS_RETRY_MAX_S:g} s")

@@ -18,7 +18,7 @@ from api.deps import RedisDep, SettingsDep, StoreDep, SubscriberToken
 from api.routers.alarms import id_tuple
 from api.schemas import Health, Readiness, ServiceStatus, Serving, WorkerConfig
 from services import keys
-from services.deployment import DeploymentConflict, config_differences, read_configs
+from services.deployment import PROCESS_FIELDS, DeploymentConflict, config_differences, read_configs
 from services.redis_client import info_per_server, time_ms
 from services.settings import Settings
 
@@ -192,7 +192,7 @@ def _worker_list(configs: dict[str, dict[str, Any]]) -> list[WorkerConfig]:
     is left out rather than failing the status."""
     out = []
     for name, config in configs.items():
-        settings = {k: v for k, v in config.items() if k != "joined_ms"}
+        settings = {k: v for k, v in config.items() if k not in PROCESS_FIELDS}
         try:
             out.append(WorkerConfig(name=name, joined_ms=config.get("joined_ms", 0), config=settings))
         except (ValidationError, TypeError):

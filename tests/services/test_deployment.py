@@ -5,16 +5,19 @@ from __future__ import annotations
 
 import asyncio
 import json
+import time
 from pathlib import Path
 
 import httpx
 import pytest
 import redis
+from redis_servers import start_redis_server
 
 from api.app import create_app
 from services import keys
 from services.deployment import (
     DeploymentConflict,
+    alive_configs,
     config_conflict,
     config_differences,
     layout_conflict,
@@ -49,23 +52,26 @@ def worker_of(settings: Settings, name: str) -> Worker:
 
 
 def test_the_configuration_in_force_is_the_first_live_workers() -> None:
-    a = {"detector": "cusum", "alpha": 0.001, "joined_ms": 1_000}
-    b = {"detector": "mcusum", "alpha": 0.001, "joined_ms": 2_000}
-    c = {"detector": "cusum", "alpha": 0.001, "joined_ms": 3_000}
+    a = {"detector": "cusum", "alpha": 0.001, "joined_ms": 1_000, "heartbeat_ms": 9_000}
+    b = {"detector": "mcusum", "alpha": 0.001, "joined_ms": 2_000, "heartbeat_ms": 9_100}
+    c = {"detector": "cusum", "alpha": 0.001, "joined_ms": 3_000, "heartbeat_ms": 9_200}
     configs = {"w-a": a, "w-b": b, "w-c": c}
-    alive = ["w-a", "w-b", "w-c"]
-    reason = config_conflict("w-b", b, configs, alive)
+    reason = config_conflict("w-b", b, configs)
     assert reason is not None and reason.startswith("worker w-a (alive, joined first)")
     assert "HVWATCH_DETECTOR 'mcusum' here, 'cusum' there" in reason and "ALPHA" not in reason
-    assert config_conflict("w-a", a, configs, alive) is None  # the first stays
-    assert config_conflict("w-c", c, configs, alive) is None  # as the first: not refused for w-b's sake
+    assert config_conflict("w-a", a, configs) is None  # the first stays
+    assert config_conflict("w-c", c, configs) is None  # as the first: not refused for w-b's sake
     # joined in the same ms: by name, so exactly one of the two yields
     tie = {"w-a": {**a, "joined_ms": 5}, "w-b": {**b, "joined_ms": 5}}
-    assert config_conflict("w-a", tie["w-a"], tie, ["w-b"]) is None
-    assert config_conflict("w-b", tie["w-b"], tie, ["w-a"]) is not None
-    # a dead worker's configuration, and one equal but for its joining time, do not count
-    assert config_conflict("w-b", b, configs, []) is None
-    assert config_differences({**a, "joined_ms": 9}, a) == []
+    assert config_conflict("w-a", tie["w-a"], {"w-b": tie["w-b"]}) is None
+    assert config_conflict("w-b", tie["w-b"], {"w-a": tie["w-a"]}) is not None
+    assert config_conflict("w-b", b, {}) is None
+    assert config_differences({**a, "joined_ms": 9, "heartbeat_ms": 1}, a) == []  # the process's own
+    # a live worker that publishes nothing (an older version) cannot be checked: refused beside it
+    assert "worker w-old (alive) publishes no configuration" in config_conflict("w-a", a, {}, ["w-old"])
+    # alive by each worker's own heartbeat and lease, not the reader's
+    live = alive_configs({"w-a": {**a, "lease_ttl_ms": 3000}, "w-b": {**b, "lease_ttl_ms": 100}}, 10_000)
+    assert list(live) == ["w-a"]
 
 
 def test_an_api_layout_conflict_names_each_setting_that_differs(artifacts: Path) -> None:
@@ -143,22 +149,60 @@ def test_every_setting_that_changes_the_alarms_is_in_the_configuration(redis_url
 def test_a_worker_back_from_a_pause_joins_after_those_that_ran_meanwhile(redis_url: str,
                                                                          artifacts: Path) -> None:
     """A review: a cusum worker SIGSTOPped while an mcusum one started alone, then resumed, made the
-    running one stop (it had joined first, once). Gone longer than a lease, it joins anew: it stops."""
-    old = worker_of(settings_of(redis_url, artifacts), "w-old")
+    running one stop (it had joined first, once). Its heartbeats stopped longer than its lease while
+    Redis answered: it joins anew, and stops."""
+    old = worker_of(settings_of(redis_url, artifacts, lease_ttl_ms=300), "w-old")
     old.run_once()
-    old.forget_in_flight()
-    client = redis.Redis.from_url(redis_url)
-    client.zadd(keys.WORKERS, {"w-old": 0})  # meanwhile its heartbeat lapsed, and its leases
-    client.delete(*[keys.lease(p) for p in range(4)])
-    new = worker_of(settings_of(redis_url, artifacts, detector="mcusum"), "w-new")
+    time.sleep(0.5)  # paused: its heartbeat and leases lapse
+    new = worker_of(settings_of(redis_url, artifacts, lease_ttl_ms=300, detector="mcusum"), "w-new")
     new.run_once()
     assert new.owned == {0, 1, 2, 3}
-    old._heartbeat_ms -= 60_000  # as after a minute stopped
     with pytest.raises(DeploymentConflict, match=r"worker w-new \(alive, joined first\)"):
         old.rebalance()
     new.rebalance()
     assert new.owned == {0, 1, 2, 3}
     new.shutdown()
+
+
+def test_a_worker_cut_off_by_a_redis_restart_keeps_its_place(tmp_path: Path, artifacts: Path) -> None:
+    """A review: after a Redis restart a crash-looping refused worker reconnected first (the right one
+    backs off up to 5 s), joined first, and the right one stopped. Cut off by an outage, a worker keeps
+    its place: the refused one may run until it is back, then yields."""
+    proc, port = start_redis_server(tmp_path)
+    url = f"redis://127.0.0.1:{port}/0"
+    try:
+        right = worker_of(settings_of(url, artifacts, lease_ttl_ms=300), "w-right")
+        right.run_round()
+        proc.terminate()
+        proc.wait(10)
+        assert right.run_round() > 0  # Redis away: it waits
+        time.sleep(0.5)  # longer than its lease
+        proc, _ = start_redis_server(tmp_path, port=port)
+        wrong = worker_of(settings_of(url, artifacts, lease_ttl_ms=300, alpha=0.01), "w-wrong")
+        wrong.run_once()  # reconnected first: nobody else alive
+        deadline = time.monotonic() + 20
+        while right.run_round() > 0 or right.away_since is not None:  # back
+            assert time.monotonic() < deadline
+        with pytest.raises(DeploymentConflict, match=r"worker w-right \(alive, joined first\)"):
+            wrong.rebalance()
+        wrong.shutdown()
+        right.rebalance()
+        assert right.owned == {0, 1, 2, 3}
+        right.shutdown()
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def test_a_worker_beside_one_of_an_older_version_refuses_to_start(redis_url: str, artifacts: Path) -> None:
+    """A review: a worker of bc48b95 (heartbeat, no configuration) beside a new one of another detector
+    and alpha: both ran, nothing said. The older version's heartbeat is all it writes."""
+    client = redis.Redis.from_url(redis_url)
+    client.zadd(keys.WORKERS, {"w-older": int(time.time() * 1000)})
+    new = worker_of(settings_of(redis_url, artifacts), "w-new")
+    with pytest.raises(DeploymentConflict, match=r"worker w-older \(alive\) publishes no configuration"):
+        new.run_once()
+    assert not new.owned
 
 
 def _api_calls(settings: Settings, *calls: tuple[str, str, dict | None]) -> list[httpx.Response]:
@@ -246,3 +290,42 @@ def test_a_graph_copied_over_the_served_one_is_refused_at_start(tmp_path: Path) 
     shutil.copy(ARTIFACTS_DIR / "urban-meatp.h1.onnx", tmp_path / "highway-meatp.h1.onnx")
     with pytest.raises(ModelFileError, match="highway-meatp.h1.onnx: sha256 differs from its model card"):
         load_models(settings)
+
+
+def test_a_refused_api_stays_refused_while_no_worker_is_alive(redis_url: str, artifacts: Path,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """A review: a refused API accepted shares (202) for the seconds after a FLUSHALL or a Redis
+    restart that emptied the heartbeats, which the workers then skipped as another layout's: lost
+    without a sign. And an API with a shorter HVWATCH_LEASE_TTL_MS (200 ms) saw no worker alive
+    between heartbeats (1 s apart) and let 10 of 12 shares of another layout through."""
+    import services.deployment
+
+    monkeypatch.setattr(services.deployment, "CHECK_EVERY_S", 0.0)  # a read at every request
+    client = redis.Redis.from_url(redis_url)
+    worker = worker_of(settings_of(redis_url, artifacts), "w-1")
+    worker.run_once()
+    api_settings = settings_of(redis_url, artifacts, region_deg=0.005, lease_ttl_ms=200)
+
+    async def go() -> list[int]:
+        app = create_app(api_settings)
+        codes = []
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://api",
+                                         headers={"authorization": "Bearer cav"}) as http:
+                async def share(seq: int) -> int:
+                    return (await http.post("/v1/shares", json=_message(seq))).status_code
+
+                await asyncio.sleep(0.5)  # the worker's heartbeat is older than the API's own lease
+                codes.append(await share(1))
+                client.flushall()  # no worker alive now
+                codes.append(await share(2))
+                # the workers come back with this API's layout (restarted with it): accepted again
+                right = worker_of(settings_of(redis_url, artifacts, region_deg=0.005), "w-2")
+                right.run_once()
+                codes.append(await share(3))
+                right.shutdown()
+        return codes
+
+    assert asyncio.run(go()) == [503, 503, 202]
+    worker.shutdown()
