@@ -16,9 +16,10 @@ The rules, all decided by the live workers (they hold the state the settings giv
   stops when it meets it later (two that joined at once: the later one); so does one beside a live
   worker that publishes no configuration (an older version). Each configuration carries its
   heartbeat and lease, so aliveness never depends on the reader's settings. A worker whose
-  heartbeats stopped longer than its lease while Redis answered (it was paused) joins anew: it does
-  not outrank the workers that ran meanwhile; one that was cut off by a Redis outage keeps its place
-  (after a Redis restart a crash-looping refused worker reconnects first, and must not win). So a
+  heartbeats stopped longer than its lease while Redis ran on (it was paused, or cut off alone)
+  joins anew: it does not outrank the workers that ran meanwhile; through a Redis restart (a new
+  run_id: every worker was cut off) it keeps its place (a crash-looping refused worker may reconnect
+  first, and must not win). So a
   change of detector, alpha or model is a restart of every worker, the old ones stopped first (the
   due work waits in Redis; a new calibration restarts the statistics, logged).
 * One layout for the API: it answers shares 503 with the reason, writing nothing, and is not ready

@@ -373,7 +373,9 @@ class Worker:
         self.config = worker_config(settings, self.predictor, self.detector)
         self.joined_ms: int | None = None  # when it joined the live workers (the first one's rules)
         self._heartbeat_ms: int | None = None  # its last heartbeat (Redis's clock)
-        self._away_since_heartbeat = False  # Redis was away since then (`_away`): its place is kept
+        # Redis restarted since then (a new run_id, `_redis_restarted`): every worker was cut off, and
+        # this one keeps its place among them
+        self._restart_since_heartbeat = False
         self.layout_tag = layout_tag(settings)
         self.foreign_layouts: set[bytes] = set()  # layouts of skipped due entries, logged once each
         self.interner = Interner()
@@ -432,11 +434,11 @@ class Worker:
         self.clock.sync(self.client)  # at each heartbeat: the offset to Redis's clock
         now_ms = self.now_ms()
         ttl = self.settings.lease_ttl_ms
-        paused = self._heartbeat_ms is not None and now_ms - self._heartbeat_ms > ttl
-        if self._heartbeat_ms is None or (paused and not self._away_since_heartbeat):
-            # first, or its heartbeats stopped longer than a lease while Redis answered (it was paused):
-            # the others ran without it meanwhile, and it joins after them. Cut off by an outage it keeps
-            # its place: after a Redis restart a crash-looping refused worker reconnects first
+        lapsed = self._heartbeat_ms is not None and now_ms - self._heartbeat_ms > ttl
+        if self._heartbeat_ms is None or (lapsed and not self._restart_since_heartbeat):
+            # first, or its heartbeats stopped longer than a lease while Redis ran on (it was paused, or
+            # cut off alone): the others ran without it meanwhile, and it joins after them. Through a
+            # Redis restart it keeps its place: a crash-looping refused worker may reconnect first
             self.joined_ms = now_ms
         config = {**self.config, "joined_ms": self.joined_ms, "heartbeat_ms": now_ms}
         # checked before it registers: a refused worker never shows among the live ones
@@ -457,7 +459,7 @@ class Worker:
         pipe.zremrangebyscore(keys.WORKERS, "-inf", now_ms - 10 * ttl)
         pipe.zrangebyscore(keys.WORKERS, now_ms - ttl, "+inf")
         alive = sorted(n.decode() for n in pipe.execute()[3])
-        self._heartbeat_ms, self._away_since_heartbeat = now_ms, False
+        self._heartbeat_ms, self._restart_since_heartbeat = now_ms, False
         if self.name not in alive:
             alive = sorted([*alive, self.name])
         gone = [n for n, c in configs.items()
@@ -633,7 +635,6 @@ class Worker:
         and return the wait before the next round (backing off)."""
         if self.away_since is None:
             self.away_since = time.monotonic()
-        self._away_since_heartbeat = True
         if kind != self.away_kind:
             self.away_kind = kind
             log(f"{self.name}: {message}; retrying, every {REDIS_RETRY_MIN_S:g} to {REDIS_RETRY_MAX_S:g} s")
@@ -652,6 +653,8 @@ class Worker:
             reply = self.client.info("server")
         run_ids = frozenset(str(info["run_id"]) for info in redis_client.info_per_server(reply, "run_id"))
         before, self.redis_run_ids = self.redis_run_ids, run_ids
+        if before is not None and run_ids != before:
+            self._restart_since_heartbeat = True  # every worker was cut off: its place is kept (`rebalance`)
         if run_ids != before:  # a server started anew (or first met) may have another configuration
             persistence = redis_client.disk_persistence(self.client)
             if persistence:

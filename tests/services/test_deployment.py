@@ -194,6 +194,80 @@ def test_a_worker_cut_off_by_a_redis_restart_keeps_its_place(tmp_path: Path, art
         proc.wait(10)
 
 
+class _Proxy:
+    """A TCP relay to a Redis that can be cut: one worker's link fails while Redis runs on."""
+
+    def __init__(self, port: int) -> None:
+        import socket
+        import threading
+
+        self.target, self.cut = port, threading.Event()
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.port = self.server.getsockname()[1]
+        self.links: list = []
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        import socket
+        import threading
+
+        while True:
+            try:
+                near, _ = self.server.accept()
+            except OSError:
+                return
+            if self.cut.is_set():
+                near.close()
+                continue
+            far = socket.create_connection(("127.0.0.1", self.target))
+            self.links += [near, far]
+            for a, b in ((near, far), (far, near)):
+                threading.Thread(target=self._pipe, args=(a, b), daemon=True).start()
+
+    @staticmethod
+    def _pipe(a, b) -> None:
+        try:
+            while data := a.recv(65536):
+                b.sendall(data)
+        except OSError:
+            pass
+        for end in (a, b):
+            end.close()
+
+    def sever(self) -> None:
+        self.cut.set()
+        for link in self.links:
+            link.close()
+
+    def mend(self) -> None:
+        self.cut.clear()
+
+
+def test_a_worker_cut_off_alone_joins_after_those_that_ran_meanwhile(redis_url: str, artifacts: Path) -> None:
+    """Redis ran on (same run_id) while this worker could not reach it, and a new configuration was
+    started meanwhile on purpose: the one coming back yields, as a paused one does."""
+    port = int(redis_url.rsplit(":", 1)[1].split("/")[0])
+    proxy = _Proxy(port)
+    old = worker_of(settings_of(f"redis://127.0.0.1:{proxy.port}/0", artifacts, lease_ttl_ms=300,
+                                redis_timeout_s=2.0), "w-old")
+    old.run_round()
+    proxy.sever()
+    assert old.run_round() > 0  # Redis away for it
+    time.sleep(0.5)
+    new = worker_of(settings_of(redis_url, artifacts, lease_ttl_ms=300, detector="mcusum"), "w-new")
+    new.run_once()
+    assert new.owned == {0, 1, 2, 3}
+    proxy.mend()
+    deadline = time.monotonic() + 20
+    with pytest.raises(DeploymentConflict, match=r"worker w-new \(alive, joined first\)"):
+        while True:
+            old.run_round()
+            assert time.monotonic() < deadline
+    new.rebalance()
+    assert new.owned == {0, 1, 2, 3}
+    new.shutdown()
+
+
 def test_a_worker_beside_one_of_an_older_version_refuses_to_start(redis_url: str, artifacts: Path) -> None:
     """A review: a worker of bc48b95 (heartbeat, no configuration) beside a new one of another detector
     and alpha: both ran, nothing said. The older version's heartbeat is all it writes."""
