@@ -16,12 +16,14 @@ The rules, all decided by the live workers (they hold the state the settings giv
   stops when it meets it later (two that joined at once: the later one); so does one beside a live
   worker that publishes no configuration (an older version). Each configuration carries its
   heartbeat and lease, so aliveness never depends on the reader's settings. A worker whose
-  heartbeats stopped longer than its lease while Redis ran on (it was paused, or cut off alone)
-  joins anew: it does not outrank the workers that ran meanwhile; through a Redis restart (a new
-  run_id: every worker was cut off) it keeps its place (a crash-looping refused worker may reconnect
-  first, and must not win). So a
-  change of detector, alpha or model is a restart of every worker, the old ones stopped first (the
-  due work waits in Redis; a new calibration restarts the statistics, logged).
+  heartbeats stopped longer than its lease while Redis answered it (it was paused) joins anew: it
+  does not outrank the workers that ran meanwhile. Cut off by an outage (a Redis restart or hang,
+  a network partition) it keeps its place, so a configuration once refused never comes into force
+  while a worker of the one in force lives (a crash-looping refused worker may reconnect first
+  after a Redis hang: it runs until the workers in force are back, then stops); the price: a worker
+  cut off alone and never stopped comes back in force, and workers of a new configuration started
+  meanwhile stop. So a change of detector, alpha or model is a restart of every worker, the old ones
+  stopped first (the due work waits in Redis; a new calibration restarts the statistics, logged).
 * One layout for the API: it answers shares 503 with the reason, writing nothing, and is not ready
   while the configuration in force has another layout (checked on the request path every
   `CHECK_EVERY_S`, one check at a time). With no worker alive it goes on as it was: an API never
@@ -29,9 +31,7 @@ The rules, all decided by the live workers (they hold the state the settings giv
   layout is alive (a Redis restart or flush empties the heartbeats for a few seconds). Every due
   entry carries its writer's layout (`layout_tag`), and a worker skips (acknowledges, counts and
   logs once) the entries of another layout: an API that wrote before a worker of another layout
-  started is never misread. No claim key decides it: a refused process does not keep the deployment
-  after a Redis restart or flush, whoever reconnects first (it may run a few seconds, until the
-  workers in force are back, then yields).
+  started is never misread. No claim key decides it.
 """
 
 from __future__ import annotations
@@ -128,10 +128,14 @@ def config_conflict(name: str, mine: dict[str, Any], alive: dict[str, dict[str, 
     first = in_force({**alive, name: mine})
     if first is None or first[0] == name or not config_differences(mine, first[1]):
         return None
-    diffs = "; ".join(config_differences(mine, first[1]))
-    return (f"worker {first[0]} (alive, joined first) runs another configuration ({diffs}): two "
+    other, theirs = first
+    diffs = "; ".join(config_differences(mine, theirs))
+    age_s = (int(mine.get("heartbeat_ms", 0)) - int(theirs.get("heartbeat_ms", 0))) / 1000
+    return (f"worker {other} (alive, joined first) runs another configuration ({diffs}): two "
             "configurations reset each other's statistics at every hand-over and lose detections. "
-            "Stop the old workers before starting new ones (the due work waits in Redis)")
+            "Stop the old workers before starting new ones (the due work waits in Redis); its last "
+            f"heartbeat was {max(age_s, 0.0):.1f} s ago, and it counts as alive for its lease "
+            f"({int(theirs.get('lease_ttl_ms', 0)) / 1000:g} s) after that")
 
 
 def layout_conflict(settings: Settings, first: tuple[str, dict[str, Any]] | None) -> str | None:

@@ -373,9 +373,7 @@ class Worker:
         self.config = worker_config(settings, self.predictor, self.detector)
         self.joined_ms: int | None = None  # when it joined the live workers (the first one's rules)
         self._heartbeat_ms: int | None = None  # its last heartbeat (Redis's clock)
-        # Redis restarted since then (a new run_id, `_redis_restarted`): every worker was cut off, and
-        # this one keeps its place among them
-        self._restart_since_heartbeat = False
+        self._away_since_heartbeat = False  # Redis was away since then (`_away`): its place is kept
         self.layout_tag = layout_tag(settings)
         self.foreign_layouts: set[bytes] = set()  # layouts of skipped due entries, logged once each
         self.interner = Interner()
@@ -435,20 +433,26 @@ class Worker:
         now_ms = self.now_ms()
         ttl = self.settings.lease_ttl_ms
         lapsed = self._heartbeat_ms is not None and now_ms - self._heartbeat_ms > ttl
-        if self._heartbeat_ms is None or (lapsed and not self._restart_since_heartbeat):
-            # first, or its heartbeats stopped longer than a lease while Redis ran on (it was paused, or
-            # cut off alone): the others ran without it meanwhile, and it joins after them. Through a
-            # Redis restart it keeps its place: a crash-looping refused worker may reconnect first
+        if self._heartbeat_ms is None or (lapsed and not self._away_since_heartbeat):
+            # first, or its heartbeats stopped longer than a lease while Redis answered it (it was
+            # paused): the others ran without it meanwhile, and it joins after them. Cut off by an
+            # outage it keeps its place: so a configuration once refused never comes into force while
+            # a worker of the one in force lives (after a Redis restart a crash-looping refused worker
+            # may reconnect first; a worker cut off alone comes back in force: stop old workers)
             self.joined_ms = now_ms
         config = {**self.config, "joined_ms": self.joined_ms, "heartbeat_ms": now_ms}
         # checked before it registers: a refused worker never shows among the live ones
         pipe = self.client.pipeline(transaction=False)
-        pipe.zrangebyscore(keys.WORKERS, now_ms - ttl, "+inf")
+        pipe.zrange(keys.WORKERS, 0, -1, withscores=True)
         pipe.hgetall(keys.WORKER_CONFIGS)
-        seen, raw = pipe.execute()
+        beats, raw = pipe.execute()
+        beats = {name.decode(): at for name, at in beats}
         configs = read_configs(raw)
+        # alive by each one's own heartbeat and lease (a reader's longer lease counted a dead worker
+        # alive: it was given half the partitions, then "publishes no configuration" once pruned)
         others = alive_configs({n: c for n, c in configs.items() if n != self.name}, now_ms)
-        unconfigured = sorted({n.decode() for n in seen} - set(configs) - {self.name})  # older versions
+        fresh = {n for n, at in beats.items() if at >= now_ms - ttl}
+        unconfigured = sorted(fresh - set(configs) - {self.name})  # live workers of an older version
         conflict = config_conflict(self.name, config, others, unconfigured)
         if conflict:
             raise DeploymentConflict(conflict)
@@ -457,15 +461,12 @@ class Worker:
         pipe.hset(keys.WORKER_CONFIGS, self.name, json.dumps(config, sort_keys=True))
         pipe.zadd(keys.WORKERS, {self.name: now_ms})
         pipe.zremrangebyscore(keys.WORKERS, "-inf", now_ms - 10 * ttl)
-        pipe.zrangebyscore(keys.WORKERS, now_ms - ttl, "+inf")
-        alive = sorted(n.decode() for n in pipe.execute()[3])
-        self._heartbeat_ms, self._restart_since_heartbeat = now_ms, False
-        if self.name not in alive:
-            alive = sorted([*alive, self.name])
-        gone = [n for n, c in configs.items()
-                if int(c.get("heartbeat_ms", 0)) < now_ms - 10 * int(c.get("lease_ttl_ms", ttl))]
-        if gone:  # pruned as the heartbeats are: long dead
-            self.client.hdel(keys.WORKER_CONFIGS, *gone)
+        gone = [n for n in configs if n not in beats and n != self.name]  # their heartbeats were pruned
+        if gone:
+            pipe.hdel(keys.WORKER_CONFIGS, *gone)
+        pipe.execute()
+        self._heartbeat_ms, self._away_since_heartbeat = now_ms, False
+        alive = sorted({*others, self.name})
         rank = alive.index(self.name)
         desired = {p for p in range(self.settings.partitions) if p % len(alive) == rank}
         for p in sorted(self.owned - desired):
@@ -635,6 +636,7 @@ class Worker:
         and return the wait before the next round (backing off)."""
         if self.away_since is None:
             self.away_since = time.monotonic()
+        self._away_since_heartbeat = True
         if kind != self.away_kind:
             self.away_kind = kind
             log(f"{self.name}: {message}; retrying, every {REDIS_RETRY_MIN_S:g} to {REDIS_RETRY_MAX_S:g} s")
@@ -653,8 +655,6 @@ class Worker:
             reply = self.client.info("server")
         run_ids = frozenset(str(info["run_id"]) for info in redis_client.info_per_server(reply, "run_id"))
         before, self.redis_run_ids = self.redis_run_ids, run_ids
-        if before is not None and run_ids != before:
-            self._restart_since_heartbeat = True  # every worker was cut off: its place is kept (`rebalance`)
         if run_ids != before:  # a server started anew (or first met) may have another configuration
             persistence = redis_client.disk_persistence(self.client)
             if persistence:

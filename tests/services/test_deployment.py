@@ -243,9 +243,12 @@ class _Proxy:
         self.cut.clear()
 
 
-def test_a_worker_cut_off_alone_joins_after_those_that_ran_meanwhile(redis_url: str, artifacts: Path) -> None:
-    """Redis ran on (same run_id) while this worker could not reach it, and a new configuration was
-    started meanwhile on purpose: the one coming back yields, as a paused one does."""
+def test_a_worker_cut_off_alone_comes_back_in_force(redis_url: str, artifacts: Path) -> None:
+    """Cut off from Redis while Redis runs on (a network partition), it keeps its place as through a
+    Redis restart: a configuration started meanwhile beside a worker never stopped yields to it when
+    it is back. (The price of the rule that a configuration once refused never comes into force while
+    a worker of the one in force lives, which a Redis hang with a crash-looping refused worker broke:
+    the right worker came back second and stopped.)"""
     port = int(redis_url.rsplit(":", 1)[1].split("/")[0])
     proxy = _Proxy(port)
     old = worker_of(settings_of(f"redis://127.0.0.1:{proxy.port}/0", artifacts, lease_ttl_ms=300,
@@ -259,11 +262,30 @@ def test_a_worker_cut_off_alone_joins_after_those_that_ran_meanwhile(redis_url: 
     assert new.owned == {0, 1, 2, 3}
     proxy.mend()
     deadline = time.monotonic() + 20
-    with pytest.raises(DeploymentConflict, match=r"worker w-new \(alive, joined first\)"):
-        while True:
-            old.run_round()
-            assert time.monotonic() < deadline
-    new.rebalance()
+    while old.run_round() > 0 or old.away_since is not None:  # back, in force
+        assert time.monotonic() < deadline
+    with pytest.raises(DeploymentConflict, match=r"worker w-old \(alive, joined first\)"):
+        new.rebalance()
+    new.shutdown()
+    old.rebalance()
+    old.rebalance()
+    assert old.owned == {0, 1, 2, 3}
+    old.shutdown()
+
+
+def test_a_dead_worker_of_a_shorter_lease_is_not_counted_alive(redis_url: str, artifacts: Path) -> None:
+    """A review: a worker SIGKILLed with a 3 s lease, replaced by one with a 60 s lease: the new one
+    counted the dead one alive by its own lease (half the partitions left to it, unowned), then,
+    its configuration pruned at 10 of its leases, stopped on "an older version"."""
+    dead = worker_of(settings_of(redis_url, artifacts, lease_ttl_ms=300), "w-dead")
+    dead.run_once()  # then killed: no shutdown
+    time.sleep(0.4)
+    new = worker_of(settings_of(redis_url, artifacts, lease_ttl_ms=60_000), "w-new")
+    new.run_once()
+    assert new.owned == {0, 1, 2, 3}
+    time.sleep(3.1)  # past 10 of the dead one's leases (its configuration stays beside its heartbeat)
+    for _ in range(2):
+        new.rebalance()
     assert new.owned == {0, 1, 2, 3}
     new.shutdown()
 

@@ -1151,9 +1151,8 @@ def test_partition_ownership_changes_are_logged_once_each(redis_url: str, artifa
     by a worker paused past its lease (found by a review: a take-over said only "reclaimed N" and
     only with something pending, a resumed worker that had lost its leases said nothing); none per
     renewal, nor for partitions taken again, leases kept, after an outage."""
-    settings = make_settings(redis_url, artifacts, partitions=4)
+    settings = make_settings(redis_url, artifacts, partitions=4, lease_ttl_ms=1000)
     models = load_models(settings)
-    client = redis.Redis.from_url(redis_url)
     a, b = Worker(settings, "w-a", models=models), Worker(settings, "w-b", models=models)
 
     def lines() -> list[str]:
@@ -1173,15 +1172,15 @@ def test_partition_ownership_changes_are_logged_once_each(redis_url: str, artifa
                        "w-a: gave partition 3 up (another's by rank among 2 live workers)",
                        "w-b: took partition 1 over", "w-b: took partition 3 over"]
     # a pauses past its lease TTL (its heartbeat and leases expire): b takes everything over
-    client.zrem(keys.WORKERS, "w-a")
-    client.delete(keys.lease(0), keys.lease(2))
-    b._rebalance_at = 0
+    time.sleep(0.6)
+    b.rebalance()  # (renewed half-way, as it does every third of a lease)
+    time.sleep(0.5)
     b.rebalance()
     assert lines() == ["w-b: took partition 0 over", "w-b: took partition 2 over"]
     a.rebalance()  # resumed: its leases are b's now
     assert a.owned == set()
     assert lines() == [
-        f"w-a: lost partition {p}: its lease lapsed (this worker paused or cut off longer than 3000 ms), "
+        f"w-a: lost partition {p}: its lease lapsed (this worker paused or cut off longer than 1000 ms), "
         "held by w-b now" for p in (0, 2)]
     a.rebalance()
     b.shutdown()
