@@ -21,7 +21,6 @@ nothing. Parity compares a graph with torch computing in the graph's precision.
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import tempfile
 import warnings
@@ -31,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from models.runtime import sha256_file
 from services.windows import FUTURE_POINTS, HIST_POINTS, MODEL_STEP_S, N_MAX
 
 INPUT_NAMES = ("target_hist", "nbr_hist", "nbr_mask")
@@ -75,14 +75,6 @@ def artifact_paths(out_dir: Path | str, scenario: str, name: str) -> dict[str, P
     out = Path(out_dir)
     stem = f"{scenario}-{name}"
     return {"onnx": out / f"{stem}.onnx", "h1": out / f"{stem}.h1.onnx", "card": out / f"{stem}.card.json"}
-
-
-def sha256_file(path: Path | str) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def random_inputs(batch: int, seed: int = 0, hist_len: int = HIST_POINTS,

@@ -61,7 +61,7 @@ def inference_session(path: Path | str, options):
         raise ModelFileError(f"{path}: not a loadable ONNX graph ({type(exc).__name__}: {exc})") from None
 
 
-def _sha256(path: Path) -> str:
+def sha256_file(path: Path | str) -> str:
     import hashlib
 
     digest = hashlib.sha256()
@@ -72,7 +72,7 @@ def _sha256(path: Path) -> str:
 
 
 def check_sha256(path: Path, expected: str) -> None:
-    if _sha256(path) != expected:
+    if sha256_file(path) != expected:
         raise ModelFileError(f"{path}: sha256 differs from its model card's (the graph was replaced or "
                              "damaged; export it again: `hvwatch export`, or restore the file)")
 
@@ -97,13 +97,11 @@ class OnnxPredictor:
     """One shipped graph in an onnxruntime session (CPU)."""
 
     def __init__(self, path: Path, horizon_points: int, threads: int | None = None,
-                 chunk_targets: int = DEFAULT_CHUNK_TARGETS, expected_sha256: str | None = None):
+                 chunk_targets: int = DEFAULT_CHUNK_TARGETS):
         import onnxruntime as ort
 
         if not path.is_file():
             raise FileNotFoundError(f"no predictor graph {path}")
-        if expected_sha256 is not None:
-            check_sha256(path, expected_sha256)
         options = ort.SessionOptions()
         options.intra_op_num_threads = 1
         options.inter_op_num_threads = 1
@@ -112,6 +110,7 @@ class OnnxPredictor:
         self.sessions = [inference_session(path, options) for _ in range(n_sessions)]
         self._pool = ThreadPoolExecutor(n_sessions, thread_name_prefix="onnx") if n_sessions > 1 else None
         self.path, self.horizon_points, self.chunk_targets = path, horizon_points, max(1, chunk_targets)
+        self.sha256: str | None = None  # the graph's, once `load_predictor` checked it against its card
 
     def predict(self, target_hist: np.ndarray, nbr_hist: np.ndarray, nbr_mask: np.ndarray) -> np.ndarray:
         t, n, m = check_inputs(target_hist, nbr_hist, nbr_mask)
@@ -200,4 +199,5 @@ def load_predictor(scenario: str, name: str, horizon_points: int = FUTURE_POINTS
         if expected is None:
             raise ValueError(f"{scenario}-{name}.card.json has no sha256 for {path.name}")
         check_sha256(path, expected)
+        predictor.sha256 = expected
     return predictor

@@ -37,11 +37,9 @@ The rules, all decided by the live workers (they hold the state the settings giv
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import json
 import time
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 from services import keys, logs
@@ -76,20 +74,12 @@ def layout_tag(settings: Settings) -> str:
     return f"{settings.region_deg:g}/{settings.partitions}"
 
 
-def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def worker_config(settings: Settings, predictor: Any, detector: Any) -> dict[str, Any]:
     """What a worker computes depends on, beyond the shares: two workers of one deployment agree."""
-    graph = getattr(predictor, "path", None)  # an onnxruntime predictor's graph; None for cv
+    sha256 = getattr(predictor, "sha256", None)  # its graph's, checked against its card; None for cv
     return {
         **{name: getattr(settings, name) for name in WORKER_SETTINGS},
-        "predictor_sha256": file_sha256(graph)[:16] if graph is not None else None,
+        "predictor_sha256": sha256[:16] if sha256 else None,
         "calibration": detector.identity(),
         "threshold": round(float(detector.threshold), 6),
     }
