@@ -572,9 +572,8 @@ def test_the_client_reads_late_samples_from_the_apis_own_reply_bytes(redis_url: 
     checked on the replies the API really sends, single and batch, clean and with a late sample."""
     import asyncio
 
-    import httpx
+    from inprocess_api import api_client
 
-    from api.app import create_app
     from loadtest.client import LATE_IN_ACK
     from services import keys
     from services.settings import Settings
@@ -588,20 +587,16 @@ def test_the_client_reads_late_samples_from_the_apis_own_reply_bytes(redis_url: 
         return {"cav_id": cav, "seq": seq, "t": t, "own": {"lat": 41.8077, "lon": -72.2540}}
 
     async def go() -> list[bytes]:
-        app = create_app(settings)
         replies = []
-        async with app.router.lifespan_context(app):
-            transport = httpx.ASGITransport(app=app)
-            async with httpx.AsyncClient(transport=transport, base_url="http://api",
-                                         headers={"authorization": "Bearer cav"}) as http:
-                replies.append((await http.post("/v1/shares", json=message("c1", 1))).content)
-                replies.append((await http.post("/v1/shares:batch",
-                                                json={"messages": [message("c2", 1)]})).content)
-                # a worker committed the region at t's step: what comes for it now is late
-                await app.state.redis.zadd(keys.region_index(0), {region: round(t * 10)})
-                replies.append((await http.post("/v1/shares", json=message("c3", 1))).content)
-                two = {"messages": [message("c4", 1), message("c5", 1)]}
-                replies.append((await http.post("/v1/shares:batch", json=two)).content)
+        async with api_client(settings, "cav") as (app, http):
+            replies.append((await http.post("/v1/shares", json=message("c1", 1))).content)
+            replies.append((await http.post("/v1/shares:batch",
+                                            json={"messages": [message("c2", 1)]})).content)
+            # a worker committed the region at t's step: what comes for it now is late
+            await app.state.redis.zadd(keys.region_index(0), {region: round(t * 10)})
+            replies.append((await http.post("/v1/shares", json=message("c3", 1))).content)
+            two = {"messages": [message("c4", 1), message("c5", 1)]}
+            replies.append((await http.post("/v1/shares:batch", json=two)).content)
         return replies
 
     clean_single, clean_batch, late_single, late_batch = asyncio.run(go())

@@ -11,9 +11,9 @@ from pathlib import Path
 import httpx
 import pytest
 import redis
+from inprocess_api import api_client
 from redis_servers import start_redis_server
 
-from api.app import create_app
 from services import keys
 from services.deployment import (
     DeploymentConflict,
@@ -303,15 +303,12 @@ def test_a_worker_beside_one_of_an_older_version_refuses_to_start(redis_url: str
 
 def _api_calls(settings: Settings, *calls: tuple[str, str, dict | None]) -> list[httpx.Response]:
     async def go() -> list[httpx.Response]:
-        app = create_app(settings)
         out = []
-        async with app.router.lifespan_context(app):
-            transport = httpx.ASGITransport(app=app)
-            async with httpx.AsyncClient(transport=transport, base_url="http://api") as http:
-                for method, path, body in calls:
-                    token = "cav" if path.startswith("/v1/shares") else "sub"
-                    out.append(await http.request(method, path, json=body,
-                                                  headers={"authorization": f"Bearer {token}"}))
+        async with api_client(settings) as (_app, http):
+            for method, path, body in calls:
+                token = "cav" if path.startswith("/v1/shares") else "sub"
+                out.append(await http.request(method, path, json=body,
+                                              headers={"authorization": f"Bearer {token}"}))
         return out
 
     return asyncio.run(go())
@@ -403,24 +400,20 @@ def test_a_refused_api_stays_refused_while_no_worker_is_alive(redis_url: str, ar
     api_settings = settings_of(redis_url, artifacts, region_deg=0.005, lease_ttl_ms=200)
 
     async def go() -> list[int]:
-        app = create_app(api_settings)
         codes = []
-        async with app.router.lifespan_context(app):
-            transport = httpx.ASGITransport(app=app)
-            async with httpx.AsyncClient(transport=transport, base_url="http://api",
-                                         headers={"authorization": "Bearer cav"}) as http:
-                async def share(seq: int) -> int:
-                    return (await http.post("/v1/shares", json=_message(seq))).status_code
+        async with api_client(api_settings, "cav") as (_app, http):
+            async def share(seq: int) -> int:
+                return (await http.post("/v1/shares", json=_message(seq))).status_code
 
-                await asyncio.sleep(0.5)  # the worker's heartbeat is older than the API's own lease
-                codes.append(await share(1))
-                client.flushall()  # no worker alive now
-                codes.append(await share(2))
-                # the workers come back with this API's layout (restarted with it): accepted again
-                right = worker_of(settings_of(redis_url, artifacts, region_deg=0.005), "w-2")
-                right.run_once()
-                codes.append(await share(3))
-                right.shutdown()
+            await asyncio.sleep(0.5)  # the worker's heartbeat is older than the API's own lease
+            codes.append(await share(1))
+            client.flushall()  # no worker alive now
+            codes.append(await share(2))
+            # the workers come back with this API's layout (restarted with it): accepted again
+            right = worker_of(settings_of(redis_url, artifacts, region_deg=0.005), "w-2")
+            right.run_once()
+            codes.append(await share(3))
+            right.shutdown()
         return codes
 
     assert asyncio.run(go()) == [503, 503, 202]
