@@ -4,6 +4,7 @@ loaded), /metrics."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from typing import Any
 
 import redis
@@ -225,20 +226,17 @@ async def service_status(_token: SubscriberToken, client: RedisDep, settings: Se
     if snap is None:
         return ServiceStatus(redis=False, redis_full=False, workers_alive=0, lag_s=0.0, backlog=0,
                              shed_steps=0, expired_steps=0, alarms_retained=0, serving=serving)
-    try:
+    # a read when one is due; the verdict is its `conflict` (the last known one if Redis fails it)
+    with contextlib.suppress(DeploymentConflict, redis.RedisError, RedisClusterException, OSError,
+                             TimeoutError):
         await asyncio.wait_for(store.layout.check(), METRICS_REDIS_TIMEOUT_S)
-        layout_conflict = None
-    except DeploymentConflict as exc:
-        layout_conflict = str(exc)
-    except (redis.RedisError, RedisClusterException, OSError, TimeoutError):
-        layout_conflict = store.layout.conflict  # as last known
     stats = snap["stats"]
     first = next(iter(configs.values()), {})
     return ServiceStatus(
         serving=serving,
         workers=workers,
         workers_agree=all(not config_differences(config, first) for config in configs.values()),
-        layout_conflict=layout_conflict,
+        layout_conflict=store.layout.conflict,
         redis=True,
         redis_full=snap["redis_full"],
         workers_alive=snap["workers_alive"],
